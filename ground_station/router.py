@@ -1,0 +1,151 @@
+"""The mission's Zenoh router, hosted in Python (no zenohd needed).
+
+Agents and the ground station are clients of this router (since Zenoh 1.9 a
+router no longer relays between peers). Run it alone with::
+
+    python -m ground_station.router --listen tcp/127.0.0.1:7447
+
+It prints ``router listening on <endpoint>`` per endpoint and runs until
+SIGINT or SIGTERM, then closes its session and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import zenoh
+
+from sprayswarm.zenoh_conf import SessionScope, TlsFiles, router_config, zerror_text
+
+__all__ = ["Router", "main"]
+
+log = logging.getLogger("ground_station.router" if __name__ == "__main__" else __name__)
+
+
+class Router:
+    """Context manager holding a ``router``-mode Zenoh session open.
+
+    ``listen_endpoints`` need explicit ports (clients must know where to
+    connect). ``connect_endpoints`` chains this router to others.
+    """
+
+    def __init__(
+        self,
+        listen_endpoints: Sequence[str],
+        tls: TlsFiles | None = None,
+        acl: Mapping[str, Any] | None = None,
+        *,
+        connect_endpoints: Sequence[str] | None = None,
+        lease_ms: int | None = None,
+    ) -> None:
+        self.listen_endpoints = list(listen_endpoints)
+        self.connect_endpoints = list(connect_endpoints or [])
+        self._config = router_config(
+            self.listen_endpoints, connect=self.connect_endpoints, tls=tls, acl=acl, lease_ms=lease_ms
+        )
+        self._scope: SessionScope | None = None
+
+    def open(self) -> "Router":
+        if self._scope is not None:
+            raise RuntimeError("router already open")
+        self._scope = SessionScope(zenoh.open(self._config))
+        log.info("router %s listening on %s", self.zid, ", ".join(self.listen_endpoints))
+        return self
+
+    @property
+    def scope(self) -> SessionScope:
+        if self._scope is None:
+            raise RuntimeError("router is not open")
+        return self._scope
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self.scope.session
+
+    @property
+    def zid(self) -> str:
+        return str(self.scope.session.info.zid())
+
+    @property
+    def is_open(self) -> bool:
+        return self._scope is not None and not self._scope.closed
+
+    def close(self) -> None:
+        if self._scope is not None:
+            self._scope.close()
+            log.info("router closed")
+
+    def __enter__(self) -> "Router":
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m ground_station.router", description=__doc__.splitlines()[0])
+    p.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="another router to chain to (repeatable)")
+    p.add_argument("--lease-ms", type=int, default=None, help="transport lease in milliseconds")
+    p.add_argument("--tls-root-ca", type=Path, help="root CA certificate (PEM) for tls/ endpoints")
+    p.add_argument("--tls-cert", type=Path, help="router certificate (PEM)")
+    p.add_argument("--tls-key", type=Path, help="router private key (PEM)")
+    p.add_argument("--mtls", action="store_true", help="require client certificates")
+    p.add_argument("--acl", type=Path, help="JSON file holding the access_control object")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    tls = None
+    if args.tls_root_ca is not None:
+        tls = TlsFiles(args.tls_root_ca, args.tls_cert, args.tls_key, enable_mtls=args.mtls)
+    acl = None
+    try:
+        if args.acl is not None:
+            acl = json.loads(args.acl.read_text())
+        router = Router(args.listen, tls, acl, connect_endpoints=args.connect, lease_ms=args.lease_ms)
+    except (ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        log.info("received %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            router.open()
+        except zenoh.ZError as err:
+            print(f"error: cannot open router: {zerror_text(err)}", file=sys.stderr)
+            return 1
+        try:
+            for ep in router.listen_endpoints:
+                print(f"router listening on {ep}", flush=True)
+            while not stop.wait(0.2):
+                pass
+        finally:
+            router.close()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    print("router stopped", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

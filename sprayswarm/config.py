@@ -1,0 +1,429 @@
+"""Mission configuration: the schema, TOML loading and validation.
+
+A mission file is TOML. Every field has a description; where the paper has a
+symbol for it, the description starts with that symbol. Layering: defaults (this
+schema), then the mission file, then CLI overrides (``--set section.field=value``).
+
+:func:`load_mission` raises :class:`ConfigError` whose message is one line naming
+the file, the field and what was expected; entry points print it and exit 2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = [
+    "ConfigError",
+    "Mission",
+    "load_mission",
+    "load_mission_text",
+    "apply_overrides",
+    "mission_to_toml",
+]
+
+
+class ConfigError(ValueError):
+    """A mission file could not be read or is invalid. The message is one line."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, ser_json_inf_nan="constants")
+
+
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+PosOrInf = Annotated[float, Field(gt=0)]  # NaN is rejected by gt; inf means "no limit"
+NonNegOrInf = Annotated[float, Field(ge=0)]
+
+
+class Domain(_Model):
+    width_m: PosFloat = Field(1.0, description="Ω: east extent of the rectangular domain, metres.")
+    height_m: PosFloat = Field(1.0, description="Ω: north extent of the rectangular domain, metres.")
+
+
+class Geo(_Model):
+    origin_lat_deg: float = Field(
+        47.397742, ge=-90, le=90, description="Latitude of the domain's south-west corner (WGS84 degrees)."
+    )
+    origin_lon_deg: float = Field(
+        8.545594, ge=-180, le=180, description="Longitude of the domain's south-west corner (WGS84 degrees)."
+    )
+    origin_alt_m: Finite = Field(488.0, description="AMSL altitude of the mission origin, metres.")
+    flight_alt_m: PosFloat = Field(10.0, description="Flight altitude above the origin, metres.")
+
+
+class Source(_Model):
+    east_m: NonNegFloat = Field(description="d_j: source position, east metres.")
+    north_m: NonNegFloat = Field(description="d_j: source position, north metres.")
+    profile: Literal["exp", "constant", "pulse"] = Field(
+        "exp", description="Time profile of f_d: 'exp' = amplitude·e^(−decay·t), 'constant', or 'pulse'."
+    )
+    amplitude: NonNegFloat = Field(
+        20.0, description="f_d amplitude: release rate at t=0 (exp) or the constant/pulse rate, units/s."
+    )
+    decay_per_s: NonNegFloat = Field(1.0, description="Decay rate of the 'exp' profile, 1/s.")
+    start_s: NonNegFloat = Field(0.0, description="Pulse start time, s.")
+    duration_s: NonNegFloat = Field(1.0, description="Pulse duration, s.")
+    path: list[tuple[Finite, Finite, Finite]] | None = Field(
+        None, description="Moving source: waypoints [t_s, east_m, north_m], linearly interpolated."
+    )
+
+
+class Plume(_Model):
+    k: NonNegFloat = Field(0.01, description="k: diffusion coefficient, m²/s.")
+    grid_nx: int = Field(101, ge=3, le=4001, description="PDE grid cells along east (independent of sensors).")
+    grid_ny: int = Field(101, ge=3, le=4001, description="PDE grid cells along north.")
+    substeps: int = Field(10, ge=1, le=10000, description="Implicit PDE steps per control period.")
+    solver: Literal["auto", "dct", "sparse"] = Field(
+        "auto", description="'dct' fast path (no wind), 'sparse' general path (splu), 'auto' picks."
+    )
+    wind_east_mps: Finite = Field(0.0, description="Uniform wind (advection) toward east, m/s. The paper has none.")
+    wind_north_mps: Finite = Field(0.0, description="Uniform wind toward north, m/s.")
+    sources: list[Source] = Field(default_factory=list, description="f_d: pollution sources.")
+
+
+class Sensors(_Model):
+    nx: int = Field(29, ge=1, le=1000, description="Sensor mesh columns, evenly spaced in the open domain.")
+    ny: int = Field(29, ge=1, le=1000, description="Sensor mesh rows.")
+    positions: list[tuple[NonNegFloat, NonNegFloat]] | None = Field(
+        None, description="Explicit sensor positions [east_m, north_m]; overrides nx/ny."
+    )
+    noise_std: NonNegFloat = Field(0.0, description="Std. dev. of additive Gaussian sensor noise, concentration units.")
+    failed: list[int] = Field(default_factory=list, description="Ids (0-based, row-major) of failed sensors.")
+    failed_fraction: float = Field(0.0, ge=0, lt=1, description="Fraction of sensors failed at random (seeded).")
+    rate_hz: PosFloat = Field(10.0, description="Sensor publication rate, Hz (distributed runs).")
+    max_age_s: PosFloat = Field(0.5, description="Readings older than this are excluded by agents, s.")
+
+
+class Topology(_Model):
+    inside: list[int] = Field(description="The set of vehicle ids inside the affected area for this entry.")
+    L1: list[list[Finite]] = Field(description="L1 of U = L1·P − L2·P̄ (paper eq. 5.1), rows/cols in vehicle order.")
+    L2: list[list[Finite]] = Field(description="L2 of U = L1·P − L2·P̄ (paper eq. 5.1).")
+
+
+class Control(_Model):
+    algorithm: Literal["cvt", "consensus"] = Field("consensus", description="Controller name in the registry.")
+    dynamics: Literal["first_order", "second_order"] = Field(
+        "first_order", description="Vehicle model of the controller: (3.1)/(3.2) or (3.3)/(3.4)."
+    )
+    period_s: PosFloat = Field(0.1, description="Control (and sensor) update period, s.")
+    k_p: NonNegFloat = Field(1.0, description="k_p: CVT gain of (3.2)/(3.4)/(4.6), 1/s.")
+    k_d: NonNegFloat = Field(1.0, description="k_d: viscous damping of (3.4), 1/s.")
+    k_c: NonNegFloat = Field(1.0, description="k_ij: consensus weight of (4.2)/(4.4)/(4.6), 1/s.")
+    k_a: NonNegFloat = Field(0.1, description="k_a: affected-area threshold on P_total_i (pollutant units).")
+    r_s: PosFloat = Field(0.3, description="r_s: sensing radius of each UAV, metres (C_i in (3.5)).")
+    comm_range_m: PosFloat = Field(1e9, description="Communication range between UAVs, metres (g_ij from state).")
+    max_speed_mps: PosFloat = Field(1.0, description="k_v: speed limit |ṗ_i| < k_v, m/s.")
+    max_accel_mps2: PosFloat = Field(10.0, description="k_a (in 2.3): acceleration limit |p̈_i| < k_a, m/s².")
+    geofence_margin_m: NonNegFloat = Field(0.0, description="Setpoints stay this far inside the domain, metres.")
+    topology: Literal["derived", "explicit"] = Field(
+        "derived", description="'derived': g_ij from who is inside and comm range; 'explicit': use the matrices."
+    )
+    explicit: list[Topology] = Field(default_factory=list, description="Explicit L1/L2 matrices, keyed by inside set.")
+
+
+class Spray(_Model):
+    k_pr: NonNegFloat = Field(0.05, description="k_pr: spray gain of (3.5), (units/s) per concentration unit.")
+    max_rate: PosOrInf = Field(
+        math.inf, description="Saturation of each spray rate, units/s (the paper's [−2, 0] → 2). inf = none."
+    )
+    footprint_radius_m: PosFloat = Field(0.05, description="Spray footprint radius (σ for gaussian), metres.")
+    footprint: Literal["gaussian", "disc"] = Field("gaussian", description="Spray footprint shape.")
+    budget: Literal["none", "per_uav", "swarm"] = Field(
+        "none", description="Which budget k_s limits: none, each UAV's tank, or the swarm total."
+    )
+    k_s: PosOrInf = Field(math.inf, description="k_s: spray budget (per UAV or swarm total), neutralizer units.")
+    pwm_min_us: int = Field(1000, ge=500, le=2500, description="ArduPilot: PWM for zero spray rate, µs.")
+    pwm_max_us: int = Field(2000, ge=500, le=2500, description="ArduPilot: PWM for the pump's max rate, µs.")
+    servo_output: int = Field(9, ge=1, le=32, description="ArduPilot: servo output driving the pump (SERVOn_FUNCTION=0).")
+    actuator_index: int = Field(1, ge=1, le=6, description="PX4: DO_SET_ACTUATOR index (Peripheral via Actuator Set n).")
+
+    @model_validator(mode="after")
+    def _pwm_order(self) -> "Spray":
+        if self.pwm_max_us <= self.pwm_min_us:
+            raise ValueError("pwm_max_us must be greater than pwm_min_us")
+        return self
+
+
+class VehicleModel(_Model):
+    max_speed_mps: PosFloat = Field(1.0, description="Airframe speed limit used by the vehicle model, m/s.")
+    max_accel_mps2: PosFloat = Field(10.0, description="Airframe acceleration limit, m/s².")
+    pump_max_rate: PosOrInf = Field(10.0, description="Pump's largest spray rate, units/s (maps to pwm_max_us / +1).")
+    climb_rate_mps: PosFloat = Field(5.0, description="Mock autopilot climb/descent rate, m/s.")
+    battery_drain_pct_per_s: NonNegFloat = Field(0.05, description="Mock battery drain, % per s.")
+
+
+class Vehicle(_Model):
+    id: int = Field(ge=1, le=250, description="Vehicle id (1-based, unique), also the default MAVLink system id.")
+    start_east_m: NonNegFloat = Field(description="p_i(0): start position, east metres.")
+    start_north_m: NonNegFloat = Field(description="p_i(0): start position, north metres.")
+    flavour: Literal["px4", "ardupilot"] = Field("px4", description="Autopilot flavour.")
+    system_id: int | None = Field(None, ge=1, le=254, description="MAVLink system id (default: id).")
+    component_id: int = Field(1, ge=1, le=255, description="Autopilot MAVLink component id.")
+    connection: str = Field(
+        "mock", description="'mock' (sim_bridge) or a MAVLink URL: udpin:/udpout:/tcp:HOST:PORT, /dev/ttyUSB0:57600."
+    )
+    mavlink_port: int | None = Field(None, ge=1024, le=65535, description="Mock: UDP port (default 14540+id).")
+    tank_capacity: NonNegOrInf = Field(math.inf, description="Physical neutralizer tank, units (inf = unlimited).")
+    backend: Literal["pymavlink", "mavsdk"] = Field("pymavlink", description="Agent's autopilot backend.")
+    signing_key_file: str | None = Field(None, description="MAVLink 2 signing key file (32 bytes or 64 hex chars).")
+
+    @property
+    def sysid(self) -> int:
+        return self.system_id if self.system_id is not None else self.id
+
+    @property
+    def port(self) -> int:
+        return self.mavlink_port if self.mavlink_port is not None else 14540 + self.id
+
+
+class Run(_Model):
+    duration_s: PosFloat = Field(10.0, description="Final time of the mission, s.")
+    clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Distributed run clock mode.")
+    seed: int = Field(0, ge=0, description="Seed of every random generator in the run.")
+    setpoint_frame: Literal["local_ned", "global_int"] = Field(
+        "global_int", description="MAVLink setpoint frame: SET_POSITION_TARGET_LOCAL_NED or _GLOBAL_INT."
+    )
+    router_listen: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Zenoh router listen endpoints."
+    )
+    end_action: Literal["land", "rtl"] = Field("land", description="What vehicles do at the end of the mission.")
+    link_timeout_s: PosFloat = Field(3.0, description="Agent failsafe: Zenoh link silence before hold then RTL, s.")
+    autopilot_timeout_s: PosFloat = Field(15.0, description="Agent exits if its autopilot never answers, s.")
+
+
+class Mission(_Model):
+    name: str = Field("sprayswarm", pattern=r"^[A-Za-z0-9_\-]+$", description="Mission name (Zenoh namespace chunk).")
+    description: str = Field("", description="Free text.")
+    domain: Domain = Field(default_factory=Domain)
+    geo: Geo = Field(default_factory=Geo)
+    plume: Plume = Field(default_factory=Plume)
+    sensors: Sensors = Field(default_factory=Sensors)
+    control: Control = Field(default_factory=Control)
+    spray: Spray = Field(default_factory=Spray)
+    vehicle_model: VehicleModel = Field(default_factory=VehicleModel)
+    vehicles: list[Vehicle] = Field(min_length=1, description="The UAVs, in vehicle order.")
+    run: Run = Field(default_factory=Run)
+
+    @field_validator("vehicles")
+    @classmethod
+    def _unique_ids(cls, v: list[Vehicle]) -> list[Vehicle]:
+        ids = [x.id for x in v]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"vehicle ids must be unique, got {ids}")
+        sysids = [x.sysid for x in v]
+        if len(set(sysids)) != len(sysids):
+            raise ValueError(f"MAVLink system ids must be unique, got {sysids}")
+        return v
+
+    @model_validator(mode="after")
+    def _inside_domain(self) -> "Mission":
+        w, h = self.domain.width_m, self.domain.height_m
+        for i, v in enumerate(self.vehicles):
+            if not (0 <= v.start_east_m <= w and 0 <= v.start_north_m <= h):
+                raise _FieldError(
+                    f"vehicles.{i}.start_east_m",
+                    f"vehicle {v.id} starts at ({v.start_east_m}, {v.start_north_m}), outside the domain "
+                    f"[0, {w}]×[0, {h}]",
+                )
+        for i, s in enumerate(self.plume.sources):
+            pts = [(s.east_m, s.north_m)] + [(p[1], p[2]) for p in (s.path or [])]
+            for x, y in pts:
+                if not (0 <= x <= w and 0 <= y <= h):
+                    raise _FieldError(f"plume.sources.{i}", f"source point ({x}, {y}) outside the domain")
+        for i, p in enumerate(self.sensors.positions or []):
+            if not (0 <= p[0] <= w and 0 <= p[1] <= h):
+                raise _FieldError(f"sensors.positions.{i}", f"sensor ({p[0]}, {p[1]}) outside the domain")
+        n_sensors = len(self.sensors.positions) if self.sensors.positions else self.sensors.nx * self.sensors.ny
+        for s in self.sensors.failed:
+            if not 0 <= s < n_sensors:
+                raise _FieldError("sensors.failed", f"sensor id {s} out of range 0..{n_sensors - 1}")
+        n = len(self.vehicles)
+        ids = {v.id for v in self.vehicles}
+        for i, t in enumerate(self.control.explicit):
+            for m, name in ((t.L1, "L1"), (t.L2, "L2")):
+                if len(m) != n or any(len(r) != n for r in m):
+                    raise _FieldError(f"control.explicit.{i}.{name}", f"expected a {n}×{n} matrix")
+            if not set(t.inside) <= ids:
+                raise _FieldError(f"control.explicit.{i}.inside", f"unknown vehicle ids {sorted(set(t.inside) - ids)}")
+        if self.control.topology == "explicit" and not self.control.explicit:
+            raise _FieldError("control.explicit", "topology = 'explicit' needs at least one [[control.explicit]] entry")
+        if self.spray.budget != "none" and math.isinf(self.spray.k_s):
+            raise _FieldError("spray.k_s", f"budget = '{self.spray.budget}' needs a finite k_s")
+        if self.plume.solver == "dct" and (self.plume.wind_east_mps or self.plume.wind_north_mps):
+            raise _FieldError("plume.solver", "the 'dct' fast path cannot model wind; use 'sparse' or 'auto'")
+        return self
+
+    # Convenience -----------------------------------------------------------
+    @property
+    def vehicle_ids(self) -> list[int]:
+        return [v.id for v in self.vehicles]
+
+    def vehicle(self, vid: int) -> Vehicle:
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(f"no vehicle with id {vid} in mission {self.name!r}")
+
+
+class _FieldError(ValueError):
+    def __init__(self, field: str, problem: str):
+        super().__init__(problem)
+        self.field = field
+        self.problem = problem
+
+
+def _format_validation_error(src: str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    msg = first["msg"]
+    ctx = first.get("ctx") or {}
+    inner = ctx.get("error")
+    if isinstance(inner, _FieldError):
+        loc = inner.field
+        msg = inner.problem
+    elif first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif first["type"] == "missing":
+        msg = "required field is missing"
+    msg = msg.removeprefix("Value error, ")
+    extra = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    got = first.get("input")
+    got_s = ""
+    if first["type"] not in ("missing", "extra_forbidden") and not isinstance(got, (dict, list)):
+        got_s = f", got {got!r}"
+    return f"{src}: {loc}: {msg}{got_s}{extra}"
+
+
+def load_mission_text(text: str, source: str = "<string>", overrides: list[str] | None = None) -> Mission:
+    """Parse and validate a mission from TOML text. ``source`` names it in errors."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: invalid TOML: {e}") from None
+    if overrides:
+        data = apply_overrides(data, overrides, source)
+    try:
+        return Mission.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_validation_error(source, e)) from None
+
+
+def load_mission(path: str | Path, overrides: list[str] | None = None) -> Mission:
+    """Load a mission TOML file; raises :class:`ConfigError` with a one-line message."""
+    p = Path(path)
+    data = _read_layered(p, seen=())
+    if overrides:
+        data = apply_overrides(data, overrides, str(p))
+    try:
+        return Mission.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_validation_error(str(p), e)) from None
+
+
+def _read_layered(p: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+    """Read ``p``; a top-level ``extends = "other.toml"`` (relative to ``p``) is loaded first
+    and ``p``'s tables are merged over it, key by key. Arrays of tables replace."""
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, expected a TOML file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read: {e}") from None
+    if p.suffix == ".json":  # a resolved mission (written by `run` as mission.json)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{p}: invalid JSON: {e}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: expected a JSON object")
+        return data
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: invalid TOML: {e}") from None
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{p}: extends: expected a file name string")
+    bp = (p.parent / base).resolve()
+    if bp in seen:
+        raise ConfigError(f"{p}: extends: circular reference to {bp}")
+    return _merge(_read_layered(bp, seen + (p.resolve(),)), data)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = _deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = _deepcopy(v)
+    return out
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str], source: str = "<cli>") -> dict[str, Any]:
+    """Apply ``section.field=value`` overrides (value parsed as TOML, else a string)."""
+    data = _deepcopy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item}: expected section.field=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        node = data
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item}: {part} is not a table")
+        node[parts[-1]] = value
+    return data
+
+
+def _deepcopy(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _deepcopy(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_deepcopy(v) for v in d]
+    return d
+
+
+def _drop_none(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {k: _drop_none(v) for k, v in o.items() if v is not None}
+    if isinstance(o, list):
+        return [_drop_none(v) for v in o]
+    return o
+
+
+def mission_to_toml(m: Mission) -> str:
+    """The fully resolved mission as TOML (no ``extends``), e.g. to serve it to agents.
+
+    ``load_mission_text(mission_to_toml(m)) == m``. ``None`` fields are omitted (they mean
+    the default); infinities are TOML ``inf``."""
+    import tomli_w
+
+    return tomli_w.dumps(_drop_none(m.model_dump(mode="python")))
+
+
+def mission_sha256(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def json_schema() -> dict[str, Any]:
+    """The JSON schema of a mission file (exported to ``config/schema.json``)."""
+    return Mission.model_json_schema()

@@ -1,0 +1,375 @@
+"""Zenoh session configs and deliberate session lifetimes.
+
+Since Zenoh 1.9 a router no longer relays between peers, so the mission shape
+is: one **router** (hosted by the ground station, see ``ground_station.router``)
+and every agent / ground-station process a **client** of it. Builders here
+always use explicit endpoints and turn multicast scouting off unless asked, so
+nothing binds or scouts beyond what the mission names.
+
+The TLS and access-control hooks only place what they are given under
+``transport/link/tls`` and ``access_control``; generating certificates and ACL
+rules is someone else's job.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import re
+import socket
+import threading
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import zenoh
+
+__all__ = [
+    "PROTOCOLS",
+    "TlsFiles",
+    "validate_endpoint",
+    "router_config",
+    "client_config",
+    "peer_config",
+    "SessionScope",
+    "open_session",
+    "free_tcp_port",
+    "zerror_text",
+]
+
+log = logging.getLogger(__name__)
+
+PROTOCOLS = ("tcp", "tls", "udp", "quic")
+_HOSTNAME = re.compile(r"(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """PEM files for a TLS (``tls/...``) link.
+
+    ``root_ca_certificate`` verifies the other side. ``certificate`` and
+    ``private_key`` are this side's own pair: a router's listen pair, a
+    client's connect pair (needed for mTLS). ``enable_mtls`` makes a router
+    demand client certificates.
+    """
+
+    root_ca_certificate: Path | str
+    certificate: Path | str | None = None
+    private_key: Path | str | None = None
+    enable_mtls: bool = False
+    verify_name_on_connect: bool = True
+
+    def _checked(self, role: str) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for name in ("root_ca_certificate", "certificate", "private_key"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            path = Path(value)
+            if not path.is_file():
+                raise ValueError(f"tls.{name}: expected an existing PEM file, got {str(path)!r}")
+            out[name] = str(path)
+        if (self.certificate is None) != (self.private_key is None):
+            raise ValueError("tls: certificate and private_key must be given together")
+        if role == "router" and self.certificate is None:
+            raise ValueError("tls: a router needs certificate and private_key to listen on tls/")
+        if role == "client" and self.enable_mtls and self.certificate is None:
+            raise ValueError("tls: mTLS needs the client's certificate and private_key")
+        return out
+
+    def to_json(self, *, listen: bool, connect: bool, role: str) -> dict[str, Any]:
+        """The ``transport/link/tls`` object for this side."""
+        files = self._checked(role)
+        tls: dict[str, Any] = {"root_ca_certificate": files["root_ca_certificate"]}
+        if "certificate" in files:
+            if listen:
+                tls["listen_certificate"] = files["certificate"]
+                tls["listen_private_key"] = files["private_key"]
+            if connect:
+                tls["connect_certificate"] = files["certificate"]
+                tls["connect_private_key"] = files["private_key"]
+        tls["enable_mtls"] = bool(self.enable_mtls)
+        tls["verify_name_on_connect"] = bool(self.verify_name_on_connect)
+        return tls
+
+
+def validate_endpoint(endpoint: object, *, allow_port_zero: bool = False) -> str:
+    """Return ``endpoint`` if it is ``PROTO/HOST:PORT`` (PROTO in :data:`PROTOCOLS`).
+
+    HOST is an IPv4 address, ``[IPv6]`` or a hostname; PORT 1..65535 (0 too
+    with ``allow_port_zero``, for an OS-chosen listen port). Zenoh's ``?metadata``
+    and ``#config`` suffixes are passed through. Raises ``ValueError``.
+    """
+    if not isinstance(endpoint, str):
+        raise ValueError(f"endpoint: expected a str like 'tcp/127.0.0.1:7447', got {endpoint!r}")
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or proto not in PROTOCOLS:
+        raise ValueError(
+            f"endpoint {endpoint!r}: expected PROTO/HOST:PORT with PROTO one of {list(PROTOCOLS)}"
+        )
+    addr = re.split(r"[?#]", rest, maxsplit=1)[0]
+    host, colon, port_text = addr.rpartition(":")
+    if not colon or not host:
+        raise ValueError(f"endpoint {endpoint!r}: expected PROTO/HOST:PORT, missing ':PORT'")
+    if not port_text.isdigit() or not (0 if allow_port_zero else 1) <= int(port_text) <= 65535:
+        lo = 0 if allow_port_zero else 1
+        raise ValueError(f"endpoint {endpoint!r}: expected a port in {lo}..65535, got {port_text!r}")
+    if host.startswith("["):
+        if not host.endswith("]"):
+            raise ValueError(f"endpoint {endpoint!r}: unterminated '[IPv6]' host")
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise ValueError(f"endpoint {endpoint!r}: {host!r} is not an IPv6 address") from None
+    elif not _is_ipv4(host) and not _HOSTNAME.fullmatch(host):
+        raise ValueError(f"endpoint {endpoint!r}: expected an IPv4 address, [IPv6] or hostname, got {host!r}")
+    return endpoint
+
+
+def _is_ipv4(host: str) -> bool:
+    try:
+        ipaddress.IPv4Address(host)
+        return True
+    except ValueError:
+        return False
+
+
+def _endpoints(values: Sequence[str] | str | None, what: str, *, allow_port_zero: bool) -> list[str]:
+    if values is None:
+        return []
+    if isinstance(values, str):
+        raise ValueError(f"{what}: expected a list of endpoints, got the str {values!r}")
+    return [validate_endpoint(v, allow_port_zero=allow_port_zero) for v in values]
+
+
+def _build(
+    mode: str,
+    *,
+    listen: list[str],
+    connect: list[str],
+    tls: TlsFiles | None,
+    acl: Mapping[str, Any] | None,
+    lease_ms: int | None,
+    multicast: bool,
+    gossip: bool | None,
+    connect_timeout_ms: int | None,
+    extra: Mapping[str, Any] | None,
+) -> zenoh.Config:
+    uses_tls = any(e.startswith("tls/") for e in listen + connect)
+    if uses_tls and tls is None:
+        raise ValueError("tls: tls/ endpoints need tls=TlsFiles(...)")
+    conf: dict[str, Any] = {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": bool(multicast)}},
+    }
+    if gossip is not None:
+        conf["scouting"]["gossip"] = {"enabled": bool(gossip)}
+    # Always set listen: the router/peer defaults bind every interface.
+    conf["listen"] = {"endpoints": listen}
+    if connect:
+        conf["connect"] = {"endpoints": connect}
+    if connect_timeout_ms is not None:
+        if isinstance(connect_timeout_ms, bool) or not isinstance(connect_timeout_ms, int) or connect_timeout_ms < -1:
+            raise ValueError(f"connect_timeout_ms: expected an int >= -1 (-1 = forever), got {connect_timeout_ms!r}")
+        conf.setdefault("connect", {})["timeout_ms"] = connect_timeout_ms
+    if lease_ms is not None:
+        if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
+            raise ValueError(f"lease_ms: expected an int >= 100 (milliseconds), got {lease_ms!r}")
+        conf["transport"] = {"link": {"tx": {"lease": lease_ms}}}
+    if tls is not None:
+        if not isinstance(tls, TlsFiles):
+            raise ValueError(f"tls: expected TlsFiles or None, got {type(tls).__name__}")
+        conf.setdefault("transport", {}).setdefault("link", {})["tls"] = tls.to_json(
+            listen=bool(listen), connect=bool(connect), role=mode
+        )
+    if acl is not None:
+        if not isinstance(acl, Mapping):
+            raise ValueError(f"acl: expected a mapping (the access_control object), got {type(acl).__name__}")
+        conf["access_control"] = dict(acl)
+    try:
+        config = zenoh.Config.from_json5(json.dumps(conf))
+    except zenoh.ZError as err:
+        raise ValueError(f"zenoh config ({mode}): {zerror_text(err)}") from None
+    for key, value in (extra or {}).items():
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as err:
+            raise ValueError(f"zenoh config key {key!r}: {zerror_text(err)}") from None
+    return config
+
+
+def zerror_text(err: Exception) -> str:
+    """First line of a ZError without its Rust source location."""
+    lines = str(err).splitlines() or [""]
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", lines[0])
+
+
+def router_config(
+    listen: Sequence[str],
+    *,
+    connect: Sequence[str] | None = None,
+    tls: TlsFiles | None = None,
+    acl: Mapping[str, Any] | None = None,
+    lease_ms: int | None = None,
+    multicast: bool = False,
+    extra: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """Router listening on ``listen`` (at least one endpoint, explicit port);
+    ``connect`` chains it to other routers. ``lease_ms`` is
+    ``transport/link/tx/lease``; ``extra`` maps config paths to JSON values."""
+    eps = _endpoints(listen, "listen", allow_port_zero=False)
+    if not eps:
+        raise ValueError("listen: a router needs at least one endpoint, e.g. ['tcp/127.0.0.1:7447']")
+    return _build(
+        "router",
+        listen=eps,
+        connect=_endpoints(connect, "connect", allow_port_zero=False),
+        tls=tls,
+        acl=acl,
+        lease_ms=lease_ms,
+        multicast=multicast,
+        gossip=None,
+        connect_timeout_ms=None,
+        extra=extra,
+    )
+
+
+def client_config(
+    connect: Sequence[str],
+    *,
+    tls: TlsFiles | None = None,
+    lease_ms: int | None = None,
+    connect_timeout_ms: int | None = None,
+    multicast: bool = False,
+    extra: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """Client of the router(s) at ``connect`` (at least one). Opening fails at once
+    when no router answers, unless ``connect_timeout_ms`` (-1 = wait forever) is set."""
+    eps = _endpoints(connect, "connect", allow_port_zero=False)
+    if not eps:
+        raise ValueError("connect: a client needs at least one router endpoint")
+    return _build(
+        "client",
+        listen=[],
+        connect=eps,
+        tls=tls,
+        acl=None,
+        lease_ms=lease_ms,
+        multicast=multicast,
+        gossip=None,
+        connect_timeout_ms=connect_timeout_ms,
+        extra=extra,
+    )
+
+
+def peer_config(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    tls: TlsFiles | None = None,
+    lease_ms: int | None = None,
+    gossip: bool = True,
+    multicast: bool = False,
+    extra: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """Peer listening on ``listen`` (port 0 = OS-chosen) and connecting to ``connect``.
+    Peers only exchange data through a router when gossip scouting is on."""
+    return _build(
+        "peer",
+        listen=_endpoints(listen, "listen", allow_port_zero=True),
+        connect=_endpoints(connect, "connect", allow_port_zero=False),
+        tls=tls,
+        acl=None,
+        lease_ms=lease_ms,
+        multicast=multicast,
+        gossip=gossip,
+        connect_timeout_ms=None,
+        extra=extra,
+    )
+
+
+class SessionScope:
+    """A ``zenoh.Session`` plus the entities declared through it.
+
+    :meth:`close` undeclares owned entities in reverse order, then closes the
+    session; idempotent and thread-safe. Never call it from a Zenoh callback.
+    """
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._owned: list[Any] = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def own(self, entity: Any) -> Any:
+        """Register anything with ``undeclare()`` to be undeclared at close; returns it."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("session scope is closed")
+            self._owned.append(entity)
+        return entity
+
+    def subscriber(self, key: str, handler: Callable[[zenoh.Sample], Any], **kw: Any) -> zenoh.Subscriber:
+        return self.own(self.session.declare_subscriber(key, handler, **kw))
+
+    def publisher(self, key: str, **kw: Any) -> zenoh.Publisher:
+        return self.own(self.session.declare_publisher(key, **kw))
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], Any], **kw: Any) -> zenoh.Queryable:
+        return self.own(self.session.declare_queryable(key, handler, **kw))
+
+    def liveliness_token(self, key: str) -> zenoh.LivelinessToken:
+        return self.own(self.session.liveliness().declare_token(key))
+
+    def liveliness_subscriber(
+        self, key: str, handler: Callable[[zenoh.Sample], Any], *, history: bool = True
+    ) -> zenoh.Subscriber:
+        return self.own(self.session.liveliness().declare_subscriber(key, handler, history=history))
+
+    def release(self, entity: Any) -> None:
+        """Undeclare one owned entity now."""
+        with self._lock:
+            self._owned = [e for e in self._owned if e is not entity]
+        entity.undeclare()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            owned, self._owned = self._owned[::-1], []
+        for entity in owned:
+            try:
+                entity.undeclare()
+            except Exception as err:  # already undeclared, or session gone
+                log.debug("undeclare %r failed: %s", entity, err)
+        self.session.close()
+
+    def __enter__(self) -> "SessionScope":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@contextmanager
+def open_session(config: zenoh.Config) -> Iterator[SessionScope]:
+    """Open a session and close it deliberately (entities first, then the session)."""
+    scope = SessionScope(zenoh.open(config))
+    try:
+        yield scope
+    finally:
+        scope.close()
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free on ``host`` a moment ago (for tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]

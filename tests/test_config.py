@@ -1,0 +1,114 @@
+"""Mission config: validation, layering, and the one-line errors of the CLI."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sprayswarm.config import ConfigError, Mission, json_schema, load_mission, load_mission_text
+
+REPO = Path(__file__).resolve().parent.parent
+MIN = """
+[[vehicles]]
+id = 1
+start_east_m = 0.3
+start_north_m = 0.3
+"""
+
+
+def test_defaults_and_vehicle_port():
+    m = load_mission_text(MIN)
+    assert m.vehicles[0].port == 14541 and m.vehicles[0].sysid == 1
+    assert m.sensors.nx == 29 and m.plume.k == 0.01
+
+
+@pytest.mark.parametrize(
+    "text, field, problem",
+    [
+        ("foo = 1\n" + MIN, "foo", "unknown key"),
+        ("[plume]\nk = -1\n" + MIN, "plume.k", "greater than or equal to 0"),
+        ("[[vehicles]]\nid = 1\nstart_east_m = 3.0\nstart_north_m = 0.3\n", "vehicles.0.start_east_m", "outside the domain"),
+        ("[[vehicles]]\nid = 1\nstart_east_m = 0.3\n", "vehicles.0.start_north_m", "missing"),
+        ("[spray]\nbudget = 'swarm'\n" + MIN, "spray.k_s", "finite k_s"),
+        ("[plume]\nsolver = 'dct'\nwind_east_mps = 1.0\n" + MIN, "plume.solver", "cannot model wind"),
+        (MIN + MIN, "vehicles", "unique"),
+    ],
+)
+def test_bad_fields_name_file_field_and_problem(text, field, problem):
+    with pytest.raises(ConfigError) as e:
+        load_mission_text(text, "m.toml")
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert msg.startswith(f"m.toml: {field}:"), msg
+    assert problem in msg
+
+
+def test_bad_toml_and_missing_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("x = \n")
+    with pytest.raises(ConfigError, match=r"bad.toml: invalid TOML"):
+        load_mission(p)
+    with pytest.raises(ConfigError, match=r"nope.toml: file not found"):
+        load_mission(tmp_path / "nope.toml")
+
+
+def test_extends_merges_tables_and_overrides(tmp_path):
+    (tmp_path / "base.toml").write_text("name = 'base'\n[plume]\nk = 0.5\ngrid_nx = 11\n" + MIN)
+    (tmp_path / "child.toml").write_text("extends = 'base.toml'\nname = 'child'\n[plume]\nk = 0.2\n")
+    m = load_mission(tmp_path / "child.toml")
+    assert (m.name, m.plume.k, m.plume.grid_nx, len(m.vehicles)) == ("child", 0.2, 11, 1)
+    m2 = load_mission(tmp_path / "child.toml", ["plume.k=0.3", "control.algorithm=cvt"])
+    assert m2.plume.k == 0.3 and m2.control.algorithm == "cvt"
+    (tmp_path / "loop.toml").write_text("extends = 'loop.toml'\n")
+    with pytest.raises(ConfigError, match="circular"):
+        load_mission(tmp_path / "loop.toml")
+
+
+def test_every_shipped_config_is_valid():
+    files = sorted((REPO / "config").rglob("*.toml"))
+    assert len(files) >= 12
+    for f in files:
+        load_mission(f)
+
+
+def test_every_field_has_a_description_and_paper_symbols_appear():
+    schema = json_schema()
+    missing = []
+    for name, d in schema["$defs"].items():
+        for fname, prop in d.get("properties", {}).items():
+            if not prop.get("description"):
+                missing.append(f"{name}.{fname}")
+    assert not missing, missing
+    text = json.dumps(schema)
+    for sym in ("k_p:", "k_pr:", "k_a:", "r_s:", "k_s:", "k_v:", "k_ij:"):
+        assert sym in text
+
+
+def test_schema_file_is_current():
+    on_disk = json.loads((REPO / "config" / "schema.json").read_text())
+    assert on_disk == json_schema(), "run: python -m ground_station schema > config/schema.json"
+
+
+@pytest.mark.parametrize(
+    "content, expect",
+    [
+        ("foo = 1\n" + MIN, "foo: unknown key"),
+        ("[plume]\nk = -1\n" + MIN, "plume.k:"),
+        ("[[vehicles]]\nid = 1\nstart_east_m = 3.0\nstart_north_m = 0.3\n", "outside the domain"),
+        ("x = \n", "invalid TOML"),
+        (None, "file not found"),
+    ],
+)
+def test_cli_bad_config_exits_2_with_one_line(tmp_path, content, expect):
+    p = tmp_path / "m.toml"
+    if content is not None:
+        p.write_text(content)
+    r = subprocess.run([sys.executable, "-m", "ground_station", "sim", str(p), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    assert str(p) in lines[0] and expect in lines[0]
