@@ -62,10 +62,12 @@ def limit_velocity(
     dv = v - v_prev
     dv_max = max_accel * dt
     dv_norm = np.hypot(dv[:, 0], dv[:, 1])
-    scale = np.where(dv_norm > dv_max, dv_max / np.where(dv_norm > 0, dv_norm, 1.0), 1.0)
+    scale = np.ones_like(dv_norm)
+    np.divide(dv_max, dv_norm, out=scale, where=dv_norm > dv_max)
     v = v_prev + dv * scale[:, None]
     speed = np.hypot(v[:, 0], v[:, 1])
-    scale = np.where(speed > max_speed, max_speed / np.where(speed > 0, speed, 1.0), 1.0)
+    scale = np.ones_like(speed)
+    np.divide(max_speed, speed, out=scale, where=speed > max_speed)
     return v * scale[:, None]
 
 

@@ -1,0 +1,198 @@
+"""Implicit transport step for the plume PDE (paper eq. 2.1 without the source terms).
+
+One step of backward Euler for ``∂ρ/∂t = k∇²ρ − w·∇ρ`` on a :class:`~.grid.Grid` with
+zero-flux walls (``∂ρ/∂n = 0`` and no advective flux through the boundary):
+
+    (I − dt·A) ρ_{n+1} = ρ_n
+
+``A`` is the finite-volume operator: the 5-point Laplacian with Neumann walls plus
+first-order upwind advection for a uniform wind. Every column of ``A`` sums to zero, so
+the step conserves mass; ``I − dt·A`` is an M-matrix, so it keeps ρ ≥ 0 and is stable for
+every ``dt``.
+
+Two solvers share the ``.step(rho) -> rho`` interface:
+
+* :class:`DctSolver` (``method="dct"``, no wind): the orthonormal DCT-II diagonalises the
+  Neumann Laplacian exactly, with eigenvalues
+  ``λ_pq = −(4/dx²) sin²(πp/(2nx)) − (4/dy²) sin²(πq/(2ny))``; a step is a forward DCT, a
+  division by ``1 − dt·k·λ_pq`` and an inverse DCT. O(N log N).
+* :class:`SparseSolver` (``method="sparse"``, any wind): ``I − dt·A`` is factorised once with
+  SuperLU (:func:`scipy.sparse.linalg.splu`); a step is one triangular solve pair.
+
+:func:`make_solver` validates the input and picks one (``"auto"``: DCT when the wind is zero).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+
+import numpy as np
+import scipy.fft
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .grid import Grid, PlumeInputError
+
+__all__ = [
+    "DctSolver",
+    "SparseSolver",
+    "make_solver",
+    "fv_operator",
+    "laplacian_eigenvalues",
+    "METHODS",
+]
+
+log = logging.getLogger(__name__)
+
+METHODS = ("auto", "dct", "sparse")
+
+_PARALLEL_MIN_CELLS = 300 * 300
+"""Below this many cells the threaded FFT is slower than the single-threaded one."""
+
+
+def _finite_number(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise PlumeInputError(f"{name}: expected a finite number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise PlumeInputError(f"{name}: expected a finite number, got {value!r}")
+    return v
+
+
+def _validate(grid: Grid, k: float, dt: float, wind_mps) -> tuple[float, float, tuple[float, float]]:
+    if not isinstance(grid, Grid):
+        raise TypeError(f"grid: expected a plume Grid, got {type(grid).__name__}")
+    k = _finite_number("k (diffusivity, m^2/s)", k)
+    if k < 0:
+        raise PlumeInputError(f"k (diffusivity, m^2/s): expected a finite number >= 0, got {k!r}")
+    dt = _finite_number("dt (time step, s)", dt)
+    if dt <= 0:
+        raise PlumeInputError(f"dt (time step, s): expected a finite number > 0, got {dt!r}")
+    try:
+        w = tuple(wind_mps)
+    except TypeError:
+        raise PlumeInputError(f"wind_mps: expected (east_mps, north_mps), got {wind_mps!r}") from None
+    if len(w) != 2:
+        raise PlumeInputError(f"wind_mps: expected (east_mps, north_mps), got {wind_mps!r}")
+    wind = (_finite_number("wind_mps[0] (east, m/s)", w[0]), _finite_number("wind_mps[1] (north, m/s)", w[1]))
+    return k, dt, wind
+
+
+def laplacian_eigenvalues(n: int, h: float) -> np.ndarray:
+    """Eigenvalues ``−(4/h²) sin²(πp/(2n))``, ``p = 0..n−1``, of the 1-D Neumann FV Laplacian
+    (cell size ``h`` metres); the DCT-II basis vectors are its eigenvectors."""
+    p = np.arange(n)
+    return -(4.0 / h**2) * np.sin(np.pi * p / (2 * n)) ** 2
+
+
+def fv_operator(grid: Grid, k: float, wind_mps=(0.0, 0.0)) -> sp.csr_matrix:
+    """Finite-volume operator ``A`` (1/s) of ``k∇²ρ − w·∇ρ`` with zero-flux walls.
+
+    Unknowns are ``rho.ravel()`` of a ``(ny, nx)`` field (index ``j*nx + i``). Diffusion is
+    the 5-point stencil; advection is first-order upwind with a uniform wind
+    ``(east_mps, north_mps)``. Only interior faces carry flux, so each column sums to zero.
+    """
+    k, _, (u, v) = _validate(grid, k, 1.0, wind_mps)
+    nx, ny = grid.nx, grid.ny
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+
+    def face(a: np.ndarray, b: np.ndarray, diff: float, vel: float, h: float) -> None:
+        # Faces between cells a (west/south) and b (east/north).
+        a = a.ravel()
+        b = b.ravel()
+        if a.size == 0:
+            return
+        # d rho_a/dt gets (-ca) rho_a + cb rho_b; d rho_b/dt the opposite.
+        ca = diff + max(vel, 0.0) / h  # outflow from a through the face
+        cb = diff + max(-vel, 0.0) / h  # outflow from b through the face
+        one = np.ones(a.size)
+        for r, c, val in ((a, a, -ca), (b, a, ca), (b, b, -cb), (a, b, cb)):
+            if val != 0.0:
+                rows.append(r)
+                cols.append(c)
+                vals.append(val * one)
+
+    face(idx[:, :-1], idx[:, 1:], k / grid.dx**2, u, grid.dx)
+    face(idx[:-1, :], idx[1:, :], k / grid.dy**2, v, grid.dy)
+    n = nx * ny
+    if not rows:
+        return sp.csr_matrix((n, n))
+    A = sp.coo_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    )
+    return A.tocsr()
+
+
+class DctSolver:
+    """Backward-Euler diffusion step via the DCT-II (no wind). ``step(rho) -> rho``."""
+
+    method = "dct"
+
+    def __init__(self, grid: Grid, k: float, dt: float, workers: int | None = None) -> None:
+        k, dt, _ = _validate(grid, k, dt, (0.0, 0.0))
+        self.grid, self.k, self.dt, self.wind_mps = grid, k, dt, (0.0, 0.0)
+        lam = laplacian_eigenvalues(grid.ny, grid.dy)[:, None] + laplacian_eigenvalues(grid.nx, grid.dx)[None, :]
+        self._denom = 1.0 - dt * k * lam  # >= 1; the (0, 0) mode (the mass) is exactly 1
+        if workers is None:
+            workers = min(2, os.cpu_count() or 1) if grid.nx * grid.ny >= _PARALLEL_MIN_CELLS else 1
+        self.workers = int(workers)
+
+    def step(self, rho: np.ndarray) -> np.ndarray:
+        """One backward-Euler step of ``dt`` seconds; returns a new ``(ny, nx)`` array."""
+        rho = self.grid.check_field(rho)
+        c = scipy.fft.dctn(rho, type=2, norm="ortho", workers=self.workers)
+        c /= self._denom
+        return scipy.fft.idctn(c, type=2, norm="ortho", workers=self.workers, overwrite_x=True)
+
+
+class SparseSolver:
+    """Backward-Euler step of diffusion plus upwind advection, ``I − dt·A`` factorised once
+    with SuperLU. ``step(rho) -> rho``."""
+
+    method = "sparse"
+
+    def __init__(self, grid: Grid, k: float, dt: float, wind_mps=(0.0, 0.0)) -> None:
+        k, dt, wind = _validate(grid, k, dt, wind_mps)
+        self.grid, self.k, self.dt, self.wind_mps = grid, k, dt, wind
+        self.operator = fv_operator(grid, k, wind)
+        n = grid.nx * grid.ny
+        M = (sp.identity(n, format="csc") - dt * self.operator).tocsc()
+        self._lu = spla.splu(M)
+        log.debug("factorised %d x %d implicit operator (nnz L+U = %d)", n, n, self._lu.L.nnz + self._lu.U.nnz)
+
+    def step(self, rho: np.ndarray) -> np.ndarray:
+        """One backward-Euler step of ``dt`` seconds; returns a new ``(ny, nx)`` array."""
+        rho = self.grid.check_field(rho)
+        return self._lu.solve(np.ascontiguousarray(rho).ravel()).reshape(self.grid.shape)
+
+
+def make_solver(
+    grid: Grid,
+    k: float,
+    dt: float,
+    wind_mps=(0.0, 0.0),
+    method: str = "auto",
+    workers: int | None = None,
+) -> DctSolver | SparseSolver:
+    """Build the implicit step for diffusivity ``k`` (m²/s, the paper's k), time step ``dt``
+    (s) and uniform wind ``wind_mps = (east, north)`` (m/s).
+
+    ``method``: ``"dct"`` (fast, requires zero wind), ``"sparse"`` (general) or ``"auto"``
+    (DCT when the wind is zero, else sparse). Raises PlumeInputError (a ValueError) on bad input.
+    """
+    k, dt, wind = _validate(grid, k, dt, wind_mps)
+    if method not in METHODS:
+        raise PlumeInputError(f"method: expected one of {METHODS}, got {method!r}")
+    calm = wind == (0.0, 0.0)
+    if method == "dct" and not calm:
+        raise PlumeInputError(
+            f"method='dct' needs zero wind (the DCT does not diagonalise advection), got wind_mps={wind}; use 'sparse' or 'auto'"
+        )
+    if method == "dct" or (method == "auto" and calm):
+        return DctSolver(grid, k, dt, workers=workers)
+    return SparseSolver(grid, k, dt, wind)

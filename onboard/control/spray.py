@@ -1,0 +1,69 @@
+"""Neutralizer spraying (paper (3.5)) with saturation and spray budgets.
+
+Rates are **positive** neutralizer units per second (the paper writes them negative).
+
+1. Proportional law (3.5): ``rate_i = k_pr · mean ρ over V̄_i``, clipped to ``[0, max_spray_rate]``.
+2. Budget (``ControlParams.budget_mode``, the paper's ``k_s``), looked up in :data:`BUDGETS`:
+
+   - ``"none"``: no cap.
+   - ``"per_uav"``: ``rate_i <= max(k_s - sprayed_i, 0) / dt``: UAV ``i`` never releases more
+     than ``k_s`` in total (``k_s`` is a tank size).
+   - ``"swarm"``: with ``seen_i = Σ_{j ∈ {i} ∪ N(i)} sprayed_j``,
+     ``rate_i <= max(k_s - seen_i, 0) / (n_swarm dt)``. This is a conservative equal share:
+     when every UAV sees every other's cumulative spray, each tick the swarm releases at most
+     what is left, so the swarm total never exceeds ``k_s`` (it approaches it
+     geometrically). Limitation: with a partial graph a UAV underestimates what was sprayed,
+     so the swarm total may then exceed ``k_s``; a per-UAV tank is the hard limit.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+import numpy as np
+
+from .consensus import neighbour_sum
+from .params import ControlParams
+
+__all__ = ["proportional_rate", "no_budget", "per_uav_budget", "swarm_budget", "BUDGETS", "spray_rates"]
+
+log = logging.getLogger(__name__)
+
+
+def proportional_rate(mean_rho: np.ndarray, k_pr: float, max_spray_rate: float) -> np.ndarray:
+    """Law (3.5) with saturation: ``clip(k_pr · mean_rho, 0, max_spray_rate)`` (units/s)."""
+    return np.clip(k_pr * np.asarray(mean_rho, dtype=float), 0.0, max_spray_rate)
+
+
+def no_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """No spray budget: an infinite cap (units/s)."""
+    return np.full(np.shape(sprayed), np.inf)
+
+
+def per_uav_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Per-UAV budget cap ``max(k_s - sprayed_i, 0) / dt`` (units/s)."""
+    return np.maximum(params.k_s - np.asarray(sprayed, dtype=float), 0.0) / params.dt_s
+
+
+def swarm_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+    """Swarm budget cap ``max(k_s - Σ_{K_i} sprayed_j, 0) / (n_swarm dt)`` (units/s)."""
+    s = np.asarray(sprayed, dtype=float)
+    seen = s + neighbour_sum(adjacency, s)
+    return np.maximum(params.k_s - seen, 0.0) / (params.n_swarm * params.dt_s)
+
+
+BUDGETS: dict[str, Callable[[ControlParams, np.ndarray, np.ndarray], np.ndarray]] = {
+    "none": no_budget,
+    "per_uav": per_uav_budget,
+    "swarm": swarm_budget,
+}
+"""Budget cap by ``ControlParams.budget_mode``: ``f(params, sprayed (n,), adjacency (n,n)) -> cap (n,)``."""
+
+
+def spray_rates(
+    params: ControlParams, mean_rho: np.ndarray, sprayed: np.ndarray, adjacency: np.ndarray
+) -> np.ndarray:
+    """Spray command of each UAV (units/s): (3.5), saturated, then within the budget."""
+    rate = proportional_rate(mean_rho, params.k_pr, params.max_spray_rate)
+    return np.minimum(rate, BUDGETS[params.budget_mode](params, sprayed, adjacency))

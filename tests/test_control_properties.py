@@ -1,0 +1,259 @@
+"""Controller invariants: the locality contract, spray budgets and saturation, validation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from onboard.control import (
+    CONTROLLERS,
+    CellStats,
+    ControlInputError,
+    ControlParams,
+    ControlParamsError,
+    adjacency_from_range,
+    cell_stats,
+    neighbour_sum,
+)
+
+
+@pytest.fixture(autouse=True)
+def _strict_fp():
+    with np.errstate(all="raise", under="ignore"):
+        yield
+
+
+def paper_sensors(m: int = 29) -> np.ndarray:
+    g = np.arange(1, m + 1) / (m + 1)
+    x, y = np.meshgrid(g, g)
+    return np.column_stack([x.ravel(), y.ravel()])
+
+
+SENSORS = paper_sensors()
+
+
+def plume(rng: np.random.Generator) -> np.ndarray:
+    """A random smooth non-negative field on the sensors (sum of Gaussian bumps)."""
+    rho = np.zeros(len(SENSORS))
+    for _ in range(3):
+        c = rng.random(2)
+        w = 0.005 + 0.05 * rng.random()
+        rho += 20 * rng.random() * np.exp(-((SENSORS - c) ** 2).sum(axis=1) / w)
+    return rho
+
+
+# --- locality contract -----------------------------------------------------------------
+
+
+def sub_problem(rng, i, nb, ids, pos, vel, cs: CellStats, sprayed):
+    """What agent i holds: itself as row 0, its neighbours after it. It knows its own
+    adjacency row only; other rows, and the neighbours' velocities, masses, means and counts,
+    are junk here (they must not matter for row 0)."""
+    rows = np.concatenate([[i], nb]).astype(np.intp)
+    m = len(rows)
+    adj = rng.random((m, m)) < 0.5
+    adj[0] = True
+    adj[0, 0] = False
+    junk = rng.random(m) * 7
+    junk[0] = 0
+    mine = lambda a: np.where(np.arange(m) == 0, a[rows], junk)  # noqa: E731
+    stats = CellStats(
+        mass=mine(cs.mass),
+        p_total=cs.p_total[rows],
+        mean_rho=mine(cs.mean_rho),
+        count=np.where(np.arange(m) == 0, cs.count[rows], 3),
+        centroid=cs.centroid[rows],
+    )
+    v = vel[rows].copy()
+    v[1:] = rng.normal(size=(m - 1, 2))
+    return ids[rows], pos[rows], v, stats, adj, sprayed[rows]
+
+
+def row(plan, k):
+    return (plan.setpoint[k], plan.velocity[k], plan.spray_rate[k], plan.in_area[k], plan.mode[k])
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 10),
+    algorithm=st.sampled_from(["cvt", "consensus"]),
+    dynamics=st.sampled_from(["first_order", "second_order"]),
+    budget_mode=st.sampled_from(["none", "per_uav", "swarm"]),
+    comm=st.floats(0.05, 1.5),
+    explicit=st.booleans(),
+)
+def test_row_depends_only_on_own_and_neighbour_rows(seed, n, algorithm, dynamics, budget_mode, comm, explicit):
+    rng = np.random.default_rng(seed)
+    ids = rng.permutation(50)[:n] + 1
+    pos = rng.random((n, 2))
+    vel = rng.normal(scale=0.2, size=(n, 2))
+    r_s = 0.1 + 0.3 * rng.random()
+    cs = cell_stats(SENSORS, plume(rng), pos, r_s, 1.0 / len(SENSORS), ids=ids)
+    k_a = float(np.quantile(cs.p_total, rng.random()))  # a mix of inside / outside
+    in_set = frozenset(int(v) for v in ids[cs.p_total > k_a])
+    k_s = 0.5 + 5 * rng.random()
+    extra = {}
+    if explicit:
+        order = tuple(int(v) for v in rng.permutation(ids))
+        extra = dict(
+            vehicle_order=order,
+            explicit_topology=(
+                {"inside": in_set, "L1": rng.normal(size=(n, n)), "L2": rng.normal(size=(n, n))},
+                {"inside": frozenset(order) - in_set, "L1": np.eye(n), "L2": np.eye(n)},
+            ) if in_set != frozenset(order) - in_set else (),
+        )
+    prm = ControlParams(
+        algorithm=algorithm, dynamics=dynamics, dt_s=0.1, k_p=1 + rng.random(), k_d=rng.random(),
+        k_c=rng.random() * 2, k_a=k_a, r_s=r_s, comm_range_m=comm, max_speed_mps=0.3 + rng.random(),
+        max_accel_mps2=1 + 5 * rng.random(), domain=(1.0, 1.0), geofence_margin_m=0.02,
+        k_pr=rng.random() * 3, max_spray_rate=rng.choice([math.inf, 0.5]), budget_mode=budget_mode,
+        k_s=k_s, n_swarm=n, **extra,
+    )
+    sprayed = rng.random(n) * k_s / max(n - 1, 1)
+    adj = adjacency_from_range(pos, comm)
+    plan = CONTROLLERS[algorithm]
+    full = plan(prm, ids, pos, vel, cs, adj, sprayed)
+    for i in range(n):
+        nb = np.nonzero(adj[i])[0]
+        # neighbours in the order the full problem has them: bit-identical
+        got = plan(prm, *sub_problem(rng, i, nb, ids, pos, vel, cs, sprayed))
+        for a, b in zip(row(got, 0), row(full, i)):
+            assert np.array_equal(a, b), (i, a, b)
+        # neighbours in any order: equal to rounding
+        got = plan(prm, *sub_problem(rng, i, rng.permutation(nb), ids, pos, vel, cs, sprayed))
+        for a, b in zip(row(got, 0), row(full, i)):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_neighbour_sum_is_sequential_in_row_order():
+    rng = np.random.default_rng(0)
+    for n in (3, 20, 150):
+        mask = rng.random((n, n)) < 0.5
+        v = rng.normal(size=n) * 10.0 ** rng.integers(-3, 3, size=n)
+        got = neighbour_sum(mask, v)
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                if mask[i, j] and j != i:
+                    acc += v[j]
+            assert got[i] == acc
+
+
+# --- spraying --------------------------------------------------------------------------
+
+
+def manual_stats(pos, mean_rho) -> CellStats:
+    n = len(pos)
+    return CellStats(mass=np.ones(n), p_total=np.zeros(n), mean_rho=np.asarray(mean_rho, dtype=float),
+                     count=np.ones(n, dtype=np.int64), centroid=pos.copy())
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 8),
+    budget_mode=st.sampled_from(["per_uav", "swarm"]),
+    k_s=st.floats(1e-3, 50.0),
+    dt=st.floats(0.01, 1.0),
+    k_pr=st.floats(0.1, 10.0),
+    saturate=st.booleans(),
+    algorithm=st.sampled_from(["cvt", "consensus"]),
+)
+def test_spray_budget_is_never_exceeded(seed, n, budget_mode, k_s, dt, k_pr, saturate, algorithm):
+    rng = np.random.default_rng(seed)
+    max_rate = float(rng.uniform(0.1, 5.0)) if saturate else math.inf
+    prm = ControlParams(algorithm=algorithm, dt_s=dt, k_pr=k_pr, max_spray_rate=max_rate,
+                        budget_mode=budget_mode, k_s=k_s, n_swarm=n, k_a=1.0)
+    pos = rng.random((n, 2))
+    # per-UAV budgets hold on any graph; the swarm share needs everyone to see everyone
+    adj = ~np.eye(n, dtype=bool) if budget_mode == "swarm" else rng.random((n, n)) < 0.5
+    sprayed = np.zeros(n)
+    for _ in range(300):
+        mean_rho = rng.exponential(20.0 * k_s / dt, size=n) * (rng.random(n) < 0.8)
+        plan = CONTROLLERS[algorithm](prm, np.arange(n), pos, np.zeros((n, 2)), manual_stats(pos, mean_rho),
+                                      adj, sprayed)
+        assert (plan.spray_rate >= 0).all() and (plan.spray_rate <= max_rate).all()
+        sprayed = sprayed + plan.spray_rate * dt
+        if budget_mode == "per_uav":
+            assert (sprayed <= k_s * (1 + 1e-12)).all()
+        else:
+            assert sprayed.sum() <= k_s * (1 + 1e-12)
+    if not saturate:  # the demand is huge: the budget gets used, not just respected
+        used = sprayed.min() if budget_mode == "per_uav" else sprayed.sum()
+        assert used >= 0.99 * k_s
+
+
+def test_spray_law_3_5_with_saturation():
+    pos = np.zeros((4, 2)) + 0.5
+    mean = np.array([-1.0, 0.0, 0.3, 4.0])
+    prm = ControlParams(algorithm="cvt", k_pr=2.0, max_spray_rate=2.0)
+    plan = CONTROLLERS["cvt"](prm, np.arange(4), pos, np.zeros((4, 2)), manual_stats(pos, mean),
+                              np.zeros((4, 4), dtype=bool), np.zeros(4))
+    np.testing.assert_array_equal(plan.spray_rate, [0.0, 0.0, 0.6, 2.0])
+
+
+def test_swarm_budget_share_counts_only_what_is_seen():
+    prm = ControlParams(budget_mode="swarm", k_s=10.0, n_swarm=4, dt_s=0.5, k_pr=1e6)
+    pos = np.random.default_rng(0).random((4, 2))
+    sprayed = np.array([1.0, 2.0, 3.0, 0.5])
+    adj = np.zeros((4, 4), dtype=bool)
+    adj[0, 1] = adj[0, 2] = True  # 0 sees 1 and 2; 3 sees nobody
+    plan = CONTROLLERS["consensus"](prm, np.arange(4), pos, np.zeros((4, 2)), manual_stats(pos, np.full(4, 5.0)),
+                                    adj, sprayed)
+    assert plan.spray_rate[0] == pytest.approx((10.0 - 6.0) / (4 * 0.5))
+    assert plan.spray_rate[3] == pytest.approx((10.0 - 0.5) / (4 * 0.5))
+
+
+# --- validation ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kw,field",
+    [
+        (dict(algorithm="lloyd"), "algorithm"),
+        (dict(dynamics="third_order"), "dynamics"),
+        (dict(budget_mode="tank"), "budget_mode"),
+        (dict(dt_s=0.0), "dt_s"),
+        (dict(dt_s=math.nan), "dt_s"),
+        (dict(k_p=-1.0), "k_p"),
+        (dict(r_s=0.0), "r_s"),
+        (dict(max_speed_mps=-2.0), "max_speed_mps"),
+        (dict(domain=(1.0,)), "domain"),
+        (dict(domain=(1.0, -1.0)), "domain.height_m"),
+        (dict(geofence_margin_m=0.6), "geofence_margin_m"),
+        (dict(n_swarm=0), "n_swarm"),
+        (dict(vehicle_order=(1, 1)), "vehicle_order"),
+        (dict(vehicle_order=(1, 2), explicit_topology=({"inside": {1}, "L1": np.eye(3), "L2": np.eye(3)},)),
+         "explicit_topology[0].L1"),
+        (dict(vehicle_order=(1, 2), explicit_topology=({"inside": {5}, "L1": np.eye(2), "L2": np.eye(2)},)),
+         "explicit_topology[0].inside"),
+        (dict(vehicle_order=(1, 2), explicit_topology=({"inside": {1}, "L1": np.eye(2)},)), "explicit_topology[0]"),
+    ],
+)
+def test_params_validation_names_the_field(kw, field):
+    with pytest.raises(ControlParamsError) as e:
+        ControlParams(**kw)
+    assert f"ControlParams.{field}" in str(e.value)
+    assert "expected" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_plan_rejects_bad_inputs():
+    prm = ControlParams()
+    pos = np.zeros((2, 2)) + 0.5
+    cs = manual_stats(pos, [0.0, 0.0])
+    plan = CONTROLLERS["consensus"]
+    adj = np.zeros((2, 2), dtype=bool)
+    with pytest.raises(ControlInputError, match="ids"):
+        plan(prm, np.array([1, 1]), pos, np.zeros((2, 2)), cs, adj, np.zeros(2))
+    with pytest.raises(ControlInputError, match="adjacency"):
+        plan(prm, np.array([1, 2]), pos, np.zeros((2, 2)), cs, adj.astype(int), np.zeros(2))
+    with pytest.raises(ControlInputError, match="vel"):
+        plan(prm, np.array([1, 2]), pos, np.zeros((3, 2)), cs, adj, np.zeros(2))
+    with pytest.raises(ControlInputError, match="n_swarm"):
+        plan(ControlParams(budget_mode="swarm", n_swarm=1), np.array([1, 2]), pos, np.zeros((2, 2)), cs, adj,
+             np.zeros(2))
