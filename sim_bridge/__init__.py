@@ -1,0 +1,7 @@
+"""Mock autopilots speaking MAVLink 2 in PX4 and ArduPilot flavours."""
+
+from sim_bridge.faults import Faults
+from sim_bridge.flavours import FLAVOURS
+from sim_bridge.mock import MockAutopilot, Truth
+
+__all__ = ["MockAutopilot", "Truth", "Faults", "FLAVOURS"]

@@ -1,0 +1,183 @@
+"""``python -m ground_station``: the ground-station command line.
+
+Only this module configures logging. Every user error (bad config, missing
+file) prints one line and exits with code 2; no tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from sprayswarm.config import ConfigError, load_mission
+
+log = logging.getLogger("ground_station")
+
+EXIT_USAGE = 2
+REPO = Path(__file__).resolve().parent.parent
+PAPER_CONFIGS = [
+    REPO / "config/paper/cvt.toml",
+    REPO / "config/paper/consensus.toml",
+    REPO / "config/paper/cvt_spray_limit.toml",
+    REPO / "config/paper/consensus_spray_limit.toml",
+]
+
+
+class UsageError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def _progress(total: int, desc: str, quiet: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="tick", disable=quiet, file=sys.stderr, leave=False,
+               mininterval=0.2, dynamic_ncols=True)
+    return bar
+
+
+def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: bool = False,
+            figures: bool = True) -> dict:
+    from .outputs import from_sim_result, write_run
+    from .simulate import simulate
+
+    mission = load_mission(config, overrides)
+    n_ticks = int(mission.run.duration_s / mission.control.period_s + 1e-9)
+    with _progress(n_ticks, mission.name, quiet) as bar:
+        res = simulate(mission, observers=[lambda rec: bar.update(1)])
+    data = from_sim_result(res)
+    data.summary["config"] = str(config)
+    write_run(data, out, figures=figures)
+    return data.summary
+
+
+def cmd_sim(a) -> int:
+    s = run_sim(a.config, a.out, a.set, a.quiet)
+    print(f"{s['mission']}: P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, P_final={s['P_final']:.4f}, "
+          f"spray={', '.join(f'{x:.2f}' for x in s['spray_total'])}, "
+          f"mass balance error={s['mass_balance_error']:.1e}")
+    print(f"wrote {a.out}/summary.json, timeseries.csv and figures")
+    return 0
+
+
+def cmd_compare(a) -> int:
+    from .compare import comparison_markdown
+    from .figures import overlay_pollutant
+    from .outputs import load_run
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # validate every config first, so a bad one fails before any run
+    missions = [load_mission(c, a.set) for c in a.configs]
+    names = [m.name for m in missions]
+    dirs = []
+    for cfg, name in zip(a.configs, names):
+        d = out / name if names.count(name) == 1 else out / Path(cfg).stem
+        run_sim(cfg, d, a.set, a.quiet)
+        dirs.append(d)
+    runs = [load_run(d) for d in dirs]
+    overlay = overlay_pollutant(runs, out / "pollutant_overlay.png")
+    md = comparison_markdown([r.summary for r in runs], overlay)
+    (out / "comparison.md").write_text(md)
+    print(md)
+    print(f"report: {out / 'comparison.md'}")
+    return 0
+
+
+def cmd_demo(a) -> int:
+    out = Path(a.out)
+    ns = argparse.Namespace(configs=[str(p) for p in PAPER_CONFIGS], out=out / "paper", set=None, quiet=a.quiet)
+    cmd_compare(ns)
+    print(f"\ndemo: the paper comparison is in {out / 'paper' / 'comparison.md'} (figures beside it)")
+    return 0
+
+
+def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True) -> dict:
+    from .mission_run import RunOptions, run_mission, with_free_ports
+    from .outputs import from_sim_result, write_run
+
+    mission = load_mission(config, overrides)
+    if auto_ports:
+        mission = with_free_ports(mission)
+    n_ticks = int(mission.run.duration_s / mission.control.period_s + 1e-9)
+    with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
+        res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1)))
+    data = from_sim_result(res)
+    data.summary["config"] = str(config)
+    data.summary["mode"] = f"run/{mission.run.clock}"
+    write_run(data, out, figures=figures)
+    return data.summary
+
+
+def cmd_run(a) -> int:
+    from .mission_run import RunFailed
+
+    try:
+        s = run_distributed(a.config, a.out, a.set, a.quiet, a.auto_ports)
+    except RunFailed as e:
+        print(f"error: run failed: {e}", file=sys.stderr)
+        return 1
+    print(f"{s['mission']} (distributed, {s['mode']}): P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, "
+          f"P_final={s['P_final']:.4f}, spray={', '.join(f'{x:.2f}' for x in s['spray_total'])}")
+    print(f"wrote {a.out}/summary.json, timeseries.csv, figures, tlogs/ and zenoh_traffic.csv")
+    return 0
+
+
+def cmd_schema(a) -> int:
+    from sprayswarm.config import json_schema
+
+    print(json.dumps(json_schema(), indent=2, sort_keys=True))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m ground_station", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("sim", help="run one mission in one process")
+    s.add_argument("config", type=Path)
+    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override a config field")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_sim)
+
+    c = sub.add_parser("compare", help="run several missions and tabulate them (Tables 1 and 2)")
+    c.add_argument("configs", nargs="+")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE")
+    c.add_argument("--quiet", action="store_true")
+    c.set_defaults(func=cmd_compare)
+
+    d = sub.add_parser("demo", help="the four paper cases compared (what `make demo` runs)")
+    d.add_argument("--out", type=Path, default=Path("out/demo"))
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=cmd_demo)
+    r = sub.add_parser("run", help="the distributed mission: router, plume, mock autopilots, one agent per UAV")
+    r.add_argument("config", type=Path)
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE")
+    r.add_argument("--auto-ports", action="store_true", help="use free loopback ports (router and mocks)")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=cmd_run)
+
+    sc = sub.add_parser("schema", help="print the mission JSON schema (config/schema.json)")
+    sc.set_defaults(func=cmd_schema)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return a.func(a)
+    except (ConfigError, UsageError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

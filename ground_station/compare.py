@@ -1,0 +1,61 @@
+"""``compare``: run several missions and tabulate them like the paper's Tables 1 and 2."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "comparison_markdown"]
+
+# Section 5 of the paper, keyed by the mission names of config/paper/*.toml.
+PAPER_TABLE1 = {
+    "paper-cvt": (12.9186, 1.7980, 1.9330),
+    "paper-consensus": (12.7850, 1.7420, 1.5743),
+    "paper-cvt-spray-limit": (10.3318, 2.3080, 4.6901),
+    "paper-consensus-spray-limit": (12.7850, 1.7420, 2.9365),
+}
+PAPER_TABLE2 = {
+    "paper-cvt": (4.25, 0.53, 9.01, 4.18),
+    "paper-consensus": (4.47, 0.69, 8.75, 4.42),
+    "paper-cvt-spray-limit": (3.89, 0.31, 7.01, 4.02),
+    "paper-consensus-spray-limit": (4.67, 0.70, 7.00, 4.61),
+}
+
+
+def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> str:
+    lines = ["# Comparison", ""]
+    lines += ["## Table 1: total pollutant P = ∫ρ", ""]
+    lines += ["| mission | algorithm | P_max | t_max | P_final | paper P_max | paper t_max | paper P_final |",
+              "|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        ref = PAPER_TABLE1.get(s["mission"])
+        refs = [f"{x:.4f}" for x in ref] if ref else ["–"] * 3
+        lines.append(
+            f"| {s['mission']} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} | "
+            + " | ".join(refs) + " |"
+        )
+    n = max(len(s["spray_total"]) for s in summaries)
+    lines += ["", "## Table 2: total neutralizer sprayed per UAV", ""]
+    head = " | ".join(f"S{i + 1}" for i in range(n))
+    lines += [f"| mission | {head} | ΣS | wasted | spray CV | paper |", "|---|" + "---|" * (n + 4)]
+    for s in summaries:
+        sp = s["spray_total"] + [float("nan")] * (n - len(s["spray_total"]))
+        ref = PAPER_TABLE2.get(s["mission"])
+        refs = " / ".join(f"{x:.2f}" for x in ref) if ref else "–"
+        lines.append(
+            f"| {s['mission']} | " + " | ".join(f"{x:.2f}" for x in sp)
+            + f" | {s['spray_sum']:.2f} | {sum(s['spray_wasted']):.3f} | {s['spray_balance_cv']:.3f} | {refs} |"
+        )
+    lines += ["", "ΣS + P_final ≈ 20 when all the source has been released and one unit of spray",
+              "neutralizes one unit of pollutant; `wasted` is spray that found no pollutant (overdose).",
+              "`spray CV` is the coefficient of variation of S_i (lower is more balanced).", ""]
+    lines += ["## Arrival in the affected area (s)", "", "| mission | " + " | ".join(f"UAV {i + 1}" for i in range(n)) + " |",
+              "|---|" + "---|" * n]
+    for s in summaries:
+        arr = list(s["arrival_time_s"].values())
+        lines.append(f"| {s['mission']} | " + " | ".join("–" if a is None else f"{a:.1f}" for a in arr) + " |")
+    lines += ["", "## Mass balance", "", "| mission | max relative ledger error |", "|---|---|"]
+    for s in summaries:
+        lines.append(f"| {s['mission']} | {s['mass_balance_error']:.2e} |")
+    if overlay is not None:
+        lines += ["", f"![P(t) overlay]({overlay.name})", ""]
+    return "\n".join(lines) + "\n"

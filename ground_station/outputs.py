@@ -1,0 +1,180 @@
+"""Run outputs shared by ``sim`` and ``run``: summary.json, the time series, figures.
+
+Both commands produce a :class:`RunData` (plain arrays) and hand it to
+:func:`write_run`, so their output directories have the same shape and the
+report/replay tools read either.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["RunData", "write_run", "read_timeseries", "from_sim_result", "TIMESERIES", "SUMMARY"]
+
+TIMESERIES = "timeseries.csv"
+SUMMARY = "summary.json"
+MASS_SERIES = "mass.csv"
+
+
+@dataclass
+class RunData:
+    """A finished run, as arrays indexed [tick, uav]."""
+
+    summary: dict
+    vehicle_ids: list[int]
+    t: np.ndarray  # (T,)
+    P: np.ndarray  # (T,) ∫ρ at t
+    east_m: np.ndarray  # (T, n)
+    north_m: np.ndarray  # (T, n)
+    spray_rate: np.ndarray  # (T, n) actual over [t, t+dt]
+    spray_cum: np.ndarray  # (T, n) cumulative at t+dt
+    in_area: np.ndarray  # (T, n) bool
+    mass_t: np.ndarray  # fine ∫ρ samples
+    mass: np.ndarray
+    domain: tuple[float, float]
+    sources_xy: np.ndarray  # (m, 2) source positions at t=0 (for maps)
+    source_distance: np.ndarray  # (T, n) distance to the nearest source
+    concentration_map: np.ndarray | None = None  # a concentration map for the figure
+    field_label: str = ""
+    extra_series: dict = field(default_factory=dict)
+
+
+def from_sim_result(res) -> RunData:
+    ticks = res.ticks
+    t = np.array([r.t_s for r in ticks])
+    pos = np.array([r.pos for r in ticks])
+    sources = res.source_track.sources
+    src0 = np.array([s.position(0.0) for s in sources]).reshape(-1, 2)
+    dist = np.array([res.source_track.nearest_distance(r.t_s, r.pos) for r in ticks])
+    m = res.mission
+    summary = res.summary()
+    summary["domain"] = [m.domain.width_m, m.domain.height_m]
+    summary["sources_xy"] = src0.tolist()
+    return RunData(
+        summary=summary,
+        vehicle_ids=[v.id for v in m.vehicles],
+        t=t,
+        P=np.array([r.mass_start for r in ticks]),
+        east_m=pos[:, :, 0],
+        north_m=pos[:, :, 1],
+        spray_rate=np.array([r.spray_rate for r in ticks]),
+        spray_cum=np.array([r.sprayed for r in ticks]),
+        in_area=np.array([r.in_area for r in ticks]),
+        mass_t=res.mass_t,
+        mass=res.mass,
+        domain=(m.domain.width_m, m.domain.height_m),
+        sources_xy=src0,
+        source_distance=dist,
+        concentration_map=res.peak_rho,
+        field_label=f"ρ at the peak of ∫ρ (t = {summary['t_max']:.2f} s)",
+    )
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def _clean(o):
+    """JSON has no inf/nan: write them as strings so the file stays valid JSON."""
+    if isinstance(o, float) and not math.isfinite(o):
+        return str(o)
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    return o
+
+
+def write_run(data: RunData, out: Path, figures: bool = True) -> list[Path]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    p = out / SUMMARY
+    p.write_text(json.dumps(_clean(data.summary), indent=2, default=_json_default) + "\n")
+    written.append(p)
+    p = out / TIMESERIES
+    with p.open("w", newline="") as f:
+        w = csv.writer(f)
+        head = ["t_s", "P_total"]
+        for vid in data.vehicle_ids:
+            head += [
+                f"uav{vid}_east_m",
+                f"uav{vid}_north_m",
+                f"uav{vid}_spray_rate",
+                f"uav{vid}_spray_cum",
+                f"uav{vid}_in_area",
+                f"uav{vid}_source_dist_m",
+            ]
+        w.writerow(head)
+        for k in range(len(data.t)):
+            row = [repr(float(data.t[k])), repr(float(data.P[k]))]
+            for j in range(len(data.vehicle_ids)):
+                row += [
+                    repr(float(data.east_m[k, j])),
+                    repr(float(data.north_m[k, j])),
+                    repr(float(data.spray_rate[k, j])),
+                    repr(float(data.spray_cum[k, j])),
+                    int(bool(data.in_area[k, j])),
+                    repr(float(data.source_distance[k, j])),
+                ]
+            w.writerow(row)
+    written.append(p)
+    p = out / MASS_SERIES
+    np.savetxt(p, np.column_stack([data.mass_t, data.mass]), delimiter=",", header="t_s,P_total", comments="")
+    written.append(p)
+    if data.concentration_map is not None:
+        np.save(out / "field.npy", data.concentration_map)
+    if figures:
+        from .figures import write_figures
+
+        written += write_figures(data, out)
+    return written
+
+
+def read_timeseries(path: Path) -> dict[str, np.ndarray]:
+    """Read ``timeseries.csv`` back into columns (used by compare, report, replay)."""
+    with Path(path).open() as f:
+        r = csv.reader(f)
+        head = next(r)
+        rows = [[float(x) for x in row] for row in r]
+    arr = np.array(rows).reshape(-1, len(head))
+    return {h: arr[:, i] for i, h in enumerate(head)}
+
+
+def load_run(out: Path) -> RunData:
+    """Read a run directory written by :func:`write_run` (sim or run)."""
+    out = Path(out)
+    summary = json.loads((out / SUMMARY).read_text())
+    cols = read_timeseries(out / TIMESERIES)
+    ids = [int(v) for v in summary["vehicle_ids"]]
+    def stack(suffix):
+        return np.column_stack([cols[f"uav{vid}_{suffix}"] for vid in ids])
+    mass = np.loadtxt(out / MASS_SERIES, delimiter=",", skiprows=1).reshape(-1, 2)
+    field_path = out / "field.npy"
+    return RunData(
+        summary=summary,
+        vehicle_ids=ids,
+        t=cols["t_s"],
+        P=cols["P_total"],
+        east_m=stack("east_m"),
+        north_m=stack("north_m"),
+        spray_rate=stack("spray_rate"),
+        spray_cum=stack("spray_cum"),
+        in_area=stack("in_area").astype(bool),
+        mass_t=mass[:, 0],
+        mass=mass[:, 1],
+        domain=tuple(summary.get("domain", (1.0, 1.0))),
+        sources_xy=np.asarray(summary.get("sources_xy", []), float).reshape(-1, 2),
+        source_distance=stack("source_dist_m"),
+        concentration_map=np.load(field_path) if field_path.exists() else None,
+    )

@@ -1,0 +1,145 @@
+"""Build the pure-core objects of a mission from its validated config.
+
+Both the one-process ``sim`` and the distributed ground station (plume server)
+and agents call these builders, so every process sees the same grid, sources,
+sensor mesh, controller parameters and vehicle model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.control import ControlParams, TopologyEntry
+from sprayswarm.config import Mission
+from sprayswarm.geo import GeoFrame
+from sprayswarm.linkmodel import vehicle_origin_xy
+from sprayswarm.vehicle import VehicleParams
+
+from .plume import ConstantSource, ExpSource, Grid, PulseSource, SensorMesh, grid_positions
+
+__all__ = [
+    "build_sources",
+    "build_grid",
+    "sensor_positions",
+    "build_sensor_mesh",
+    "control_params",
+    "vehicle_params",
+    "geo_frame",
+    "vehicle_origins",
+    "start_positions",
+    "tank_capacities",
+    "sensor_area_m2",
+]
+
+
+def build_grid(m: Mission) -> Grid:
+    return Grid(m.domain.width_m, m.domain.height_m, m.plume.grid_nx, m.plume.grid_ny)
+
+
+def build_sources(m: Mission) -> list:
+    out = []
+    for s in m.plume.sources:
+        where = {"path": [tuple(p) for p in s.path]} if s.path else {"xy": (s.east_m, s.north_m)}
+        if s.profile == "exp":
+            out.append(ExpSource(amplitude=s.amplitude, decay_per_s=s.decay_per_s, **where))
+        elif s.profile == "constant":
+            out.append(ConstantSource(rate_per_s=s.amplitude, **where))
+        else:
+            out.append(PulseSource(rate_per_s=s.amplitude, duration_s=s.duration_s, start_s=s.start_s, **where))
+    return out
+
+
+def sensor_positions(m: Mission) -> np.ndarray:
+    if m.sensors.positions:
+        return np.asarray(m.sensors.positions, dtype=float).reshape(-1, 2)
+    return grid_positions(m.domain.width_m, m.domain.height_m, m.sensors.nx, m.sensors.ny)
+
+
+def sensor_area_m2(m: Mission) -> float:
+    """Area each sensor stands for: the domain area shared equally among sensors."""
+    return m.domain.width_m * m.domain.height_m / len(sensor_positions(m))
+
+
+def build_sensor_mesh(m: Mission, rng: np.random.Generator) -> SensorMesh:
+    pos = sensor_positions(m)
+    failed = np.zeros(len(pos), dtype=bool)
+    failed[list(m.sensors.failed)] = True
+    if m.sensors.failed_fraction > 0:
+        n_fail = int(round(m.sensors.failed_fraction * len(pos)))
+        failed[rng.choice(len(pos), size=n_fail, replace=False)] = True
+    return SensorMesh(pos, noise_std=m.sensors.noise_std, failed=failed)
+
+
+def control_params(m: Mission) -> ControlParams:
+    c, s = m.control, m.spray
+    order = tuple(m.vehicle_ids)
+    explicit = tuple(
+        TopologyEntry(inside=frozenset(t.inside), L1=np.asarray(t.L1, float), L2=np.asarray(t.L2, float))
+        for t in c.explicit
+    ) if c.topology == "explicit" else ()
+    return ControlParams(
+        algorithm=c.algorithm,
+        dynamics=c.dynamics,
+        dt_s=c.period_s,
+        k_p=c.k_p,
+        k_d=c.k_d,
+        k_c=c.k_c,
+        k_a=c.k_a,
+        r_s=c.r_s,
+        comm_range_m=c.comm_range_m,
+        max_speed_mps=c.max_speed_mps,
+        max_accel_mps2=c.max_accel_mps2,
+        domain=(m.domain.width_m, m.domain.height_m),
+        geofence_margin_m=c.geofence_margin_m,
+        k_pr=s.k_pr,
+        max_spray_rate=s.max_rate,
+        budget_mode=s.budget,
+        k_s=s.k_s,
+        n_swarm=len(m.vehicles),
+        explicit_topology=explicit,
+        vehicle_order=order,
+    )
+
+
+def vehicle_params(m: Mission) -> VehicleParams:
+    vm = m.vehicle_model
+    return VehicleParams(
+        max_speed_mps=vm.max_speed_mps,
+        max_accel_mps2=vm.max_accel_mps2,
+        time_constant_s=m.control.period_s,
+        pump_max_rate=vm.pump_max_rate,
+    )
+
+
+def geo_frame(m: Mission) -> GeoFrame:
+    return GeoFrame(m.geo.origin_lat_deg, m.geo.origin_lon_deg, m.geo.origin_alt_m)
+
+
+def start_positions(m: Mission) -> np.ndarray:
+    return np.array([[v.start_east_m, v.start_north_m] for v in m.vehicles], dtype=float)
+
+
+def vehicle_origins(m: Mission) -> np.ndarray:
+    """Each vehicle's local-NED origin in the mission frame (its quantized home)."""
+    geo = geo_frame(m)
+    return np.array([vehicle_origin_xy(geo, p) for p in start_positions(m)], dtype=float).reshape(-1, 2)
+
+
+def tank_capacities(m: Mission) -> np.ndarray:
+    return np.array([v.tank_capacity for v in m.vehicles], dtype=float)
+
+
+@dataclass(frozen=True)
+class SourceTrack:
+    """Positions of the sources over time, for distance-to-source figures."""
+
+    sources: tuple
+
+    def nearest_distance(self, t: float, xy: np.ndarray) -> np.ndarray:
+        if not self.sources:
+            return np.full(len(xy), np.nan)
+        pts = np.array([s.position(t) for s in self.sources], dtype=float)
+        d = np.linalg.norm(xy[:, None, :] - pts[None, :, :], axis=-1)
+        return d.min(axis=1)

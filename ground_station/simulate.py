@@ -1,0 +1,206 @@
+"""The one-process simulation: plume, sensors, controllers and vehicles in lockstep.
+
+The loop only advances time; recording, progress bars and figures are observers
+(``on_tick`` callables). Each tick follows docs/architecture.md exactly, including
+the MAVLink quantization (``sprayswarm.linkmodel``) and the vehicle model
+(``sprayswarm.vehicle``) that the distributed run goes through, so a lockstep
+``run`` reproduces ``sim``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from onboard.control import CONTROLLERS, adjacency_from_range, cell_stats
+from sprayswarm import linkmodel, vehicle
+from sprayswarm.config import Mission
+
+from . import scenario
+from .plume import Plume
+
+__all__ = ["TickRecord", "SimResult", "simulate", "Observer"]
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """What happened during one control period ``[t, t + period]``."""
+
+    tick: int
+    t_s: float  # start of the period
+    pos: np.ndarray  # (n,2) true positions at t_s
+    setpoint: np.ndarray  # (n,2) setpoints sent at t_s (after the wire)
+    spray_rate: np.ndarray  # (n,) actual spray rate over the period
+    sprayed: np.ndarray  # (n,) cumulative actual spray at t_s + period
+    in_area: np.ndarray  # (n,) bool, at t_s
+    mode: np.ndarray  # (n,) controller mode codes
+    p_total: np.ndarray  # (n,) P_total_i at t_s
+    mass_start: float  # ∫ρ at t_s
+    removed: np.ndarray  # (n,) neutralized during the period
+    wasted: np.ndarray  # (n,) wasted (overdose) during the period
+    balance_error: float  # ledger relative error at t_s + period
+
+
+class Observer(Protocol):
+    def __call__(self, rec: TickRecord) -> None: ...
+
+
+@dataclass
+class SimResult:
+    mission: Mission
+    ticks: list[TickRecord]
+    mass_t: np.ndarray  # times of the ∫ρ samples (every PDE sub-step)
+    mass: np.ndarray  # ∫ρ at those times
+    final_pos: np.ndarray
+    final_rho: np.ndarray
+    peak_rho: np.ndarray  # the field when ∫ρ peaked (sampled at control ticks)
+    spray_total: np.ndarray
+    spray_wasted: np.ndarray
+    neutralized: np.ndarray
+    injected: float
+    max_balance_error: float
+    t_final: float
+    source_track: scenario.SourceTrack
+    extra: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        i = int(np.argmax(self.mass))
+        ids = [v.id for v in self.mission.vehicles]
+        arrival = {}
+        for j, vid in enumerate(ids):
+            t_in = next((r.t_s for r in self.ticks if r.in_area[j]), None)
+            arrival[str(vid)] = t_in
+        spray = self.spray_total
+        balance = float(np.std(spray) / np.mean(spray)) if np.mean(spray) > 0 else float("nan")
+        return {
+            "mission": self.mission.name,
+            "algorithm": self.mission.control.algorithm,
+            "vehicle_ids": ids,
+            "P_max": float(self.mass[i]),
+            "t_max": float(self.mass_t[i]),
+            "P_final": float(self.mass[-1]),
+            "t_final": float(self.t_final),
+            "spray_total": [float(x) for x in spray],
+            "spray_wasted": [float(x) for x in self.spray_wasted],
+            "neutralized": [float(x) for x in self.neutralized],
+            "spray_sum": float(spray.sum()),
+            "injected": float(self.injected),
+            "mass_balance_error": float(self.max_balance_error),
+            "spray_balance_cv": balance,
+            "arrival_time_s": arrival,
+            **self.extra,
+        }
+
+
+def simulate(
+    mission: Mission,
+    observers: list[Callable[[TickRecord], None]] = (),
+    rng: np.random.Generator | None = None,
+) -> SimResult:
+    """Run ``mission`` to ``run.duration_s`` in one process and return the result."""
+    rng = rng if rng is not None else np.random.default_rng(mission.run.seed)
+    m = mission
+    dt = m.control.period_s
+    n_ticks = int(math.floor(m.run.duration_s / dt + 1e-9))
+    grid = scenario.build_grid(m)
+    sources = scenario.build_sources(m)
+    plume = Plume(
+        grid,
+        k=m.plume.k,
+        dt=dt / m.plume.substeps,
+        sources=sources,
+        wind_mps=(m.plume.wind_east_mps, m.plume.wind_north_mps),
+        method=m.plume.solver,
+        footprint_radius_m=m.spray.footprint_radius_m,
+        footprint_kind=m.spray.footprint,
+    )
+    mesh = scenario.build_sensor_mesh(m, rng)
+    sensor_xy = mesh.positions
+    area = scenario.sensor_area_m2(m)
+    params = scenario.control_params(m)
+    vparams = scenario.vehicle_params(m)
+    geo = scenario.geo_frame(m)
+    origins = scenario.vehicle_origins(m)
+    frame = m.run.setpoint_frame
+    flavours = [v.flavour for v in m.vehicles]
+    ids = np.array(m.vehicle_ids)
+    plan_fn = CONTROLLERS[m.control.algorithm]
+    state = vehicle.VehicleState.at_rest(scenario.start_positions(m), scenario.tank_capacities(m))
+    agent_sprayed = np.zeros(len(ids))  # what each agent believes it has sprayed (commands sent)
+
+    mass_t = [plume.t]
+    mass = [plume.mass()]
+    ticks: list[TickRecord] = []
+    peak_rho = plume.rho.copy()
+    peak_mass = mass[0]
+    removed_total = np.zeros(len(ids))
+    wasted_total = np.zeros(len(ids))
+    max_err = 0.0
+
+    for k in range(n_ticks):
+        t = k * dt
+        values = mesh.read(grid, plume.rho, rng)
+        pos_seen, vel_seen = linkmodel.observe(geo, state.pos, state.vel, origins, frame)
+        adjacency = adjacency_from_range(pos_seen, params.comm_range_m)
+        stats = cell_stats(sensor_xy, values, pos_seen, params.r_s, area)
+        plan = plan_fn(params, ids, pos_seen, vel_seen, stats, adjacency, agent_sprayed)
+        setpoint = linkmodel.roundtrip_setpoint(geo, plan.setpoint, origins, frame)
+        spray_cmd = np.array(
+            [
+                linkmodel.roundtrip_spray(r, fl, m.spray, vparams.pump_max_rate)
+                for r, fl in zip(plan.spray_rate, flavours)
+            ]
+        )
+        agent_sprayed = agent_sprayed + spray_cmd * dt
+        mass_start = plume.mass()
+        pos_start = state.pos
+        state, actual = vehicle.step(state, setpoint, spray_cmd, dt, vparams)
+        rep = plume.advance(dt, state.pos, actual, m.plume.substeps)
+        removed_total += rep.removed
+        wasted_total += rep.wasted
+        err = plume.ledger.balance_error(plume.mass())
+        max_err = max(max_err, err)
+        for ts, ps in rep.mass_samples:
+            mass_t.append(ts)
+            mass.append(ps)
+        if mass[-1] > peak_mass:
+            peak_mass = mass[-1]
+            peak_rho = plume.rho.copy()
+        rec = TickRecord(
+            tick=k,
+            t_s=t,
+            pos=pos_start,
+            setpoint=setpoint,
+            spray_rate=actual,
+            sprayed=state.sprayed.copy(),
+            in_area=np.asarray(plan.in_area, bool),
+            mode=np.asarray(plan.mode),
+            p_total=np.asarray(stats.p_total),
+            mass_start=mass_start,
+            removed=rep.removed,
+            wasted=rep.wasted,
+            balance_error=err,
+        )
+        ticks.append(rec)
+        for obs in observers:
+            obs(rec)
+
+    return SimResult(
+        mission=m,
+        ticks=ticks,
+        mass_t=np.asarray(mass_t),
+        mass=np.asarray(mass),
+        final_pos=state.pos.copy(),
+        final_rho=plume.rho.copy(),
+        peak_rho=peak_rho,
+        spray_total=state.sprayed.copy(),
+        spray_wasted=wasted_total,
+        neutralized=removed_total,
+        injected=float(plume.ledger.injected),
+        max_balance_error=max_err,
+        t_final=n_ticks * dt,
+        source_track=scenario.SourceTrack(tuple(sources)),
+    )

@@ -1,0 +1,516 @@
+"""The autopilot link interface used by the onboard agent, its typed errors and
+the telemetry snapshot shared by every backend.
+
+A backend (``pymavlink_backend``, ``mavsdk_backend``) talks to ONE autopilot
+(system id + component id) and exposes a synchronous API. Positions cross this
+interface in the mission frame: ``(east_m, north_m)`` from the mission origin,
+altitudes in metres above the mission origin (relative altitude).
+
+:class:`TelemetryTracker` is the part both backends share: it folds decoded
+MAVLink messages (type name + field dict, already filtered by source) into a
+:class:`Telemetry` snapshot and lets callers wait for lockstep stamps.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "AutopilotError",
+    "AutopilotTimeout",
+    "CommandFailed",
+    "CommandTimeout",
+    "PreflightFailed",
+    "UnsupportedAutopilot",
+    "Telemetry",
+    "LinkCounters",
+    "TelemetryTracker",
+    "AutopilotLink",
+    "PreflightSequences",
+    "MAV_RESULT_NAMES",
+    "NO_TICK_MS",
+    "LANDED_STATE_NAMES",
+]
+
+NO_TICK_MS = 0xFFFFFFFF
+"""time_boot_ms of setpoints that are not a lockstep tick (pre-flight, hold): a lockstep mock
+advances only on a setpoint stamped with its current mission ms, which this never is."""
+
+MAV_RESULT_NAMES = {
+    0: "ACCEPTED",
+    1: "TEMPORARILY_REJECTED",
+    2: "DENIED",
+    3: "UNSUPPORTED",
+    4: "FAILED",
+    5: "IN_PROGRESS",
+    6: "CANCELLED",
+    7: "COMMAND_LONG_ONLY",
+    8: "COMMAND_INT_ONLY",
+    9: "COMMAND_UNSUPPORTED_MAV_FRAME",
+}
+LANDED_STATE_NAMES = {0: "undefined", 1: "on_ground", 2: "in_air", 3: "takeoff", 4: "landing"}
+
+
+# --------------------------------------------------------------------------- errors
+class AutopilotError(RuntimeError):
+    """Base of every autopilot-link error. Messages are one line."""
+
+
+class AutopilotTimeout(AutopilotError, TimeoutError):
+    """The autopilot did not answer (no heartbeat, not ready, no telemetry) in time."""
+
+
+class CommandTimeout(AutopilotError, TimeoutError):
+    """A COMMAND_LONG got no COMMAND_ACK after all retries."""
+
+    def __init__(self, message: str, command: str = "", attempts: int = 0):
+        super().__init__(message)
+        self.command = command
+        self.attempts = attempts
+
+
+class CommandFailed(AutopilotError):
+    """A COMMAND_LONG was acknowledged with a result other than ACCEPTED."""
+
+    def __init__(self, message: str, command: str = "", result: str = ""):
+        super().__init__(message)
+        self.command = command
+        self.result = result
+
+
+class PreflightFailed(AutopilotError):
+    """The pre-flight sequence did not end airborne in the control mode."""
+
+
+class UnsupportedAutopilot(AutopilotError, ValueError):
+    """The backend cannot drive this autopilot flavour or feature."""
+
+
+# --------------------------------------------------------------------------- telemetry
+@dataclass(frozen=True)
+class Telemetry:
+    """One snapshot of what the agent knows about its vehicle.
+
+    ``position_xy_m`` is ``p_i`` in the mission frame (east_m, north_m), decoded from
+    GLOBAL_POSITION_INT (setpoint_frame global_int) or LOCAL_POSITION_NED + the
+    vehicle's EKF origin (local_ned); ``position_time_boot_ms`` is that message's stamp
+    (mission ms in lockstep). ``velocity_xy_mps`` is ``ṗ_i`` (east, north) from
+    LOCAL_POSITION_NED float32.
+    """
+
+    position_xy_m: tuple[float, float] | None = None
+    position_time_boot_ms: int | None = None
+    velocity_xy_mps: tuple[float, float] | None = None
+    velocity_time_boot_ms: int | None = None
+    alt_m: float | None = None
+    """Altitude above the mission origin / home, metres (relative_alt or −z)."""
+    mode: str = "UNKNOWN"
+    custom_mode: int | None = None
+    armed: bool = False
+    landed_state: str = "undefined"
+    battery_pct: float | None = None
+    gps_fix: int = 0
+    """GPS_RAW_INT fix_type (3 = 3D fix)."""
+    home_set: bool = False
+    home_alt_amsl_m: float | None = None
+    origin_set: bool = False
+    origin_lat_e7: int | None = None
+    origin_lon_e7: int | None = None
+    origin_alt_mm: int | None = None
+    heartbeat_age_s: float = float("inf")
+    status_texts: tuple[str, ...] = ()
+    """The most recent STATUSTEXT messages, oldest first."""
+
+
+@dataclass
+class LinkCounters:
+    """Link health counters. Every bad frame is counted here, never raised."""
+
+    received: int = 0
+    sent: int = 0
+    bad_frames: int = 0
+    bad_signature: int = 0
+    foreign: int = 0
+    """Messages from another system/component (ignored)."""
+    unknown: int = 0
+    """Messages of a type without a handler."""
+    handler_errors: int = 0
+    command_retries: int = 0
+
+    def snapshot(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+ModeDecoder = Callable[[int, int], str]
+PositionDecoder = Callable[[str, dict[str, Any], Telemetry], tuple[float, float] | None]
+
+
+class TelemetryTracker:
+    """Thread-safe fold of decoded messages into a :class:`Telemetry` snapshot.
+
+    ``decode_mode(base_mode, custom_mode) -> name`` comes from the flavour;
+    ``decode_position(msg_type, fields, telem)`` returns the mission-frame position
+    if ``msg_type`` is the frame's position message (else ``None``). ``clock`` is a
+    monotonic seconds source (injected).
+    """
+
+    POSITION_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
+
+    def __init__(
+        self,
+        decode_mode: ModeDecoder,
+        decode_position: PositionDecoder,
+        position_msg: str,
+        clock: Callable[[], float] = time.monotonic,
+        max_status_texts: int = 32,
+        on_status_text: Callable[[int, str], None] | None = None,
+    ):
+        self._decode_mode = decode_mode
+        self._decode_position = decode_position
+        self.position_msg = position_msg
+        self._clock = clock
+        self._t = Telemetry()
+        self._last_hb: float | None = None
+        self._texts: deque[str] = deque(maxlen=max_status_texts)
+        self._cond = threading.Condition()
+        self._on_status_text = on_status_text
+        self._handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+            "HEARTBEAT": self._heartbeat,
+            "GLOBAL_POSITION_INT": self._global_position,
+            "LOCAL_POSITION_NED": self._local_position,
+            "GPS_GLOBAL_ORIGIN": self._origin,
+            "HOME_POSITION": self._home,
+            "GPS_RAW_INT": lambda f: {"gps_fix": int(f["fix_type"])},
+            "SYS_STATUS": self._sys_status,
+            "BATTERY_STATUS": self._battery_status,
+            "EXTENDED_SYS_STATE": self._ext_state,
+            "STATUSTEXT": self._statustext,
+        }
+
+    # -- folding -------------------------------------------------------------
+    def handles(self, msg_type: str) -> bool:
+        return msg_type in self._handlers
+
+    def update(self, msg_type: str, fields: dict[str, Any]) -> None:
+        """Fold one message (from the right source) into the snapshot. May raise
+        ``KeyError``/``ValueError`` for a malformed field dict (the caller counts it)."""
+        handler = self._handlers[msg_type]
+        with self._cond:
+            changes = handler(fields)
+            if changes:
+                self._t = replace(self._t, **changes)
+            if msg_type in self.POSITION_TYPES:
+                pos = self._decode_position(msg_type, fields, self._t)
+                if pos is not None and msg_type == self.position_msg:
+                    self._t = replace(
+                        self._t, position_xy_m=pos, position_time_boot_ms=int(fields["time_boot_ms"])
+                    )
+            self._cond.notify_all()
+
+    def _heartbeat(self, f: dict[str, Any]) -> dict[str, Any]:
+        self._last_hb = self._clock()
+        base_mode = int(f["base_mode"])
+        custom = int(f["custom_mode"])
+        return {
+            "mode": self._decode_mode(base_mode, custom),
+            "custom_mode": custom,
+            "armed": bool(base_mode & 128),  # MAV_MODE_FLAG_SAFETY_ARMED
+        }
+
+    @staticmethod
+    def _global_position(f: dict[str, Any]) -> dict[str, Any]:
+        return {"alt_m": int(f["relative_alt"]) / 1000.0}
+
+    @staticmethod
+    def _local_position(f: dict[str, Any]) -> dict[str, Any]:
+        # NED: vx north, vy east (float32 on the wire; already float here)
+        return {
+            "velocity_xy_mps": (float(f["vy"]), float(f["vx"])),
+            "velocity_time_boot_ms": int(f["time_boot_ms"]),
+        }
+
+    @staticmethod
+    def _origin(f: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "origin_set": True,
+            "origin_lat_e7": int(f["latitude"]),
+            "origin_lon_e7": int(f["longitude"]),
+            "origin_alt_mm": int(f["altitude"]),
+        }
+
+    @staticmethod
+    def _home(f: dict[str, Any]) -> dict[str, Any]:
+        return {"home_set": True, "home_alt_amsl_m": int(f["altitude"]) / 1000.0}
+
+    @staticmethod
+    def _sys_status(f: dict[str, Any]) -> dict[str, Any]:
+        pct = int(f["battery_remaining"])
+        return {"battery_pct": float(pct)} if pct >= 0 else {}
+
+    @staticmethod
+    def _battery_status(f: dict[str, Any]) -> dict[str, Any]:
+        pct = int(f["battery_remaining"])
+        return {"battery_pct": float(pct)} if pct >= 0 else {}
+
+    @staticmethod
+    def _ext_state(f: dict[str, Any]) -> dict[str, Any]:
+        return {"landed_state": LANDED_STATE_NAMES.get(int(f["landed_state"]), "undefined")}
+
+    def _statustext(self, f: dict[str, Any]) -> dict[str, Any]:
+        text = f["text"]
+        if isinstance(text, (bytes, bytearray)):
+            text = bytes(text).split(b"\0", 1)[0].decode("utf-8", "replace")
+        text = str(text).rstrip("\0")
+        severity = int(f.get("severity", 6))
+        self._texts.append(text)
+        log.info("autopilot: %s", text, extra={"severity": severity})
+        if self._on_status_text is not None:
+            try:
+                self._on_status_text(severity, text)
+            except Exception:  # a user callback must not kill the receive thread
+                log.exception("status-text callback failed")
+        return {"status_texts": tuple(self._texts)}
+
+    # -- reading -------------------------------------------------------------
+    def snapshot(self) -> Telemetry:
+        with self._cond:
+            age = float("inf") if self._last_hb is None else self._clock() - self._last_hb
+            return replace(self._t, heartbeat_age_s=age)
+
+    def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float) -> Telemetry | None:
+        """Block until ``predicate(snapshot)`` holds; ``None`` on timeout."""
+        deadline = self._clock() + timeout_s
+        with self._cond:
+            while True:
+                t = self.snapshot()
+                if predicate(t):
+                    return t
+                left = deadline - self._clock()
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.05))
+
+    def wait_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry | None:
+        """Block until position AND velocity stamped ``>= time_boot_ms`` arrived."""
+
+        def fresh(t: Telemetry) -> bool:
+            return (
+                t.position_time_boot_ms is not None
+                and t.position_time_boot_ms >= time_boot_ms
+                and t.velocity_time_boot_ms is not None
+                and t.velocity_time_boot_ms >= time_boot_ms
+            )
+
+        return self.wait_for(fresh, timeout_s)
+
+
+# --------------------------------------------------------------------------- interface
+class AutopilotLink(abc.ABC):
+    """One agent's link to its autopilot. Synchronous; thread-safe where noted.
+
+    Mission-frame arguments: ``xy_mission = (east_m, north_m)`` from the mission origin,
+    ``alt_m`` above the mission origin. Every command waits for its COMMAND_ACK and
+    raises :class:`CommandFailed` / :class:`CommandTimeout`.
+    """
+
+    @abc.abstractmethod
+    def connect(self, timeout_s: float) -> None:
+        """Wait for a HEARTBEAT from the configured sysid/compid, else :class:`AutopilotTimeout`."""
+
+    @abc.abstractmethod
+    def set_rates(self, rates_hz: dict[str, float]) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL (511) per message name → rate (Hz; 0 = default, <0 = off)."""
+
+    @abc.abstractmethod
+    def wait_ready(self, timeout_s: float) -> Telemetry:
+        """Wait for a 3D GPS fix, the EKF origin (GPS_GLOBAL_ORIGIN) and HOME_POSITION."""
+
+    @abc.abstractmethod
+    def preflight(
+        self, takeoff_alt_m: float, hold_xy: tuple[float, float], stream_setpoint: bool = True
+    ) -> Telemetry:
+        """Flavour's pre-flight: ends armed, airborne at ``takeoff_alt_m`` (relative), in the
+        position-control mode, holding ``hold_xy``. ``stream_setpoint`` keeps the keep-alive
+        setpoint stream running afterwards (PX4 proof of life)."""
+
+    @abc.abstractmethod
+    def send_setpoint(self, xy_mission: tuple[float, float], alt_m: float, time_boot_ms: int = NO_TICK_MS) -> None:
+        """Send one position target in the mission frame (frame from ``run.setpoint_frame``).
+
+        In lockstep, ``time_boot_ms`` is the tick's mission ms (the mock steps once on it); the
+        keep-alive stream re-sends the same stamp, which never matches a later tick."""
+
+    @abc.abstractmethod
+    def start_setpoint_stream(self, rate_hz: float) -> None:
+        """Re-send the latest setpoint at ``rate_hz`` from a thread until stopped."""
+
+    @abc.abstractmethod
+    def stop_setpoint_stream(self) -> None:
+        """Stop the keep-alive stream (idempotent)."""
+
+    @abc.abstractmethod
+    def set_spray(self, rate: float) -> None:
+        """Command the pump to ``rate`` neutralizer units/s (positive; ``u_i`` of the paper)."""
+
+    def stop_spray(self) -> None:
+        """Spray rate 0."""
+        self.set_spray(0.0)
+
+    @abc.abstractmethod
+    def hold(self) -> None:
+        """Hold position (PX4 AUTO.LOITER, ArduPilot BRAKE)."""
+
+    @abc.abstractmethod
+    def land(self) -> None:
+        """Land at the current position."""
+
+    @abc.abstractmethod
+    def rtl(self) -> None:
+        """Return to launch."""
+
+    @abc.abstractmethod
+    def disarm(self) -> None:
+        """Disarm (the autopilot refuses in flight)."""
+
+    @abc.abstractmethod
+    def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
+        """Start the GCS HEARTBEAT thread (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID)."""
+
+    @abc.abstractmethod
+    def telemetry(self) -> Telemetry:
+        """The latest snapshot (thread-safe)."""
+
+    @abc.abstractmethod
+    def wait_telemetry_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry:
+        """Block until position and velocity stamped ``>= time_boot_ms`` arrived."""
+
+    @property
+    @abc.abstractmethod
+    def counters(self) -> LinkCounters:
+        """Link health counters."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop threads and close the connection (idempotent)."""
+
+    def __enter__(self) -> "AutopilotLink":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- pre-flight
+class PreflightSequences:
+    """The flavours' pre-flight sequences, shared by every backend.
+
+    Needs from the backend: ``set_mode(name)``, ``arm()``, ``command_long(cmd, params, name)``,
+    ``send_setpoint``, ``start_setpoint_stream``, ``stop_setpoint_stream``, ``_tracker``,
+    ``_clock``, ``flavour``, ``vehicle_id`` and a ``preflight_log`` list.
+    """
+
+    NAV_TAKEOFF = 22
+
+    def _wait_airborne(self, alt_m: float, mode: str | None, timeout_s: float) -> Telemetry:
+        tol = max(0.3, 0.05 * alt_m)
+
+        def up(t: Telemetry) -> bool:
+            return t.armed and (mode is None or t.mode == mode) and t.alt_m is not None and t.alt_m >= alt_m - tol
+
+        t = self._tracker.wait_for(up, timeout_s)
+        if t is None:
+            s = self._tracker.snapshot()
+            raise PreflightFailed(
+                f"vehicle {self.vehicle_id}: not airborne at {alt_m:g} m in {mode or 'any mode'} within "
+                f"{timeout_s:g} s (mode {s.mode}, armed {s.armed}, alt {s.alt_m})"
+            )
+        return t
+
+    def _retry_refused(self, step: str, fn: Callable[[], None], deadline: float, retry_s: float) -> None:
+        """Run ``fn`` until accepted; each refusal's STATUSTEXT reasons are logged and kept."""
+        while True:
+            n_texts = len(self._tracker.snapshot().status_texts)
+            try:
+                fn()
+                return
+            except CommandFailed as e:
+                time.sleep(0.2)  # the STATUSTEXT reason follows the ack
+                texts = self._tracker.snapshot().status_texts
+                reasons = list(texts[n_texts:]) or [e.result]
+                for r in reasons:
+                    self.preflight_log.append(f"{step} refused: {r}")
+                    log.warning("vehicle %s: %s refused: %s", self.vehicle_id, step, r)
+                if self._clock() + retry_s > deadline:
+                    raise PreflightFailed(
+                        f"vehicle {self.vehicle_id}: {step} refused until timeout, last reason: {reasons[-1]}"
+                    ) from None
+                time.sleep(retry_s)
+
+    def _takeoff(self, alt_m: float) -> None:
+        home = self._tracker.snapshot().home_alt_amsl_m
+        p7 = self.flavour.takeoff_param7(alt_m, home)
+        self.command_long(self.NAV_TAKEOFF, (0.0, 0.0, 0.0, float("nan"), 0.0, 0.0, p7), "NAV_TAKEOFF")
+        self.preflight_log.append(f"takeoff param7 {p7:g}")
+
+    def preflight(
+        self,
+        takeoff_alt_m: float,
+        hold_xy: tuple[float, float],
+        stream_setpoint: bool = True,
+        *,
+        stream_rate_hz: float = 10.0,
+        timeout_s: float = 30.0,
+        retry_s: float = 0.5,
+    ) -> Telemetry:
+        """Run the flavour's pre-flight (see :meth:`AutopilotLink.preflight`).
+
+        PX4 ("offboard"): stream the hold setpoint at >= 5 Hz for 1.2 s, OFFBOARD, arm,
+        NAV_TAKEOFF with param7 AMSL (home AMSL + alt), then OFFBOARD again once at altitude.
+        ArduPilot ("guided"): GUIDED and arm, each retried while refused (EKF origin, pre-arm
+        checks), NAV_TAKEOFF with a relative param7, then the hold setpoint.
+        """
+        if not (math.isfinite(takeoff_alt_m) and takeoff_alt_m > 0):
+            raise ValueError(f"preflight: takeoff_alt_m must be > 0 m, got {takeoff_alt_m!r}")
+        deadline = self._clock() + timeout_s
+        mode = self.flavour.control_mode
+        left = lambda: max(1.0, deadline - self._clock())  # noqa: E731
+        if self.flavour.preflight_kind == "offboard":
+            self.send_setpoint(hold_xy, takeoff_alt_m, NO_TICK_MS)
+            self.start_setpoint_stream(max(stream_rate_hz, 5.0))
+            t_end = self._clock() + 1.2
+            while self._clock() < t_end:
+                time.sleep(0.05)
+            self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)
+            self.preflight_log.append(f"mode {mode}")
+            self._retry_refused("arm", self.arm, deadline, retry_s)
+            self.preflight_log.append("armed")
+            self._takeoff(takeoff_alt_m)
+            self._wait_airborne(takeoff_alt_m, None, left())
+            self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)
+            t = self._wait_airborne(takeoff_alt_m, mode, left())
+        elif self.flavour.preflight_kind == "guided":
+            self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)
+            self.preflight_log.append(f"mode {mode}")
+            self._retry_refused("arm", self.arm, deadline, retry_s)
+            self.preflight_log.append("armed")
+            self._takeoff(takeoff_alt_m)
+            t = self._wait_airborne(takeoff_alt_m, mode, left())
+            self.send_setpoint(hold_xy, takeoff_alt_m, NO_TICK_MS)
+            if stream_setpoint:
+                self.start_setpoint_stream(stream_rate_hz)
+        else:
+            raise PreflightFailed(f"vehicle {self.vehicle_id}: unknown pre-flight kind {self.flavour.preflight_kind!r}")
+        if not stream_setpoint:
+            self.stop_setpoint_stream()
+        self.preflight_log.append("airborne")
+        return t

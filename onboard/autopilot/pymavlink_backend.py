@@ -1,0 +1,473 @@
+"""pymavlink backend of :class:`~onboard.autopilot.base.AutopilotLink` (PX4 and ArduPilot).
+
+Threads, each with an explicit stop event: the receive loop (dispatch table, one
+try/except per message), the optional keep-alive setpoint stream and the GCS
+heartbeat. Writes go through one lock (sequence numbers and signing timestamps
+stay monotonic). Every conversion goes through :mod:`sprayswarm.linkmodel` /
+:class:`sprayswarm.geo.GeoFrame`, as the mock autopilot and ``sim`` do.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import struct
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")  # must precede the first pymavlink import
+
+from pymavlink import mavutil  # noqa: E402
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier without MAVLINK20
+    os.environ["MAVLINK20"] = "1"
+    mavutil.set_dialect("ardupilotmega")
+
+from sprayswarm import linkmodel  # noqa: E402
+from sprayswarm.geo import GeoFrame  # noqa: E402
+
+from .base import (  # noqa: E402
+    MAV_RESULT_NAMES,
+    NO_TICK_MS,
+    AutopilotError,
+    AutopilotLink,
+    AutopilotTimeout,
+    CommandFailed,
+    CommandTimeout,
+    LinkCounters,
+    PreflightSequences,
+    Telemetry,
+    TelemetryTracker,
+)
+from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PymavlinkLink", "TYPE_MASK_POSITION", "FRAME_GLOBAL_RELATIVE_ALT_INT", "FRAME_LOCAL_NED"]
+
+TYPE_MASK_POSITION = 3576  # 0x0DF8: position only, z always sent
+FRAME_LOCAL_NED = 1
+FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_COMP_ID_MISSIONPLANNER = 190
+_ACK_IN_PROGRESS = 5
+_POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
+
+
+class _Periodic:
+    """Calls ``fn`` every ``period_s`` in a daemon thread until :meth:`stop`."""
+
+    def __init__(self, name: str, period_s: float, fn: Callable[[], None]):
+        self._stop = threading.Event()
+        self._period = period_s
+        self._fn = fn
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._fn()
+            except Exception:
+                log.exception("periodic task %s failed", self._thread.name)
+            self._stop.wait(self._period)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=2.0)
+
+
+class _Tlog:
+    """Telemetry log: 8-byte big-endian µs timestamp + raw frame, both directions."""
+
+    def __init__(self, path: str | Path, wall_clock: Callable[[], float] = time.time):
+        self._f = open(path, "wb")
+        self._lock = threading.Lock()
+        self._wall = wall_clock
+
+    def write(self, frame: bytes) -> None:
+        usec = int(self._wall() * 1e6) & ~3
+        with self._lock:
+            if not self._f.closed:
+                self._f.write(struct.pack(">Q", usec) + bytes(frame))
+
+    def close(self) -> None:
+        with self._lock:
+            self._f.close()
+
+
+class PymavlinkLink(PreflightSequences, AutopilotLink):
+    """Link to one autopilot over pymavlink (any mavutil URL: udpin:, udpout:, tcp:, serial).
+
+    ``flavour`` comes from :data:`~onboard.autopilot.flavours.AUTOPILOTS`; ``geo`` maps the
+    mission frame; ``spray_cfg`` is the mission ``spray`` section; ``setpoint_frame`` is
+    ``"global_int"`` or ``"local_ned"``. ``gcs_sysid`` is the source system of everything we
+    send (ArduPilot SYSID_MYGCS, default 255). ``signing_key`` (32 bytes) enables MAVLink 2
+    signing: outgoing frames signed, unsigned/wrong-key incoming frames rejected and counted.
+    """
+
+    def __init__(
+        self,
+        *,
+        url: str,
+        sysid: int,
+        compid: int,
+        flavour: Flavour,
+        geo: GeoFrame,
+        spray_cfg: Any,
+        pump_max_rate: float,
+        setpoint_frame: str = "global_int",
+        vehicle_id: int | None = None,
+        gcs_sysid: int = 255,
+        gcs_compid: int = MAV_COMP_ID_MISSIONPLANNER,
+        signing_key: bytes | None = None,
+        tlog_path: str | Path | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        command_timeout_s: float = 1.0,
+        command_retries: int = 3,
+        on_status_text: Callable[[int, str], None] | None = None,
+    ):
+        if setpoint_frame not in _POSITION_MSG:
+            raise ValueError(f"run.setpoint_frame: expected one of {sorted(_POSITION_MSG)}, got {setpoint_frame!r}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing_key: expected 32 bytes, got {len(signing_key)}")
+        self.url = url
+        self.sysid = int(sysid)
+        self.compid = int(compid)
+        self.vehicle_id = vehicle_id if vehicle_id is not None else self.sysid
+        self.flavour = flavour
+        self.geo = geo
+        self.spray_cfg = spray_cfg
+        self.pump_max_rate = float(pump_max_rate)
+        self.setpoint_frame = setpoint_frame
+        self.command_timeout_s = float(command_timeout_s)
+        self.command_retries = int(command_retries)
+        self._clock = clock
+        self._counters = LinkCounters()
+        self._warned_unknown: set[str] = set()
+        self._tracker = TelemetryTracker(
+            flavour.mode_name,
+            self._decode_position,
+            _POSITION_MSG[setpoint_frame],
+            clock=clock,
+            on_status_text=on_status_text,
+        )
+        self._acks: dict[int, tuple[int, int]] = {}  # command -> (count, result)
+        self._ack_count = 0
+        self._ack_cond = threading.Condition()
+        self._send_lock = threading.Lock()
+        self._latest_setpoint = None
+        self._stream: _Periodic | None = None
+        self._gcs_hb: _Periodic | None = None
+        self._stop = threading.Event()
+        self._closed = False
+        self.preflight_log: list[str] = []
+        """Pre-arm refusals and other pre-flight events, in order."""
+
+        self._conn = mavutil.mavlink_connection(
+            url, source_system=gcs_sysid, source_component=gcs_compid, autoreconnect=True
+        )
+        self._conn.robust_parsing = True
+        self._conn.mav.robust_parsing = True
+        if signing_key is not None:
+            self._conn.setup_signing(bytes(signing_key), sign_outgoing=True, allow_unsigned_callback=None)
+        self._datagrams = isinstance(self._conn, mavutil.mavudp)
+        self._tlog = _Tlog(tlog_path) if tlog_path is not None else None
+        self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack}
+        self._rx = threading.Thread(target=self._rx_loop, name=f"mavlink-rx-{self.vehicle_id}", daemon=True)
+        self._rx.start()
+
+    # ------------------------------------------------------------------ receive
+    def _rx_loop(self) -> None:
+        conn = self._conn
+        while not self._stop.is_set():
+            try:
+                if not conn.select(0.05):
+                    continue
+                while not self._stop.is_set():
+                    msg = conn.recv_msg()
+                    if msg is None:
+                        if self._datagrams:
+                            self._drop_partial()
+                        break
+                    self._dispatch(msg)
+            except OSError as e:
+                if self._stop.is_set():
+                    break
+                log.warning("vehicle %s: receive error: %s", self.vehicle_id, e)
+                self._stop.wait(0.1)
+            except Exception:  # never let one frame kill the loop
+                self._counters.bad_frames += 1
+                log.exception("vehicle %s: receive loop error", self.vehicle_id)
+
+    def _drop_partial(self) -> None:
+        # UDP: a frame never spans datagrams, so bytes left once a datagram is parsed are a
+        # truncated frame; drop them, or their header would swallow the next datagram's frame.
+        mav = self._conn.mav
+        if mav.buf_len() > 0:
+            self._counters.bad_frames += 1
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavutil.mavlink.HEADER_LEN_V1 + 2
+
+    def _dispatch(self, msg: Any) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            reason = str(getattr(msg, "reason", ""))
+            if "signature" in reason.lower():
+                self._counters.bad_signature += 1
+            else:
+                self._counters.bad_frames += 1
+            log.debug("vehicle %s: bad frame (%s)", self.vehicle_id, reason)
+            return
+        if self._tlog is not None:
+            self._tlog.write(msg.get_msgbuf())
+        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != self.compid:
+            self._counters.foreign += 1
+            return
+        self._counters.received += 1
+        try:
+            handler = self._handlers.get(mtype)
+            if handler is not None:
+                handler(msg)
+            elif self._tracker.handles(mtype):
+                self._tracker.update(mtype, msg.to_dict())
+            else:
+                self._counters.unknown += 1
+                if mtype not in self._warned_unknown:
+                    self._warned_unknown.add(mtype)
+                    log.debug("vehicle %s: no handler for %s (further ones not logged)", self.vehicle_id, mtype)
+        except Exception as e:
+            self._counters.handler_errors += 1
+            log.warning("vehicle %s: handler for %s failed: %s", self.vehicle_id, mtype, e)
+
+    def _decode_position(self, mtype: str, f: dict[str, Any], t: Telemetry) -> tuple[float, float] | None:
+        if mtype == "GLOBAL_POSITION_INT":
+            xy = linkmodel.decode_setpoint_global(self.geo, int(f["lat"]), int(f["lon"]))
+        else:
+            if not t.origin_set:
+                return None
+            origin = self._origin_xy(t)
+            xy = linkmodel.decode_setpoint_local(f["x"], f["y"], origin)
+        return float(xy[0]), float(xy[1])
+
+    def _origin_xy(self, t: Telemetry):
+        return self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7)
+
+    def _on_ack(self, msg: Any) -> None:
+        with self._ack_cond:
+            self._ack_count += 1
+            self._acks[int(msg.command)] = (self._ack_count, int(msg.result))
+            self._ack_cond.notify_all()
+
+    # ------------------------------------------------------------------ send
+    def _send(self, msg: Any) -> None:
+        with self._send_lock:
+            self._conn.mav.send(msg)
+            self._counters.sent += 1
+            if self._tlog is not None:
+                self._tlog.write(msg.get_msgbuf())
+
+    def _name(self, command: int) -> str:
+        return MAV_CMD_NAMES.get(command, f"MAV_CMD {command}")
+
+    def command_long(self, command: int, params: tuple[float, ...], name: str | None = None) -> None:
+        """Send COMMAND_LONG, await its ACK; retry ``command_retries`` times on silence.
+
+        Raises :class:`CommandFailed` (result != ACCEPTED) or :class:`CommandTimeout`.
+        """
+        name = name or self._name(command)
+        p = list(params) + [0.0] * (7 - len(params))
+        attempts = self.command_retries + 1
+        for attempt in range(attempts):
+            with self._ack_cond:
+                seen = self._acks.get(command, (self._ack_count, None))[0]
+                seen = max(seen, self._ack_count)
+            if attempt:
+                self._counters.command_retries += 1
+            self._send(
+                self._conn.mav.command_long_encode(self.sysid, self.compid, command, min(attempt, 255), *p[:7])
+            )
+            deadline = self._clock() + self.command_timeout_s
+            with self._ack_cond:
+                while True:
+                    got = self._acks.get(command)
+                    if got is not None and got[0] > seen:
+                        result = got[1]
+                        if result == _ACK_IN_PROGRESS:
+                            seen = got[0]
+                            deadline = self._clock() + self.command_timeout_s
+                            continue
+                        if result == 0:
+                            return
+                        rname = MAV_RESULT_NAMES.get(result, str(result))
+                        raise CommandFailed(
+                            f"vehicle {self.vehicle_id}: {name} rejected by sysid {self.sysid}: {rname}",
+                            command=name,
+                            result=rname,
+                        )
+                    left = deadline - self._clock()
+                    if left <= 0:
+                        break
+                    self._ack_cond.wait(min(left, 0.05))
+            log.debug("vehicle %s: no ack for %s (attempt %d/%d)", self.vehicle_id, name, attempt + 1, attempts)
+        raise CommandTimeout(
+            f"vehicle {self.vehicle_id}: no COMMAND_ACK for {name} from sysid {self.sysid} after {attempts} attempts",
+            command=name,
+            attempts=attempts,
+        )
+
+    def set_mode(self, mode: str) -> None:
+        """DO_SET_MODE to a flavour mode name (e.g. ``"OFFBOARD"``, ``"GUIDED"``)."""
+        self.command_long(MAV_CMD["DO_SET_MODE"], self.flavour.set_mode_params(mode), f"DO_SET_MODE {mode}")
+
+    def arm(self) -> None:
+        self.command_long(MAV_CMD["COMPONENT_ARM_DISARM"], (1.0,), "COMPONENT_ARM_DISARM arm")
+
+    # ------------------------------------------------------------------ interface
+    def connect(self, timeout_s: float) -> None:
+        t = self._tracker.wait_for(lambda t: math.isfinite(t.heartbeat_age_s), timeout_s)
+        if t is None:
+            raise AutopilotTimeout(
+                f"vehicle {self.vehicle_id}: no heartbeat from sysid {self.sysid} component {self.compid} "
+                f"on {self.url} within {timeout_s:g} s"
+            )
+
+    def set_rates(self, rates_hz: dict[str, float]) -> None:
+        for name, rate in rates_hz.items():
+            msg_id = getattr(mavutil.mavlink, f"MAVLINK_MSG_ID_{name.upper()}", None)
+            if msg_id is None:
+                raise ValueError(f"set_rates: unknown MAVLink message {name!r}")
+            if not math.isfinite(rate):
+                raise ValueError(f"set_rates: rate of {name} must be finite Hz, got {rate!r}")
+            interval_us = -1.0 if rate < 0 else (0.0 if rate == 0 else 1e6 / rate)
+            self.command_long(MAV_CMD["SET_MESSAGE_INTERVAL"], (float(msg_id), interval_us), f"SET_MESSAGE_INTERVAL {name}")
+
+    def wait_ready(self, timeout_s: float) -> Telemetry:
+        def ready(t: Telemetry) -> bool:
+            return t.gps_fix >= 3 and t.origin_set and t.home_set
+
+        t = self._tracker.wait_for(ready, timeout_s)
+        if t is None:
+            s = self._tracker.snapshot()
+            missing = [
+                n
+                for n, ok in (("3D GPS fix", s.gps_fix >= 3), ("GPS_GLOBAL_ORIGIN", s.origin_set), ("HOME_POSITION", s.home_set))
+                if not ok
+            ]
+            raise AutopilotTimeout(
+                f"vehicle {self.vehicle_id}: not ready within {timeout_s:g} s, missing {', '.join(missing)}"
+            )
+        return t
+
+    def _build_setpoint(self, xy_mission, alt_m: float, time_boot_ms: int):
+        xy = (float(xy_mission[0]), float(xy_mission[1]))
+        if not (math.isfinite(xy[0]) and math.isfinite(xy[1]) and math.isfinite(alt_m)):
+            raise ValueError(f"setpoint: expected finite east_m, north_m, alt_m, got {xy}, {alt_m!r}")
+        tb = int(time_boot_ms) & 0xFFFFFFFF
+        mav = self._conn.mav
+        if self.setpoint_frame == "global_int":
+            lat, lon = linkmodel.encode_setpoint_global(self.geo, xy)
+            return mav.set_position_target_global_int_encode(
+                tb, self.sysid, self.compid, FRAME_GLOBAL_RELATIVE_ALT_INT, TYPE_MASK_POSITION,
+                int(lat), int(lon), float(alt_m), 0, 0, 0, 0, 0, 0, 0, 0,
+            )
+        t = self._tracker.snapshot()
+        if not t.origin_set:
+            raise AutopilotError(
+                f"vehicle {self.vehicle_id}: local_ned setpoint needs GPS_GLOBAL_ORIGIN, none received yet"
+            )
+        north, east = linkmodel.encode_setpoint_local(xy, self._origin_xy(t))
+        down = -(self.geo.alt0_m + float(alt_m) - t.origin_alt_mm / 1000.0)
+        return mav.set_position_target_local_ned_encode(
+            tb, self.sysid, self.compid, FRAME_LOCAL_NED, TYPE_MASK_POSITION,
+            float(north), float(east), float(down), 0, 0, 0, 0, 0, 0, 0, 0,
+        )
+
+    def send_setpoint(self, xy_mission, alt_m: float, time_boot_ms: int = NO_TICK_MS) -> None:
+        msg = self._build_setpoint(xy_mission, alt_m, time_boot_ms)
+        self._latest_setpoint = msg
+        self._send(msg)
+
+    def _resend_setpoint(self) -> None:
+        msg = self._latest_setpoint
+        if msg is not None:
+            self._send(msg)
+
+    def start_setpoint_stream(self, rate_hz: float) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"start_setpoint_stream: rate_hz must be > 0, got {rate_hz!r}")
+        self.stop_setpoint_stream()
+        self._stream = _Periodic(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz, self._resend_setpoint)
+
+    def stop_setpoint_stream(self) -> None:
+        s, self._stream = self._stream, None
+        if s is not None:
+            s.stop()
+
+    def set_spray(self, rate: float) -> None:
+        if not math.isfinite(rate) or rate < 0:
+            raise ValueError(f"set_spray: rate must be a finite non-negative units/s, got {rate!r}")
+        cmd, params = self.flavour.spray_command(rate, self.spray_cfg, self.pump_max_rate)
+        self.command_long(cmd, params)
+
+    def hold(self) -> None:
+        self.set_mode(self.flavour.hold_mode)
+
+    def land(self) -> None:
+        self.set_mode(self.flavour.land_mode)
+
+    def rtl(self) -> None:
+        self.set_mode(self.flavour.rtl_mode)
+
+    def disarm(self) -> None:
+        self.command_long(MAV_CMD["COMPONENT_ARM_DISARM"], (0.0,), "COMPONENT_ARM_DISARM disarm")
+
+    def _gcs_heartbeat_once(self) -> None:
+        self._send(self._conn.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
+
+    def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
+        if self._gcs_hb is None:
+            self._gcs_hb = _Periodic(f"gcs-heartbeat-{self.vehicle_id}", 1.0 / rate_hz, self._gcs_heartbeat_once)
+
+    def telemetry(self) -> Telemetry:
+        return self._tracker.snapshot()
+
+    def wait_telemetry_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry:
+        t = self._tracker.wait_after(time_boot_ms, timeout_s)
+        if t is None:
+            raise AutopilotTimeout(
+                f"vehicle {self.vehicle_id}: no position stamped >= {time_boot_ms} ms within {timeout_s:g} s"
+            )
+        return t
+
+    @property
+    def counters(self) -> LinkCounters:
+        return self._counters
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.stop_setpoint_stream()
+        hb, self._gcs_hb = self._gcs_hb, None
+        if hb is not None:
+            hb.stop()
+        self._stop.set()
+        self._rx.join(timeout=2.0)
+        try:
+            self._conn.close()
+        except OSError:
+            pass
+        if self._tlog is not None:
+            self._tlog.close()
+
+

@@ -1,0 +1,60 @@
+"""``python -m sim_bridge --config CONFIG [--clock lockstep|realtime] [--zenoh ENDPOINT]
+[--tlog-dir DIR] [--vehicles 1,2]``: run the mission's mock autopilots until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+
+def _ids(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated vehicle ids like 1,2, got {text!r}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim_bridge", description="Mock MAVLink 2 autopilots (PX4/ArduPilot).")
+    ap.add_argument("--config", required=True, help="mission TOML file")
+    ap.add_argument("--clock", choices=["lockstep", "realtime"], help="override run.clock")
+    ap.add_argument("--zenoh", metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--tlog-dir", metavar="DIR", help="write vehicle<id>.tlog telemetry logs here")
+    ap.add_argument("--vehicles", type=_ids, help="only these vehicle ids, e.g. 1,2")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE", help="config override")
+    ap.add_argument("--log-level", default="WARNING")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    from sim_bridge.bridge import Bridge, BridgeError
+    from sprayswarm.config import ConfigError, load_mission
+    from sprayswarm.signing import SigningKeyError
+
+    try:
+        mission = load_mission(args.config, args.set)
+        bridge = Bridge(mission, clock=args.clock, vehicles=args.vehicles, tlog_dir=args.tlog_dir, zenoh_endpoint=args.zenoh)
+        bridge.start()
+    except (ConfigError, BridgeError, SigningKeyError, ValueError) as e:
+        print(f"sim_bridge: error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 - e.g. Zenoh router unreachable
+        print(f"sim_bridge: error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        for line in bridge.describe():
+            print(line, flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        bridge.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Start one MockAutopilot per ``connection = "mock"`` vehicle of a mission, optionally
+wired to Zenoh (truth publishing, lockstep start on the ground station's clock).
+
+The Zenoh part lives only here, behind each mock's truth callback, so the mock
+has no Zenoh dependency.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+
+from sim_bridge.mock import MockAutopilot, Truth
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Bridge", "BridgeError"]
+
+
+class BridgeError(ValueError):
+    """Bad bridge arguments (unknown vehicle id, no mock vehicle, ...)."""
+
+
+class Bridge:
+    """The mocks of one mission. ``clock`` overrides ``mission.run.clock``; ``vehicles``
+    restricts to these ids; ``tlog_dir`` writes ``vehicle<id>.tlog`` files;
+    ``zenoh_endpoint`` (e.g. ``tcp/127.0.0.1:7447``) opens a Zenoh client session."""
+
+    def __init__(
+        self,
+        mission,
+        *,
+        clock: str | None = None,
+        vehicles: list[int] | None = None,
+        tlog_dir: str | Path | None = None,
+        zenoh_endpoint: str | None = None,
+        physics_rate_hz: float = 50.0,
+    ):
+        self.mission = mission
+        self.clock = clock or mission.run.clock
+        ids = [v.id for v in mission.vehicles if v.connection == "mock"]
+        if vehicles is not None:
+            unknown = sorted(set(vehicles) - set(ids))
+            if unknown:
+                raise BridgeError(f"--vehicles: no mock vehicle with id {unknown}; mock vehicles are {ids}")
+            ids = [i for i in ids if i in vehicles]
+        if not ids:
+            raise BridgeError("vehicles: no vehicle with connection = 'mock' to simulate")
+        self.ids = ids
+        self.tlog_dir = Path(tlog_dir) if tlog_dir else None
+        self.zenoh_endpoint = zenoh_endpoint
+        self.physics_rate_hz = physics_rate_hz
+        self.mocks: dict[int, MockAutopilot] = {}
+        self._session = None
+        self._pubs: dict[int, object] = {}
+        self._sub = None
+        self._lockstep_started = threading.Event()
+
+    # Zenoh --------------------------------------------------------------------------
+    def _open_zenoh(self) -> None:
+        import zenoh
+
+        from sprayswarm import keys
+        from sprayswarm.zenoh_conf import client_config
+
+        self._session = zenoh.open(client_config([self.zenoh_endpoint]))
+        for vid in self.ids:
+            self._pubs[vid] = self._session.declare_publisher(keys.uav_truth(self.mission.name, vid))
+        self._sub = self._session.declare_subscriber(keys.clock(self.mission.name), self._on_clock)
+
+    def _on_clock(self, sample) -> None:
+        from sprayswarm import wire
+
+        try:
+            tick = wire.decode(bytes(sample.payload.to_bytes()), wire.ClockTick)
+        except Exception as e:  # noqa: BLE001
+            log.warning("bridge: undecodable clock message ignored: %s", e)
+            return
+        if tick.phase != "start" or tick.mode != "lockstep" or self.clock != "lockstep":
+            return
+        if self._lockstep_started.is_set():
+            return
+        if tick.tick != 0:
+            log.warning("bridge: joined at tick %d; lockstep starts only at tick 0", tick.tick)
+            return
+        self.begin_lockstep(tick.period_s)
+
+    def _publish_truth(self, t: Truth) -> None:
+        from sprayswarm import wire
+
+        msg = wire.VehicleTruth(
+            vehicle_id=t.vehicle_id, tick=t.tick, t_s=t.t_s, east_m=t.east_m, north_m=t.north_m, alt_m=t.alt_m,
+            vel_east_mps=t.vel_e, vel_north_mps=t.vel_n, spray_rate=t.spray_rate, tank_left=t.tank_left,
+            sprayed_total=t.sprayed_total,
+        )
+        pub = self._pubs.get(t.vehicle_id)
+        if pub is not None:
+            pub.put(wire.encode(msg))
+
+    # Lifecycle ------------------------------------------------------------------------
+    def begin_lockstep(self, period_s: float) -> None:
+        """Switch every mock to mission time t=0 (see ``MockAutopilot.begin_lockstep``)."""
+        self._lockstep_started.set()
+        for m in self.mocks.values():
+            m.begin_lockstep(period_s)
+
+    def start(self) -> "Bridge":
+        if self.tlog_dir is not None:
+            self.tlog_dir.mkdir(parents=True, exist_ok=True)
+        if self.zenoh_endpoint:
+            self._open_zenoh()
+        try:
+            for vid in self.ids:
+                kw = dict(clock=self.clock, physics_rate_hz=self.physics_rate_hz)
+                if self.tlog_dir is not None:
+                    kw["tlog_path"] = self.tlog_dir / f"vehicle{vid}.tlog"
+                if self._session is not None:
+                    kw["truth_callback"] = self._publish_truth
+                self.mocks[vid] = MockAutopilot.from_mission(self.mission, vid, **kw).start()
+        except Exception:
+            self.stop()
+            raise
+        return self
+
+    def describe(self) -> list[str]:
+        """One line per mock: ``vehicle 1 (px4, sysid 1): udpin://127.0.0.1:14541``."""
+        return [f"vehicle {vid} ({m.flavour.name}, sysid {m.sysid}): {m.url}" for vid, m in self.mocks.items()]
+
+    def stop(self) -> None:
+        for m in self.mocks.values():
+            m.stop()
+        self.mocks.clear()
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        for p in self._pubs.values():
+            p.undeclare()
+        self._pubs.clear()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> "Bridge":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

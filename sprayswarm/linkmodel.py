@@ -1,0 +1,215 @@
+"""What the MAVLink wire does to values: pure encode/decode/round-trip functions.
+
+The onboard agent encodes with these, the mock autopilot decodes with them and
+the in-process ``sim`` applies the round trips, so all three see bit-identical
+numbers. float32 fields are modelled with ``numpy.float32`` casts and the
+1e-7° / mm fields with :class:`sprayswarm.geo.GeoFrame` rounding.
+
+Frames:
+- ``"local_ned"``: SET_POSITION_TARGET_LOCAL_NED / LOCAL_POSITION_NED, float32
+  metres relative to the vehicle's local origin (its home). The origin is the
+  *quantized* geo point of the start position (:func:`vehicle_origin_xy`); both
+  sides derive it from the same GPS_GLOBAL_ORIGIN ints.
+- ``"global_int"``: SET_POSITION_TARGET_GLOBAL_INT / GLOBAL_POSITION_INT, int32 1e-7°.
+
+Spray: ArduPilot drives a plain servo output with DO_SET_SERVO (PWM µs), PX4 a
+"Peripheral via Actuator Set n" output with DO_SET_ACTUATOR (float in [−1, 1],
+−1 = off, +1 = pump max rate). COMMAND_LONG params are float32.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from sprayswarm.geo import GeoFrame
+
+__all__ = [
+    "FRAMES",
+    "LinkModelError",
+    "vehicle_origin_xy",
+    "encode_setpoint_local",
+    "decode_setpoint_local",
+    "encode_setpoint_global",
+    "decode_setpoint_global",
+    "roundtrip_setpoint",
+    "encode_velocity",
+    "decode_velocity",
+    "observe",
+    "spray_to_pwm",
+    "pwm_to_spray",
+    "spray_to_actuator",
+    "actuator_to_spray",
+    "SPRAY_CODECS",
+    "roundtrip_spray",
+    "f32",
+]
+
+FRAMES = ("local_ned", "global_int")
+
+
+class LinkModelError(ValueError):
+    """Bad argument to a link-model function (unknown frame/flavour, bad range)."""
+
+
+def f32(x):
+    """Value(s) after a float32 field: float32 cast, returned as float64."""
+    return np.asarray(x, dtype=np.float32).astype(np.float64)
+
+
+def _check_frame(frame: str) -> None:
+    if frame not in FRAMES:
+        raise LinkModelError(f"setpoint_frame: expected one of {FRAMES}, got {frame!r}")
+
+
+def vehicle_origin_xy(geo: GeoFrame, start_xy) -> np.ndarray:
+    """Vehicle's local NED origin (home) in mission xy: its quantized start point."""
+    return geo.quantize_xy_global(start_xy)
+
+
+# Position setpoints ----------------------------------------------------------
+def encode_setpoint_local(xy, origin_xy) -> tuple[np.ndarray, np.ndarray]:
+    """Mission xy -> ``(north_f32, east_f32)`` relative to ``origin_xy`` (float32 arrays)."""
+    xy = np.asarray(xy, dtype=float)
+    origin = np.asarray(origin_xy, dtype=float)
+    d = xy - origin
+    return d[..., 1].astype(np.float32), d[..., 0].astype(np.float32)
+
+
+def decode_setpoint_local(north_m, east_m, origin_xy) -> np.ndarray:
+    """float32 ``(north, east)`` relative to ``origin_xy`` -> mission xy (float64)."""
+    n = f32(north_m)
+    e = f32(east_m)
+    origin = np.asarray(origin_xy, dtype=float)
+    return np.stack([origin[..., 0] + e, origin[..., 1] + n], axis=-1)
+
+
+def encode_setpoint_global(geo: GeoFrame, xy):
+    """Mission xy -> ``(lat_e7, lon_e7)`` ints."""
+    lat, lon, _ = geo.to_global_int(xy)
+    return lat, lon
+
+
+def decode_setpoint_global(geo: GeoFrame, lat_e7, lon_e7) -> np.ndarray:
+    """``(lat_e7, lon_e7)`` -> mission xy."""
+    return geo.from_global_int(lat_e7, lon_e7)
+
+
+def roundtrip_setpoint(geo: GeoFrame, xy, origin_xy, frame: str) -> np.ndarray:
+    """The setpoint the vehicle decodes when the agent sends ``xy`` in ``frame``."""
+    _check_frame(frame)
+    if frame == "local_ned":
+        n, e = encode_setpoint_local(xy, origin_xy)
+        return decode_setpoint_local(n, e, origin_xy)
+    lat, lon = encode_setpoint_global(geo, xy)
+    return decode_setpoint_global(geo, lat, lon)
+
+
+# Telemetry ---------------------------------------------------------------------
+def encode_velocity(vel_xy) -> tuple[np.ndarray, np.ndarray]:
+    """Mission velocity (east, north m/s) -> LOCAL_POSITION_NED ``(vx, vy)`` float32 (north, east)."""
+    v = np.asarray(vel_xy, dtype=float)
+    return v[..., 1].astype(np.float32), v[..., 0].astype(np.float32)
+
+
+def decode_velocity(vx_north, vy_east) -> np.ndarray:
+    """LOCAL_POSITION_NED ``(vx, vy)`` -> mission velocity (east, north), float64."""
+    return np.stack([f32(vy_east), f32(vx_north)], axis=-1)
+
+
+def observe(geo: GeoFrame, pos_xy, vel_xy, origin_xy, frame: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(pos seen, vel seen)`` by the agent from the vehicle's telemetry.
+
+    Position: GLOBAL_POSITION_INT ints for ``"global_int"``, LOCAL_POSITION_NED
+    float32 plus the origin for ``"local_ned"``. Velocity: LOCAL_POSITION_NED float32.
+    Works on (2,) or (n,2) arrays (``origin_xy`` broadcast).
+    """
+    _check_frame(frame)
+    if frame == "local_ned":
+        n, e = encode_setpoint_local(pos_xy, origin_xy)
+        pos = decode_setpoint_local(n, e, origin_xy)
+    else:
+        pos = geo.quantize_xy_global(pos_xy)
+    vx, vy = encode_velocity(vel_xy)
+    return pos, decode_velocity(vx, vy)
+
+
+# Spray -------------------------------------------------------------------------
+def _check_pump(pump_max_rate: float) -> None:
+    if not (np.isfinite(pump_max_rate) and pump_max_rate > 0):
+        raise LinkModelError(
+            f"vehicle_model.pump_max_rate: expected a finite positive rate to map onto the wire, got {pump_max_rate!r}"
+        )
+
+
+def _check_pwm(pwm_min: int, pwm_max: int) -> None:
+    if not pwm_max > pwm_min:
+        raise LinkModelError(f"spray.pwm_max_us: expected > pwm_min_us ({pwm_min}), got {pwm_max}")
+
+
+def spray_to_pwm(rate, pump_max_rate: float, pwm_min: int, pwm_max: int):
+    """Spray rate (units/s, clipped to ``[0, pump_max_rate]``) -> PWM µs int in ``[pwm_min, pwm_max]``,
+    rounded down so that ``pwm_to_spray(spray_to_pwm(r)) <= r``."""
+    _check_pump(pump_max_rate)
+    _check_pwm(pwm_min, pwm_max)
+    r = np.clip(np.asarray(rate, dtype=float), 0.0, pump_max_rate)
+    # round down: the rate delivered never exceeds the rate asked for (budgets stay exact)
+    pwm = np.floor(pwm_min + r / pump_max_rate * (pwm_max - pwm_min)).astype(np.int64)
+    pwm = np.clip(pwm, pwm_min, pwm_max)
+    return int(pwm) if pwm.ndim == 0 else pwm
+
+
+def pwm_to_spray(pwm, pump_max_rate: float, pwm_min: int, pwm_max: int):
+    """PWM µs -> spray rate (units/s) in ``[0, pump_max_rate]`` (below pwm_min = off)."""
+    _check_pump(pump_max_rate)
+    _check_pwm(pwm_min, pwm_max)
+    p = np.asarray(pwm, dtype=float)
+    r = np.clip((p - pwm_min) / (pwm_max - pwm_min), 0.0, 1.0) * pump_max_rate
+    return float(r) if r.ndim == 0 else r
+
+
+def spray_to_actuator(rate, pump_max_rate: float):
+    """Spray rate -> DO_SET_ACTUATOR value, float32 in ``[-1, 1]`` (−1 off, +1 max)."""
+    _check_pump(pump_max_rate)
+    r = np.clip(np.asarray(rate, dtype=float), 0.0, pump_max_rate)
+    a = np.clip(2.0 * r / pump_max_rate - 1.0, -1.0, 1.0).astype(np.float32)
+    # float32 rounds to nearest; step down where that rounded up, so the rate delivered
+    # never exceeds the rate asked for (budgets stay exact)
+    over = (a.astype(float) + 1.0) * 0.5 * pump_max_rate > r
+    a = np.where(over, np.nextafter(a, np.float32(-1.0)), a).astype(np.float32)
+    return np.float32(a) if a.ndim == 0 else a
+
+
+def actuator_to_spray(value, pump_max_rate: float):
+    """DO_SET_ACTUATOR value (float32; NaN = leave unchanged is the caller's business) -> rate."""
+    _check_pump(pump_max_rate)
+    a = np.clip(f32(value), -1.0, 1.0)
+    r = (a + 1.0) * 0.5 * pump_max_rate
+    return float(r) if r.ndim == 0 else r
+
+
+def _rt_pwm(rate, spray_cfg, pump_max_rate):
+    pwm = spray_to_pwm(rate, pump_max_rate, spray_cfg.pwm_min_us, spray_cfg.pwm_max_us)
+    return pwm_to_spray(f32(pwm), pump_max_rate, spray_cfg.pwm_min_us, spray_cfg.pwm_max_us)
+
+
+def _rt_actuator(rate, spray_cfg, pump_max_rate):
+    return actuator_to_spray(spray_to_actuator(rate, pump_max_rate), pump_max_rate)
+
+
+SPRAY_CODECS: dict[str, Callable] = {"ardupilot": _rt_pwm, "px4": _rt_actuator}
+"""Spray round trip per autopilot flavour: ``fn(rate, spray_cfg, pump_max_rate) -> rate``."""
+
+
+def roundtrip_spray(rate, flavour: str, spray_cfg, pump_max_rate: float):
+    """Spray rate the vehicle applies when the agent commands ``rate`` (units/s).
+
+    ``spray_cfg`` is the mission ``spray`` section (pwm_min_us, pwm_max_us).
+    An infinite pump rate cannot be put on the wire and raises :class:`LinkModelError`.
+    """
+    try:
+        fn = SPRAY_CODECS[flavour]
+    except KeyError:
+        raise LinkModelError(f"flavour: expected one of {sorted(SPRAY_CODECS)}, got {flavour!r}") from None
+    return fn(rate, spray_cfg, pump_max_rate)

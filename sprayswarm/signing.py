@@ -1,0 +1,32 @@
+"""MAVLink 2 signing keys: loading a key file (32 raw bytes or 64 hex chars)."""
+
+from __future__ import annotations
+
+import string
+from pathlib import Path
+
+__all__ = ["SigningKeyError", "load_signing_key", "parse_signing_key"]
+
+
+class SigningKeyError(ValueError):
+    """A signing key file is missing or malformed."""
+
+
+def parse_signing_key(data: bytes, source: str = "<key>") -> bytes:
+    """32 raw bytes, or 64 hex characters (surrounding whitespace allowed) -> the 32-byte key."""
+    if len(data) == 32:
+        return bytes(data)
+    text = data.strip()
+    if len(text) == 64 and all(chr(c) in string.hexdigits for c in text):
+        return bytes.fromhex(text.decode("ascii"))
+    raise SigningKeyError(f"{source}: expected 32 raw bytes or 64 hex characters, got {len(data)} bytes")
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """Read a MAVLink 2 signing key file; :class:`SigningKeyError` with a one-line message."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise SigningKeyError(f"{p}: cannot read signing key: {e.strerror or e}") from None
+    return parse_signing_key(data, str(p))

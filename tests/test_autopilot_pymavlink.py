@@ -1,0 +1,317 @@
+"""pymavlink backend against the real mock autopilot (sim_bridge.MockAutopilot) over UDP."""
+
+import math
+import os
+import socket
+import threading
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from onboard.autopilot import AutopilotTimeout, CommandFailed, open_autopilot
+from onboard.autopilot.flavours import AUTOPILOTS
+from sim_bridge import MockAutopilot
+from sprayswarm import linkmodel
+from sprayswarm.config import load_mission_text
+from sprayswarm.geo import GeoFrame
+
+pytestmark = pytest.mark.timeout(60)
+
+ALT = 4.0
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def mission_for(port, flavour="px4", frame="global_int", sysid=None, key_file=None, extra=""):
+    sys_line = f"system_id = {sysid}" if sysid else ""
+    key_line = f'signing_key_file = "{key_file}"' if key_file else ""
+    return load_mission_text(
+        f"""
+[domain]
+width_m = 2.0
+height_m = 2.0
+[run]
+setpoint_frame = "{frame}"
+[[vehicles]]
+id = 2
+start_east_m = 0.3
+start_north_m = 0.4
+flavour = "{flavour}"
+mavlink_port = {port}
+{sys_line}
+{key_line}
+{extra}
+"""
+    )
+
+
+@pytest.fixture
+def rig(request):
+    """make(flavour, frame, **mock_kw) -> (mission, mock, link); everything is closed afterwards."""
+    made = []
+
+    def make(flavour="px4", frame="global_int", link_kw=None, mission_kw=None, **mock_kw):
+        mock_kw.setdefault("clock", "realtime")
+        port = free_udp_port()
+        m = mission_for(port, flavour, frame, **(mission_kw or {}))
+        mock = MockAutopilot.from_mission(m, 2, **mock_kw)
+        mock.start()
+        made.append(mock)
+        link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5, **(link_kw or {}))
+        made.append(link)
+        return m, mock, link
+
+    yield make
+    for obj in reversed(made):
+        obj.close() if hasattr(obj, "close") else obj.stop()
+
+
+def wait_until(pred, timeout_s=5.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def test_connect_filters_heartbeats_by_sysid_and_component():
+    port = free_udp_port()
+    m = mission_for(port, sysid=7)
+    geo = GeoFrame.from_mission(m.geo)
+    # Three senders on the same port: another system, another component of our system, us.
+    other_sys = MockAutopilot(vehicle_id=1, flavour="px4", port=port, start_xy=(1.5, 1.5), geo=geo, sysid=5)
+    other_comp = MockAutopilot(vehicle_id=3, flavour="px4", port=port, start_xy=(1.0, 0.2), geo=geo, sysid=7, component_id=2)
+    ours = MockAutopilot.from_mission(m, 2)
+    mocks = [other_sys.start(), other_comp.start()]
+    link = open_autopilot(m.vehicles[0], m)
+    try:
+        time.sleep(0.5)
+        with pytest.raises(AutopilotTimeout):  # only foreign heartbeats so far
+            link.connect(0.5)
+        assert link.counters.foreign > 0
+        mocks.append(ours.start())
+        link.connect(5.0)
+        t = link.wait_telemetry_after(0, 5.0)
+        want = geo.quantize_xy_global((0.3, 0.4))
+        np.testing.assert_array_equal(t.position_xy_m, want)
+        time.sleep(0.5)
+        # Telemetry never mixes in the other senders' positions.
+        np.testing.assert_array_equal(link.telemetry().position_xy_m, want)
+        assert link.telemetry().mode == "POSCTL"
+    finally:
+        link.close()
+        for mk in mocks:
+            mk.stop()
+
+
+def test_connect_timeout_is_one_clear_line():
+    port = free_udp_port()
+    m = mission_for(port)
+    link = open_autopilot(m.vehicles[0], m)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(AutopilotTimeout) as ei:
+            link.connect(0.6)
+        assert 0.5 <= time.monotonic() - t0 < 3.0
+        msg = str(ei.value)
+        assert "\n" not in msg
+        assert msg == f"vehicle 2: no heartbeat from sysid 2 component 1 on udpin:127.0.0.1:{port} within 0.6 s"
+    finally:
+        link.close()
+
+
+def test_px4_preflight_ends_in_offboard_at_altitude(rig):
+    m, mock, link = rig("px4")
+    link.connect(5)
+    link.set_rates({"GLOBAL_POSITION_INT": 20, "LOCAL_POSITION_NED": 20})
+    assert mock._intervals["GLOBAL_POSITION_INT"] == pytest.approx(0.05)
+    t = link.wait_ready(5)
+    assert t.home_set and t.origin_set and t.gps_fix >= 3
+    t = link.preflight(ALT, (0.3, 0.4))
+    assert t.mode == "OFFBOARD" and t.armed
+    assert mock.mode == "OFFBOARD" and mock.armed
+    assert mock.alt_m == pytest.approx(ALT, abs=0.05)  # param7 AMSL was interpreted as home + ALT
+    assert link.preflight_log[:2] == ["mode OFFBOARD", "armed"]
+    p7 = float(link.preflight_log[2].split()[-1])
+    assert p7 == pytest.approx(m.geo.origin_alt_m + ALT)
+    # Proof of life keeps PX4 in OFFBOARD after pre-flight (COM_OF_LOSS_T = 1 s).
+    time.sleep(1.5)
+    assert mock.mode == "OFFBOARD"
+    link.stop_setpoint_stream()
+    assert wait_until(lambda: mock.mode == "LOITER", 3.0)  # offboard loss failsafe
+
+
+def test_ardupilot_preflight_retries_prearm_and_takes_off_relative(rig):
+    texts = []
+    m, mock, link = rig(
+        "ardupilot", prearm_delay_s=0.0, link_kw={"on_status_text": lambda sev, txt: texts.append(txt)}
+    )
+    mock.faults.arm_refusal = "PreArm: Battery below minimum arming voltage"
+    threading.Timer(1.5, lambda: setattr(mock.faults, "arm_refusal", None)).start()
+    link.connect(5)
+    link.wait_ready(5)
+    t = link.preflight(ALT, (0.3, 0.4))
+    assert t.mode == "GUIDED" and t.armed
+    refusals = [e for e in link.preflight_log if e.startswith("arm refused")]
+    assert refusals and all("Battery below minimum" in e for e in refusals)
+    assert "PreArm: Battery below minimum arming voltage" in texts
+    assert f"takeoff param7 {ALT:g}" in link.preflight_log  # relative on ArduPilot
+    assert mock.target_alt == pytest.approx(ALT)
+    assert mock.alt_m == pytest.approx(ALT, abs=0.05)
+
+
+def test_ardupilot_mode_refused_until_ekf_origin(rig):
+    m, mock, link = rig("ardupilot", prearm_delay_s=2.5)
+    link.connect(5)
+    t = link.preflight(ALT, (0.3, 0.4))
+    assert t.mode == "GUIDED"
+    assert any(e.startswith("mode refused") for e in link.preflight_log), link.preflight_log
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize("frame", ["global_int", "local_ned"])
+def test_setpoints_fly_vehicle_to_mission_target(rig, flavour, frame):
+    m, mock, link = rig(flavour, frame, prearm_delay_s=0.0)
+    link.connect(5)
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    target = (1.1, 0.9)
+    link.send_setpoint(target, ALT + 1.0, 0)
+    geo = GeoFrame.from_mission(m.geo)
+    want = linkmodel.roundtrip_setpoint(geo, np.array(target), mock.origin_xy, frame)
+    assert wait_until(lambda: np.array_equal(mock.target_xy, want), 2.0)
+    assert mock.target_alt == pytest.approx(ALT + 1.0, abs=1e-5)
+    assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - target)) < 0.02, 5.0)
+    assert wait_until(lambda: abs(link.telemetry().alt_m - (ALT + 1.0)) < 0.05, 3.0)
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_spray_commands_reach_mock(rig, flavour):
+    m, mock, link = rig(flavour, prearm_delay_s=0.0)
+    link.connect(5)
+    pump = m.vehicle_model.pump_max_rate
+    for rate in (0.0, 1.234, 7.5, pump, 2 * pump):
+        link.set_spray(rate)
+        want = linkmodel.roundtrip_spray(rate, flavour, m.spray, pump)
+        if flavour == "px4":
+            got = linkmodel.actuator_to_spray(mock.actuator[m.spray.actuator_index - 1], pump)
+            others = [a for k, a in enumerate(mock.actuator) if k != m.spray.actuator_index - 1]
+            assert others == [-1.0] * 5  # NaN params left the other outputs unchanged
+        else:
+            got = linkmodel.pwm_to_spray(mock.servo_pwm[m.spray.servo_output - 1], pump, m.spray.pwm_min_us, m.spray.pwm_max_us)
+        assert got == want
+    assert got == pytest.approx(pump)
+    link.stop_spray()
+    assert mock.flavour.spray_command(mock, 0.0) == 0.0
+
+
+def test_ardupilot_spray_on_used_output_is_refused(rig):
+    m, mock, link = rig("ardupilot", prearm_delay_s=0.0)
+    link.connect(5)
+    mock.set_param(f"SERVO{m.spray.servo_output}_FUNCTION", 22)
+    with pytest.raises(CommandFailed) as ei:
+        link.set_spray(1.0)
+    assert ei.value.command == "DO_SET_SERVO" and ei.value.result == "DENIED"
+    assert "\n" not in str(ei.value)
+
+
+def test_lockstep_telemetry_matches_linkmodel_observation(rig):
+    truths = []
+    m, mock, link = rig("px4", clock="lockstep", truth_callback=truths.append)  # pre-flight setpoints are NO_TICK_MS
+    link.connect(5)
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    mock.begin_lockstep(0.1)
+    # Stamps now restart at mission t = 0; the snapshot follows the latest stamp, not the max.
+    assert wait_until(lambda: link.telemetry().position_time_boot_ms == 0 and link.telemetry().velocity_time_boot_ms == 0)
+    geo = GeoFrame.from_mission(m.geo)
+    for k in range(5):
+        link.send_setpoint((0.3 + 0.05 * (k + 1), 0.4), ALT, time_boot_ms=100 * k)
+        t = link.wait_telemetry_after(100 * (k + 1), 3.0)
+        tr = truths[-1]
+        assert tr.tick == k + 1
+        pos, vel = linkmodel.observe(geo, np.array([tr.east_m, tr.north_m]), np.array([tr.vel_e, tr.vel_n]), mock.origin_xy, "global_int")
+        np.testing.assert_array_equal(t.position_xy_m, pos)
+        np.testing.assert_array_equal(t.velocity_xy_mps, vel)
+    with pytest.raises(AutopilotTimeout):
+        link.wait_telemetry_after(10_000, 0.3)
+
+
+def test_signing_right_key_works_wrong_key_rejected(rig, tmp_path):
+    key = bytes(range(32))
+    kf = tmp_path / "key.hex"
+    kf.write_text(key.hex())
+    m, mock, link = rig("px4", mission_kw={"key_file": str(kf)})
+    link.connect(5)
+    link.set_rates({"VFR_HUD": 5})
+    assert mock.counters["signing_rejected"] == 0
+
+    wrong = tmp_path / "wrong.bin"
+    wrong.write_bytes(bytes(32))
+    m2, mock2, link2 = rig("px4", mission_kw={"key_file": str(kf)})
+    link2.close()
+    m3 = mission_for(mock2.port, key_file=str(wrong))
+    link3 = open_autopilot(m3.vehicles[0], m3)
+    try:
+        with pytest.raises(AutopilotTimeout):
+            link3.connect(1.0)
+        assert link3.counters.bad_signature > 0
+        assert link3.counters.received == 0
+    finally:
+        link3.close()
+
+
+def test_garbage_frames_are_counted_and_link_keeps_running(rig):
+    m, mock, link = rig("px4")
+    link.connect(5)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        rng = np.random.default_rng(1)
+        for k in range(50):
+            junk = rng.integers(0, 256, 40, dtype=np.uint8).tobytes()
+            if k % 2:
+                junk = b"\xfd" + junk  # a truncated v2 frame header
+            s.sendto(junk, ("127.0.0.1", mock.port))
+    assert wait_until(lambda: link.counters.bad_frames >= 10, 3.0)
+    t0 = link.telemetry().position_time_boot_ms
+    assert wait_until(lambda: link.telemetry().position_time_boot_ms > t0, 2.0)
+    link.set_rates({"VFR_HUD": 2})  # commands still round-trip
+    assert link.telemetry().heartbeat_age_s < 1.5
+
+
+def test_gcs_heartbeat_and_tlog(rig, tmp_path):
+    tlog = tmp_path / "v2.tlog"
+    m, mock, link = rig("ardupilot", prearm_delay_s=0.0, link_kw={"tlog_path": tlog})
+    link.connect(5)
+    link.send_gcs_heartbeat()
+    assert wait_until(lambda: mock.last_gcs_heartbeat is not None, 3.0)
+    link.set_spray(2.0)
+    link.close()
+    log = mavutil.mavlink_connection(str(tlog))
+    seen = set()
+    while (msg := log.recv_msg()) is not None:
+        seen.add((msg.get_srcSystem(), msg.get_type()))
+    log.close()
+    assert (2, "HEARTBEAT") in seen and (2, "COMMAND_ACK") in seen
+    assert (255, "HEARTBEAT") in seen and (255, "COMMAND_LONG") in seen
+
+
+def test_flavour_registry_encodings():
+    px4, ap = AUTOPILOTS["px4"], AUTOPILOTS["ardupilot"]
+    assert px4.mode_name(1, 6 << 16) == "OFFBOARD" and px4.mode_name(1, (4 << 16) | (3 << 24)) == "AUTO.LOITER"
+    assert px4.set_mode_params("OFFBOARD")[:2] == (1.0, 6.0)
+    assert ap.set_mode_params("GUIDED")[:2] == (1.0, 4.0) and ap.mode_name(1, 4) == "GUIDED"
+    assert px4.takeoff_param7(10.0, 488.0) == 498.0 and ap.takeoff_param7(10.0, 488.0) == 10.0
+    with pytest.raises(ValueError, match="unknown mode"):
+        ap.set_mode_params("OFFBOARD")
+    with pytest.raises(ValueError, match="HOME_POSITION"):
+        px4.takeoff_param7(10.0, None)
+    assert all(math.isnan(x) for x in px4.spray_command(1.0, type("S", (), {"actuator_index": 3})(), 10.0)[1][:2])

@@ -1,0 +1,191 @@
+"""Geo frame and MAVLink quantization model: inverses, bounds, idempotence, monotonicity."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sprayswarm import linkmodel as lm
+from sprayswarm.geo import EARTH_RADIUS_M, GeoError, GeoFrame
+from sprayswarm.signing import SigningKeyError, load_signing_key
+
+np.seterr(all="raise", under="ignore")
+
+GEO = GeoFrame(47.397742, 8.545594, 488.0)
+coords = st.floats(min_value=0.0, max_value=2000.0, allow_nan=False)
+lats = st.floats(min_value=-80.0, max_value=80.0)
+lons = st.floats(min_value=-179.0, max_value=179.0)
+
+
+class Spray:
+    pwm_min_us = 1000
+    pwm_max_us = 2000
+
+
+def test_scale_factors_are_the_sphere_arc_lengths():
+    assert GEO.m_per_deg_lat == pytest.approx(2 * math.pi * EARTH_RADIUS_M / 360)
+    assert GEO.m_per_deg_lon == pytest.approx(GEO.m_per_deg_lat * math.cos(math.radians(GEO.lat0_deg)))
+    # one degree of latitude north of the origin
+    lat, lon = GEO.to_latlon(0.0, GEO.m_per_deg_lat)
+    assert lat == pytest.approx(GEO.lat0_deg + 1) and lon == GEO.lon0_deg
+
+
+@settings(max_examples=200, deadline=None)
+@given(lat0=lats, lon0=lons, e=coords, n=coords)
+def test_latlon_inverse(lat0, lon0, e, n):
+    g = GeoFrame(lat0, lon0, 0.0)
+    lat, lon = g.to_latlon(e, n)
+    e2, n2 = g.from_latlon(lat, lon)
+    assert abs(e2 - e) < 1e-6 and abs(n2 - n) < 1e-6
+
+
+@settings(max_examples=300, deadline=None)
+@given(lat0=lats, lon0=lons, e=coords, n=coords)
+def test_global_int_error_bounded_and_idempotent(lat0, lon0, e, n):
+    g = GeoFrame(lat0, lon0, 100.0)
+    q = g.quantize_xy_global([e, n])
+    # half a unit of 1e-7 degree (≈0.56 cm of north; less of east away from the equator)
+    assert abs(q[1] - n) <= 0.5e-7 * g.m_per_deg_lat + 1e-9
+    assert abs(q[0] - e) <= 0.5e-7 * g.m_per_deg_lon + 1e-9
+    assert 0.5e-7 * g.m_per_deg_lat < 0.0056
+    assert g.to_global_int(q)[:2] == g.to_global_int([e, n])[:2]
+    np.testing.assert_array_equal(g.quantize_xy_global(q), q)
+
+
+def test_global_int_types_vectorised_and_alt():
+    lat, lon, alt = GEO.to_global_int([3.0, 4.0], 10.0)
+    assert all(isinstance(v, int) for v in (lat, lon, alt))
+    assert alt == 498000
+    assert GEO.alt_from_mm(alt) == pytest.approx(10.0)
+    xy = np.array([[0.0, 0.0], [1.0, 2.0], [500.0, 900.0]])
+    la, lo, al = GEO.to_global_int(xy, 0.0)
+    assert la.shape == (3,) and la.dtype == np.int64
+    for i in range(3):
+        assert (int(la[i]), int(lo[i])) == GEO.to_global_int(xy[i])[:2]
+    np.testing.assert_array_equal(GEO.quantize_xy_global(xy)[1], GEO.quantize_xy_global(xy[1]))
+
+
+def test_global_int_monotone():
+    n = np.linspace(0, 50, 5001)
+    xy = np.stack([np.full_like(n, 7.0), n], axis=1)
+    lat, lon, _ = GEO.to_global_int(xy)
+    assert np.all(np.diff(lat) >= 0) and np.all(lon == lon[0])
+    assert lat[-1] - lat[0] == pytest.approx(50 / GEO.m_per_deg_lat * 1e7, abs=1)
+
+
+@pytest.mark.parametrize(
+    "args, field",
+    [((95.0, 0.0, 0.0), "lat0_deg"), ((0.0, 200.0, 0.0), "lon0_deg"), ((0.0, 0.0, float("nan")), "alt0_m")],
+)
+def test_geo_bad_origin(args, field):
+    with pytest.raises(GeoError, match=field):
+        GeoFrame(*args)
+
+
+def test_geo_bad_shape():
+    with pytest.raises(GeoError, match=r"shape"):
+        GEO.to_global_int(np.zeros(3))
+
+
+@settings(max_examples=300, deadline=None)
+@given(e=coords, n=coords, oe=coords, on=coords)
+def test_local_ned_roundtrip_float32_bound_and_idempotent(e, n, oe, on):
+    origin = lm.vehicle_origin_xy(GEO, [oe, on])
+    xy = np.array([e, n])
+    rt = lm.roundtrip_setpoint(GEO, xy, origin, "local_ned")
+    d = xy - origin
+    eps = float(np.finfo(np.float32).eps)
+    assert np.all(np.abs(rt - xy) <= np.abs(d) * eps + 1e-12 + 1e-12 * np.abs(xy))
+    np.testing.assert_allclose(lm.roundtrip_setpoint(GEO, rt, origin, "local_ned"), rt, rtol=0, atol=1e-9)
+    north, east = lm.encode_setpoint_local(xy, origin)
+    assert north.dtype == np.float32 and east.dtype == np.float32
+
+
+def test_origin_is_quantized_start():
+    o = lm.vehicle_origin_xy(GEO, [12.345678, 9.87654])
+    lat, lon, _ = GEO.to_global_int([12.345678, 9.87654])
+    np.testing.assert_array_equal(o, GEO.from_global_int(lat, lon))
+
+
+@pytest.mark.parametrize("frame", ["local_ned", "global_int"])
+def test_observe_matches_the_wire(frame):
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(0, 100, (20, 2))
+    vel = rng.normal(0, 1, (20, 2))
+    origin = lm.vehicle_origin_xy(GEO, [1.0, 2.0])
+    p, v = lm.observe(GEO, pos, vel, origin, frame)
+    if frame == "global_int":
+        np.testing.assert_array_equal(p, GEO.quantize_xy_global(pos))
+    else:
+        np.testing.assert_array_equal(p, origin + (pos - origin).astype(np.float32).astype(float))
+    np.testing.assert_array_equal(v, vel.astype(np.float32).astype(float))
+    assert np.max(np.abs(p - pos)) < 0.006
+
+
+def test_bad_frame():
+    with pytest.raises(lm.LinkModelError, match="setpoint_frame"):
+        lm.roundtrip_setpoint(GEO, [0, 0], [0, 0], "body")
+
+
+@settings(max_examples=200, deadline=None)
+@given(r=st.floats(min_value=-5, max_value=20, allow_nan=False), pump=st.floats(min_value=0.1, max_value=100))
+def test_pwm_range_bound_idempotent(r, pump):
+    pwm = lm.spray_to_pwm(r, pump, 1000, 2000)
+    assert isinstance(pwm, int) and 1000 <= pwm <= 2000
+    back = lm.pwm_to_spray(pwm, pump, 1000, 2000)
+    assert 0.0 <= back <= pump
+    want = min(max(r, 0.0), pump)
+    assert back <= want + 1e-12 * pump, "rounded up: a budget could be exceeded"
+    assert want - back <= pump / 1000 + 1e-12
+    rt = lm.roundtrip_spray(r, "ardupilot", Spray, pump)
+    assert lm.roundtrip_spray(rt, "ardupilot", Spray, pump) == rt
+
+
+@settings(max_examples=200, deadline=None)
+@given(r=st.floats(min_value=-5, max_value=20, allow_nan=False), pump=st.floats(min_value=0.1, max_value=100))
+def test_actuator_range_bound_idempotent(r, pump):
+    a = lm.spray_to_actuator(r, pump)
+    assert a.dtype == np.float32 and -1.0 <= a <= 1.0
+    back = lm.actuator_to_spray(a, pump)
+    want = min(max(r, 0.0), pump)
+    assert back <= want, "rounded up: a budget could be exceeded"
+    assert want - back <= 2 * pump * float(np.finfo(np.float32).eps)
+    rt = lm.roundtrip_spray(r, "px4", Spray, pump)
+    assert abs(lm.roundtrip_spray(rt, "px4", Spray, pump) - rt) <= pump * 1e-7
+
+
+def test_spray_endpoints_and_monotone():
+    rates = np.linspace(0, 10, 1001)
+    pwm = lm.spray_to_pwm(rates, 10.0, 1100, 1900)
+    act = lm.spray_to_actuator(rates, 10.0)
+    assert np.all(np.diff(pwm) >= 0) and np.all(np.diff(act) >= 0)
+    assert pwm[0] == 1100 and pwm[-1] == 1900 and act[0] == -1 and act[-1] == 1
+    for fl in ("px4", "ardupilot"):
+        assert lm.roundtrip_spray(0.0, fl, Spray, 10.0) == 0.0
+        assert lm.roundtrip_spray(10.0, fl, Spray, 10.0) == 10.0
+
+
+def test_spray_errors():
+    with pytest.raises(lm.LinkModelError, match="pump_max_rate"):
+        lm.spray_to_pwm(1.0, math.inf, 1000, 2000)
+    with pytest.raises(lm.LinkModelError, match="flavour"):
+        lm.roundtrip_spray(1.0, "betaflight", Spray, 10.0)
+    with pytest.raises(lm.LinkModelError, match="pwm_max_us"):
+        lm.pwm_to_spray(1500, 10.0, 2000, 1000)
+
+
+def test_signing_key_files(tmp_path):
+    raw = bytes(range(32))
+    (tmp_path / "raw.key").write_bytes(raw)
+    (tmp_path / "hex.key").write_text(raw.hex() + "\n")
+    (tmp_path / "bad.key").write_text("short")
+    assert load_signing_key(tmp_path / "raw.key") == raw
+    assert load_signing_key(tmp_path / "hex.key") == raw
+    with pytest.raises(SigningKeyError, match="32 raw bytes or 64 hex"):
+        load_signing_key(tmp_path / "bad.key")
+    with pytest.raises(SigningKeyError, match="cannot read"):
+        load_signing_key(tmp_path / "missing.key")

@@ -1,0 +1,420 @@
+"""MockAutopilot against a real pymavlink peer (udpin on a free port), both flavours."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+
+os.environ["MAVLINK20"] = "1"
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
+
+from sim_bridge import FLAVOURS, MockAutopilot  # noqa: E402
+from sim_bridge.flavours import px4_custom_mode  # noqa: E402
+from sprayswarm import linkmodel as lm  # noqa: E402
+from sprayswarm import vehicle as vmodel  # noqa: E402
+from sprayswarm.geo import GeoFrame  # noqa: E402
+
+pytestmark = pytest.mark.timeout(60)
+np.seterr(all="raise", under="ignore")
+
+GEO = GeoFrame(47.397742, 8.545594, 488.0)
+START = (10.0, 20.0)
+PARAMS = vmodel.VehicleParams(max_speed_mps=2.0, max_accel_mps2=10.0, time_constant_s=0.1, pump_max_rate=10.0)
+MASK_POS = 3576
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Client:
+    """A pymavlink ground station on udpin:127.0.0.1:PORT."""
+
+    def __init__(self, port: int, target: int = 1, sysid: int = 255, key: bytes | None = None):
+        self.c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=sysid, source_component=190)
+        if key is not None:
+            self.c.setup_signing(key, sign_outgoing=True)
+        self.target = target
+        self.texts: list[str] = []
+
+    def recv(self, types, timeout=2.0, cond=lambda m: True):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = self.c.recv_match(blocking=True, timeout=0.05)
+            if m is None:
+                continue
+            if m.get_type() == "STATUSTEXT":
+                self.texts.append(m.text)
+            if m.get_type() in types and cond(m):
+                return m
+        return None
+
+    def count(self, mtype: str, seconds: float) -> int:
+        n, end = 0, time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.c.recv_match(blocking=True, timeout=0.05)
+            if m is not None and m.get_type() == mtype:
+                n += 1
+        return n
+
+    def cmd(self, command: int, *params: float, timeout: float = 2.0):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.c.mav.command_long_send(self.target, 1, command, 0, *p)
+        return self.recv(["COMMAND_ACK"], timeout, lambda m: m.command == command)
+
+    def wait(self, pred, timeout: float, types=("HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")):
+        return self.recv(list(types), timeout, pred)
+
+    def set_param(self, name: str, value: float, ptype=mav.MAV_PARAM_TYPE_REAL32):
+        self.c.mav.param_set_send(self.target, 1, name.encode(), value, ptype)
+        return self.recv(["PARAM_VALUE"], 2.0, lambda m: m.param_id == name)
+
+    def heartbeat(self):
+        self.c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def close(self):
+        self.c.close()
+
+
+class Streamer:
+    """Streams a position setpoint at 20 Hz from a thread (like MAVSDK's offboard)."""
+
+    def __init__(self, client: Client, send):
+        self.client, self.send, self.stop_ev = client, send, threading.Event()
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _run(self):
+        while not self.stop_ev.is_set():
+            self.send(self.client.c.mav)
+            self.stop_ev.wait(0.05)
+
+    def stop(self):
+        self.stop_ev.set()
+        self.t.join(2)
+
+
+@pytest.fixture
+def rig():
+    made = []
+
+    def make(flavour: str, **kw):
+        port = free_udp_port()
+        kw.setdefault("params", PARAMS)
+        kw.setdefault("climb_rate_mps", 10.0)
+        key = kw.pop("client_key", None)
+        m = MockAutopilot(vehicle_id=1, flavour=flavour, port=port, start_xy=START, geo=GEO, **kw).start()
+        c = Client(port, key=key)
+        made.append((m, c))
+        assert c.recv(["HEARTBEAT"], 3.0) is not None
+        return m, c
+
+    yield make
+    for m, c in made:
+        c.close()
+        m.stop()
+
+
+def local_sender(xy, alt, origin, stamp=lambda: 0):
+    def send(mv):
+        n, e = lm.encode_setpoint_local(np.asarray(xy[0]), origin)
+        mv.set_position_target_local_ned_send(stamp(), 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -alt, 0, 0, 0, 0, 0, 0, 0, 0)
+    return send
+
+
+def px4_airborne(m, c, alt=5.0):
+    """Stream setpoints at the start, OFFBOARD, arm, take off (AMSL), back in OFFBOARD."""
+    target = [np.array(START)]
+    s = Streamer(c, local_sender(target, alt, m.origin_xy))
+    time.sleep(0.3)
+    assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(22, 0, 0, 0, float("nan"), float("nan"), float("nan"), GEO.alt0_m + alt).result == mav.MAV_RESULT_ACCEPTED
+    hb = c.wait(lambda x: x.get_type() == "HEARTBEAT" and x.custom_mode == px4_custom_mode(4, 3), 5.0, ["HEARTBEAT"])
+    assert hb is not None, "PX4 goes to AUTO.LOITER after takeoff"
+    assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED
+    return s, target
+
+
+# ----------------------------------------------------------------------------
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_heartbeat_identity_and_modes(rig, flavour):
+    m, c = rig(flavour, prearm_delay_s=0.2)
+    fl = FLAVOURS[flavour]
+    hb = c.recv(["HEARTBEAT"], 3.0)
+    assert hb.get_srcSystem() == 1 and hb.type == mav.MAV_TYPE_QUADROTOR
+    assert hb.autopilot == {"px4": mav.MAV_AUTOPILOT_PX4, "ardupilot": mav.MAV_AUTOPILOT_ARDUPILOTMEGA}[flavour]
+    assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    time.sleep(0.3)
+    # set a hold mode by its real number and see it in the heartbeat
+    if flavour == "px4":
+        ack = c.cmd(176, 1, 4, 3)  # AUTO.LOITER: main 4, sub 3
+        want = (4 << 16) | (3 << 24)
+    else:
+        ack = c.cmd(176, 1, 5)  # LOITER = 5
+        want = 5
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    hb = c.wait(lambda x: x.custom_mode == want, 3.0, ["HEARTBEAT"])
+    assert hb is not None and fl.mode_name(hb.custom_mode) == "LOITER"
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    hb = c.wait(lambda x: x.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, 3.0, ["HEARTBEAT"])
+    assert hb is not None and hb.system_status == mav.MAV_STATE_ACTIVE
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_every_command_long_is_acked(rig, flavour):
+    m, c = rig(flavour)
+    expected_unsupported = {31000, 246}
+    expected_unsupported |= {183, 216} if flavour == "px4" else {187}
+    for cmd in [31000, 246, 183, 187, 216, 511, 512, 176, 400, 22, 21, 20]:
+        ack = c.cmd(cmd, 0, 0)
+        assert ack is not None, f"no COMMAND_ACK for {cmd}"
+        if cmd in expected_unsupported:
+            assert ack.result == mav.MAV_RESULT_UNSUPPORTED, cmd
+    # COMMAND_INT too
+    c.c.mav.command_int_send(1, 1, 0, 31001, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert c.recv(["COMMAND_ACK"], 2.0, lambda a: a.command == 31001).result == mav.MAV_RESULT_UNSUPPORTED
+    ack = c.cmd(512, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    av = c.recv(["AUTOPILOT_VERSION"], 2.0)
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+
+
+def test_set_message_interval_changes_rate(rig):
+    m, c = rig("px4")
+    gid = mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+    assert c.cmd(511, gid, 50_000).result == mav.MAV_RESULT_ACCEPTED
+    n20 = c.count("GLOBAL_POSITION_INT", 1.0)
+    assert c.cmd(511, gid, 500_000).result == mav.MAV_RESULT_ACCEPTED
+    c.count("GLOBAL_POSITION_INT", 0.3)
+    n2 = c.count("GLOBAL_POSITION_INT", 2.0)
+    assert c.cmd(511, gid, -1).result == mav.MAV_RESULT_ACCEPTED
+    c.count("GLOBAL_POSITION_INT", 0.2)
+    n0 = c.count("GLOBAL_POSITION_INT", 1.0)
+    assert 15 <= n20 <= 25 and 3 <= n2 <= 5 and n0 == 0, (n20, n2, n0)
+    assert c.cmd(511, 99999 % 256 + 60000, 1000).result == mav.MAV_RESULT_UNSUPPORTED
+
+
+def test_px4_offboard_flight_and_offboard_loss(rig):
+    m, c = rig("px4")
+    # no setpoint stream yet: OFFBOARD is refused like PX4
+    ack = c.cmd(176, 1, 6)
+    assert ack.result == mav.MAV_RESULT_DENIED
+    s, target = px4_airborne(m, c, alt=5.0)
+    gp = c.wait(lambda x: x.get_type() == "GLOBAL_POSITION_INT", 2.0, ["GLOBAL_POSITION_INT"])
+    assert abs(gp.relative_alt - 5000) <= 1 and gp.alt == 493000
+    # local NED target 3 m east
+    goal = np.array([START[0] + 3.0, START[1]])
+    target[0] = goal
+    t0 = time.monotonic()
+    speeds = []
+
+    def reached(x):
+        if x.get_type() == "GLOBAL_POSITION_INT":
+            speeds.append(np.hypot(x.vx, x.vy) / 100.0)
+            return False
+        p = lm.decode_setpoint_local(x.x, x.y, m.origin_xy)
+        return np.hypot(*(p - goal)) < 0.01
+
+    assert c.wait(reached, 6.0, ["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"]) is not None
+    dt = time.monotonic() - t0
+    assert dt >= 3.0 / PARAMS.max_speed_mps * 0.9, dt
+    assert max(speeds) <= PARAMS.max_speed_mps + 0.011 and max(speeds) > 1.5
+    # GLOBAL_INT target, relative altitude frame, climb to 8 m
+    s.stop()
+    goal2 = np.array([START[0] + 1.0, START[1] - 2.0])
+    lat, lon = lm.encode_setpoint_global(GEO, goal2)
+
+    def send_global(mv):
+        mv.set_position_target_global_int_send(0, 1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MASK_POS, lat, lon, 8.0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+    s = Streamer(c, send_global)
+    q = GEO.quantize_xy_global(goal2)
+    ok = c.wait(
+        lambda x: np.hypot(*(lm.decode_setpoint_local(x.x, x.y, m.origin_xy) - q)) < 1e-3 and abs(x.z + 8.0) < 1e-3,
+        6.0, ["LOCAL_POSITION_NED"],
+    )
+    assert ok is not None
+    np.testing.assert_allclose(m.state.pos[0], q, atol=1e-3)
+    # proof of life: stop the stream -> leaves OFFBOARD after COM_OF_LOSS_T (1 s)
+    s.stop()
+    t_stop = time.monotonic()
+    hb = c.wait(lambda x: x.custom_mode != px4_custom_mode(6), 3.0, ["HEARTBEAT"])
+    lost = time.monotonic() - t_stop
+    assert hb is not None and FLAVOURS["px4"].mode_name(hb.custom_mode) == "LOITER"
+    assert 0.9 <= lost <= 2.2, lost  # 1 s timeout + up to 1 s heartbeat period
+    assert m.mode == "LOITER"
+    assert any("no offboard" in t for t in c.texts)
+
+
+def test_ardupilot_prearm_guided_takeoff_servo_sprayer(rig):
+    m, c = rig("ardupilot", prearm_delay_s=2.0)
+    # before the EKF origin: no LOCAL_POSITION_NED, arming refused with a PreArm reason
+    assert c.count("LOCAL_POSITION_NED", 0.3) == 0
+    ack = c.cmd(400, 1)
+    assert ack.result == mav.MAV_RESULT_FAILED
+    assert c.cmd(176, 1, 4).result == mav.MAV_RESULT_FAILED  # GUIDED needs a position estimate
+    assert m.uptime_s() < 2.0
+    assert any(t.startswith("PreArm") for t in c.texts) or c.recv(["STATUSTEXT"], 1.0, lambda t: t.text.startswith("PreArm"))
+    origin = c.recv(["GPS_GLOBAL_ORIGIN"], 3.0)
+    assert origin is not None
+    assert (origin.latitude, origin.longitude) == GEO.to_global_int(START)[:2]
+    assert c.count("LOCAL_POSITION_NED", 0.5) >= 3
+    # RTL is not an armable mode
+    assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_FAILED
+    assert any("Mode not armable" in t for t in c.texts) or c.recv(["STATUSTEXT"], 1.0, lambda t: "Mode not armable" in t.text)
+    assert c.cmd(176, 1, 4).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(22, 0, 0, 0, 0, 0, 0, 4.0).result == mav.MAV_RESULT_FAILED  # not armed yet
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(22, 0, 0, 0, 0, 0, 0, 4.0).result == mav.MAV_RESULT_ACCEPTED  # relative altitude
+    gp = c.wait(lambda x: x.get_type() == "GLOBAL_POSITION_INT" and x.relative_alt == 4000, 3.0, ["GLOBAL_POSITION_INT"])
+    assert gp is not None and gp.alt == 492000
+    assert m.mode == "GUIDED"
+    # DO_SET_SERVO: refused on a motor output, accepted on the spray output (SERVO9_FUNCTION = 0)
+    assert c.cmd(183, 1, 1500).result == mav.MAV_RESULT_DENIED
+    assert any("already in use" in t for t in c.texts) or c.recv(["STATUSTEXT"], 1.0, lambda t: "already in use" in t.text)
+    assert c.cmd(183, 9, 1500).result == mav.MAV_RESULT_ACCEPTED
+    raw = c.recv(["SERVO_OUTPUT_RAW"], 2.0, lambda r: r.servo9_raw == 1500)
+    assert raw is not None and raw.servo1_raw == 1500
+    time.sleep(0.2)
+    assert m.spray_rate_actual == pytest.approx(5.0)  # 1500 µs of 1000..2000 = half of the pump's 10/s
+    assert c.cmd(183, 9, 1000).result == mav.MAV_RESULT_ACCEPTED
+    # Sprayer library on output 9: SPRAY_ENABLE, SERVO9_FUNCTION=22
+    assert c.set_param("SERVO9_FUNCTION", 22, mav.MAV_PARAM_TYPE_INT16).param_value == 22
+    assert c.set_param("SPRAY_ENABLE", 1, mav.MAV_PARAM_TYPE_INT8).param_value == 1
+    assert c.cmd(183, 9, 1500).result == mav.MAV_RESULT_DENIED  # now in use by the sprayer
+    assert c.cmd(216, 1).result == mav.MAV_RESULT_ACCEPTED
+    time.sleep(0.5)
+    assert m.servo_pwm[8] == 1000 and m.spray_rate_actual == 0.0  # hovering: below SPRAY_SPEED_MIN
+    # fly at the 2 m/s limit: pump % = 200 cm/s × 10 % per m/s = 20 %
+    goal = np.array([START[0] + 30.0, START[1]])
+    n, e = lm.encode_setpoint_local(goal, m.origin_xy)
+    c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -4.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    raw = c.recv(["SERVO_OUTPUT_RAW"], 3.0, lambda r: r.servo9_raw == 1200)
+    assert raw is not None
+    assert m.spray_rate_actual == pytest.approx(2.0)
+    # z masked: ArduCopter ignores the whole target
+    c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS | 0b100, 0.0, 0.0, -4.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    time.sleep(0.2)
+    np.testing.assert_allclose(m.target_xy, lm.decode_setpoint_local(n, e, m.origin_xy))
+    # hover with SPRAY_SPEED_MIN=0 and SPRAY_PUMP_MIN=5 %: sprays 5 %
+    c.set_param("SPRAY_SPEED_MIN", 0, mav.MAV_PARAM_TYPE_INT16)
+    c.set_param("SPRAY_PUMP_MIN", 5, mav.MAV_PARAM_TYPE_INT8)
+    here = m.state.pos[0].copy()
+    n, e = lm.encode_setpoint_local(here, m.origin_xy)
+    c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -4.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    time.sleep(1.0)
+    assert np.hypot(*m.state.vel[0]) < 1e-3
+    assert m.servo_pwm[8] == 1050 and m.spray_rate_actual == pytest.approx(0.5)
+    assert c.cmd(216, 0).result == mav.MAV_RESULT_ACCEPTED
+    time.sleep(0.1)
+    assert m.servo_pwm[8] == 1000
+
+
+def test_ardupilot_gcs_failsafe_rtl_and_land(rig):
+    m, c = rig("ardupilot", prearm_delay_s=0.2)
+    time.sleep(0.3)
+    c.set_param("FS_GCS_ENABLE", 1, mav.MAV_PARAM_TYPE_INT8)
+    c.set_param("FS_GCS_TIMEOUT", 1.0)
+    assert c.cmd(176, 1, 4).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(22, 0, 0, 0, 0, 0, 0, 3.0).result == mav.MAV_RESULT_ACCEPTED
+    goal = np.array([START[0] + 2.0, START[1]])
+    n, e = lm.encode_setpoint_local(goal, m.origin_xy)
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:  # heartbeats as the GCS (sysid 255) keep it in GUIDED
+        c.heartbeat()
+        c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -3.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        c.recv(["X"], 0.2)
+    assert m.mode == "GUIDED" and np.hypot(*(m.state.pos[0] - goal)) < 0.05
+    t_stop = time.monotonic()
+    hb = c.wait(lambda x: x.custom_mode == 6, 3.0, ["HEARTBEAT"])
+    assert hb is not None and 0.9 <= time.monotonic() - t_stop <= 2.3
+    assert any("GCS Failsafe" in t for t in c.texts) or c.recv(["STATUSTEXT"], 0.5, lambda t: "GCS Failsafe" in t.text)
+    # RTL flies home, lands and disarms
+    hb = c.wait(lambda x: not x.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, 6.0, ["HEARTBEAT"])
+    assert hb is not None and m.on_ground()
+    np.testing.assert_allclose(m.state.pos[0], m.origin_xy, atol=0.06)
+
+
+def test_lockstep_stepping_is_exact(rig):
+    truths = []
+    m, c = rig("px4", clock="lockstep", truth_callback=truths.append)
+    s, target = px4_airborne(m, c, alt=5.0)
+    s.stop()
+    np.testing.assert_array_equal(m.state.pos[0], START)  # horizontal state frozen before the start
+    period = 0.1
+    m.begin_lockstep(period)
+    rng = np.random.default_rng(3)
+    ref = vmodel.VehicleState.at_rest(np.array([START]), np.inf)
+    c.c.mav.set_position_target_local_ned_send(999, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, 0.0, 0.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    time.sleep(0.1)
+    assert m.tick == 0 and not truths  # a wrong stamp only updates the target
+    for k in range(30):
+        sp = np.array(START) + rng.uniform(-1.0, 1.0, 2)
+        rate = float(rng.uniform(0, 12))
+        a = lm.spray_to_actuator(rate, PARAMS.pump_max_rate)
+        c.cmd(187, float(a), float("nan"), float("nan"), float("nan"), float("nan"), float("nan"), 0)
+        n, e = lm.encode_setpoint_local(sp, m.origin_xy)
+        stamp = round(k * period * 1000)
+        c.c.mav.set_position_target_local_ned_send(stamp, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        lp = c.recv(["LOCAL_POSITION_NED"], 2.0, lambda x: x.time_boot_ms == round((k + 1) * period * 1000))
+        assert lp is not None, k
+        ref, actual = vmodel.step(
+            ref, lm.roundtrip_setpoint(GEO, sp, m.origin_xy, "local_ned"), np.array([lm.roundtrip_spray(rate, "px4", None, 10.0)]), period, PARAMS
+        )
+        tr = truths[-1]
+        assert tr.tick == k + 1 and tr.t_s == pytest.approx((k + 1) * period)
+        assert (tr.east_m, tr.north_m) == tuple(ref.pos[0]) and (tr.vel_e, tr.vel_n) == tuple(ref.vel[0])
+        assert tr.spray_rate == actual[0] and tr.sprayed_total == ref.sprayed[0]
+        np.testing.assert_array_equal(lm.decode_setpoint_local(lp.x, lp.y, m.origin_xy), lm.observe(GEO, ref.pos[0], ref.vel[0], m.origin_xy, "local_ned")[0])
+    assert len(truths) == 30
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_garbage_and_bad_crc_are_counted(rig, flavour):
+    m, c = rig(flavour)
+    dest = m.local_address
+    frame = bytearray(c.c.mav.command_long_encode(1, 1, 31000, 0, 0, 0, 0, 0, 0, 0, 0).pack(c.c.mav))
+    bad = bytearray(frame)
+    bad[-1] ^= 0xFF  # corrupt the CRC
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(bytes([0x01, 0x02, 0x03, 0x55] * 10), dest)
+        s.sendto(bytes(bad), dest)
+        s.sendto(bytes(frame[:10]), dest)  # truncated
+        s.sendto(c.c.mav.mission_ack_encode(1, 1, 0).pack(c.c.mav), dest)  # valid but unhandled type
+    time.sleep(0.3)
+    assert m.counters["bad_frame"] == 3
+    assert m.counters["unknown_type"] == 1
+    assert c.cmd(176, 1, 4, 3 if flavour == "px4" else 0) is not None  # still answering
+
+
+def test_signing(rig):
+    key = bytes(range(32))
+    m, c = rig("px4", signing_key=key, client_key=key)
+    hb = c.recv(["HEARTBEAT"], 2.0)
+    assert hb is not None and hb.get_signed()
+    assert c.cmd(31000).result == mav.MAV_RESULT_UNSUPPORTED  # signed: accepted and answered
+    before = m.counters["signing_rejected"]
+    # unsigned peer
+    plain = mavutil.mavlink_connection(f"udpout:{m.local_address[0]}:{m.local_address[1]}", source_system=254)
+    wrong = mavutil.mavlink_connection(f"udpout:{m.local_address[0]}:{m.local_address[1]}", source_system=253)
+    wrong.setup_signing(bytes(32), sign_outgoing=True)
+    try:
+        for peer in (plain, wrong):
+            peer.mav.command_long_send(1, 1, 31002, 0, 0, 0, 0, 0, 0, 0, 0)
+        time.sleep(0.3)
+        assert m.counters["signing_rejected"] == before + 2
+        assert m.counters["cmd_31002"] == 0
+        assert m.counters["cmd_31000"] == 1
+    finally:
+        plain.close()
+        wrong.close()
