@@ -56,6 +56,9 @@ class Bridge:
         self._pubs: dict[int, object] = {}
         self._sub = None
         self._lockstep_started = threading.Event()
+        from sprayswarm.wire import DropCounter
+
+        self.drops = DropCounter()
 
     # Zenoh --------------------------------------------------------------------------
     def _open_zenoh(self) -> None:
@@ -72,10 +75,9 @@ class Bridge:
     def _on_clock(self, sample) -> None:
         from sprayswarm import wire
 
-        try:
-            tick = wire.decode(bytes(sample.payload.to_bytes()), wire.ClockTick)
-        except Exception as e:  # noqa: BLE001
-            log.warning("bridge: undecodable clock message ignored: %s", e)
+        tick = wire.decode_or_count(sample.payload.to_bytes(), self.drops, log, expected=wire.ClockTick,
+                                    key=sample.key_expr)
+        if tick is None:
             return
         if tick.phase != "start" or tick.mode != "lockstep" or self.clock != "lockstep":
             return
@@ -85,6 +87,11 @@ class Bridge:
             log.warning("bridge: joined at tick %d; lockstep starts only at tick 0", tick.tick)
             return
         self.begin_lockstep(tick.period_s)
+        from sprayswarm import keys
+
+        for vid in self.ids:  # tell the ground station each mock now runs on mission time
+            self._session.put(keys.ready(self.mission.name, vid),
+                              wire.encode(wire.Ready(vehicle_id=vid, t_s=0.0, stage="lockstep")))
 
     def _publish_truth(self, t: Truth) -> None:
         from sprayswarm import wire

@@ -233,8 +233,11 @@ CLOCK_PHASES = ("sense", "start", "end")
 class ClockTick(WireMessage):
     """Ground-station clock for tick ``tick`` at ``t_s = tick * period_s``.
 
-    ``phase``: ``"start"`` the tick begins; ``"sense"`` all SensorReadings of the
-    tick are published; ``"end"`` the plume has advanced to ``t_s + period_s``.
+    ``phase``: ``"start"`` the mission clock starts (once); ``"sense"`` every SensorReading
+    of the tick has been published; ``"end"`` the mission is over (once).
+    ``silent``: ids of the sensors that published nothing this tick (failed), so a lockstep
+    agent knows exactly which readings to wait for (Zenoh does not order samples of
+    different keys).
     """
 
     tick: int
@@ -242,12 +245,15 @@ class ClockTick(WireMessage):
     period_s: float
     mode: Literal["lockstep", "realtime"]
     phase: Literal["sense", "start", "end"]
+    silent: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         _tick(self)
         _time(self)
         _float(self, "period_s", lo=1e-9)
         _choice(self, "mode", CLOCK_MODES)
+        if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= MAX_SENSOR_ID for i in self.silent):
+            _fail(self, "silent", "sensor ids (ints >= 0)", self.silent)
         _choice(self, "phase", CLOCK_PHASES)
 
 

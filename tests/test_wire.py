@@ -61,6 +61,7 @@ MESSAGES = {
         st.floats(min_value=1e-9, allow_nan=False, allow_infinity=False),
         st.sampled_from(["lockstep", "realtime"]),
         st.sampled_from(["sense", "start", "end"]),
+        st.lists(st.integers(0, 2**32 - 1), max_size=20).map(tuple),
     ),
     UavState: st.builds(UavState, vid, tick, t_s, finite, finite, finite, finite, finite),
     UavCell: st.builds(UavCell, vid, tick, t_s, finite, finite, finite, finite_or_nan, st.booleans(), nonneg),
@@ -101,7 +102,7 @@ any_message = st.one_of(*MESSAGES.values())
 # The documented msgpack array layout (docs/protocol.md). Changing it needs a PROTOCOL_VERSION bump.
 FIELD_ORDER = {
     "SensorReading": ["sensor_id", "east_m", "north_m", "value", "t_s", "tick", "seq"],
-    "ClockTick": ["tick", "t_s", "period_s", "mode", "phase"],
+    "ClockTick": ["tick", "t_s", "period_s", "mode", "phase", "silent"],
     "UavState": ["vehicle_id", "tick", "t_s", "east_m", "north_m", "alt_m", "vel_east_mps", "vel_north_mps"],
     "UavCell": [
         "vehicle_id", "tick", "t_s", "p_total", "centroid_east_m", "centroid_north_m",

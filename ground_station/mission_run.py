@@ -1,0 +1,317 @@
+"""``run``: the distributed mission in software (or with real vehicles).
+
+The ground-station process hosts the Zenoh router (a router-mode session), the
+plume simulator and the mission-config queryable. It starts the mock autopilots
+(``python -m sim_bridge``) and one agent per UAV (``python -m onboard``), and
+supervises them: a child that crashes is reported and the run ends cleanly.
+
+Lockstep tick ``k`` (deterministic; mirrors ``simulate``):
+  publish every sensor reading of ρ(t_k), then ``ClockTick(k, "sense")``;
+  the agents exchange states/cells and send MAVLink spray commands and setpoints
+  stamped t_k; each mock steps once and publishes ``VehicleTruth`` at t_{k+1};
+  once every truth is in, the plume advances to t_{k+1} with the sinks at the
+  true positions and actual spray rates.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sprayswarm import keys, wire
+from sprayswarm.config import Mission, mission_to_toml
+from sprayswarm.zenoh_conf import free_tcp_port, open_session, router_config
+
+from . import scenario
+from .plume import Plume
+from .simulate import SimResult, TickRecord
+from .supervisor import ChildFailed, Supervisor
+
+log = logging.getLogger(__name__)
+
+__all__ = ["RunOptions", "run_mission", "RunFailed", "with_free_ports"]
+
+
+class RunFailed(RuntimeError):
+    """The distributed run could not complete (a child failed, a timeout). One line."""
+
+
+@dataclass
+class RunOptions:
+    out: Path
+    quiet: bool = False
+    tick_timeout_s: float = 30.0
+    start_timeout_s: float = 120.0
+    progress: object = None
+    extra_agent_args: list[str] = field(default_factory=list)
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def with_free_ports(m: Mission) -> Mission:
+    """The same mission on free loopback ports (router and every mock), for tests."""
+    vehicles = [v.model_copy(update={"mavlink_port": _free_udp_port()}) if v.connection == "mock" else v
+                for v in m.vehicles]
+    run = m.run.model_copy(update={"router_listen": [f"tcp/127.0.0.1:{free_tcp_port()}"]})
+    return m.model_copy(update={"vehicles": vehicles, "run": run})
+
+
+class _Inbox:
+    """Messages the ground station receives, folded under one condition variable."""
+
+    def __init__(self):
+        self.cond = threading.Condition()
+        self.truth: dict[int, wire.VehicleTruth] = {}
+        self.cells: dict[tuple[int, int], wire.UavCell] = {}
+        self.status: dict[int, wire.UavStatus] = {}
+        self.ready: dict[int, set[str]] = {}
+        self.events: list[wire.Event] = []
+        self.drops = wire.DropCounter()
+
+    def put_truth(self, m: wire.VehicleTruth):
+        with self.cond:
+            old = self.truth.get(m.vehicle_id)
+            if old is None or m.t_s >= old.t_s:
+                self.truth[m.vehicle_id] = m
+            self.cond.notify_all()
+
+    def put_cell(self, m: wire.UavCell):
+        with self.cond:
+            self.cells[(m.vehicle_id, m.tick)] = m
+
+    def put_ready(self, m: wire.Ready):
+        with self.cond:
+            self.ready.setdefault(m.vehicle_id, set()).add(m.stage)
+            self.cond.notify_all()
+
+    def wait(self, pred, timeout_s: float, check=None) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while not pred():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cond.wait(min(left, 0.2))
+                if check is not None:
+                    self.cond.release()
+                    try:
+                        check()
+                    finally:
+                        self.cond.acquire()
+        return True
+
+
+class TrafficLog:
+    """Every Zenoh sample under the mission, one CSV line each: wall time, key, bytes, kind."""
+
+    def __init__(self, path: Path):
+        self.f = path.open("w", buffering=1 << 16)
+        self.f.write("wall_s,key,bytes,kind,vehicle_id,tick\n")
+        self.lock = threading.Lock()
+        self.t0 = time.monotonic()
+
+    def __call__(self, sample):
+        data = sample.payload.to_bytes()
+        try:
+            msg = wire.decode(data)
+            kind = type(msg).__name__
+            vid = getattr(msg, "vehicle_id", "")
+            tick = getattr(msg, "tick", "")
+        except wire.WireError as e:
+            kind, vid, tick = f"invalid:{type(e).__name__}", "", ""
+        with self.lock:
+            if not self.f.closed:
+                self.f.write(f"{time.monotonic() - self.t0:.6f},{sample.key_expr},{len(data)},{kind},{vid},{tick}\n")
+
+    def close(self):
+        with self.lock:
+            self.f.close()
+
+
+def run_mission(m: Mission, opts: RunOptions) -> SimResult:
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tlogs").mkdir(exist_ok=True)
+    mission_toml = mission_to_toml(m)
+    (out / "mission.toml").write_text(mission_toml)
+    lockstep = m.run.clock == "lockstep"
+    endpoint = m.run.router_listen[0]
+    inbox = _Inbox()
+    ids = m.vehicle_ids
+    mock_ids = [v.id for v in m.vehicles if v.connection == "mock"]
+    traffic = TrafficLog(out / "zenoh_traffic.csv")
+
+    def on(cls, fn):
+        def cb(sample):
+            msg = wire.decode_or_count(sample.payload.to_bytes(), inbox.drops, log, expected=cls,
+                                       key=sample.key_expr)
+            if msg is not None:
+                fn(msg)
+        return cb
+
+    def on_event(ev: wire.Event):
+        with inbox.cond:
+            inbox.events.append(ev)
+        if ev.severity in ("error", "critical"):
+            log.warning("event from %s: %s", ev.source, ev.text)
+
+    sup = Supervisor(out / "logs")
+    try:
+        with open_session(router_config(m.run.router_listen)) as scope:
+            cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
+
+            def serve_config(query):
+                query.reply(keys.config(m.name), cfg_msg)
+
+            scope.queryable(keys.config(m.name), serve_config)
+            scope.subscriber(keys.uav_all(m.name, "truth"), on(wire.VehicleTruth, inbox.put_truth))
+            scope.subscriber(keys.uav_all(m.name, "cell"), on(wire.UavCell, inbox.put_cell))
+            scope.subscriber(keys.uav_all(m.name, "status"),
+                             on(wire.UavStatus, lambda s: inbox.status.__setitem__(s.vehicle_id, s)))
+            scope.subscriber(keys.uav_all(m.name, "ready"), on(wire.Ready, inbox.put_ready))
+            scope.subscriber(keys.events(m.name), on(wire.Event, on_event))
+            scope.subscriber(keys.mission_all(m.name), traffic)
+            pub_clock = scope.publisher(keys.clock(m.name))
+
+            # children: the mock autopilots, then one agent per UAV
+            if mock_ids:
+                sup.start("sim_bridge", ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
+                                         "--clock", m.run.clock, "--zenoh", endpoint,
+                                         "--vehicles", ",".join(map(str, mock_ids))])
+            agents = []
+            for v in m.vehicles:
+                agents.append(sup.start(f"agent{v.id}", ["-m", "onboard", "--mission", m.name, "--router", endpoint,
+                                                         "--vehicle", str(v.id),
+                                                         "--tlog", str(out / "tlogs" / f"uav{v.id}.tlog"),
+                                                         *opts.extra_agent_args]))
+            ok = inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
+                            opts.start_timeout_s, check=sup.check)
+            if not ok:
+                missing = [v for v in ids if "airborne" not in inbox.ready.get(v, ())]
+                raise RunFailed(f"vehicles {missing} not airborne within {opts.start_timeout_s:.0f} s "
+                                f"(see {out / 'logs'})")
+            pub_clock.put(wire.encode(wire.ClockTick(tick=0, t_s=0.0, period_s=m.control.period_s,
+                                                     mode=m.run.clock, phase="start")))
+            if lockstep and mock_ids:
+                ok = inbox.wait(lambda: all("lockstep" in inbox.ready.get(v, ()) for v in mock_ids),
+                                opts.start_timeout_s, check=sup.check)
+                if not ok:
+                    raise RunFailed("sim_bridge did not confirm lockstep start")
+            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock)
+            pub_clock.put(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
+                                                     period_s=m.control.period_s, mode=m.run.clock, phase="end")))
+            still = sup.wait_exit(agents, 30.0)
+            if still:
+                log.warning("agents %s did not exit after the end of the mission", [c.name for c in still])
+            for c in agents:
+                if c.proc.returncode not in (0, None):
+                    raise RunFailed(f"{c.name} exited with code {c.proc.returncode}: {c.stderr_tail()}")
+            result.extra["events"] = [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind,
+                                           text=e.text, vehicle_id=e.vehicle_id) for e in inbox.events]
+            result.extra["dropped_messages"] = inbox.drops.snapshot() if hasattr(inbox.drops, "snapshot") else {}
+            return result
+    except ChildFailed as e:
+        raise RunFailed(str(e)) from None
+    finally:
+        sup.close()
+        traffic.close()
+
+
+def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock) -> SimResult:
+    rng = np.random.default_rng(m.run.seed)
+    dt = m.control.period_s
+    n_ticks = int(math.floor(m.run.duration_s / dt + 1e-9))
+    grid = scenario.build_grid(m)
+    sources = scenario.build_sources(m)
+    plume = Plume(grid, k=m.plume.k, dt=dt / m.plume.substeps, sources=sources,
+                  wind_mps=(m.plume.wind_east_mps, m.plume.wind_north_mps), method=m.plume.solver,
+                  footprint_radius_m=m.spray.footprint_radius_m, footprint_kind=m.spray.footprint)
+    mesh = scenario.build_sensor_mesh(m, rng)
+    ids = m.vehicle_ids
+    n = len(ids)
+    lockstep = m.run.clock == "lockstep"
+    pubs = {sid: scope.publisher(keys.sensor(m.name, sid)) for sid in range(len(mesh.positions))}
+    pos = scenario.start_positions(m)
+    sprayed = np.zeros(n)
+    mass_t, mass = [plume.t], [plume.mass()]
+    ticks: list[TickRecord] = []
+    removed_tot = np.zeros(n)
+    wasted_tot = np.zeros(n)
+    peak_rho, peak = plume.rho.copy(), mass[0]
+    max_err = 0.0
+    seq = 0
+    wall0 = time.monotonic()
+    for k in range(n_ticks):
+        t = k * dt
+        if not lockstep:
+            while time.monotonic() < wall0 + t:
+                time.sleep(min(0.005, max(0.0, wall0 + t - time.monotonic())))
+        values = mesh.read(grid, plume.rho, rng)
+        for sid, val in enumerate(values):
+            if np.isnan(val):
+                continue  # a failed sensor does not publish
+            x, y = mesh.positions[sid]
+            pubs[sid].put(wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
+                                                         value=float(val), t_s=t, tick=k, seq=seq)))
+            seq += 1
+        silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
+        pub_clock.put(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
+                                                 silent=silent)))
+        t_next = (k + 1) * dt
+        if lockstep:
+            ok = inbox.wait(lambda: all(v in inbox.truth and inbox.truth[v].t_s >= t_next - 1e-9 for v in ids),
+                            opts.tick_timeout_s, check=sup.check)
+            if not ok:
+                missing = [v for v in ids if v not in inbox.truth or inbox.truth[v].t_s < t_next - 1e-9]
+                raise RunFailed(f"tick {k}: no vehicle truth from {missing} within {opts.tick_timeout_s:.0f} s")
+        else:
+            sup.check()
+            while time.monotonic() < wall0 + t_next:
+                time.sleep(min(0.005, max(0.0, wall0 + t_next - time.monotonic())))
+        with inbox.cond:
+            truths = [inbox.truth.get(v) for v in ids]
+        new_pos = np.array([[tr.east_m, tr.north_m] if tr else pos[j] for j, tr in enumerate(truths)])
+        rate = np.array([tr.spray_rate if tr else 0.0 for tr in truths])
+        cum = np.array([tr.sprayed_total if tr else sprayed[j] for j, tr in enumerate(truths)])
+        mass_start = plume.mass()
+        rep = plume.advance(dt, new_pos, rate, m.plume.substeps)
+        removed_tot += rep.removed
+        wasted_tot += rep.wasted
+        err = plume.ledger.balance_error(plume.mass())
+        max_err = max(max_err, err)
+        for ts, ps in rep.mass_samples:
+            mass_t.append(ts)
+            mass.append(ps)
+        if mass[-1] > peak:
+            peak, peak_rho = mass[-1], plume.rho.copy()
+        with inbox.cond:
+            cells = [inbox.cells.pop((v, k), None) for v in ids]
+        in_area = np.array([bool(c.in_area) if c else False for c in cells])
+        p_total = np.array([c.p_total if c else np.nan for c in cells])
+        rec = TickRecord(tick=k, t_s=t, pos=pos, setpoint=new_pos, spray_rate=rate, sprayed=cum,
+                         in_area=in_area, mode=np.zeros(n, int), p_total=p_total, mass_start=mass_start,
+                         removed=rep.removed, wasted=rep.wasted, balance_error=err)
+        ticks.append(rec)
+        pos, sprayed = new_pos, cum
+        if opts.progress is not None:
+            opts.progress(rec)
+    return SimResult(
+        mission=m, ticks=ticks, mass_t=np.asarray(mass_t), mass=np.asarray(mass), final_pos=pos,
+        final_rho=plume.rho.copy(), peak_rho=peak_rho, spray_total=sprayed, spray_wasted=wasted_tot,
+        neutralized=removed_tot, injected=float(plume.ledger.injected), max_balance_error=max_err,
+        t_final=n_ticks * dt, source_track=scenario.SourceTrack(tuple(sources)),
+    )

@@ -1,0 +1,116 @@
+"""Child-process ownership for ``run``: every process started has an owner that ends it.
+
+A child that exits early is reported with the tail of its stderr; ``close``
+sends SIGTERM, waits, then SIGKILLs, so no run leaves orphans, also on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Child", "Supervisor", "ChildFailed"]
+
+
+class ChildFailed(RuntimeError):
+    """A supervised child exited unexpectedly."""
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+    expected_exit: bool = False
+    tail: deque = field(default_factory=lambda: deque(maxlen=20))
+
+    def stderr_tail(self) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return " | ".join(lines[-3:])
+
+
+class Supervisor:
+    def __init__(self, log_dir: Path):
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.children: list[Child] = []
+        self._lock = threading.Lock()
+
+    def start(self, name: str, argv: list[str], env: dict | None = None) -> Child:
+        log_path = self.log_dir / f"{name}.log"
+        f = log_path.open("wb")
+        full_env = dict(os.environ)
+        full_env.setdefault("MAVLINK20", "1")
+        full_env["PYTHONUNBUFFERED"] = "1"
+        if env:
+            full_env.update(env)
+        proc = subprocess.Popen(
+            [sys.executable, *argv],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=full_env,
+            start_new_session=True,  # Ctrl-C reaches us; we end the children ourselves
+        )
+        f.close()
+        child = Child(name, proc, log_path)
+        with self._lock:
+            self.children.append(child)
+        log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
+        return child
+
+    def check(self) -> None:
+        """Raise :class:`ChildFailed` if a child exited that was not expected to."""
+        for c in self.children:
+            rc = c.proc.poll()
+            if rc is not None and not (c.expected_exit and rc == 0):
+                raise ChildFailed(f"{c.name} exited with code {rc}: {c.stderr_tail() or '(no output)'}")
+
+    def wait_exit(self, children: list[Child], timeout_s: float) -> list[Child]:
+        """Wait for ``children`` to exit by themselves; return those still running."""
+        for c in children:
+            c.expected_exit = True
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if all(c.proc.poll() is not None for c in children):
+                break
+            time.sleep(0.05)
+        return [c for c in children if c.proc.poll() is None]
+
+    def close(self, grace_s: float = 5.0) -> None:
+        alive = [c for c in self.children if c.proc.poll() is None]
+        for c in alive:
+            try:
+                os.killpg(c.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + grace_s
+        for c in alive:
+            try:
+                c.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop on SIGTERM; killing", c.name)
+                try:
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                c.proc.wait(timeout=5)
+
+    def __enter__(self) -> "Supervisor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

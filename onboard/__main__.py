@@ -1,0 +1,70 @@
+"""``python -m onboard``: one onboard agent (one per UAV, on its companion computer).
+
+  python -m onboard --config CONFIG --vehicle ID [--mavlink URL]
+  python -m onboard --mission NAME --router tcp/HOST:PORT --vehicle ID [--mavlink URL]
+
+With ``--mission`` the agent starts with only the mission name and a router
+endpoint and fetches the mission config from the ground station's queryable.
+Exit codes: 0 mission done, 2 bad config or arguments, 3 autopilot/link failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from sprayswarm.config import ConfigError, load_mission
+
+EXIT_USAGE = 2
+EXIT_LINK = 3
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m onboard", description="sprayswarm onboard agent")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", help="mission TOML (or resolved JSON) file")
+    src.add_argument("--mission", help="mission name: fetch the config from the router's queryable")
+    p.add_argument("--router", action="append", help="Zenoh router endpoint (default: the mission's)")
+    p.add_argument("--vehicle", type=int, required=True, help="this UAV's vehicle id")
+    p.add_argument("--mavlink", help="autopilot URL (default: the vehicle's connection / mock port)")
+    p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) here")
+    p.add_argument("-v", "--verbose", action="store_true")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
+                        format=f"%(asctime)s agent{a.vehicle} %(levelname)s %(name)s: %(message)s")
+    from onboard.agent import Agent, AgentOptions, fetch_mission
+    from onboard.autopilot.base import AutopilotError
+
+    # SIGTERM → the same clean shutdown as Ctrl-C
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        if a.config:
+            mission = load_mission(a.config)
+            router = a.router or [e.replace("0.0.0.0", "127.0.0.1") for e in mission.run.router_listen]
+        else:
+            if not a.router:
+                print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
+                return EXIT_USAGE
+            router = a.router
+            mission = fetch_mission(router, a.mission)
+        if a.vehicle not in mission.vehicle_ids:
+            print(f"error: vehicle {a.vehicle} is not in mission {mission.name!r} "
+                  f"(vehicles {mission.vehicle_ids})", file=sys.stderr)
+            return EXIT_USAGE
+        agent = Agent(mission, a.vehicle, AgentOptions(router=router, mavlink_url=a.mavlink, tlog_path=a.tlog))
+        return agent.run()
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except (AutopilotError, TimeoutError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_LINK
+    except KeyboardInterrupt:
+        print(f"agent {a.vehicle}: interrupted, stopped", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

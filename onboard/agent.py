@@ -1,0 +1,334 @@
+"""The onboard agent: one process per UAV, on its companion computer.
+
+It is a client of the mission's Zenoh router. It subscribes to the mesh sensors
+within its sensing range and to its neighbours' states, runs the controller on
+what it received (:class:`onboard.brain.Brain`), and drives its own autopilot
+over MAVLink (:mod:`onboard.autopilot`). It has no access to the plume or to any
+other UAV's internals.
+
+Per tick (both clock modes):
+  1. read own position/velocity from telemetry, publish ``UavState``;
+  2. compute own cell (V_i ∩ C_i), publish ``UavCell``;
+  3. plan; send the spray command, then the setpoint; publish ``UavStatus``.
+In lockstep each step waits (bounded) for the messages of the same tick; in
+real-time it uses whatever is fresh enough.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ground_station import scenario
+from sprayswarm import keys, linkmodel, wire
+from sprayswarm.config import Mission, load_mission_text
+from sprayswarm.zenoh_conf import client_config, open_session
+
+from .brain import Brain, Knowledge
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Agent", "AgentOptions", "fetch_mission"]
+
+
+@dataclass
+class AgentOptions:
+    router: list[str]
+    mavlink_url: str | None = None
+    tlog_path: str | None = None
+    wait_timeout_s: float = 20.0
+    """Lockstep: longest wait for a tick's messages before degrading."""
+    start_timeout_s: float = 300.0
+    tls: object | None = None
+
+
+def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None) -> Mission:
+    """Fetch the mission config from the ground station's queryable."""
+    with open_session(client_config(router, tls=tls)) as scope:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for reply in scope.session.get(keys.config(mission_name), timeout=2.0):
+                if reply.ok is None:
+                    continue
+                msg = wire.decode(reply.ok.payload.to_bytes(), expected=wire.MissionConfig)
+                return load_mission_text(msg.toml, f"mission {mission_name!r} from {router[0]}")
+            time.sleep(0.2)
+    raise TimeoutError(f"mission {mission_name!r}: no config served on {router} within {timeout_s:.0f} s")
+
+
+@dataclass
+class _Counters:
+    dropped: dict = field(default_factory=dict)
+
+
+class Agent:
+    def __init__(self, mission: Mission, vehicle_id: int, opts: AgentOptions, autopilot=None):
+        self.m = mission
+        self.vid = vehicle_id
+        self.veh = mission.vehicle(vehicle_id)
+        self.opts = opts
+        self.name = mission.name
+        self.period = mission.control.period_s
+        self.lockstep = mission.run.clock == "lockstep"
+        self.sensor_xy = scenario.sensor_positions(mission)
+        self.params = scenario.control_params(mission)
+        self.brain = Brain(mission, vehicle_id, self.sensor_xy, scenario.sensor_area_m2(mission), self.params)
+        self.know = Knowledge(len(self.sensor_xy))
+        self.geo = scenario.geo_frame(mission)
+        self.origin = scenario.vehicle_origins(mission)[mission.vehicle_ids.index(vehicle_id)]
+        self.frame = mission.run.setpoint_frame
+        self.pump_max = mission.vehicle_model.pump_max_rate
+        self.alt_m = mission.geo.flight_alt_m
+        self.sprayed = 0.0
+        self.ticks: "queue.Queue[wire.ClockTick]" = queue.Queue()
+        self.drops = wire.DropCounter() if hasattr(wire, "DropCounter") else None
+        self.stop_evt = threading.Event()
+        self.abort_reason: str | None = None
+        self.autopilot = autopilot
+        self._sensor_subs: dict[int, object] = {}
+        self._sub_center: np.ndarray | None = None
+        self.seq = 0
+        self._silent: set[int] = set()
+
+    # ------------------------------------------------------------------ zenoh
+    def _decode(self, sample, expected):
+        data = sample.payload.to_bytes()
+        return wire.decode_or_count(data, self.drops, log, expected=expected)
+
+    def _on_sensor(self, sample):
+        msg = self._decode(sample, wire.SensorReading)
+        if msg is not None:
+            self.know.reading(msg, time.monotonic())
+
+    def _on_state(self, sample):
+        msg = self._decode(sample, wire.UavState)
+        if msg is not None and msg.vehicle_id != self.vid:
+            self.know.state(msg, time.monotonic())
+
+    def _on_cell(self, sample):
+        msg = self._decode(sample, wire.UavCell)
+        if msg is not None and msg.vehicle_id != self.vid:
+            self.know.cell(msg, time.monotonic())
+
+    def _on_clock(self, sample):
+        msg = self._decode(sample, wire.ClockTick)
+        if msg is not None:
+            self.ticks.put(msg)
+
+    def _on_command(self, sample):
+        msg = self._decode(sample, wire.Command)
+        if msg is not None and msg.kind in ("abort", "stop"):
+            log.warning("ground station command %s: %s", msg.kind, msg.reason, extra={"vehicle": self.vid})
+            self.abort_reason = f"{msg.kind}: {msg.reason}"
+            self.stop_evt.set()
+            self.ticks.put(None)  # wake the loop
+
+    def _update_sensor_subscriptions(self, scope, xy: np.ndarray) -> None:
+        """Subscribe to the sensors within r_s plus a look-ahead margin (several ticks at the
+        vehicle's top speed), so a sensor is subscribed well before it comes into range."""
+        margin = 3.0 * self.m.vehicle_model.max_speed_mps * self.period
+        if self._sub_center is not None and np.hypot(*(xy - self._sub_center)) < margin / 3.0:
+            return
+        radius = self.params.r_s + margin
+        d = np.hypot(*(self.sensor_xy - xy).T)
+        want = set(np.flatnonzero(d <= radius).tolist())
+        have = set(self._sensor_subs)
+        for sid in have - want:
+            scope.release(self._sensor_subs.pop(sid))
+        for sid in sorted(want - have):
+            self._sensor_subs[sid] = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+        self._sub_center = xy.copy()
+
+    # ------------------------------------------------------------------ main
+    def run(self) -> int:
+        from .autopilot import open_autopilot
+
+        with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope:
+            pub_state = scope.publisher(keys.uav_state(self.name, self.vid))
+            pub_cell = scope.publisher(keys.uav_cell(self.name, self.vid))
+            pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
+            pub_ready = scope.publisher(keys.ready(self.name, self.vid))
+            pub_event = scope.publisher(keys.events(self.name))
+            scope.subscriber(keys.uav_all(self.name, "state"), self._on_state)
+            scope.subscriber(keys.uav_all(self.name, "cell"), self._on_cell)
+            scope.subscriber(keys.clock(self.name), self._on_clock)
+            scope.subscriber(keys.command(self.name), self._on_command)
+            scope.liveliness_token(keys.uav_alive(self.name, self.vid))
+            start_xy = np.array([self.veh.start_east_m, self.veh.start_north_m])
+            self._update_sensor_subscriptions(scope, start_xy)
+
+            def event(severity, kind, text):
+                ev = wire.Event(t_s=0.0, source=f"agent{self.vid}", severity=severity, kind=kind, text=text,
+                                vehicle_id=self.vid)
+                pub_event.put(wire.encode(ev))
+
+            ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
+                                                  tlog_path=self.opts.tlog_path)
+            self.autopilot = ap
+            try:
+                ap.connect(self.m.run.autopilot_timeout_s)
+                ap.send_gcs_heartbeat(1.0)
+                ap.set_rates({"LOCAL_POSITION_NED": 20, "GLOBAL_POSITION_INT": 20, "SYS_STATUS": 2,
+                              "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2})
+                ap.wait_ready(self.m.run.autopilot_timeout_s)
+                pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
+                ap.preflight(self.alt_m, tuple(start_xy), stream_setpoint=True)
+                pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
+                event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
+                return self._mission_loop(scope, ap, pub_state, pub_cell, pub_status, pub_ready, event)
+            finally:
+                try:
+                    ap.stop_spray()
+                except Exception:  # noqa: BLE001 - best effort on the way out
+                    log.debug("stop_spray at exit failed", exc_info=True)
+                ap.close()
+
+    def _wait_tick(self, timeout_s: float):
+        try:
+            return self.ticks.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def _mission_loop(self, scope, ap, pub_state, pub_cell, pub_status, pub_ready, event) -> int:
+        # wait for the ground station to start the mission
+        deadline = time.monotonic() + self.opts.start_timeout_s
+        while True:
+            tick = self._wait_tick(max(0.1, deadline - time.monotonic()))
+            if self.stop_evt.is_set():
+                return self._end(ap, event, "abort")
+            if tick is None:
+                raise TimeoutError(f"vehicle {self.vid}: mission never started")
+            if tick.phase == "start":
+                break
+        if self.lockstep:
+            ap.stop_setpoint_stream()
+            # the mock's stamps restart at mission time 0: wait until telemetry shows it, so a
+            # stale wall-clock stamp can never satisfy a later tick's wait
+            t_end = time.monotonic() + self.opts.wait_timeout_s
+            while time.monotonic() < t_end:
+                ms = ap.telemetry().position_time_boot_ms
+                if ms is not None and ms < 1000 * self.period:
+                    break
+                time.sleep(0.005)
+        wall0 = time.monotonic()
+        k_expected = 0
+        while not self.stop_evt.is_set():
+            if self.lockstep:
+                tick = self._wait_tick(self.opts.wait_timeout_s * 3)
+                if tick is None:
+                    if self.stop_evt.is_set():
+                        break
+                    raise TimeoutError(f"vehicle {self.vid}: no clock tick for {self.opts.wait_timeout_s * 3:.0f} s")
+                if tick.phase == "end":
+                    break
+                if tick.phase != "sense":
+                    continue
+                k, t = tick.tick, tick.t_s
+                self._silent = set(tick.silent)
+            else:
+                k = k_expected
+                t = k * self.period
+                target = wall0 + t
+                while time.monotonic() < target and not self.stop_evt.is_set():
+                    try:
+                        tk = self.ticks.get(timeout=max(0.0, target - time.monotonic()))
+                        if tk is not None and tk.phase == "end":
+                            self.stop_evt.set()
+                    except queue.Empty:
+                        pass
+                if self.stop_evt.is_set() or t >= self.m.run.duration_s - 1e-9:
+                    break
+                k_expected += 1
+            self._tick(scope, ap, k, t, pub_state, pub_cell, pub_status)
+        return self._end(ap, event, "abort" if self.abort_reason else "end")
+
+    def _tick(self, scope, ap, k, t, pub_state, pub_cell, pub_status):
+        perf = [time.perf_counter()]
+        t_ms = int(round(t * 1000))
+        if self.lockstep:
+            tel = ap.wait_telemetry_after(t_ms, self.opts.wait_timeout_s)
+        else:
+            tel = ap.telemetry()
+        if tel.position_xy_m is None:
+            return
+        xy = np.array(tel.position_xy_m, float)
+        vel = np.array(tel.velocity_xy_mps or (0.0, 0.0), float)
+        st = wire.UavState(vehicle_id=self.vid, tick=k, t_s=t, east_m=float(xy[0]), north_m=float(xy[1]),
+                           alt_m=float(tel.alt_m or 0.0), vel_east_mps=float(vel[0]), vel_north_mps=float(vel[1]))
+        pub_state.put(wire.encode(st))
+        perf.append(time.perf_counter())
+        others = set(self.m.vehicle_ids) - {self.vid}
+        if self.lockstep:
+            missing = self.know.wait_for("state", others, k, self.opts.wait_timeout_s)
+            if missing:
+                log.warning("tick %d: no state from %s; continuing without them", k, sorted(missing))
+        perf.append(time.perf_counter())
+        now = time.monotonic()
+        max_age = self.m.sensors.max_age_s
+        states = {v: s for v, s in self.know.states.items()
+                  if (s.tick == k if self.lockstep else now - self.know.state_rx_s[v] <= max_age)}
+        other_xy = {v: np.array([s.east_m, s.north_m]) for v, s in states.items()}
+        if self.lockstep:
+            near = np.flatnonzero(np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s * (1 + 1e-9) + 1e-12)
+            expect = np.array([i for i in near if i not in self._silent and i in self._sensor_subs], dtype=np.int64)
+            missing = self.know.wait_readings(expect, k, self.opts.wait_timeout_s)
+            if missing.size:
+                log.warning("tick %d: no reading from sensors %s; continuing without them", k, missing.tolist())
+        values = self.know.sensor_snapshot(k if self.lockstep else None, t, max_age)
+        if log.isEnabledFor(logging.DEBUG):
+            near = np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s
+            log.debug("tick %d: %d of %d sensors in range have a reading (subscribed %d)", k,
+                      int(np.isfinite(values[near]).sum()), int(near.sum()), len(self._sensor_subs))
+        cellres = self.brain.cell(xy, other_xy, values)
+        row = cellres.stats_row
+        cell_msg = wire.UavCell(vehicle_id=self.vid, tick=k, t_s=t, p_total=float(row.p_total[0]),
+                                centroid_east_m=float(row.centroid[0, 0]), centroid_north_m=float(row.centroid[0, 1]),
+                                mean_concentration=float(row.mean_rho[0]), in_area=bool(row.p_total[0] > self.params.k_a),
+                                sprayed_total=float(self.sprayed))
+        pub_cell.put(wire.encode(cell_msg))
+        perf.append(time.perf_counter())
+        if self.lockstep and cellres.neighbours:
+            missing = self.know.wait_for("cell", set(cellres.neighbours), k, self.opts.wait_timeout_s)
+            if missing:
+                log.warning("tick %d: no cell from %s; continuing without them", k, sorted(missing))
+        cells = {v: c for v, c in self.know.cells.items()
+                 if (c.tick == k if self.lockstep else now - self.know.cell_rx_s[v] <= max_age)}
+        perf.append(time.perf_counter())
+        plan = self.brain.plan(xy, vel, cellres, self.sprayed, states, cells)
+        spray = linkmodel.roundtrip_spray(plan.spray_rate, self.veh.flavour, self.m.spray, self.pump_max)
+        perf.append(time.perf_counter())
+        ap.set_spray(plan.spray_rate)
+        perf.append(time.perf_counter())
+        ap.send_setpoint((float(plan.setpoint[0]), float(plan.setpoint[1])), self.alt_m, time_boot_ms=t_ms)
+        perf.append(time.perf_counter())
+        self.sprayed += spray * self.period
+        status = wire.UavStatus(vehicle_id=self.vid, tick=k, t_s=t, mode=tel.mode, armed=tel.armed,
+                                battery_pct=float(tel.battery_pct if tel.battery_pct is not None else -1.0),
+                                spray_rate=float(spray), tank_left=float(max(self.veh.tank_capacity - self.sprayed, 0.0)),
+                                setpoint_east_m=float(plan.setpoint[0]), setpoint_north_m=float(plan.setpoint[1]),
+                                controller_mode=plan.mode, link_age_s=self.link_age_s(), failsafe="")
+        pub_status.put(wire.encode(status))
+        self._update_sensor_subscriptions(scope, xy)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("tick %d phases ms (telemetry+state, wait states, cell, wait cells, plan, spray, setpoint): %s",
+                      k, " ".join(f"{(b - a) * 1e3:.1f}" for a, b in zip(perf, perf[1:])))
+
+    def link_age_s(self) -> float:
+        """Seconds since the last Zenoh message from anyone (inf before the first)."""
+        last = self.know.last_rx_s
+        return max(0.0, time.monotonic() - last) if np.isfinite(last) else float("inf")
+
+    def _end(self, ap, event, why: str) -> int:
+        ap.stop_spray()
+        if self.m.run.end_action == "rtl" or why == "abort":
+            ap.rtl()
+        else:
+            ap.land()
+        event("info" if why == "end" else "warning", "mission_end",
+              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; spray stopped")
+        return 0

@@ -1,0 +1,227 @@
+"""What one UAV knows, and the controller run on it (no I/O).
+
+:class:`Knowledge` folds the messages an agent received (sensor readings,
+neighbours' states and cells) into arrays; :class:`Brain` runs the same
+``cell_stats`` and ``CONTROLLERS[...]`` functions as ``sim`` on those arrays.
+The agent process (``onboard.agent``) is only the shell that feeds it.
+
+Ordering matters for exact agreement with ``sim``: sensors are kept in global
+sensor-id order and vehicles in mission vehicle order, so the same floating-point
+sums happen in the same order.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.control import CONTROLLERS, CellStats, Plan, adjacency_from_range, cell_stats
+from sprayswarm import wire
+from sprayswarm.config import Mission
+
+__all__ = ["Knowledge", "Brain", "CellResult", "PlanResult"]
+
+
+class Knowledge:
+    """Thread-safe store of the latest messages one agent has received."""
+
+    def __init__(self, n_sensors: int):
+        self._lock = threading.Lock()
+        self.values = np.full(n_sensors, np.nan)
+        self.reading_t = np.full(n_sensors, -np.inf)
+        self.reading_tick = np.full(n_sensors, -1, dtype=np.int64)
+        self.states: dict[int, wire.UavState] = {}
+        self.cells: dict[int, wire.UavCell] = {}
+        self.state_rx_s: dict[int, float] = {}
+        self.cell_rx_s: dict[int, float] = {}
+        self.last_rx_s = -np.inf
+        self._cond = threading.Condition(self._lock)
+        self._waiting_readings = 0
+
+    def reading(self, r: wire.SensorReading, rx_s: float) -> None:
+        with self._cond:
+            if 0 <= r.sensor_id < len(self.values):
+                self.values[r.sensor_id] = r.value
+                self.reading_t[r.sensor_id] = r.t_s
+                self.reading_tick[r.sensor_id] = r.tick
+            self.last_rx_s = rx_s
+            if self._waiting_readings:
+                self._cond.notify_all()
+
+    def wait_readings(self, ids: np.ndarray, tick: int, timeout_s: float) -> np.ndarray:
+        """Block until every sensor in ``ids`` has its reading of ``tick``; returns the ids
+        still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys)."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            self._waiting_readings += 1
+            try:
+                while True:
+                    missing = ids[self.reading_tick[ids] != tick]
+                    left = deadline - time.monotonic()
+                    if missing.size == 0 or left <= 0:
+                        return missing
+                    self._cond.wait(left)
+            finally:
+                self._waiting_readings -= 1
+
+    def state(self, s: wire.UavState, rx_s: float) -> None:
+        with self._cond:
+            old = self.states.get(s.vehicle_id)
+            if old is None or s.tick >= old.tick:
+                self.states[s.vehicle_id] = s
+                self.state_rx_s[s.vehicle_id] = rx_s
+            self.last_rx_s = rx_s
+            self._cond.notify_all()
+
+    def cell(self, c: wire.UavCell, rx_s: float) -> None:
+        with self._cond:
+            old = self.cells.get(c.vehicle_id)
+            if old is None or c.tick >= old.tick:
+                self.cells[c.vehicle_id] = c
+                self.cell_rx_s[c.vehicle_id] = rx_s
+            self.last_rx_s = rx_s
+            self._cond.notify_all()
+
+    def wait_for(self, kind: str, ids: set[int], tick: int, timeout_s: float) -> set[int]:
+        """Block until every vehicle in ``ids`` has a ``kind`` ('state'/'cell') message of
+        ``tick`` or later. Returns the ids still missing (empty on success)."""
+        import time
+
+        store = self.states if kind == "state" else self.cells
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                missing = {v for v in ids if v not in store or store[v].tick < tick}
+                left = deadline - time.monotonic()
+                if not missing or left <= 0:
+                    return missing
+                self._cond.wait(left)
+
+    def sensor_snapshot(self, tick: int | None, now_s: float, max_age_s: float) -> np.ndarray:
+        """Values usable now: in lockstep exactly this tick's, else not older than max_age_s."""
+        with self._lock:
+            if tick is not None:
+                ok = self.reading_tick == tick
+            else:
+                ok = (now_s - self.reading_t) <= max_age_s
+            return np.where(ok, self.values, np.nan)
+
+
+@dataclass(frozen=True)
+class CellResult:
+    stats_row: CellStats  # length-1 arrays for this UAV
+    neighbours: tuple[int, ...]  # vehicle ids within comm range, in vehicle order
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    setpoint: np.ndarray  # (2,)
+    spray_rate: float
+    in_area: bool
+    mode: int
+    p_total: float
+
+
+class Brain:
+    """The controller of one UAV, on only what it received."""
+
+    def __init__(self, mission: Mission, vehicle_id: int, sensor_xy: np.ndarray, sensor_area_m2: float, params):
+        self.mission = mission
+        self.vid = vehicle_id
+        self.order = list(mission.vehicle_ids)
+        self.index = {v: i for i, v in enumerate(self.order)}
+        self.sensor_xy = np.asarray(sensor_xy, float)
+        self.area = sensor_area_m2
+        self.params = params
+        self.plan_fn = CONTROLLERS[mission.control.algorithm]
+
+    def _local_rows(self, own_xy, others: dict[int, np.ndarray]) -> tuple[list[int], np.ndarray]:
+        ids = sorted(set(others) | {self.vid}, key=self.index.__getitem__)
+        pos = np.array([own_xy if v == self.vid else others[v] for v in ids], float).reshape(-1, 2)
+        return ids, pos
+
+    def neighbours(self, own_xy, others: dict[int, np.ndarray]) -> tuple[int, ...]:
+        ids, pos = self._local_rows(own_xy, others)
+        if len(ids) == 1:
+            return ()
+        adj = adjacency_from_range(pos, self.params.comm_range_m)
+        me = ids.index(self.vid)
+        return tuple(v for j, v in enumerate(ids) if adj[me, j])
+
+    def cell(self, own_xy, others: dict[int, np.ndarray], values: np.ndarray) -> CellResult:
+        """Phase A: this UAV's cell statistics over V_i ∩ C_i from its sensors and the
+        positions of itself and its neighbours."""
+        nbrs = self.neighbours(own_xy, others)
+        ids, pos = self._local_rows(own_xy, {v: others[v] for v in nbrs})
+        near = np.hypot(*(self.sensor_xy - np.asarray(own_xy)).T) <= self.params.r_s * (1 + 1e-9) + 1e-12
+        vals = np.where(near, values, np.nan)
+        stats = cell_stats(self.sensor_xy, vals, pos, self.params.r_s, self.area)
+        me = ids.index(self.vid)
+        return CellResult(stats_row=_row(stats, me), neighbours=nbrs)
+
+    def plan(
+        self,
+        own_xy,
+        own_vel,
+        own: CellResult,
+        own_sprayed: float,
+        states: dict[int, wire.UavState],
+        cells: dict[int, wire.UavCell],
+    ) -> PlanResult:
+        """Phase B: the registered controller on this UAV and its neighbours' shared cells."""
+        nbrs = [v for v in own.neighbours if v in states and v in cells]
+        ids = sorted(set(nbrs) | {self.vid}, key=self.index.__getitem__)
+        n = len(ids)
+        pos = np.zeros((n, 2))
+        vel = np.zeros((n, 2))
+        mass = np.zeros(n)
+        p_total = np.zeros(n)
+        mean = np.zeros(n)
+        count = np.zeros(n)
+        centroid = np.zeros((n, 2))
+        sprayed = np.zeros(n)
+        for j, v in enumerate(ids):
+            if v == self.vid:
+                pos[j] = own_xy
+                vel[j] = own_vel
+                s = own.stats_row
+                mass[j], p_total[j], mean[j], count[j] = s.mass[0], s.p_total[0], s.mean_rho[0], s.count[0]
+                centroid[j] = s.centroid[0]
+                sprayed[j] = own_sprayed
+            else:
+                st, c = states[v], cells[v]
+                pos[j] = (st.east_m, st.north_m)
+                vel[j] = (st.vel_east_mps, st.vel_north_mps)
+                p_total[j] = c.p_total
+                mass[j] = c.p_total / self.area if self.area > 0 else 0.0
+                mean[j] = c.mean_concentration
+                count[j] = 1
+                centroid[j] = (c.centroid_east_m, c.centroid_north_m)
+                sprayed[j] = c.sprayed_total
+        stats = CellStats(mass=mass, p_total=p_total, mean_rho=mean, count=count, centroid=centroid)
+        adj = np.zeros((n, n), bool)
+        me = ids.index(self.vid)
+        adj[me, :] = True
+        adj[me, me] = False
+        plan: Plan = self.plan_fn(self.params, np.array(ids), pos, vel, stats, adj, sprayed)
+        return PlanResult(
+            setpoint=np.asarray(plan.setpoint[me], float),
+            spray_rate=float(plan.spray_rate[me]),
+            in_area=bool(plan.in_area[me]),
+            mode=int(plan.mode[me]),
+            p_total=float(p_total[me]),
+        )
+
+
+def _row(stats: CellStats, i: int) -> CellStats:
+    return CellStats(
+        mass=stats.mass[i : i + 1],
+        p_total=stats.p_total[i : i + 1],
+        mean_rho=stats.mean_rho[i : i + 1],
+        count=stats.count[i : i + 1],
+        centroid=stats.centroid[i : i + 1],
+    )
