@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 JOBS ?= auto
 OUT ?= out
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench venv clean mavproxy-test
 
 venv: $(STAMP)
 
@@ -21,6 +21,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(JOBS) tests
+
+# MAVProxy pulls in opencv, vtk and more (hundreds of MB), so its real-peer test has its own target.
+mavproxy-test: $(STAMP)
+	$(BIN)/python -m pip install --quiet '.[mavproxy]'
+	$(BIN)/python -m pytest tests/test_mock_tools.py -k mavproxy -rs
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks

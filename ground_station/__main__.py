@@ -1,5 +1,5 @@
-import sys
+from sprayswarm.process import hard_exit
 
 from .cli import main
 
-sys.exit(main())
+hard_exit(main())

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -165,6 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     sc = sub.add_parser("schema", help="print the mission JSON schema (config/schema.json)")
     sc.set_defaults(func=cmd_schema)
+    from .report import add_parser as add_report
+    add_report(sub)
+    from .keys import add_parser as _add_keys_parser
+    _add_keys_parser(sub)
+    from .dashboard.server import add_parsers
+    add_parsers(sub)
     return p
 
 
@@ -173,6 +180,11 @@ def main(argv: list[str] | None = None) -> int:
     a = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    def _terminate(signum, frame):  # SIGTERM ends a run as cleanly as Ctrl-C does
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         return a.func(a)
     except (ConfigError, UsageError) as e:

@@ -116,7 +116,12 @@ class _Inbox:
 
 
 class TrafficLog:
-    """Every Zenoh sample under the mission, one CSV line each: wall time, key, bytes, kind."""
+    """Every Zenoh sample under the mission, one CSV line each: wall time, key, bytes, kind,
+    vehicle id. The kind comes from the key layout (no decoding: this sees every sample)."""
+
+    KINDS = {"sensor": "SensorReading", "clock": "ClockTick", "uav_state": "UavState", "uav_cell": "UavCell",
+             "uav_status": "UavStatus", "uav_truth": "VehicleTruth", "ready": "Ready", "events": "Event",
+             "command": "Command", "config": "MissionConfig"}
 
     def __init__(self, path: Path):
         self.f = path.open("w", buffering=1 << 16)
@@ -125,17 +130,21 @@ class TrafficLog:
         self.t0 = time.monotonic()
 
     def __call__(self, sample):
-        data = sample.payload.to_bytes()
-        try:
-            msg = wire.decode(data)
-            kind = type(msg).__name__
-            vid = getattr(msg, "vehicle_id", "")
-            tick = getattr(msg, "tick", "")
-        except wire.WireError as e:
-            kind, vid, tick = f"invalid:{type(e).__name__}", "", ""
+        key = str(sample.key_expr)
+        n = len(sample.payload)
+        parts = key.split("/")
+        vid = ""
+        if len(parts) >= 5 and parts[2] == "uav":
+            vid = parts[3]
+            kind = self.KINDS.get("ready" if parts[4] == "ready" else f"uav_{parts[4]}", parts[4])
+        elif len(parts) >= 3:
+            kind = self.KINDS.get(parts[2], parts[2])
+        else:
+            kind = "?"
+        line = f"{time.monotonic() - self.t0:.6f},{key},{n},{kind},{vid},\n"
         with self.lock:
             if not self.f.closed:
-                self.f.write(f"{time.monotonic() - self.t0:.6f},{sample.key_expr},{len(data)},{kind},{vid},{tick}\n")
+                self.f.write(line)
 
     def close(self):
         with self.lock:
@@ -191,13 +200,15 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             if mock_ids:
                 sup.start("sim_bridge", ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
                                          "--clock", m.run.clock, "--zenoh", endpoint,
+                                         "--tlog-dir", str(out / "tlogs" / "mock"),
                                          "--vehicles", ",".join(map(str, mock_ids))])
             agents = []
             for v in m.vehicles:
+                # the agent's own MAVLink log (the MAVSDK backend cannot write one; its mock's log
+                # is in tlogs/mock/ then)
+                tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if v.backend == "pymavlink" else []
                 agents.append(sup.start(f"agent{v.id}", ["-m", "onboard", "--mission", m.name, "--router", endpoint,
-                                                         "--vehicle", str(v.id),
-                                                         "--tlog", str(out / "tlogs" / f"uav{v.id}.tlog"),
-                                                         *opts.extra_agent_args]))
+                                                         "--vehicle", str(v.id), *tlog, *opts.extra_agent_args]))
             ok = inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
                             opts.start_timeout_s, check=sup.check)
             if not ok:

@@ -92,8 +92,12 @@ class Agent:
         self.autopilot = autopilot
         self._sensor_subs: dict[int, object] = {}
         self._sub_center: np.ndarray | None = None
+        self._sub_lock = threading.Lock()
+        self._sub_queue: "queue.Queue[set[int] | None]" = queue.Queue()
+        self._sub_thread: threading.Thread | None = None
         self.seq = 0
         self._silent: set[int] = set()
+        self.mission_t = 0.0  # mission time of the last tick run
 
     # ------------------------------------------------------------------ zenoh
     def _decode(self, sample, expected):
@@ -129,20 +133,54 @@ class Agent:
             self.ticks.put(None)  # wake the loop
 
     def _update_sensor_subscriptions(self, scope, xy: np.ndarray) -> None:
-        """Subscribe to the sensors within r_s plus a look-ahead margin (several ticks at the
-        vehicle's top speed), so a sensor is subscribed well before it comes into range."""
-        margin = 3.0 * self.m.vehicle_model.max_speed_mps * self.period
+        """Keep subscribed the sensors within r_s plus a look-ahead margin (several ticks at top
+        speed), so a sensor is subscribed well before it comes into range. Declaring costs
+        ~0.3 ms a key, so the deltas are applied by a background thread, off the tick's path."""
+        speed = min(self.m.vehicle_model.max_speed_mps, self.params.max_speed_mps)
+        margin = max(6.0 * speed * self.period, 0.05 * self.params.r_s)
         if self._sub_center is not None and np.hypot(*(xy - self._sub_center)) < margin / 3.0:
             return
-        radius = self.params.r_s + margin
         d = np.hypot(*(self.sensor_xy - xy).T)
-        want = set(np.flatnonzero(d <= radius).tolist())
-        have = set(self._sensor_subs)
-        for sid in have - want:
-            scope.release(self._sensor_subs.pop(sid))
-        for sid in sorted(want - have):
-            self._sensor_subs[sid] = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+        want = set(np.flatnonzero(d <= self.params.r_s + margin).tolist())
         self._sub_center = xy.copy()
+        if self._sub_thread is None:  # first call: synchronous, before the mission starts
+            self._apply_subscriptions(scope, want)
+            self._sub_thread = threading.Thread(target=self._subscription_worker, args=(scope,),
+                                                name=f"subs-{self.vid}", daemon=True)
+            self._sub_thread.start()
+        else:
+            self._sub_queue.put(want)
+
+    def _apply_subscriptions(self, scope, want: set[int]) -> None:
+        with self._sub_lock:
+            have = set(self._sensor_subs)
+        for sid in sorted(want - have):
+            sub = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+            with self._sub_lock:
+                self._sensor_subs[sid] = sub
+        for sid in have - want:
+            with self._sub_lock:
+                sub = self._sensor_subs.pop(sid)
+            scope.release(sub)
+
+    def _subscription_worker(self, scope) -> None:
+        while not self.stop_evt.is_set():
+            try:
+                want = self._sub_queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            while not self._sub_queue.empty():  # only the latest target matters
+                want = self._sub_queue.get_nowait()
+            if want is None:
+                return
+            try:
+                self._apply_subscriptions(scope, want)
+            except Exception:  # noqa: BLE001 - keep the agent flying on a Zenoh hiccup
+                log.exception("sensor subscription update failed")
+
+    def subscribed(self) -> set[int]:
+        with self._sub_lock:
+            return set(self._sensor_subs)
 
     # ------------------------------------------------------------------ main
     def run(self) -> int:
@@ -163,8 +201,8 @@ class Agent:
             self._update_sensor_subscriptions(scope, start_xy)
 
             def event(severity, kind, text):
-                ev = wire.Event(t_s=0.0, source=f"agent{self.vid}", severity=severity, kind=kind, text=text,
-                                vehicle_id=self.vid)
+                ev = wire.Event(t_s=max(self.mission_t, 0.0), source=f"agent{self.vid}", severity=severity,
+                                kind=kind, text=text, vehicle_id=self.vid)
                 pub_event.put(wire.encode(ev))
 
             ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
@@ -182,6 +220,10 @@ class Agent:
                 event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
                 return self._mission_loop(scope, ap, pub_state, pub_cell, pub_status, pub_ready, event)
             finally:
+                self.stop_evt.set()
+                self._sub_queue.put(None)
+                if self._sub_thread is not None:
+                    self._sub_thread.join(timeout=5)
                 try:
                     ap.stop_spray()
                 except Exception:  # noqa: BLE001 - best effort on the way out
@@ -241,13 +283,14 @@ class Agent:
                             self.stop_evt.set()
                     except queue.Empty:
                         pass
-                if self.stop_evt.is_set() or t >= self.m.run.duration_s - 1e-9:
-                    break
+                if self.stop_evt.is_set():
+                    break  # the mission ends on the ground station's "end" tick (or a command)
                 k_expected += 1
             self._tick(scope, ap, k, t, pub_state, pub_cell, pub_status)
         return self._end(ap, event, "abort" if self.abort_reason else "end")
 
     def _tick(self, scope, ap, k, t, pub_state, pub_cell, pub_status):
+        self.mission_t = t
         perf = [time.perf_counter()]
         t_ms = int(round(t * 1000))
         if self.lockstep:
@@ -275,7 +318,11 @@ class Agent:
         other_xy = {v: np.array([s.east_m, s.north_m]) for v, s in states.items()}
         if self.lockstep:
             near = np.flatnonzero(np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s * (1 + 1e-9) + 1e-12)
-            expect = np.array([i for i in near if i not in self._silent and i in self._sensor_subs], dtype=np.int64)
+            subs = self.subscribed()
+            unsubscribed = [int(i) for i in near if i not in subs]
+            if unsubscribed:
+                log.warning("tick %d: sensors %s in range are not subscribed yet", k, unsubscribed)
+            expect = np.array([i for i in near if i not in self._silent and i in subs], dtype=np.int64)
             missing = self.know.wait_readings(expect, k, self.opts.wait_timeout_s)
             if missing.size:
                 log.warning("tick %d: no reading from sensors %s; continuing without them", k, missing.tolist())
@@ -283,7 +330,7 @@ class Agent:
         if log.isEnabledFor(logging.DEBUG):
             near = np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s
             log.debug("tick %d: %d of %d sensors in range have a reading (subscribed %d)", k,
-                      int(np.isfinite(values[near]).sum()), int(near.sum()), len(self._sensor_subs))
+                      int(np.isfinite(values[near]).sum()), int(near.sum()), len(self.subscribed()))
         cellres = self.brain.cell(xy, other_xy, values)
         row = cellres.stats_row
         cell_msg = wire.UavCell(vehicle_id=self.vid, tick=k, t_s=t, p_total=float(row.p_total[0]),

@@ -197,6 +197,8 @@ class MockAutopilot:
         self.prearm_delay_s = flavour.prearm_delay_s if prearm_delay_s is None else float(prearm_delay_s)
         self.faults = faults or Faults()
         self.truth_callback = truth_callback
+        self.truth_period_s = 0.05
+        self._next_truth = 0.0
         self._now = now
         self.counters: Counter[str] = Counter()
         self._warned: set[str] = set()
@@ -597,6 +599,11 @@ class MockAutopilot:
                     self.flavour.on_tick(self, self.clock_s())
                     self._announce()
                     self._telemetry(now)
+                    if self.clock != "lockstep" and now >= self._next_truth:
+                        # real-time: the true state at the physics rate's truth cadence
+                        self._next_truth = max(self._next_truth + self.truth_period_s, now - self.truth_period_s)
+                        self.tick += 1
+                        self._publish_truth()
                 self._flush_delayed(now)
             except Exception as e:  # noqa: BLE001
                 self.counters["tick_error"] += 1
@@ -666,15 +673,11 @@ class MockAutopilot:
             self.armed = False
             self.statustext("Landing detected, disarmed", mav.MAV_SEVERITY_INFO)
 
-    def _lockstep_step(self) -> None:
-        cmd = self._spray_cmd()
-        self.state, rate = vmodel.step(self.state, self.target_xy, np.array([cmd]), self.period_s, self.params_vehicle)
-        self.spray_rate_actual = float(rate[0])
-        self.tick += 1
+    def _publish_truth(self) -> None:
         if self.truth_callback is not None:
             p, v = self.state.pos[0], self.state.vel[0]
             truth = Truth(
-                vehicle_id=self.vehicle_id, tick=self.tick, t_s=self.mission_t,
+                vehicle_id=self.vehicle_id, tick=self.tick, t_s=self.clock_s(),
                 east_m=float(p[0]), north_m=float(p[1]), alt_m=float(self.alt_m),
                 vel_e=float(v[0]), vel_n=float(v[1]), spray_rate=self.spray_rate_actual,
                 tank_left=float(self.state.tank[0]), sprayed_total=float(self.state.sprayed[0]),
@@ -684,6 +687,13 @@ class MockAutopilot:
             except Exception:  # noqa: BLE001
                 self.counters["truth_callback_error"] += 1
                 log.exception("mock %d: truth callback failed", self.vehicle_id)
+
+    def _lockstep_step(self) -> None:
+        cmd = self._spray_cmd()
+        self.state, rate = vmodel.step(self.state, self.target_xy, np.array([cmd]), self.period_s, self.params_vehicle)
+        self.spray_rate_actual = float(rate[0])
+        self.tick += 1
+        self._publish_truth()
         for name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
             self._request(name)
 

@@ -544,8 +544,10 @@ def _describe(body: memoryview, err: msgspec.ValidationError) -> str:
     if cls is None:
         return f"message: unknown tag {_short(raw[0], 40)}, expected one of {sorted(TAGS)}"
     fields = cls.__struct_fields__
-    if len(raw) - 1 != len(fields):
-        return f"{cls.__name__}: expected {len(fields)} fields after the tag, got {len(raw) - 1}"
+    n_required = len(fields) - len(cls.__struct_defaults__)  # trailing defaults may be omitted
+    if not n_required <= len(raw) - 1 <= len(fields):
+        want = str(len(fields)) if n_required == len(fields) else f"{n_required} to {len(fields)}"
+        return f"{cls.__name__}: expected {want} fields after the tag, got {len(raw) - 1}"
     m = _AT.search(text)
     if m and m.group(1) is not None:
         idx = int(m.group(1)) - 1

@@ -181,7 +181,7 @@ def test_envelope_and_array_layout(msg: wire.WireMessage) -> None:
         if isinstance(expected, float) and math.isnan(expected):
             assert math.isnan(value)
         else:
-            assert value == expected, field
+            assert value == (list(expected) if isinstance(expected, tuple) else expected), field
 
 
 @settings(max_examples=100)
@@ -442,3 +442,12 @@ def test_parse_rejects(bad: str) -> None:
 def test_parse_checks_mission() -> None:
     with pytest.raises(ValueError, match="expected mission 'a'"):
         keys.parse(keys.clock("b"), mission="a")
+
+
+def test_trailing_default_fields_may_be_omitted() -> None:
+    """A third-party clock without the optional ``silent`` list still decodes (to empty)."""
+    import msgspec
+
+    data = wire.MAGIC + bytes([wire.PROTOCOL_VERSION]) + msgspec.msgpack.encode(
+        ["ClockTick", 3, 0.3, 0.1, "lockstep", "sense"])
+    assert wire.decode(data) == ClockTick(3, 0.3, 0.1, "lockstep", "sense", ())

@@ -1,0 +1,149 @@
+"""The distributed stack end to end: real subprocesses (mock autopilots, one agent per UAV),
+real Zenoh on loopback, real MAVLink over UDP.
+
+The central proof: in lockstep, ``run`` and ``sim`` on the same config agree on P(t) and on
+every UAV's trajectory within 1e-6 relative, so the agents really run the controller on
+distributed data (they have no access to the plume or to each other's internals).
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ground_station.mission_run import RunFailed, RunOptions, run_mission, with_free_ports
+from ground_station.outputs import load_run
+from ground_station.simulate import simulate
+from sprayswarm.config import load_mission
+
+REPO = Path(__file__).resolve().parent.parent
+PAPER = ["cvt", "consensus", "cvt_spray_limit", "consensus_spray_limit"]
+
+
+def _assert_agree(sim_res, run_res, rel=1e-6):
+    P_s, P_r = sim_res.mass, run_res.mass
+    assert P_s.shape == P_r.shape
+    np.testing.assert_allclose(run_res.mass_t, sim_res.mass_t, rtol=0, atol=1e-12)
+    assert np.abs(P_r - P_s).max() <= rel * np.abs(P_s).max(), np.abs(P_r - P_s).max()
+    pos_s = np.array([r.pos for r in sim_res.ticks])
+    pos_r = np.array([r.pos for r in run_res.ticks])
+    scale = max(sim_res.mission.domain.width_m, sim_res.mission.domain.height_m)
+    assert np.abs(pos_r - pos_s).max() <= rel * scale, np.abs(pos_r - pos_s).max()
+    np.testing.assert_allclose(run_res.spray_total, sim_res.spray_total, rtol=rel, atol=1e-9)
+
+
+def _no_children_left(out: Path):
+    ps = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    assert str(out) not in ps, f"processes of {out} still running:\n{ps}"
+
+
+@pytest.mark.parametrize("name", PAPER)
+def test_lockstep_run_agrees_with_sim(tmp_path, name):
+    m = with_free_ports(load_mission(REPO / "config/paper" / f"{name}.toml"))
+    run_res = run_mission(m, RunOptions(out=tmp_path))
+    _assert_agree(simulate(m), run_res)
+    _no_children_left(tmp_path)
+
+
+def test_mixed_flavours_and_mavsdk_backend_agree_with_sim(tmp_path):
+    """ArduPilot (PWM spray on a servo, GUIDED) and PX4 through the MAVSDK 4 backend, in the
+    global-int frame: the sim models the same quantization, so agreement stays this tight."""
+    m = load_mission(REPO / "config/paper/consensus.toml",
+                     ["run.duration_s=3.0", "run.setpoint_frame=global_int"])
+    vehicles = list(m.vehicles)
+    vehicles[0] = vehicles[0].model_copy(update={"flavour": "ardupilot"})
+    vehicles[2] = vehicles[2].model_copy(update={"backend": "mavsdk"})
+    m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
+    run_res = run_mission(m, RunOptions(out=tmp_path))
+    _assert_agree(simulate(m), run_res)
+
+
+def test_failed_and_noisy_sensors_agree_with_sim(tmp_path):
+    """Failed sensors never publish; every agent still gets exactly the readings sim uses."""
+    m = with_free_ports(load_mission(REPO / "config/examples/sensor_noise.toml", ["run.duration_s=3.0"]))
+    run_res = run_mission(m, RunOptions(out=tmp_path))
+    _assert_agree(simulate(m), run_res)
+
+
+def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--out", str(out),
+         "--auto-ports", "--quiet", "--set", "run.duration_s=1.5"],
+        capture_output=True, text=True, cwd=REPO, timeout=180,
+    )
+    assert r.returncode == 0, r.stderr
+    data = load_run(out)
+    assert data.vehicle_ids == [1, 2, 3, 4] and len(data.t) == 15
+    for f in ("summary.json", "timeseries.csv", "trajectories.png", "pollutant.png", "spray_rates.png",
+              "source_distance.png", "zenoh_traffic.csv", "mission.toml"):
+        assert (out / f).stat().st_size > 0, f
+    traffic = (out / "zenoh_traffic.csv").read_text().splitlines()
+    kinds = {line.split(",")[3] for line in traffic[1:]}
+    assert {"SensorReading", "ClockTick", "UavState", "UavCell", "UavStatus", "VehicleTruth"} <= kinds
+    mavlogdump = Path(sys.executable).parent / "mavlogdump.py"
+    for vid in data.vehicle_ids:
+        tlog = out / "tlogs" / f"uav{vid}.tlog"
+        d = subprocess.run([sys.executable, str(mavlogdump), "--types", "HEARTBEAT,GLOBAL_POSITION_INT", str(tlog)],
+                           capture_output=True, text=True, timeout=60)
+        assert d.returncode == 0, d.stderr
+        assert "HEARTBEAT" in d.stdout and "GLOBAL_POSITION_INT" in d.stdout
+    _no_children_left(out)
+
+
+def test_realtime_run_completes(tmp_path):
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml",
+                                     ["run.clock=realtime", "run.duration_s=2.0"]))
+    res = run_mission(m, RunOptions(out=tmp_path))
+    s = res.summary()
+    assert len(res.ticks) == 20 and s["mass_balance_error"] < 1e-10
+    # UAV 3 starts nearest the source and has moved toward it
+    assert np.linalg.norm(res.final_pos[2] - [0.8, 0.2]) < np.linalg.norm(np.array([0.66, 0.33]) - [0.8, 0.2])
+
+
+def test_crashed_agent_is_reported_and_the_run_ends_cleanly(tmp_path):
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=60.0"]))
+    killed = {}
+
+    def progress(rec):
+        if rec.tick == 5 and not killed:
+            ps = subprocess.run(["pgrep", "-f", f"onboard --mission {m.name} --router {m.run.router_listen[0]} "
+                                               "--vehicle 2"], capture_output=True, text=True).stdout.split()
+            assert ps, "agent 2 not found"
+            os.kill(int(ps[0]), signal.SIGKILL)
+            killed["t"] = time.monotonic()
+
+    with pytest.raises(RunFailed, match="agent2 exited with code -9"):
+        run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
+    assert time.monotonic() - killed["t"] < 15
+    _no_children_left(tmp_path)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_run_interrupted_cleans_up_every_child(tmp_path, sig):
+    out = tmp_path / "run"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--out", str(out),
+         "--auto-ports", "--quiet", "--set", "run.duration_s=600"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:  # wait until the mission is flying
+            if (out / "zenoh_traffic.csv").exists() and "ClockTick" in (out / "zenoh_traffic.csv").read_text():
+                break
+            time.sleep(0.5)
+        p.send_signal(sig)
+        rc = p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert rc != 0
+    assert "Traceback" not in p.stderr.read()
+    time.sleep(0.5)
+    _no_children_left(out)
