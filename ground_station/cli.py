@@ -95,16 +95,21 @@ def cmd_demo(a) -> int:
     return 0
 
 
-def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True) -> dict:
+def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True,
+                    security=None, dashboard_port=None, arm=False) -> dict:
     from .mission_run import RunOptions, run_mission, with_free_ports
     from .outputs import from_sim_result, write_run
 
     mission = load_mission(config, overrides)
+    real = [f"{v.id} ({v.connection})" for v in mission.vehicles if v.connection != "mock"]
+    if real and not arm:
+        raise UsageError(f"{config}: vehicles {', '.join(real)} are real autopilots: pass --arm to confirm arming")
     if auto_ports:
         mission = with_free_ports(mission)
     n_ticks = int(mission.run.duration_s / mission.control.period_s + 1e-9)
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
-        res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1)))
+        res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
+                                              security_dir=security, dashboard_port=dashboard_port, arm=arm))
     data = from_sim_result(res)
     data.summary["config"] = str(config)
     data.summary["mode"] = f"run/{mission.run.clock}"
@@ -116,13 +121,50 @@ def cmd_run(a) -> int:
     from .mission_run import RunFailed
 
     try:
-        s = run_distributed(a.config, a.out, a.set, a.quiet, a.auto_ports)
+        s = run_distributed(a.config, a.out, a.set, a.quiet, a.auto_ports, security=a.security,
+                            dashboard_port=a.dashboard_port, arm=a.arm)
     except RunFailed as e:
         print(f"error: run failed: {e}", file=sys.stderr)
         return 1
     print(f"{s['mission']} (distributed, {s['mode']}): P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, "
           f"P_final={s['P_final']:.4f}, spray={', '.join(f'{x:.2f}' for x in s['spray_total'])}")
+    if s.get("aborted"):
+        print(f"mission aborted by the operator: {s['aborted']}")
     print(f"wrote {a.out}/summary.json, timeseries.csv, figures, tlogs/ and zenoh_traffic.csv")
+    return 0
+
+
+def cmd_abort(a) -> int:
+    """Tell every agent of a live mission to stop spraying and return to launch."""
+    import time
+
+    from sprayswarm import keys, wire
+    from sprayswarm.zenoh_conf import client_config, open_session
+
+    if a.config:
+        mission = load_mission(a.config)
+        name, router = mission.name, a.router or [e.replace("0.0.0.0", "127.0.0.1") for e in mission.run.router_listen]
+    else:
+        if not (a.mission and a.router):
+            raise UsageError("abort: give CONFIG, or --mission NAME and --router ENDPOINT")
+        name, router = a.mission, a.router
+    tls = None
+    if a.security:
+        from sprayswarm.security import load_bundle, tls_endpoints
+
+        tls = load_bundle(a.security).client_tls("ground-station")
+        router = tls_endpoints(router)
+    msg = wire.encode(wire.Command(kind="abort", t_s=0.0, reason=a.reason))
+    try:
+        with open_session(client_config(router, tls=tls)) as scope:
+            pub = scope.publisher(keys.command(name))
+            for _ in range(a.repeat):  # a few copies: a lossy field link must not swallow it
+                pub.put(msg)
+                time.sleep(0.1)
+    except Exception as e:  # noqa: BLE001 - zenoh raises its own error type for an unreachable router
+        print(f"error: abort: cannot reach the mission router {router}: {e}", file=sys.stderr)
+        return 1
+    print(f"abort sent to mission {name!r}: every vehicle stops spraying and returns to launch")
     return 0
 
 
@@ -162,7 +204,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE")
     r.add_argument("--auto-ports", action="store_true", help="use free loopback ports (router and mocks)")
     r.add_argument("--quiet", action="store_true")
+    r.add_argument("--security", type=Path, help="mission security bundle (keys): mTLS + ACL + MAVLink signing")
+    r.add_argument("--dashboard-port", type=int, help="serve the live dashboard on this port (0 = any)")
+    r.add_argument("--arm", action="store_true", help="confirm arming; required when any vehicle is real")
     r.set_defaults(func=cmd_run)
+
+    ab = sub.add_parser("abort", help="every vehicle of a live mission stops spraying and returns to launch")
+    ab.add_argument("config", nargs="?", type=Path)
+    ab.add_argument("--mission", help="mission name (instead of CONFIG)")
+    ab.add_argument("--router", action="append", help="router endpoint (default: the mission's)")
+    ab.add_argument("--reason", default="operator abort")
+    ab.add_argument("--security", type=Path, help="security bundle (publishes as the ground station)")
+    ab.add_argument("--repeat", type=int, default=3, help=argparse.SUPPRESS)
+    ab.set_defaults(func=cmd_abort)
 
     sc = sub.add_parser("schema", help="print the mission JSON schema (config/schema.json)")
     sc.set_defaults(func=cmd_schema)

@@ -28,7 +28,7 @@ import numpy as np
 
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission, mission_to_toml
-from sprayswarm.zenoh_conf import free_tcp_port, open_session, router_config
+from sprayswarm.zenoh_conf import open_session, router_config
 
 from . import scenario
 from .plume import Plume
@@ -52,21 +52,35 @@ class RunOptions:
     start_timeout_s: float = 120.0
     progress: object = None
     extra_agent_args: list[str] = field(default_factory=list)
-
-
-def _free_udp_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    security_dir: Path | None = None
+    """A bundle from ``python -m ground_station keys``: mTLS router with the ACL, signed MAVLink."""
+    dashboard_port: int | None = None
+    """Serve the live dashboard on this port during the run (0 = any free port)."""
+    arm: bool = False
+    """The operator's confirmation that real autopilots may arm."""
+    on_dashboard: object = None
 
 
 def with_free_ports(m: Mission) -> Mission:
-    """The same mission on free loopback ports (router and every mock), for tests."""
-    vehicles = [v.model_copy(update={"mavlink_port": _free_udp_port()}) if v.connection == "mock" else v
-                for v in m.vehicles]
-    run = m.run.model_copy(update={"router_listen": [f"tcp/127.0.0.1:{free_tcp_port()}"]})
+    """The same mission on free loopback ports (router and every mock), for tests.
+
+    Every socket stays bound until all ports are chosen, so no two vehicles get the same one."""
+    import socket
+
+    held = []
+    try:
+        def grab(kind) -> int:
+            sock = socket.socket(socket.AF_INET, kind)
+            sock.bind(("127.0.0.1", 0))
+            held.append(sock)
+            return sock.getsockname()[1]
+
+        vehicles = [v.model_copy(update={"mavlink_port": grab(socket.SOCK_DGRAM)}) if v.connection == "mock" else v
+                    for v in m.vehicles]
+        run = m.run.model_copy(update={"router_listen": [f"tcp/127.0.0.1:{grab(socket.SOCK_STREAM)}"]})
+    finally:
+        for sock in held:
+            sock.close()
     return m.model_copy(update={"vehicles": vehicles, "run": run})
 
 
@@ -80,6 +94,10 @@ class _Inbox:
         self.status: dict[int, wire.UavStatus] = {}
         self.ready: dict[int, set[str]] = {}
         self.events: list[wire.Event] = []
+        self.state: dict[int, wire.UavState] = {}
+        self.aborted: str | None = None
+        self.sense_wall: dict[int, float] = {}  # tick → wall time its sensor readings went out
+        self.latency_s: list[float] = []  # sensor-to-setpoint: readings out → agent's UavStatus in
         self.drops = wire.DropCounter()
 
     def put_truth(self, m: wire.VehicleTruth):
@@ -87,6 +105,26 @@ class _Inbox:
             old = self.truth.get(m.vehicle_id)
             if old is None or m.t_s >= old.t_s:
                 self.truth[m.vehicle_id] = m
+            self.cond.notify_all()
+
+    def put_command(self, m: wire.Command):
+        with self.cond:
+            if m.kind == "abort" and self.aborted is None:
+                self.aborted = m.reason or "abort"
+                log.warning("mission aborted by the operator: %s", self.aborted)
+            self.cond.notify_all()
+
+    def put_state(self, m: wire.UavState):
+        with self.cond:
+            self.state[m.vehicle_id] = m
+
+    def put_status(self, m: wire.UavStatus):
+        now = time.monotonic()
+        with self.cond:
+            self.status[m.vehicle_id] = m
+            sent = self.sense_wall.get(m.tick)
+            if sent is not None:
+                self.latency_s.append(now - sent)
             self.cond.notify_all()
 
     def put_cell(self, m: wire.UavCell):
@@ -155,10 +193,27 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "tlogs").mkdir(exist_ok=True)
+    real = [v for v in m.vehicles if v.connection != "mock"]
+    if real and not opts.arm:
+        raise RunFailed(f"vehicles {[v.id for v in real]} are real autopilots "
+                        f"({', '.join(v.connection for v in real)}): pass --arm to confirm arming")
+    bundle = None
+    listen = list(m.run.router_listen)
+    router_tls = acl = None
+    if opts.security_dir is not None:
+        from sprayswarm.security import load_bundle, tls_endpoints
+
+        bundle = load_bundle(opts.security_dir)
+        listen = tls_endpoints(listen)
+        router_tls, acl = bundle.router_tls(), bundle.acl(m.name)
+        # every vehicle signs MAVLink with its own key (mocks enforce it)
+        m = m.model_copy(update={"vehicles": [
+            v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))}) for v in m.vehicles]})
+        m = m.model_copy(update={"run": m.run.model_copy(update={"router_listen": listen})})
     mission_toml = mission_to_toml(m)
     (out / "mission.toml").write_text(mission_toml)
     lockstep = m.run.clock == "lockstep"
-    endpoint = m.run.router_listen[0]
+    endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
     inbox = _Inbox()
     ids = m.vehicle_ids
     mock_ids = [v.id for v in m.vehicles if v.connection == "mock"]
@@ -175,12 +230,14 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     def on_event(ev: wire.Event):
         with inbox.cond:
             inbox.events.append(ev)
+        if ev.kind == "preflight" and not opts.quiet:
+            print(ev.text, file=sys.stderr, flush=True)  # each vehicle's pre-flight checklist
         if ev.severity in ("error", "critical"):
             log.warning("event from %s: %s", ev.source, ev.text)
 
     sup = Supervisor(out / "logs")
     try:
-        with open_session(router_config(m.run.router_listen)) as scope:
+        with open_session(router_config(listen, tls=router_tls, acl=acl)) as scope:
             cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
 
             def serve_config(query):
@@ -189,26 +246,40 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             scope.queryable(keys.config(m.name), serve_config)
             scope.subscriber(keys.uav_all(m.name, "truth"), on(wire.VehicleTruth, inbox.put_truth))
             scope.subscriber(keys.uav_all(m.name, "cell"), on(wire.UavCell, inbox.put_cell))
-            scope.subscriber(keys.uav_all(m.name, "status"),
-                             on(wire.UavStatus, lambda s: inbox.status.__setitem__(s.vehicle_id, s)))
+            scope.subscriber(keys.uav_all(m.name, "status"), on(wire.UavStatus, inbox.put_status))
             scope.subscriber(keys.uav_all(m.name, "ready"), on(wire.Ready, inbox.put_ready))
             scope.subscriber(keys.events(m.name), on(wire.Event, on_event))
             scope.subscriber(keys.mission_all(m.name), traffic)
+            scope.subscriber(keys.command(m.name), on(wire.Command, inbox.put_command))
+            if len(mock_ids) < len(ids):  # real vehicles: the plume takes their position from telemetry
+                scope.subscriber(keys.uav_all(m.name, "state"), on(wire.UavState, inbox.put_state))
             pub_clock = scope.publisher(keys.clock(m.name))
+            sec = ["--security", str(opts.security_dir)] if bundle is not None else []
+            if opts.dashboard_port is not None:
+                from .dashboard.server import start_dashboard
+
+                dash = start_dashboard(m, [endpoint.replace("0.0.0.0", "127.0.0.1")], opts.dashboard_port,
+                                       tls=bundle.client_tls("monitor") if bundle else None)
+                scope.own(dash)  # closed with the session scope
+                print(f"dashboard: {dash.url}", file=sys.stderr, flush=True)
+                if opts.on_dashboard:
+                    opts.on_dashboard(dash.url)
 
             # children: the mock autopilots, then one agent per UAV
             if mock_ids:
                 sup.start("sim_bridge", ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
                                          "--clock", m.run.clock, "--zenoh", endpoint,
-                                         "--tlog-dir", str(out / "tlogs" / "mock"),
+                                         "--tlog-dir", str(out / "tlogs" / "mock"), *sec,
                                          "--vehicles", ",".join(map(str, mock_ids))])
             agents = []
             for v in m.vehicles:
                 # the agent's own MAVLink log (the MAVSDK backend cannot write one; its mock's log
                 # is in tlogs/mock/ then)
                 tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if v.backend == "pymavlink" else []
+                arm = ["--arm"] if v.connection != "mock" else []
                 agents.append(sup.start(f"agent{v.id}", ["-m", "onboard", "--mission", m.name, "--router", endpoint,
-                                                         "--vehicle", str(v.id), *tlog, *opts.extra_agent_args]))
+                                                         "--vehicle", str(v.id), *tlog, *arm, *sec,
+                                                         *opts.extra_agent_args]))
             ok = inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
                             opts.start_timeout_s, check=sup.check)
             if not ok:
@@ -233,13 +304,31 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                     raise RunFailed(f"{c.name} exited with code {c.proc.returncode}: {c.stderr_tail()}")
             result.extra["events"] = [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind,
                                            text=e.text, vehicle_id=e.vehicle_id) for e in inbox.events]
-            result.extra["dropped_messages"] = inbox.drops.snapshot() if hasattr(inbox.drops, "snapshot") else {}
+            result.extra["dropped_messages"] = inbox.drops.as_dict()
+            if inbox.aborted:
+                result.extra["aborted"] = inbox.aborted
+            lat = np.asarray(inbox.latency_s) * 1e3
+            result.extra["sensor_to_setpoint_ms"] = (
+                {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "n": int(lat.size)}
+                if lat.size else {})
             return result
     except ChildFailed as e:
         raise RunFailed(str(e)) from None
     finally:
         sup.close()
         traffic.close()
+
+
+def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
+    """A real vehicle's position (its agent's telemetry) and commanded spray, as a truth."""
+    st, status = inbox.state.get(vid), inbox.status.get(vid)
+    if st is None:
+        return None
+    rate = status.spray_rate if status is not None else 0.0
+    return wire.VehicleTruth(vehicle_id=vid, tick=st.tick, t_s=st.t_s, east_m=st.east_m, north_m=st.north_m,
+                             alt_m=st.alt_m, vel_east_mps=st.vel_east_mps, vel_north_mps=st.vel_north_mps,
+                             spray_rate=rate, tank_left=status.tank_left if status is not None else math.inf,
+                             sprayed_total=sprayed + rate * dt)
 
 
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock) -> SimResult:
@@ -253,6 +342,11 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                   footprint_radius_m=m.spray.footprint_radius_m, footprint_kind=m.spray.footprint)
     mesh = scenario.build_sensor_mesh(m, rng)
     ids = m.vehicle_ids
+    mock_set = {v.id for v in m.vehicles if v.connection == "mock"}
+
+    def check():  # after an abort, agents leaving early is what should happen
+        if inbox.aborted is None:
+            sup.check()
     n = len(ids)
     lockstep = m.run.clock == "lockstep"
     pubs = {sid: scope.publisher(keys.sensor(m.name, sid)) for sid in range(len(mesh.positions))}
@@ -279,22 +373,30 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             pubs[sid].put(wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
                                                          value=float(val), t_s=t, tick=k, seq=seq)))
             seq += 1
+        with inbox.cond:
+            inbox.sense_wall[k] = time.monotonic()
         silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
         pub_clock.put(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
                                                  silent=silent)))
         t_next = (k + 1) * dt
+        if inbox.aborted:
+            break
         if lockstep:
-            ok = inbox.wait(lambda: all(v in inbox.truth and inbox.truth[v].t_s >= t_next - 1e-9 for v in ids),
-                            opts.tick_timeout_s, check=sup.check)
+            ok = inbox.wait(lambda: inbox.aborted is not None
+                            or all(v in inbox.truth and inbox.truth[v].t_s >= t_next - 1e-9 for v in ids),
+                            opts.tick_timeout_s, check=check)
+            if inbox.aborted:
+                break
             if not ok:
                 missing = [v for v in ids if v not in inbox.truth or inbox.truth[v].t_s < t_next - 1e-9]
                 raise RunFailed(f"tick {k}: no vehicle truth from {missing} within {opts.tick_timeout_s:.0f} s")
         else:
-            sup.check()
+            check()
             while time.monotonic() < wall0 + t_next:
                 time.sleep(min(0.005, max(0.0, wall0 + t_next - time.monotonic())))
         with inbox.cond:
-            truths = [inbox.truth.get(v) for v in ids]
+            truths = [inbox.truth.get(v) if v in mock_set else _from_telemetry(inbox, v, sprayed[j], dt)
+                      for j, v in enumerate(ids)]
         new_pos = np.array([[tr.east_m, tr.north_m] if tr else pos[j] for j, tr in enumerate(truths)])
         rate = np.array([tr.spray_rate if tr else 0.0 for tr in truths])
         cum = np.array([tr.sprayed_total if tr else sprayed[j] for j, tr in enumerate(truths)])
@@ -324,5 +426,5 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         mission=m, ticks=ticks, mass_t=np.asarray(mass_t), mass=np.asarray(mass), final_pos=pos,
         final_rho=plume.rho.copy(), peak_rho=peak_rho, spray_total=sprayed, spray_wasted=wasted_tot,
         neutralized=removed_tot, injected=float(plume.ledger.injected), max_balance_error=max_err,
-        t_final=n_ticks * dt, source_track=scenario.SourceTrack(tuple(sources)),
+        t_final=len(ticks) * dt, source_track=scenario.SourceTrack(tuple(sources)),
     )

@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vehicle", type=int, required=True, help="this UAV's vehicle id")
     p.add_argument("--mavlink", help="autopilot URL (default: the vehicle's connection / mock port)")
     p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) here")
+    p.add_argument("--arm", action="store_true", help="confirm arming a real autopilot (required for real vehicles)")
+    p.add_argument("--security", help="mission security bundle (python -m ground_station keys): mTLS + signing")
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
@@ -39,7 +41,15 @@ def main(argv: list[str] | None = None) -> int:
 
     # SIGTERM → the same clean shutdown as Ctrl-C
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    tls = None
     try:
+        if a.security:
+            from sprayswarm.security import load_bundle, tls_endpoints
+
+            bundle = load_bundle(a.security)
+            tls = bundle.client_tls(a.vehicle)
+            if a.router:
+                a.router = tls_endpoints(a.router)
         if a.config:
             mission = load_mission(a.config)
             router = a.router or [e.replace("0.0.0.0", "127.0.0.1") for e in mission.run.router_listen]
@@ -48,14 +58,22 @@ def main(argv: list[str] | None = None) -> int:
                 print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
                 return EXIT_USAGE
             router = a.router
-            mission = fetch_mission(router, a.mission)
+            mission = fetch_mission(router, a.mission, tls=tls)
+        if a.security:  # the vehicle signs MAVLink with its key from the bundle
+            vehicles = [v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))})
+                        if v.id == a.vehicle else v for v in mission.vehicles]
+            mission = mission.model_copy(update={"vehicles": vehicles})
         if a.vehicle not in mission.vehicle_ids:
             print(f"error: vehicle {a.vehicle} is not in mission {mission.name!r} "
                   f"(vehicles {mission.vehicle_ids})", file=sys.stderr)
             return EXIT_USAGE
-        agent = Agent(mission, a.vehicle, AgentOptions(router=router, mavlink_url=a.mavlink, tlog_path=a.tlog))
+        agent = Agent(mission, a.vehicle, AgentOptions(router=router, mavlink_url=a.mavlink, tlog_path=a.tlog,
+                                                       arm_confirmed=a.arm, tls=tls))
         return agent.run()
     except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except ValueError as e:  # SecurityError, bad keys and the like: a user error
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except (AutopilotError, TimeoutError) as e:

@@ -30,6 +30,8 @@ from sprayswarm.config import Mission, load_mission_text
 from sprayswarm.zenoh_conf import client_config, open_session
 
 from .brain import Brain, Knowledge
+from .autopilot.base import AutopilotTimeout, PreflightFailed
+from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +47,8 @@ class AgentOptions:
     """Lockstep: longest wait for a tick's messages before degrading."""
     start_timeout_s: float = 300.0
     tls: object | None = None
+    arm_confirmed: bool = False
+    """Real autopilots arm only with the operator's explicit confirmation (--arm)."""
 
 
 def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None) -> Mission:
@@ -98,6 +102,10 @@ class Agent:
         self.seq = 0
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
+        self.last_clock_rx_s = time.monotonic()
+        self.failsafe_active: tuple[str, str] | None = None
+        self.failsafe_kind = ""
+        self.fence_clips = 0
 
     # ------------------------------------------------------------------ zenoh
     def _decode(self, sample, expected):
@@ -215,7 +223,23 @@ class Agent:
                               "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2})
                 ap.wait_ready(self.m.run.autopilot_timeout_s)
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
-                ap.preflight(self.alt_m, tuple(start_xy), stream_setpoint=True)
+                try:  # a position report, for the geofence check
+                    tel = ap.wait_telemetry_after(0, self.m.run.autopilot_timeout_s)
+                except AutopilotTimeout:
+                    tel = ap.telemetry()
+                checks = preflight_checks(tel, self.m, self.veh, start_xy)
+                text = format_checklist(self.vid, checks)
+                print(text, flush=True)
+                failed = [c for c in checks if not c.ok]
+                event("error" if failed else "info", "preflight", text)
+                if failed:
+                    raise PreflightFailed(f"vehicle {self.vid}: pre-flight check failed: "
+                                          + "; ".join(f"{c.name} ({c.detail})" for c in failed))
+                if self.veh.connection != "mock" and not self.opts.arm_confirmed:
+                    raise PreflightFailed(f"vehicle {self.vid} is a real autopilot ({self.veh.connection}): "
+                                          "pass --arm to confirm arming")
+                hold_xy = start_xy if self.veh.connection == "mock" else np.asarray(ap.telemetry().position_xy_m)
+                ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True)
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
                 event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
                 return self._mission_loop(scope, ap, pub_state, pub_cell, pub_status, pub_ready, event)
@@ -257,37 +281,71 @@ class Agent:
                 if ms is not None and ms < 1000 * self.period:
                     break
                 time.sleep(0.005)
-        wall0 = time.monotonic()
-        k_expected = 0
+        self.last_clock_rx_s = time.monotonic()
         while not self.stop_evt.is_set():
-            if self.lockstep:
-                tick = self._wait_tick(self.opts.wait_timeout_s * 3)
-                if tick is None:
-                    if self.stop_evt.is_set():
-                        break
-                    raise TimeoutError(f"vehicle {self.vid}: no clock tick for {self.opts.wait_timeout_s * 3:.0f} s")
+            tick = self._wait_tick(0.1)  # short, so the failsafe watchdog runs while starved
+            if tick is not None:
+                self.last_clock_rx_s = time.monotonic()
                 if tick.phase == "end":
                     break
-                if tick.phase != "sense":
-                    continue
-                k, t = tick.tick, tick.t_s
+                if not self.lockstep:  # real time: late data is late, run only the newest tick
+                    while tick.phase == "sense":
+                        try:
+                            newer = self.ticks.get_nowait()
+                        except queue.Empty:
+                            break
+                        if newer is None or newer.phase != "sense":
+                            self.ticks.put(newer)
+                            break
+                        tick = newer
+            fs = self._check_failsafe(ap)
+            if fs.kind:
+                self._enter_failsafe(ap, fs, event)
+                if fs.action == "rtl" and fs.kind in ("abort", "link_lost"):
+                    return self._end(ap, event, fs.kind)
+            if tick is not None and tick.phase == "sense":
                 self._silent = set(tick.silent)
-            else:
-                k = k_expected
-                t = k * self.period
-                target = wall0 + t
-                while time.monotonic() < target and not self.stop_evt.is_set():
-                    try:
-                        tk = self.ticks.get(timeout=max(0.0, target - time.monotonic()))
-                        if tk is not None and tk.phase == "end":
-                            self.stop_evt.set()
-                    except queue.Empty:
-                        pass
-                if self.stop_evt.is_set():
-                    break  # the mission ends on the ground station's "end" tick (or a command)
-                k_expected += 1
-            self._tick(scope, ap, k, t, pub_state, pub_cell, pub_status)
-        return self._end(ap, event, "abort" if self.abort_reason else "end")
+                self._tick(scope, ap, tick.tick, tick.t_s, pub_state, pub_cell, pub_status)
+        if self.stop_evt.is_set() and self.abort_reason:
+            self._enter_failsafe(ap, Failsafe("abort", "rtl", self.abort_reason), event)
+            return self._end(ap, event, "abort")
+        return self._end(ap, event, "end")
+
+    def _check_failsafe(self, ap) -> Failsafe:
+        now = time.monotonic()
+        others = [t for v, t in self.know.state_rx_s.items() if v != self.vid]
+        last_nb = max(others) if others else (self.last_clock_rx_s if len(self.m.vehicles) > 1 else None)
+        return failsafe(
+            now_s=now,
+            last_clock_rx_s=self.last_clock_rx_s,
+            last_neighbour_rx_s=last_nb,
+            link_timeout_s=self.m.run.link_timeout_s,
+            battery_pct=ap.telemetry().battery_pct,
+            battery_low_pct=self.m.run.battery_low_pct,
+            tank_left=self.tank_left(),
+            aborted=self.abort_reason,
+        )
+
+    def _enter_failsafe(self, ap, fs: Failsafe, event) -> None:
+        """Stop spraying (always first), then hold or return to launch; once per escalation."""
+        key = (fs.kind, fs.action)
+        if key == self.failsafe_active:
+            return
+        self.failsafe_active = key
+        self.failsafe_kind = fs.kind
+        log.warning("failsafe %s: %s → stop spraying, %s", fs.kind, fs.reason, fs.action, extra={"vehicle": self.vid})
+        for step in (ap.stop_spray, ap.hold if fs.action == "hold" else ap.rtl):
+            try:
+                step()
+            except Exception as e:  # noqa: BLE001 - keep trying the rest of the failsafe
+                log.error("failsafe step %s failed: %s", step.__name__, e)
+        try:
+            event("critical", "failsafe", f"vehicle {self.vid}: {fs.kind}: {fs.reason}; spray stopped, {fs.action}")
+        except Exception:  # noqa: BLE001 - the link may be what failed
+            log.debug("failsafe event not published", exc_info=True)
+
+    def tank_left(self) -> float:
+        return max(self.veh.tank_capacity - self.sprayed, 0.0)
 
     def _tick(self, scope, ap, k, t, pub_state, pub_cell, pub_status):
         self.mission_t = t
@@ -347,18 +405,23 @@ class Agent:
                  if (c.tick == k if self.lockstep else now - self.know.cell_rx_s[v] <= max_age)}
         perf.append(time.perf_counter())
         plan = self.brain.plan(xy, vel, cellres, self.sprayed, states, cells)
-        spray = linkmodel.roundtrip_spray(plan.spray_rate, self.veh.flavour, self.m.spray, self.pump_max)
+        rate = 0.0 if self.failsafe_kind else plan.spray_rate
+        setpoint, clipped = fence(xy if self.failsafe_kind else plan.setpoint, self.m)
+        if clipped:
+            self.fence_clips += 1
+            log.warning("tick %d: setpoint %s outside the geofence, clipped", k, plan.setpoint.tolist())
+        spray = linkmodel.roundtrip_spray(rate, self.veh.flavour, self.m.spray, self.pump_max)
         perf.append(time.perf_counter())
-        ap.set_spray(plan.spray_rate)
+        ap.set_spray(rate)
         perf.append(time.perf_counter())
-        ap.send_setpoint((float(plan.setpoint[0]), float(plan.setpoint[1])), self.alt_m, time_boot_ms=t_ms)
+        ap.send_setpoint((float(setpoint[0]), float(setpoint[1])), self.alt_m, time_boot_ms=t_ms)
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period
         status = wire.UavStatus(vehicle_id=self.vid, tick=k, t_s=t, mode=tel.mode, armed=tel.armed,
                                 battery_pct=float(tel.battery_pct if tel.battery_pct is not None else -1.0),
-                                spray_rate=float(spray), tank_left=float(max(self.veh.tank_capacity - self.sprayed, 0.0)),
-                                setpoint_east_m=float(plan.setpoint[0]), setpoint_north_m=float(plan.setpoint[1]),
-                                controller_mode=plan.mode, link_age_s=self.link_age_s(), failsafe="")
+                                spray_rate=float(spray), tank_left=float(self.tank_left()),
+                                setpoint_east_m=float(setpoint[0]), setpoint_north_m=float(setpoint[1]),
+                                controller_mode=plan.mode, link_age_s=self.link_age_s(), failsafe=self.failsafe_kind)
         pub_status.put(wire.encode(status))
         self._update_sensor_subscriptions(scope, xy)
         if log.isEnabledFor(logging.DEBUG):
@@ -372,10 +435,19 @@ class Agent:
 
     def _end(self, ap, event, why: str) -> int:
         ap.stop_spray()
-        if self.m.run.end_action == "rtl" or why == "abort":
+        if self.failsafe_active and self.failsafe_active[1] == "rtl":
+            want = ap.flavour.rtl_mode  # already returning to launch
+        elif self.m.run.end_action == "rtl" or why != "end":
             ap.rtl()
+            want = ap.flavour.rtl_mode
         else:
             ap.land()
+            want = ap.flavour.land_mode
+        deadline = time.monotonic() + 3.0  # see the autopilot's heartbeat confirm the mode
+        while ap.telemetry().mode != want and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if ap.telemetry().mode != want:
+            log.warning("autopilot still reports %s, expected %s", ap.telemetry().mode, want)
         event("info" if why == "end" else "warning", "mission_end",
               f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; spray stopped")
         return 0

@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vehicles", type=_ids, help="only these vehicle ids, e.g. 1,2")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE", help="config override")
     ap.add_argument("--log-level", default="WARNING")
+    ap.add_argument("--security", metavar="DIR", help="mission security bundle: mTLS as 'sim-bridge'")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -35,7 +36,15 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         mission = load_mission(args.config, args.set)
-        bridge = Bridge(mission, clock=args.clock, vehicles=args.vehicles, tlog_dir=args.tlog_dir, zenoh_endpoint=args.zenoh)
+        tls = None
+        if args.security:
+            from sprayswarm.security import load_bundle, tls_endpoints
+
+            tls = load_bundle(args.security).client_tls("sim-bridge")
+            if args.zenoh:
+                args.zenoh = tls_endpoints([args.zenoh])[0]
+        bridge = Bridge(mission, clock=args.clock, vehicles=args.vehicles, tlog_dir=args.tlog_dir,
+                        zenoh_endpoint=args.zenoh, tls=tls)
         bridge.start()
     except (ConfigError, BridgeError, SigningKeyError, ValueError) as e:
         print(f"sim_bridge: error: {e}", file=sys.stderr)

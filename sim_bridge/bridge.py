@@ -36,7 +36,9 @@ class Bridge:
         tlog_dir: str | Path | None = None,
         zenoh_endpoint: str | None = None,
         physics_rate_hz: float = 50.0,
+        tls=None,
     ):
+        self.tls = tls
         self.mission = mission
         self.clock = clock or mission.run.clock
         ids = [v.id for v in mission.vehicles if v.connection == "mock"]
@@ -67,7 +69,7 @@ class Bridge:
         from sprayswarm import keys
         from sprayswarm.zenoh_conf import client_config
 
-        self._session = zenoh.open(client_config([self.zenoh_endpoint]))
+        self._session = zenoh.open(client_config([self.zenoh_endpoint], tls=self.tls))
         for vid in self.ids:
             self._pubs[vid] = self._session.declare_publisher(keys.uav_truth(self.mission.name, vid))
         self._sub = self._session.declare_subscriber(keys.clock(self.mission.name), self._on_clock)

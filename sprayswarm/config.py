@@ -198,6 +198,8 @@ class Run(_Model):
     end_action: Literal["land", "rtl"] = Field("land", description="What vehicles do at the end of the mission.")
     link_timeout_s: PosFloat = Field(3.0, description="Agent failsafe: Zenoh link silence before hold then RTL, s.")
     autopilot_timeout_s: PosFloat = Field(15.0, description="Agent exits if its autopilot never answers, s.")
+    battery_low_pct: float = Field(20.0, ge=0, le=100, description="Agent failsafe: battery below this → stop spraying, RTL, %.")
+    battery_min_arm_pct: float = Field(50.0, ge=0, le=100, description="Pre-flight check: battery needed to arm, %.")
 
 
 class Mission(_Model):
@@ -258,6 +260,10 @@ class Mission(_Model):
             raise _FieldError("control.explicit", "topology = 'explicit' needs at least one [[control.explicit]] entry")
         if self.spray.budget != "none" and math.isinf(self.spray.k_s):
             raise _FieldError("spray.k_s", f"budget = '{self.spray.budget}' needs a finite k_s")
+        if self.run.clock == "lockstep" and any(v.connection != "mock" for v in self.vehicles):
+            real = [v.id for v in self.vehicles if v.connection != "mock"]
+            raise _FieldError("run.clock", f"vehicles {real} are real autopilots: they cannot run in lockstep; "
+                              "use clock = 'realtime'")
         if self.plume.solver == "dct" and (self.plume.wind_east_mps or self.plume.wind_north_mps):
             raise _FieldError("plume.solver", "the 'dct' fast path cannot model wind; use 'sparse' or 'auto'")
         return self

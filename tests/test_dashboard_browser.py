@@ -166,3 +166,46 @@ def test_replay_of_sim_run(page, tmp_path):
             proc.kill()
             rc = proc.wait()
     assert rc == 0
+
+
+def test_dashboard_during_a_real_distributed_run(page, tmp_path):
+    """`run --dashboard-port`: the page served by the ground station during a real run (router,
+    mock autopilots, one agent process per UAV) shows every UAV and their positions move."""
+    port = _free_port()
+    out = tmp_path / "run"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "ground_station", "run", str(CONFIG), "--out", str(out), "--auto-ports", "--quiet",
+         "--dashboard-port", str(port), "--set", "run.clock=realtime", "--set", "run.duration_s=300"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        url = f"http://127.0.0.1:{port}/"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                page.goto(url, timeout=2_000)
+                break
+            except Exception:  # noqa: BLE001 - the server is not up yet
+                assert p.poll() is None, p.stderr.read()
+                time.sleep(0.5)
+        page.wait_for_function(
+            "document.querySelectorAll('#uav-table tbody tr[data-east]:not([data-east=\"\"])').length == 4",
+            timeout=120_000)
+        first = rows(page)
+        assert sorted(int(r[0]) for r in first) == [1, 2, 3, 4]
+        deadline = time.monotonic() + 30
+        moved = []
+        while not moved and time.monotonic() < deadline:
+            time.sleep(0.5)
+            second = rows(page)
+            moved = [a[0] for a, b in zip(first, second) if (a[1], a[2]) != (b[1], b[2])]
+        assert moved, "no UAV moved on the live page"
+        screenshot(page, tmp_path / "run.png")
+        assert not page.js_errors
+    finally:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert str(out) not in ps

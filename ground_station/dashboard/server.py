@@ -108,7 +108,9 @@ class DashboardServer:
         clock: Callable[[], float] = time.monotonic,
         state: DashboardState | None = None,
         connect_timeout_ms: int | None = 5000,
+        tls=None,
     ) -> None:
+        self._tls = tls
         if isinstance(http_port, bool) or not isinstance(http_port, int) or not 0 <= http_port <= 65535:
             raise ValueError(f"http_port: expected an int in 0..65535, got {http_port!r}")
         if router_endpoints is not None and isinstance(router_endpoints, str):
@@ -151,7 +153,7 @@ class DashboardServer:
 
         import zenoh
 
-        conf = client_config(self.router_endpoints, connect_timeout_ms=self._connect_timeout_ms)
+        conf = client_config(self.router_endpoints, connect_timeout_ms=self._connect_timeout_ms, tls=self._tls)
         self._scope = SessionScope(zenoh.open(conf))
         name = self.mission.name
 
@@ -212,9 +214,9 @@ class DashboardServer:
 
 
 def start_dashboard(mission: Mission, router_endpoints: Sequence[str], port: int = 0,
-                    host: str = "127.0.0.1") -> DashboardServer:
+                    host: str = "127.0.0.1", tls=None) -> DashboardServer:
     """Start a live dashboard on ``host:port`` (for ``run``); the caller closes it."""
-    return DashboardServer(mission, router_endpoints, http_host=host, http_port=port).start()
+    return DashboardServer(mission, router_endpoints, http_host=host, http_port=port, tls=tls).start()
 
 
 # ---------------------------------------------------------------------- CLI

@@ -1,0 +1,144 @@
+"""``python -m benchmarks`` (``make bench``): one table per part, targets reported, never asserted.
+
+  python -m benchmarks [--quick] [--only plume,controller,paper,distributed] [--markdown]
+
+Parts: ``plume`` (benchmarks.plume: ours vs py-pde), ``controller`` (benchmarks.controller:
+one consensus-CVT tick), ``paper`` (benchmarks.paper_case: one whole paper case) and
+``distributed`` (benchmarks.distributed: real processes, lockstep speed and real-time
+latency). ``--quick`` runs tiny sizes (the smoke test); ``--markdown`` prints tables to paste
+into the README. Exit code 0 even when a target is missed; 2 on bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from typing import Callable
+
+from .common import failed_row, format_header, format_table, load_avg, machine_info, split_tables
+
+log = logging.getLogger("benchmarks")
+
+PARTS = ("plume", "controller", "paper", "distributed")
+TITLES = {
+    "plume": "1. plume solver vs py-pde (wall s per simulated s)",
+    "controller": "2. controller tick, whole swarm (consensus-CVT)",
+    "paper": "3. one whole paper case in one process (simulate, no figures)",
+    "distributed": "4. distributed stack, real processes",
+}
+
+
+# --------------------------------------------------------------------------- plume
+def _plume_targets(r: dict) -> dict:
+    """Attach the plume targets: >= 10x py-pde at 201^2; faster than real time at 1001^2."""
+    r = dict(r)
+    name, grid = r.get("name", ""), r.get("grid")
+    if grid == "201x201" and name.startswith("diffusion"):
+        r["target"] = ">= 10x py-pde"
+        r["met"] = None if r.get("speedup_x") is None else bool(r["speedup_x"] >= 10.0)
+    elif grid == "1001x1001" and name.startswith("diffusion, target=ours@paper-dt"):
+        r["target"] = "< 1 s per sim s (real time)"
+        s = r.get("ours_s_per_sim_s")
+        r["met"] = None if s is None else bool(s < 1.0)
+    return r
+
+
+def _plume_rows(quick: bool) -> list[dict]:
+    from . import plume
+
+    if quick:
+        # tiny: one small grid only (the full run includes 1001^2 and an splu factorisation)
+        raw = plume._grid_rows(51)
+    else:
+        raw = plume.rows()
+    return [_plume_targets(r) for r in raw]
+
+
+# --------------------------------------------------------------------------- controller
+def _controller_rows(quick: bool) -> list[dict]:
+    from . import controller
+
+    saved = (controller.SIZES, controller._BUDGET_S, controller._MIN_REPEATS)
+    if quick:
+        controller.SIZES, controller._BUDGET_S, controller._MIN_REPEATS = (4, 16), 0.05, 10
+    try:
+        raw = controller.rows()
+    finally:
+        controller.SIZES, controller._BUDGET_S, controller._MIN_REPEATS = saved
+    out = []
+    for r in raw:
+        r = dict(r)
+        target = r.pop("target_us", None)
+        ok = r.pop("ok", None)
+        r["target"] = None if target is None else f"median <= {target / 1e3:g} ms"
+        r["met"] = ok
+        out.append(r)
+    return out
+
+
+def _paper_rows(quick: bool) -> list[dict]:
+    from . import paper_case
+
+    return paper_case.rows(quick=quick)
+
+
+def _distributed_rows(quick: bool) -> list[dict]:
+    from . import distributed
+
+    return distributed.rows(quick=quick)
+
+
+RUNNERS: dict[str, Callable[[bool], list[dict]]] = {
+    "plume": _plume_rows,
+    "controller": _controller_rows,
+    "paper": _paper_rows,
+    "distributed": _distributed_rows,
+}
+
+
+def _parse_only(text: str | None) -> list[str]:
+    if not text:
+        return list(PARTS)
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    bad = [p for p in parts if p not in RUNNERS]
+    if bad or not parts:
+        raise argparse.ArgumentTypeError(f"--only: unknown part(s) {bad or [text]}; expected a comma list of "
+                                          f"{','.join(PARTS)}")
+    return parts
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description="sprayswarm benchmarks")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
+    p.add_argument("--only", help=f"comma list of parts: {','.join(PARTS)} (default: all)")
+    p.add_argument("--markdown", action="store_true", help="print markdown tables")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    a = p.parse_args(argv)
+    try:
+        parts = _parse_only(a.only)
+    except argparse.ArgumentTypeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    print(format_header(machine_info(), a.markdown), flush=True)
+    for part in parts:
+        load0 = load_avg()
+        t0 = time.monotonic()
+        try:
+            rows = RUNNERS[part](a.quick)
+        except Exception as e:  # noqa: BLE001 - one broken part must not hide the others
+            log.exception("benchmark part %s failed", part)
+            rows = [failed_row(part, e)]
+        took = time.monotonic() - t0
+        title = (f"{TITLES[part]}{' [quick]' if a.quick else ''} — took {took:.0f} s; "
+                 f"load avg {load0} -> {load_avg()}")
+        for sub, group in split_tables(rows):
+            print(format_table(title if sub is None else f"{title}\n{sub}", group, a.markdown), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

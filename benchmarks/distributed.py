@@ -1,0 +1,167 @@
+"""The distributed stack with real processes: lockstep speed and real-time latency.
+
+Each measurement is one ``ground_station.mission_run.run_mission`` on free loopback ports:
+the ground station (Zenoh router, plume, supervisor) in this process, one ``sim_bridge``
+process with every mock autopilot, and one ``onboard`` agent process per UAV.
+
+* Lockstep speed for 4 (``config/paper/consensus.toml``), 16
+  (``config/examples/sixteen_uavs.toml``) and 64 UAVs (an 8 × 8 start grid built here from the
+  16-UAV mission, r_s = 0.08 m). The progress callback stamps each completed tick with
+  ``time.monotonic()``; speed = ``(ticks − 1) · period_s / (t_last − t_first)`` simulated
+  seconds per wall second, ticks only. Start-up (call → first tick done: spawning, Zenoh,
+  MAVLink connect, pre-flight, take-off) and shutdown (last tick → return) are reported
+  separately. Targets: 4 UAVs ≥ 20× real time, 64 UAVs ≥ 1×.
+* Sensor-to-setpoint latency at 16 UAVs with ``run.clock = "realtime"``:
+  ``result.extra["sensor_to_setpoint_ms"]`` (ground station publishing tick k's readings →
+  receiving each agent's ``UavStatus`` of tick k, sent right after its MAVLink setpoint).
+  Target p99 ≤ 20 ms.
+
+Rows carry a ``table`` key (lockstep speed / latency) that ``python -m benchmarks`` uses to
+print them as two tables. A run that fails (``RunFailed``, a timeout) becomes a
+"FAILED: reason" row; the rest go on.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from sprayswarm.config import Mission, Vehicle, load_mission
+
+from .common import REPO, failed_row, load_avg, median, percentile
+
+__all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "LockstepCase"]
+
+log = logging.getLogger(__name__)
+
+SPEED_TARGET_X = {4: 20.0, 64: 1.0}
+LATENCY_P99_TARGET_MS = 20.0
+SPEED_TABLE = "lockstep speed (simulated s per wall s, ticks only)"
+LATENCY_TABLE = "real-time sensor-to-setpoint latency"
+
+
+def grid_mission(base: Mission, side: int, r_s: float) -> Mission:
+    """``base`` with ``side × side`` UAVs on an even start grid (cell centres) and sensing
+    radius ``r_s`` metres; ids 1..side²."""
+    w, h = base.domain.width_m, base.domain.height_m
+    vehicles = [Vehicle(id=1 + j * side + i, start_east_m=(i + 0.5) * w / side, start_north_m=(j + 0.5) * h / side)
+                for j in range(side) for i in range(side)]
+    control = base.control.model_copy(update={"r_s": r_s})
+    return base.model_copy(update={"vehicles": vehicles, "control": control,
+                                   "name": f"bench-{side * side}-uavs"})
+
+
+@dataclass(frozen=True)
+class LockstepCase:
+    n_uav: int
+    duration_s: float
+    start_timeout_s: float = 120.0
+
+
+def _mission_for(n: int, overrides: list[str]) -> Mission:
+    if n == 4:
+        return load_mission(REPO / "config/paper/consensus.toml", overrides)
+    if n == 16:
+        return load_mission(REPO / "config/examples/sixteen_uavs.toml", overrides)
+    if n == 64:
+        return grid_mission(load_mission(REPO / "config/examples/sixteen_uavs.toml", overrides), 8, 0.08)
+    side = math.isqrt(n)
+    if side * side != n:
+        raise ValueError(f"n_uav: expected 4, 16, 64 or a square number, got {n}")
+    return grid_mission(load_mission(REPO / "config/examples/sixteen_uavs.toml", overrides), side, 0.08)
+
+
+def _run(m: Mission, start_timeout_s: float):
+    """Run ``m`` on free ports; returns (result, t_call, tick wall stamps, t_return)."""
+    from ground_station.mission_run import RunOptions, run_mission, with_free_ports
+
+    stamps: list[float] = []
+    with tempfile.TemporaryDirectory(prefix="sprayswarm-bench-") as tmp:
+        opts = RunOptions(out=Path(tmp), quiet=True, progress=lambda rec: stamps.append(time.monotonic()),
+                          start_timeout_s=start_timeout_s)
+        t_call = time.monotonic()
+        res = run_mission(with_free_ports(m), opts)
+        t_ret = time.monotonic()
+    return res, t_call, stamps, t_ret
+
+
+def lockstep_row(case: LockstepCase) -> dict:
+    """Lockstep speed of one swarm size (see the module docstring)."""
+    name = f"lockstep speed, {case.n_uav} UAVs"
+    target = SPEED_TARGET_X.get(case.n_uav)
+    base = {"table": SPEED_TABLE, "benchmark": name, "n_uav": case.n_uav, "sim_s": case.duration_s}
+    try:
+        m = _mission_for(case.n_uav, [f"run.duration_s={case.duration_s}", "run.clock=lockstep"])
+        res, t_call, stamps, t_ret = _run(m, case.start_timeout_s)
+    except Exception as e:  # noqa: BLE001 - RunFailed, timeouts: reported, the rest go on
+        log.warning("%s failed: %s", name, e)
+        return failed_row(name, e, table=SPEED_TABLE, n_uav=case.n_uav, sim_s=case.duration_s,
+                          target=None if target is None else f">= {target:g}x real time")
+    period = m.control.period_s
+    gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+    span = stamps[-1] - stamps[0] if len(stamps) >= 2 else math.nan
+    speed = (len(stamps) - 1) * period / span if span and span > 0 else math.nan
+    row = {
+        **base,
+        "ticks": len(stamps),
+        "startup_s": stamps[0] - t_call if stamps else math.nan,
+        "x_real_time": speed,
+        "tick_median_ms": median(gaps) * 1e3,
+        "tick_p99_ms": percentile(gaps, 99) * 1e3,
+        "shutdown_s": t_ret - stamps[-1] if stamps else math.nan,
+        "load_avg": load_avg(),
+        "target": None if target is None else f">= {target:g}x real time",
+        "met": None if target is None else bool(speed >= target),
+    }
+    if len(res.ticks) != len(stamps):
+        row["status"] = f"progress saw {len(stamps)} of {len(res.ticks)} ticks"
+    return row
+
+
+def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0) -> dict:
+    """Sensor-to-setpoint latency in real-time mode (see the module docstring)."""
+    name = f"sensor-to-setpoint latency, realtime, {n_uav} UAVs"
+    target = f"p99 <= {LATENCY_P99_TARGET_MS:g} ms"
+    try:
+        m = _mission_for(n_uav, [f"run.duration_s={duration_s}", "run.clock=realtime"])
+        res, t_call, stamps, t_ret = _run(m, start_timeout_s)
+    except Exception as e:  # noqa: BLE001
+        log.warning("%s failed: %s", name, e)
+        return failed_row(name, e, table=LATENCY_TABLE, n_uav=n_uav, sim_s=duration_s, target=target)
+    lat = res.extra.get("sensor_to_setpoint_ms") or {}
+    if not lat:
+        return failed_row(name, "no UavStatus matched a published tick (sensor_to_setpoint_ms empty)",
+                          table=LATENCY_TABLE, n_uav=n_uav, sim_s=duration_s, target=target)
+    return {
+        "table": LATENCY_TABLE,
+        "benchmark": name,
+        "n_uav": n_uav,
+        "sim_s": duration_s,
+        "ticks": len(stamps),
+        "startup_s": stamps[0] - t_call if stamps else math.nan,
+        "samples": lat.get("n"),
+        "latency_median_ms": lat.get("median"),
+        "latency_p99_ms": lat.get("p99"),
+        "load_avg": load_avg(),
+        "target": target,
+        "met": bool(lat.get("p99", math.inf) <= LATENCY_P99_TARGET_MS),
+    }
+
+
+def rows(quick: bool = False) -> list[dict]:
+    """Lockstep speed for 4/16/64 UAVs, then real-time latency at 16 (``quick``: 4 UAVs, 1 s)."""
+    if quick:
+        return [lockstep_row(LockstepCase(4, 1.0)), latency_row(4, 1.0)]
+    out = [lockstep_row(LockstepCase(4, 5.0)), lockstep_row(LockstepCase(16, 5.0)),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0))]
+    out.append(latency_row(16, 5.0))
+    return out
+
+
+if __name__ == "__main__":
+    for r in rows():
+        print(r)

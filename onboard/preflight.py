@@ -1,0 +1,108 @@
+"""Pre-flight checks and in-flight failsafe decisions (pure functions, no I/O).
+
+The agent runs :func:`preflight_checks` before it arms and prints the result as a
+checklist; any failed item stops the launch. :func:`failsafe` is evaluated every
+tick; whatever it returns, the agent stops spraying first (ArduPilot's sprayer is
+known to keep spraying through a failsafe RTL).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Check", "preflight_checks", "format_checklist", "Failsafe", "failsafe", "fence"]
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    ok: bool
+    detail: str
+
+
+def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]:
+    """Heartbeat, GPS fix or EKF origin, home position, battery, geofence inside the domain."""
+    w, h = mission.domain.width_m, mission.domain.height_m
+    margin = mission.control.geofence_margin_m
+    checks = [
+        Check("heartbeat", tel.heartbeat_age_s < 3.0,
+              f"last heartbeat {tel.heartbeat_age_s:.1f} s ago" if math.isfinite(tel.heartbeat_age_s)
+              else "no heartbeat"),
+        Check("gps fix / EKF origin", tel.gps_fix >= 3 or tel.origin_set,
+              f"fix type {tel.gps_fix}, EKF origin {'set' if tel.origin_set else 'not set'}"),
+        Check("home position", bool(tel.home_set), "set" if tel.home_set else "no HOME_POSITION"),
+    ]
+    pct = tel.battery_pct
+    need = mission.run.battery_min_arm_pct
+    checks.append(Check("battery", pct is not None and pct >= need,
+                        f"{pct:.0f} % (need {need:.0f} %)" if pct is not None else "no battery report"))
+    fence_ok = margin <= w - margin and margin <= h - margin
+    checks.append(Check("geofence inside domain", fence_ok,
+                        f"fence [{margin}, {w - margin}]×[{margin}, {h - margin}] m in domain {w}×{h} m"))
+    pos = tel.position_xy_m
+    if pos is None:
+        checks.append(Check("vehicle inside geofence", False, "no position yet"))
+    else:
+        x, y = pos
+        inside = margin - 1e-6 <= x <= w - margin + 1e-6 and margin - 1e-6 <= y <= h - margin + 1e-6
+        checks.append(Check("vehicle inside geofence", inside, f"at ({x:.2f}, {y:.2f}) m"))
+    return checks
+
+
+def format_checklist(vehicle_id: int, checks: list[Check]) -> str:
+    lines = [f"pre-flight checklist, vehicle {vehicle_id}:"]
+    for c in checks:
+        lines.append(f"  [{'x' if c.ok else ' '}] {c.name}: {c.detail}")
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class Failsafe:
+    kind: str  # "" = none, "link_lost", "battery_low", "tank_empty", "abort"
+    action: str  # "none", "hold", "rtl"
+    reason: str
+
+
+NONE = Failsafe("", "none", "")
+
+
+def failsafe(
+    *,
+    now_s: float,
+    last_clock_rx_s: float,
+    last_neighbour_rx_s: float | None,
+    link_timeout_s: float,
+    battery_pct: float | None,
+    battery_low_pct: float,
+    tank_left: float,
+    aborted: str | None,
+) -> Failsafe:
+    """The failsafe in force now. Losing the ground station's clock or every neighbour holds
+    after ``link_timeout_s`` and returns to launch after twice that. ``last_neighbour_rx_s``
+    is None when the UAV has no neighbours to lose (a swarm of one)."""
+    if aborted:
+        return Failsafe("abort", "rtl", aborted)
+    gs = now_s - last_clock_rx_s
+    nb = now_s - last_neighbour_rx_s if last_neighbour_rx_s is not None else 0.0
+    silent, what = max((gs, "ground-station clock"), (nb, "neighbour"))
+    if silent > 2 * link_timeout_s:
+        return Failsafe("link_lost", "rtl", f"no {what} heard for {silent:.1f} s")
+    if silent > link_timeout_s:
+        return Failsafe("link_lost", "hold", f"no {what} heard for {silent:.1f} s")
+    if battery_pct is not None and battery_pct < battery_low_pct:
+        return Failsafe("battery_low", "rtl", f"battery {battery_pct:.0f} % < {battery_low_pct:.0f} %")
+    if tank_left <= 0:
+        return Failsafe("tank_empty", "rtl", "tank empty")
+    return NONE
+
+
+def fence(setpoint: np.ndarray, mission) -> tuple[np.ndarray, bool]:
+    """Clip a setpoint into the geofence (the domain less the margin). Returns (setpoint, clipped)."""
+    m = mission.control.geofence_margin_m
+    lo = np.array([m, m])
+    hi = np.array([mission.domain.width_m - m, mission.domain.height_m - m])
+    sp = np.clip(np.asarray(setpoint, float), lo, hi)
+    return sp, bool(np.any(sp != setpoint))

@@ -1,0 +1,102 @@
+"""Smoke test of ``python -m benchmarks``: the quick run prints the machine header and one
+table per part with a target/met column, and bad arguments give a one-line error.
+
+No timing is asserted (speed goals live in the benchmark tables, not in tests)."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.common import format_table, split_tables
+from benchmarks.distributed import grid_mission
+from sprayswarm.config import load_mission
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _bench(*args, timeout=170):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "benchmarks", *args], capture_output=True, text=True,
+                          cwd=REPO, timeout=timeout, env=env)
+
+
+def _table_rows(out: str, title_prefix: str) -> list[list[str]]:
+    """The data rows of the text table whose title starts with ``title_prefix``."""
+    lines = out.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(title_prefix))
+    dashes = [i for i in range(start, len(lines)) if lines[i].startswith("---")][:3]
+    assert len(dashes) == 3, out
+    return [ln.split() for ln in lines[dashes[1] + 1:dashes[2]]]
+
+
+@pytest.mark.timeout(200)
+def test_quick_run_prints_every_part():
+    r = _bench("--quick")
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout
+    assert re.search(r"nproc = \d+; Python 3\.\d+\.\d+; numpy \d", out), out[:500]
+    assert re.search(r"load average \(1/5/15 min\) at start: \d", out)
+    for title in ("1. plume", "2. controller", "3. one whole paper case", "4. distributed"):
+        assert title in out, f"missing part {title!r}:\n{out}"
+    # the paper case row: a positive, finite wall time and a met flag
+    (paper,) = _table_rows(out, "3. one whole paper case")
+    assert paper[0:3] == ["paper", "case", "consensus"], paper
+    assert float(paper[6]) > 0 and paper[-1] in ("yes", "NO")
+    # controller rows for the quick sizes, with median ≤ p90
+    ctrl = _table_rows(out, "2. controller")
+    assert [row[1] for row in ctrl] == ["4", "16"]
+    for row in ctrl:
+        assert 0 < float(row[3]) <= float(row[4])
+    # the distributed part ran real processes: either a measured row or a one-line failure
+    assert "lockstep speed, 4 UAVs" in out and "sensor-to-setpoint latency, realtime, 4 UAVs" in out
+    assert "Traceback" not in out
+
+
+def test_markdown_and_only():
+    r = _bench("--quick", "--only", "paper", "--markdown", timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "### 3. one whole paper case" in r.stdout
+    assert "controller" not in r.stdout and "plume" not in r.stdout
+    table = [ln for ln in r.stdout.splitlines() if ln.startswith("|")]
+    assert len(table) == 3  # header, separator, one case
+    assert len({ln.count("|") for ln in table}) == 1  # every line has the same columns
+
+
+def test_unknown_part_is_a_one_line_error():
+    r = _bench("--only", "plume,bogus", timeout=30)
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "bogus" in err[0] and "plume,controller,paper,distributed" in err[0]
+    assert r.stdout == ""
+
+
+def test_grid_mission_64_is_an_even_grid_inside_the_domain():
+    base = load_mission(REPO / "config/examples/sixteen_uavs.toml")
+    m = grid_mission(base, 8, 0.08)
+    xy = np.array([[v.start_east_m, v.start_north_m] for v in m.vehicles])
+    assert [v.id for v in m.vehicles] == list(range(1, 65))
+    assert m.control.r_s == 0.08 and m.control.algorithm == base.control.algorithm
+    np.testing.assert_allclose(np.unique(xy[:, 0]), (np.arange(8) + 0.5) / 8)
+    np.testing.assert_allclose(np.unique(xy[:, 1]), (np.arange(8) + 0.5) / 8)
+    assert len({tuple(p) for p in xy}) == 64
+    # the copy still passes the mission schema (ids, domain, name pattern)
+    type(m).model_validate(m.model_dump())
+
+
+def test_format_table_aligns_and_groups():
+    rows = [{"table": "a", "benchmark": "x", "v": 1.23456, "met": True, "target": "t"},
+            {"table": "b", "benchmark": "yy", "v": None, "met": False},
+            {"table": "a", "benchmark": "z", "v": float("nan"), "met": None}]
+    groups = split_tables(rows)
+    assert [g for g, _ in groups] == ["a", "b"] and [len(r) for _, r in groups] == [2, 1]
+    text = format_table("T", groups[0][1])
+    lines = text.splitlines()
+    assert lines[0] == "T"
+    assert lines[2].split() == ["benchmark", "v", "target", "met"]  # target and met last
+    assert lines[4].split() == ["x", "1.23", "t", "yes"] and lines[5].split() == ["z", "nan", "-", "-"]
+    assert len({len(ln.rstrip()) for ln in lines[1:4:2]}) == 1

@@ -1,0 +1,213 @@
+"""Field-trial safety: pre-flight checklist, failsafes, the agent's own geofence, abort,
+explicit arming for real autopilots, real vehicles flown from telemetry, and a run with
+the full security bundle (mTLS + ACL + signed MAVLink)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from ground_station.mission_run import RunOptions, run_mission, with_free_ports  # noqa: E402
+from ground_station.outputs import load_run  # noqa: E402
+from ground_station.simulate import simulate  # noqa: E402
+from onboard.autopilot.base import Telemetry  # noqa: E402
+from onboard.preflight import failsafe, fence, format_checklist, preflight_checks  # noqa: E402
+from sim_bridge.flavours import px4_custom_mode  # noqa: E402
+from sim_bridge.mock import MockAutopilot  # noqa: E402
+from sprayswarm.config import load_mission  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIG = REPO / "config/paper/consensus.toml"
+PX4_RTL = px4_custom_mode(4, 5)
+PX4_LOITER = px4_custom_mode(4, 3)
+
+GOOD = Telemetry(position_xy_m=(0.3, 0.3), heartbeat_age_s=0.2, gps_fix=3, origin_set=True, home_set=True,
+                 battery_pct=95.0)
+
+
+# ----------------------------------------------------------------------------- pure checks
+def test_preflight_checklist_passes_and_names_each_failure():
+    m = load_mission(CONFIG)
+    v = m.vehicles[0]
+    assert all(c.ok for c in preflight_checks(GOOD, m, v, np.array([0.3, 0.3])))
+    bad = {
+        "heartbeat": replace(GOOD, heartbeat_age_s=float("inf")),
+        "gps fix / EKF origin": replace(GOOD, gps_fix=0, origin_set=False),
+        "home position": replace(GOOD, home_set=False),
+        "battery": replace(GOOD, battery_pct=30.0),
+        "vehicle inside geofence": replace(GOOD, position_xy_m=(1.5, 0.3)),
+    }
+    for name, tel in bad.items():
+        failed = [c.name for c in preflight_checks(tel, m, v, np.array([0.3, 0.3])) if not c.ok]
+        assert failed == [name]
+    text = format_checklist(1, preflight_checks(bad["battery"], m, v, np.array([0.3, 0.3])))
+    assert "[ ] battery: 30 % (need 50 %)" in text and "[x] heartbeat" in text
+
+
+def test_failsafe_escalates_link_loss_and_covers_battery_tank_abort():
+    kw = dict(last_neighbour_rx_s=100.0, link_timeout_s=1.0, battery_pct=80.0, battery_low_pct=20.0,
+              tank_left=5.0, aborted=None)
+    assert failsafe(now_s=100.5, last_clock_rx_s=100.0, **kw).kind == ""
+    held = failsafe(now_s=101.5, last_clock_rx_s=100.0, **kw)
+    assert (held.kind, held.action) == ("link_lost", "hold")
+    rtl = failsafe(now_s=102.5, last_clock_rx_s=100.0, **kw)
+    assert (rtl.kind, rtl.action) == ("link_lost", "rtl")
+    assert failsafe(now_s=100.5, last_clock_rx_s=100.0, **{**kw, "battery_pct": 10.0}).kind == "battery_low"
+    assert failsafe(now_s=100.5, last_clock_rx_s=100.0, **{**kw, "tank_left": 0.0}).kind == "tank_empty"
+    assert failsafe(now_s=100.5, last_clock_rx_s=100.0, **{**kw, "aborted": "op"}).kind == "abort"
+    # all neighbours silent counts as link loss too; a swarm of one has none to lose
+    assert failsafe(now_s=101.5, last_clock_rx_s=101.4, **{**kw, "last_neighbour_rx_s": 100.0}).action == "hold"
+    assert failsafe(now_s=105.0, last_clock_rx_s=104.9, **{**kw, "last_neighbour_rx_s": None}).kind == ""
+
+
+def test_fence_clips_every_setpoint_into_the_domain():
+    m = load_mission(CONFIG, ["control.geofence_margin_m=0.05"])
+    sp, clipped = fence(np.array([1.3, -0.2]), m)
+    assert clipped and np.allclose(sp, [0.95, 0.05])
+    sp, clipped = fence(np.array([0.5, 0.5]), m)
+    assert not clipped and np.allclose(sp, [0.5, 0.5])
+
+
+# ----------------------------------------------------------------------------- helpers
+def _heartbeat_modes(tlog: Path, sysid: int):
+    """(time, custom_mode) of every autopilot heartbeat in a tlog, and the spray commands sent."""
+    mlog = mavutil.mavlink_connection(str(tlog))
+    modes, sprays = [], []
+    while True:
+        msg = mlog.recv_match(type=["HEARTBEAT", "COMMAND_LONG"])
+        if msg is None:
+            break
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == sysid and msg.autopilot != 8:
+            modes.append((msg._timestamp, msg.custom_mode))
+        elif msg.get_type() == "COMMAND_LONG" and msg.command == mavutil.mavlink.MAV_CMD_DO_SET_ACTUATOR:
+            sprays.append((msg._timestamp, msg.param1))
+    return modes, sprays
+
+
+def _start_run(out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "ground_station", "run", str(CONFIG), "--out", str(out), "--auto-ports", "--quiet",
+         *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+
+
+def _wait_flying(out: Path, p: subprocess.Popen, timeout_s: float = 120) -> None:
+    deadline = time.monotonic() + timeout_s
+    traffic = out / "zenoh_traffic.csv"
+    while time.monotonic() < deadline:
+        if traffic.exists() and traffic.read_text().count("ClockTick") > 5:
+            return
+        assert p.poll() is None, p.stderr.read()
+        time.sleep(0.3)
+    raise AssertionError("mission never started")
+
+
+def _router(out: Path) -> str:
+    return load_mission(out / "mission.toml").run.router_listen[0]
+
+
+# ----------------------------------------------------------------------------- end to end
+def test_abort_stops_spraying_and_returns_every_vehicle_to_launch(tmp_path):
+    out = tmp_path / "run"
+    p = _start_run(out, "--set", "run.duration_s=600")
+    try:
+        _wait_flying(out, p)
+        a = subprocess.run([sys.executable, "-m", "ground_station", "abort", "--mission", "paper-consensus",
+                            "--router", _router(out), "--reason", "test abort"],
+                           capture_output=True, text=True, cwd=REPO, timeout=60)
+        assert a.returncode == 0, a.stderr
+        stdout, stderr = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, stderr
+    assert "aborted by the operator: test abort" in stdout
+    for vid in (1, 2, 3, 4):
+        modes, sprays = _heartbeat_modes(out / "tlogs" / f"uav{vid}.tlog", vid)
+        rtl = [t for t, mode in modes if mode == PX4_RTL]
+        assert rtl, f"vehicle {vid} never reported AUTO.RTL"
+        before = [v for t, v in sprays if t <= rtl[0]]
+        assert before and before[-1] == -1.0, f"vehicle {vid}: spray not off before RTL: {before[-3:]}"
+
+
+def test_link_loss_holds_then_returns_to_launch_with_spray_off(tmp_path):
+    """The ground station dies (SIGKILL, so it cannot say goodbye): each agent stops spraying,
+    holds after link_timeout_s and returns to launch after twice that."""
+    out = tmp_path / "run"
+    p = _start_run(out, "--set", "run.duration_s=600", "--set", "run.clock=realtime", "--set", "run.link_timeout_s=1.0")
+    try:
+        _wait_flying(out, p)
+        pids = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
+        os.kill(p.pid, signal.SIGKILL)
+        killed = time.time()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the agents exit once they are returning to launch
+            if not subprocess.run(["pgrep", "-f", f"onboard --mission paper-consensus --router {_router(out)}"],
+                                  capture_output=True).stdout:
+                break
+            time.sleep(0.3)
+        else:
+            raise AssertionError("agents did not leave on link loss")
+    finally:
+        for pid in subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split():
+            os.kill(int(pid), signal.SIGKILL)
+    assert pids
+    for vid in (1, 2, 3, 4):
+        modes, sprays = _heartbeat_modes(out / "tlogs" / f"uav{vid}.tlog", vid)
+        after = [(t, mode) for t, mode in modes if t > killed]
+        hold = [t for t, mode in after if mode == PX4_LOITER]
+        rtl = [t for t, mode in after if mode == PX4_RTL]
+        assert hold and rtl and hold[0] < rtl[0], f"vehicle {vid}: {after[:5]}"
+        assert 0.5 < hold[0] - killed < 4.0 and rtl[0] - hold[0] > 0.5
+        before_hold = [v for t, v in sprays if t <= hold[0]]
+        assert before_hold and before_hold[-1] == -1.0, f"vehicle {vid}: spray on when it began to hold"
+
+
+def test_real_autopilot_needs_arm_and_is_flown_from_its_telemetry(tmp_path):
+    """Vehicle 2 points at an autopilot that `run` does not start (here a mock started by the
+    test, standing in for a SITL): without --arm the run refuses with one line; with --arm it
+    starts no mock for it and the plume takes its position from its telemetry."""
+    port = with_free_ports(load_mission(CONFIG)).vehicles[1].port
+    cfg = tmp_path / "field.toml"
+    cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = 3.0\n'
+                   + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {v.start_east_m}\n"
+                             f"start_north_m = {v.start_north_m}\n"
+                             + (f'connection = "udpin:127.0.0.1:{port}"\n' if v.id == 2 else "")
+                             for v in load_mission(CONFIG).vehicles))
+    r = subprocess.run([sys.executable, "-m", "ground_station", "run", str(cfg), "--out", str(tmp_path / "x"),
+                        "--auto-ports", "--quiet"], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 2 and "pass --arm" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True))
+        bridge_log = (tmp_path / "run" / "logs" / "sim_bridge.log").read_text()
+        assert "vehicle 2" not in bridge_log  # run started no mock for the real vehicle
+        truth = sitl.state.pos[0]
+    pos = np.array([r.pos[1] for r in res.ticks])
+    assert np.linalg.norm(pos[-1] - pos[0]) > 0.01, "vehicle 2 never moved in the plume's view"
+    assert np.linalg.norm(pos[-1] - truth) < 0.2
+
+
+def test_run_with_security_bundle_agrees_with_sim(tmp_path):
+    """mTLS + ACL on the router and signed MAVLink to every mock: transparent to the mission."""
+    keys = tmp_path / "keys"
+    r = subprocess.run([sys.executable, "-m", "ground_station", "keys", str(CONFIG), "--out", str(keys)],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 0, r.stderr
+    m = with_free_ports(load_mission(CONFIG, ["run.duration_s=2.0"]))
+    res = run_mission(m, RunOptions(out=tmp_path / "run", security_dir=keys))
+    ref = simulate(m)
+    assert np.abs(res.mass - ref.mass).max() <= 1e-6 * ref.mass.max()
+    served = load_mission(tmp_path / "run" / "mission.toml")
+    assert served.run.router_listen[0].startswith("tls/")
+    assert all(v.signing_key_file for v in served.vehicles)
+    assert res.extra["dropped_messages"] == {}
