@@ -88,10 +88,27 @@ def cmd_compare(a) -> int:
 
 
 def cmd_demo(a) -> int:
+    """The four paper cases compared in one process, then consensus-CVT flown by the distributed
+    stack (router, mock autopilots over MAVLink, one agent process per UAV) in lockstep."""
+    from .mission_run import RunFailed
+
     out = Path(a.out)
     ns = argparse.Namespace(configs=[str(p) for p in PAPER_CONFIGS], out=out / "paper", set=None, quiet=a.quiet)
     cmd_compare(ns)
+    dist = out / "distributed"
+    print("\ndemo: flying consensus-CVT with the distributed stack (lockstep) ...", flush=True)
+    try:
+        s = run_distributed(PAPER_CONFIGS[1], dist, quiet=a.quiet, auto_ports=True)
+    except RunFailed as e:
+        print(f"error: distributed run failed: {e}", file=sys.stderr)
+        return 1
+    ref = json.loads((out / "paper" / "paper-consensus" / "summary.json").read_text())
+    print(f"distributed run: P_final={s['P_final']:.6f} (one-process sim: {ref['P_final']:.6f})")
+    from .report import build_report
+
+    report = build_report(dist)
     print(f"\ndemo: the paper comparison is in {out / 'paper' / 'comparison.md'} (figures beside it)")
+    print(f"demo: the distributed run is in {dist}, its report in {report}")
     return 0
 
 

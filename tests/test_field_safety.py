@@ -211,3 +211,26 @@ def test_run_with_security_bundle_agrees_with_sim(tmp_path):
     assert served.run.router_listen[0].startswith("tls/")
     assert all(v.signing_key_file for v in served.vehicles)
     assert res.extra["dropped_messages"] == {}
+
+
+@pytest.mark.parametrize("url, device, baud", [
+    ("/dev/ttyUSB0:57600", "/dev/ttyUSB0", 57600), ("/dev/ttyACM0", "/dev/ttyACM0", 57600),
+    ("COM3,115200", "COM3", 115200), ("tcp:127.0.0.1:5760", "tcp:127.0.0.1:5760", 115200),
+    ("udpin:0.0.0.0:14541", "udpin:0.0.0.0:14541", 115200)])
+def test_serial_connection_strings_are_not_mistaken_for_udp(url, device, baud):
+    from onboard.autopilot.pymavlink_backend import serial_device
+
+    assert serial_device(url) == (device, baud)
+
+
+def test_field_example_is_valid_and_needs_arm(tmp_path):
+    m = load_mission(REPO / "config/field/example.toml")
+    assert m.run.clock == "realtime" and all(v.connection != "mock" for v in m.vehicles)
+    assert {v.flavour for v in m.vehicles} == {"px4", "ardupilot"}
+    r = subprocess.run([sys.executable, "-m", "ground_station", "run", str(REPO / "config/field/example.toml"),
+                        "--out", str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 2 and "pass --arm" in r.stderr
+    bad = tmp_path / "lockstep.toml"
+    bad.write_text(f'extends = "{REPO / "config/field/example.toml"}"\n[run]\nclock = "lockstep"\n')
+    with pytest.raises(Exception, match="real autopilots: they cannot run in lockstep"):
+        load_mission(bad)

@@ -147,3 +147,77 @@ def test_run_interrupted_cleans_up_every_child(tmp_path, sig):
     assert "Traceback" not in p.stderr.read()
     time.sleep(0.5)
     _no_children_left(out)
+
+
+def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
+    """A rogue client floods every mission key with garbage and sends junk datagrams to every
+    agent's MAVLink port during a lockstep run: nothing crashes, the drops are counted, and
+    the result is still exactly sim's (nothing malformed leaked into the control loop)."""
+    import random
+    import socket
+    import threading
+
+    from sprayswarm import keys
+    from sprayswarm.zenoh_conf import client_config, open_session
+
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=2.0"]))
+    name = m.name
+    junk_keys = [keys.sensor(name, 7), keys.sensor(name, 400), keys.clock(name), keys.command(name),
+                 keys.config(name) + "/x"] + [f(name, v) for v in m.vehicle_ids
+                                              for f in (keys.uav_state, keys.uav_cell, keys.uav_truth,
+                                                        keys.uav_status, keys.ready)]
+    rnd = random.Random(1)
+    payloads = [b"", b"SW", b"SW\x09" + b"\x00" * 8, b"SW\x01\x93\xa3Bad", bytes(rnd.randrange(256) for _ in range(64)),
+                b"\xfd\x09\x00\x00\x00\x01\x01\x00\x00\x00" * 3]
+    stop = threading.Event()
+    sent = {"zenoh": 0, "udp": 0}
+
+    def flood():
+        time.sleep(1.0)
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            with open_session(client_config(m.run.router_listen)) as scope:
+                while not stop.is_set():
+                    for k in junk_keys:
+                        scope.session.put(k, rnd.choice(payloads))
+                        sent["zenoh"] += 1
+                    for v in m.vehicles:
+                        udp.sendto(rnd.choice(payloads), ("127.0.0.1", v.port))
+                        sent["udp"] += 1
+                    time.sleep(0.05)
+        except Exception:  # noqa: BLE001 - before the router is up, try again
+            if not stop.is_set():
+                time.sleep(0.5)
+                flood()
+        finally:
+            udp.close()
+
+    t = threading.Thread(target=flood, daemon=True)
+    t.start()
+    try:
+        res = run_mission(m, RunOptions(out=tmp_path))
+    finally:
+        stop.set()
+        t.join(timeout=10)
+    assert sent["zenoh"] > 100 and sent["udp"] > 20
+    assert sum(res.extra["dropped_messages"].values()) > 0
+    _assert_agree(simulate(m), res)
+    logs = " ".join((tmp_path / "logs" / f"agent{v}.log").read_text() for v in m.vehicle_ids)
+    assert "dropped" in logs.lower() or "bad" in logs.lower()
+    _no_children_left(tmp_path)
+
+
+def test_agent_without_autopilot_exits_with_one_line(tmp_path):
+    from ground_station.router import Router
+
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml"))
+    cfg = tmp_path / "m.toml"
+    from sprayswarm.config import mission_to_toml
+
+    cfg.write_text(mission_to_toml(m).replace("autopilot_timeout_s = 15.0", "autopilot_timeout_s = 2.0"))
+    with Router(m.run.router_listen):
+        r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(cfg), "--vehicle", "2"],
+                           capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 3
+    err = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert len(err) == 1 and "no heartbeat from sysid 2" in err[0] and "Traceback" not in r.stderr

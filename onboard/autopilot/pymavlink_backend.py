@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import os
 import struct
 import threading
@@ -59,6 +60,19 @@ MAV_COMP_ID_MISSIONPLANNER = 190
 _ACK_IN_PROGRESS = 5
 _POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
 
+
+
+_SERIAL = re.compile(r"^(?P<dev>(/dev/\S+?|COM\d+))(?:[:,](?P<baud>\d+))?$")
+
+
+def serial_device(url: str) -> tuple[str, int]:
+    """``/dev/ttyUSB0:57600`` (or ``,57600``, or ``COM3:115200``) → (device, baud). pymavlink
+    would read ``DEVICE:BAUD`` as a UDP address, so serial URLs are split here. Other URLs pass
+    through with the default baud."""
+    m = _SERIAL.match(url)
+    if m is None:
+        return url, 115200
+    return m.group("dev"), int(m.group("baud") or 57600)
 
 class _Periodic:
     """Calls ``fn`` every ``period_s`` in a daemon thread until :meth:`stop`."""
@@ -171,8 +185,9 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self.preflight_log: list[str] = []
         """Pre-arm refusals and other pre-flight events, in order."""
 
+        device, baud = serial_device(url)
         self._conn = mavutil.mavlink_connection(
-            url, source_system=gcs_sysid, source_component=gcs_compid, autoreconnect=True
+            device, baud=baud, source_system=gcs_sysid, source_component=gcs_compid, autoreconnect=True
         )
         self._conn.robust_parsing = True
         self._conn.mav.robust_parsing = True
