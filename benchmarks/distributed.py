@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import logging
 import math
+import random
+import socket
 import tempfile
 import time
 from dataclasses import dataclass
@@ -75,6 +77,49 @@ def _mission_for(n: int, overrides: list[str]) -> Mission:
     return grid_mission(load_mission(REPO / "config/examples/sixteen_uavs.toml", overrides), side, 0.08)
 
 
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        lo, hi = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def _udp_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _stable_mock_ports(m: Mission, rng: random.Random) -> Mission:
+    """Give every mock a currently free UDP port *below* the kernel's ephemeral range.
+
+    ``with_free_ports`` draws ports from the ephemeral range (bind to 0, close); the mocks'
+    own send sockets also bind to 0, so with 64 vehicles a mock's send socket can take a port
+    handed to a later agent (seen: ``OSError: [Errno 98] Address already in use`` in the
+    agent's ``udpin`` bind). Ports below the range are never handed out implicitly."""
+    lo = max(1024, _ephemeral_range()[0] - 12000)
+    hi = _ephemeral_range()[0] - 1
+    taken: set[int] = set()
+    vehicles = []
+    for v in m.vehicles:
+        if v.connection != "mock":
+            vehicles.append(v)
+            continue
+        for _ in range(1000):
+            port = rng.randrange(lo, hi)
+            if port not in taken and _udp_free(port):
+                break
+        else:
+            raise RuntimeError("no free UDP port below the ephemeral range")
+        taken.add(port)
+        vehicles.append(v.model_copy(update={"mavlink_port": port}))
+    return m.model_copy(update={"vehicles": vehicles})
+
+
 def _run(m: Mission, start_timeout_s: float):
     """Run ``m`` on free ports; returns (result, t_call, tick wall stamps, t_return)."""
     from ground_station.mission_run import RunOptions, run_mission, with_free_ports
@@ -84,7 +129,7 @@ def _run(m: Mission, start_timeout_s: float):
         opts = RunOptions(out=Path(tmp), quiet=True, progress=lambda rec: stamps.append(time.monotonic()),
                           start_timeout_s=start_timeout_s)
         t_call = time.monotonic()
-        res = run_mission(with_free_ports(m), opts)
+        res = run_mission(_stable_mock_ports(with_free_ports(m), random.Random()), opts)
         t_ret = time.monotonic()
     return res, t_call, stamps, t_ret
 

@@ -53,6 +53,11 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
     for s in summaries:
         arr = list(s["arrival_time_s"].values())
         lines.append(f"| {s['mission']} | " + " | ".join("–" if a is None else f"{a:.1f}" for a in arr) + " |")
+    lines += ["", "## Time to come near the source (s; within `source_approach_m`, paper Fig 9)", "",
+              "| mission | " + " | ".join(f"UAV {i + 1}" for i in range(n)) + " |", "|---|" + "---|" * n]
+    for s in summaries:
+        arr = list(s.get("source_approach_time_s", {}).values())
+        lines.append(f"| {s['mission']} | " + " | ".join("–" if a is None else f"{a:.1f}" for a in arr) + " |")
     lines += ["", "## Mass balance", "", "| mission | max relative ledger error |", "|---|---|"]
     for s in summaries:
         lines.append(f"| {s['mission']} | {s['mass_balance_error']:.2e} |")

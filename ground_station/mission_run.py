@@ -65,15 +65,25 @@ def with_free_ports(m: Mission) -> Mission:
     """The same mission on free loopback ports (router and every mock), for tests.
 
     Every socket stays bound until all ports are chosen, so no two vehicles get the same one."""
+    import random
     import socket
 
     held = []
+    rnd = random.SystemRandom()
     try:
         def grab(kind) -> int:
-            sock = socket.socket(socket.AF_INET, kind)
-            sock.bind(("127.0.0.1", 0))
-            held.append(sock)
-            return sock.getsockname()[1]
+            # below the kernel's ephemeral range, so no socket bound to port 0 (a mock's own
+            # sending socket, say) can take a port meant for an agent
+            for _ in range(200):
+                sock = socket.socket(socket.AF_INET, kind)
+                try:
+                    sock.bind(("127.0.0.1", rnd.randrange(20000, 32000)))
+                except OSError:
+                    sock.close()
+                    continue
+                held.append(sock)
+                return sock.getsockname()[1]
+            raise RunFailed("no free loopback port in 20000-32000")
 
         vehicles = [v.model_copy(update={"mavlink_port": grab(socket.SOCK_DGRAM)}) if v.connection == "mock" else v
                     for v in m.vehicles]

@@ -55,6 +55,12 @@ def from_sim_result(res) -> RunData:
     m = res.mission
     summary = res.summary()
     summary["domain"] = [m.domain.width_m, m.domain.height_m]
+    # paper Fig 9: when each UAV first comes within 20 % of the domain's size of a source
+    near = 0.2 * min(m.domain.width_m, m.domain.height_m)
+    summary["source_approach_m"] = near
+    summary["source_approach_time_s"] = {
+        str(vid): (float(t[np.flatnonzero(dist[:, j] < near)[0]]) if np.any(dist[:, j] < near) else None)
+        for j, vid in enumerate(m.vehicle_ids)}
     summary["sources_xy"] = src0.tolist()
     return RunData(
         summary=summary,

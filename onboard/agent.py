@@ -99,6 +99,10 @@ class Agent:
         self._sub_lock = threading.Lock()
         self._sub_queue: "queue.Queue[set[int] | None]" = queue.Queue()
         self._sub_thread: threading.Thread | None = None
+        self._declare_lock = threading.Lock()
+        self._declared_tick: dict[int, int] = {}
+        self._must_have: set[int] = set()
+        self._tick_no = -10  # subscriptions made before the mission count as long established
         self.seq = 0
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
@@ -159,17 +163,38 @@ class Agent:
         else:
             self._sub_queue.put(want)
 
-    def _apply_subscriptions(self, scope, want: set[int]) -> None:
-        with self._sub_lock:
-            have = set(self._sensor_subs)
-        for sid in sorted(want - have):
-            sub = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+    def _apply_subscriptions(self, scope, want: set[int], keep: set[int] = frozenset()) -> None:
+        with self._declare_lock:  # the worker and the tick's own top-up never declare twice
             with self._sub_lock:
-                self._sensor_subs[sid] = sub
-        for sid in have - want:
-            with self._sub_lock:
-                sub = self._sensor_subs.pop(sid)
-            scope.release(sub)
+                have = set(self._sensor_subs)
+            for sid in sorted(want - have):
+                sub = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+                with self._sub_lock:
+                    self._sensor_subs[sid] = sub
+                    self._declared_tick[sid] = self._tick_no
+            for sid in have - want - set(keep) - self._must_have:
+                with self._sub_lock:
+                    sub = self._sensor_subs.pop(sid)
+                    self._declared_tick.pop(sid, None)
+                scope.release(sub)
+
+    def _ensure_subscribed(self, scope, xy: np.ndarray) -> None:
+        """Lockstep exactness: every sensor this UAV could need within the next ticks (r_s plus
+        three ticks of travel) is subscribed now, synchronously if the worker lags, so it was
+        declared at least two ticks before its reading is needed."""
+        speed = min(self.m.vehicle_model.max_speed_mps, self.params.max_speed_mps)
+        d = np.hypot(*(self.sensor_xy - xy).T)
+        need = set(np.flatnonzero(d <= self.params.r_s + 3.0 * speed * self.period).tolist())
+        self._must_have = need
+        if need - self.subscribed():
+            with self._declare_lock:
+                with self._sub_lock:
+                    missing = sorted(need - set(self._sensor_subs))
+                for sid in missing:
+                    sub = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+                    with self._sub_lock:
+                        self._sensor_subs[sid] = sub
+                        self._declared_tick[sid] = self._tick_no
 
     def _subscription_worker(self, scope) -> None:
         while not self.stop_evt.is_set():
@@ -319,7 +344,10 @@ class Agent:
             now_s=now,
             last_clock_rx_s=self.last_clock_rx_s,
             last_neighbour_rx_s=last_nb,
-            link_timeout_s=self.m.run.link_timeout_s,
+            # in lockstep the clock legitimately waits for the slowest process: only a long
+            # silence is a lost link
+            link_timeout_s=(max(self.m.run.link_timeout_s, 2 * self.opts.wait_timeout_s) if self.lockstep
+                            else self.m.run.link_timeout_s),
             battery_pct=ap.telemetry().battery_pct,
             battery_low_pct=self.m.run.battery_low_pct,
             tank_left=self.tank_left(),
@@ -349,6 +377,7 @@ class Agent:
 
     def _tick(self, scope, ap, k, t, pub_state, pub_cell, pub_status):
         self.mission_t = t
+        self._tick_no = k
         perf = [time.perf_counter()]
         t_ms = int(round(t * 1000))
         if self.lockstep:
@@ -376,11 +405,12 @@ class Agent:
         other_xy = {v: np.array([s.east_m, s.north_m]) for v, s in states.items()}
         if self.lockstep:
             near = np.flatnonzero(np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s * (1 + 1e-9) + 1e-12)
-            subs = self.subscribed()
-            unsubscribed = [int(i) for i in near if i not in subs]
-            if unsubscribed:
-                log.warning("tick %d: sensors %s in range are not subscribed yet", k, unsubscribed)
-            expect = np.array([i for i in near if i not in self._silent and i in subs], dtype=np.int64)
+            with self._sub_lock:
+                established = {sid for sid, tk in self._declared_tick.items() if tk <= k - 2}
+            late = [int(i) for i in near if i not in established]
+            if late:
+                log.warning("tick %d: sensors %s in range were not subscribed in time", k, late)
+            expect = np.array([i for i in near if i not in self._silent and i in established], dtype=np.int64)
             missing = self.know.wait_readings(expect, k, self.opts.wait_timeout_s)
             if missing.size:
                 log.warning("tick %d: no reading from sensors %s; continuing without them", k, missing.tolist())
@@ -411,6 +441,8 @@ class Agent:
             self.fence_clips += 1
             log.warning("tick %d: setpoint %s outside the geofence, clipped", k, plan.setpoint.tolist())
         spray = linkmodel.roundtrip_spray(rate, self.veh.flavour, self.m.spray, self.pump_max)
+        if self.lockstep:
+            self._ensure_subscribed(scope, xy)  # before the setpoint lets the next tick start
         perf.append(time.perf_counter())
         ap.set_spray(rate)
         perf.append(time.perf_counter())

@@ -312,6 +312,13 @@ class SessionScope:
         return entity
 
     def subscriber(self, key: str, handler: Callable[[zenoh.Sample], Any], **kw: Any) -> zenoh.Subscriber:
+        """A subscriber whose callback runs directly on Zenoh's receive task.
+
+        zenoh-python otherwise gives every callback its own Python thread ("indirect"); with
+        hundreds of sensor subscriptions that is hundreds of threads fighting for the GIL.
+        Callbacks here only decode and store, so running them inline is the cheap choice."""
+        if callable(handler) and not isinstance(handler, zenoh.handlers.Callback):
+            handler = zenoh.handlers.Callback(handler, indirect=False)
         return self.own(self.session.declare_subscriber(key, handler, **kw))
 
     def publisher(self, key: str, **kw: Any) -> zenoh.Publisher:

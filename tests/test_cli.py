@@ -1,0 +1,88 @@
+"""Every documented command runs as a real subprocess (the others are covered in
+test_config, test_run_e2e, test_field_safety, test_report, test_keys, test_dashboard_browser,
+test_mock_* and test_benchmarks_smoke)."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+from ground_station.router import Router
+from sprayswarm.config import json_schema, load_mission
+from sprayswarm.zenoh_conf import free_tcp_port
+
+REPO = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+
+def run(*args, timeout=300):
+    return subprocess.run([PY, "-m", *args], capture_output=True, text=True, cwd=REPO, timeout=timeout)
+
+
+def test_sim_writes_the_documented_outputs(tmp_path):
+    r = run("ground_station", "sim", "config/paper/consensus.toml", "--out", str(tmp_path), "--quiet",
+            "--set", "run.duration_s=2.0")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "summary.json").read_text())
+    for k in ("P_max", "t_max", "P_final", "t_final", "spray_total", "spray_wasted", "mass_balance_error"):
+        assert k in s
+    assert len(s["spray_total"]) == 4 and s["t_final"] == 2.0 and s["mass_balance_error"] < 1e-10
+    head = (tmp_path / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert head[:2] == ["t_s", "P_total"] and "uav3_spray_cum" in head and "uav4_in_area" in head
+    for png in ("trajectories", "pollutant", "spray_rates", "source_distance"):
+        assert (tmp_path / f"{png}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_compare_writes_tables_and_overlay(tmp_path):
+    r = run("ground_station", "compare", "config/paper/cvt.toml", "config/paper/consensus.toml", "--out",
+            str(tmp_path), "--quiet", "--set", "run.duration_s=2.0")
+    assert r.returncode == 0, r.stderr
+    md = (tmp_path / "comparison.md").read_text()
+    for cvt_or_consensus in ("paper-cvt", "paper-consensus"):
+        s = json.loads((tmp_path / cvt_or_consensus / "summary.json").read_text())
+        assert f"| {cvt_or_consensus} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} |" in md
+    assert "12.9186" in md and "4.25 / 0.53 / 9.01 / 4.18" in md  # the paper's numbers beside ours
+    assert (tmp_path / "pollutant_overlay.png").stat().st_size > 10_000
+
+
+def test_schema_command_matches_the_shipped_schema():
+    r = run("ground_station", "schema")
+    assert r.returncode == 0 and json.loads(r.stdout) == json_schema()
+
+
+def test_demo_runs_the_paper_comparison_and_a_distributed_run(tmp_path):
+    r = run("ground_station", "demo", "--out", str(tmp_path), "--quiet", timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "paper" / "comparison.md").exists()
+    sim = json.loads((tmp_path / "paper" / "paper-consensus" / "summary.json").read_text())
+    dist = json.loads((tmp_path / "distributed" / "summary.json").read_text())
+    assert abs(dist["P_final"] - sim["P_final"]) <= 1e-6 * sim["P_max"]
+    assert (tmp_path / "distributed" / "report.html").stat().st_size > 10_000
+    assert "comparison.md" in r.stdout and "report.html" in r.stdout
+
+
+def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):
+    port = free_tcp_port()
+    http = free_tcp_port()
+    with Router([f"tcp/127.0.0.1:{port}"]):
+        p = subprocess.Popen([PY, "-m", "ground_station", "monitor", "config/paper/consensus.toml", "--router",
+                              f"tcp/127.0.0.1:{port}", "--http-port", str(http)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        try:
+            deadline = time.monotonic() + 30
+            while True:
+                try:
+                    body = urllib.request.urlopen(f"http://127.0.0.1:{http}/api/mission", timeout=2).read()
+                    break
+                except OSError:
+                    assert p.poll() is None and time.monotonic() < deadline, p.stderr.read()
+                    time.sleep(0.3)
+            info = json.loads(body)
+            assert [v["id"] for v in info["vehicles"]] == load_mission(REPO / "config/paper/consensus.toml").vehicle_ids
+        finally:
+            p.send_signal(signal.SIGTERM)
+            rc = p.wait(timeout=20)
+    assert rc == 0
