@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import logging
 import math
-import random
-import socket
 import tempfile
 import time
 from dataclasses import dataclass
@@ -62,6 +60,7 @@ class LockstepCase:
     n_uav: int
     duration_s: float
     start_timeout_s: float = 120.0
+    transport: str = "per_sensor"
 
 
 def _mission_for(n: int, overrides: list[str]) -> Mission:
@@ -77,49 +76,6 @@ def _mission_for(n: int, overrides: list[str]) -> Mission:
     return grid_mission(load_mission(REPO / "config/examples/sixteen_uavs.toml", overrides), side, 0.08)
 
 
-def _ephemeral_range() -> tuple[int, int]:
-    try:
-        lo, hi = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
-        return lo, hi
-    except (OSError, ValueError):
-        return 32768, 60999
-
-
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _stable_mock_ports(m: Mission, rng: random.Random) -> Mission:
-    """Give every mock a currently free UDP port *below* the kernel's ephemeral range.
-
-    ``with_free_ports`` draws ports from the ephemeral range (bind to 0, close); the mocks'
-    own send sockets also bind to 0, so with 64 vehicles a mock's send socket can take a port
-    handed to a later agent (seen: ``OSError: [Errno 98] Address already in use`` in the
-    agent's ``udpin`` bind). Ports below the range are never handed out implicitly."""
-    lo = max(1024, _ephemeral_range()[0] - 12000)
-    hi = _ephemeral_range()[0] - 1
-    taken: set[int] = set()
-    vehicles = []
-    for v in m.vehicles:
-        if v.connection != "mock":
-            vehicles.append(v)
-            continue
-        for _ in range(1000):
-            port = rng.randrange(lo, hi)
-            if port not in taken and _udp_free(port):
-                break
-        else:
-            raise RuntimeError("no free UDP port below the ephemeral range")
-        taken.add(port)
-        vehicles.append(v.model_copy(update={"mavlink_port": port}))
-    return m.model_copy(update={"vehicles": vehicles})
-
-
 def _run(m: Mission, start_timeout_s: float):
     """Run ``m`` on free ports; returns (result, t_call, tick wall stamps, t_return)."""
     from ground_station.mission_run import RunOptions, run_mission, with_free_ports
@@ -129,18 +85,19 @@ def _run(m: Mission, start_timeout_s: float):
         opts = RunOptions(out=Path(tmp), quiet=True, progress=lambda rec: stamps.append(time.monotonic()),
                           start_timeout_s=start_timeout_s)
         t_call = time.monotonic()
-        res = run_mission(_stable_mock_ports(with_free_ports(m), random.Random()), opts)
+        res = run_mission(with_free_ports(m), opts)
         t_ret = time.monotonic()
     return res, t_call, stamps, t_ret
 
 
 def lockstep_row(case: LockstepCase) -> dict:
     """Lockstep speed of one swarm size (see the module docstring)."""
-    name = f"lockstep speed, {case.n_uav} UAVs"
+    name = f"lockstep speed, {case.n_uav} UAVs, {case.transport}"
     target = SPEED_TARGET_X.get(case.n_uav)
     base = {"table": SPEED_TABLE, "benchmark": name, "n_uav": case.n_uav, "sim_s": case.duration_s}
     try:
-        m = _mission_for(case.n_uav, [f"run.duration_s={case.duration_s}", "run.clock=lockstep"])
+        m = _mission_for(case.n_uav, [f"run.duration_s={case.duration_s}", "run.clock=lockstep",
+                                      f"sensors.transport={case.transport}"])
         res, t_call, stamps, t_ret = _run(m, case.start_timeout_s)
     except Exception as e:  # noqa: BLE001 - RunFailed, timeouts: reported, the rest go on
         log.warning("%s failed: %s", name, e)
@@ -167,12 +124,13 @@ def lockstep_row(case: LockstepCase) -> dict:
     return row
 
 
-def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0) -> dict:
+def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0, transport: str = "per_sensor") -> dict:
     """Sensor-to-setpoint latency in real-time mode (see the module docstring)."""
-    name = f"sensor-to-setpoint latency, realtime, {n_uav} UAVs"
+    name = f"sensor-to-setpoint latency, realtime, {n_uav} UAVs, {transport}"
     target = f"p99 <= {LATENCY_P99_TARGET_MS:g} ms"
     try:
-        m = _mission_for(n_uav, [f"run.duration_s={duration_s}", "run.clock=realtime"])
+        m = _mission_for(n_uav, [f"run.duration_s={duration_s}", "run.clock=realtime",
+                                 f"sensors.transport={transport}"])
         res, t_call, stamps, t_ret = _run(m, start_timeout_s)
     except Exception as e:  # noqa: BLE001
         log.warning("%s failed: %s", name, e)
@@ -198,15 +156,12 @@ def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0) -
 
 
 def rows(quick: bool = False) -> list[dict]:
-    """Lockstep speed for 4/16/64 UAVs, then real-time latency at 16 (``quick``: 4 UAVs, 1 s)."""
+    """Lockstep speed for 4/16/64 UAVs (each sensor on its own key, and batched per tile), then
+    real-time latency at 16 (``quick``: 4 UAVs, 1 s)."""
     if quick:
         return [lockstep_row(LockstepCase(4, 1.0)), latency_row(4, 1.0)]
-    out = [lockstep_row(LockstepCase(4, 5.0)), lockstep_row(LockstepCase(16, 5.0)),
-           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0))]
-    out.append(latency_row(16, 5.0))
+    out = [lockstep_row(LockstepCase(4, 5.0)), lockstep_row(LockstepCase(4, 5.0, transport="tiles")),
+           lockstep_row(LockstepCase(16, 5.0)), lockstep_row(LockstepCase(16, 5.0, transport="tiles")),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles"))]
+    out += [latency_row(16, 5.0), latency_row(16, 5.0, transport="tiles")]
     return out
-
-
-if __name__ == "__main__":
-    for r in rows():
-        print(r)

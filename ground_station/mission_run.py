@@ -167,7 +167,7 @@ class TrafficLog:
     """Every Zenoh sample under the mission, one CSV line each: wall time, key, bytes, kind,
     vehicle id. The kind comes from the key layout (no decoding: this sees every sample)."""
 
-    KINDS = {"sensor": "SensorReading", "clock": "ClockTick", "uav_state": "UavState", "uav_cell": "UavCell",
+    KINDS = {"sensor": "SensorReading", "sensor_tile": "SensorBatch", "clock": "ClockTick", "uav_state": "UavState", "uav_cell": "UavCell",
              "uav_status": "UavStatus", "uav_truth": "VehicleTruth", "ready": "Ready", "events": "Event",
              "command": "Command", "config": "MissionConfig"}
 
@@ -359,7 +359,10 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             sup.check()
     n = len(ids)
     lockstep = m.run.clock == "lockstep"
-    pubs = {sid: scope.publisher(keys.sensor(m.name, sid)) for sid in range(len(mesh.positions))}
+    channel_of = scenario.sensor_channels(m)
+    tiles = m.sensors.transport == "tiles"
+    pubs = {int(c): scope.publisher(scenario.channel_key(m, int(c))) for c in np.unique(channel_of)}
+    members = {c: np.flatnonzero(channel_of == c) for c in pubs}
     pos = scenario.start_positions(m)
     sprayed = np.zeros(n)
     mass_t, mass = [plume.t], [plume.mass()]
@@ -376,13 +379,19 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             while time.monotonic() < wall0 + t:
                 time.sleep(min(0.005, max(0.0, wall0 + t - time.monotonic())))
         values = mesh.read(grid, plume.rho, rng)
-        for sid, val in enumerate(values):
-            if np.isnan(val):
-                continue  # a failed sensor does not publish
-            x, y = mesh.positions[sid]
-            pubs[sid].put(wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
-                                                         value=float(val), t_s=t, tick=k, seq=seq)))
-            seq += 1
+        if tiles:  # one batch per tile, as a mesh gateway forwards its nodes' readings
+            for c, idx in members.items():
+                ok = idx[~np.isnan(values[idx])]
+                pubs[c].put(wire.encode(wire.SensorBatch(tick=k, t_s=t, tile=c, sensor_ids=tuple(ok.tolist()),
+                                                         values=tuple(values[ok].tolist()))))
+        else:
+            for sid, val in enumerate(values):
+                if np.isnan(val):
+                    continue  # a failed sensor does not publish
+                x, y = mesh.positions[sid]
+                pubs[sid].put(wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
+                                                             value=float(val), t_s=t, tick=k, seq=seq)))
+                seq += 1
         with inbox.cond:
             inbox.sense_wall[k] = time.monotonic()
         silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))

@@ -143,3 +143,20 @@ class SourceTrack:
         pts = np.array([s.position(t) for s in self.sources], dtype=float)
         d = np.linalg.norm(xy[:, None, :] - pts[None, :, :], axis=-1)
         return d.min(axis=1)
+
+
+def sensor_channels(m: Mission) -> np.ndarray:
+    """The Zenoh channel each sensor's reading travels on: its own id (``per_sensor``) or
+    the tile it lies in (``tiles``: a ``tiles_x × tiles_y`` grid over the domain)."""
+    pos = sensor_positions(m)
+    if m.sensors.transport == "per_sensor":
+        return np.arange(len(pos))
+    tx = np.clip((pos[:, 0] / m.domain.width_m * m.sensors.tiles_x).astype(int), 0, m.sensors.tiles_x - 1)
+    ty = np.clip((pos[:, 1] / m.domain.height_m * m.sensors.tiles_y).astype(int), 0, m.sensors.tiles_y - 1)
+    return ty * m.sensors.tiles_x + tx
+
+
+def channel_key(m: Mission, channel: int) -> str:
+    from sprayswarm import keys
+
+    return keys.sensor(m.name, channel) if m.sensors.transport == "per_sensor" else keys.sensor_tile(m.name, channel)

@@ -94,7 +94,9 @@ class Agent:
         self.stop_evt = threading.Event()
         self.abort_reason: str | None = None
         self.autopilot = autopilot
-        self._sensor_subs: dict[int, object] = {}
+        self.channel_of = scenario.sensor_channels(mission)  # sensor → the key its reading comes on
+        self._on_channel = self._on_sensor if mission.sensors.transport == "per_sensor" else self._on_batch
+        self._sensor_subs: dict[int, object] = {}  # channel → subscriber
         self._sub_center: np.ndarray | None = None
         self._sub_lock = threading.Lock()
         self._sub_queue: "queue.Queue[set[int] | None]" = queue.Queue()
@@ -120,6 +122,11 @@ class Agent:
         msg = self._decode(sample, wire.SensorReading)
         if msg is not None:
             self.know.reading(msg, time.monotonic())
+
+    def _on_batch(self, sample):
+        msg = self._decode(sample, wire.SensorBatch)
+        if msg is not None:
+            self.know.batch(msg, time.monotonic())
 
     def _on_state(self, sample):
         msg = self._decode(sample, wire.UavState)
@@ -153,7 +160,7 @@ class Agent:
         if self._sub_center is not None and np.hypot(*(xy - self._sub_center)) < margin / 3.0:
             return
         d = np.hypot(*(self.sensor_xy - xy).T)
-        want = set(np.flatnonzero(d <= self.params.r_s + margin).tolist())
+        want = set(np.unique(self.channel_of[d <= self.params.r_s + margin]).tolist())
         self._sub_center = xy.copy()
         if self._sub_thread is None:  # first call: synchronous, before the mission starts
             self._apply_subscriptions(scope, want)
@@ -168,7 +175,7 @@ class Agent:
             with self._sub_lock:
                 have = set(self._sensor_subs)
             for sid in sorted(want - have):
-                sub = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+                sub = scope.subscriber(scenario.channel_key(self.m, sid), self._on_channel)
                 with self._sub_lock:
                     self._sensor_subs[sid] = sub
                     self._declared_tick[sid] = self._tick_no
@@ -184,14 +191,14 @@ class Agent:
         declared at least two ticks before its reading is needed."""
         speed = min(self.m.vehicle_model.max_speed_mps, self.params.max_speed_mps)
         d = np.hypot(*(self.sensor_xy - xy).T)
-        need = set(np.flatnonzero(d <= self.params.r_s + 3.0 * speed * self.period).tolist())
+        need = set(np.unique(self.channel_of[d <= self.params.r_s + 3.0 * speed * self.period]).tolist())
         self._must_have = need
         if need - self.subscribed():
             with self._declare_lock:
                 with self._sub_lock:
                     missing = sorted(need - set(self._sensor_subs))
                 for sid in missing:
-                    sub = scope.subscriber(keys.sensor(self.name, sid), self._on_sensor)
+                    sub = scope.subscriber(scenario.channel_key(self.m, sid), self._on_channel)
                     with self._sub_lock:
                         self._sensor_subs[sid] = sub
                         self._declared_tick[sid] = self._tick_no
@@ -406,7 +413,8 @@ class Agent:
         if self.lockstep:
             near = np.flatnonzero(np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s * (1 + 1e-9) + 1e-12)
             with self._sub_lock:
-                established = {sid for sid, tk in self._declared_tick.items() if tk <= k - 2}
+                ready = {ch for ch, tk in self._declared_tick.items() if tk <= k - 2}
+            established = {int(i) for i in near if int(self.channel_of[i]) in ready}
             late = [int(i) for i in near if i not in established]
             if late:
                 log.warning("tick %d: sensors %s in range were not subscribed in time", k, late)

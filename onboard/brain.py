@@ -50,6 +50,19 @@ class Knowledge:
             if self._waiting_readings:
                 self._cond.notify_all()
 
+    def batch(self, b: wire.SensorBatch, rx_s: float) -> None:
+        """A tile's readings (sensors.transport = "tiles")."""
+        ids = np.asarray(b.sensor_ids, dtype=np.int64)
+        ok = (ids >= 0) & (ids < len(self.values))
+        ids = ids[ok]
+        with self._cond:
+            self.values[ids] = np.asarray(b.values, float)[ok]
+            self.reading_t[ids] = b.t_s
+            self.reading_tick[ids] = b.tick
+            self.last_rx_s = rx_s
+            if self._waiting_readings:
+                self._cond.notify_all()
+
     def wait_readings(self, ids: np.ndarray, tick: int, timeout_s: float) -> np.ndarray:
         """Block until every sensor in ``ids`` has its reading of ``tick``; returns the ids
         still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys)."""

@@ -101,6 +101,13 @@ class Sensors(_Model):
     failed_fraction: float = Field(0.0, ge=0, lt=1, description="Fraction of sensors failed at random (seeded).")
     rate_hz: PosFloat = Field(10.0, description="Sensor publication rate, Hz (distributed runs).")
     max_age_s: PosFloat = Field(0.5, description="Readings older than this are excluded by agents, s.")
+    transport: Literal["per_sensor", "tiles"] = Field(
+        "per_sensor",
+        description="How readings travel: each sensor on its own key (as mesh nodes do), or one SensorBatch "
+        "per tile (as a mesh gateway forwards them; far fewer messages).",
+    )
+    tiles_x: int = Field(8, ge=1, le=256, description="Tiles along east for transport = 'tiles'.")
+    tiles_y: int = Field(8, ge=1, le=256, description="Tiles along north for transport = 'tiles'.")
 
 
 class Topology(_Model):

@@ -34,6 +34,7 @@ __all__ = [
     "mission_prefix",
     "mission_all",
     "sensor",
+    "sensor_tile",
     "sensor_all",
     "uav_state",
     "uav_cell",
@@ -122,6 +123,12 @@ def mission_all(mission: str) -> str:
 def sensor(mission: str, sensor_id: int) -> str:
     """``sprayswarm/<mission>/sensor/<sensor_id>`` (sensor ids are ints >= 0)."""
     return f"{mission_prefix(mission)}/sensor/{_int_id(sensor_id, 'sensor_id', 0, None)}"
+
+
+def sensor_tile(mission: str, tile: int) -> str:
+    """``sprayswarm/<mission>/sensor_tile/<tile>``: one ``SensorBatch`` per tick for the sensors
+    of a tile (a mesh gateway's view), the ``sensors.transport = "tiles"`` alternative."""
+    return f"{mission_prefix(mission)}/sensor_tile/{_int_id(tile, 'tile', 0, None)}"
 
 
 def sensor_all(mission: str) -> str:
@@ -227,6 +234,8 @@ def parse(key: object, mission: str | None = None) -> KeyInfo:
         return KeyInfo(rest[0], None)
     if len(rest) == 2 and rest[0] == "sensor":
         return KeyInfo("sensor", _parse_int(rest[1], "sensor_id", text))
+    if len(rest) == 2 and rest[0] == "sensor_tile":
+        return KeyInfo("sensor_tile", _parse_int(rest[1], "tile", text))
     if len(rest) == 3 and rest[0] == "uav" and rest[2] in UAV_KINDS:
         vid = _parse_int(rest[1], "vehicle_id", text)
         if not 1 <= vid <= MAX_VEHICLE_ID:

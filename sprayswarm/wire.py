@@ -226,6 +226,35 @@ class SensorReading(WireMessage):
         _int(self, "seq", 0, MAX_COUNTER)
 
 
+MAX_BATCH = 4096
+
+
+class SensorBatch(WireMessage):
+    """The readings of one tile of the mesh at one tick, as a mesh gateway would forward them:
+    ``values[i]`` is the concentration at sensor ``sensor_ids[i]`` (failed sensors are left out).
+    Positions are the mission's sensor positions (the config)."""
+
+    tick: int
+    t_s: float
+    tile: int
+    sensor_ids: tuple[int, ...]
+    values: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        _tick(self)
+        _time(self)
+        _int(self, "tile", 0, MAX_SENSOR_ID)
+        if len(self.sensor_ids) != len(self.values):
+            _fail(self, "values", f"one value per sensor id ({len(self.sensor_ids)})", len(self.values))
+        if len(self.sensor_ids) > MAX_BATCH:
+            _fail(self, "sensor_ids", f"at most {MAX_BATCH} readings", len(self.sensor_ids))
+        if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= MAX_SENSOR_ID
+                   for i in self.sensor_ids):
+            _fail(self, "sensor_ids", "sensor ids (ints >= 0)", self.sensor_ids)
+        if not all(isinstance(v, float) and math.isfinite(v) for v in self.values):
+            _fail(self, "values", "finite floats", self.values)
+
+
 CLOCK_MODES = ("lockstep", "realtime")
 CLOCK_PHASES = ("sense", "start", "end")
 
@@ -459,6 +488,7 @@ class Ready(WireMessage):
 
 Message = Union[
     SensorReading,
+    SensorBatch,
     ClockTick,
     UavState,
     UavCell,
@@ -471,6 +501,7 @@ Message = Union[
 ]
 MESSAGE_TYPES: tuple[type[WireMessage], ...] = (
     SensorReading,
+    SensorBatch,
     ClockTick,
     UavState,
     UavCell,

@@ -70,6 +70,16 @@ def test_failed_and_noisy_sensors_agree_with_sim(tmp_path):
     _assert_agree(simulate(m), run_res)
 
 
+def test_tile_transport_agrees_with_sim(tmp_path):
+    """Readings batched per tile (a mesh gateway), with failed sensors left out of the batches."""
+    m = with_free_ports(load_mission(REPO / "config/examples/sensor_noise.toml",
+                                     ["run.duration_s=3.0", "sensors.transport=tiles"]))
+    run_res = run_mission(m, RunOptions(out=tmp_path))
+    _assert_agree(simulate(m), run_res)
+    traffic = (tmp_path / "zenoh_traffic.csv").read_text()
+    assert "SensorBatch" in traffic and "SensorReading" not in traffic
+
+
 def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run(

@@ -54,6 +54,10 @@ MESSAGES = {
     SensorReading: st.builds(
         SensorReading, st.integers(0, 2**32 - 1), finite, finite, finite, t_s, tick, st.integers(0, 2**63 - 1)
     ),
+    wire.SensorBatch: st.integers(0, 50).flatmap(lambda n: st.builds(
+        wire.SensorBatch, tick, t_s, st.integers(0, 2**32 - 1),
+        st.lists(st.integers(0, 2**32 - 1), min_size=n, max_size=n).map(tuple),
+        st.lists(finite, min_size=n, max_size=n).map(tuple))),
     ClockTick: st.builds(
         ClockTick,
         tick,
@@ -103,6 +107,7 @@ any_message = st.one_of(*MESSAGES.values())
 FIELD_ORDER = {
     "SensorReading": ["sensor_id", "east_m", "north_m", "value", "t_s", "tick", "seq"],
     "ClockTick": ["tick", "t_s", "period_s", "mode", "phase", "silent"],
+    "SensorBatch": ["tick", "t_s", "tile", "sensor_ids", "values"],
     "UavState": ["vehicle_id", "tick", "t_s", "east_m", "north_m", "alt_m", "vel_east_mps", "vel_north_mps"],
     "UavCell": [
         "vehicle_id", "tick", "t_s", "p_total", "centroid_east_m", "centroid_north_m",
@@ -451,3 +456,12 @@ def test_trailing_default_fields_may_be_omitted() -> None:
     data = wire.MAGIC + bytes([wire.PROTOCOL_VERSION]) + msgspec.msgpack.encode(
         ["ClockTick", 3, 0.3, 0.1, "lockstep", "sense"])
     assert wire.decode(data) == ClockTick(3, 0.3, 0.1, "lockstep", "sense", ())
+
+
+def test_sensor_batch_rejects_mismatched_and_non_finite_readings() -> None:
+    with pytest.raises(MalformedMessage, match="SensorBatch.values"):
+        wire.SensorBatch(1, 0.1, 0, (1, 2), (0.5,))
+    with pytest.raises(MalformedMessage, match="SensorBatch.values"):
+        wire.SensorBatch(1, 0.1, 0, (1,), (math.nan,))
+    with pytest.raises(MalformedMessage, match="SensorBatch.sensor_ids"):
+        wire.SensorBatch(1, 0.1, 0, (-1,), (0.5,))
