@@ -1,0 +1,80 @@
+"""The agent's brain: it runs the controller on only what one UAV received, and degrades
+gracefully when a neighbour or a sensor is missing."""
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ground_station import scenario
+from onboard.brain import Brain, Knowledge
+from onboard.control import CONTROLLERS, adjacency_from_range, cell_stats
+from sprayswarm import wire
+from sprayswarm.config import load_mission
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _setup(rng):
+    m = load_mission(REPO / "config/paper/consensus.toml")
+    sensors = scenario.sensor_positions(m)
+    values = np.exp(-((sensors - [0.7, 0.3]) ** 2).sum(1) / 0.02) * 50 + rng.uniform(0, 0.1, len(sensors))
+    pos = np.array([[0.3, 0.3], [0.35, 0.62], [0.62, 0.35], [0.64, 0.63]])
+    return m, sensors, values, pos
+
+
+def _messages(m, pos, stats, params):
+    states = {v: wire.UavState(v, 3, 0.3, *pos[i], 10.0, 0.0, 0.0) for i, v in enumerate(m.vehicle_ids)}
+    cells = {v: wire.UavCell(v, 3, 0.3, float(stats.p_total[i]), *map(float, stats.centroid[i]),
+                             float(stats.mean_rho[i]), bool(stats.p_total[i] > params.k_a), 0.0)
+             for i, v in enumerate(m.vehicle_ids)}
+    return states, cells
+
+
+def test_brain_row_equals_the_swarm_plan(rng):
+    m, sensors, values, pos = _setup(rng)
+    params = scenario.control_params(m)
+    area = scenario.sensor_area_m2(m)
+    stats = cell_stats(sensors, values, pos, params.r_s, area)
+    ref = CONTROLLERS["consensus"](params, np.array(m.vehicle_ids), pos, np.zeros((4, 2)), stats,
+                                   adjacency_from_range(pos, params.comm_range_m), np.zeros(4))
+    states, cells = _messages(m, pos, stats, params)
+    for i, vid in enumerate(m.vehicle_ids):
+        brain = Brain(m, vid, sensors, area, params)
+        others = {v: pos[j] for j, v in enumerate(m.vehicle_ids) if v != vid}
+        c = brain.cell(pos[i], others, values)
+        p = brain.plan(pos[i], np.zeros(2), c, 0.0, states, cells)
+        np.testing.assert_allclose(p.setpoint, ref.setpoint[i], rtol=0, atol=1e-12)
+        assert p.spray_rate == ref.spray_rate[i] and p.in_area == bool(ref.in_area[i])
+
+
+def test_missing_neighbour_and_missing_sensors_degrade_gracefully(rng):
+    m, sensors, values, pos = _setup(rng)
+    params = scenario.control_params(m)
+    area = scenario.sensor_area_m2(m)
+    stats = cell_stats(sensors, values, pos, params.r_s, area)
+    states, cells = _messages(m, pos, stats, params)
+    brain = Brain(m, 1, sensors, area, params)
+    del cells[3]  # the leader's cell never arrived
+    holes = values.copy()
+    holes[rng.choice(len(values), 300, replace=False)] = np.nan  # and many sensors are silent
+    c = brain.cell(pos[0], {v: pos[v - 1] for v in (2, 3, 4)}, holes)
+    p = brain.plan(pos[0], np.zeros(2), c, 0.0, states, cells)
+    assert np.all(np.isfinite(p.setpoint)) and np.isfinite(p.spray_rate) and p.spray_rate >= 0
+    assert 0 <= p.setpoint[0] <= 1 and 0 <= p.setpoint[1] <= 1
+    # with nothing at all received it holds its position
+    alone = brain.plan(pos[0], np.zeros(2), brain.cell(pos[0], {}, np.full(len(sensors), np.nan)), 0.0, {}, {})
+    np.testing.assert_allclose(alone.setpoint, pos[0]) and alone.spray_rate == 0.0
+
+
+def test_knowledge_waits_return_what_is_missing():
+    know = Knowledge(10)
+    t = threading.Timer(0.1, lambda: know.state(wire.UavState(2, 5, 0.5, 0, 0, 0, 0, 0), time.monotonic()))
+    t.start()
+    assert know.wait_for("state", {2}, 5, timeout_s=5.0) == set()
+    assert know.wait_for("state", {2, 3}, 5, timeout_s=0.2) == {3}
+    know.batch(wire.SensorBatch(5, 0.5, 0, (1, 4), (2.0, 3.0)), time.monotonic())
+    assert list(know.wait_readings(np.array([1, 4, 7]), 5, timeout_s=0.1)) == [7]
+    snap = know.sensor_snapshot(5, 0.5, 1.0)
+    assert snap[1] == 2.0 and snap[4] == 3.0 and np.isnan(snap[7])
