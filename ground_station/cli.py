@@ -252,10 +252,21 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    def _terminate(signum, frame):  # SIGTERM ends a run as cleanly as Ctrl-C does
+    def _terminate(signum, frame):
+        """Ctrl-C and SIGTERM end a run cleanly: the children are stopped and the sessions closed.
+        A watchdog makes sure a stuck teardown (a native library that will not let go) cannot
+        keep the process alive: 20 s later it exits regardless."""
+        import os
+        import threading
+
+        watchdog = threading.Timer(20.0, lambda: os._exit(130))
+        watchdog.daemon = True
+        watchdog.start()
+        signal.signal(signal.SIGINT, signal.SIG_DFL)  # a second Ctrl-C kills at once
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, _terminate)
     try:
         return a.func(a)
     except (ConfigError, UsageError) as e:

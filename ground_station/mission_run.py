@@ -15,7 +15,6 @@ Lockstep tick ``k`` (deterministic; mirrors ``simulate``):
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import sys
@@ -31,8 +30,7 @@ from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.zenoh_conf import open_session, router_config
 
 from . import scenario
-from .plume import Plume
-from .simulate import SimResult, TickRecord
+from .simulate import PlumeTracker, SimResult, TickRecord
 from .supervisor import ChildFailed, Supervisor
 
 log = logging.getLogger(__name__)
@@ -345,11 +343,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     rng = np.random.default_rng(m.run.seed)
     dt = m.control.period_s
     n_ticks = int(math.floor(m.run.duration_s / dt + 1e-9))
-    grid = scenario.build_grid(m)
-    sources = scenario.build_sources(m)
-    plume = Plume(grid, k=m.plume.k, dt=dt / m.plume.substeps, sources=sources,
-                  wind_mps=(m.plume.wind_east_mps, m.plume.wind_north_mps), method=m.plume.solver,
-                  footprint_radius_m=m.spray.footprint_radius_m, footprint_kind=m.spray.footprint)
+    tracker = PlumeTracker(m)
+    grid, plume = tracker.grid, tracker.plume
     mesh = scenario.build_sensor_mesh(m, rng)
     ids = m.vehicle_ids
     mock_set = {v.id for v in m.vehicles if v.connection == "mock"}
@@ -365,12 +360,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     members = {c: np.flatnonzero(channel_of == c) for c in pubs}
     pos = scenario.start_positions(m)
     sprayed = np.zeros(n)
-    mass_t, mass = [plume.t], [plume.mass()]
     ticks: list[TickRecord] = []
-    removed_tot = np.zeros(n)
-    wasted_tot = np.zeros(n)
-    peak_rho, peak = plume.rho.copy(), mass[0]
-    max_err = 0.0
     seq = 0
     wall0 = time.monotonic()
     for k in range(n_ticks):
@@ -419,17 +409,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         new_pos = np.array([[tr.east_m, tr.north_m] if tr else pos[j] for j, tr in enumerate(truths)])
         rate = np.array([tr.spray_rate if tr else 0.0 for tr in truths])
         cum = np.array([tr.sprayed_total if tr else sprayed[j] for j, tr in enumerate(truths)])
-        mass_start = plume.mass()
-        rep = plume.advance(dt, new_pos, rate, m.plume.substeps)
-        removed_tot += rep.removed
-        wasted_tot += rep.wasted
-        err = plume.ledger.balance_error(plume.mass())
-        max_err = max(max_err, err)
-        for ts, ps in rep.mass_samples:
-            mass_t.append(ts)
-            mass.append(ps)
-        if mass[-1] > peak:
-            peak, peak_rho = mass[-1], plume.rho.copy()
+        mass_start, rep, err = tracker.advance(new_pos, rate)
         with inbox.cond:
             cells = [inbox.cells.pop((v, k), None) for v in ids]
         in_area = np.array([bool(c.in_area) if c else False for c in cells])
@@ -441,9 +421,4 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         pos, sprayed = new_pos, cum
         if opts.progress is not None:
             opts.progress(rec)
-    return SimResult(
-        mission=m, ticks=ticks, mass_t=np.asarray(mass_t), mass=np.asarray(mass), final_pos=pos,
-        final_rho=plume.rho.copy(), peak_rho=peak_rho, spray_total=sprayed, spray_wasted=wasted_tot,
-        neutralized=removed_tot, injected=float(plume.ledger.injected), max_balance_error=max_err,
-        t_final=len(ticks) * dt, source_track=scenario.SourceTrack(tuple(sources)),
-    )
+    return tracker.result(ticks, pos, sprayed)

@@ -104,13 +104,7 @@ def control_params(m: Mission) -> ControlParams:
 
 
 def vehicle_params(m: Mission) -> VehicleParams:
-    vm = m.vehicle_model
-    return VehicleParams(
-        max_speed_mps=vm.max_speed_mps,
-        max_accel_mps2=vm.max_accel_mps2,
-        time_constant_s=m.control.period_s,
-        pump_max_rate=vm.pump_max_rate,
-    )
+    return VehicleParams.from_mission(m)
 
 
 def geo_frame(m: Mission) -> GeoFrame:

@@ -95,6 +95,62 @@ class SimResult:
         }
 
 
+class PlumeTracker:
+    """The plume of a mission and what both ``simulate`` and ``run`` record about it: ∫ρ at every
+    sub-step, the field at the peak, neutralized and wasted spray per UAV, the ledger error."""
+
+    def __init__(self, m: Mission):
+        self.m = m
+        self.sources = scenario.build_sources(m)
+        self.plume = Plume(
+            scenario.build_grid(m),
+            k=m.plume.k,
+            dt=m.control.period_s / m.plume.substeps,
+            sources=self.sources,
+            wind_mps=(m.plume.wind_east_mps, m.plume.wind_north_mps),
+            method=m.plume.solver,
+            footprint_radius_m=m.spray.footprint_radius_m,
+            footprint_kind=m.spray.footprint,
+        )
+        n = len(m.vehicles)
+        self.mass_t = [self.plume.t]
+        self.mass = [self.plume.mass()]
+        self.peak_rho = self.plume.rho.copy()
+        self.removed = np.zeros(n)
+        self.wasted = np.zeros(n)
+        self.max_err = 0.0
+
+    @property
+    def grid(self):
+        return self.plume.grid
+
+    def advance(self, sink_xy: np.ndarray, sink_rate: np.ndarray):
+        """One control period with the sinks at ``sink_xy`` spraying ``sink_rate``.
+        Returns (∫ρ before, the step report, the ledger's relative error after)."""
+        mass_start = self.plume.mass()
+        rep = self.plume.advance(self.m.control.period_s, sink_xy, sink_rate, self.m.plume.substeps)
+        self.removed += rep.removed
+        self.wasted += rep.wasted
+        err = self.plume.ledger.balance_error(self.plume.mass())
+        self.max_err = max(self.max_err, err)
+        peak = max(self.mass)
+        for ts, ps in rep.mass_samples:
+            self.mass_t.append(ts)
+            self.mass.append(ps)
+        if self.mass[-1] > peak:
+            self.peak_rho = self.plume.rho.copy()
+        return mass_start, rep, err
+
+    def result(self, ticks: list, final_pos: np.ndarray, sprayed: np.ndarray) -> "SimResult":
+        return SimResult(
+            mission=self.m, ticks=ticks, mass_t=np.asarray(self.mass_t), mass=np.asarray(self.mass),
+            final_pos=np.asarray(final_pos).copy(), final_rho=self.plume.rho.copy(), peak_rho=self.peak_rho,
+            spray_total=np.asarray(sprayed).copy(), spray_wasted=self.wasted.copy(), neutralized=self.removed.copy(),
+            injected=float(self.plume.ledger.injected), max_balance_error=self.max_err,
+            t_final=len(ticks) * self.m.control.period_s, source_track=scenario.SourceTrack(tuple(self.sources)),
+        )
+
+
 def simulate(
     mission: Mission,
     observers: list[Callable[[TickRecord], None]] = (),
@@ -105,18 +161,8 @@ def simulate(
     m = mission
     dt = m.control.period_s
     n_ticks = int(math.floor(m.run.duration_s / dt + 1e-9))
-    grid = scenario.build_grid(m)
-    sources = scenario.build_sources(m)
-    plume = Plume(
-        grid,
-        k=m.plume.k,
-        dt=dt / m.plume.substeps,
-        sources=sources,
-        wind_mps=(m.plume.wind_east_mps, m.plume.wind_north_mps),
-        method=m.plume.solver,
-        footprint_radius_m=m.spray.footprint_radius_m,
-        footprint_kind=m.spray.footprint,
-    )
+    tracker = PlumeTracker(m)
+    grid, plume = tracker.grid, tracker.plume
     mesh = scenario.build_sensor_mesh(m, rng)
     sensor_xy = mesh.positions
     area = scenario.sensor_area_m2(m)
@@ -131,14 +177,7 @@ def simulate(
     state = vehicle.VehicleState.at_rest(scenario.start_positions(m), scenario.tank_capacities(m))
     agent_sprayed = np.zeros(len(ids))  # what each agent believes it has sprayed (commands sent)
 
-    mass_t = [plume.t]
-    mass = [plume.mass()]
     ticks: list[TickRecord] = []
-    peak_rho = plume.rho.copy()
-    peak_mass = mass[0]
-    removed_total = np.zeros(len(ids))
-    wasted_total = np.zeros(len(ids))
-    max_err = 0.0
 
     for k in range(n_ticks):
         t = k * dt
@@ -155,20 +194,9 @@ def simulate(
             ]
         )
         agent_sprayed = agent_sprayed + spray_cmd * dt
-        mass_start = plume.mass()
         pos_start = state.pos
         state, actual = vehicle.step(state, setpoint, spray_cmd, dt, vparams)
-        rep = plume.advance(dt, state.pos, actual, m.plume.substeps)
-        removed_total += rep.removed
-        wasted_total += rep.wasted
-        err = plume.ledger.balance_error(plume.mass())
-        max_err = max(max_err, err)
-        for ts, ps in rep.mass_samples:
-            mass_t.append(ts)
-            mass.append(ps)
-        if mass[-1] > peak_mass:
-            peak_mass = mass[-1]
-            peak_rho = plume.rho.copy()
+        mass_start, rep, err = tracker.advance(state.pos, actual)
         rec = TickRecord(
             tick=k,
             t_s=t,
@@ -188,19 +216,4 @@ def simulate(
         for obs in observers:
             obs(rec)
 
-    return SimResult(
-        mission=m,
-        ticks=ticks,
-        mass_t=np.asarray(mass_t),
-        mass=np.asarray(mass),
-        final_pos=state.pos.copy(),
-        final_rho=plume.rho.copy(),
-        peak_rho=peak_rho,
-        spray_total=state.sprayed.copy(),
-        spray_wasted=wasted_total,
-        neutralized=removed_total,
-        injected=float(plume.ledger.injected),
-        max_balance_error=max_err,
-        t_final=n_ticks * dt,
-        source_track=scenario.SourceTrack(tuple(sources)),
-    )
+    return tracker.result(ticks, state.pos, state.sprayed)

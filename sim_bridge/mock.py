@@ -314,12 +314,7 @@ class MockAutopilot:
 
         v = mission.vehicle(vehicle_id)
         vm = mission.vehicle_model
-        params = vmodel.VehicleParams(
-            max_speed_mps=vm.max_speed_mps,
-            max_accel_mps2=vm.max_accel_mps2,
-            time_constant_s=mission.control.period_s,
-            pump_max_rate=vm.pump_max_rate,
-        )
+        params = vmodel.VehicleParams.from_mission(mission)
         args = dict(
             vehicle_id=v.id,
             flavour=v.flavour,

@@ -32,6 +32,14 @@ class VehicleParams:
     pump_max_rate: float = float("inf")
     """Largest spray rate the pump can deliver, in neutralizer units per second."""
 
+    @classmethod
+    def from_mission(cls, m) -> "VehicleParams":
+        """The airframe of a mission (``vehicle_model``), with the position controller's time
+        constant equal to the control period (see the module docstring)."""
+        vm = m.vehicle_model
+        return cls(max_speed_mps=vm.max_speed_mps, max_accel_mps2=vm.max_accel_mps2,
+                   time_constant_s=m.control.period_s, pump_max_rate=vm.pump_max_rate)
+
 
 @dataclass(frozen=True)
 class VehicleState:

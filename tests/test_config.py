@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sprayswarm.config import ConfigError, Mission, json_schema, load_mission, load_mission_text
+from sprayswarm.config import ConfigError, json_schema, load_mission, load_mission_text
 
 REPO = Path(__file__).resolve().parent.parent
 MIN = """

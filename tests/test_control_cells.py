@@ -17,19 +17,7 @@ from onboard.control import (
     nearest_agent,
     partition,
 )
-
-
-@pytest.fixture(autouse=True)
-def _strict_fp():
-    with np.errstate(all="raise", under="ignore"):
-        yield
-
-
-def paper_sensors(m: int = 29) -> np.ndarray:
-    """The paper's m x m sensors evenly spaced in (0, 1)², at k/(m+1)."""
-    g = np.arange(1, m + 1) / (m + 1)
-    x, y = np.meshgrid(g, g)
-    return np.column_stack([x.ravel(), y.ravel()])
+from tests.control_helpers import _strict_fp, paper_sensors  # noqa: F401 (fixture)
 
 
 def cell_centres(m: int) -> np.ndarray:

@@ -19,18 +19,7 @@ from onboard.control import (
     rendezvous_command,
     strongest_in_reach,
 )
-
-
-@pytest.fixture(autouse=True)
-def _strict_fp():
-    with np.errstate(all="raise", under="ignore"):
-        yield
-
-
-def paper_sensors(m: int = 29) -> np.ndarray:
-    g = np.arange(1, m + 1) / (m + 1)
-    x, y = np.meshgrid(g, g)
-    return np.column_stack([x.ravel(), y.ravel()])
+from tests.control_helpers import _strict_fp, paper_sensors  # noqa: F401 (fixture)
 
 
 PAPER_POS = np.array([[0.33, 0.33], [0.33, 0.66], [0.66, 0.33], [0.66, 0.66]])

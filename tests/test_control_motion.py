@@ -22,18 +22,7 @@ from onboard.control import (
 from sprayswarm.vehicle import VehicleParams, VehicleState, step
 
 EPS = np.finfo(float).eps
-
-
-@pytest.fixture(autouse=True)
-def _strict_fp():
-    with np.errstate(all="raise", under="ignore"):
-        yield
-
-
-def paper_sensors(m: int = 29) -> np.ndarray:
-    g = np.arange(1, m + 1) / (m + 1)
-    x, y = np.meshgrid(g, g)
-    return np.column_stack([x.ravel(), y.ravel()])
+from tests.control_helpers import _strict_fp, paper_sensors  # noqa: F401 (fixture)
 
 
 def free_params(**kw) -> ControlParams:

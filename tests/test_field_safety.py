@@ -17,7 +17,6 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from ground_station.mission_run import RunOptions, run_mission, with_free_ports  # noqa: E402
-from ground_station.outputs import load_run  # noqa: E402
 from ground_station.simulate import simulate  # noqa: E402
 from onboard.autopilot.base import Telemetry  # noqa: E402
 from onboard.preflight import failsafe, fence, format_checklist, preflight_checks  # noqa: E402
