@@ -38,7 +38,7 @@ def _plume_targets(r: dict) -> dict:
     if grid == "201x201" and name.startswith("diffusion"):
         r["target"] = ">= 10x py-pde"
         r["met"] = None if r.get("speedup_x") is None else bool(r["speedup_x"] >= 10.0)
-    elif grid == "1001x1001" and name.startswith("diffusion, target=ours@paper-dt"):
+    elif grid == "1001x1001" and (name.startswith("diffusion, target=ours@paper-dt") or "dct-exact" in name):
         r["target"] = "< 1 s per sim s (real time)"
         s = r.get("ours_s_per_sim_s")
         r["met"] = None if s is None else bool(s < 1.0)

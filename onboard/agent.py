@@ -251,7 +251,10 @@ class Agent:
             try:
                 ap.connect(self.m.run.autopilot_timeout_s)
                 ap.send_gcs_heartbeat(1.0)
-                ap.set_rates({"LOCAL_POSITION_NED": 20, "GLOBAL_POSITION_INT": 20, "SYS_STATUS": 2,
+                # in lockstep the mock sends the position right after each step, so the periodic
+                # stream only has to keep the link alive; in real time it is the control input
+                pos_hz = 2 if self.lockstep else 20
+                ap.set_rates({"LOCAL_POSITION_NED": pos_hz, "GLOBAL_POSITION_INT": pos_hz, "SYS_STATUS": 2,
                               "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2})
                 ap.wait_ready(self.m.run.autopilot_timeout_s)
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))

@@ -121,7 +121,10 @@ class Bridge:
             self._open_zenoh()
         try:
             for vid in self.ids:
-                kw = dict(clock=self.clock, physics_rate_hz=self.physics_rate_hz)
+                # lockstep: the horizontal physics steps on stamped setpoints; the wall-time loop
+                # only climbs, lands and streams, so it need not run fast (64 mocks share a core)
+                rate = min(self.physics_rate_hz, 10.0) if self.clock == "lockstep" else self.physics_rate_hz
+                kw = dict(clock=self.clock, physics_rate_hz=rate)
                 if self.tlog_dir is not None:
                     kw["tlog_path"] = self.tlog_dir / f"vehicle{vid}.tlog"
                 if self._session is not None:

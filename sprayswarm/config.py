@@ -82,8 +82,9 @@ class Plume(_Model):
     grid_nx: int = Field(101, ge=3, le=4001, description="PDE grid cells along east (independent of sensors).")
     grid_ny: int = Field(101, ge=3, le=4001, description="PDE grid cells along north.")
     substeps: int = Field(10, ge=1, le=10000, description="Implicit PDE steps per control period.")
-    solver: Literal["auto", "dct", "sparse"] = Field(
-        "auto", description="'dct' fast path (no wind), 'sparse' general path (splu), 'auto' picks."
+    solver: Literal["auto", "dct", "dct-exact", "sparse"] = Field(
+        "auto", description="'dct' fast backward-Euler path (no wind), 'dct-exact' the exact-in-time DCT "
+        "propagator (no wind), 'sparse' general path (splu), 'auto' picks dct or sparse."
     )
     wind_east_mps: Finite = Field(0.0, description="Uniform wind (advection) toward east, m/s. The paper has none.")
     wind_north_mps: Finite = Field(0.0, description="Uniform wind toward north, m/s.")
@@ -271,8 +272,9 @@ class Mission(_Model):
             real = [v.id for v in self.vehicles if v.connection != "mock"]
             raise _FieldError("run.clock", f"vehicles {real} are real autopilots: they cannot run in lockstep; "
                               "use clock = 'realtime'")
-        if self.plume.solver == "dct" and (self.plume.wind_east_mps or self.plume.wind_north_mps):
-            raise _FieldError("plume.solver", "the 'dct' fast path cannot model wind; use 'sparse' or 'auto'")
+        if self.plume.solver.startswith("dct") and (self.plume.wind_east_mps or self.plume.wind_north_mps):
+            raise _FieldError("plume.solver", f"the '{self.plume.solver}' fast path cannot model wind; "
+                              "use 'sparse' or 'auto'")
         return self
 
     # Convenience -----------------------------------------------------------

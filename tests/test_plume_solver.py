@@ -201,3 +201,27 @@ def test_bad_grid_and_field_shape_are_rejected():
     s = make_solver(Grid(1.0, 1.0, 4, 5), 0.01, 0.1)
     with pytest.raises(ValueError, match=r"expected shape \(ny, nx\) = \(5, 4\)"):
         s.step(np.zeros((4, 5)))
+
+
+def test_exact_dct_step_is_the_matrix_exponential_conservative_and_positive():
+    """'dct-exact' multiplies each DCT mode by exp(dt·k·λ): it equals expm(dt·A) of the
+    finite-volume operator, keeps mass to roundoff and keeps a spike non-negative."""
+    from scipy.linalg import expm
+
+    from ground_station.plume import Grid, fv_operator, make_solver
+
+    g = Grid(1.0, 0.8, 7, 5)
+    k, dt = 0.05, 0.3
+    A = fv_operator(g, k, (0.0, 0.0)).toarray()
+    rho = np.random.default_rng(3).uniform(0, 1, g.shape)
+    exact = (expm(dt * A) @ rho.ravel()).reshape(g.shape)
+    solver = make_solver(g, k, dt, method="dct-exact")
+    out = solver.step(rho)
+    np.testing.assert_allclose(out, exact, rtol=1e-12, atol=1e-14)
+    assert abs(out.sum() - rho.sum()) <= 1e-13 * rho.sum()
+    spike = np.zeros(g.shape)
+    spike[2, 3] = 1.0
+    assert solver.step(spike).min() >= -1e-15
+    # two half steps equal one full step (no time-stepping error at all)
+    half = make_solver(g, k, dt / 2, method="dct-exact")
+    np.testing.assert_allclose(half.step(half.step(rho)), out, rtol=1e-12, atol=1e-14)

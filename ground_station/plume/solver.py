@@ -46,7 +46,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-METHODS = ("auto", "dct", "sparse")
+METHODS = ("auto", "dct", "dct-exact", "sparse")
 
 _PARALLEL_MIN_CELLS = 300 * 300
 """Below this many cells the threaded FFT is slower than the single-threaded one."""
@@ -129,15 +129,25 @@ def fv_operator(grid: Grid, k: float, wind_mps=(0.0, 0.0)) -> sp.csr_matrix:
 
 
 class DctSolver:
-    """Backward-Euler diffusion step via the DCT-II (no wind). ``step(rho) -> rho``."""
+    """Diffusion step via the DCT-II (no wind). ``step(rho) -> rho``.
+
+    ``exact=False``: backward Euler, each mode divided by ``1 − dt·k·λ``.
+    ``exact=True``: the exact propagator of the semi-discrete equation, each mode multiplied
+    by ``exp(dt·k·λ)`` — no time-stepping error at all, for the same cost. It is conservative
+    (the (0, 0) mode is multiplied by exactly 1) and positivity preserving (the exponential of
+    the finite-volume Laplacian, a Metzler matrix, is entrywise non-negative)."""
 
     method = "dct"
 
-    def __init__(self, grid: Grid, k: float, dt: float, workers: int | None = None) -> None:
+    def __init__(self, grid: Grid, k: float, dt: float, workers: int | None = None, exact: bool = False) -> None:
         k, dt, _ = _validate(grid, k, dt, (0.0, 0.0))
         self.grid, self.k, self.dt, self.wind_mps = grid, k, dt, (0.0, 0.0)
+        self.exact = bool(exact)
+        if self.exact:
+            self.method = "dct-exact"
         lam = laplacian_eigenvalues(grid.ny, grid.dy)[:, None] + laplacian_eigenvalues(grid.nx, grid.dx)[None, :]
-        self._denom = 1.0 - dt * k * lam  # >= 1; the (0, 0) mode (the mass) is exactly 1
+        # backward Euler: >= 1; exact: 1/exp(dt k λ) >= 1; the (0, 0) mode (the mass) is exactly 1
+        self._denom = np.exp(-dt * k * lam) if self.exact else 1.0 - dt * k * lam
         if workers is None:
             workers = min(2, os.cpu_count() or 1) if grid.nx * grid.ny >= _PARALLEL_MIN_CELLS else 1
         self.workers = int(workers)
@@ -193,6 +203,10 @@ def make_solver(
         raise PlumeInputError(
             f"method='dct' needs zero wind (the DCT does not diagonalise advection), got wind_mps={wind}; use 'sparse' or 'auto'"
         )
+    if method == "dct-exact":
+        if not calm:
+            raise PlumeInputError(f"method='dct-exact' needs zero wind, got wind_mps={wind}; use 'sparse' or 'auto'")
+        return DctSolver(grid, k, dt, workers=workers, exact=True)
     if method == "dct" or (method == "auto" and calm):
         return DctSolver(grid, k, dt, workers=workers)
     return SparseSolver(grid, k, dt, wind)
