@@ -486,19 +486,6 @@ class Ready(WireMessage):
         _str(self, "stage", MAX_LABEL_CHARS, nonempty=True)
 
 
-Message = Union[
-    SensorReading,
-    SensorBatch,
-    ClockTick,
-    UavState,
-    UavCell,
-    UavStatus,
-    VehicleTruth,
-    MissionConfig,
-    Event,
-    Command,
-    Ready,
-]
 MESSAGE_TYPES: tuple[type[WireMessage], ...] = (
     SensorReading,
     SensorBatch,
@@ -512,6 +499,7 @@ MESSAGE_TYPES: tuple[type[WireMessage], ...] = (
     Command,
     Ready,
 )
+Message = Union[MESSAGE_TYPES]  # type: ignore[valid-type]  # every message type, for msgspec
 TAGS: dict[str, type[WireMessage]] = {t.__name__: t for t in MESSAGE_TYPES}
 """Wire tag -> message class."""
 
