@@ -176,7 +176,7 @@ def _grid_rows(n: int) -> list[dict]:
         pp_s = pp.step_time(rho0, 200) / pp.dt
         out.append(_row("diffusion, target=ours@paper-dt", n, PAPER_DT, None, ours_s, "py-pde euler", pp.dt, None, pp_s,
                         "py-pde extrapolated from a 200-step timing; errors not measured at this size"))
-        out.append(_exact_row(g, rho0, None, "py-pde euler", pp.dt, None, pp_s))
+        out.extend(_exact_rows(g, rho0, None, "py-pde euler", pp.dt, None, pp_s))
         return out
     pp_err = _err(pp.run(rho0, round(T / pp.dt)), ref)
     while pp_err > ours_err and pp.dt > 1e-6:  # never the case in practice; keep the rule honest
@@ -197,22 +197,26 @@ def _grid_rows(n: int) -> list[dict]:
         note = f"ours never within 10% of py-pde's error down to dt={dt:g} s"
     s = o.step_time(rho0, 50) / dt
     out.append(_row("diffusion, target=py-pde", n, dt, e, s, "py-pde euler", pp.dt, pp_err, pp_s, note))
-    out.append(_exact_row(g, rho0, ref, "py-pde euler", pp.dt, pp_err, pp_s))
+    out.extend(_exact_rows(g, rho0, ref, "py-pde euler", pp.dt, pp_err, pp_s))
     return out
 
 
-EXACT_DT = 0.1  # the control period: one exact step per tick
+EXACT_DTS = (0.1, T)  # one exact step per control period; one per output interval
 
 
-def _exact_row(g: Grid, rho0, ref, ref_name, ref_dt, ref_err, ref_s) -> dict:
+def _exact_rows(g: Grid, rho0, ref, ref_name, ref_dt, ref_err, ref_s) -> list[dict]:
     """The exact-in-time DCT propagator (``method="dct-exact"``): no time-stepping error, so it
-    matches (beats) py-pde's accuracy on the same grid with steps as long as a control period."""
-    o = _Ours(g, EXACT_DT, "dct-exact")
-    err = None if ref is None else _err(o.run(rho0, round(T / EXACT_DT)), ref)
-    s = o.step_time(rho0, 5 if g.nx >= 1000 else 50) / EXACT_DT
-    note = "" if ref is None else ("error <= py-pde's" if err <= ref_err * 1.0001 else "error above py-pde's")
-    return _row(f"diffusion, dct-exact (dt={EXACT_DT:g})", g.nx, EXACT_DT, err, s, ref_name, ref_dt, ref_err, ref_s,
-                note)
+    matches (beats) py-pde's accuracy on the same grid with any step. Two rows: one step per
+    control period (0.1 s, what a mission run with sources and sprayers would take) and one
+    step per output interval (T, what pure diffusion needs)."""
+    out = []
+    for dt in EXACT_DTS:
+        o = _Ours(g, dt, "dct-exact")
+        err = None if ref is None else _err(o.run(rho0, round(T / dt)), ref)
+        s = o.step_time(rho0, 5 if g.nx >= 1000 else 50) / dt
+        note = "" if ref is None else ("error <= py-pde's" if err <= ref_err * 1.0001 else "error above py-pde's")
+        out.append(_row(f"diffusion, dct-exact (dt={dt:g})", g.nx, dt, err, s, ref_name, ref_dt, ref_err, ref_s, note))
+    return out
 
 
 def _dct_vs_splu(n: int = 1001) -> dict:
