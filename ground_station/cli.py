@@ -9,11 +9,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 from pathlib import Path
 
 from sprayswarm.config import ConfigError, load_mission
+from sprayswarm.process import install_stop_handlers
 
 log = logging.getLogger("ground_station")
 
@@ -252,21 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    def _terminate(signum, frame):
-        """Ctrl-C and SIGTERM end a run cleanly: the children are stopped and the sessions closed.
-        A watchdog makes sure a stuck teardown (a native library that will not let go) cannot
-        keep the process alive: 20 s later it exits regardless."""
-        import os
-        import threading
-
-        watchdog = threading.Timer(20.0, lambda: os._exit(130))
-        watchdog.daemon = True
-        watchdog.start()
-        signal.signal(signal.SIGINT, signal.SIG_DFL)  # a second Ctrl-C kills at once
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _terminate)
-    signal.signal(signal.SIGINT, _terminate)
+    install_stop_handlers()  # Ctrl-C and SIGTERM end a run cleanly (children stopped, sessions closed)
     try:
         return a.func(a)
     except (ConfigError, UsageError) as e:

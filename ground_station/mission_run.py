@@ -27,6 +27,7 @@ import numpy as np
 
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission, mission_to_toml
+from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import open_session, router_config
 
 from . import scenario
@@ -245,7 +246,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
 
     sup = Supervisor(out / "logs")
     try:
-        with open_session(router_config(listen, tls=router_tls, acl=acl)) as scope:
+        with deferred_interrupts(), open_session(router_config(listen, tls=router_tls, acl=acl)) as scope:
             cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
 
             def serve_config(query):
@@ -289,7 +290,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                                          "--vehicle", str(v.id), *tlog, *arm, *sec,
                                                          *opts.extra_agent_args]))
             ok = inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
-                            opts.start_timeout_s, check=sup.check)
+                            opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
             if not ok:
                 missing = [v for v in ids if "airborne" not in inbox.ready.get(v, ())]
                 raise RunFailed(f"vehicles {missing} not airborne within {opts.start_timeout_s:.0f} s "
@@ -298,7 +299,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                                      mode=m.run.clock, phase="start")))
             if lockstep and mock_ids:
                 ok = inbox.wait(lambda: all("lockstep" in inbox.ready.get(v, ()) for v in mock_ids),
-                                opts.start_timeout_s, check=sup.check)
+                                opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
                 if not ok:
                     raise RunFailed("sim_bridge did not confirm lockstep start")
             result = _plume_loop(m, scope, inbox, sup, opts, pub_clock)
@@ -350,6 +351,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     mock_set = {v.id for v in m.vehicles if v.connection == "mock"}
 
     def check():  # after an abort, agents leaving early is what should happen
+        check_stop()
         if inbox.aborted is None:
             sup.check()
     n = len(ids)
@@ -365,6 +367,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     wall0 = time.monotonic()
     for k in range(n_ticks):
         t = k * dt
+        check_stop()
         if not lockstep:
             while time.monotonic() < wall0 + t:
                 time.sleep(min(0.005, max(0.0, wall0 + t - time.monotonic())))

@@ -83,10 +83,13 @@ class Supervisor:
         """Wait for ``children`` to exit by themselves; return those still running."""
         for c in children:
             c.expected_exit = True
+        from sprayswarm.process import check_stop
+
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if all(c.proc.poll() is not None for c in children):
                 break
+            check_stop()
             time.sleep(0.05)
         return [c for c in children if c.proc.poll() is None]
 

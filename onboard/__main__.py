@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 
 from sprayswarm.config import ConfigError, load_mission
+from sprayswarm.process import install_stop_handlers
 
 EXIT_USAGE = 2
 EXIT_LINK = 3
@@ -39,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     from onboard.agent import Agent, AgentOptions, fetch_mission
     from onboard.autopilot.base import AutopilotError
 
-    # SIGTERM → the same clean shutdown as Ctrl-C
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    # SIGTERM → the same clean shutdown as Ctrl-C (deferred to a safe point during the mission)
+    install_stop_handlers()
     tls = None
     try:
         if a.security:

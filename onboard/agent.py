@@ -27,6 +27,7 @@ import numpy as np
 from ground_station import scenario
 from sprayswarm import keys, linkmodel, wire
 from sprayswarm.config import Mission, load_mission_text
+from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import client_config, open_session
 
 from .brain import Brain, Knowledge
@@ -112,6 +113,7 @@ class Agent:
         self.failsafe_active: tuple[str, str] | None = None
         self.failsafe_kind = ""
         self.fence_clips = 0
+        self._last_sent = None  # (xy, stamp ms, wall time) of the last setpoint sent
 
     # ------------------------------------------------------------------ zenoh
     def _decode(self, sample, expected):
@@ -277,7 +279,8 @@ class Agent:
                 ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True)
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
                 event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
-                return self._mission_loop(scope, ap, pub_state, pub_cell, pub_status, pub_ready, event)
+                with deferred_interrupts():
+                    return self._mission_loop(scope, ap, pub_state, pub_cell, pub_status, pub_ready, event)
             finally:
                 self.stop_evt.set()
                 self._sub_queue.put(None)
@@ -318,7 +321,16 @@ class Agent:
                 time.sleep(0.005)
         self.last_clock_rx_s = time.monotonic()
         while not self.stop_evt.is_set():
+            check_stop()  # Ctrl-C / SIGTERM, at a safe point
             tick = self._wait_tick(0.1)  # short, so the failsafe watchdog runs while starved
+            if tick is None and self.lockstep and self._last_sent is not None:
+                # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
+                # steps once per stamp, so a duplicate of one it already used changes nothing.
+                xy, t_ms, sent_at = self._last_sent
+                if time.monotonic() - sent_at > 0.5:
+                    log.debug("no tick yet: re-sending the setpoint stamped %d ms", t_ms)
+                    ap.send_setpoint(xy, self.alt_m, time_boot_ms=t_ms)
+                    self._last_sent = (xy, t_ms, time.monotonic())
             if tick is not None:
                 self.last_clock_rx_s = time.monotonic()
                 if tick.phase == "end":
@@ -458,6 +470,7 @@ class Agent:
         ap.set_spray(rate)
         perf.append(time.perf_counter())
         ap.send_setpoint((float(setpoint[0]), float(setpoint[1])), self.alt_m, time_boot_ms=t_ms)
+        self._last_sent = ((float(setpoint[0]), float(setpoint[1])), t_ms, time.monotonic())
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period
         status = wire.UavStatus(vehicle_id=self.vid, tick=k, t_s=t, mode=tel.mode, armed=tel.armed,

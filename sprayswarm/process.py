@@ -24,3 +24,51 @@ def hard_exit(code: int) -> None:
         except Exception:  # noqa: BLE001 - a closed pipe must not change the exit code
             pass
     os._exit(code)
+
+
+# --------------------------------------------------------------------------- signals
+import signal  # noqa: E402
+import threading  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+
+STOP = threading.Event()
+"""Set by the signal handler while interrupts are deferred (see :func:`deferred_interrupts`)."""
+_deferred = 0
+
+
+def _handler(signum, frame):
+    watchdog = threading.Timer(20.0, lambda: os._exit(128 + signum))
+    watchdog.daemon = True
+    watchdog.start()  # a teardown stuck in a native library cannot keep the process alive
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # a second Ctrl-C kills at once
+    if _deferred:
+        STOP.set()
+    else:
+        raise KeyboardInterrupt
+
+
+def install_stop_handlers() -> None:
+    """Ctrl-C and SIGTERM stop the process cleanly, with a 20 s watchdog behind them."""
+    signal.signal(signal.SIGTERM, _handler)
+    signal.signal(signal.SIGINT, _handler)
+
+
+@contextmanager
+def deferred_interrupts():
+    """Inside, a signal only sets :data:`STOP`; code polls :func:`check_stop` at safe points.
+
+    Zenoh runs a subscriber's callback inline in the thread that publishes locally, so an
+    exception raised by the signal handler could land inside a callback and be swallowed
+    there. Deferring it to the next poll makes the stop certain."""
+    global _deferred
+    _deferred += 1
+    try:
+        yield
+    finally:
+        _deferred -= 1
+    check_stop()
+
+
+def check_stop() -> None:
+    if STOP.is_set():
+        raise KeyboardInterrupt
