@@ -190,6 +190,8 @@ def test_dashboard_during_a_real_distributed_run(page, tmp_path):
         page.wait_for_function(
             "document.querySelectorAll('#uav-table tbody tr[data-east]:not([data-east=\"\"])').length == 4",
             timeout=120_000)
+        # the mission is flying: the page shows the ground station's tick
+        page.wait_for_function("Number(document.getElementById('tick').textContent) >= 3", timeout=120_000)
         first = rows(page)
         assert sorted(int(r[0]) for r in first) == [1, 2, 3, 4]
         deadline = time.monotonic() + 30
@@ -197,7 +199,8 @@ def test_dashboard_during_a_real_distributed_run(page, tmp_path):
         while not moved and time.monotonic() < deadline:
             time.sleep(0.5)
             second = rows(page)
-            moved = [a[0] for a, b in zip(first, second) if (a[1], a[2]) != (b[1], b[2])]
+            moved = [a[0] for a, b in zip(first, second)
+                     if np.hypot(float(a[1]) - float(b[1]), float(a[2]) - float(b[2])) > 1e-3]
         assert moved, "no UAV moved on the live page"
         screenshot(page, tmp_path / "run.png")
         assert not page.js_errors

@@ -235,7 +235,8 @@ function drawChart(st) {
   $("p-label").textContent = h.label;
   const L = 58, R = 12, T = 10, B = 34, w = cv.width - L - R, hh = cv.height - T - B;
   const ts = h.t_s, ps = h.p.map((v) => num(v) || 0);
-  const tmax = Math.max(1e-9, ts.length ? ts[ts.length - 1] : 1), pmax = Math.max(1e-9, ...ps, 0) * 1.1;
+  // an empty or all-zero history still gets a readable axis (0..1)
+  const tmax = Math.max(1, ts.length ? ts[ts.length - 1] : 1), pmax = (Math.max(...ps, 0) || 1) * 1.1;
   const X = (t) => L + (t / tmax) * w, Y = (p) => T + hh - (p / pmax) * hh;
   g.strokeStyle = "#2a3542"; g.fillStyle = "#c5d0dc"; g.font = "11px sans-serif"; g.lineWidth = 1;
   const sx = niceStep(tmax, 6), sy = niceStep(pmax, 4);
