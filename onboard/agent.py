@@ -20,7 +20,7 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -66,11 +66,6 @@ def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0,
     raise TimeoutError(f"mission {mission_name!r}: no config served on {router} within {timeout_s:.0f} s")
 
 
-@dataclass
-class _Counters:
-    dropped: dict = field(default_factory=dict)
-
-
 class Agent:
     def __init__(self, mission: Mission, vehicle_id: int, opts: AgentOptions, autopilot=None):
         self.m = mission
@@ -91,7 +86,7 @@ class Agent:
         self.alt_m = mission.geo.flight_alt_m
         self.sprayed = 0.0
         self.ticks: "queue.Queue[wire.ClockTick]" = queue.Queue()
-        self.drops = wire.DropCounter() if hasattr(wire, "DropCounter") else None
+        self.drops = wire.DropCounter()
         self.stop_evt = threading.Event()
         self.abort_reason: str | None = None
         self.autopilot = autopilot
@@ -106,7 +101,6 @@ class Agent:
         self._declared_tick: dict[int, int] = {}
         self._must_have: set[int] = set()
         self._tick_no = -10  # subscriptions made before the mission count as long established
-        self.seq = 0
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
         self.last_clock_rx_s = time.monotonic()
@@ -172,7 +166,7 @@ class Agent:
         else:
             self._sub_queue.put(want)
 
-    def _apply_subscriptions(self, scope, want: set[int], keep: set[int] = frozenset()) -> None:
+    def _apply_subscriptions(self, scope, want: set[int]) -> None:
         with self._declare_lock:  # the worker and the tick's own top-up never declare twice
             with self._sub_lock:
                 have = set(self._sensor_subs)
@@ -181,7 +175,7 @@ class Agent:
                 with self._sub_lock:
                     self._sensor_subs[sid] = sub
                     self._declared_tick[sid] = self._tick_no
-            for sid in have - want - set(keep) - self._must_have:
+            for sid in have - want - self._must_have:
                 with self._sub_lock:
                     sub = self._sensor_subs.pop(sid)
                     self._declared_tick.pop(sid, None)

@@ -13,6 +13,7 @@ sums happen in the same order.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,8 +67,6 @@ class Knowledge:
     def wait_readings(self, ids: np.ndarray, tick: int, timeout_s: float) -> np.ndarray:
         """Block until every sensor in ``ids`` has its reading of ``tick``; returns the ids
         still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys)."""
-        import time
-
         deadline = time.monotonic() + timeout_s
         with self._cond:
             self._waiting_readings += 1
@@ -102,8 +101,6 @@ class Knowledge:
     def wait_for(self, kind: str, ids: set[int], tick: int, timeout_s: float) -> set[int]:
         """Block until every vehicle in ``ids`` has a ``kind`` ('state'/'cell') message of
         ``tick`` or later. Returns the ids still missing (empty on success)."""
-        import time
-
         store = self.states if kind == "state" else self.cells
         deadline = time.monotonic() + timeout_s
         with self._cond:

@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import sys
+import threading
+from contextlib import contextmanager
 
-__all__ = ["hard_exit"]
+__all__ = ["hard_exit", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP"]
 
 
 def hard_exit(code: int) -> None:
@@ -27,10 +30,6 @@ def hard_exit(code: int) -> None:
 
 
 # --------------------------------------------------------------------------- signals
-import signal  # noqa: E402
-import threading  # noqa: E402
-from contextlib import contextmanager  # noqa: E402
-
 STOP = threading.Event()
 """Set by the signal handler while interrupts are deferred (see :func:`deferred_interrupts`)."""
 _deferred = 0

@@ -1,7 +1,6 @@
 """MAVSDK 4.x backend (PX4 only) against the real mock autopilot over UDP."""
 
 import os
-import socket
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -16,15 +15,10 @@ from sim_bridge import MockAutopilot  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm.config import load_mission_text  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
+from tests.helpers import free_udp_port, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 ALT = 4.0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def mission_for(port, flavour="px4", frame="global_int", extra=""):
@@ -46,15 +40,6 @@ mavlink_port = {port}
 {extra}
 """
     )
-
-
-def wait_until(pred, timeout_s=5.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
 
 
 @pytest.fixture

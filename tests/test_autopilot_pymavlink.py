@@ -18,16 +18,11 @@ from sim_bridge import MockAutopilot
 from sprayswarm import linkmodel
 from sprayswarm.config import load_mission_text
 from sprayswarm.geo import GeoFrame
+from tests.helpers import free_udp_port, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 
 ALT = 4.0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def mission_for(port, flavour="px4", frame="global_int", sysid=None, key_file=None, extra=""):
@@ -72,15 +67,6 @@ def rig(request):
     yield make
     for obj in reversed(made):
         obj.close() if hasattr(obj, "close") else obj.stop()
-
-
-def wait_until(pred, timeout_s=5.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
 
 
 def test_connect_filters_heartbeats_by_sysid_and_component():

@@ -21,6 +21,8 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
 
 if not Path(CHROMIUM).exists():
     pytest.skip(f"{CHROMIUM} not installed (apt-get install -y chromium)", allow_module_level=True)
+from sprayswarm.zenoh_conf import free_tcp_port  # noqa: E402
+
 sync_api = pytest.importorskip("playwright.sync_api", reason="pip install 'playwright>=1.40,<2'")
 
 
@@ -128,19 +130,13 @@ def test_live_mission_over_zenoh(page, tmp_path):
             assert dash.snapshot()["drops_total"] == 0
 
 
-def _free_port():
-    from sprayswarm.zenoh_conf import free_tcp_port
-
-    return free_tcp_port()
-
-
 def test_replay_of_sim_run(page, tmp_path):
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     subprocess.run([sys.executable, "-m", "ground_station", "sim", str(CONFIG), "--out", str(run), "--quiet",
                     "--set", "run.duration_s=2.0"], check=True, cwd=REPO, env=env, timeout=60,
                    capture_output=True)
-    port = _free_port()
+    port = free_tcp_port()
     proc = subprocess.Popen([sys.executable, "-m", "ground_station", "replay", str(run), "--http-port", str(port),
                              "--once", "--speed", "0.5"], cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
@@ -171,7 +167,7 @@ def test_replay_of_sim_run(page, tmp_path):
 def test_dashboard_during_a_real_distributed_run(page, tmp_path):
     """`run --dashboard-port`: the page served by the ground station during a real run (router,
     mock autopilots, one agent process per UAV) shows every UAV and their positions move."""
-    port = _free_port()
+    port = free_tcp_port()
     out = tmp_path / "run"
     p = subprocess.Popen(
         [sys.executable, "-m", "ground_station", "run", str(CONFIG), "--out", str(out), "--auto-ports", "--quiet",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import time
 
 os.environ["MAVLINK20"] = "1"
@@ -14,15 +13,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 from sim_bridge import Faults, MockAutopilot  # noqa: E402
 from sim_bridge.faults import FaultError  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
+from tests.helpers import free_udp_port  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 GEO = GeoFrame(47.397742, 8.545594, 488.0)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

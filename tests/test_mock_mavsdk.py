@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 
 import numpy as np
@@ -21,16 +20,11 @@ from mavsdk.plugins.offboard import PositionNedYaw  # noqa: E402
 from sim_bridge import MockAutopilot  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
+from tests.helpers import free_udp_port  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 GEO = GeoFrame(47.397742, 8.545594, 488.0)
 START = (10.0, 20.0)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def first(gen, pred, timeout):

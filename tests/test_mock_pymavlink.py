@@ -18,6 +18,7 @@ from sim_bridge.flavours import px4_custom_mode  # noqa: E402
 from sprayswarm import linkmodel as lm  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
+from tests.helpers import free_udp_port  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 np.seterr(all="raise", under="ignore")
@@ -26,12 +27,6 @@ GEO = GeoFrame(47.397742, 8.545594, 488.0)
 START = (10.0, 20.0)
 PARAMS = vmodel.VehicleParams(max_speed_mps=2.0, max_accel_mps2=10.0, time_constant_s=0.1, pump_max_rate=10.0)
 MASK_POS = 3576
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Client:

@@ -18,16 +18,11 @@ from pymavlink import mavutil  # noqa: E402
 
 from sim_bridge import MockAutopilot  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
+from tests.helpers import free_udp_port  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 BIN = Path(sys.executable).parent
 GEO = GeoFrame(47.397742, 8.545594, 488.0)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_tlog_readable_by_mavlogdump(tmp_path):

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -17,18 +16,13 @@ from onboard.autopilot import AutopilotTimeout, CommandTimeout, open_autopilot  
 from sim_bridge import MockAutopilot  # noqa: E402
 from sprayswarm.config import load_mission_text  # noqa: E402
 from sprayswarm.signing import load_signing_key  # noqa: E402
+from tests.helpers import free_udp_port, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 np.seterr(all="raise", under="ignore")
 
 ALT = 4.0
 START = (0.3, 0.4)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def mission_for(port: int, key_file=None):
@@ -72,15 +66,6 @@ def rig():
     yield make
     for obj in reversed(made):
         obj.close() if hasattr(obj, "close") else obj.stop()
-
-
-def wait_until(pred, timeout_s=5.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
 
 
 def test_generated_key_is_loaded_by_both_sides(bundle):
