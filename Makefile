@@ -24,7 +24,7 @@ test: $(STAMP)
 
 # MAVProxy pulls in opencv, vtk and more (hundreds of MB), so its real-peer test has its own target.
 mavproxy-test: $(STAMP)
-	$(BIN)/python -m pip install --quiet '.[mavproxy]'
+	$(BIN)/python -m pip install --quiet -e '.[mavproxy]'
 	$(BIN)/python -m pytest tests/test_mock_tools.py -k mavproxy -rs
 
 bench: $(STAMP)

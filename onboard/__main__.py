@@ -85,6 +85,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from sprayswarm.process import hard_exit
+    from sprayswarm.process import run_main
 
-    hard_exit(main())
+    run_main(main, "agent")

@@ -15,7 +15,7 @@ import sys
 import threading
 from contextlib import contextmanager
 
-__all__ = ["hard_exit", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP"]
+__all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP"]
 
 
 def hard_exit(code: int) -> None:
@@ -27,6 +27,29 @@ def hard_exit(code: int) -> None:
         except Exception:  # noqa: BLE001 - a closed pipe must not change the exit code
             pass
     os._exit(code)
+
+
+PROFILE_ENV = "SPRAYSWARM_PROFILE_DIR"
+"""Diagnostics: when set, :func:`run_main` profiles the process with cProfile and writes
+``<dir>/<name>-<pid>.prof`` (read it with ``python -m pstats``)."""
+
+
+def run_main(main, name: str) -> None:
+    """Run an entry point's ``main()`` and :func:`hard_exit` with its code (profiled when
+    ``SPRAYSWARM_PROFILE_DIR`` is set)."""
+    out = os.environ.get(PROFILE_ENV)
+    if not out:
+        hard_exit(main())
+    import cProfile
+
+    prof = cProfile.Profile()
+    code = 1
+    try:
+        code = prof.runcall(main)
+    finally:
+        os.makedirs(out, exist_ok=True)
+        prof.dump_stats(os.path.join(out, f"{name}-{os.getpid()}.prof"))
+    hard_exit(code)
 
 
 # --------------------------------------------------------------------------- signals
