@@ -8,7 +8,7 @@ from .grid import Grid, PlumeInputError
 from .ledger import Ledger
 from .model import Plume, StepReport, SubstepResult, substep
 from .sensors import Sampler, SensorMesh, grid_positions, sample
-from .sinks import FOOTPRINT_KINDS, apply_sinks, footprint_weights
+from .sinks import FOOTPRINT_KINDS, Footprints, apply_sinks, footprint_boxes, footprint_weights
 from .solver import METHODS, DctSolver, SparseSolver, fv_operator, laplacian_eigenvalues, make_solver
 from .sources import ConstantSource, ExpSource, PulseSource, Source, deposit, source_increment, total_mass_between
 
@@ -27,6 +27,8 @@ __all__ = [
     "FOOTPRINT_KINDS",
     "apply_sinks",
     "footprint_weights",
+    "footprint_boxes",
+    "Footprints",
     "METHODS",
     "DctSolver",
     "SparseSolver",

@@ -22,9 +22,9 @@ import numpy as np
 
 from .grid import Grid, PlumeInputError
 from .ledger import Ledger
-from .sinks import apply_sinks, footprint_weights
+from .sinks import Footprints, SinkOperator, apply_sinks, footprint_boxes
 from .solver import DctSolver, SparseSolver, make_solver
-from .sources import Source, source_increment
+from .sources import Source, add_sources
 
 __all__ = ["StepReport", "SubstepResult", "substep", "Plume"]
 
@@ -49,17 +49,16 @@ def substep(
     rho: np.ndarray,
     t: float,
     sources: Sequence[Source],
-    weights: np.ndarray,
+    weights: SinkOperator | Footprints | np.ndarray,
     amounts: np.ndarray,
 ) -> SubstepResult:
     """Advance ``rho`` from ``t`` to ``t + solver.dt`` (pure; see the module docstring).
 
-    ``weights (n, ny, nx)`` are the sink footprints, ``amounts (n,)`` the neutralizer
+    ``weights`` are the sink footprints (:class:`~.sinks.Footprints` or ``(n, ny, nx)``), ``amounts (n,)`` the neutralizer
     units released in this sub-step.
     """
     dt = solver.dt
-    inc, injected = source_increment(grid, sources, t, t + dt)
-    rho = rho + inc if inc is not None else rho
+    rho, injected = add_sources(grid, rho, sources, t, t + dt)
     rho, removed, wasted = apply_sinks(grid, rho, weights, amounts)
     rho = solver.step(rho)
     neg = rho < 0.0
@@ -119,7 +118,7 @@ class Plume:
         for s in self.sources:
             if not isinstance(s, Source):
                 raise TypeError(f"sources: expected objects with mass_between(t0, t1) and position(t), got {type(s).__name__}")
-        footprint_weights(grid, np.zeros((0, 2)), footprint_radius_m, footprint_kind)  # validates
+        footprint_boxes(grid, np.zeros((0, 2)), footprint_radius_m, footprint_kind)  # validates
         self.footprint_radius_m = float(footprint_radius_m)
         self.footprint_kind = footprint_kind
         if not math.isfinite(t0_s):
@@ -172,7 +171,7 @@ class Plume:
         n = xy.shape[0]
         dt = float(duration_s) / int(substeps)
         solver = self.solver_for(dt)
-        weights = footprint_weights(self.grid, xy, self.footprint_radius_m, self.footprint_kind) if n else np.zeros((0,) + self.grid.shape)
+        weights = SinkOperator(self.grid, footprint_boxes(self.grid, xy, self.footprint_radius_m, self.footprint_kind))
         amounts = rate * dt
         removed, wasted = np.zeros(n), np.zeros(n)
         injected = clipped = 0.0

@@ -14,7 +14,7 @@ Profiles (all zero before ``start_s``):
 * :class:`PulseSource` ``rate`` on ``[start_s, start_s + duration_s)``.
 
 :func:`deposit` spreads a mass onto the grid with an exact-mass bilinear (cloud-in-cell)
-stencil; :func:`source_increment` does that for several sources over one time step, at
+stencil; :func:`add_sources` does that for several sources over one time step, at
 each source's mid-step position.
 """
 
@@ -36,6 +36,7 @@ __all__ = [
     "PulseSource",
     "deposit",
     "source_increment",
+    "add_sources",
     "total_mass_between",
 ]
 
@@ -137,8 +138,11 @@ class ExpSource(_PointSource):
         d = self.decay_per_s
         if d == 0.0:
             return self.amplitude * (b - a)
-        # A/d (e^{-da} - e^{-db}) = A/d e^{-da} (1 - e^{-d(b-a)}), accurate for small steps.
-        return self.amplitude / d * math.exp(-d * a) * -math.expm1(-d * (b - a))
+        # A/d (e^{-da} - e^{-db}) = A e^{-da} (1 - e^{-d(b-a)})/d, accurate for small steps;
+        # for a tiny d·(b-a) the series (b-a)(1 - d(b-a)/2), as A/d alone may overflow
+        x = d * (b - a)
+        span = (b - a) * (1.0 - 0.5 * x) if x < 1e-8 else -math.expm1(-x) / d
+        return self.amplitude * math.exp(-d * a) * span
 
 
 @dataclass(frozen=True)
@@ -187,22 +191,34 @@ class PulseSource(_PointSource):
 def deposit(grid: Grid, xy, mass: float) -> np.ndarray:
     """Density field ``(ny, nx)`` holding ``mass`` at point ``xy = (east_m, north_m)``.
 
-    Bilinear (cloud-in-cell) weights on the four nearest cell centres; the point is
-    clamped into the domain (and between the outermost centres), so
-    ``field.sum() * cell_area_m2 == mass`` to roundoff.
+    Bilinear (cloud-in-cell) weights on the four nearest cell centres (the stencil of
+    :meth:`Grid.bilinear_stencil`); the point is clamped into the domain (and between the
+    outermost centres), so ``field.sum() * cell_area_m2 == mass`` to roundoff.
     """
     out = grid.zeros()
-    _deposit_into(grid, out, np.asarray(xy, dtype=float).reshape(1, 2), np.array([float(mass)]))
+    x, y = np.asarray(xy, dtype=float).reshape(2)
+    _deposit_point(grid, out, float(x), float(y), float(mass))
     return out
 
 
-def _deposit_into(grid: Grid, out: np.ndarray, xy: np.ndarray, masses: np.ndarray) -> None:
-    if not np.all(np.isfinite(xy)):
-        raise PlumeInputError(f"deposit: expected finite positions (east_m, north_m), got {xy.tolist()}")
-    if not np.all(np.isfinite(masses)):
-        raise PlumeInputError(f"deposit: expected finite masses, got {masses.tolist()}")
-    rows, cols, w = grid.bilinear_stencil(xy)
-    np.add.at(out, (rows.ravel(), cols.ravel()), (w * (masses[:, None] / grid.cell_area_m2)).ravel())
+def _deposit_point(grid: Grid, out: np.ndarray, x: float, y: float, mass: float) -> None:
+    """Add ``mass`` at ``(x, y)`` to ``out`` in place (scalar arithmetic: one point is far
+    cheaper this way than through array operations)."""
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise PlumeInputError(f"deposit: expected finite positions (east_m, north_m), got {[x, y]}")
+    if not math.isfinite(mass):
+        raise PlumeInputError(f"deposit: expected finite masses, got {[mass]}")
+    fx = min(max(x / grid.dx - 0.5, 0.0), grid.nx - 1)
+    fy = min(max(y / grid.dy - 0.5, 0.0), grid.ny - 1)
+    i0 = min(int(math.floor(fx)), max(grid.nx - 2, 0))
+    j0 = min(int(math.floor(fy)), max(grid.ny - 2, 0))
+    i1, j1 = min(i0 + 1, grid.nx - 1), min(j0 + 1, grid.ny - 1)
+    wx, wy = fx - i0, fy - j0
+    dens = mass / grid.cell_area_m2
+    out[j0, i0] += (1 - wx) * (1 - wy) * dens
+    out[j0, i1] += wx * (1 - wy) * dens
+    out[j1, i0] += (1 - wx) * wy * dens
+    out[j1, i1] += wx * wy * dens
 
 
 def total_mass_between(sources: Iterable[Source], t0: float, t1: float) -> float:
@@ -210,16 +226,28 @@ def total_mass_between(sources: Iterable[Source], t0: float, t1: float) -> float
     return float(sum(s.mass_between(t0, t1) for s in sources))
 
 
-def source_increment(grid: Grid, sources: Sequence[Source], t0: float, t1: float) -> tuple[np.ndarray | None, float]:
-    """Density added by ``sources`` over ``[t0, t1]``, each deposited at its position at the
-    mid-step ``(t0 + t1)/2``. Returns ``(field (ny, nx) or None if nothing was released, mass)``."""
+def add_sources(grid: Grid, rho: np.ndarray, sources: Sequence[Source], t0: float, t1: float) -> tuple[np.ndarray, float]:
+    """``rho`` plus what ``sources`` release over ``[t0, t1]``, each deposited (cloud-in-cell,
+    see :func:`deposit`) at its position at the mid-step ``(t0 + t1)/2``. Returns
+    ``(new field, mass released)``; ``rho`` itself when nothing was released."""
     if not sources:
-        return None, 0.0
-    masses = np.array([s.mass_between(t0, t1) for s in sources], dtype=float)
-    if not np.any(masses):
-        return None, 0.0
+        return rho, 0.0
+    masses = [s.mass_between(t0, t1) for s in sources]
+    if not any(masses):
+        return rho, 0.0
     tm = 0.5 * (t0 + t1)
-    xy = np.array([s.position(tm) for s in sources], dtype=float).reshape(-1, 2)
-    out = grid.zeros()
-    _deposit_into(grid, out, xy, masses)
-    return out, float(masses.sum())
+    out = np.array(rho, dtype=float)
+    for s, mass in zip(sources, masses):
+        if not mass:
+            continue
+        x, y = s.position(tm)
+        _deposit_point(grid, out, float(x), float(y), float(mass))
+    return out, float(sum(masses))
+
+
+def source_increment(grid: Grid, sources: Sequence[Source], t0: float, t1: float) -> tuple[np.ndarray | None, float]:
+    """Density added by ``sources`` over ``[t0, t1]`` (see :func:`add_sources`). Returns
+    ``(field (ny, nx) or None if nothing was released, mass)``."""
+    zero = grid.zeros()
+    out, mass = add_sources(grid, zero, sources, t0, t1)
+    return (None, 0.0) if out is zero else (out, mass)
