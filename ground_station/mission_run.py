@@ -176,7 +176,8 @@ class TrafficLog:
         self.lock = threading.Lock()
         self.t0 = time.monotonic()
 
-    def __call__(self, sample):
+    def __call__(self, sample) -> list[str]:
+        """Log ``sample``; returns its key's chunks."""
         key = str(sample.key_expr)
         n = len(sample.payload)
         parts = key.split("/")
@@ -192,6 +193,7 @@ class TrafficLog:
         with self.lock:
             if not self.f.closed:
                 self.f.write(line)
+        return parts
 
     def close(self):
         with self.lock:
@@ -253,15 +255,27 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 query.reply(keys.config(m.name), cfg_msg)
 
             scope.queryable(keys.config(m.name), serve_config)
-            scope.subscriber(keys.uav_all(m.name, "truth"), on(wire.VehicleTruth, inbox.put_truth))
-            scope.subscriber(keys.uav_all(m.name, "cell"), on(wire.UavCell, inbox.put_cell))
-            scope.subscriber(keys.uav_all(m.name, "status"), on(wire.UavStatus, inbox.put_status))
-            scope.subscriber(keys.uav_all(m.name, "ready"), on(wire.Ready, inbox.put_ready))
-            scope.subscriber(keys.events(m.name), on(wire.Event, on_event))
-            scope.subscriber(keys.mission_all(m.name), traffic)
-            scope.subscriber(keys.command(m.name), on(wire.Command, inbox.put_command))
+            # one subscriber for the whole mission: it logs every sample and hands the ones the
+            # ground station uses to their handler (a sample matching two subscribers would be
+            # delivered, and paid for, twice)
+            per_uav = {"truth": on(wire.VehicleTruth, inbox.put_truth), "cell": on(wire.UavCell, inbox.put_cell),
+                       "status": on(wire.UavStatus, inbox.put_status), "ready": on(wire.Ready, inbox.put_ready)}
             if len(mock_ids) < len(ids):  # real vehicles: the plume takes their position from telemetry
-                scope.subscriber(keys.uav_all(m.name, "state"), on(wire.UavState, inbox.put_state))
+                per_uav["state"] = on(wire.UavState, inbox.put_state)
+            top = {"events": on(wire.Event, on_event), "command": on(wire.Command, inbox.put_command)}
+
+            def on_sample(sample):
+                parts = traffic(sample)
+                if len(parts) == 5 and parts[2] == "uav":
+                    handler = per_uav.get(parts[4])
+                elif len(parts) == 3:
+                    handler = top.get(parts[2])
+                else:
+                    handler = None
+                if handler is not None:
+                    handler(sample)
+
+            scope.subscriber(keys.mission_all(m.name), on_sample)
             pub_clock = scope.publisher(keys.clock(m.name))
             sec = ["--security", str(opts.security_dir)] if bundle is not None else []
             if opts.dashboard_port is not None:
@@ -365,9 +379,11 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     ticks: list[TickRecord] = []
     seq = 0
     wall0 = time.monotonic()
+    debug = log.isEnabledFor(logging.DEBUG)
     for k in range(n_ticks):
         t = k * dt
         check_stop()
+        perf = [time.perf_counter()]
         if not lockstep:
             while time.monotonic() < wall0 + t:
                 time.sleep(min(0.005, max(0.0, wall0 + t - time.monotonic())))
@@ -387,6 +403,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                 seq += 1
         with inbox.cond:
             inbox.sense_wall[k] = time.monotonic()
+        perf.append(time.perf_counter())
         silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
         pub_clock.put(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
                                                  silent=silent)))
@@ -406,6 +423,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             check()
             while time.monotonic() < wall0 + t_next:
                 time.sleep(min(0.005, max(0.0, wall0 + t_next - time.monotonic())))
+        perf.append(time.perf_counter())
         with inbox.cond:
             truths = [inbox.truth.get(v) if v in mock_set else _from_telemetry(inbox, v, sprayed[j], dt)
                       for j, v in enumerate(ids)]
@@ -413,6 +431,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         rate = np.array([tr.spray_rate if tr else 0.0 for tr in truths])
         cum = np.array([tr.sprayed_total if tr else sprayed[j] for j, tr in enumerate(truths)])
         mass_start, rep, err = tracker.advance(new_pos, rate)
+        perf.append(time.perf_counter())
         with inbox.cond:
             cells = [inbox.cells.pop((v, k), None) for v in ids]
         in_area = np.array([bool(c.in_area) if c else False for c in cells])
@@ -424,4 +443,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         pos, sprayed = new_pos, cum
         if opts.progress is not None:
             opts.progress(rec)
+        if debug:
+            perf.append(time.perf_counter())
+            log.debug("tick %d phases ms (read+publish, wait truths, plume, record): %s",
+                      k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])))
     return tracker.result(ticks, pos, sprayed)

@@ -107,7 +107,8 @@ class Agent:
         self.failsafe_active: tuple[str, str] | None = None
         self.failsafe_kind = ""
         self.fence_clips = 0
-        self._last_sent = None  # (xy, stamp ms, wall time) of the last setpoint sent
+        self._last_sent = None  # (spray rate, xy, stamp ms, wall time) of the last tick sent
+        self._state_sent: tuple[int, object] | None = None  # (tick, telemetry) of the last UavState
 
     # ------------------------------------------------------------------ zenoh
     def _decode(self, sample, expected):
@@ -320,11 +321,11 @@ class Agent:
             if tick is None and self.lockstep and self._last_sent is not None:
                 # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
                 # steps once per stamp, so a duplicate of one it already used changes nothing.
-                xy, t_ms, sent_at = self._last_sent
+                rate, xy, t_ms, sent_at = self._last_sent
                 if time.monotonic() - sent_at > 0.5:
-                    log.debug("no tick yet: re-sending the setpoint stamped %d ms", t_ms)
-                    ap.send_setpoint(xy, self.alt_m, time_boot_ms=t_ms)
-                    self._last_sent = (xy, t_ms, time.monotonic())
+                    log.debug("no tick yet: re-sending the spray command and setpoint stamped %d ms", t_ms)
+                    ap.send_tick(rate, xy, self.alt_m, time_boot_ms=t_ms)
+                    self._last_sent = (rate, xy, t_ms, time.monotonic())
             if tick is not None:
                 self.last_clock_rx_s = time.monotonic()
                 if tick.phase == "end":
@@ -391,22 +392,36 @@ class Agent:
     def tank_left(self) -> float:
         return max(self.veh.tank_capacity - self.sprayed, 0.0)
 
+    def _publish_state(self, ap, k: int, t: float, pub_state, timeout_s: float | None = None):
+        """Own position at tick ``k`` from telemetry, published as ``UavState``. Returns the
+        telemetry, or None without a position yet."""
+        if self.lockstep:
+            tel = ap.wait_telemetry_after(int(round(t * 1000)), timeout_s or self.opts.wait_timeout_s)
+        else:
+            tel = ap.telemetry()
+        if tel.position_xy_m is None:
+            return None
+        xy = tel.position_xy_m
+        vel = tel.velocity_xy_mps or (0.0, 0.0)
+        st = wire.UavState(vehicle_id=self.vid, tick=k, t_s=t, east_m=float(xy[0]), north_m=float(xy[1]),
+                           alt_m=float(tel.alt_m or 0.0), vel_east_mps=float(vel[0]), vel_north_mps=float(vel[1]))
+        pub_state.put(wire.encode(st))
+        self._state_sent = (k, tel)
+        return tel
+
     def _tick(self, scope, ap, k, t, pub_state, pub_cell, pub_status):
         self.mission_t = t
         self._tick_no = k
         perf = [time.perf_counter()]
         t_ms = int(round(t * 1000))
-        if self.lockstep:
-            tel = ap.wait_telemetry_after(t_ms, self.opts.wait_timeout_s)
+        if self._state_sent is not None and self._state_sent[0] == k:
+            tel = self._state_sent[1]  # published as soon as the step ended (lockstep)
         else:
-            tel = ap.telemetry()
-        if tel.position_xy_m is None:
+            tel = self._publish_state(ap, k, t, pub_state)
+        if tel is None:
             return
         xy = np.array(tel.position_xy_m, float)
         vel = np.array(tel.velocity_xy_mps or (0.0, 0.0), float)
-        st = wire.UavState(vehicle_id=self.vid, tick=k, t_s=t, east_m=float(xy[0]), north_m=float(xy[1]),
-                           alt_m=float(tel.alt_m or 0.0), vel_east_mps=float(vel[0]), vel_north_mps=float(vel[1]))
-        pub_state.put(wire.encode(st))
         perf.append(time.perf_counter())
         others = set(self.m.vehicle_ids) - {self.vid}
         if self.lockstep:
@@ -461,12 +476,19 @@ class Agent:
         if self.lockstep:
             self._ensure_subscribed(scope, xy)  # before the setpoint lets the next tick start
         perf.append(time.perf_counter())
-        ap.set_spray(rate)
-        perf.append(time.perf_counter())
-        ap.send_setpoint((float(setpoint[0]), float(setpoint[1])), self.alt_m, time_boot_ms=t_ms)
-        self._last_sent = ((float(setpoint[0]), float(setpoint[1])), t_ms, time.monotonic())
+        xy_sp = (float(setpoint[0]), float(setpoint[1]))
+        ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)
+        self._last_sent = (rate, xy_sp, t_ms, time.monotonic())
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period
+        if self.lockstep:
+            # the mock steps on this setpoint: publish the next tick's state as soon as its
+            # position arrives, so the state exchange overlaps the ground station's plume step
+            try:
+                # (bounded: a lost datagram is re-sent by the mission loop, and this waits again)
+                self._publish_state(ap, k + 1, t + self.period, pub_state, timeout_s=min(0.5, self.opts.wait_timeout_s))
+            except AutopilotTimeout:
+                log.debug("tick %d: no position for the next tick yet; its state goes out with it", k)
         status = wire.UavStatus(vehicle_id=self.vid, tick=k, t_s=t, mode=tel.mode, armed=tel.armed,
                                 battery_pct=float(tel.battery_pct if tel.battery_pct is not None else -1.0),
                                 spray_rate=float(spray), tank_left=float(self.tank_left()),
@@ -475,7 +497,7 @@ class Agent:
         pub_status.put(wire.encode(status))
         self._update_sensor_subscriptions(scope, xy)
         if log.isEnabledFor(logging.DEBUG):
-            log.debug("tick %d phases ms (telemetry+state, wait states, cell, wait cells, plan, spray, setpoint): %s",
+            log.debug("tick %d phases ms (telemetry+state, wait states, cell, wait cells, plan, spray+setpoint): %s",
                       k, " ".join(f"{(b - a) * 1e3:.1f}" for a, b in zip(perf, perf[1:])))
 
     def link_age_s(self) -> float:

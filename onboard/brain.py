@@ -26,7 +26,11 @@ __all__ = ["Knowledge", "Brain", "CellResult", "PlanResult"]
 
 
 class Knowledge:
-    """Thread-safe store of the latest messages one agent has received."""
+    """Thread-safe store of the latest messages one agent has received.
+
+    Receive callbacks wake a waiting tick only once what it waits for is complete, so a
+    tick waiting for N messages is woken once, not N times (the GIL hand-offs were a large
+    part of an agent's time)."""
 
     def __init__(self, n_sensors: int):
         self._lock = threading.Lock()
@@ -39,7 +43,8 @@ class Knowledge:
         self.cell_rx_s: dict[int, float] = {}
         self.last_rx_s = -np.inf
         self._cond = threading.Condition(self._lock)
-        self._waiting_readings = 0
+        self._want_readings: tuple[np.ndarray, int] | None = None  # (ids, tick) a tick waits for
+        self._want: dict[str, tuple[set[int], int]] = {}  # kind -> (ids still missing, tick)
 
     def reading(self, r: wire.SensorReading, rx_s: float) -> None:
         with self._cond:
@@ -48,8 +53,7 @@ class Knowledge:
                 self.reading_t[r.sensor_id] = r.t_s
                 self.reading_tick[r.sensor_id] = r.tick
             self.last_rx_s = rx_s
-            if self._waiting_readings:
-                self._cond.notify_all()
+            self._wake_readings()
 
     def batch(self, b: wire.SensorBatch, rx_s: float) -> None:
         """A tile's readings (sensors.transport = "tiles")."""
@@ -61,24 +65,30 @@ class Knowledge:
             self.reading_t[ids] = b.t_s
             self.reading_tick[ids] = b.tick
             self.last_rx_s = rx_s
-            if self._waiting_readings:
-                self._cond.notify_all()
+            self._wake_readings()
+
+    def _wake_readings(self) -> None:
+        w = self._want_readings
+        if w is not None and bool(np.all(self.reading_tick[w[0]] == w[1])):
+            self._want_readings = None
+            self._cond.notify_all()
 
     def wait_readings(self, ids: np.ndarray, tick: int, timeout_s: float) -> np.ndarray:
         """Block until every sensor in ``ids`` has its reading of ``tick``; returns the ids
         still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys)."""
         deadline = time.monotonic() + timeout_s
+        ids = np.asarray(ids, dtype=np.int64)
         with self._cond:
-            self._waiting_readings += 1
             try:
                 while True:
                     missing = ids[self.reading_tick[ids] != tick]
                     left = deadline - time.monotonic()
                     if missing.size == 0 or left <= 0:
                         return missing
+                    self._want_readings = (missing, tick)
                     self._cond.wait(left)
             finally:
-                self._waiting_readings -= 1
+                self._want_readings = None
 
     def state(self, s: wire.UavState, rx_s: float) -> None:
         with self._cond:
@@ -87,7 +97,7 @@ class Knowledge:
                 self.states[s.vehicle_id] = s
                 self.state_rx_s[s.vehicle_id] = rx_s
             self.last_rx_s = rx_s
-            self._cond.notify_all()
+            self._wake("state", s.vehicle_id, s.tick)
 
     def cell(self, c: wire.UavCell, rx_s: float) -> None:
         with self._cond:
@@ -96,7 +106,15 @@ class Knowledge:
                 self.cells[c.vehicle_id] = c
                 self.cell_rx_s[c.vehicle_id] = rx_s
             self.last_rx_s = rx_s
-            self._cond.notify_all()
+            self._wake("cell", c.vehicle_id, c.tick)
+
+    def _wake(self, kind: str, vid: int, tick: int) -> None:
+        w = self._want.get(kind)
+        if w is not None and tick >= w[1]:
+            w[0].discard(vid)
+            if not w[0]:
+                del self._want[kind]
+                self._cond.notify_all()
 
     def wait_for(self, kind: str, ids: set[int], tick: int, timeout_s: float) -> set[int]:
         """Block until every vehicle in ``ids`` has a ``kind`` ('state'/'cell') message of
@@ -104,12 +122,16 @@ class Knowledge:
         store = self.states if kind == "state" else self.cells
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while True:
-                missing = {v for v in ids if v not in store or store[v].tick < tick}
-                left = deadline - time.monotonic()
-                if not missing or left <= 0:
-                    return missing
-                self._cond.wait(left)
+            try:
+                while True:
+                    missing = {v for v in ids if v not in store or store[v].tick < tick}
+                    left = deadline - time.monotonic()
+                    if not missing or left <= 0:
+                        return missing
+                    self._want[kind] = (set(missing), tick)
+                    self._cond.wait(left)
+            finally:
+                self._want.pop(kind, None)
 
     def sensor_snapshot(self, tick: int | None, now_s: float, max_age_s: float) -> np.ndarray:
         """Values usable now: in lockstep exactly this tick's, else not older than max_age_s."""

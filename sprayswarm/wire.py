@@ -123,6 +123,8 @@ def _fail(obj: object, field: str, expected: str, value: object) -> None:
 
 def _int(obj: object, field: str, lo: int, hi: int) -> None:
     v = getattr(obj, field)
+    if type(v) is int and lo <= v <= hi:  # the common case, checked first (hot path)
+        return
     if isinstance(v, bool) or not isinstance(v, int):
         _fail(obj, field, "an int", v)
     if not lo <= v <= hi:
@@ -147,6 +149,8 @@ def _float(
     inf_ok: bool = False,
 ) -> None:
     v = getattr(obj, field)
+    if type(v) is float and lo <= v <= hi and (v - v == 0.0 or (inf_ok and v == math.inf)):
+        return  # a finite float in range (hot path; NaN and ±inf fail `v - v == 0`)
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         _fail(obj, field, "a float", v)
     try:
@@ -165,7 +169,9 @@ def _float(
 
 def _finite(obj: object, *fields: str) -> None:
     for f in fields:
-        _float(obj, f)
+        v = getattr(obj, f)
+        if type(v) is not float or v - v != 0.0:  # not a finite float: the full check says why
+            _float(obj, f)
 
 
 def _time(obj: object) -> None:
@@ -248,11 +254,19 @@ class SensorBatch(WireMessage):
             _fail(self, "values", f"one value per sensor id ({len(self.sensor_ids)})", len(self.values))
         if len(self.sensor_ids) > MAX_BATCH:
             _fail(self, "sensor_ids", f"at most {MAX_BATCH} readings", len(self.sensor_ids))
-        if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= MAX_SENSOR_ID
-                   for i in self.sensor_ids):
+        if self.sensor_ids and not _sensor_ids_ok(self.sensor_ids):
             _fail(self, "sensor_ids", "sensor ids (ints >= 0)", self.sensor_ids)
-        if not all(isinstance(v, float) and math.isfinite(v) for v in self.values):
+        if self.values and not _finite_floats(self.values):
             _fail(self, "values", "finite floats", self.values)
+
+
+def _sensor_ids_ok(ids: tuple) -> bool:
+    # set() of the types and C-level min/max: ~20x faster than a per-item generator
+    return set(map(type, ids)) == {int} and min(ids) >= 0 and max(ids) <= MAX_SENSOR_ID
+
+
+def _finite_floats(values: tuple) -> bool:
+    return set(map(type, values)) == {float} and all(map(math.isfinite, values))
 
 
 CLOCK_MODES = ("lockstep", "realtime")
@@ -281,7 +295,7 @@ class ClockTick(WireMessage):
         _time(self)
         _float(self, "period_s", lo=1e-9)
         _choice(self, "mode", CLOCK_MODES)
-        if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= MAX_SENSOR_ID for i in self.silent):
+        if self.silent and not _sensor_ids_ok(self.silent):
             _fail(self, "silent", "sensor ids (ints >= 0)", self.silent)
         _choice(self, "phase", CLOCK_PHASES)
 

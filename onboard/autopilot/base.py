@@ -366,6 +366,15 @@ class AutopilotLink(abc.ABC):
         """Spray rate 0."""
         self.set_spray(0.0)
 
+    def send_tick(self, rate: float, xy_mission: tuple[float, float], alt_m: float,
+                  time_boot_ms: int = NO_TICK_MS) -> None:
+        """One control tick's outputs: the spray command for ``rate``, then the setpoint.
+
+        This default waits for the spray command's ACK (:meth:`set_spray`). A backend may
+        instead send both at once and check the ACK on the next call (see the pymavlink one)."""
+        self.set_spray(rate)
+        self.send_setpoint(xy_mission, alt_m, time_boot_ms)
+
     @abc.abstractmethod
     def hold(self) -> None:
         """Hold position (PX4 AUTO.LOITER, ArduPilot BRAKE)."""

@@ -176,6 +176,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._acks: dict[int, tuple[int, int]] = {}  # command -> (count, result)
         self._ack_count = 0
         self._ack_cond = threading.Condition()
+        self._tick_ack: tuple[int, int, float] | None = None  # send_tick's command, ack count, sent at
         self._send_lock = threading.Lock()
         self._latest_setpoint = None
         self._stream: _Periodic | None = None
@@ -283,12 +284,21 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             self._ack_cond.notify_all()
 
     # ------------------------------------------------------------------ send
-    def _send(self, msg: Any) -> None:
+    def _send(self, *msgs: Any) -> None:
+        """Send ``msgs`` in one datagram (stream links: one write)."""
+        mav = self._conn.mav
         with self._send_lock:
-            self._conn.mav.send(msg)
-            self._counters.sent += 1
+            bufs = []
+            for msg in msgs:  # what MAVLink.send does per message: pack (signs), then sequence
+                bufs.append(msg.pack(mav))
+                mav.seq = (mav.seq + 1) % 256
+                mav.total_packets_sent += 1
+                mav.total_bytes_sent += len(bufs[-1])
+            self._conn.write(b"".join(bufs))
+            self._counters.sent += len(msgs)
             if self._tlog is not None:
-                self._tlog.write(msg.get_msgbuf())
+                for msg in msgs:
+                    self._tlog.write(msg.get_msgbuf())
 
     def _name(self, command: int) -> str:
         return MAV_CMD_NAMES.get(command, f"MAV_CMD {command}")
@@ -428,10 +438,58 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             s.stop()
 
     def set_spray(self, rate: float) -> None:
+        self._tick_ack = None  # superseded: this command's own ACK is awaited
+        cmd, params = self._spray_command(rate)
+        self.command_long(cmd, params)
+
+    def _spray_command(self, rate: float) -> tuple[int, tuple[float, ...]]:
         if not math.isfinite(rate) or rate < 0:
             raise ValueError(f"set_spray: rate must be a finite non-negative units/s, got {rate!r}")
-        cmd, params = self.flavour.spray_command(rate, self.spray_cfg, self.pump_max_rate)
-        self.command_long(cmd, params)
+        return self.flavour.spray_command(rate, self.spray_cfg, self.pump_max_rate)
+
+    def send_tick(self, rate: float, xy_mission, alt_m: float, time_boot_ms: int = NO_TICK_MS) -> None:
+        """The spray COMMAND_LONG and the setpoint in one UDP datagram (two MAVLink frames, in
+        that order), without waiting: the ACK of the previous tick's command is checked here
+        (:class:`CommandFailed` if it was rejected; a missing one is counted, logged and made
+        good by this tick's command). One datagram keeps the pair atomic: the vehicle never
+        flies a setpoint without the spray command that goes with it."""
+        self._check_tick_ack(block=False)
+        cmd, params = self._spray_command(rate)
+        p = list(params) + [0.0] * (7 - len(params))
+        with self._ack_cond:
+            seen = max(self._acks.get(cmd, (self._ack_count, None))[0], self._ack_count)
+        spray = self._conn.mav.command_long_encode(self.sysid, self.compid, cmd, 0, *p[:7])
+        sp = self._build_setpoint(xy_mission, alt_m, time_boot_ms)
+        self._latest_setpoint = sp
+        self._send(spray, sp)
+        self._tick_ack = (cmd, seen, self._clock())
+
+    def _check_tick_ack(self, block: bool = False) -> None:
+        """The verdict on the last :meth:`send_tick` spray command (``block``: wait for it)."""
+        pending, self._tick_ack = self._tick_ack, None
+        if pending is None:
+            return
+        cmd, seen, sent_at = pending
+        deadline = sent_at + self.command_timeout_s
+        with self._ack_cond:
+            while True:
+                got = self._acks.get(cmd)
+                if got is not None and got[0] > seen and got[1] != _ACK_IN_PROGRESS:
+                    if got[1] != 0:
+                        rname = MAV_RESULT_NAMES.get(got[1], str(got[1]))
+                        raise CommandFailed(f"vehicle {self.vehicle_id}: {self._name(cmd)} rejected by sysid "
+                                            f"{self.sysid}: {rname}", command=self._name(cmd), result=rname)
+                    return
+                left = deadline - self._clock()
+                if not block or left <= 0:
+                    break
+                self._ack_cond.wait(min(left, 0.05))
+        if self._clock() < deadline:
+            self._tick_ack = pending  # not yet due: check again next time
+            return
+        self._counters.command_retries += 1
+        log.warning("vehicle %s: no COMMAND_ACK for %s within %.1f s (sent again with the next tick)",
+                    self.vehicle_id, self._name(cmd), self.command_timeout_s)
 
     def hold(self) -> None:
         self.set_mode(self.flavour.hold_mode)
