@@ -266,7 +266,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
 
             def on_sample(sample):
                 parts = traffic(sample)
-                if len(parts) == 5 and parts[2] == "uav":
+                if len(parts) >= 5 and parts[2] == "uav":  # …/uav/<id>/<kind>[/<zone>]
                     handler = per_uav.get(parts[4])
                 elif len(parts) == 3:
                     handler = top.get(parts[2])

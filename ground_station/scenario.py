@@ -154,3 +154,59 @@ def channel_key(m: Mission, channel: int) -> str:
     from sprayswarm import keys
 
     return keys.sensor(m.name, channel) if m.sensors.transport == "per_sensor" else keys.sensor_tile(m.name, channel)
+
+
+# ----------------------------------------------------------------------------- zones
+MAX_ZONES_PER_SIDE = 64
+
+
+@dataclass(frozen=True)
+class ZoneGrid:
+    """A grid over the domain for the neighbour exchange: a UAV publishes its state and cell
+    in the zone it is in, and subscribes to the zones within its communication range."""
+
+    nx: int
+    ny: int
+    width_m: float
+    height_m: float
+
+    def index(self, xy) -> tuple[int, int]:
+        x, y = float(xy[0]), float(xy[1])
+        zx = min(max(int(x / self.width_m * self.nx), 0), self.nx - 1)
+        zy = min(max(int(y / self.height_m * self.ny), 0), self.ny - 1)
+        return zx, zy
+
+    def chunk(self, xy) -> str:
+        from sprayswarm import keys
+
+        return keys.zone(*self.index(xy))
+
+    def within(self, xy, radius_m: float) -> set[str]:
+        """The chunks of every zone that has a point within ``radius_m`` of ``xy``."""
+        from sprayswarm import keys
+
+        x, y = float(xy[0]), float(xy[1])
+        w, h = self.width_m / self.nx, self.height_m / self.ny
+        out = set()
+        for zy in range(self.ny):
+            dy = max(zy * h - y, 0.0, y - (zy + 1) * h)
+            if dy > radius_m:
+                continue
+            for zx in range(self.nx):
+                dx = max(zx * w - x, 0.0, x - (zx + 1) * w)
+                if dx * dx + dy * dy <= radius_m * radius_m:
+                    out.add(keys.zone(zx, zy))
+        return out
+
+
+def zone_grid(m: Mission) -> ZoneGrid | None:
+    """The neighbour-exchange zones: ``None`` (every UAV hears every state) when the
+    communication range spans the domain or the topology is explicit; else square-ish zones
+    of about half the range (at most 64 a side)."""
+    diag = float(np.hypot(m.domain.width_m, m.domain.height_m))
+    if m.control.comm_range_m >= diag or control_params(m).explicit_topology:
+        return None
+    side = m.control.comm_range_m / 2.0
+    nx = int(min(max(np.ceil(m.domain.width_m / side), 1), MAX_ZONES_PER_SIDE))
+    ny = int(min(max(np.ceil(m.domain.height_m / side), 1), MAX_ZONES_PER_SIDE))
+    return ZoneGrid(nx, ny, m.domain.width_m, m.domain.height_m)

@@ -31,6 +31,7 @@ from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import client_config, open_session
 
 from .brain import Brain, Knowledge
+from .neighbours import NeighbourLinks
 from .autopilot.base import AutopilotTimeout, PreflightFailed
 from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks
 
@@ -109,6 +110,9 @@ class Agent:
         self.fence_clips = 0
         self._last_sent = None  # (spray rate, xy, stamp ms, wall time) of the last tick sent
         self._state_sent: tuple[int, object] | None = None  # (tick, telemetry) of the last UavState
+        self.links: NeighbourLinks | None = None  # set up with the Zenoh session
+        self.start_xy = {v.id: np.array([v.start_east_m, v.start_north_m]) for v in mission.vehicles}
+        self._prev_xy = self.start_xy[vehicle_id]  # own position at the last tick run
 
     # ------------------------------------------------------------------ zenoh
     def _decode(self, sample, expected):
@@ -224,18 +228,20 @@ class Agent:
         from .autopilot import open_autopilot
 
         with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope:
-            pub_state = scope.publisher(keys.uav_state(self.name, self.vid))
-            pub_cell = scope.publisher(keys.uav_cell(self.name, self.vid))
+            self.links = NeighbourLinks(self.m, self.vid, scope, self._on_state, self._on_cell, self.lockstep)
             pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
             pub_ready = scope.publisher(keys.ready(self.name, self.vid))
             pub_event = scope.publisher(keys.events(self.name))
-            scope.subscriber(keys.uav_all(self.name, "state"), self._on_state)
-            scope.subscriber(keys.uav_all(self.name, "cell"), self._on_cell)
             scope.subscriber(keys.clock(self.name), self._on_clock)
             scope.subscriber(keys.command(self.name), self._on_command)
             scope.liveliness_token(keys.uav_alive(self.name, self.vid))
             start_xy = np.array([self.veh.start_east_m, self.veh.start_north_m])
             self._update_sensor_subscriptions(scope, start_xy)
+            self.links.update(start_xy, self._tick_no)
+            if self.links.zoned:
+                g = self.links.grid
+                log.info("neighbour exchange: %d x %d zones, zones subscribed: %d (within %.2f m)",
+                         g.nx, g.ny, len(self.links.zones()), self.links.want_m)
 
             def event(severity, kind, text):
                 ev = wire.Event(t_s=max(self.mission_t, 0.0), source=f"agent{self.vid}", severity=severity,
@@ -275,7 +281,7 @@ class Agent:
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
                 event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
                 with deferred_interrupts():
-                    return self._mission_loop(scope, ap, pub_state, pub_cell, pub_status, pub_ready, event)
+                    return self._mission_loop(scope, ap, pub_status, pub_ready, event)
             finally:
                 self.stop_evt.set()
                 self._sub_queue.put(None)
@@ -293,7 +299,7 @@ class Agent:
         except queue.Empty:
             return None
 
-    def _mission_loop(self, scope, ap, pub_state, pub_cell, pub_status, pub_ready, event) -> int:
+    def _mission_loop(self, scope, ap, pub_status, pub_ready, event) -> int:
         # wait for the ground station to start the mission
         deadline = time.monotonic() + self.opts.start_timeout_s
         while True:
@@ -304,8 +310,11 @@ class Agent:
                 raise TimeoutError(f"vehicle {self.vid}: mission never started")
             if tick.phase == "start":
                 break
+        # from here on the control loop's own setpoints are the proof of life: a keep-alive
+        # thread re-sending a stale setpoint would hide a stalled controller from PX4's
+        # offboard-loss failsafe (and double the setpoint traffic)
+        ap.stop_setpoint_stream()
         if self.lockstep:
-            ap.stop_setpoint_stream()
             # the mock's stamps restart at mission time 0: wait until telemetry shows it, so a
             # stale wall-clock stamp can never satisfy a later tick's wait
             t_end = time.monotonic() + self.opts.wait_timeout_s
@@ -347,7 +356,7 @@ class Agent:
                     return self._end(ap, event, fs.kind)
             if tick is not None and tick.phase == "sense":
                 self._silent = set(tick.silent)
-                self._tick(scope, ap, tick.tick, tick.t_s, pub_state, pub_cell, pub_status)
+                self._tick(scope, ap, tick.tick, tick.t_s, pub_status)
         if self.stop_evt.is_set() and self.abort_reason:
             self._enter_failsafe(ap, Failsafe("abort", "rtl", self.abort_reason), event)
             return self._end(ap, event, "abort")
@@ -355,7 +364,8 @@ class Agent:
 
     def _check_failsafe(self, ap) -> Failsafe:
         now = time.monotonic()
-        others = [t for v, t in self.know.state_rx_s.items() if v != self.vid]
+        expected = self.links.expected(self._prev_xy, self.know.states) if self.links else set()
+        others = [t for v, t in self.know.state_rx_s.items() if v in expected]
         last_nb = max(others) if others else (self.last_clock_rx_s if len(self.m.vehicles) > 1 else None)
         return failsafe(
             now_s=now,
@@ -392,9 +402,9 @@ class Agent:
     def tank_left(self) -> float:
         return max(self.veh.tank_capacity - self.sprayed, 0.0)
 
-    def _publish_state(self, ap, k: int, t: float, pub_state, timeout_s: float | None = None):
-        """Own position at tick ``k`` from telemetry, published as ``UavState``. Returns the
-        telemetry, or None without a position yet."""
+    def _publish_state(self, ap, k: int, t: float, timeout_s: float | None = None, later=None):
+        """Own position at tick ``k`` from telemetry, published as ``UavState`` (appended to
+        ``later`` instead when given). Returns the telemetry, or None without a position yet."""
         if self.lockstep:
             tel = ap.wait_telemetry_after(int(round(t * 1000)), timeout_s or self.opts.wait_timeout_s)
         else:
@@ -405,26 +415,33 @@ class Agent:
         vel = tel.velocity_xy_mps or (0.0, 0.0)
         st = wire.UavState(vehicle_id=self.vid, tick=k, t_s=t, east_m=float(xy[0]), north_m=float(xy[1]),
                            alt_m=float(tel.alt_m or 0.0), vel_east_mps=float(vel[0]), vel_north_mps=float(vel[1]))
-        pub_state.put(wire.encode(st))
+        if later is None:
+            self.links.put("state", xy, st)
+        else:
+            later.append(self.links.encode_for("state", xy, st))
         self._state_sent = (k, tel)
         return tel
 
-    def _tick(self, scope, ap, k, t, pub_state, pub_cell, pub_status):
+    def _tick(self, scope, ap, k, t, pub_status):
         self.mission_t = t
         self._tick_no = k
         perf = [time.perf_counter()]
         t_ms = int(round(t * 1000))
+        # lockstep: every message goes out at once, the others wait for it. Real time: the
+        # neighbours use whatever is fresh, so state and cell go out after the setpoint and
+        # keep the sensor-to-setpoint path short
+        later = None if self.lockstep else []
         if self._state_sent is not None and self._state_sent[0] == k:
             tel = self._state_sent[1]  # published as soon as the step ended (lockstep)
         else:
-            tel = self._publish_state(ap, k, t, pub_state)
+            tel = self._publish_state(ap, k, t, later=later)
         if tel is None:
             return
         xy = np.array(tel.position_xy_m, float)
         vel = np.array(tel.velocity_xy_mps or (0.0, 0.0), float)
         perf.append(time.perf_counter())
-        others = set(self.m.vehicle_ids) - {self.vid}
         if self.lockstep:
+            others = self.links.candidates(self._prev_xy, self.know.states, k, self.start_xy)
             missing = self.know.wait_for("state", others, k, self.opts.wait_timeout_s)
             if missing:
                 log.warning("tick %d: no state from %s; continuing without them", k, sorted(missing))
@@ -457,7 +474,10 @@ class Agent:
                                 centroid_east_m=float(row.centroid[0, 0]), centroid_north_m=float(row.centroid[0, 1]),
                                 mean_concentration=float(row.mean_rho[0]), in_area=bool(row.p_total[0] > self.params.k_a),
                                 sprayed_total=float(self.sprayed))
-        pub_cell.put(wire.encode(cell_msg))
+        if later is None:
+            self.links.put("cell", xy, cell_msg)
+        else:
+            later.append(self.links.encode_for("cell", xy, cell_msg))
         perf.append(time.perf_counter())
         if self.lockstep and cellres.neighbours:
             missing = self.know.wait_for("cell", set(cellres.neighbours), k, self.opts.wait_timeout_s)
@@ -486,7 +506,7 @@ class Agent:
             # position arrives, so the state exchange overlaps the ground station's plume step
             try:
                 # (bounded: a lost datagram is re-sent by the mission loop, and this waits again)
-                self._publish_state(ap, k + 1, t + self.period, pub_state, timeout_s=min(0.5, self.opts.wait_timeout_s))
+                self._publish_state(ap, k + 1, t + self.period, timeout_s=min(0.5, self.opts.wait_timeout_s))
             except AutopilotTimeout:
                 log.debug("tick %d: no position for the next tick yet; its state goes out with it", k)
         status = wire.UavStatus(vehicle_id=self.vid, tick=k, t_s=t, mode=tel.mode, armed=tel.armed,
@@ -495,6 +515,10 @@ class Agent:
                                 setpoint_east_m=float(setpoint[0]), setpoint_north_m=float(setpoint[1]),
                                 controller_mode=plan.mode, link_age_s=self.link_age_s(), failsafe=self.failsafe_kind)
         pub_status.put(wire.encode(status))
+        for pub, payload in later or ():
+            pub.put(payload)
+        self._prev_xy = xy
+        self.links.update(xy, k)
         self._update_sensor_subscriptions(scope, xy)
         if log.isEnabledFor(logging.DEBUG):
             log.debug("tick %d phases ms (telemetry+state, wait states, cell, wait cells, plan, spray+setpoint): %s",

@@ -5,6 +5,8 @@ Every key lives under ``sprayswarm/<mission>/``::
     sprayswarm/<mission>/sensor/<sensor_id>        SensorReading
     sprayswarm/<mission>/uav/<vehicle_id>/state    UavState     (phase A)
     sprayswarm/<mission>/uav/<vehicle_id>/cell     UavCell      (phase A2)
+    sprayswarm/<mission>/uav/<vehicle_id>/state/z<x>_<y>   UavState, zoned (see below)
+    sprayswarm/<mission>/uav/<vehicle_id>/cell/z<x>_<y>    UavCell, zoned
     sprayswarm/<mission>/uav/<vehicle_id>/status   UavStatus    (monitoring)
     sprayswarm/<mission>/uav/<vehicle_id>/truth    VehicleTruth (mock autopilot)
     sprayswarm/<mission>/uav/<vehicle_id>/ready    Ready        (start-up progress)
@@ -13,6 +15,11 @@ Every key lives under ``sprayswarm/<mission>/``::
     sprayswarm/<mission>/config                    MissionConfig (queryable)
     sprayswarm/<mission>/events                    Event
     sprayswarm/<mission>/command                   Command (ground station -> all)
+
+With a communication range shorter than the domain, states and cells carry the zone
+(a cell of a grid over the domain, :func:`zone`) the UAV is in as a last chunk, so an agent
+subscribes to the zones within its range and the router delivers it nothing from farther
+away. ``uav_all(m, "state")`` matches both forms.
 
 Builders validate their inputs (``ValueError`` with a one-line message) so that
 a bad mission name never turns into a wildcard or an extra key chunk.
@@ -43,6 +50,9 @@ __all__ = [
     "uav_alive",
     "ready",
     "uav_all",
+    "uav_zone",
+    "zone",
+    "ZONED_KINDS",
     "uav_prefix",
     "clock",
     "config",
@@ -140,14 +150,44 @@ def _uav(mission: str, vehicle_id: int, chunk: str) -> str:
     return f"{mission_prefix(mission)}/uav/{_vid(vehicle_id)}/{chunk}"
 
 
-def uav_state(mission: str, vehicle_id: int) -> str:
-    """``sprayswarm/<mission>/uav/<vehicle_id>/state``."""
-    return _uav(mission, vehicle_id, "state")
+ZONED_KINDS = ("state", "cell")
+"""The UAV kinds whose keys may end in a zone chunk (neighbour exchange)."""
+
+_ZONE = re.compile(r"z(0|[1-9][0-9]{0,3})_(0|[1-9][0-9]{0,3})")
 
 
-def uav_cell(mission: str, vehicle_id: int) -> str:
-    """``sprayswarm/<mission>/uav/<vehicle_id>/cell``."""
-    return _uav(mission, vehicle_id, "cell")
+def zone(zx: int, zy: int) -> str:
+    """The key chunk ``z<zx>_<zy>`` of zone column ``zx`` and row ``zy`` (ints 0..9999)."""
+    for name, v in (("zx", zx), ("zy", zy)):
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 9999:
+            raise ValueError(f"zone {name}: expected an int in 0..9999, got {v!r}")
+    return f"z{zx}_{zy}"
+
+
+def _zoned(mission: str, vehicle_id: int, chunk: str, zone_chunk: str | None) -> str:
+    key = _uav(mission, vehicle_id, chunk)
+    if zone_chunk is None:
+        return key
+    if not isinstance(zone_chunk, str) or not _ZONE.fullmatch(zone_chunk):
+        raise ValueError(f"zone: expected a chunk 'z<x>_<y>' (see keys.zone), got {zone_chunk!r}")
+    return f"{key}/{zone_chunk}"
+
+
+def uav_state(mission: str, vehicle_id: int, zone_chunk: str | None = None) -> str:
+    """``sprayswarm/<mission>/uav/<vehicle_id>/state`` (``…/state/<zone>`` when zoned)."""
+    return _zoned(mission, vehicle_id, "state", zone_chunk)
+
+
+def uav_cell(mission: str, vehicle_id: int, zone_chunk: str | None = None) -> str:
+    """``sprayswarm/<mission>/uav/<vehicle_id>/cell`` (``…/cell/<zone>`` when zoned)."""
+    return _zoned(mission, vehicle_id, "cell", zone_chunk)
+
+
+def uav_zone(mission: str, kind: str, zone_chunk: str) -> str:
+    """``sprayswarm/<mission>/uav/*/<kind>/<zone>``: every UAV's state or cell in one zone."""
+    if kind not in ZONED_KINDS:
+        raise ValueError(f"kind: expected one of {list(ZONED_KINDS)}, got {kind!r}")
+    return _zoned(mission, 1, kind, zone_chunk).replace("/uav/1/", "/uav/*/", 1)
 
 
 def uav_status(mission: str, vehicle_id: int) -> str:
@@ -181,7 +221,8 @@ def uav_all(mission: str, kind: str) -> str:
         if kind not in by_name:
             raise ValueError(f"kind: expected one of {sorted(UAV_KINDS)}, got {kind!r}")
         chunk = by_name[kind]
-    return f"{mission_prefix(mission)}/uav/*/{chunk}"
+    tail = "/**" if chunk in ZONED_KINDS else ""  # with or without a zone chunk
+    return f"{mission_prefix(mission)}/uav/*/{chunk}{tail}"
 
 
 def uav_prefix(mission: str, vehicle_id: int) -> str:
@@ -236,6 +277,8 @@ def parse(key: object, mission: str | None = None) -> KeyInfo:
         return KeyInfo("sensor", _parse_int(rest[1], "sensor_id", text))
     if len(rest) == 2 and rest[0] == "sensor_tile":
         return KeyInfo("sensor_tile", _parse_int(rest[1], "tile", text))
+    if len(rest) == 4 and rest[0] == "uav" and rest[2] in ZONED_KINDS and _ZONE.fullmatch(rest[3]):
+        rest = rest[:3]
     if len(rest) == 3 and rest[0] == "uav" and rest[2] in UAV_KINDS:
         vid = _parse_int(rest[1], "vehicle_id", text)
         if not 1 <= vid <= MAX_VEHICLE_ID:

@@ -19,7 +19,8 @@ import pytest
 from ground_station.mission_run import RunFailed, RunOptions, run_mission, with_free_ports
 from ground_station.outputs import load_run
 from ground_station.simulate import simulate
-from sprayswarm.config import load_mission
+from ground_station.scenario import zone_grid
+from sprayswarm.config import Vehicle, load_mission
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER = ["cvt", "consensus", "cvt_spray_limit", "consensus_spray_limit"]
@@ -78,6 +79,25 @@ def test_tile_transport_agrees_with_sim(tmp_path):
     _assert_agree(simulate(m), run_res)
     traffic = (tmp_path / "zenoh_traffic.csv").read_text()
     assert "SensorBatch" in traffic and "SensorReading" not in traffic
+
+
+def test_limited_comm_range_zoned_exchange_agrees_with_sim(tmp_path):
+    """Nine UAVs whose communication range (0.3 m) is shorter than the domain: states and
+    cells travel on zone keys and each agent subscribes only to the zones near it, yet every
+    tick waits for every UAV that can be in range, so the run still equals sim."""
+    base = load_mission(REPO / "config/paper/consensus.toml",
+                        ["run.duration_s=3.0", "control.comm_range_m=0.3", "control.r_s=0.15"])
+    vehicles = [Vehicle(id=1 + 3 * j + i, start_east_m=(i + 0.5) / 3, start_north_m=(j + 0.5) / 3)
+                for j in range(3) for i in range(3)]
+    m = with_free_ports(base.model_copy(update={"vehicles": vehicles}))
+    run_res = run_mission(m, RunOptions(out=tmp_path))
+    _assert_agree(simulate(m), run_res)
+    traffic = (tmp_path / "zenoh_traffic.csv").read_text()
+    assert "/uav/1/state/z" in traffic and "/uav/9/cell/z" in traffic
+    grid = zone_grid(m)
+    log1 = (tmp_path / "logs" / "agent1.log").read_text()
+    subscribed = int(log1.split("zones subscribed: ")[1].split()[0])
+    assert 0 < subscribed < grid.nx * grid.ny  # the far corner's zones are not
 
 
 def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):

@@ -379,8 +379,11 @@ def test_key_builders() -> None:
     assert keys.uav_truth(m, 3) == "sprayswarm/trial-7/uav/3/truth"
     assert keys.uav_alive(m, 3) == "sprayswarm/trial-7/uav/3/alive"
     assert keys.ready(m, 3) == "sprayswarm/trial-7/uav/3/ready"
-    assert keys.uav_all(m, "state") == "sprayswarm/trial-7/uav/*/state"
-    assert keys.uav_all(m, "uav_cell") == "sprayswarm/trial-7/uav/*/cell"
+    assert keys.uav_all(m, "state") == "sprayswarm/trial-7/uav/*/state/**"  # zoned or not
+    assert keys.uav_all(m, "uav_cell") == "sprayswarm/trial-7/uav/*/cell/**"
+    assert keys.uav_all(m, "status") == "sprayswarm/trial-7/uav/*/status"
+    assert keys.uav_state(m, 3, keys.zone(4, 12)) == "sprayswarm/trial-7/uav/3/state/z4_12"
+    assert keys.uav_zone(m, "cell", "z0_1") == "sprayswarm/trial-7/uav/*/cell/z0_1"
     assert keys.uav_prefix(m, 3) == "sprayswarm/trial-7/uav/3/**"
     assert keys.clock(m) == "sprayswarm/trial-7/clock"
     assert keys.config(m) == "sprayswarm/trial-7/config"
@@ -401,6 +404,27 @@ def test_key_builders_reject_bad_vehicle_id(bad: object) -> None:
         keys.uav_cell("m", bad)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("bad", ["", "z", "z1", "z1_", "z-1_2", "z01_2", "z1_2/x", "*", "z1_2*", 3])
+def test_zoned_keys_reject_bad_zone(bad: object) -> None:
+    with pytest.raises(ValueError, match="zone"):
+        keys.uav_state("m", 1, bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="zone"):
+        keys.uav_zone("m", "state", bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        keys.parse(f"sprayswarm/m/uav/1/state/{bad}")
+
+
+def test_zone_chunk_and_zoned_kinds_only() -> None:
+    assert keys.zone(0, 9999) == "z0_9999"
+    for bad in (-1, 10000, True, 1.0):
+        with pytest.raises(ValueError, match="zone"):
+            keys.zone(bad, 0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="kind"):
+        keys.uav_zone("m", "status", "z0_0")
+    with pytest.raises(ValueError):
+        keys.parse("sprayswarm/m/uav/1/status/z0_0")
+
+
 def test_key_builders_reject_bad_sensor_id_and_kind() -> None:
     with pytest.raises(ValueError, match="sensor_id"):
         keys.sensor("m", -1)
@@ -417,6 +441,9 @@ def test_parse_roundtrip(mission: str, vehicle_id: int, sensor_id: int) -> None:
     for build in UAV_BUILDERS:
         assert keys.parse(build(mission, vehicle_id)) == (build.__name__, vehicle_id)
         assert keys.parse(build(mission, vehicle_id), mission=mission).id == vehicle_id
+    zone = keys.zone(sensor_id % 10000, (sensor_id // 7) % 10000)
+    for build in (keys.uav_state, keys.uav_cell):
+        assert keys.parse(build(mission, vehicle_id, zone)) == (build.__name__, vehicle_id)
     for build in MISSION_BUILDERS:
         assert keys.parse(build(mission)) == (build.__name__, None)
     assert keys.parse(keys.sensor(mission, sensor_id)) == ("sensor", sensor_id)
