@@ -257,8 +257,10 @@ class Agent:
                 # in lockstep the mock sends the position right after each step, so the periodic
                 # stream only has to keep the link alive; in real time it is the control input
                 pos_hz = 2 if self.lockstep else 20
+                # what the agent reads; streams it does not use are switched off (a rate < 0 is
+                # interval -1), as a companion computer should: parsing them costs CPU
                 ap.set_rates({"LOCAL_POSITION_NED": pos_hz, "GLOBAL_POSITION_INT": pos_hz, "SYS_STATUS": 2,
-                              "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2})
+                              "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2, "ATTITUDE": -1, "VFR_HUD": -1})
                 ap.wait_ready(self.m.run.autopilot_timeout_s)
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
                 try:  # a position report, for the geofence check
