@@ -10,7 +10,9 @@ process with every mock autopilot, and one ``onboard`` agent process per UAV.
   ``time.monotonic()``; speed = ``(ticks − 1) · period_s / (t_last − t_first)`` simulated
   seconds per wall second, ticks only. Start-up (call → first tick done: spawning, Zenoh,
   MAVLink connect, pre-flight, take-off) and shutdown (last tick → return) are reported
-  separately. Targets: 4 UAVs ≥ 20× real time, 64 UAVs ≥ 1×.
+  separately. Targets: 4 UAVs ≥ 20× real time, 64 UAVs ≥ 1×. Rows vary the sensor
+  transport (per-sensor keys; 8 × 8 or 2 × 2 tiles) and, at 64 UAVs, the communication
+  range (0.25 m: the zoned neighbour exchange). The 4-UAV rows are medians of 3 runs.
 * Sensor-to-setpoint latency at 16 UAVs with ``run.clock = "realtime"``:
   ``result.extra["sensor_to_setpoint_ms"]`` (ground station publishing tick k's readings →
   receiving each agent's ``UavStatus`` of tick k, sent right after its MAVLink setpoint).
@@ -34,7 +36,7 @@ from sprayswarm.config import Mission, Vehicle, load_mission
 
 from .common import REPO, failed_row, load_avg, median, percentile
 
-__all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "LockstepCase"]
+__all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "LockstepCase", "TILES_2X2", "ZONED"]
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +63,14 @@ class LockstepCase:
     duration_s: float
     start_timeout_s: float = 120.0
     transport: str = "per_sensor"
+    extra: tuple[str, ...] = ()
+    """More ``--set`` overrides (e.g. the tile layout or the communication range)."""
+    repeats: int = 1
+    """Runs of the case; the row gives the median speed and the range."""
+
+    @property
+    def label(self) -> str:
+        return ", ".join([f"{self.n_uav} UAVs", self.transport, *self.extra])
 
 
 def _mission_for(n: int, overrides: list[str]) -> Mission:
@@ -91,46 +101,59 @@ def _run(m: Mission, start_timeout_s: float):
 
 
 def lockstep_row(case: LockstepCase) -> dict:
-    """Lockstep speed of one swarm size (see the module docstring)."""
-    name = f"lockstep speed, {case.n_uav} UAVs, {case.transport}"
+    """Lockstep speed of one swarm size (see the module docstring); the median of
+    ``case.repeats`` runs."""
+    name = f"lockstep speed, {case.label}"
     target = SPEED_TARGET_X.get(case.n_uav)
     base = {"table": SPEED_TABLE, "benchmark": name, "n_uav": case.n_uav, "sim_s": case.duration_s}
+    runs = []
     try:
         m = _mission_for(case.n_uav, [f"run.duration_s={case.duration_s}", "run.clock=lockstep",
-                                      f"sensors.transport={case.transport}"])
-        res, t_call, stamps, t_ret = _run(m, case.start_timeout_s)
+                                      f"sensors.transport={case.transport}", *case.extra])
+        for _ in range(case.repeats):
+            runs.append(_run(m, case.start_timeout_s))
     except Exception as e:  # noqa: BLE001 - RunFailed, timeouts: reported, the rest go on
         log.warning("%s failed: %s", name, e)
         return failed_row(name, e, table=SPEED_TABLE, n_uav=case.n_uav, sim_s=case.duration_s,
                           target=None if target is None else f">= {target:g}x real time")
     period = m.control.period_s
-    gaps = [b - a for a, b in zip(stamps, stamps[1:])]
-    span = stamps[-1] - stamps[0] if len(stamps) >= 2 else math.nan
-    speed = (len(stamps) - 1) * period / span if span and span > 0 else math.nan
+    speeds, gaps, startups, shutdowns, status = [], [], [], [], None
+    for res, t_call, stamps, t_ret in runs:
+        span = stamps[-1] - stamps[0] if len(stamps) >= 2 else math.nan
+        speeds.append((len(stamps) - 1) * period / span if span and span > 0 else math.nan)
+        gaps += [b - a for a, b in zip(stamps, stamps[1:])]
+        startups.append(stamps[0] - t_call if stamps else math.nan)
+        shutdowns.append(t_ret - stamps[-1] if stamps else math.nan)
+        if len(res.ticks) != len(stamps):
+            status = f"progress saw {len(stamps)} of {len(res.ticks)} ticks"
+    speed = median(speeds)
     row = {
         **base,
-        "ticks": len(stamps),
-        "startup_s": stamps[0] - t_call if stamps else math.nan,
+        "runs": len(runs),
+        "ticks": len(runs[0][2]),
+        "startup_s": median(startups),
         "x_real_time": speed,
+        "x_range": f"{min(speeds):.2f}-{max(speeds):.2f}",
         "tick_median_ms": median(gaps) * 1e3,
         "tick_p99_ms": percentile(gaps, 99) * 1e3,
-        "shutdown_s": t_ret - stamps[-1] if stamps else math.nan,
+        "shutdown_s": median(shutdowns),
         "load_avg": load_avg(),
         "target": None if target is None else f">= {target:g}x real time",
         "met": None if target is None else bool(speed >= target),
     }
-    if len(res.ticks) != len(stamps):
-        row["status"] = f"progress saw {len(stamps)} of {len(res.ticks)} ticks"
+    if status:
+        row["status"] = status
     return row
 
 
-def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0, transport: str = "per_sensor") -> dict:
+def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0, transport: str = "per_sensor",
+                extra: tuple[str, ...] = ()) -> dict:
     """Sensor-to-setpoint latency in real-time mode (see the module docstring)."""
-    name = f"sensor-to-setpoint latency, realtime, {n_uav} UAVs, {transport}"
+    name = ", ".join([f"sensor-to-setpoint latency, realtime, {n_uav} UAVs, {transport}", *extra])
     target = f"p99 <= {LATENCY_P99_TARGET_MS:g} ms"
     try:
         m = _mission_for(n_uav, [f"run.duration_s={duration_s}", "run.clock=realtime",
-                                 f"sensors.transport={transport}"])
+                                 f"sensors.transport={transport}", *extra])
         res, t_call, stamps, t_ret = _run(m, start_timeout_s)
     except Exception as e:  # noqa: BLE001
         log.warning("%s failed: %s", name, e)
@@ -155,13 +178,27 @@ def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0, t
     }
 
 
+TILES_2X2 = ("sensors.tiles_x=2", "sensors.tiles_y=2")
+"""Four mesh gateways of ~210 readings each instead of 64 of ~13: fewer, larger messages."""
+ZONED = ("control.comm_range_m=0.25",)
+"""A communication range of 0.25 m (>= 2 r_s, so the Voronoi cells stay exact): states and
+cells go on zone keys and each agent subscribes only to the zones near it."""
+
+
 def rows(quick: bool = False) -> list[dict]:
-    """Lockstep speed for 4/16/64 UAVs (each sensor on its own key, and batched per tile), then
-    real-time latency at 16 (``quick``: 4 UAVs, 1 s)."""
+    """Lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
+    or 2 × 2 tiles; 64 UAVs also with a limited communication range), then real-time latency
+    at 16 (``quick``: 4 UAVs, 1 s)."""
     if quick:
         return [lockstep_row(LockstepCase(4, 1.0)), latency_row(4, 1.0)]
-    out = [lockstep_row(LockstepCase(4, 5.0)), lockstep_row(LockstepCase(4, 5.0, transport="tiles")),
-           lockstep_row(LockstepCase(16, 5.0)), lockstep_row(LockstepCase(16, 5.0, transport="tiles")),
-           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles"))]
-    out += [latency_row(16, 5.0), latency_row(16, 5.0, transport="tiles")]
+    out = [lockstep_row(LockstepCase(4, 5.0, repeats=3)),
+           lockstep_row(LockstepCase(4, 10.0, transport="tiles", repeats=3)),
+           lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),
+           lockstep_row(LockstepCase(16, 5.0)),
+           lockstep_row(LockstepCase(16, 5.0, transport="tiles")),
+           lockstep_row(LockstepCase(16, 5.0, transport="tiles", extra=TILES_2X2)),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles")),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED))]
+    out += [latency_row(16, 10.0), latency_row(16, 10.0, transport="tiles"),
+            latency_row(16, 10.0, transport="tiles", extra=TILES_2X2)]
     return out

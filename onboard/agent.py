@@ -7,11 +7,13 @@ over MAVLink (:mod:`onboard.autopilot`). It has no access to the plume or to any
 other UAV's internals.
 
 Per tick (both clock modes):
-  1. read own position/velocity from telemetry, publish ``UavState``;
-  2. compute own cell (V_i ∩ C_i), publish ``UavCell``;
-  3. plan; send the spray command, then the setpoint; publish ``UavStatus``.
-In lockstep each step waits (bounded) for the messages of the same tick; in
-real-time it uses whatever is fresh enough.
+  1. read own position/velocity from telemetry, ``UavState``;
+  2. compute own cell (V_i ∩ C_i), ``UavCell``;
+  3. plan; send the spray command and the setpoint (one datagram); publish ``UavStatus``.
+In lockstep each step waits (bounded) for the messages of the same tick, and the next
+tick's ``UavState`` goes out as soon as the autopilot reports the step's end. In real time
+it uses whatever is fresh enough and publishes state and cell after the setpoint. Which
+neighbours it hears is :class:`onboard.neighbours.NeighbourLinks`' business.
 """
 
 from __future__ import annotations

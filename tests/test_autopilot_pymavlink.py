@@ -210,6 +210,43 @@ def test_ardupilot_spray_on_used_output_is_refused(rig):
     assert "\n" not in str(ei.value)
 
 
+def test_send_tick_is_one_datagram_and_a_refusal_surfaces_on_the_next_tick():
+    """send_tick: the spray COMMAND_LONG and the setpoint travel in one UDP datagram (so the
+    vehicle never flies a setpoint without its spray command); the ACK is not awaited, and a
+    refused command raises on the next call."""
+    port = free_udp_port()
+    m = mission_for(port, "ardupilot", "global_int")
+    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5)
+    stop = threading.Event()
+
+    def heartbeats():  # the peer plays an ArduCopter's autopilot: the link learns it from these
+        while not stop.is_set():
+            peer.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 4, 4)
+            stop.wait(0.1)
+
+    hb = threading.Thread(target=heartbeats, daemon=True)
+    hb.start()
+    try:
+        link.connect(5)
+        link.send_tick(2.5, (0.5, 0.6), ALT, time_boot_ms=300)
+        data, _ = peer.port.recvfrom(4096)
+        msgs = peer.mav.parse_buffer(data)
+        assert [x.get_type() for x in msgs] == ["COMMAND_LONG", "SET_POSITION_TARGET_GLOBAL_INT"]
+        assert msgs[0].command == mavutil.mavlink.MAV_CMD_DO_SET_SERVO and msgs[1].time_boot_ms == 300
+        # the vehicle refuses it: the next tick raises, with the command and the result
+        peer.mav.command_ack_send(mavutil.mavlink.MAV_CMD_DO_SET_SERVO, mavutil.mavlink.MAV_RESULT_DENIED)
+        time.sleep(0.2)
+        with pytest.raises(CommandFailed) as ei:
+            link.send_tick(2.5, (0.5, 0.6), ALT, time_boot_ms=400)
+        assert ei.value.command == "DO_SET_SERVO" and ei.value.result == "DENIED"
+    finally:
+        stop.set()
+        hb.join()
+        link.close()
+        peer.close()
+
+
 def test_lockstep_telemetry_matches_linkmodel_observation(rig):
     truths = []
     m, mock, link = rig("px4", clock="lockstep", truth_callback=truths.append)  # pre-flight setpoints are NO_TICK_MS
