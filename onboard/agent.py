@@ -368,8 +368,9 @@ class Agent:
 
     def _check_failsafe(self, ap) -> Failsafe:
         now = time.monotonic()
-        expected = self.links.expected(self._prev_xy, self.know.states) if self.links else set()
-        others = [t for v, t in self.know.state_rx_s.items() if v in expected]
+        states, rx_s = self.know.neighbour_snapshot("state")
+        expected = self.links.expected(self._prev_xy, states) if self.links else set()
+        others = [t for v, t in rx_s.items() if v in expected]
         last_nb = max(others) if others else (self.last_clock_rx_s if len(self.m.vehicles) > 1 else None)
         return failsafe(
             now_s=now,
@@ -445,15 +446,15 @@ class Agent:
         vel = np.array(tel.velocity_xy_mps or (0.0, 0.0), float)
         perf.append(time.perf_counter())
         if self.lockstep:
-            others = self.links.candidates(self._prev_xy, self.know.states, k, self.start_xy)
+            others = self.links.candidates(self._prev_xy, self.know.neighbour_snapshot("state")[0], k, self.start_xy)
             missing = self.know.wait_for("state", others, k, self.opts.wait_timeout_s)
             if missing:
                 log.warning("tick %d: no state from %s; continuing without them", k, sorted(missing))
         perf.append(time.perf_counter())
         now = time.monotonic()
         max_age = self.m.sensors.max_age_s
-        states = {v: s for v, s in self.know.states.items()
-                  if (s.tick == k if self.lockstep else now - self.know.state_rx_s[v] <= max_age)}
+        latest, rx_s = self.know.neighbour_snapshot("state")
+        states = {v: s for v, s in latest.items() if (s.tick == k if self.lockstep else now - rx_s[v] <= max_age)}
         other_xy = {v: np.array([s.east_m, s.north_m]) for v, s in states.items()}
         if self.lockstep:
             near = np.flatnonzero(np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s * (1 + 1e-9) + 1e-12)
@@ -487,8 +488,8 @@ class Agent:
             missing = self.know.wait_for("cell", set(cellres.neighbours), k, self.opts.wait_timeout_s)
             if missing:
                 log.warning("tick %d: no cell from %s; continuing without them", k, sorted(missing))
-        cells = {v: c for v, c in self.know.cells.items()
-                 if (c.tick == k if self.lockstep else now - self.know.cell_rx_s[v] <= max_age)}
+        latest, rx_s = self.know.neighbour_snapshot("cell")
+        cells = {v: c for v, c in latest.items() if (c.tick == k if self.lockstep else now - rx_s[v] <= max_age)}
         perf.append(time.perf_counter())
         plan = self.brain.plan(xy, vel, cellres, self.sprayed, states, cells)
         rate = 0.0 if self.failsafe_kind else plan.spray_rate

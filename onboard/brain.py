@@ -133,6 +133,14 @@ class Knowledge:
             finally:
                 self._want.pop(kind, None)
 
+    def neighbour_snapshot(self, kind: str) -> tuple[dict, dict[int, float]]:
+        """Copies of the latest ``kind`` ('state'/'cell') messages and their receive times:
+        the receive threads keep adding to the live dicts."""
+        with self._lock:
+            if kind == "state":
+                return dict(self.states), dict(self.state_rx_s)
+            return dict(self.cells), dict(self.cell_rx_s)
+
     def sensor_snapshot(self, tick: int | None, now_s: float, max_age_s: float) -> np.ndarray:
         """Values usable now: in lockstep exactly this tick's, else not older than max_age_s."""
         with self._lock:
