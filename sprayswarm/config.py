@@ -128,7 +128,9 @@ class Control(_Model):
     k_c: NonNegFloat = Field(1.0, description="k_ij: consensus weight of (4.2)/(4.4)/(4.6), 1/s.")
     k_a: NonNegFloat = Field(0.1, description="k_a: affected-area threshold on P_total_i (pollutant units).")
     r_s: PosFloat = Field(0.3, description="r_s: sensing radius of each UAV, metres (C_i in (3.5)).")
-    comm_range_m: PosFloat = Field(1e9, description="Communication range between UAVs, metres (g_ij from state).")
+    comm_range_m: PosFloat = Field(1e9, description="Communication range between UAVs, metres (g_ij from state). "
+                                   "Shorter than the domain's diagonal: agents exchange states and cells "
+                                   "on zone keys and hear only the zones in range (docs/protocol.md).")
     max_speed_mps: PosFloat = Field(1.0, description="k_v: speed limit |ṗ_i| < k_v, m/s.")
     max_accel_mps2: PosFloat = Field(10.0, description="k_a (in 2.3): acceleration limit |p̈_i| < k_a, m/s².")
     geofence_margin_m: NonNegFloat = Field(0.0, description="Setpoints stay this far inside the domain, metres.")
