@@ -2,6 +2,6 @@
 
 from sim_bridge.faults import Faults
 from sim_bridge.flavours import FLAVOURS
-from sim_bridge.mock import MockAutopilot, Truth
+from sim_bridge.mock import MockAutopilot, MockGroup, Truth
 
-__all__ = ["MockAutopilot", "Truth", "Faults", "FLAVOURS"]
+__all__ = ["MockAutopilot", "MockGroup", "Truth", "Faults", "FLAVOURS"]

@@ -11,7 +11,7 @@ import logging
 import threading
 from pathlib import Path
 
-from sim_bridge.mock import MockAutopilot, Truth
+from sim_bridge.mock import MockAutopilot, MockGroup, Truth
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,7 @@ class Bridge:
         self._pubs: dict[int, object] = {}
         self._sub = None
         self._lockstep_started = threading.Event()
+        self._group: MockGroup | None = None
         from sprayswarm.wire import DropCounter
 
         self.drops = DropCounter()
@@ -120,16 +121,18 @@ class Bridge:
         if self.zenoh_endpoint:
             self._open_zenoh()
         try:
+            # lockstep: the horizontal physics steps on stamped setpoints; the wall-time loop
+            # only climbs, lands and streams, so it need not run fast (64 mocks share a core)
+            rate = min(self.physics_rate_hz, 10.0) if self.clock == "lockstep" else self.physics_rate_hz
             for vid in self.ids:
-                # lockstep: the horizontal physics steps on stamped setpoints; the wall-time loop
-                # only climbs, lands and streams, so it need not run fast (64 mocks share a core)
-                rate = min(self.physics_rate_hz, 10.0) if self.clock == "lockstep" else self.physics_rate_hz
                 kw = dict(clock=self.clock, physics_rate_hz=rate)
                 if self.tlog_dir is not None:
                     kw["tlog_path"] = self.tlog_dir / f"vehicle{vid}.tlog"
                 if self._session is not None:
                     kw["truth_callback"] = self._publish_truth
-                self.mocks[vid] = MockAutopilot.from_mission(self.mission, vid, **kw).start()
+                self.mocks[vid] = MockAutopilot.from_mission(self.mission, vid, **kw)
+            # every mock on one receive and one timer thread (not two threads each)
+            self._group = MockGroup(list(self.mocks.values()), rate).start()
         except Exception:
             self.stop()
             raise
@@ -140,6 +143,9 @@ class Bridge:
         return [f"vehicle {vid} ({m.flavour.name}, sysid {m.sysid}): {m.url}" for vid, m in self.mocks.items()]
 
     def stop(self) -> None:
+        if self._group is not None:
+            self._group.stop()  # stops its mocks
+            self._group = None
         for m in self.mocks.values():
             m.stop()
         self.mocks.clear()

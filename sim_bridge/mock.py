@@ -25,6 +25,7 @@ import heapq
 import logging
 import math
 import os
+import selectors
 import socket
 import struct
 import threading
@@ -47,7 +48,7 @@ from sprayswarm.geo import GeoFrame  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MockAutopilot", "Truth", "SIGNING_EPOCH_S", "signing_timestamp_now", "SpraySettings"]
+__all__ = ["MockAutopilot", "MockGroup", "Truth", "SIGNING_EPOCH_S", "signing_timestamp_now", "SpraySettings"]
 
 SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
 LANDED_ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
@@ -242,6 +243,7 @@ class MockAutopilot:
         self._tx_lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._last_tick: float | None = None
         self._sock: socket.socket | None = None
         self._dest = (host, self.port)
         self._peers: set[tuple[str, int]] = set()
@@ -335,11 +337,19 @@ class MockAutopilot:
         return cls(**args)
 
     # Lifecycle -------------------------------------------------------------------
-    def start(self) -> "MockAutopilot":
+    def start(self, threads: bool = True) -> "MockAutopilot":
+        """Open the socket and start the receive and physics threads. ``threads=False``: no
+        threads, the socket non-blocking; a :class:`MockGroup` drives :meth:`receive_one` and
+        :meth:`tick_once` instead."""
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((self.host, 0))
-        self._sock.settimeout(0.05)
+        self._sock.settimeout(0.05 if threads else 0.0)
         self._t0 = self._now()
+        self._last_tick = self._now()
+        if not threads:
+            log.info("mock %s (%s, sysid %d) streaming to %s:%d", self.vehicle_id, self.flavour.name, self.sysid,
+                     *self._dest)
+            return self
         for name, fn in (("rx", self._rx_loop), ("tick", self._tick_loop)):
             t = threading.Thread(target=fn, name=f"mock{self.vehicle_id}-{name}", daemon=True)
             t.start()
@@ -518,23 +528,29 @@ class MockAutopilot:
     # Threads ----------------------------------------------------------------------
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
-            sock = self._sock
-            if sock is None:
-                return
-            try:
-                data, addr = sock.recvfrom(65535)
-            except socket.timeout:
-                continue
-            except OSError:
-                if self._stop.is_set():
+            if self._sock is None or not self.receive_one():
+                if self._sock is None or self._stop.is_set():
                     return
-                continue
-            if self.faults.link_lost:
-                self.counters["dropped_in"] += 1
-                continue
-            if addr != self._dest:
-                self._peers.add(addr)
-            self._handle_datagram(data)
+
+    def receive_one(self) -> bool:
+        """Receive and handle one datagram if there is one (blocking up to the socket's
+        timeout when it has one). Returns False when the socket is closed or failed."""
+        sock = self._sock
+        if sock is None:
+            return False
+        try:
+            data, addr = sock.recvfrom(65535)
+        except (socket.timeout, BlockingIOError):
+            return True
+        except OSError:
+            return False
+        if self.faults.link_lost:
+            self.counters["dropped_in"] += 1
+            return True
+        if addr != self._dest:
+            self._peers.add(addr)
+        self._handle_datagram(data)
+        return True
 
     def _handle_datagram(self, data: bytes) -> None:
         try:
@@ -581,34 +597,37 @@ class MockAutopilot:
 
     def _tick_loop(self) -> None:
         period = 1.0 / self.physics_rate_hz
-        last = self._now()
-        next_t = last
+        next_t = self._now()
         while not self._stop.is_set():
-            now = self._now()
-            dt = now - last
-            last = now
-            try:
-                with self._lock:
-                    if dt > 0:
-                        self._physics(dt)
-                    self.flavour.on_tick(self, self.clock_s())
-                    self._announce()
-                    self._telemetry(now)
-                    if self.clock != "lockstep" and now >= self._next_truth:
-                        # real-time: the true state at the physics rate's truth cadence
-                        self._next_truth = max(self._next_truth + self.truth_period_s, now - self.truth_period_s)
-                        self.tick += 1
-                        self._publish_truth()
-                self._flush_delayed(now)
-            except Exception as e:  # noqa: BLE001
-                self.counters["tick_error"] += 1
-                if f"tick:{type(e).__name__}" not in self._warned:
-                    self._warned.add(f"tick:{type(e).__name__}")
-                    log.exception("mock %d: tick failed (further %s not logged)", self.vehicle_id, type(e).__name__)
+            self.tick_once(self._now())
             next_t += period
             self._stop.wait(max(0.0, next_t - self._now()))
             if self._now() - next_t > 1.0:
                 next_t = self._now()
+
+    def tick_once(self, now: float) -> None:
+        """One wall-clock tick: physics since the last one, failsafe timers, streams and (real
+        time) the truth. Never raises: a failure is counted and logged once per kind."""
+        dt = now - self._last_tick if self._last_tick is not None else 0.0
+        self._last_tick = now
+        try:
+            with self._lock:
+                if dt > 0:
+                    self._physics(dt)
+                self.flavour.on_tick(self, self.clock_s())
+                self._announce()
+                self._telemetry(now)
+                if self.clock != "lockstep" and now >= self._next_truth:
+                    # real-time: the true state at the physics rate's truth cadence
+                    self._next_truth = max(self._next_truth + self.truth_period_s, now - self.truth_period_s)
+                    self.tick += 1
+                    self._publish_truth()
+            self._flush_delayed(now)
+        except Exception as e:  # noqa: BLE001
+            self.counters["tick_error"] += 1
+            if f"tick:{type(e).__name__}" not in self._warned:
+                self._warned.add(f"tick:{type(e).__name__}")
+                log.exception("mock %d: tick failed (further %s not logged)", self.vehicle_id, type(e).__name__)
 
     def _flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
@@ -1050,3 +1069,62 @@ class MockAutopilot:
                 self.target_alt = alt
         if self.lockstep_active and stamp_ms == int(round(self.mission_t * 1000.0)):
             self._lockstep_step()
+
+
+class MockGroup:
+    """Many mock autopilots on two threads instead of two each: one selector over every
+    socket, one timer that ticks every mock. With 64 vehicles in one process that is 2
+    threads instead of 128 fighting for the GIL. Each mock behaves exactly as when started
+    alone (the same :meth:`MockAutopilot.receive_one` and :meth:`MockAutopilot.tick_once`)."""
+
+    def __init__(self, mocks: list[MockAutopilot], rate_hz: float):
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz: expected a finite rate > 0, got {rate_hz!r}")
+        self.mocks = list(mocks)
+        self.rate_hz = float(rate_hz)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._sel: selectors.BaseSelector | None = None
+
+    def start(self) -> "MockGroup":
+        self._sel = selectors.DefaultSelector()
+        for m in self.mocks:
+            m.start(threads=False)
+            self._sel.register(m._sock, selectors.EVENT_READ, m)
+        for name, fn in (("rx", self._rx_loop), ("tick", self._tick_loop)):
+            t = threading.Thread(target=fn, name=f"mocks-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def _rx_loop(self) -> None:
+        sel = self._sel
+        while not self._stop.is_set():
+            try:
+                ready = sel.select(0.05)
+            except (OSError, ValueError):  # a socket closed under us: stopping
+                return
+            for key, _ in ready:
+                key.data.receive_one()
+
+    def _tick_loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            for m in self.mocks:
+                m.tick_once(m._now())
+            next_t += period
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            if time.monotonic() - next_t > 1.0:
+                next_t = time.monotonic()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads.clear()
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+        for m in self.mocks:
+            m.stop()

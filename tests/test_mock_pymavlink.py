@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
-from sim_bridge import FLAVOURS, MockAutopilot  # noqa: E402
+from sim_bridge import FLAVOURS, MockAutopilot, MockGroup  # noqa: E402
 from sim_bridge.flavours import px4_custom_mode  # noqa: E402
 from sprayswarm import linkmodel as lm  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
@@ -413,3 +413,27 @@ def test_signing(rig):
     finally:
         plain.close()
         wrong.close()
+
+
+def test_mock_group_runs_each_mock_as_alone():
+    """MockGroup (what sim_bridge uses): several mocks on one receive and one timer thread,
+    each still its own vehicle: own sysid, own stream, own ACKs, own physics."""
+    ports = [free_udp_port(), free_udp_port()]
+    mocks = [MockAutopilot(vehicle_id=i + 1, flavour=fl, port=p, start_xy=START, geo=GEO, params=PARAMS, sysid=10 + i)
+             for i, (fl, p) in enumerate(zip(("px4", "ardupilot"), ports))]
+    clients = [Client(p, target=10 + i) for i, p in enumerate(ports)]
+    threads_before = threading.active_count()
+    group = MockGroup(mocks, 50.0).start()
+    try:
+        assert threading.active_count() == threads_before + 2  # not two per mock
+        for i, (c, fl) in enumerate(zip(clients, ("px4", "ardupilot"))):
+            hb = c.recv(["HEARTBEAT"], 3.0, lambda m: m.get_srcSystem() == 10 + i)
+            assert hb is not None and hb.autopilot == FLAVOURS[fl].autopilot
+            ack = c.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_VFR_HUD, 1e5)
+            assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+            assert c.count("VFR_HUD", 1.0) >= 5  # 10 Hz requested, streamed by the shared timer
+    finally:
+        group.stop()
+        for c in clients:
+            c.close()
+    assert all(m._sock is None for m in mocks)
