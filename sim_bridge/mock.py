@@ -346,11 +346,7 @@ class MockAutopilot:
         self._sock.settimeout(0.05 if threads else 0.0)
         self._t0 = self._now()
         self._last_tick = self._now()
-        if not threads:
-            log.info("mock %s (%s, sysid %d) streaming to %s:%d", self.vehicle_id, self.flavour.name, self.sysid,
-                     *self._dest)
-            return self
-        for name, fn in (("rx", self._rx_loop), ("tick", self._tick_loop)):
+        for name, fn in (("rx", self._rx_loop), ("tick", self._tick_loop)) if threads else ():
             t = threading.Thread(target=fn, name=f"mock{self.vehicle_id}-{name}", daemon=True)
             t.start()
             self._threads.append(t)
