@@ -242,7 +242,9 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         with inbox.cond:
             inbox.events.append(ev)
         if ev.kind == "preflight" and not opts.quiet:
-            print(ev.text, file=sys.stderr, flush=True)  # each vehicle's pre-flight checklist
+            with inbox.cond:  # checklists arrive on two receive threads: never interleave lines
+                sys.stderr.write(ev.text + "\n")
+                sys.stderr.flush()
         if ev.severity in ("error", "critical"):
             log.warning("event from %s: %s", ev.source, ev.text)
 
