@@ -111,7 +111,7 @@ def test_px4_preflight_and_setpoints_both_frames(rig):
         link.wait_ready(5)
         t = link.preflight(ALT, (0.3, 0.4))
         assert t.mode == "OFFBOARD" and t.armed and mock.mode == "OFFBOARD"
-        assert mock.alt_m == pytest.approx(ALT, abs=0.05)
+        assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m  # settles at the target
         target = (1.2, 1.0)
         link.send_setpoint(target, ALT)
         geo = GeoFrame.from_mission(m.geo)

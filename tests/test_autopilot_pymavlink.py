@@ -125,7 +125,9 @@ def test_px4_preflight_ends_in_offboard_at_altitude(rig):
     t = link.preflight(ALT, (0.3, 0.4))
     assert t.mode == "OFFBOARD" and t.armed
     assert mock.mode == "OFFBOARD" and mock.armed
-    assert mock.alt_m == pytest.approx(ALT, abs=0.05)  # param7 AMSL was interpreted as home + ALT
+    # param7 AMSL was interpreted as home + ALT: the climb settles there (pre-flight returns
+    # within its tolerance of the target, the mock may still be finishing the climb)
+    assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m
     assert link.preflight_log[:2] == ["mode OFFBOARD", "armed"]
     p7 = float(link.preflight_log[2].split()[-1])
     assert p7 == pytest.approx(m.geo.origin_alt_m + ALT)
@@ -152,7 +154,7 @@ def test_ardupilot_preflight_retries_prearm_and_takes_off_relative(rig):
     assert "PreArm: Battery below minimum arming voltage" in texts
     assert f"takeoff param7 {ALT:g}" in link.preflight_log  # relative on ArduPilot
     assert mock.target_alt == pytest.approx(ALT)
-    assert mock.alt_m == pytest.approx(ALT, abs=0.05)
+    assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m  # settles at the target
 
 
 def test_ardupilot_mode_refused_until_ekf_origin(rig):
