@@ -422,10 +422,11 @@ def test_mock_group_runs_each_mock_as_alone():
     mocks = [MockAutopilot(vehicle_id=i + 1, flavour=fl, port=p, start_xy=START, geo=GEO, params=PARAMS, sysid=10 + i)
              for i, (fl, p) in enumerate(zip(("px4", "ardupilot"), ports))]
     clients = [Client(p, target=10 + i) for i, p in enumerate(ports)]
-    threads_before = threading.active_count()
     group = MockGroup(mocks, 50.0).start()
     try:
-        assert threading.active_count() == threads_before + 2  # not two per mock
+        names = [t.name for t in threading.enumerate()]
+        assert names.count("mocks-rx") == 1 and names.count("mocks-tick") == 1
+        assert not [n for n in names if n.startswith(("mock1-", "mock2-"))]  # not two threads per mock
         for i, (c, fl) in enumerate(zip(clients, ("px4", "ardupilot"))):
             hb = c.recv(["HEARTBEAT"], 3.0, lambda m: m.get_srcSystem() == 10 + i)
             assert hb is not None and hb.autopilot == FLAVOURS[fl].autopilot
