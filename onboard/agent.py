@@ -314,11 +314,11 @@ class Agent:
                 raise TimeoutError(f"vehicle {self.vid}: mission never started")
             if tick.phase == "start":
                 break
-        # from here on the control loop's own setpoints are the proof of life: a keep-alive
-        # thread re-sending a stale setpoint would hide a stalled controller from PX4's
-        # offboard-loss failsafe (and double the setpoint traffic)
-        ap.stop_setpoint_stream()
         if self.lockstep:
+            # every tick sends its stamped setpoint; in real time the keep-alive stream goes on,
+            # so a ground-station stall shorter than the link failsafe does not drop PX4 out
+            # of OFFBOARD (nothing would switch it back)
+            ap.stop_setpoint_stream()
             # the mock's stamps restart at mission time 0: wait until telemetry shows it, so a
             # stale wall-clock stamp can never satisfy a later tick's wait
             t_end = time.monotonic() + self.opts.wait_timeout_s
