@@ -359,10 +359,9 @@ def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock) -> SimResult:
     rng = np.random.default_rng(m.run.seed)
     dt = m.control.period_s
-    n_ticks = int(math.floor(m.run.duration_s / dt + 1e-9))
-    tracker = PlumeTracker(m)
-    grid, plume = tracker.grid, tracker.plume
-    mesh = scenario.build_sensor_mesh(m, rng)
+    n_ticks = scenario.tick_count(m)
+    tracker = PlumeTracker(m, rng)
+    mesh = tracker.mesh
     ids = m.vehicle_ids
     mock_set = {v.id for v in m.vehicles if v.connection == "mock"}
 
@@ -389,7 +388,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         if not lockstep:
             while time.monotonic() < wall0 + t:
                 time.sleep(min(0.005, max(0.0, wall0 + t - time.monotonic())))
-        values = mesh.read(grid, plume.rho, rng)
+        values = tracker.read_sensors()
         if tiles:  # one batch per tile, as a mesh gateway forwards its nodes' readings
             for c, idx in members.items():
                 ok = idx[~np.isnan(values[idx])]

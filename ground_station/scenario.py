@@ -111,6 +111,11 @@ def geo_frame(m: Mission) -> GeoFrame:
     return GeoFrame(m.geo.origin_lat_deg, m.geo.origin_lon_deg, m.geo.origin_alt_m)
 
 
+def tick_count(m: Mission) -> int:
+    """Control ticks in the mission: ``floor(duration_s / period_s)`` (sim and run agree)."""
+    return int(np.floor(m.run.duration_s / m.control.period_s + 1e-9))
+
+
 def start_positions(m: Mission) -> np.ndarray:
     return np.array([[v.start_east_m, v.start_north_m] for v in m.vehicles], dtype=float)
 

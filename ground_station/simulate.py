@@ -9,7 +9,6 @@ the MAVLink quantization (``sprayswarm.linkmodel``) and the vehicle model
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
@@ -96,11 +95,14 @@ class SimResult:
 
 
 class PlumeTracker:
-    """The plume of a mission and what both ``simulate`` and ``run`` record about it: ∫ρ at every
-    sub-step, the field at the peak, neutralized and wasted spray per UAV, the ledger error."""
+    """The plume of a mission, its sensor mesh, and what both ``simulate`` and ``run`` record
+    about it: ∫ρ at every sub-step, the field at the peak, neutralized and wasted spray per
+    UAV, the ledger error. Sensor noise and failures draw from ``rng``."""
 
-    def __init__(self, m: Mission):
+    def __init__(self, m: Mission, rng: np.random.Generator):
         self.m = m
+        self.rng = rng
+        self.mesh = scenario.build_sensor_mesh(m, rng)
         self.sources = scenario.build_sources(m)
         self.plume = Plume(
             scenario.build_grid(m),
@@ -123,6 +125,10 @@ class PlumeTracker:
     @property
     def grid(self):
         return self.plume.grid
+
+    def read_sensors(self) -> np.ndarray:
+        """Every sensor's reading of ``ρ`` now (noise applied; NaN for a failed sensor)."""
+        return self.mesh.read(self.plume.grid, self.plume.rho, self.rng)
 
     def advance(self, sink_xy: np.ndarray, sink_rate: np.ndarray):
         """One control period with the sinks at ``sink_xy`` spraying ``sink_rate``.
@@ -160,11 +166,9 @@ def simulate(
     rng = rng if rng is not None else np.random.default_rng(mission.run.seed)
     m = mission
     dt = m.control.period_s
-    n_ticks = int(math.floor(m.run.duration_s / dt + 1e-9))
-    tracker = PlumeTracker(m)
-    grid, plume = tracker.grid, tracker.plume
-    mesh = scenario.build_sensor_mesh(m, rng)
-    sensor_xy = mesh.positions
+    n_ticks = scenario.tick_count(m)
+    tracker = PlumeTracker(m, rng)
+    sensor_xy = tracker.mesh.positions
     area = scenario.sensor_area_m2(m)
     params = scenario.control_params(m)
     vparams = scenario.vehicle_params(m)
@@ -181,7 +185,7 @@ def simulate(
 
     for k in range(n_ticks):
         t = k * dt
-        values = mesh.read(grid, plume.rho, rng)
+        values = tracker.read_sensors()
         pos_seen, vel_seen = linkmodel.observe(geo, state.pos, state.vel, origins, frame)
         adjacency = adjacency_from_range(pos_seen, params.comm_range_m)
         stats = cell_stats(sensor_xy, values, pos_seen, params.r_s, area)

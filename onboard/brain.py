@@ -91,22 +91,21 @@ class Knowledge:
                 self._want_readings = None
 
     def state(self, s: wire.UavState, rx_s: float) -> None:
-        with self._cond:
-            old = self.states.get(s.vehicle_id)
-            if old is None or s.tick >= old.tick:
-                self.states[s.vehicle_id] = s
-                self.state_rx_s[s.vehicle_id] = rx_s
-            self.last_rx_s = rx_s
-            self._wake("state", s.vehicle_id, s.tick)
+        self._latest("state", s, rx_s)
 
     def cell(self, c: wire.UavCell, rx_s: float) -> None:
+        self._latest("cell", c, rx_s)
+
+    def _latest(self, kind: str, msg, rx_s: float) -> None:
+        """Keep ``msg`` if it is the newest of its vehicle, then wake a complete wait."""
+        store, rx = (self.states, self.state_rx_s) if kind == "state" else (self.cells, self.cell_rx_s)
         with self._cond:
-            old = self.cells.get(c.vehicle_id)
-            if old is None or c.tick >= old.tick:
-                self.cells[c.vehicle_id] = c
-                self.cell_rx_s[c.vehicle_id] = rx_s
+            old = store.get(msg.vehicle_id)
+            if old is None or msg.tick >= old.tick:
+                store[msg.vehicle_id] = msg
+                rx[msg.vehicle_id] = rx_s
             self.last_rx_s = rx_s
-            self._wake("cell", c.vehicle_id, c.tick)
+            self._wake(kind, msg.vehicle_id, msg.tick)
 
     def _wake(self, kind: str, vid: int, tick: int) -> None:
         w = self._want.get(kind)

@@ -11,10 +11,13 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_until(pred, timeout_s: float = 5.0) -> bool:
-    """Poll ``pred`` every 20 ms until it holds or ``timeout_s`` passes; returns its last value."""
+def wait_until(pred, timeout_s: float = 5.0, every=None) -> bool:
+    """Poll ``pred`` every 20 ms until it holds or ``timeout_s`` passes; returns its last value.
+    ``every`` (e.g. a re-publish) is called before each poll."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
+        if every is not None:
+            every()
         if pred():
             return True
         time.sleep(0.02)

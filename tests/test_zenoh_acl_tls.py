@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 import time
 from contextlib import ExitStack, contextmanager
-from typing import Callable, Iterator
+from typing import Iterator
 
 import pytest
 import zenoh
@@ -18,6 +18,7 @@ from ground_station.keys import generate_bundle
 from sprayswarm import keys, security, wire
 from sprayswarm.config import load_mission_text
 from sprayswarm.zenoh_conf import TlsFiles, client_config, free_tcp_port, open_session, router_config
+from tests.helpers import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -73,17 +74,6 @@ class Inbox:
         return {p for k, p in self.snapshot() if k == key}
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 5.0, every: Callable[[], None] | None = None) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if every is not None:
-            every()
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
-
-
 @contextmanager
 def router(bundle: security.Bundle, *, acl: bool = True, mtls: bool = True) -> Iterator[tuple]:
     ep = f"tls/127.0.0.1:{free_tcp_port()}"
@@ -123,18 +113,18 @@ def test_vehicle_certificate_connects_pubsub_query_and_liveliness_work(bundles):
         cfg = wire.encode(wire.MissionConfig.from_toml(M, MISSION))
         gs.queryable(keys.config(M), lambda q: q.reply(keys.config(M), cfg))
         msg = state(1, 0.25)
-        assert wait_for(lambda: gs_in.has(keys.uav_state(M, 1), msg) and u2_in.has(keys.uav_state(M, 1), msg),
+        assert wait_until(lambda: gs_in.has(keys.uav_state(M, 1), msg) and u2_in.has(keys.uav_state(M, 1), msg),
                         every=lambda: u1.session.put(keys.uav_state(M, 1), msg))
         assert wire.decode(gs_in.payloads(keys.uav_state(M, 1)).pop()) == wire.decode(msg)
         replies = [r.ok.payload.to_bytes() for r in u1.session.get(keys.config(M), timeout=2.0) if r.ok is not None]
         assert replies == [cfg]
         u2.liveliness_token(keys.uav_alive(M, 1))  # spoofed token: not allowed for uav-2
         u2.liveliness_token(keys.uav_alive(M, 2))  # its own: allowed, declared after the spoof
-        assert wait_for(lambda: keys.uav_alive(M, 2) in alive)
+        assert wait_until(lambda: keys.uav_alive(M, 2) in alive)
         time.sleep(0.3)
         assert alive == [keys.uav_alive(M, 2)]
         u1.liveliness_token(keys.uav_alive(M, 1))
-        assert wait_for(lambda: keys.uav_alive(M, 1) in alive)
+        assert wait_until(lambda: keys.uav_alive(M, 1) in alive)
 
 
 def test_client_without_certificate_cannot_connect(bundles):
@@ -189,7 +179,7 @@ def test_spoofed_state_is_rejected_genuine_and_own_get_through(bundles, acl):
         def all_in(box):
             return box.has(k1, genuine) and box.has(k2, own)
 
-        assert wait_for(lambda: all_in(gs_in) and all_in(u3_in), every=publish)
+        assert wait_until(lambda: all_in(gs_in) and all_in(u3_in), every=publish)
         for _ in range(5):
             publish()
         time.sleep(0.3)
@@ -215,10 +205,10 @@ def test_fake_sensor_reading_is_rejected_and_changes_nothing(bundles):
             sent.append(reading(5, 0.125, len(sent)))
             gs.session.put(ks, sent[-1])
 
-        assert wait_for(lambda: bool(u3_in.snapshot()), every=genuine)
+        assert wait_until(lambda: bool(u3_in.snapshot()), every=genuine)
         for _ in range(5):
             genuine()
-        assert wait_for(lambda: u3_in.payloads(ks) >= set(sent[-5:]))
+        assert wait_until(lambda: u3_in.payloads(ks) >= set(sent[-5:]))
         before_u3, before_gs = u3_in.snapshot(), gs_in.snapshot()
         fakes = [reading(5, 1e6, 10_000 + k) for k in range(5)]
         for f in fakes:
@@ -266,7 +256,7 @@ def test_roles_write_only_what_the_acl_grants(bundles):
                 sessions[ident].session.put(key, payload(ident, key))
 
         allowed = [(k, payload(i, k)) for i, k, ok in attempts if ok]
-        assert wait_for(lambda: all(gs_in.has(*a) and mon_in.has(*a) for a in allowed), every=publish)
+        assert wait_until(lambda: all(gs_in.has(*a) and mon_in.has(*a) for a in allowed), every=publish)
         assert not gs_in.has(keys.events(M), payload("monitor", keys.events(M)))
         publish()
         time.sleep(0.5)

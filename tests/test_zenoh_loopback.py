@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 import pytest
 import zenoh
@@ -31,23 +31,12 @@ from sprayswarm.zenoh_conf import (
     router_config,
     validate_endpoint,
 )
+from tests.helpers import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
 MISSION = "loopback"
 REPO = Path(__file__).resolve().parents[1]
-
-
-def wait_for(cond: Callable[[], bool], timeout_s: float = 5.0, every: Callable[[], None] | None = None) -> bool:
-    """Poll ``cond`` until true; call ``every`` (e.g. a re-publish) between polls."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if every is not None:
-            every()
-        if cond():
-            return True
-        time.sleep(0.05)
-    return cond()
 
 
 @pytest.fixture
@@ -150,7 +139,7 @@ def test_pub_sub_sensor_reading(endpoint: str) -> None:
     with open_session(client_config([endpoint])) as pub, open_session(client_config([endpoint])) as sub:
         sub.subscriber(keys.sensor_all(MISSION), on_sample)
         key = keys.sensor(MISSION, 4)
-        assert wait_for(lambda: bool(got), every=lambda: pub.session.put(key, wire.encode(reading())))
+        assert wait_until(lambda: bool(got), every=lambda: pub.session.put(key, wire.encode(reading())))
     assert counter.total == 0
     key_seen, msg = got[0]
     assert keys.parse(key_seen, MISSION) == ("sensor", 4)
@@ -174,7 +163,7 @@ def test_queryable_serves_mission_config(endpoint: str) -> None:
                 if reply.ok is not None:
                     replies.append(wire.decode(reply.ok.payload, wire.MissionConfig))
 
-        assert wait_for(lambda: bool(replies), every=ask)
+        assert wait_until(lambda: bool(replies), every=ask)
     assert replies[0] == cfg and served
 
 
@@ -196,10 +185,10 @@ def test_liveliness_token_put_and_delete_on_close(endpoint: str) -> None:
         scope = agent.__enter__()
         try:
             scope.liveliness_token(keys.uav_alive(MISSION, 7))
-            assert wait_for(lambda: zenoh.SampleKind.PUT in kinds())
+            assert wait_until(lambda: zenoh.SampleKind.PUT in kinds())
         finally:
             agent.__exit__(None, None, None)  # closes the owner session
-        assert wait_for(lambda: zenoh.SampleKind.DELETE in kinds())
+        assert wait_until(lambda: zenoh.SampleKind.DELETE in kinds())
     with lock:
         assert [keys.parse(k) for k, _ in events] == [("uav_alive", 7), ("uav_alive", 7)]
         assert [k for _, k in events] == [zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE]
@@ -229,13 +218,13 @@ def test_garbage_is_dropped_counted_and_subscriber_keeps_running(
                 probes[0] += 1
                 pub.session.put(key, b"\x00garbage")
 
-            assert wait_for(lambda: counter.total > 0, every=probe)
+            assert wait_until(lambda: counter.total > 0, every=probe)
             pub.session.put(key, b"SW\x09" + valid[3:])  # future version
             pub.session.put(key, valid[:-3])  # truncated
             pub.session.put(key, wire.encode(wire.ClockTick(1, 0.5, 0.5, "lockstep", "sense")))  # wrong type
             pub.session.put(key, valid)
-            assert wait_for(lambda: bool(good))
-            assert wait_for(lambda: counter["UnexpectedMessage"] == 1)
+            assert wait_until(lambda: bool(good))
+            assert wait_until(lambda: counter["UnexpectedMessage"] == 1)
     # Samples from one publisher arrive in order, so every probe that got routed was counted.
     assert good == [reading(1)]
     assert 1 <= counter["BadMagic"] <= probes[0]
@@ -279,7 +268,7 @@ def test_router_cli_subprocess(signum: signal.Signals) -> None:
         with open_session(client_config([ep])) as a, open_session(client_config([ep])) as b:
             b.subscriber(keys.uav_all(MISSION, "state"), lambda s: got.append(wire.decode(s.payload)))
             state = wire.UavState(3, 0, 0.0, 1.0, 2.0, 10.0, 0.0, 0.0)
-            assert wait_for(lambda: bool(got), every=lambda: a.session.put(keys.uav_state(MISSION, 3), wire.encode(state)))
+            assert wait_until(lambda: bool(got), every=lambda: a.session.put(keys.uav_state(MISSION, 3), wire.encode(state)))
         assert got[0] == state
         t0 = time.monotonic()
         proc.send_signal(signum)
@@ -335,7 +324,7 @@ def test_protocol_doc_example(endpoint: str, tmp_path: Path) -> None:
             [sys.executable, str(script), endpoint, MISSION], capture_output=True, text=True, timeout=30
         )
         assert proc.returncode == 0, proc.stderr
-        assert wait_for(lambda: len(got) >= 10)
+        assert wait_until(lambda: len(got) >= 10)
     assert counter.total == 0
     assert all(isinstance(m, wire.SensorReading) and m.sensor_id == 17 for m in got)
     seqs = [m.seq for m in got]

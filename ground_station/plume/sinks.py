@@ -79,13 +79,6 @@ class Footprints:
             blocks.append(np.array(wk[box[0]:box[1], box[2]:box[3]], dtype=float))
         return cls(tuple(w.shape[1:]), tuple(boxes), tuple(blocks))
 
-    def union_box(self) -> tuple[int, int, int, int]:
-        """The bounding box of every footprint (all zeros when there is none)."""
-        live = [b for b in self.boxes if b[1] > b[0] and b[3] > b[2]]
-        if not live:
-            return (0, 0, 0, 0)
-        return (min(b[0] for b in live), max(b[1] for b in live), min(b[2] for b in live), max(b[3] for b in live))
-
 
 def _validate_footprint(radius_m, kind) -> float:
     if kind not in FOOTPRINT_KINDS:
@@ -140,9 +133,7 @@ def footprint_boxes(grid: Grid, xy, radius_m: float, kind: str = "gaussian") -> 
 
 def footprint_weights(grid: Grid, xy, radius_m: float, kind: str = "gaussian") -> np.ndarray:
     """The footprints of :func:`footprint_boxes` as one ``(n, ny, nx)`` array."""
-    w = footprint_boxes(grid, xy, radius_m, kind).dense()
-    assert w.shape == (_positions(xy, "footprint xy").shape[0], grid.ny, grid.nx)
-    return w
+    return footprint_boxes(grid, xy, radius_m, kind).dense()
 
 
 class SinkOperator:
@@ -213,8 +204,4 @@ def apply_sinks(grid: Grid, rho: np.ndarray, weights, amounts) -> tuple[np.ndarr
     op = weights if isinstance(weights, SinkOperator) else SinkOperator(grid, weights)
     if op.grid.shape != grid.shape:
         raise PlumeInputError(f"sink operator: expected a {grid.shape} grid, got {op.grid.shape}")
-    a = np.asarray(amounts, dtype=float).reshape(-1)
-    if a.shape[0] != op.n:
-        raise PlumeInputError(f"sink weights: expected shape (n, ny, nx) = {(a.shape[0], grid.ny, grid.nx)}, "
-                              f"got {op.n} footprints")
-    return op.apply(rho, a)
+    return op.apply(rho, amounts)

@@ -303,6 +303,11 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
     def _name(self, command: int) -> str:
         return MAV_CMD_NAMES.get(command, f"MAV_CMD {command}")
 
+    def _rejected(self, name: str, result: int) -> CommandFailed:
+        rname = MAV_RESULT_NAMES.get(result, str(result))
+        return CommandFailed(f"vehicle {self.vehicle_id}: {name} rejected by sysid {self.sysid}: {rname}",
+                             command=name, result=rname)
+
     def command_long(self, command: int, params: tuple[float, ...], name: str | None = None) -> None:
         """Send COMMAND_LONG, await its ACK; retry ``command_retries`` times on silence.
 
@@ -332,12 +337,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                             continue
                         if result == 0:
                             return
-                        rname = MAV_RESULT_NAMES.get(result, str(result))
-                        raise CommandFailed(
-                            f"vehicle {self.vehicle_id}: {name} rejected by sysid {self.sysid}: {rname}",
-                            command=name,
-                            result=rname,
-                        )
+                        raise self._rejected(name, result)
                     left = deadline - self._clock()
                     if left <= 0:
                         break
@@ -476,9 +476,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 got = self._acks.get(cmd)
                 if got is not None and got[0] > seen and got[1] != _ACK_IN_PROGRESS:
                     if got[1] != 0:
-                        rname = MAV_RESULT_NAMES.get(got[1], str(got[1]))
-                        raise CommandFailed(f"vehicle {self.vehicle_id}: {self._name(cmd)} rejected by sysid "
-                                            f"{self.sysid}: {rname}", command=self._name(cmd), result=rname)
+                        raise self._rejected(self._name(cmd), got[1])
                     return
                 left = deadline - self._clock()
                 if not block or left <= 0:
