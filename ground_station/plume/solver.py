@@ -146,8 +146,11 @@ class DctSolver:
         if self.exact:
             self.method = "dct-exact"
         lam = laplacian_eigenvalues(grid.ny, grid.dy)[:, None] + laplacian_eigenvalues(grid.nx, grid.dx)[None, :]
-        # backward Euler: >= 1; exact: 1/exp(dt k λ) >= 1; the (0, 0) mode (the mass) is exactly 1
-        self._denom = np.exp(-dt * k * lam) if self.exact else 1.0 - dt * k * lam
+        # backward Euler: >= 1; exact: 1/exp(dt k λ) >= 1; the (0, 0) mode (the mass) is exactly 1.
+        # On fine grids the fastest exact modes overflow to inf: dividing by it gives 0, their
+        # exact decay to double precision, so the overflow is expected, not an error
+        with np.errstate(over="ignore"):
+            self._denom = np.exp(-dt * k * lam) if self.exact else 1.0 - dt * k * lam
         if workers is None:
             workers = min(2, os.cpu_count() or 1) if grid.nx * grid.ny >= _PARALLEL_MIN_CELLS else 1
         self.workers = int(workers)
