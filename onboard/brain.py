@@ -25,6 +25,11 @@ from sprayswarm.config import Mission
 __all__ = ["Knowledge", "Brain", "CellResult", "PlanResult"]
 
 
+WAIT_SLICE_S = 0.05
+"""Waits re-check what they wait for at least this often (s), so a missed wake-up costs at
+most this much instead of the whole timeout."""
+
+
 class Knowledge:
     """Thread-safe store of the latest messages one agent has received.
 
@@ -86,7 +91,7 @@ class Knowledge:
                     if missing.size == 0 or left <= 0:
                         return missing
                     self._want_readings = (missing, tick)
-                    self._cond.wait(left)
+                    self._cond.wait(min(left, WAIT_SLICE_S))
             finally:
                 self._want_readings = None
 
@@ -128,7 +133,7 @@ class Knowledge:
                     if not missing or left <= 0:
                         return missing
                     self._want[kind] = (set(missing), tick)
-                    self._cond.wait(left)
+                    self._cond.wait(min(left, WAIT_SLICE_S))
             finally:
                 self._want.pop(kind, None)
 
