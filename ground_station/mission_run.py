@@ -20,6 +20,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -177,9 +178,12 @@ class TrafficLog:
         self.t0 = time.monotonic()
 
     def __call__(self, sample) -> list[str]:
-        """Log ``sample``; returns its key's chunks."""
-        key = str(sample.key_expr)
-        n = len(sample.payload)
+        """Log a received ``sample``; returns its key's chunks."""
+        return self.log(str(sample.key_expr), len(sample.payload))
+
+    def log(self, key: str, n: int) -> list[str]:
+        """Log ``n`` bytes on ``key`` (the ground station's own publications are logged here
+        as they are sent: its subscriber hears only the other processes); returns its chunks."""
         parts = key.split("/")
         vid = ""
         if len(parts) >= 5 and parts[2] == "uav":
@@ -194,6 +198,16 @@ class TrafficLog:
             if not self.f.closed:
                 self.f.write(line)
         return parts
+
+    def publisher(self, scope, key: str) -> Callable[[bytes], None]:
+        """``put`` for ``key`` on ``scope``, logged here and not echoed to the session's own
+        subscriber (a local match would run that callback inside every ``put``)."""
+        pub = scope.publisher(key, remote_only=True)
+
+        def put(payload: bytes) -> None:
+            pub.put(payload)
+            self.log(key, len(payload))
+        return put
 
     def close(self):
         with self.lock:
@@ -278,7 +292,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                     handler(sample)
 
             scope.subscriber(keys.mission_all(m.name), on_sample)
-            pub_clock = scope.publisher(keys.clock(m.name))
+            pub_clock = traffic.publisher(scope, keys.clock(m.name))
             sec = ["--security", str(opts.security_dir)] if bundle is not None else []
             if opts.dashboard_port is not None:
                 from .dashboard.server import start_dashboard
@@ -311,16 +325,16 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 missing = [v for v in ids if "airborne" not in inbox.ready.get(v, ())]
                 raise RunFailed(f"vehicles {missing} not airborne within {opts.start_timeout_s:.0f} s "
                                 f"(see {out / 'logs'})")
-            pub_clock.put(wire.encode(wire.ClockTick(tick=0, t_s=0.0, period_s=m.control.period_s,
-                                                     mode=m.run.clock, phase="start")))
+            pub_clock(wire.encode(wire.ClockTick(tick=0, t_s=0.0, period_s=m.control.period_s,
+                                                 mode=m.run.clock, phase="start")))
             if lockstep and mock_ids:
                 ok = inbox.wait(lambda: all("lockstep" in inbox.ready.get(v, ()) for v in mock_ids),
                                 opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
                 if not ok:
                     raise RunFailed("sim_bridge did not confirm lockstep start")
-            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock)
-            pub_clock.put(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
-                                                     period_s=m.control.period_s, mode=m.run.clock, phase="end")))
+            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic)
+            pub_clock(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
+                                                 period_s=m.control.period_s, mode=m.run.clock, phase="end")))
             still = sup.wait_exit(agents, 30.0)
             if still:
                 log.warning("agents %s did not exit after the end of the mission", [c.name for c in still])
@@ -356,7 +370,8 @@ def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
                              sprayed_total=sprayed + rate * dt)
 
 
-def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock) -> SimResult:
+def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock,
+                traffic: TrafficLog) -> SimResult:
     rng = np.random.default_rng(m.run.seed)
     dt = m.control.period_s
     n_ticks = scenario.tick_count(m)
@@ -373,7 +388,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     lockstep = m.run.clock == "lockstep"
     channel_of = scenario.sensor_channels(m)
     tiles = m.sensors.transport == "tiles"
-    pubs = {int(c): scope.publisher(scenario.channel_key(m, int(c))) for c in np.unique(channel_of)}
+    pubs = {int(c): traffic.publisher(scope, scenario.channel_key(m, int(c))) for c in np.unique(channel_of)}
     members = {c: np.flatnonzero(channel_of == c) for c in pubs}
     pos = scenario.start_positions(m)
     sprayed = np.zeros(n)
@@ -392,21 +407,21 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         if tiles:  # one batch per tile, as a mesh gateway forwards its nodes' readings
             for c, idx in members.items():
                 ok = idx[~np.isnan(values[idx])]
-                pubs[c].put(wire.encode(wire.SensorBatch(tick=k, t_s=t, tile=c, sensor_ids=tuple(ok.tolist()),
+                pubs[c](wire.encode(wire.SensorBatch(tick=k, t_s=t, tile=c, sensor_ids=tuple(ok.tolist()),
                                                          values=tuple(values[ok].tolist()))))
         else:
             for sid, val in enumerate(values):
                 if np.isnan(val):
                     continue  # a failed sensor does not publish
                 x, y = mesh.positions[sid]
-                pubs[sid].put(wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
+                pubs[sid](wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
                                                              value=float(val), t_s=t, tick=k, seq=seq)))
                 seq += 1
         with inbox.cond:
             inbox.sense_wall[k] = time.monotonic()
         perf.append(time.perf_counter())
         silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
-        pub_clock.put(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
+        pub_clock(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
                                                  silent=silent)))
         t_next = (k + 1) * dt
         if inbox.aborted:

@@ -72,7 +72,7 @@ class NeighbourLinks:
         pub = self._pubs.get(k)
         if pub is None:
             key = (keys.uav_state if kind == "state" else keys.uav_cell)(self.m.name, self.vid, k[1])
-            pub = self._pubs[k] = self.scope.publisher(key)
+            pub = self._pubs[k] = self.scope.publisher(key, remote_only=True)  # own subscribers skip it
         return pub, wire.encode(msg)
 
     def put(self, kind: str, xy, msg) -> None:

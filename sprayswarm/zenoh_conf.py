@@ -321,7 +321,11 @@ class SessionScope:
             handler = zenoh.handlers.Callback(handler, indirect=False)
         return self.own(self.session.declare_subscriber(key, handler, **kw))
 
-    def publisher(self, key: str, **kw: Any) -> zenoh.Publisher:
+    def publisher(self, key: str, *, remote_only: bool = False, **kw: Any) -> zenoh.Publisher:
+        """A publisher; ``remote_only`` keeps its samples from this session's own subscribers
+        (a local match would run that callback inside ``put``, on the publishing thread)."""
+        if remote_only:
+            kw["allowed_destination"] = zenoh.Locality.REMOTE
         return self.own(self.session.declare_publisher(key, **kw))
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], Any], **kw: Any) -> zenoh.Queryable:

@@ -116,6 +116,8 @@ def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):
     traffic = (out / "zenoh_traffic.csv").read_text().splitlines()
     kinds = {line.split(",")[3] for line in traffic[1:]}
     assert {"SensorReading", "ClockTick", "UavState", "UavCell", "UavStatus", "VehicleTruth"} <= kinds
+    # the ground station's own samples are logged once each: start, 15 ticks, end
+    assert sum(line.split(",")[3] == "ClockTick" for line in traffic[1:]) == 17
     mavlogdump = Path(sys.executable).parent / "mavlogdump.py"
     for vid in data.vehicle_ids:
         tlog = out / "tlogs" / f"uav{vid}.tlog"
