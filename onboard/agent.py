@@ -34,7 +34,7 @@ from sprayswarm.zenoh_conf import client_config, open_session
 
 from .brain import Brain, Knowledge
 from .neighbours import NeighbourLinks
-from .autopilot.base import AutopilotTimeout, PreflightFailed
+from .autopilot.base import AutopilotTimeout, CommandFailed, PreflightFailed
 from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks
 
 log = logging.getLogger(__name__)
@@ -109,6 +109,9 @@ class Agent:
         self.last_clock_rx_s = time.monotonic()
         self.failsafe_active: tuple[str, str] | None = None
         self.failsafe_kind = ""
+        self.spray_refused: str | None = None
+        """The autopilot's first refusal of a spray command (then: failsafe, return to launch)."""
+        self.spray_refusals = 0
         self.fence_clips = 0
         self._last_sent = None  # (spray rate, xy, stamp ms, wall time) of the last tick sent
         self._state_sent: tuple[int, object] | None = None  # (tick, telemetry) of the last UavState
@@ -384,6 +387,7 @@ class Agent:
             battery_low_pct=self.m.run.battery_low_pct,
             tank_left=self.tank_left(),
             aborted=self.abort_reason,
+            spray_refused=self.spray_refused,
         )
 
     def _enter_failsafe(self, ap, fs: Failsafe, event) -> None:
@@ -394,15 +398,29 @@ class Agent:
         self.failsafe_active = key
         self.failsafe_kind = fs.kind
         log.warning("failsafe %s: %s → stop spraying, %s", fs.kind, fs.reason, fs.action, extra={"vehicle": self.vid})
+        done = {}
         for step in (ap.stop_spray, ap.hold if fs.action == "hold" else ap.rtl):
             try:
                 step()
+                done[step.__name__] = True
             except Exception as e:  # noqa: BLE001 - keep trying the rest of the failsafe
+                done[step.__name__] = False
                 log.error("failsafe step %s failed: %s", step.__name__, e)
+        spray = "spray stopped" if done["stop_spray"] else "spray stop REFUSED"
         try:
-            event("critical", "failsafe", f"vehicle {self.vid}: {fs.kind}: {fs.reason}; spray stopped, {fs.action}")
+            event("critical", "failsafe", f"vehicle {self.vid}: {fs.kind}: {fs.reason}; {spray}, {fs.action}")
         except Exception:  # noqa: BLE001 - the link may be what failed
             log.debug("failsafe event not published", exc_info=True)
+
+    def _on_spray_refused(self, e: CommandFailed) -> None:
+        """Note a refused spray command; the mission loop's failsafe check then stops the spray
+        (best effort: the autopilot may refuse that too) and returns to launch."""
+        self.spray_refusals += 1
+        if self.spray_refused is None:
+            self.spray_refused = str(e)
+            log.error("%s: spray command refused; failsafe: stop spraying, return to launch", e)
+        else:  # the failsafe keeps commanding 0; each refusal is counted
+            log.debug("%s (refusal %d)", e, self.spray_refusals)
 
     def tank_left(self) -> float:
         return max(self.veh.tank_capacity - self.sprayed, 0.0)
@@ -502,7 +520,12 @@ class Agent:
             self._ensure_subscribed(scope, xy)  # before the setpoint lets the next tick start
         perf.append(time.perf_counter())
         xy_sp = (float(setpoint[0]), float(setpoint[1]))
-        ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)
+        try:
+            ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)
+        except CommandFailed as e:  # the previous tick's spray command was refused
+            self._on_spray_refused(e)
+            rate, spray = 0.0, linkmodel.roundtrip_spray(0.0, self.veh.flavour, self.m.spray, self.pump_max)
+            ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)  # that verdict is consumed
         self._last_sent = (rate, xy_sp, t_ms, time.monotonic())
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period
@@ -535,7 +558,12 @@ class Agent:
         return max(0.0, time.monotonic() - last) if np.isfinite(last) else float("inf")
 
     def _end(self, ap, event, why: str) -> int:
-        ap.stop_spray()
+        spray = "spray stopped"
+        try:
+            ap.stop_spray()
+        except CommandFailed as e:  # still land or return to launch
+            self._on_spray_refused(e)
+            spray = "spray stop REFUSED"
         if self.failsafe_active and self.failsafe_active[1] == "rtl":
             want = ap.flavour.rtl_mode  # already returning to launch
         elif self.m.run.end_action == "rtl" or why != "end":
@@ -549,6 +577,6 @@ class Agent:
             time.sleep(0.05)
         if ap.telemetry().mode != want:
             log.warning("autopilot still reports %s, expected %s", ap.telemetry().mode, want)
-        event("info" if why == "end" else "warning", "mission_end",
-              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; spray stopped")
+        event("info" if why == "end" and not self.spray_refused else "warning", "mission_end",
+              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; {spray}")
         return 0

@@ -61,7 +61,7 @@ def format_checklist(vehicle_id: int, checks: list[Check]) -> str:
 
 @dataclass(frozen=True)
 class Failsafe:
-    kind: str  # "" = none, "link_lost", "battery_low", "tank_empty", "abort"
+    kind: str  # "" = none, "link_lost", "battery_low", "tank_empty", "spray_refused", "abort"
     action: str  # "none", "hold", "rtl"
     reason: str
 
@@ -79,12 +79,17 @@ def failsafe(
     battery_low_pct: float,
     tank_left: float,
     aborted: str | None,
+    spray_refused: str | None = None,
 ) -> Failsafe:
     """The failsafe in force now. Losing the ground station's clock or every neighbour holds
     after ``link_timeout_s`` and returns to launch after twice that. ``last_neighbour_rx_s``
-    is None when the UAV has no neighbours to lose (a swarm of one)."""
+    is None when the UAV has no neighbours to lose (a swarm of one). ``spray_refused`` (the
+    autopilot's refusal of a spray command) returns to launch at once: the pump may be stuck
+    at its last rate, so the UAV must not stay over the area on a plan that assumes control."""
     if aborted:
         return Failsafe("abort", "rtl", aborted)
+    if spray_refused:
+        return Failsafe("spray_refused", "rtl", spray_refused)
     gs = now_s - last_clock_rx_s
     nb = now_s - last_neighbour_rx_s if last_neighbour_rx_s is not None else 0.0
     silent, what = max((gs, "ground-station clock"), (nb, "neighbour"))

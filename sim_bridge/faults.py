@@ -1,5 +1,5 @@
 """Fault injection the mock autopilot consults: message loss, delay, arming refusal,
-link loss and a low battery. Change the attributes at run time (they are read on
+link loss, a low battery and a refused spray command. Change the attributes at run time (they are read on
 every message); randomness comes from a seeded ``numpy.random.Generator``."""
 
 from __future__ import annotations
@@ -23,7 +23,9 @@ class Faults:
     ``drop_out``/``drop_in``: probability in [0, 1) of dropping each outgoing/incoming
     message; ``delay_s``: extra latency of every outgoing message, s; ``arm_refusal``:
     a STATUSTEXT reason with which arming is refused (None = allowed); ``link_lost``:
-    send and receive nothing; ``battery_low``: battery reports ≤10 % and MAV_STATE_CRITICAL.
+    send and receive nothing; ``battery_low``: battery reports ≤10 % and MAV_STATE_CRITICAL;
+    ``spray_refusal``: a STATUSTEXT reason with which every spray command is refused (DENIED),
+    the pump keeping its last rate (None = accepted).
     """
 
     drop_out: float = 0.0
@@ -32,6 +34,7 @@ class Faults:
     arm_refusal: str | None = None
     link_lost: bool = False
     battery_low: bool = False
+    spray_refusal: str | None = None
     seed: int = 0
     _rng: np.random.Generator = field(init=False, repr=False)
     _lock: threading.Lock = field(init=False, repr=False, default_factory=threading.Lock)

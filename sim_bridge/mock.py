@@ -288,9 +288,9 @@ class MockAutopilot:
             mav.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
             mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: lambda p, msg: self._request("AUTOPILOT_VERSION"),
             mav.MAV_CMD_GET_HOME_POSITION: lambda p, msg: self._request("HOME_POSITION"),
-            mav.MAV_CMD_DO_SET_SERVO: lambda p, msg: self.flavour.set_servo(self, p[0], p[1]),
-            mav.MAV_CMD_DO_SET_ACTUATOR: lambda p, msg: self.flavour.set_actuator(self, list(p[:6])),
-            mav.MAV_CMD_DO_SPRAYER: lambda p, msg: self.flavour.sprayer(self, p[0]),
+            mav.MAV_CMD_DO_SET_SERVO: self._refusable_spray(lambda p: self.flavour.set_servo(self, p[0], p[1])),
+            mav.MAV_CMD_DO_SET_ACTUATOR: self._refusable_spray(lambda p: self.flavour.set_actuator(self, list(p[:6]))),
+            mav.MAV_CMD_DO_SPRAYER: self._refusable_spray(lambda p: self.flavour.sprayer(self, p[0])),
         }
         self._producers = {
             "HEARTBEAT": self._msg_heartbeat,
@@ -910,6 +910,17 @@ class MockAutopilot:
             return result
         self.set_mode(mode, announce=False)
         return mav.MAV_RESULT_ACCEPTED
+
+    def _refusable_spray(self, apply: Callable[[list[float]], int]) -> Callable[[list[float], object], int]:
+        """A spray command handler that honours ``faults.spray_refusal``: refused (DENIED, the
+        reason as a STATUSTEXT) and the pump left as it was."""
+        def handler(p, msg) -> int:
+            reason = self.faults.spray_refusal
+            if reason is not None:
+                self.statustext(reason, mav.MAV_SEVERITY_CRITICAL)
+                return mav.MAV_RESULT_DENIED
+            return apply(p)
+        return handler
 
     def _cmd_set_mode(self, p, msg) -> int:
         if not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:

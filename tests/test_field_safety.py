@@ -63,6 +63,8 @@ def test_failsafe_escalates_link_loss_and_covers_battery_tank_abort():
     assert failsafe(now_s=100.5, last_clock_rx_s=100.0, **{**kw, "battery_pct": 10.0}).kind == "battery_low"
     assert failsafe(now_s=100.5, last_clock_rx_s=100.0, **{**kw, "tank_left": 0.0}).kind == "tank_empty"
     assert failsafe(now_s=100.5, last_clock_rx_s=100.0, **{**kw, "aborted": "op"}).kind == "abort"
+    refused = failsafe(now_s=101.5, last_clock_rx_s=100.0, **{**kw, "spray_refused": "DENIED"})
+    assert (refused.kind, refused.action) == ("spray_refused", "rtl")  # before a link-loss hold
     # all neighbours silent counts as link loss too; a swarm of one has none to lose
     assert failsafe(now_s=101.5, last_clock_rx_s=101.4, **{**kw, "last_neighbour_rx_s": 100.0}).action == "hold"
     assert failsafe(now_s=105.0, last_clock_rx_s=104.9, **{**kw, "last_neighbour_rx_s": None}).kind == ""
@@ -194,6 +196,34 @@ def test_real_autopilot_needs_arm_and_is_flown_from_its_telemetry(tmp_path):
     pos = np.array([r.pos[1] for r in res.ticks])
     assert np.linalg.norm(pos[-1] - pos[0]) > 0.01, "vehicle 2 never moved in the plume's view"
     assert np.linalg.norm(pos[-1] - truth) < 0.2
+
+
+def test_refused_spray_command_mid_mission_stops_and_returns_to_launch(tmp_path):
+    """The autopilot of vehicle 2 (a mock the test owns) starts refusing every spray command
+    mid-mission. Its agent does not crash: it goes to the spray_refused failsafe (tries to
+    stop the pump, says it could not, returns to launch) and the swarm flies on to the end."""
+    port = with_free_ports(load_mission(CONFIG)).vehicles[1].port
+    cfg = tmp_path / "field.toml"
+    cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = 4.0\n'
+                   + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {v.start_east_m}\n"
+                             f"start_north_m = {v.start_north_m}\n"
+                             + (f'connection = "udpin:127.0.0.1:{port}"\n' if v.id == 2 else "")
+                             for v in load_mission(CONFIG).vehicles))
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        def refuse_from_tick_10(rec):
+            if rec.tick == 10:
+                sitl.faults.spray_refusal = "Sprayer: pump fault"
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, progress=refuse_from_tick_10))
+        final_mode = sitl.mode
+    assert len(res.ticks) == 40  # the run went on to the end
+    assert final_mode == sitl.flavour.roles["rtl"]
+    fs = [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] == 2]
+    assert fs and "spray_refused" in fs[0]["text"] and "spray stop REFUSED" in fs[0]["text"], fs
+    assert not [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] != 2]
+    log2 = (tmp_path / "run" / "logs" / "agent2.log").read_text()
+    assert "DENIED" in log2 and "Traceback" not in log2
 
 
 def test_run_with_security_bundle_agrees_with_sim(tmp_path):
