@@ -18,6 +18,9 @@ process with every mock autopilot, and one ``onboard`` agent process per UAV.
   receiving each agent's ``UavStatus`` of tick k, sent right after its MAVLink setpoint).
   Target p99 ≤ 20 ms.
 
+* The transport floor (``benchmarks.floor``) at 4, 16 and 64 UAVs: the same processes and
+  messages with no work in them, the ceiling the rows above can reach on this machine.
+
 Rows carry a ``table`` key (lockstep speed / latency) that ``python -m benchmarks`` uses to
 print them as two tables. A run that fails (``RunFailed``, a timeout) becomes a
 "FAILED: reason" row; the rest go on.
@@ -186,12 +189,16 @@ cells go on zone keys and each agent subscribes only to the zones near it."""
 
 
 def rows(quick: bool = False) -> list[dict]:
-    """Lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
+    """The transport floor (:mod:`benchmarks.floor`: the same processes and messages with no
+    work) for 4/16/64 UAVs, lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
     or 2 × 2 tiles; 64 UAVs also with a limited communication range), then real-time latency
     at 16 (``quick``: 4 UAVs, 1 s)."""
+    from .floor import floor_row
+
     if quick:
-        return [lockstep_row(LockstepCase(4, 1.0)), latency_row(4, 1.0)]
-    out = [lockstep_row(LockstepCase(4, 5.0, repeats=3)),
+        return [floor_row(4, 30), lockstep_row(LockstepCase(4, 1.0)), latency_row(4, 1.0)]
+    out = [floor_row(4, 300), floor_row(16, 100), floor_row(64, 40),
+           lockstep_row(LockstepCase(4, 5.0, repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),
            lockstep_row(LockstepCase(16, 5.0)),

@@ -54,7 +54,18 @@ def test_quick_run_prints_every_part():
         assert 0 < float(row[3]) <= float(row[4])
     # the distributed part ran real processes: either a measured row or a one-line failure
     assert "lockstep speed, 4 UAVs" in out and "sensor-to-setpoint latency, realtime, 4 UAVs" in out
+    floor = next(ln for ln in out.splitlines() if ln.startswith("transport floor (no work), 4 UAVs"))
+    assert "FAILED" not in floor, floor
     assert "Traceback" not in out
+
+
+def test_transport_floor_runs_every_tick_over_real_processes():
+    """The floor's router, bridge and agent processes complete every lockstep tick."""
+    from benchmarks.floor import floor_row
+
+    r = floor_row(4, 20)
+    assert "status" not in r, r
+    assert r["ticks"] == 20 and r["x_real_time"] > 0 and r["tick_median_ms"] > 0
 
 
 def test_markdown_and_only():
