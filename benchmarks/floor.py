@@ -209,7 +209,7 @@ def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
     gaps = [b - a for a, b in zip(stamps, stamps[1:])]
     return {**base, "runs": 1, "ticks": ticks, "x_real_time": (ticks - 1) * PERIOD_S / (stamps[-1] - stamps[0]),
             "tick_median_ms": median(gaps) * 1e3, "load_avg": load_avg(),
-            "target": "(ceiling for the 4-UAV rows)", "met": None}
+            "target": "(the ceiling: no work)", "met": None}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -340,7 +340,7 @@ class Agent:
                 rate, xy, t_ms, sent_at = self._last_sent
                 if time.monotonic() - sent_at > 0.5:
                     log.debug("no tick yet: re-sending the spray command and setpoint stamped %d ms", t_ms)
-                    ap.send_tick(rate, xy, self.alt_m, time_boot_ms=t_ms)
+                    rate = self._send_tick(ap, rate, xy, t_ms)
                     self._last_sent = (rate, xy, t_ms, time.monotonic())
             if tick is not None:
                 self.last_clock_rx_s = time.monotonic()
@@ -411,6 +411,17 @@ class Agent:
             event("critical", "failsafe", f"vehicle {self.vid}: {fs.kind}: {fs.reason}; {spray}, {fs.action}")
         except Exception:  # noqa: BLE001 - the link may be what failed
             log.debug("failsafe event not published", exc_info=True)
+
+    def _send_tick(self, ap, rate: float, xy_sp, t_ms: int) -> float:
+        """``ap.send_tick``; returns the rate sent. If the previous spray command was refused,
+        that verdict (consumed by the call) puts the UAV in failsafe and rate 0 goes instead."""
+        try:
+            ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)
+            return rate
+        except CommandFailed as e:
+            self._on_spray_refused(e)
+            ap.send_tick(0.0, xy_sp, self.alt_m, time_boot_ms=t_ms)
+            return 0.0
 
     def _on_spray_refused(self, e: CommandFailed) -> None:
         """Note a refused spray command; the mission loop's failsafe check then stops the spray
@@ -520,12 +531,8 @@ class Agent:
             self._ensure_subscribed(scope, xy)  # before the setpoint lets the next tick start
         perf.append(time.perf_counter())
         xy_sp = (float(setpoint[0]), float(setpoint[1]))
-        try:
-            ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)
-        except CommandFailed as e:  # the previous tick's spray command was refused
-            self._on_spray_refused(e)
+        if self._send_tick(ap, rate, xy_sp, t_ms) != rate:
             rate, spray = 0.0, linkmodel.roundtrip_spray(0.0, self.veh.flavour, self.m.spray, self.pump_max)
-            ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)  # that verdict is consumed
         self._last_sent = (rate, xy_sp, t_ms, time.monotonic())
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period

@@ -1074,8 +1074,15 @@ class MockAutopilot:
             self.target_xy = np.asarray(xy, dtype=float).copy()
             if alt is not None:
                 self.target_alt = alt
-        if self.lockstep_active and stamp_ms == int(round(self.mission_t * 1000.0)):
-            self._lockstep_step()
+        if self.lockstep_active:
+            if stamp_ms == int(round(self.mission_t * 1000.0)):
+                self._lockstep_step()
+            elif self.tick > 0 and stamp_ms == int(round((self.tick - 1) * self.period_s * 1000.0)):
+                # the stamp of the step just taken, again: its telemetry was lost on the way
+                # to the agent (UDP). Send the position again; never step twice on one stamp
+                self.counters["lockstep_repeat"] += 1
+                for name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
+                    self._request(name)
 
 
 class MockGroup:

@@ -271,6 +271,39 @@ def test_lockstep_telemetry_matches_linkmodel_observation(rig):
         link.wait_telemetry_after(10_000, 0.3)
 
 
+def test_lockstep_step_survives_a_lost_setpoint_and_lost_telemetry(rig):
+    """Either half of a lockstep step can be lost over UDP. The wait re-sends the stamped
+    setpoint: a lost setpoint then makes the mock step, lost telemetry makes it send the
+    position again, and no stamp is ever stepped on twice."""
+    truths = []
+    m, mock, link = rig("px4", clock="lockstep", truth_callback=truths.append)
+    link.connect(5)
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    link.stop_setpoint_stream()  # as the agent does in lockstep: only the wait re-sends
+    mock.begin_lockstep(0.1)
+    assert wait_until(lambda: link.telemetry().position_time_boot_ms == 0)
+    link.set_rates({"LOCAL_POSITION_NED": -1, "GLOBAL_POSITION_INT": -1})  # no stream to make good a loss
+
+    def restore_link_after(s):
+        threading.Timer(s, lambda: setattr(mock.faults, "link_lost", False)).start()
+
+    # 1. the setpoint is lost: the link is down when it is sent
+    mock.faults.link_lost = True
+    link.send_setpoint((0.35, 0.4), ALT, time_boot_ms=0)
+    restore_link_after(0.1)
+    t = link.wait_telemetry_after(100, 5.0)
+    assert t.position_time_boot_ms == 100 and [tr.tick for tr in truths] == [1]
+    assert link.counters.setpoint_resends >= 1
+    # 2. the step happens, its telemetry is lost: the link goes down as the truth is published
+    truths.clear()
+    mock.truth_callback = lambda tr: (truths.append(tr), setattr(mock.faults, "link_lost", True), restore_link_after(0.1))
+    link.send_setpoint((0.4, 0.4), ALT, time_boot_ms=100)
+    t = link.wait_telemetry_after(200, 5.0)
+    assert t.position_time_boot_ms == 200 and [tr.tick for tr in truths] == [2]
+    assert mock.counters["lockstep_repeat"] >= 1 and mock.tick == 2  # re-sent, never stepped twice
+
+
 def test_signing_right_key_works_wrong_key_rejected(rig, tmp_path):
     key = bytes(range(32))
     kf = tmp_path / "key.hex"

@@ -146,6 +146,8 @@ class LinkCounters:
     """Messages of a type without a handler."""
     handler_errors: int = 0
     command_retries: int = 0
+    setpoint_resends: int = 0
+    """Lockstep: the stamped setpoint sent again while its step's telemetry was overdue."""
 
     def snapshot(self) -> dict[str, int]:
         return dict(self.__dict__)
