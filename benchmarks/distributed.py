@@ -18,8 +18,9 @@ process with every mock autopilot, and one ``onboard`` agent process per UAV.
   receiving each agent's ``UavStatus`` of tick k, sent right after its MAVLink setpoint).
   Target p99 ≤ 20 ms.
 
-* The transport floor (``benchmarks.floor``) at 4, 16 and 64 UAVs: the same processes and
-  messages with no work in them, the ceiling the rows above can reach on this machine.
+* The transport floor (``benchmarks.floor``): the same processes and messages with no work
+  in them, lockstep at 4, 16 and 64 UAVs and real time at 16; the best the rows above could
+  do on this machine.
 
 Rows carry a ``table`` key (lockstep speed / latency) that ``python -m benchmarks`` uses to
 print them as two tables. A run that fails (``RunFailed``, a timeout) becomes a
@@ -193,10 +194,10 @@ def rows(quick: bool = False) -> list[dict]:
     work) for 4/16/64 UAVs, lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
     or 2 × 2 tiles; 64 UAVs also with a limited communication range), then real-time latency
     at 16 (``quick``: 4 UAVs, 1 s)."""
-    from .floor import floor_row
+    from .floor import floor_latency_row, floor_row
 
     if quick:
-        return [floor_row(4, 30), lockstep_row(LockstepCase(4, 1.0)), latency_row(4, 1.0)]
+        return [floor_row(4, 30), lockstep_row(LockstepCase(4, 1.0)), floor_latency_row(4, 10), latency_row(4, 1.0)]
     out = [floor_row(4, 300), floor_row(16, 100), floor_row(64, 40),
            lockstep_row(LockstepCase(4, 5.0, repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", repeats=3)),
@@ -206,6 +207,6 @@ def rows(quick: bool = False) -> list[dict]:
            lockstep_row(LockstepCase(16, 5.0, transport="tiles", extra=TILES_2X2)),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles")),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED))]
-    out += [latency_row(16, 10.0), latency_row(16, 10.0, transport="tiles"),
+    out += [floor_latency_row(16, 100), latency_row(16, 10.0), latency_row(16, 10.0, transport="tiles"),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2)]
     return out

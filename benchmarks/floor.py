@@ -37,9 +37,9 @@ import time
 from sprayswarm import wire
 from sprayswarm.zenoh_conf import client_config, free_tcp_port, open_session, router_config
 
-from .common import REPO, failed_row, load_avg, median
+from .common import REPO, failed_row, load_avg, median, percentile
 
-__all__ = ["floor_row"]
+__all__ = ["floor_row", "floor_latency_row"]
 
 PERIOD_S = 0.1
 NS = "bench-floor"
@@ -101,6 +101,8 @@ def _agent(args) -> int:
         udp.recv(64)
         time.sleep(1.0)  # every declaration reaches the router
         pub_ready.put(b"1")
+        if args.realtime:
+            return _agent_realtime(args, w, udp, bridge, pub_state, pub_cell, scope)
         for k in range(args.ticks):
             w.wait("clock", k, 1)
             w.wait("tile", k, TILES)
@@ -118,6 +120,41 @@ def _agent(args) -> int:
     return 0
 
 
+def _status(vid: int, k: int) -> bytes:
+    return wire.encode(wire.UavStatus(vehicle_id=vid, tick=k, t_s=k * PERIOD_S, mode="OFFBOARD", armed=True,
+                                      battery_pct=90.0, spray_rate=0.1, tank_left=1.0, setpoint_east_m=0.5,
+                                      setpoint_north_m=0.5, controller_mode=1, link_age_s=0.0, failsafe=""))
+
+
+def _agent_realtime(args, w: _Waiter, udp, bridge, pub_state, pub_cell, scope) -> int:
+    """Real time: nothing waits but for the clock. Setpoint datagram, then ``UavStatus``, then
+    state and cell for the others; a thread drains the telemetry stream."""
+    vid = args.vid
+    pub_status = scope.publisher(f"{NS}/uav/{vid}/status")
+    udp.settimeout(0.5)
+    stop = threading.Event()
+
+    def drain():
+        while not stop.is_set():
+            try:
+                udp.recv(512)
+            except OSError:
+                continue
+    threading.Thread(target=drain, daemon=True).start()
+    out = bytes(DATAGRAM_OUT)
+    for k in range(args.ticks):
+        w.wait("clock", k, 1, timeout_s=30.0)
+        udp.sendto(out, bridge)
+        pub_status.put(_status(vid, k))
+        pub_state.put(wire.encode(wire.UavState(vehicle_id=vid, tick=k, t_s=k * PERIOD_S, east_m=0.5, north_m=0.5,
+                                                alt_m=2.0, vel_east_mps=0.0, vel_north_mps=0.0)))
+        pub_cell.put(wire.encode(wire.UavCell(vehicle_id=vid, tick=k, t_s=k * PERIOD_S, p_total=0.5,
+                                              centroid_east_m=0.5, centroid_north_m=0.5, mean_concentration=0.1,
+                                              in_area=True, sprayed_total=0.0)))
+    stop.set()
+    return 0
+
+
 def _bridge(args) -> int:
     sel = selectors.DefaultSelector()
     socks = {}
@@ -130,17 +167,27 @@ def _bridge(args) -> int:
     print(",".join(str(s.getsockname()[1]) for s in socks.values()), flush=True)  # the parent hands them out
     replies = [bytes(r) for r in REPLIES]
     ticks = dict.fromkeys(socks, 0)
+    agents: dict[int, tuple] = {}
+    stream_s = 1.0 / 20.0  # real time: LOCAL_POSITION_NED and GLOBAL_POSITION_INT at 20 Hz each
+    next_stream = time.monotonic()
     with open_session(client_config([args.router])) as scope:
         pubs = {vid: scope.publisher(f"{NS}/uav/{vid}/truth") for vid in socks}
         done = 0
-        while done < args.n:
-            for key, _ in sel.select(30.0):
+        deadline = time.monotonic() + 30.0 + args.ticks * PERIOD_S
+        while done < args.n and time.monotonic() < deadline:
+            if args.realtime and time.monotonic() >= next_stream:
+                next_stream += stream_s
+                for vid, addr in agents.items():
+                    for r in replies[1:]:
+                        socks[vid].sendto(r, addr)
+            for key, _ in sel.select(stream_s / 4 if args.realtime else 30.0):
                 vid = key.data
                 data, addr = key.fileobj.recvfrom(512)
                 if data == b"hello":
+                    agents[vid] = addr
                     key.fileobj.sendto(b"ok", addr)
                     continue
-                for r in replies:
+                for r in replies[:1] if args.realtime else replies:
                     key.fileobj.sendto(r, addr)
                 k = ticks[vid]
                 ticks[vid] = k + 1
@@ -158,21 +205,31 @@ def _tiles() -> list[wire.SensorBatch]:
     return [(c, tuple(range(c * per, min(SENSORS, (c + 1) * per)))) for c in range(TILES)]
 
 
-def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
-    """The transport-floor speed for ``n_uav`` agents over ``ticks`` lockstep ticks."""
-    name = f"transport floor (no work), {n_uav} UAVs, tiles 2x2"
-    base = {"table": "lockstep speed (simulated s per wall s, ticks only)", "benchmark": name, "n_uav": n_uav,
-            "sim_s": ticks * PERIOD_S}
+def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], list[float]]:
+    """One floor run: (tick completion stamps, lockstep) or (sensor-to-status latencies in
+    ms, real time). Children are killed on the way out, whatever happened."""
     port = free_tcp_port()
     router = f"tcp/127.0.0.1:{port}"
     procs: list[subprocess.Popen] = []
     w = _Waiter()
+    sent: dict[int, float] = {}
+    lat_ms: list[float] = []
+    lock = threading.Lock()
+
+    def on_status(sample):
+        st = wire.decode(sample.payload.to_bytes(), expected=wire.UavStatus)
+        now = time.monotonic()
+        with lock:
+            if st.tick in sent:
+                lat_ms.append((now - sent[st.tick]) * 1e3)
+
     try:
         with open_session(router_config([router])) as scope:
             _subscriber(scope, f"{NS}/uav/*/truth", wire.VehicleTruth, w, "truth")
+            scope.subscriber(f"{NS}/uav/*/status", on_status)
             ready = _Waiter()
             scope.subscriber(f"{NS}/ready/*", lambda s: ready.add("ready", 0))
-            common = ["--router", router, "--n", str(n_uav), "--ticks", str(ticks)]
+            common = ["--router", router, "--n", str(n_uav), "--ticks", str(ticks), *(["--realtime"] if realtime else [])]
             bridge = subprocess.Popen([sys.executable, "-m", "benchmarks.floor", "bridge", *common], cwd=REPO,
                                       stdout=subprocess.PIPE, text=True)
             procs.append(bridge)
@@ -187,29 +244,65 @@ def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
             clock = scope.publisher(f"{NS}/clock", remote_only=True)
             tiles = _tiles()
             stamps = []
+            wall0 = time.monotonic()
             for k in range(ticks):
                 t = k * PERIOD_S
+                if realtime:
+                    time.sleep(max(0.0, wall0 + t - time.monotonic()))
+                    with lock:
+                        sent[k] = time.monotonic()
                 for c, ids in tiles:
                     pubs[c].put(wire.encode(wire.SensorBatch(tick=k, t_s=t, tile=c, sensor_ids=ids,
                                                              values=tuple(0.01 * i for i in range(len(ids))))))
-                clock.put(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=PERIOD_S, mode="lockstep",
+                clock.put(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=PERIOD_S,
+                                                     mode="realtime" if realtime else "lockstep",
                                                      phase="sense", silent=())))
-                w.wait("truth", k + 1, n_uav)
+                if not realtime:
+                    w.wait("truth", k + 1, n_uav)
                 stamps.append(time.monotonic())
+            if realtime:
+                time.sleep(0.5)  # the last statuses
         for p in procs:
             if p.wait(timeout=30) != 0:
                 raise RuntimeError(f"floor child exited with {p.returncode}")
-    except Exception as e:  # noqa: BLE001 - reported as a failed row
-        return failed_row(name, e, **{k: v for k, v in base.items() if k != "benchmark"})
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+    return stamps, lat_ms
+
+
+def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
+    """The transport-floor lockstep speed for ``n_uav`` agents over ``ticks`` ticks."""
+    name = f"transport floor (no work), {n_uav} UAVs, tiles 2x2"
+    base = {"table": "lockstep speed (simulated s per wall s, ticks only)", "benchmark": name, "n_uav": n_uav,
+            "sim_s": ticks * PERIOD_S}
+    try:
+        stamps, _ = _run_floor(n_uav, ticks, realtime=False)
+    except Exception as e:  # noqa: BLE001 - reported as a failed row
+        return failed_row(name, e, **{k: v for k, v in base.items() if k != "benchmark"})
     gaps = [b - a for a, b in zip(stamps, stamps[1:])]
     return {**base, "runs": 1, "ticks": ticks, "x_real_time": (ticks - 1) * PERIOD_S / (stamps[-1] - stamps[0]),
             "tick_median_ms": median(gaps) * 1e3, "load_avg": load_avg(),
             "target": "(the ceiling: no work)", "met": None}
+
+
+def floor_latency_row(n_uav: int = 16, ticks: int = 100) -> dict:
+    """The transport-floor sensor-to-status latency in real time (the burst of every agent
+    answering one tick's readings at once, with a 20 Hz telemetry stream per vehicle)."""
+    name = f"transport floor (no work), realtime, {n_uav} UAVs, tiles 2x2"
+    base = {"table": "real-time sensor-to-setpoint latency", "benchmark": name, "n_uav": n_uav,
+            "sim_s": ticks * PERIOD_S}
+    try:
+        _, lat = _run_floor(n_uav, ticks, realtime=True)
+        if not lat:
+            raise RuntimeError("no status matched a published tick")
+    except Exception as e:  # noqa: BLE001 - reported as a failed row
+        return failed_row(name, e, **{k: v for k, v in base.items() if k != "benchmark"})
+    return {**base, "ticks": ticks, "samples": len(lat), "latency_median_ms": median(lat),
+            "latency_p99_ms": percentile(lat, 99), "load_avg": load_avg(),
+            "target": "(the floor: no work)", "met": None}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -220,9 +313,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ticks", type=int, default=200)
     ap.add_argument("--udp-port", type=int, default=0, help="agent: the bridge's UDP port for this vehicle")
     ap.add_argument("--vid", type=int, default=1)
+    ap.add_argument("--realtime", action="store_true", help="the real-time pattern (run: the latency row)")
     args = ap.parse_args(argv)
     if args.role == "run":
-        print(floor_row(args.n, args.ticks))
+        print((floor_latency_row if args.realtime else floor_row)(args.n, args.ticks))
         return 0
     return (_agent if args.role == "agent" else _bridge)(args)
 

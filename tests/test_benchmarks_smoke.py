@@ -60,12 +60,16 @@ def test_quick_run_prints_every_part():
 
 
 def test_transport_floor_runs_every_tick_over_real_processes():
-    """The floor's router, bridge and agent processes complete every lockstep tick."""
-    from benchmarks.floor import floor_row
+    """The floor's router, bridge and agent processes complete every lockstep tick, and in
+    real time every agent answers every tick."""
+    from benchmarks.floor import floor_latency_row, floor_row
 
     r = floor_row(4, 20)
     assert "status" not in r, r
     assert r["ticks"] == 20 and r["x_real_time"] > 0 and r["tick_median_ms"] > 0
+    r = floor_latency_row(3, 10)
+    assert "status" not in r, r
+    assert r["samples"] == 30 and 0 < r["latency_median_ms"] <= r["latency_p99_ms"]
 
 
 def test_markdown_and_only():
