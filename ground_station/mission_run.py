@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from onboard.autopilot import default_url
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.process import check_stop, deferred_interrupts
@@ -312,9 +313,10 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                          "--vehicles", ",".join(map(str, mock_ids))])
             agents = []
             for v in m.vehicles:
-                # the agent's own MAVLink log (the MAVSDK backend cannot write one; its mock's log
-                # is in tlogs/mock/ then)
-                tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if v.backend == "pymavlink" else []
+                # the agent's own MAVLink log (MAVSDK through a UDP tap: over serial or TCP it
+                # has none, and the mock's log in tlogs/mock/ is all there is)
+                tap_ok = v.backend == "pymavlink" or default_url(v).startswith(("udpin:", "udpout:", "udp:"))
+                tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if tap_ok else []
                 arm = ["--arm"] if v.connection != "mock" else []
                 agents.append(sup.start(f"agent{v.id}", ["-m", "onboard", "--mission", m.name, "--router", endpoint,
                                                          "--vehicle", str(v.id), *tlog, *arm, *sec,

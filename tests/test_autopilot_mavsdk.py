@@ -1,16 +1,25 @@
 """MAVSDK 4.x backend (PX4 only) against the real mock autopilot over UDP."""
 
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 pytest.importorskip("mavsdk")
 
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
 from onboard.autopilot import AutopilotTimeout, UnsupportedAutopilot, open_autopilot  # noqa: E402
+from onboard.autopilot.tlog_tap import split_frames  # noqa: E402
 from sim_bridge import MockAutopilot  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm.config import load_mission_text  # noqa: E402
@@ -46,12 +55,12 @@ mavlink_port = {port}
 def rig():
     made = []
 
-    def make(frame="global_int", **mock_kw):
+    def make(frame="global_int", link_kw=None, **mock_kw):
         port = free_udp_port()
         m = mission_for(port, frame=frame)
         mock = MockAutopilot.from_mission(m, 3, **mock_kw).start()
         made.append(mock.stop)
-        link = open_autopilot(m.vehicles[0], m)
+        link = open_autopilot(m.vehicles[0], m, **(link_kw or {}))
         made.append(link.close)
         link.connect(10)
         return m, mock, link
@@ -120,6 +129,59 @@ def test_px4_preflight_and_setpoints_both_frames(rig):
         assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - target)) < 0.02, 5.0)
         time.sleep(1.3)
         assert mock.mode == "OFFBOARD"  # the stream keeps proof of life
+
+
+def test_tlog_through_a_udp_tap_is_read_by_mavlogdump(rig, tmp_path):
+    """MAVSDK writes no tlog: a tap in front of it records every frame both ways, and the
+    mission still flies through it."""
+    tlog = tmp_path / "uav3.tlog"
+    m, mock, link = rig(link_kw={"tlog_path": str(tlog)})
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    link.set_spray(2.0)
+    link.send_setpoint((0.8, 0.6), ALT)
+    assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - (0.8, 0.6))) < 0.02, 5.0)
+    link.close()
+    mavlogdump = Path(sys.executable).parent / "mavlogdump.py"
+    d = subprocess.run([sys.executable, str(mavlogdump), "--types",
+                        "HEARTBEAT,GLOBAL_POSITION_INT,COMMAND_LONG,COMMAND_ACK,SET_POSITION_TARGET_GLOBAL_INT",
+                        str(tlog)], capture_output=True, text=True, timeout=60)
+    assert d.returncode == 0, d.stderr
+    for name in ("HEARTBEAT", "GLOBAL_POSITION_INT", "COMMAND_ACK", "SET_POSITION_TARGET_GLOBAL_INT"):
+        assert name in d.stdout, name
+    assert "MAV_CMD_DO_SET_ACTUATOR" in d.stdout or "command : 187" in d.stdout
+    # every record is one whole frame: pymavlink reads the file to the end without bad data
+    mlog = mavutil.mavlink_connection(str(tlog))
+    n = 0
+    while (msg := mlog.recv_msg()) is not None:
+        assert msg.get_type() != "BAD_DATA"
+        n += 1
+    assert n > 20
+
+
+def test_tlog_needs_a_udp_connection(tmp_path):
+    m = mission_for(free_udp_port(), extra='connection = "tcp:127.0.0.1:5760"')
+    with pytest.raises(UnsupportedAutopilot, match="tlog only over UDP"):
+        open_autopilot(m.vehicles[0], m, tlog_path=str(tmp_path / "x.tlog"))
+
+
+@given(st.lists(st.tuples(st.integers(0, 255), st.booleans()), min_size=1, max_size=8),
+       st.binary(max_size=5))
+def test_split_frames_returns_each_frame_of_a_datagram(frames, junk):
+    """Concatenated MAVLink 2 frames (some signed) come back one by one; junk between them is
+    skipped. A V2 start byte inside the junk is avoided: it would begin a (bogus) frame."""
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = []
+    for seq, signed in frames:
+        mav.seq = seq
+        buf = bytearray(mav.command_ack_encode(400, 0, 0, 0, 255, 190).pack(mav))
+        if signed:
+            buf[2] |= 0x01
+            buf += bytes(13)
+        out.append(bytes(buf))
+    junk = bytes(b for b in junk if b not in (0xFD, 0xFE))
+    assert list(split_frames(junk + b"".join(out))) == out
+    assert list(split_frames(b"".join(out)[:-1])) == out[:-1]  # a truncated last frame is dropped
 
 
 def test_spray_via_set_actuator(rig):

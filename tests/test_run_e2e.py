@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 from ground_station.mission_run import RunFailed, RunOptions, run_mission, with_free_ports
 from ground_station.outputs import load_run
@@ -62,6 +63,13 @@ def test_mixed_flavours_and_mavsdk_backend_agree_with_sim(tmp_path):
     m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
     run_res = run_mission(m, RunOptions(out=tmp_path))
     _assert_agree(simulate(m), run_res)
+    # every UAV has its agent's tlog, the MAVSDK one written by the tap in front of MAVSDK
+    mlog = mavutil.mavlink_connection(str(tmp_path / "tlogs" / "uav3.tlog"))
+    types = set()
+    while (msg := mlog.recv_msg()) is not None:
+        types.add(msg.get_type())
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "SET_POSITION_TARGET_GLOBAL_INT", "COMMAND_ACK"} <= types
+    assert "BAD_DATA" not in types
 
 
 def test_failed_and_noisy_sensors_agree_with_sim(tmp_path):

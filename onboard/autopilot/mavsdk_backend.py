@@ -109,8 +109,17 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
                 f"vehicle {self.vehicle_id}: backend 'mavsdk' cannot sign MAVLink 2 (the Python binding has no "
                 "signing API); use backend = 'pymavlink' with signing_key_file"
             )
-        if tlog_path is not None:
-            raise UnsupportedAutopilot(f"vehicle {self.vehicle_id}: backend 'mavsdk' writes no tlog; use 'pymavlink'")
+        self._tap = None
+        if tlog_path is not None:  # MAVSDK writes none: a UDP tap in front of it does
+            from .tlog_tap import UdpTlogTap, parse_udp_url
+
+            try:
+                parse_udp_url(url)
+            except ValueError:
+                raise UnsupportedAutopilot(
+                    f"vehicle {self.vehicle_id}: backend 'mavsdk' writes a tlog only over UDP (udpin:/udpout:), "
+                    f"got {url!r}; use backend = 'pymavlink'") from None
+            self._tap = UdpTlogTap(url, tlog_path)
         if setpoint_frame not in _POSITION_MSG:
             raise ValueError(f"run.setpoint_frame: expected one of {sorted(_POSITION_MSG)}, got {setpoint_frame!r}")
         self.url = url
@@ -165,7 +174,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         cfg.system_id = self.gcs_sysid
         cfg.component_id = self.gcs_compid
         self._mavsdk = Mavsdk(cfg)
-        await self._mavsdk.add_any_connection(mavsdk_url(self.url))
+        await self._mavsdk.add_any_connection(self._tap.library_url if self._tap else mavsdk_url(self.url))
 
     async def _find_system(self, timeout_s: float):
         deadline = self._clock() + timeout_s
@@ -426,3 +435,5 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
             self._thread.join(timeout=5.0)
         if not self._loop.is_running():
             self._loop.close()
+        if self._tap is not None:
+            self._tap.close()

@@ -1,0 +1,153 @@
+"""A UDP tap that writes a tlog for a MAVLink library that writes none (MAVSDK).
+
+The tap sits between the autopilot and the library and relays every datagram unchanged,
+both ways. It writes each MAVLink frame it relays to a tlog in pymavlink's format (an 8-byte
+big-endian timestamp in µs since the epoch, then the frame's bytes), so ``mavlogdump.py``
+and MAVProxy read it. A datagram may carry several frames: each gets its own record.
+
+The autopilot side follows the connection string:
+
+* ``udpin:HOST:PORT``: the tap listens there (the autopilot sends to it) and answers the
+  address it last heard from;
+* ``udpout:HOST:PORT``: the tap sends to that address from a port of its own.
+
+The library side is a loopback port of the tap's own; the library connects to it with
+``udpout://127.0.0.1:PORT`` (:attr:`UdpTlogTap.library_url`) and is learned from its first
+datagram (MAVSDK's heartbeat).
+"""
+
+from __future__ import annotations
+
+import logging
+import selectors
+import socket
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+__all__ = ["UdpTlogTap", "split_frames", "parse_udp_url"]
+
+log = logging.getLogger(__name__)
+
+_V2, _V1 = 0xFD, 0xFE
+_SIGNED = 0x01
+
+
+def split_frames(data: bytes) -> Iterator[bytes]:
+    """The MAVLink 1/2 frames in ``data``, in order. Bytes before a start marker and a
+    truncated frame at the end are skipped (a tlog holds whole frames only)."""
+    i, n = 0, len(data)
+    while i < n:
+        b = data[i]
+        if b == _V2 and i + 10 <= n:
+            size = 10 + data[i + 1] + 2 + (13 if data[i + 2] & _SIGNED else 0)
+        elif b == _V1 and i + 6 <= n:
+            size = 6 + data[i + 1] + 2
+        else:
+            i += 1
+            continue
+        if i + size > n:
+            return
+        yield data[i:i + size]
+        i += size
+
+
+def parse_udp_url(url: str) -> tuple[str, str, int]:
+    """``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` (``://`` also accepted; ``udp:`` is
+    ``udpin``) -> (mode, host, port); ValueError for anything else."""
+    scheme, sep, rest = url.replace("://", ":", 1).partition(":")
+    host, _, port = rest.rpartition(":")
+    scheme = {"udp": "udpin"}.get(scheme, scheme)
+    if not sep or scheme not in ("udpin", "udpout") or not host or not port.isdigit():
+        raise ValueError(f"tlog tap: expected udpin:HOST:PORT or udpout:HOST:PORT, got {url!r}")
+    return scheme, host, int(port)
+
+
+class UdpTlogTap:
+    """Relay between the autopilot (``url``) and a library on loopback, writing a tlog.
+
+    ``wall_clock`` gives the tlog timestamps (s since the epoch; injectable for tests)."""
+
+    def __init__(self, url: str, tlog_path: str | Path, *, wall_clock: Callable[[], float] = time.time):
+        mode, host, port = parse_udp_url(url)
+        self._listen = mode == "udpin"
+        self._wall = wall_clock
+        self._outer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._inner = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if mode == "udpin":
+                self._outer.bind((host, port))
+                self._autopilot: tuple[str, int] | None = None
+            else:
+                self._outer.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
+                self._autopilot = (host, port)
+            self._inner.bind(("127.0.0.1", 0))
+            self._tlog = open(tlog_path, "wb")
+        except OSError:
+            self._outer.close()
+            self._inner.close()
+            raise
+        self._library: tuple[str, int] | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.frames = 0
+        """Frames written to the tlog."""
+        self.unrelayed = 0
+        """Datagrams from the autopilot before the library was heard from (logged, not relayed)."""
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(self._outer, selectors.EVENT_READ, "outer")
+        self._sel.register(self._inner, selectors.EVENT_READ, "inner")
+        self._thread = threading.Thread(target=self._run, name="tlog-tap", daemon=True)
+        self._thread.start()
+
+    @property
+    def library_url(self) -> str:
+        """Where the library connects (MAVSDK form)."""
+        return f"udpout://127.0.0.1:{self._inner.getsockname()[1]}"
+
+    def _record(self, data: bytes) -> None:
+        stamp = struct.pack(">Q", int(self._wall() * 1e6))
+        with self._lock:
+            if self._tlog.closed:
+                return
+            for frame in split_frames(data):
+                self._tlog.write(stamp + frame)
+                self.frames += 1
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for key, _ in self._sel.select(0.2):
+                sock = key.fileobj
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except OSError:
+                    continue
+                self._record(data)
+                try:
+                    if key.data == "outer":
+                        if self._listen:
+                            self._autopilot = addr  # udpin: answer whom we heard last
+                        if self._library is None:
+                            self.unrelayed += 1
+                        else:
+                            self._inner.sendto(data, self._library)
+                    else:
+                        self._library = addr
+                        if self._autopilot is not None:
+                            self._outer.sendto(data, self._autopilot)
+                except OSError as e:  # the far side is gone for a moment: the tlog has it anyway
+                    log.debug("tlog tap: relay failed: %s", e)
+
+    def close(self) -> None:
+        """Stop relaying, close both sockets and the tlog (idempotent)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._sel.close()
+        self._outer.close()
+        self._inner.close()
+        with self._lock:
+            self._tlog.close()
