@@ -170,6 +170,7 @@ class TrafficLog:
 
     KINDS = {"sensor": "SensorReading", "sensor_tile": "SensorBatch", "clock": "ClockTick", "uav_state": "UavState", "uav_cell": "UavCell",
              "uav_status": "UavStatus", "uav_truth": "VehicleTruth", "ready": "Ready", "events": "Event",
+             "uav_event": "Event",
              "command": "Command", "config": "MissionConfig"}
 
     def __init__(self, path: Path):
@@ -281,10 +282,21 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 per_uav["state"] = on(wire.UavState, inbox.put_state)
             top = {"events": on(wire.Event, on_event), "command": on(wire.Command, inbox.put_command)}
 
+            def on_uav_event(ev: wire.Event, key_vid: str):
+                if str(ev.vehicle_id) != key_vid:  # a vehicle speaks only for itself
+                    n = inbox.drops.add("IdMismatch")
+                    log.log(logging.WARNING if n == 1 else logging.DEBUG,
+                            "dropped Event on uav/%s/event: vehicle_id %s", key_vid, ev.vehicle_id)
+                    return
+                on_event(ev)
+
             def on_sample(sample):
                 parts = traffic(sample)
                 if len(parts) >= 5 and parts[2] == "uav":  # …/uav/<id>/<kind>[/<zone>]
-                    handler = per_uav.get(parts[4])
+                    if parts[4] == "event" and len(parts) == 5:
+                        handler = on(wire.Event, lambda ev, vid=parts[3]: on_uav_event(ev, vid))
+                    else:
+                        handler = per_uav.get(parts[4])
                 elif len(parts) == 3:
                     handler = top.get(parts[2])
                 else:

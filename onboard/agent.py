@@ -236,7 +236,7 @@ class Agent:
             self.links = NeighbourLinks(self.m, self.vid, scope, self._on_state, self._on_cell, self.lockstep)
             pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
             pub_ready = scope.publisher(keys.ready(self.name, self.vid))
-            pub_event = scope.publisher(keys.events(self.name))
+            pub_event = scope.publisher(keys.uav_event(self.name, self.vid))
             scope.subscriber(keys.clock(self.name), self._on_clock)
             scope.subscriber(keys.command(self.name), self._on_command)
             scope.liveliness_token(keys.uav_alive(self.name, self.vid))

@@ -11,9 +11,10 @@ Every key lives under ``sprayswarm/<mission>/``::
     sprayswarm/<mission>/uav/<vehicle_id>/truth    VehicleTruth (mock autopilot)
     sprayswarm/<mission>/uav/<vehicle_id>/ready    Ready        (start-up progress)
     sprayswarm/<mission>/uav/<vehicle_id>/alive    liveliness token (no payload)
+    sprayswarm/<mission>/uav/<vehicle_id>/event    Event        (from that vehicle's agent)
     sprayswarm/<mission>/clock                     ClockTick
     sprayswarm/<mission>/config                    MissionConfig (queryable)
-    sprayswarm/<mission>/events                    Event
+    sprayswarm/<mission>/events                    Event        (ground station)
     sprayswarm/<mission>/command                   Command (ground station -> all)
 
 With a communication range shorter than the domain, states and cells carry the zone
@@ -48,6 +49,7 @@ __all__ = [
     "uav_status",
     "uav_truth",
     "uav_alive",
+    "uav_event",
     "ready",
     "uav_all",
     "uav_zone",
@@ -71,6 +73,7 @@ UAV_KINDS: dict[str, str] = {
     "status": "uav_status",
     "truth": "uav_truth",
     "alive": "uav_alive",
+    "event": "uav_event",
     "ready": "ready",
 }
 """Last key chunk under ``uav/<id>/`` -> kind name returned by :func:`parse`."""
@@ -205,6 +208,12 @@ def uav_alive(mission: str, vehicle_id: int) -> str:
     return _uav(mission, vehicle_id, "alive")
 
 
+def uav_event(mission: str, vehicle_id: int) -> str:
+    """``sprayswarm/<mission>/uav/<vehicle_id>/event``: Event from that vehicle's agent (under
+    its own prefix, so the ACL lets no vehicle speak for another)."""
+    return _uav(mission, vehicle_id, "event")
+
+
 def ready(mission: str, vehicle_id: int) -> str:
     """``sprayswarm/<mission>/uav/<vehicle_id>/ready``: agent start-up progress."""
     return _uav(mission, vehicle_id, "ready")
@@ -241,7 +250,7 @@ def config(mission: str) -> str:
 
 
 def events(mission: str) -> str:
-    """``sprayswarm/<mission>/events``: Event from any process."""
+    """``sprayswarm/<mission>/events``: Event from the ground station (agents use :func:`uav_event`)."""
     return f"{mission_prefix(mission)}/events"
 
 

@@ -19,7 +19,8 @@ every link, matching subjects by the client certificate's common name):
 - ``ground-station`` (a client carrying the router's certificate) may do anything under
   ``sprayswarm/<mission>/**``; the router's own session is not a link and is not filtered;
 - ``uav-<i>`` may put/delete/declare liveliness tokens on ``.../uav/<i>/**`` and put on
-  ``.../events``, and may read (subscribe, query, liveliness) the whole mission;
+  nothing else (its events go on ``.../uav/<i>/event``), and may read (subscribe, query,
+  liveliness) the whole mission;
 - ``sim-bridge`` may put on ``.../uav/*/truth`` and ``.../uav/*/ready`` and read the mission;
 - ``monitor`` may only read.
 
@@ -154,10 +155,7 @@ def build_acl(mission: str, vehicle_ids: Sequence[int]) -> dict[str, Any]:
              "permission": "allow", "key_exprs": [keys.uav_prefix(mission, v)]}
         )
         subjects.append({"id": name, "cert_common_names": [name]})
-        policies.append({"id": name, "rules": ["read-ingress", "read-egress", f"{name}-write", "vehicle-events"],
-                         "subjects": [name]})
-    rules.append({"id": "vehicle-events", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-                  "key_exprs": [keys.events(mission)]})
+        policies.append({"id": name, "rules": ["read-ingress", "read-egress", f"{name}-write"], "subjects": [name]})
     subjects += [{"id": SIM_BRIDGE, "cert_common_names": [SIM_BRIDGE]},
                  {"id": MONITOR, "cert_common_names": [MONITOR]}]
     policies += [

@@ -91,7 +91,9 @@ def test_failsafe_from_status_and_event(mission):
     s.apply_message(status_msg(4, t=1.1), 0.0)
     assert "failsafe" not in kinds(s, 0.0, 4)
     ev = wire.Event(t_s=2.0, source="agent", severity="critical", kind="failsafe", text="RTL", vehicle_id=4)
-    s.apply_sample(keys.events(mission.name), wire.encode(ev), 0.0)
+    s.apply_sample(keys.uav_event(mission.name, 3), wire.encode(ev), 0.0)  # vehicle 3 speaking for 4
+    assert "failsafe" not in kinds(s, 0.0, 4) and s.drops.as_dict().get("IdMismatch") == 1
+    s.apply_sample(keys.uav_event(mission.name, 4), wire.encode(ev), 0.0)
     assert "failsafe" in kinds(s, 0.0, 4)
     s.apply_message(status_msg(4, t=1.9), 0.0)  # older than the event: still active
     assert "failsafe" in kinds(s, 0.0, 4)

@@ -167,7 +167,7 @@ def test_acl_grants_writes_only_on_own_prefix(mission):
         return {ke for rid in pol[ident]["rules"] for ke in rules[rid]["key_exprs"]
                 if "ingress" in rules[rid]["flows"] and "put" in rules[rid]["messages"]}
 
-    assert writable("uav-7") == {"sprayswarm/keystest/uav/7/**", "sprayswarm/keystest/events"}
+    assert writable("uav-7") == {"sprayswarm/keystest/uav/7/**"}  # its events go on uav/7/event
     assert writable("sim-bridge") == {"sprayswarm/keystest/uav/*/truth", "sprayswarm/keystest/uav/*/ready"}
     assert writable("monitor") == set()
     assert writable("ground-station") == {"sprayswarm/keystest/**"}

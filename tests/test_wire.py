@@ -432,7 +432,8 @@ def test_key_builders_reject_bad_sensor_id_and_kind() -> None:
         keys.uav_all("m", "position")
 
 
-UAV_BUILDERS = [keys.uav_state, keys.uav_cell, keys.uav_status, keys.uav_truth, keys.uav_alive, keys.ready]
+UAV_BUILDERS = [keys.uav_state, keys.uav_cell, keys.uav_status, keys.uav_truth, keys.uav_alive, keys.uav_event,
+                keys.ready]
 MISSION_BUILDERS = [keys.clock, keys.config, keys.events, keys.command]
 
 

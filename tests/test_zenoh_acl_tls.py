@@ -221,7 +221,8 @@ def test_fake_sensor_reading_is_rejected_and_changes_nothing(bundles):
 
 
 def test_roles_write_only_what_the_acl_grants(bundles):
-    """sim-bridge: truth/ready only; monitor: nothing; a vehicle: events too; ground-station cert: anything."""
+    """sim-bridge: truth/ready only; monitor: nothing; a vehicle: its own prefix, its events
+    included, but not the ground station's events; ground-station cert: anything."""
     ours, _ = bundles
     p = keys.mission_prefix(M)
     attempts = [  # (identity, key, allowed)
@@ -232,7 +233,9 @@ def test_roles_write_only_what_the_acl_grants(bundles):
         ("monitor", keys.events(M), False),
         ("monitor", keys.uav_status(M, 1), False),
         ("monitor", keys.command(M), False),
-        ("uav-3", keys.events(M), True),
+        ("uav-3", keys.events(M), False),
+        ("uav-3", keys.uav_event(M, 3), True),
+        ("uav-3", keys.uav_event(M, 4), False),
         ("uav-3", keys.uav_status(M, 3), True),
         ("uav-3", keys.command(M), False),
         ("uav-3", keys.clock(M), False),

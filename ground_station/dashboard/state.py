@@ -57,6 +57,7 @@ EXPECTED: dict[str, type[wire.WireMessage]] = {
     "uav_truth": wire.VehicleTruth,
     "ready": wire.Ready,
     "events": wire.Event,
+    "uav_event": wire.Event,
     "command": wire.Command,
     "config": wire.MissionConfig,
 }
