@@ -45,12 +45,12 @@ from sim_bridge.flavours import FLAVOURS, Z_MASK, Flavour  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
+from sprayswarm.signing import SIGNING_EPOCH_S, signing_timestamp_now  # noqa: E402,F401 - re-exported
 
 log = logging.getLogger(__name__)
 
 __all__ = ["MockAutopilot", "MockGroup", "Truth", "SIGNING_EPOCH_S", "signing_timestamp_now", "SpraySettings"]
 
-SIGNING_EPOCH_S = 1420070400  # MAVLink 2 signing timestamps count 10 µs since 2015-01-01
 LANDED_ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
 LANDED_IN_AIR = mav.MAV_LANDED_STATE_IN_AIR
 LANDED_TAKEOFF = mav.MAV_LANDED_STATE_TAKEOFF
@@ -81,11 +81,6 @@ GLOBAL_FRAMES_REL = {
     mav.MAV_FRAME_GLOBAL_TERRAIN_ALT,
     mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
 }
-
-
-def signing_timestamp_now() -> int:
-    """Current MAVLink 2 signing timestamp (10 µs units since 2015-01-01 UTC)."""
-    return int((time.time() - SIGNING_EPOCH_S) * 100_000)
 
 
 @dataclass(frozen=True)

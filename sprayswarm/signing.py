@@ -3,9 +3,18 @@
 from __future__ import annotations
 
 import string
+import time
 from pathlib import Path
 
-__all__ = ["SigningKeyError", "load_signing_key", "parse_signing_key"]
+__all__ = ["SigningKeyError", "load_signing_key", "parse_signing_key", "SIGNING_EPOCH_S", "signing_timestamp_now"]
+
+SIGNING_EPOCH_S = 1420070400
+"""MAVLink 2 signing timestamps count 10 µs since 2015-01-01 UTC."""
+
+
+def signing_timestamp_now() -> int:
+    """Current MAVLink 2 signing timestamp (10 µs units since 2015-01-01 UTC)."""
+    return int((time.time() - SIGNING_EPOCH_S) * 100_000)
 
 
 class SigningKeyError(ValueError):

@@ -101,15 +101,51 @@ def test_connect_timeout_clear_message():
         link.close()
 
 
-def test_refuses_ardupilot_and_signing(tmp_path):
+def test_refuses_ardupilot(tmp_path):
     m = mission_for(free_udp_port(), flavour="ardupilot")
     with pytest.raises(UnsupportedAutopilot, match="PX4 only.*ardupilot"):
         open_autopilot(m.vehicles[0], m)
-    kf = tmp_path / "k.bin"
-    kf.write_bytes(bytes(32))
-    m = mission_for(free_udp_port(), extra=f'signing_key_file = "{kf}"')
-    with pytest.raises(UnsupportedAutopilot, match="sign"):
-        open_autopilot(m.vehicles[0], m)
+
+
+def test_signed_link_through_the_tap_flies_a_signing_mock_and_a_wrong_key_is_refused(tmp_path):
+    """The mock accepts only frames signed with the mission key and signs its own. MAVSDK
+    cannot sign, so the tap signs for it and checks the mock's signatures: the vehicle flies
+    an offboard setpoint. With another key the tap drops every frame of the mock (counted),
+    and the mock drops the tap's: the link never comes up."""
+    good, bad = tmp_path / "good.key", tmp_path / "bad.key"
+    good.write_bytes(bytes(range(32)))
+    bad.write_bytes(bytes(range(1, 33)))
+    port = free_udp_port()
+    m = mission_for(port, extra=f'signing_key_file = "{good}"')
+    mock = MockAutopilot.from_mission(m, 3).start()
+    try:
+        link = open_autopilot(m.vehicles[0], m, tlog_path=str(tmp_path / "signed.tlog"))
+        try:
+            link.connect(10)
+            link.wait_ready(5)
+            link.preflight(ALT, (0.3, 0.4))
+            link.send_setpoint((0.9, 0.7), ALT)
+            assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - (0.9, 0.7))) < 0.02, 5.0)
+            assert mock.counters["bad_signature"] == 0 and link._tap.rejected == 0
+        finally:
+            link.close()
+        mlog = mavutil.mavlink_connection(str(tmp_path / "signed.tlog"))
+        frames = []
+        while (msg := mlog.recv_msg()) is not None:
+            frames.append(msg)
+        buf = [bytes(f.get_msgbuf()) for f in frames]  # what crossed the wire, both ways: signed
+        assert len(buf) > 20 and all(b[0] == 0xFD and b[2] & 0x01 for b in buf)
+        assert {f.get_srcSystem() for f in frames} == {3, 255}
+        wrong = mission_for(port, extra=f'signing_key_file = "{bad}"')
+        link = open_autopilot(wrong.vehicles[0], wrong)
+        try:
+            with pytest.raises(AutopilotTimeout):
+                link.connect(3)
+            assert link._tap.rejected > 0
+        finally:
+            link.close()
+    finally:
+        mock.stop()
 
 
 def test_px4_preflight_and_setpoints_both_frames(rig):

@@ -104,22 +104,19 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
                 f"vehicle {self.vehicle_id}: backend 'mavsdk' drives PX4 only, got flavour {flavour.name!r}; "
                 "use backend = 'pymavlink'"
             )
-        if signing_key is not None:
-            raise UnsupportedAutopilot(
-                f"vehicle {self.vehicle_id}: backend 'mavsdk' cannot sign MAVLink 2 (the Python binding has no "
-                "signing API); use backend = 'pymavlink' with signing_key_file"
-            )
         self._tap = None
-        if tlog_path is not None:  # MAVSDK writes none: a UDP tap in front of it does
+        if tlog_path is not None or signing_key is not None:
+            # MAVSDK's Python binding writes no tlog and cannot sign: a UDP tap in front of it does
             from .tlog_tap import UdpTlogTap, parse_udp_url
 
+            what = "signs MAVLink 2" if signing_key is not None else "writes a tlog"
             try:
                 parse_udp_url(url)
             except ValueError:
                 raise UnsupportedAutopilot(
-                    f"vehicle {self.vehicle_id}: backend 'mavsdk' writes a tlog only over UDP (udpin:/udpout:), "
+                    f"vehicle {self.vehicle_id}: backend 'mavsdk' {what} only over UDP (udpin:/udpout:), "
                     f"got {url!r}; use backend = 'pymavlink'") from None
-            self._tap = UdpTlogTap(url, tlog_path)
+            self._tap = UdpTlogTap(url, tlog_path, signing_key=signing_key)
         if setpoint_frame not in _POSITION_MSG:
             raise ValueError(f"run.setpoint_frame: expected one of {sorted(_POSITION_MSG)}, got {setpoint_frame!r}")
         self.url = url

@@ -14,6 +14,12 @@ The autopilot side follows the connection string:
 The library side is a loopback port of the tap's own; the library connects to it with
 ``udpout://127.0.0.1:PORT`` (:attr:`UdpTlogTap.library_url`) and is learned from its first
 datagram (MAVSDK's heartbeat).
+
+With a ``signing_key`` the tap also does MAVLink 2 signing for the library (the MAVSDK
+Python binding has no signing API): every frame to the autopilot is signed (same system,
+component and sequence number, a new signature), and a frame from the autopilot without a
+valid signature is dropped and counted (:attr:`UdpTlogTap.rejected`), never relayed. The
+tlog holds what crossed the wire: signed frames.
 """
 
 from __future__ import annotations
@@ -70,8 +76,12 @@ class UdpTlogTap:
 
     ``wall_clock`` gives the tlog timestamps (s since the epoch; injectable for tests)."""
 
-    def __init__(self, url: str, tlog_path: str | Path, *, wall_clock: Callable[[], float] = time.time):
+    def __init__(self, url: str, tlog_path: str | Path | None, *, signing_key: bytes | None = None,
+                 wall_clock: Callable[[], float] = time.time):
         mode, host, port = parse_udp_url(url)
+        self._signer = _Signer(signing_key) if signing_key is not None else None
+        self.rejected = 0
+        """Frames from the autopilot dropped for a missing or wrong signature."""
         self._listen = mode == "udpin"
         self._wall = wall_clock
         self._outer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -84,7 +94,7 @@ class UdpTlogTap:
                 self._outer.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
                 self._autopilot = (host, port)
             self._inner.bind(("127.0.0.1", 0))
-            self._tlog = open(tlog_path, "wb")
+            self._tlog = open(tlog_path, "wb") if tlog_path is not None else None
         except OSError:
             self._outer.close()
             self._inner.close()
@@ -107,14 +117,30 @@ class UdpTlogTap:
         """Where the library connects (MAVSDK form)."""
         return f"udpout://127.0.0.1:{self._inner.getsockname()[1]}"
 
-    def _record(self, data: bytes) -> None:
+    def _record(self, frames: list[bytes]) -> None:
+        if self._tlog is None:
+            return
         stamp = struct.pack(">Q", int(self._wall() * 1e6))
         with self._lock:
             if self._tlog.closed:
                 return
-            for frame in split_frames(data):
+            for frame in frames:
                 self._tlog.write(stamp + frame)
                 self.frames += 1
+
+    def _filter(self, data: bytes, to_autopilot: bool) -> bytes:
+        """The bytes to relay: as they came, or signed / verified with a signing key."""
+        frames = list(split_frames(data))
+        if self._signer is not None:
+            if to_autopilot:
+                frames = [self._signer.sign(f) for f in frames]
+            else:
+                ok = [f for f in frames if self._signer.verify(f)]
+                self.rejected += len(frames) - len(ok)
+                frames = ok
+            data = b"".join(frames)
+        self._record(frames)
+        return data
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -124,7 +150,9 @@ class UdpTlogTap:
                     data, addr = sock.recvfrom(65535)
                 except OSError:
                     continue
-                self._record(data)
+                data = self._filter(data, to_autopilot=key.data == "inner")
+                if not data:
+                    continue
                 try:
                     if key.data == "outer":
                         if self._listen:
@@ -150,4 +178,44 @@ class UdpTlogTap:
         self._outer.close()
         self._inner.close()
         with self._lock:
-            self._tlog.close()
+            if self._tlog is not None:
+                self._tlog.close()
+
+
+class _Signer:
+    """MAVLink 2 signing on behalf of a library that cannot sign (pymavlink's signing code)."""
+
+    def __init__(self, key: bytes):
+        from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+        from sprayswarm.signing import signing_timestamp_now
+
+        if len(key) != 32:
+            raise ValueError(f"signing_key: expected 32 bytes, got {len(key)}")
+        self._rx = dialect.MAVLink(None)
+        self._tx = dialect.MAVLink(None)
+        self._plain = dialect.MAVLink(None)  # reads the library's unsigned frames
+        for m in (self._rx, self._plain, self._tx):
+            m.robust_parsing = True
+        for m in (self._rx, self._tx):
+            m.signing.secret_key = key
+            m.signing.link_id = 0
+            m.signing.timestamp = signing_timestamp_now()
+            m.signing.allow_unsigned_callback = None
+        self._tx.signing.sign_outgoing = True
+        self.unsignable = 0
+        """Library frames of a message this dialect does not know: relayed unsigned."""
+
+    def sign(self, frame: bytes) -> bytes:
+        msgs = self._plain.parse_buffer(frame) or []
+        if len(msgs) != 1 or msgs[0].get_type() in ("BAD_DATA", "UNKNOWN"):
+            self.unsignable += 1
+            return frame
+        msg = msgs[0]
+        self._tx.seq = msg.get_seq()
+        self._tx.srcSystem, self._tx.srcComponent = msg.get_srcSystem(), msg.get_srcComponent()
+        return bytes(msg.pack(self._tx))
+
+    def verify(self, frame: bytes) -> bool:
+        msgs = self._rx.parse_buffer(frame) or []
+        return len(msgs) == 1 and msgs[0].get_type() != "BAD_DATA"
