@@ -19,6 +19,7 @@ from onboard.control import (
     cell_stats,
     neighbour_sum,
 )
+from onboard.control.ledger import ledger_step, per_tick_bound, swarm_bound
 from tests.control_helpers import _strict_fp, paper_sensors  # noqa: F401 (fixture)
 
 
@@ -175,6 +176,72 @@ def test_spray_budget_is_never_exceeded(seed, n, budget_mode, k_s, dt, k_pr, sat
     if not saturate:  # the demand is huge: the budget gets used, not just respected
         used = sprayed.min() if budget_mode == "per_uav" else sprayed.sum()
         assert used >= 0.99 * k_s
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(2, 8),
+    k_s=st.floats(1e-2, 50.0),
+    dt=st.floats(0.01, 1.0),
+    max_rate=st.floats(0.1, 5.0),
+    p_edge=st.floats(0.0, 1.0),
+    algorithm=st.sampled_from(["cvt", "consensus"]),
+)
+def test_swarm_budget_with_the_ledger_holds_on_any_graph(seed, n, k_s, dt, max_rate, p_edge, algorithm):
+    """Random, changing, possibly disconnected communication graphs and a huge demand: with
+    each UAV's ledger bound the swarm total never exceeds k_s. Every bound is at least the true
+    total, and equals it when every UAV hears every other."""
+    rng = np.random.default_rng(seed)
+    prm = ControlParams(algorithm=algorithm, dt_s=dt, k_pr=1e6, max_spray_rate=max_rate,
+                        budget_mode="swarm", k_s=k_s, n_swarm=n, k_a=1.0)
+    per_tick = per_tick_bound(max_rate, math.inf, dt, k_s, n)
+    pos = rng.random((n, 2))
+    ticks, totals = np.zeros((n, n), np.int64), np.zeros((n, n))
+    sprayed = np.zeros(n)
+    for k in range(200):
+        full = k % 10 == 0
+        adj = ~np.eye(n, dtype=bool) if full else rng.random((n, n)) < p_edge
+        ticks, totals = ledger_step(ticks, totals, k, sprayed, adj)
+        bound = np.array([swarm_bound(ticks[i], totals[i], k, per_tick) for i in range(n)])
+        assert (bound >= sprayed.sum() * (1 - 1e-12)).all()
+        if full:
+            np.testing.assert_allclose(bound, sprayed.sum(), rtol=1e-12, atol=1e-12)
+        mean_rho = rng.exponential(20.0, size=n)
+        plan = CONTROLLERS[algorithm](prm, np.arange(n), pos, np.zeros((n, 2)), manual_stats(pos, mean_rho),
+                                      adj, sprayed, swarm_sprayed=bound)
+        sprayed = sprayed + plan.spray_rate * dt
+        assert sprayed.sum() <= k_s * (1 + 1e-12)
+
+
+def test_without_the_ledger_a_split_swarm_overspends():
+    """Why the ledger: two UAVs that never hear each other each count only themselves, and
+    together spray past the swarm budget; with their ledgers they stay within it."""
+    prm = ControlParams(algorithm="cvt", dt_s=0.1, k_pr=1e6, max_spray_rate=5.0, budget_mode="swarm", k_s=1.0,
+                        n_swarm=2, k_a=1.0)
+    pos = np.array([[0.1, 0.1], [0.9, 0.9]])
+    apart = np.zeros((2, 2), dtype=bool)
+    for use_ledger in (False, True):
+        ticks, totals, sprayed = np.zeros((2, 2), np.int64), np.zeros((2, 2)), np.zeros(2)
+        for k in range(100):
+            ticks, totals = ledger_step(ticks, totals, k, sprayed, apart)
+            bound = np.array([swarm_bound(ticks[i], totals[i], k, per_tick_bound(5.0, math.inf, 0.1, 1.0, 2))
+                              for i in range(2)]) if use_ledger else None
+            plan = CONTROLLERS["cvt"](prm, np.arange(2), pos, np.zeros((2, 2)), manual_stats(pos, np.full(2, 9.0)),
+                                      apart, sprayed, swarm_sprayed=bound)
+            sprayed = sprayed + plan.spray_rate * 0.1
+        assert (sprayed.sum() > 1.0 + 1e-9) != use_ledger, (use_ledger, sprayed)
+
+
+def test_ledger_passes_news_on_one_hop_a_tick():
+    """A line 0 - 1 - 2: UAV 0 hears of UAV 2's spray one tick late, through UAV 1."""
+    line = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=bool)
+    ticks, totals = np.zeros((3, 3), np.int64), np.zeros((3, 3))
+    ticks, totals = ledger_step(ticks, totals, 1, np.array([0.1, 0.2, 0.3]), line)
+    assert ticks[0].tolist() == [1, 1, 0] and totals[0].tolist() == [0.1, 0.2, 0.0]
+    ticks, totals = ledger_step(ticks, totals, 2, np.array([0.4, 0.5, 0.6]), line)
+    assert ticks[0].tolist() == [2, 2, 1] and totals[0].tolist() == [0.4, 0.5, 0.3]
+    assert swarm_bound(ticks[0], totals[0], 2, 0.25) == pytest.approx(0.4 + 0.5 + 0.3 + 0.25)
 
 
 def test_spray_law_3_5_with_saturation():

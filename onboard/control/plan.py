@@ -5,7 +5,9 @@ Both have the signature ``plan(params, ids, pos, vel, stats, adjacency, sprayed)
 - ``ids (n,)`` distinct integer vehicle ids; ``pos``, ``vel`` ``(n, 2)`` (m, m/s);
 - ``stats`` the :class:`~onboard.control.cells.CellStats` rows of the same UAVs;
 - ``adjacency (n, n)`` bool, ``adjacency[i, j]``: ``i`` holds ``j``'s data (diagonal ignored);
-- ``sprayed (n,)`` cumulative neutralizer released (units).
+- ``sprayed (n,)`` cumulative neutralizer released (units);
+- ``swarm_sprayed (n,)``, keyword, optional: each row's upper bound on the swarm's total so
+  far, from its spray ledger (:mod:`onboard.control.ledger`), for the swarm budget.
 
 Locality contract: row ``i`` of every output depends only on row ``i``'s data and the rows
 ``j`` with ``adjacency[i, j]``. Row ``i`` reads of its neighbours only ``ids``, ``pos``,
@@ -121,13 +123,18 @@ def _finish(
     sprayed: np.ndarray,
     inside: np.ndarray,
     mode: np.ndarray,
+    swarm_sprayed: np.ndarray | None = None,
 ) -> Plan:
     v_des = DYNAMICS[params.dynamics](u, vel, params.k_d, params.dt_s)
     setpoint, velocity = limit_and_fence(
         v_des, pos, vel, params.dt_s, params.max_speed_mps, params.max_accel_mps2,
         params.fence_lo_m, params.fence_hi_m,
     )
-    rate = spray_rates(params, stats.mean_rho, sprayed, adjacency)
+    if swarm_sprayed is not None:
+        swarm_sprayed = np.asarray(swarm_sprayed, dtype=float)
+        if swarm_sprayed.shape != np.shape(sprayed):
+            raise ControlInputError(f"swarm_sprayed: expected shape {np.shape(sprayed)}, got {swarm_sprayed.shape}")
+    rate = spray_rates(params, stats.mean_rho, sprayed, adjacency, swarm_sprayed)
     return Plan(setpoint=setpoint, velocity=velocity, spray_rate=rate, in_area=inside, mode=mode)
 
 
@@ -143,12 +150,14 @@ def plan_cvt(
     stats: CellStats,
     adjacency: np.ndarray,
     sprayed: np.ndarray,
+    *,
+    swarm_sprayed: np.ndarray | None = None,
 ) -> Plan:
     """Plain CVT: ``u_i = -k_p (p_i - p̄_i)`` (3.2) or as an acceleration with ``-k_d v`` (3.4); spray (3.5)."""
     ids, pos, vel, adjacency, sprayed = _inputs(params, ids, pos, vel, stats, adjacency, sprayed)
     u = cvt_command(pos, stats.centroid, params.k_p)
     inside = in_area(stats.p_total, params.k_a)
-    return _finish(params, u, pos, vel, stats, adjacency, sprayed, inside, _cvt_modes(stats))
+    return _finish(params, u, pos, vel, stats, adjacency, sprayed, inside, _cvt_modes(stats), swarm_sprayed)
 
 
 def plan_consensus(
@@ -159,6 +168,8 @@ def plan_consensus(
     stats: CellStats,
     adjacency: np.ndarray,
     sprayed: np.ndarray,
+    *,
+    swarm_sprayed: np.ndarray | None = None,
 ) -> Plan:
     """Consensus-based CVT (Section 4.3).
 
@@ -189,4 +200,4 @@ def plan_consensus(
         u_exp, use = explicit_command(params, ids, pos, stats.centroid, adjacency, inside)
         u = np.where(use[:, None], u_exp, u)
         mode = np.where(use, int(Mode.EXPLICIT), mode).astype(np.int8)
-    return _finish(params, u, pos, vel, stats, adjacency, sprayed, inside, mode)
+    return _finish(params, u, pos, vel, stats, adjacency, sprayed, inside, mode, swarm_sprayed)

@@ -36,20 +36,28 @@ def proportional_rate(mean_rho: np.ndarray, k_pr: float, max_spray_rate: float) 
     return np.clip(k_pr * np.asarray(mean_rho, dtype=float), 0.0, max_spray_rate)
 
 
-def no_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+def no_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
+              swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
     """No spray budget: an infinite cap (units/s)."""
     return np.full(np.shape(sprayed), np.inf)
 
 
-def per_uav_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
+def per_uav_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
+                   swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
     """Per-UAV budget cap ``max(k_s - sprayed_i, 0) / dt`` (units/s)."""
     return np.maximum(params.k_s - np.asarray(sprayed, dtype=float), 0.0) / params.dt_s
 
 
-def swarm_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
-    """Swarm budget cap ``max(k_s - Σ_{K_i} sprayed_j, 0) / (n_swarm dt)`` (units/s)."""
-    s = np.asarray(sprayed, dtype=float)
-    seen = s + neighbour_sum(adjacency, s)
+def swarm_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
+                 swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
+    """Swarm budget cap ``max(k_s - E_i, 0) / (n_swarm dt)`` (units/s). ``E_i`` is row ``i``'s
+    upper bound on the swarm's total (``swarm_sprayed``, from :mod:`onboard.control.ledger`),
+    or when not given what it sees, ``Σ_{K_i} sprayed_j``: exact only if it sees everyone."""
+    if swarm_sprayed is not None:
+        seen = np.asarray(swarm_sprayed, dtype=float)
+    else:
+        s = np.asarray(sprayed, dtype=float)
+        seen = s + neighbour_sum(adjacency, s)
     return np.maximum(params.k_s - seen, 0.0) / (params.n_swarm * params.dt_s)
 
 
@@ -58,12 +66,14 @@ BUDGETS: dict[str, Callable[[ControlParams, np.ndarray, np.ndarray], np.ndarray]
     "per_uav": per_uav_budget,
     "swarm": swarm_budget,
 }
-"""Budget cap by ``ControlParams.budget_mode``: ``f(params, sprayed (n,), adjacency (n,n)) -> cap (n,)``."""
+"""Budget cap by ``ControlParams.budget_mode``:
+``f(params, sprayed (n,), adjacency (n,n), swarm_sprayed (n,) | None) -> cap (n,)``."""
 
 
 def spray_rates(
-    params: ControlParams, mean_rho: np.ndarray, sprayed: np.ndarray, adjacency: np.ndarray
+    params: ControlParams, mean_rho: np.ndarray, sprayed: np.ndarray, adjacency: np.ndarray,
+    swarm_sprayed: np.ndarray | None = None,
 ) -> np.ndarray:
     """Spray command of each UAV (units/s): (3.5), saturated, then within the budget."""
     rate = proportional_rate(mean_rho, params.k_pr, params.max_spray_rate)
-    return np.minimum(rate, BUDGETS[params.budget_mode](params, sprayed, adjacency))
+    return np.minimum(rate, BUDGETS[params.budget_mode](params, sprayed, adjacency, swarm_sprayed))
