@@ -72,6 +72,16 @@ def build_sensor_mesh(m: Mission, rng: np.random.Generator) -> SensorMesh:
     return SensorMesh(pos, noise_std=m.sensors.noise_std, failed=failed)
 
 
+def ledger_per_tick(m: Mission) -> float:
+    """The most one UAV can add to its spray in a tick, for the spray ledger's bound
+    (:func:`onboard.control.ledger.per_tick_bound`): the saturated rate or the pump, and at
+    most a 1/n share of the swarm budget."""
+    from onboard.control.ledger import per_tick_bound
+
+    return per_tick_bound(m.spray.max_rate, m.vehicle_model.pump_max_rate, m.control.period_s, m.spray.k_s,
+                          len(m.vehicles))
+
+
 def control_params(m: Mission) -> ControlParams:
     c, s = m.control, m.spray
     order = tuple(m.vehicle_ids)

@@ -15,6 +15,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from onboard.control import CONTROLLERS, adjacency_from_range, cell_stats
+from onboard.control.ledger import ledger_step, swarm_bound
 from sprayswarm import linkmodel, vehicle
 from sprayswarm.config import Mission
 
@@ -180,6 +181,10 @@ def simulate(
     plan_fn = CONTROLLERS[m.control.algorithm]
     state = vehicle.VehicleState.at_rest(scenario.start_positions(m), scenario.tank_capacities(m))
     agent_sprayed = np.zeros(len(ids))  # what each agent believes it has sprayed (commands sent)
+    ledger = None  # swarm budget: each agent's spray ledger, as the agents keep and pass it on
+    if m.spray.budget == "swarm" and m.spray.swarm_count == "ledger":
+        ledger = (np.zeros((len(ids), len(ids)), np.int64), np.zeros((len(ids), len(ids))))
+        per_tick = scenario.ledger_per_tick(m)
 
     ticks: list[TickRecord] = []
 
@@ -189,7 +194,11 @@ def simulate(
         pos_seen, vel_seen = linkmodel.observe(geo, state.pos, state.vel, origins, frame)
         adjacency = adjacency_from_range(pos_seen, params.comm_range_m)
         stats = cell_stats(sensor_xy, values, pos_seen, params.r_s, area)
-        plan = plan_fn(params, ids, pos_seen, vel_seen, stats, adjacency, agent_sprayed)
+        bound = None
+        if ledger is not None:
+            ledger = ledger_step(*ledger, k, agent_sprayed, adjacency)
+            bound = np.array([swarm_bound(ledger[0][i], ledger[1][i], k, per_tick) for i in range(len(ids))])
+        plan = plan_fn(params, ids, pos_seen, vel_seen, stats, adjacency, agent_sprayed, swarm_sprayed=bound)
         setpoint = linkmodel.roundtrip_setpoint(geo, plan.setpoint, origins, frame)
         spray_cmd = np.array(
             [

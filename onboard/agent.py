@@ -33,6 +33,7 @@ from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import client_config, open_session
 
 from .brain import Brain, Knowledge
+from .control.ledger import ledger_merge, ledger_publish, swarm_bound
 from .neighbours import NeighbourLinks
 from .autopilot.base import AutopilotTimeout, CommandFailed, PreflightFailed
 from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks
@@ -88,6 +89,12 @@ class Agent:
         self.pump_max = mission.vehicle_model.pump_max_rate
         self.alt_m = mission.geo.flight_alt_m
         self.sprayed = 0.0
+        # swarm budget: this UAV's spray ledger (every UAV's newest known cumulative spray)
+        self.ledger = None
+        if mission.spray.budget == "swarm" and mission.spray.swarm_count == "ledger":
+            n = len(mission.vehicles)
+            self.ledger = (np.zeros(n, np.int64), np.zeros(n))
+            self.ledger_per_tick = scenario.ledger_per_tick(mission)
         self.ticks: "queue.Queue[wire.ClockTick]" = queue.Queue()
         self.drops = wire.DropCounter()
         self.stop_evt = threading.Event()
@@ -504,10 +511,14 @@ class Agent:
                       int(np.isfinite(values[near]).sum()), int(near.sum()), len(self.subscribed()))
         cellres = self.brain.cell(xy, other_xy, values)
         row = cellres.stats_row
+        led = {}
+        if self.ledger is not None:  # what goes out: the ledger with this UAV's own entry current
+            sent = ledger_publish(*self.ledger, self.brain.index[self.vid], k, self.sprayed)
+            led = {"ledger_ticks": tuple(int(x) for x in sent[0]), "ledger_totals": tuple(float(x) for x in sent[1])}
         cell_msg = wire.UavCell(vehicle_id=self.vid, tick=k, t_s=t, p_total=float(row.p_total[0]),
                                 centroid_east_m=float(row.centroid[0, 0]), centroid_north_m=float(row.centroid[0, 1]),
                                 mean_concentration=float(row.mean_rho[0]), in_area=bool(row.p_total[0] > self.params.k_a),
-                                sprayed_total=float(self.sprayed))
+                                sprayed_total=float(self.sprayed), **led)
         if later is None:
             self.links.put("cell", xy, cell_msg)
         else:
@@ -520,7 +531,14 @@ class Agent:
         latest, rx_s = self.know.neighbour_snapshot("cell")
         cells = {v: c for v, c in latest.items() if (c.tick == k if self.lockstep else now - rx_s[v] <= max_age)}
         perf.append(time.perf_counter())
-        plan = self.brain.plan(xy, vel, cellres, self.sprayed, states, cells)
+        bound = None
+        if self.ledger is not None:  # merge what the neighbours the plan uses passed on
+            n = len(self.ledger[0])
+            rows = [(cells[v].ledger_ticks, cells[v].ledger_totals) for v in cellres.neighbours
+                    if v in states and v in cells and len(cells[v].ledger_ticks) == n]
+            self.ledger = ledger_merge(*sent, rows)
+            bound = swarm_bound(*self.ledger, k, self.ledger_per_tick)
+        plan = self.brain.plan(xy, vel, cellres, self.sprayed, states, cells, swarm_sprayed=bound)
         rate = 0.0 if self.failsafe_kind else plan.spray_rate
         setpoint, clipped = fence(xy if self.failsafe_kind else plan.setpoint, self.m)
         if clipped:

@@ -215,8 +215,10 @@ class Brain:
         own_sprayed: float,
         states: dict[int, wire.UavState],
         cells: dict[int, wire.UavCell],
+        swarm_sprayed: float | None = None,
     ) -> PlanResult:
-        """Phase B: the registered controller on this UAV and its neighbours' shared cells."""
+        """Phase B: the registered controller on this UAV and its neighbours' shared cells.
+        ``swarm_sprayed``: this UAV's ledger bound on the swarm's total (swarm budget)."""
         nbrs = [v for v in own.neighbours if v in states and v in cells]
         ids = sorted(set(nbrs) | {self.vid}, key=self.index.__getitem__)
         n = len(ids)
@@ -251,7 +253,8 @@ class Brain:
         me = ids.index(self.vid)
         adj[me, :] = True
         adj[me, me] = False
-        plan: Plan = self.plan_fn(self.params, np.array(ids), pos, vel, stats, adj, sprayed)
+        bound = None if swarm_sprayed is None else np.full(n, float(swarm_sprayed))  # only row `me` is used
+        plan: Plan = self.plan_fn(self.params, np.array(ids), pos, vel, stats, adj, sprayed, swarm_sprayed=bound)
         return PlanResult(
             setpoint=np.asarray(plan.setpoint[me], float),
             spray_rate=float(plan.spray_rate[me]),

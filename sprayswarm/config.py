@@ -151,6 +151,11 @@ class Spray(_Model):
         "none", description="Which budget k_s limits: none, each UAV's tank, or the swarm total."
     )
     k_s: PosOrInf = Field(math.inf, description="k_s: spray budget (per UAV or swarm total), neutralizer units.")
+    swarm_count: Literal["ledger", "heard"] = Field(
+        "ledger", description="budget = 'swarm': how a UAV counts the swarm's spray. 'ledger': an upper bound from "
+        "its spray ledger (every UAV's newest known total, passed on one hop a tick), so k_s holds on any "
+        "communication graph, conservatively while UAVs are out of touch. 'heard': only the UAVs it hears this "
+        "tick, exact only when every UAV hears every other. The two are equal with full communication.")
     pwm_min_us: int = Field(1000, ge=500, le=2500, description="ArduPilot: PWM for zero spray rate, µs.")
     pwm_max_us: int = Field(2000, ge=500, le=2500, description="ArduPilot: PWM for the pump's max rate, µs.")
     servo_output: int = Field(9, ge=1, le=32, description="ArduPilot: servo output driving the pump (SERVOn_FUNCTION=0).")

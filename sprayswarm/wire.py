@@ -325,7 +325,10 @@ class UavCell(WireMessage):
     ``p_total`` is the paper's ``P_total_i``; the centroid is in metres (equal
     to the agent's position for an empty cell); ``mean_concentration`` may be
     NaN when no valid sensor lies in the cell; ``sprayed_total`` is the
-    cumulative neutralizer released (units, >= 0).
+    cumulative neutralizer released (units, >= 0). With a swarm budget,
+    ``ledger_ticks``/``ledger_totals`` carry the agent's spray ledger: for every
+    vehicle of the mission, in mission order, the newest tick it has heard of and
+    that vehicle's cumulative spray then (``onboard.control.ledger``); empty otherwise.
     """
 
     vehicle_id: int
@@ -337,6 +340,8 @@ class UavCell(WireMessage):
     mean_concentration: float
     in_area: bool
     sprayed_total: float
+    ledger_ticks: tuple[int, ...] = ()
+    ledger_totals: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         _vid(self)
@@ -346,6 +351,14 @@ class UavCell(WireMessage):
         _float(self, "mean_concentration", nan_ok=True)
         _bool(self, "in_area")
         _float(self, "sprayed_total", lo=0.0)
+        if self.ledger_ticks or self.ledger_totals:
+            if len(self.ledger_ticks) != len(self.ledger_totals) or len(self.ledger_ticks) > MAX_VEHICLE_ID:
+                _fail(self, "ledger_totals", f"as many entries as ledger_ticks, at most {MAX_VEHICLE_ID}",
+                      len(self.ledger_totals))
+            if set(map(type, self.ledger_ticks)) != {int} or min(self.ledger_ticks) < 0:
+                _fail(self, "ledger_ticks", "ints >= 0", self.ledger_ticks)
+            if not _finite_floats(self.ledger_totals) or min(self.ledger_totals) < 0:
+                _fail(self, "ledger_totals", "finite floats >= 0", self.ledger_totals)
 
 
 class UavStatus(WireMessage):

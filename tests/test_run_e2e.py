@@ -108,6 +108,23 @@ def test_limited_comm_range_zoned_exchange_agrees_with_sim(tmp_path):
     assert 0 < subscribed < grid.nx * grid.ny  # the far corner's zones are not
 
 
+def test_swarm_budget_ledger_over_limited_comm_agrees_with_sim_and_holds(tmp_path):
+    """Nine UAVs, a 0.4 m communication range (each hears its grid neighbours), a swarm
+    budget: the spray ledgers travel in the cells, the run equals sim, and the swarm's total
+    stays within k_s while using most of it."""
+    base = load_mission(REPO / "config/paper/consensus.toml",
+                        ["run.duration_s=3.0", "control.comm_range_m=0.4", "control.r_s=0.15",
+                         "spray.budget=swarm", "spray.k_s=4.0", "spray.max_rate=2.0"])
+    vehicles = [Vehicle(id=1 + 3 * j + i, start_east_m=(i + 0.5) / 3, start_north_m=(j + 0.5) / 3)
+                for j in range(3) for i in range(3)]
+    m = with_free_ports(base.model_copy(update={"vehicles": vehicles}))
+    sim_res = simulate(m)
+    run_res = run_mission(m, RunOptions(out=tmp_path))
+    _assert_agree(sim_res, run_res)
+    total = float(np.sum(run_res.spray_total))
+    assert 0.8 * 4.0 < total <= 4.0 * (1 + 1e-9), total
+
+
 def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run(

@@ -68,7 +68,10 @@ MESSAGES = {
         st.lists(st.integers(0, 2**32 - 1), max_size=20).map(tuple),
     ),
     UavState: st.builds(UavState, vid, tick, t_s, finite, finite, finite, finite, finite),
-    UavCell: st.builds(UavCell, vid, tick, t_s, finite, finite, finite, finite_or_nan, st.booleans(), nonneg),
+    UavCell: st.integers(0, 12).flatmap(lambda n: st.builds(
+        UavCell, vid, tick, t_s, finite, finite, finite, finite_or_nan, st.booleans(), nonneg,
+        st.lists(st.integers(0, 2**31), min_size=n, max_size=n).map(tuple),
+        st.lists(nonneg, min_size=n, max_size=n).map(tuple))),
     UavStatus: st.builds(
         UavStatus,
         vid,
@@ -111,7 +114,7 @@ FIELD_ORDER = {
     "UavState": ["vehicle_id", "tick", "t_s", "east_m", "north_m", "alt_m", "vel_east_mps", "vel_north_mps"],
     "UavCell": [
         "vehicle_id", "tick", "t_s", "p_total", "centroid_east_m", "centroid_north_m",
-        "mean_concentration", "in_area", "sprayed_total",
+        "mean_concentration", "in_area", "sprayed_total", "ledger_ticks", "ledger_totals",
     ],
     "UavStatus": [
         "vehicle_id", "tick", "t_s", "mode", "armed", "battery_pct", "spray_rate", "tank_left",
@@ -256,6 +259,12 @@ def test_size_limit_boundary() -> None:
         (raw("UavState", 256, 1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0), MalformedMessage, "1..255"),
         (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, 1, 0.0), MalformedMessage, "UavCell.in_area"),
         (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, -1.0), MalformedMessage, "UavCell.sprayed_total"),
+        (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.0, [0], [0.0, 0.5]), MalformedMessage,
+         "UavCell.ledger_totals: expected as many entries as ledger_ticks"),
+        (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.0, [0, -1], [0.0, 0.5]), MalformedMessage,
+         "UavCell.ledger_ticks"),
+        (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.0, [0, 1], [0.0, math.nan]), MalformedMessage,
+         "UavCell.ledger_totals: expected finite floats >= 0"),
         (raw("ClockTick", 1, 1.0, 1.0, "warp", "start"), MalformedMessage, "ClockTick.mode"),
         (raw("ClockTick", 1, 1.0, 0.0, "lockstep", "start"), MalformedMessage, "ClockTick.period_s"),
         (raw("UavStatus", 1, 1, 1.0, "AUTO", True, 101.0, 0.0, 1.0, 0.0, 0.0, 0, 0.0, ""),
@@ -311,6 +320,11 @@ def test_construction_validates() -> None:
         UavStatus(1, 0, 0.0, "x" * 65, False, 50.0, 0.0, 1.0, 0.0, 0.0, 0, 0.0, "")
     # documented exceptions to "finite": NaN mean concentration / battery, +inf tank / link age
     UavCell(1, 0, 0.0, 0.0, 0.0, 0.0, math.nan, False, 0.0)
+    # a cell without a ledger (no swarm budget, or an older sender) decodes with empty ones
+    old = wire.decode(raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.0))
+    assert old.ledger_ticks == () and old.ledger_totals == ()
+    led = UavCell(1, 2, 0.2, 0.0, 0.0, 0.0, 0.1, False, 0.0, (0, 2), (0.0, 0.3))
+    assert wire.decode(wire.encode(led)) == led
     UavStatus(1, 0, 0.0, "HOLD", False, math.nan, 0.0, math.inf, 0.0, 0.0, 0, math.inf, "")
 
 

@@ -54,9 +54,10 @@ def ledger_merge(ticks: np.ndarray, totals: np.ndarray, rows: Iterable[tuple[np.
 
 
 def swarm_bound(ticks: np.ndarray, totals: np.ndarray, k: int, per_tick: float) -> float:
-    """``E = Σ_j totals_j + per_tick · (k − ticks_j)``: at least the swarm's total at tick ``k``
-    (``inf`` with an unbounded ``per_tick`` and a stale entry)."""
-    lag = k - np.asarray(ticks, dtype=np.int64)
+    """``E = Σ_j totals_j + per_tick · max(k − ticks_j, 0)``: at least the swarm's total at tick
+    ``k`` (``inf`` with an unbounded ``per_tick`` and a stale entry). An entry newer than ``k``
+    (real time: a faster neighbour) is already at least its value at ``k``: no lag."""
+    lag = np.maximum(k - np.asarray(ticks, dtype=np.int64), 0)
     if not np.isfinite(per_tick):
         return float(np.sum(totals)) if not np.any(lag > 0) else float("inf")
     return float(np.sum(np.asarray(totals, dtype=float) + per_tick * lag))
