@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -218,6 +219,24 @@ def test_split_frames_returns_each_frame_of_a_datagram(frames, junk):
     junk = bytes(b for b in junk if b not in (0xFD, 0xFE))
     assert list(split_frames(junk + b"".join(out))) == out
     assert list(split_frames(b"".join(out)[:-1])) == out[:-1]  # a truncated last frame is dropped
+
+
+def test_lockstep_wait_resends_a_lost_setpoint(rig):
+    """As with pymavlink: the lockstep wait sends the stamped setpoint again, so a setpoint
+    lost on the way makes the mock step late, never not at all, and never twice."""
+    m, mock, link = rig(clock="lockstep")
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    link.stop_setpoint_stream()
+    mock.begin_lockstep(0.1)
+    assert wait_until(lambda: link.telemetry().position_time_boot_ms == 0)
+    link.set_rates({"LOCAL_POSITION_NED": -1, "GLOBAL_POSITION_INT": -1})  # no stream to make good a loss
+    mock.faults.link_lost = True
+    link.send_setpoint((0.35, 0.4), ALT, time_boot_ms=0)
+    threading.Timer(0.1, lambda: setattr(mock.faults, "link_lost", False)).start()
+    t = link.wait_telemetry_after(100, 5.0)
+    assert t.position_time_boot_ms == 100 and mock.tick == 1
+    assert link.counters.setpoint_resends >= 1
 
 
 def test_spray_via_set_actuator(rig):

@@ -421,6 +421,29 @@ class AutopilotLink(abc.ABC):
         self.close()
 
 
+RESEND_AFTER_S = 0.25
+"""``wait_telemetry_after`` sends the latest setpoint again after this long without it (s)."""
+
+
+def wait_position_resending(link, time_boot_ms: int, timeout_s: float, resend: Callable[[], None]) -> Telemetry:
+    """The lockstep wait of both backends: position and velocity stamped ``>= time_boot_ms``;
+    every :data:`RESEND_AFTER_S` without them, ``resend()`` the latest (stamped) setpoint.
+    Over UDP either half of a step can be lost: a lost setpoint makes the autopilot step when
+    the copy arrives, lost telemetry makes the mock send it again (a repeat of the stamp it
+    just stepped on), so a lost datagram costs ``RESEND_AFTER_S``, not the whole timeout of
+    every agent waiting on this one. :class:`AutopilotTimeout` after ``timeout_s``."""
+    deadline = link._clock() + timeout_s
+    while True:
+        t = link._tracker.wait_after(time_boot_ms, max(0.0, min(RESEND_AFTER_S, deadline - link._clock())))
+        if t is not None:
+            return t
+        if link._clock() >= deadline:
+            raise AutopilotTimeout(
+                f"vehicle {link.vehicle_id}: no position stamped >= {time_boot_ms} ms within {timeout_s:g} s")
+        link._counters.setpoint_resends += 1
+        resend()
+
+
 # --------------------------------------------------------------------------- pre-flight
 class PreflightSequences:
     """The flavours' pre-flight sequences, shared by every backend.

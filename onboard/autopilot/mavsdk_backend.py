@@ -36,6 +36,7 @@ from .base import (
     AutopilotLink,
     AutopilotTimeout,
     CommandFailed,
+    wait_position_resending,
     CommandTimeout,
     LinkCounters,
     PreflightSequences,
@@ -400,10 +401,12 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         return self._tracker.snapshot()
 
     def wait_telemetry_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry:
-        t = self._tracker.wait_after(time_boot_ms, timeout_s)
-        if t is None:
-            raise AutopilotTimeout(f"vehicle {self.vehicle_id}: no position stamped >= {time_boot_ms} ms within {timeout_s:g} s")
-        return t
+        def resend():
+            msg = self._latest_setpoint
+            if msg is not None:
+                self._call(self._direct.send_message(msg), 5.0)
+                self._counters.sent += 1
+        return wait_position_resending(self, time_boot_ms, timeout_s, resend)
 
     @property
     def counters(self) -> LinkCounters:

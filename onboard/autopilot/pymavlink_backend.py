@@ -38,6 +38,7 @@ from .base import (  # noqa: E402
     AutopilotLink,
     AutopilotTimeout,
     CommandFailed,
+    wait_position_resending,
     CommandTimeout,
     LinkCounters,
     PreflightSequences,
@@ -58,8 +59,6 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_MISSIONPLANNER = 190
 _ACK_IN_PROGRESS = 5
-RESEND_AFTER_S = 0.25
-"""``wait_telemetry_after`` sends the latest setpoint again after this long without it (s)."""
 _POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
 
 
@@ -514,23 +513,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         return self._tracker.snapshot()
 
     def wait_telemetry_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry:
-        """As the interface says; every ``RESEND_AFTER_S`` without it, the latest (stamped)
-        setpoint goes out again. Over UDP either half of a lockstep step can be lost: a lost
-        setpoint makes the autopilot step when the copy arrives, lost telemetry makes the mock
-        send it again (a repeat of the stamp it just stepped on), so a lost datagram costs
-        ``RESEND_AFTER_S``, not the whole timeout of every agent waiting on this one."""
-        deadline = self._clock() + timeout_s
-        while True:
-            t = self._tracker.wait_after(time_boot_ms, max(0.0, min(RESEND_AFTER_S, deadline - self._clock())))
-            if t is not None or self._clock() >= deadline:
-                break
-            self._counters.setpoint_resends += 1
-            self._resend_setpoint()
-        if t is None:
-            raise AutopilotTimeout(
-                f"vehicle {self.vehicle_id}: no position stamped >= {time_boot_ms} ms within {timeout_s:g} s"
-            )
-        return t
+        return wait_position_resending(self, time_boot_ms, timeout_s, self._resend_setpoint)
 
     @property
     def counters(self) -> LinkCounters:
