@@ -176,7 +176,7 @@ def cmd_abort(a) -> int:
     msg = wire.encode(wire.Command(kind="abort", t_s=0.0, reason=a.reason))
     try:
         with open_session(client_config(router, tls=tls)) as scope:
-            pub = scope.publisher(keys.command(name))
+            pub = scope.publisher(keys.command(name), lossless=True)
             for _ in range(a.repeat):  # a few copies: a lossy field link must not swallow it
                 pub.put(msg)
                 time.sleep(0.1)

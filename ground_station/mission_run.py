@@ -201,10 +201,10 @@ class TrafficLog:
                 self.f.write(line)
         return parts
 
-    def publisher(self, scope, key: str) -> Callable[[bytes], None]:
+    def publisher(self, scope, key: str, lossless: bool = False) -> Callable[[bytes], None]:
         """``put`` for ``key`` on ``scope``, logged here and not echoed to the session's own
         subscriber (a local match would run that callback inside every ``put``)."""
-        pub = scope.publisher(key, remote_only=True)
+        pub = scope.publisher(key, remote_only=True, lossless=lossless)
 
         def put(payload: bytes) -> None:
             pub.put(payload)
@@ -305,7 +305,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                     handler(sample)
 
             scope.subscriber(keys.mission_all(m.name), on_sample)
-            pub_clock = traffic.publisher(scope, keys.clock(m.name))
+            pub_clock = traffic.publisher(scope, keys.clock(m.name), lossless=lockstep)
             sec = ["--security", str(opts.security_dir)] if bundle is not None else []
             if opts.dashboard_port is not None:
                 from .dashboard.server import start_dashboard
@@ -402,7 +402,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     lockstep = m.run.clock == "lockstep"
     channel_of = scenario.sensor_channels(m)
     tiles = m.sensors.transport == "tiles"
-    pubs = {int(c): traffic.publisher(scope, scenario.channel_key(m, int(c))) for c in np.unique(channel_of)}
+    pubs = {int(c): traffic.publisher(scope, scenario.channel_key(m, int(c)), lossless=m.run.clock == "lockstep")
+            for c in np.unique(channel_of)}
     members = {c: np.flatnonzero(channel_of == c) for c in pubs}
     pos = scenario.start_positions(m)
     sprayed = np.zeros(n)

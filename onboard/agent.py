@@ -346,7 +346,9 @@ class Agent:
                 # steps once per stamp, so a duplicate of one it already used changes nothing.
                 rate, xy, t_ms, sent_at = self._last_sent
                 if time.monotonic() - sent_at > 0.5:
-                    log.debug("no tick yet: re-sending the spray command and setpoint stamped %d ms", t_ms)
+                    silent_s = time.monotonic() - self.last_clock_rx_s
+                    log.log(logging.WARNING if 5.0 < silent_s < 5.6 else logging.DEBUG,
+                            "no clock tick for %.1f s after the setpoint stamped %d ms: re-sending it", silent_s, t_ms)
                     rate = self._send_tick(ap, rate, xy, t_ms)
                     self._last_sent = (rate, xy, t_ms, time.monotonic())
             if tick is not None:

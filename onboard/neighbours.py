@@ -34,6 +34,7 @@ class NeighbourLinks:
 
     def __init__(self, mission: Mission, vid: int, scope, on_state, on_cell, lockstep: bool):
         self.m, self.vid, self.scope = mission, vid, scope
+        self.lockstep = lockstep
         self._on = {"state": on_state, "cell": on_cell}
         self.grid = scenario.zone_grid(mission)
         self.range_m = float(mission.control.comm_range_m)
@@ -72,7 +73,8 @@ class NeighbourLinks:
         pub = self._pubs.get(k)
         if pub is None:
             key = (keys.uav_state if kind == "state" else keys.uav_cell)(self.m.name, self.vid, k[1])
-            pub = self._pubs[k] = self.scope.publisher(key, remote_only=True)  # own subscribers skip it
+            pub = self._pubs[k] = self.scope.publisher(key, remote_only=True,  # own subscribers skip it
+                                                       lossless=self.lockstep)
         return pub, wire.encode(msg)
 
     def put(self, kind: str, xy, msg) -> None:

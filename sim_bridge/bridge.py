@@ -68,11 +68,12 @@ class Bridge:
         import zenoh
 
         from sprayswarm import keys
-        from sprayswarm.zenoh_conf import client_config
+        from sprayswarm.zenoh_conf import LOSSLESS, client_config
 
         self._session = zenoh.open(client_config([self.zenoh_endpoint], tls=self.tls))
+        kw = LOSSLESS if self.clock == "lockstep" else {}  # the ground station waits for every truth
         for vid in self.ids:
-            self._pubs[vid] = self._session.declare_publisher(keys.uav_truth(self.mission.name, vid))
+            self._pubs[vid] = self._session.declare_publisher(keys.uav_truth(self.mission.name, vid), **kw)
         self._sub = self._session.declare_subscriber(keys.clock(self.mission.name), self._on_clock)
 
     def _on_clock(self, sample) -> None:

@@ -290,6 +290,14 @@ def peer_config(
     )
 
 
+LOSSLESS: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK}
+"""Publisher options for samples that must not be dropped: a lockstep tick waits for every one
+of them, and an abort must arrive. Zenoh's default for ``put`` is DROP: when a link's transmit
+queue stays full for ``wait_before_drop`` (1 ms), as when a CPU-starved client reads late,
+the sample is dropped silently, and a lockstep run stalls on it. BLOCK waits for room (the
+link is closed after ``wait_before_close``, 5 s, if the peer never reads)."""
+
+
 class SessionScope:
     """A ``zenoh.Session`` plus the entities declared through it.
 
@@ -321,11 +329,14 @@ class SessionScope:
             handler = zenoh.handlers.Callback(handler, indirect=False)
         return self.own(self.session.declare_subscriber(key, handler, **kw))
 
-    def publisher(self, key: str, *, remote_only: bool = False, **kw: Any) -> zenoh.Publisher:
+    def publisher(self, key: str, *, remote_only: bool = False, lossless: bool = False, **kw: Any) -> zenoh.Publisher:
         """A publisher; ``remote_only`` keeps its samples from this session's own subscribers
-        (a local match would run that callback inside ``put``, on the publishing thread)."""
+        (a local match would run that callback inside ``put``, on the publishing thread).
+        ``lossless``: see :data:`LOSSLESS`."""
         if remote_only:
             kw["allowed_destination"] = zenoh.Locality.REMOTE
+        if lossless:
+            kw.update(LOSSLESS)
         return self.own(self.session.declare_publisher(key, **kw))
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], Any], **kw: Any) -> zenoh.Queryable:

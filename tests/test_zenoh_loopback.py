@@ -12,6 +12,7 @@ import selectors
 import signal
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ import zenoh
 from ground_station.router import Router
 from sprayswarm import keys, wire
 from sprayswarm.zenoh_conf import (
+    LOSSLESS,
     TlsFiles,
     client_config,
     free_tcp_port,
@@ -331,3 +333,49 @@ def test_protocol_doc_example(endpoint: str, tmp_path: Path) -> None:
     assert seqs == sorted(seqs) and seqs[-1] == 19
     for m in got:
         assert m.tick == m.seq and m.value == pytest.approx(0.1 * m.seq) and m.t_s == pytest.approx(0.1 * m.seq)
+
+
+def test_lossless_publisher_loses_nothing_to_a_stalled_reader():
+    """A lockstep tick waits for every clock tick, reading, state, cell and truth, so their
+    publishers are LOSSLESS (congestion control BLOCK). A reader process frozen with SIGSTOP
+    while 20000 samples go out still gets every one of them; with Zenoh's default (DROP) the
+    same burst loses samples once the link's queue is full."""
+    n = 20000
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    reader = textwrap.dedent(f"""
+        import sys, time, zenoh
+        from sprayswarm.zenoh_conf import client_config
+        s = zenoh.open(client_config([{ep!r}]))
+        n = {{"drop": 0, "block": 0}}
+        subs = [s.declare_subscriber(f"t/{{m}}", zenoh.handlers.Callback(
+                    lambda x, m=m: n.__setitem__(m, n[m] + 1), indirect=False)) for m in n]
+        print("ready", flush=True)
+        sys.stdin.readline()
+        time.sleep(1.0)
+        print(n["drop"], n["block"], flush=True)
+        s.close()
+    """)
+    with zenoh.open(router_config([ep])) as router:
+        child = subprocess.Popen([sys.executable, "-c", reader], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                 text=True, cwd=Path(__file__).resolve().parent.parent)
+        try:
+            assert child.stdout.readline().strip() == "ready"
+            time.sleep(0.5)  # the subscriptions reach the router
+            for mode, kw in (("drop", {}), ("block", LOSSLESS)):
+                pub = router.declare_publisher(f"t/{mode}", **kw)
+                os.kill(child.pid, signal.SIGSTOP)
+                try:
+                    for _ in range(n):
+                        pub.put(b"x" * 200)
+                    time.sleep(0.05)
+                finally:
+                    os.kill(child.pid, signal.SIGCONT)
+                time.sleep(0.3)
+            child.stdin.write("\n")
+            child.stdin.flush()
+            _, lossless_mode = map(int, child.stdout.readline().split())
+        finally:
+            child.kill()
+            child.wait()
+    assert lossless_mode == n  # (DROP's loss depends on the socket buffers: 17306 of 20000 here)
