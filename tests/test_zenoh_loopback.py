@@ -338,8 +338,8 @@ def test_protocol_doc_example(endpoint: str, tmp_path: Path) -> None:
 def test_lossless_publisher_loses_nothing_to_a_stalled_reader():
     """A lockstep tick waits for every clock tick, reading, state, cell and truth, so their
     publishers are LOSSLESS (congestion control BLOCK). A reader process frozen with SIGSTOP
-    while 20000 samples go out still gets every one of them; with Zenoh's default (DROP) the
-    same burst loses samples once the link's queue is full."""
+    for 0.3 s while 20000 samples go out still gets every one of them: the publisher waits for
+    it. With Zenoh's default (DROP) the same burst loses samples once the link's queue is full."""
     n = 20000
     port = free_tcp_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -364,12 +364,14 @@ def test_lossless_publisher_loses_nothing_to_a_stalled_reader():
             time.sleep(0.5)  # the subscriptions reach the router
             for mode, kw in (("drop", {}), ("block", LOSSLESS)):
                 pub = router.declare_publisher(f"t/{mode}", **kw)
-                os.kill(child.pid, signal.SIGSTOP)
+                os.kill(child.pid, signal.SIGSTOP)  # frozen for 0.3 s of the burst (BLOCK waits it out)
+                thaw = threading.Timer(0.3, os.kill, (child.pid, signal.SIGCONT))
+                thaw.start()
                 try:
                     for _ in range(n):
                         pub.put(b"x" * 200)
-                    time.sleep(0.05)
                 finally:
+                    thaw.join()
                     os.kill(child.pid, signal.SIGCONT)
                 time.sleep(0.3)
             child.stdin.write("\n")
