@@ -136,6 +136,10 @@ class Flavour:
     def on_tick(self, m: "MockAutopilot", now_s: float) -> None:
         """Failsafes and timers; ``now_s`` is the mock's clock (mission time in lockstep)."""
 
+    offboard_takeoff: bool = False
+    """Armed on the ground in the guided role, a position setpoint above it makes it take off
+    (PX4 OFFBOARD does; ArduCopter GUIDED waits for NAV_TAKEOFF)."""
+
     def after_takeoff_mode(self, m: "MockAutopilot") -> str:
         return m.mode
 
@@ -144,7 +148,10 @@ class Flavour:
 
 
 class PX4(Flavour):
-    """PX4 multicopter: OFFBOARD with proof of life, DO_SET_ACTUATOR payload, AMSL takeoff."""
+    """PX4 multicopter: OFFBOARD with proof of life, DO_SET_ACTUATOR payload, AMSL takeoff,
+    and taking off in OFFBOARD on a setpoint above it."""
+
+    offboard_takeoff = True
 
     name = "px4"
     autopilot = mav.MAV_AUTOPILOT_PX4

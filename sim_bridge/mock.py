@@ -53,6 +53,8 @@ __all__ = ["MockAutopilot", "MockGroup", "Truth", "SIGNING_EPOCH_S", "signing_ti
 
 LANDED_ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
 LANDED_IN_AIR = mav.MAV_LANDED_STATE_IN_AIR
+OFFBOARD_TAKEOFF_MIN_M = 0.3
+"""PX4 takes off in OFFBOARD when the setpoint is this much above the vehicle (m)."""
 LANDED_TAKEOFF = mav.MAV_LANDED_STATE_TAKEOFF
 LANDED_LANDING = mav.MAV_LANDED_STATE_LANDING
 FORCE_DISARM_MAGIC = 21196
@@ -1069,6 +1071,9 @@ class MockAutopilot:
             self.target_xy = np.asarray(xy, dtype=float).copy()
             if alt is not None:
                 self.target_alt = alt
+        elif (self.flavour.offboard_takeoff and self.role() == "guided" and self.armed and self.on_ground()
+              and alt is not None and alt > self.alt_m + OFFBOARD_TAKEOFF_MIN_M):
+            self.begin_takeoff(alt)  # PX4: armed in OFFBOARD, a setpoint above: it takes off, stays OFFBOARD
         if self.lockstep_active:
             if stamp_ms == int(round(self.mission_t * 1000.0)):
                 self._lockstep_step()

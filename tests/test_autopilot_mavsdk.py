@@ -1,6 +1,7 @@
 """MAVSDK 4.x backend (PX4 only) against the real mock autopilot over UDP."""
 
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -19,7 +20,7 @@ pytest.importorskip("mavsdk")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from onboard.autopilot import AutopilotTimeout, UnsupportedAutopilot, open_autopilot  # noqa: E402
+from onboard.autopilot import AutopilotError, AutopilotTimeout, UnsupportedAutopilot, open_autopilot  # noqa: E402
 from onboard.autopilot.tlog_tap import split_frames  # noqa: E402
 from sim_bridge import MockAutopilot  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
@@ -137,6 +138,11 @@ def test_signed_link_through_the_tap_flies_a_signing_mock_and_a_wrong_key_is_ref
         buf = [bytes(f.get_msgbuf()) for f in frames]  # what crossed the wire, both ways: signed
         assert len(buf) > 20 and all(b[0] == 0xFD and b[2] & 0x01 for b in buf)
         assert {f.get_srcSystem() for f in frames} == {3, 255}
+    finally:
+        mock.stop()
+    port = free_udp_port()  # a mock of its own: no port handed back and forth under xdist
+    mock = MockAutopilot.from_mission(mission_for(port, extra=f'signing_key_file = "{good}"'), 3).start()
+    try:
         wrong = mission_for(port, extra=f'signing_key_file = "{bad}"')
         link = open_autopilot(wrong.vehicles[0], wrong)
         try:
@@ -194,6 +200,15 @@ def test_tlog_through_a_udp_tap_is_read_by_mavlogdump(rig, tmp_path):
         assert msg.get_type() != "BAD_DATA"
         n += 1
     assert n > 20
+
+
+def test_tap_port_in_use_is_one_clear_line(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        m = mission_for(taken.getsockname()[1])
+        with pytest.raises(AutopilotError, match="cannot open MAVLink connection.*in use") as ei:
+            open_autopilot(m.vehicles[0], m, tlog_path=str(tmp_path / "x.tlog"))
+    assert "\n" not in str(ei.value)
 
 
 def test_tlog_needs_a_udp_connection(tmp_path):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from onboard.autopilot import AutopilotTimeout, CommandFailed, open_autopilot
+from onboard.autopilot import AutopilotError, AutopilotTimeout, CommandFailed, open_autopilot
 from onboard.autopilot.flavours import AUTOPILOTS
 from sim_bridge import MockAutopilot
 from sprayswarm import linkmodel
@@ -113,6 +113,18 @@ def test_connect_timeout_is_one_clear_line():
         assert msg == f"vehicle 2: no heartbeat from sysid 2 component 1 on udpin:127.0.0.1:{port} within 0.6 s"
     finally:
         link.close()
+
+
+def test_port_in_use_is_one_clear_line():
+    """Another process already listens on the vehicle's port: AutopilotError naming it."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        m = mission_for(port)
+        with pytest.raises(AutopilotError) as ei:
+            open_autopilot(m.vehicles[0], m)
+    msg = str(ei.value)
+    assert "\n" not in msg and f"udpin:127.0.0.1:{port}" in msg and "in use" in msg, msg
 
 
 def test_px4_preflight_ends_in_offboard_at_altitude(rig):

@@ -18,7 +18,7 @@ from sim_bridge.flavours import px4_custom_mode  # noqa: E402
 from sprayswarm import linkmodel as lm  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
-from tests.helpers import free_udp_port  # noqa: E402
+from tests.helpers import free_udp_port, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 np.seterr(all="raise", under="ignore")
@@ -247,6 +247,30 @@ def test_px4_offboard_flight_and_offboard_loss(rig):
     assert 0.9 <= lost <= 2.2, lost  # 1 s timeout + up to 1 s heartbeat period
     assert m.mode == "LOITER"
     assert any("no offboard" in t for t in c.texts)
+
+
+def test_px4_takes_off_in_offboard_on_a_setpoint_above_ardupilot_waits_for_takeoff(rig):
+    """Armed on the ground in OFFBOARD, a PX4 climbs to the altitude of its position setpoint
+    and stays in OFFBOARD. ArduCopter armed in GUIDED does not move without NAV_TAKEOFF."""
+    m, c = rig("px4")
+    s = Streamer(c, local_sender([np.array(START)], 4.0, m.origin_xy))
+    try:
+        time.sleep(0.3)
+        assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED
+        assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+        assert wait_until(lambda: abs(m.alt_m - 4.0) < 1e-6 and m.airborne(), 5.0), m.alt_m
+        assert m.mode == "OFFBOARD"
+    finally:
+        s.stop()
+    a, ca = rig("ardupilot", prearm_delay_s=0.0)
+    assert ca.cmd(176, 1, 4).result == mav.MAV_RESULT_ACCEPTED  # GUIDED
+    assert ca.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    s = Streamer(ca, local_sender([np.array(START)], 4.0, a.origin_xy))
+    try:
+        time.sleep(1.0)
+        assert a.alt_m == 0.0 and a.on_ground()
+    finally:
+        s.stop()
 
 
 def test_ardupilot_prearm_guided_takeoff_servo_sprayer(rig):

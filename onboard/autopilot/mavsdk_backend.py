@@ -117,7 +117,11 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
                 raise UnsupportedAutopilot(
                     f"vehicle {self.vehicle_id}: backend 'mavsdk' {what} only over UDP (udpin:/udpout:), "
                     f"got {url!r}; use backend = 'pymavlink'") from None
-            self._tap = UdpTlogTap(url, tlog_path, signing_key=signing_key)
+            try:
+                self._tap = UdpTlogTap(url, tlog_path, signing_key=signing_key)
+            except OSError as e:  # a port in use, an unwritable tlog: one line, not a traceback
+                raise AutopilotError(f"vehicle {self.vehicle_id}: cannot open MAVLink connection {url!r} "
+                                     f"(tlog {tlog_path}): {e.strerror or e}") from None
         if setpoint_frame not in _POSITION_MSG:
             raise ValueError(f"run.setpoint_frame: expected one of {sorted(_POSITION_MSG)}, got {setpoint_frame!r}")
         self.url = url
@@ -426,14 +430,16 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
             if m is not None:
                 m.destroy()
 
-        if self._thread.is_alive():
-            try:
-                self._call(shutdown(), 5.0)
-            except Exception as e:
-                log.warning("vehicle %s: MAVSDK shutdown: %s", self.vehicle_id, e)
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(timeout=5.0)
-        if not self._loop.is_running():
-            self._loop.close()
-        if self._tap is not None:
-            self._tap.close()
+        try:
+            if self._thread.is_alive():
+                try:
+                    self._call(shutdown(), 5.0)
+                except Exception as e:
+                    log.warning("vehicle %s: MAVSDK shutdown: %s", self.vehicle_id, e)
+                self._loop.call_soon_threadsafe(self._loop.stop)
+                self._thread.join(timeout=5.0)
+            if not self._loop.is_running():
+                self._loop.close()
+        finally:
+            if self._tap is not None:  # its port is free again whatever MAVSDK did
+                self._tap.close()

@@ -188,9 +188,13 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         """Pre-arm refusals and other pre-flight events, in order."""
 
         device, baud = serial_device(url)
-        self._conn = mavutil.mavlink_connection(
-            device, baud=baud, source_system=gcs_sysid, source_component=gcs_compid, autoreconnect=True
-        )
+        try:
+            self._conn = mavutil.mavlink_connection(
+                device, baud=baud, source_system=gcs_sysid, source_component=gcs_compid, autoreconnect=True
+            )
+        except OSError as e:  # a port in use, a missing serial device: one line, not a traceback
+            raise AutopilotError(f"vehicle {self.vehicle_id}: cannot open MAVLink connection {url!r}: "
+                                 f"{e.strerror or e}") from None
         self._conn.robust_parsing = True
         self._conn.mav.robust_parsing = True
         if signing_key is not None:
