@@ -200,7 +200,8 @@ def _bridge(args) -> int:
     return 0
 
 
-def _tiles() -> list[wire.SensorBatch]:
+def _tiles() -> list[tuple[int, tuple[int, ...]]]:
+    """(tile, sensor ids) of the 2 × 2 tiles."""
     per = math.ceil(SENSORS / TILES)
     return [(c, tuple(range(c * per, min(SENSORS, (c + 1) * per)))) for c in range(TILES)]
 

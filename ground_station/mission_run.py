@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from onboard.autopilot import default_url
+from onboard.autopilot.tlog_tap import tap_supported
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.process import check_stop, deferred_interrupts
@@ -327,7 +328,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             for v in m.vehicles:
                 # the agent's own MAVLink log (MAVSDK through a UDP tap: over serial or TCP it
                 # has none, and the mock's log in tlogs/mock/ is all there is)
-                tap_ok = v.backend == "pymavlink" or default_url(v).startswith(("udpin:", "udpout:", "udp:"))
+                tap_ok = v.backend == "pymavlink" or tap_supported(default_url(v))
                 tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if tap_ok else []
                 arm = ["--arm"] if v.connection != "mock" else []
                 agents.append(sup.start(f"agent{v.id}", ["-m", "onboard", "--mission", m.name, "--router", endpoint,
@@ -402,7 +403,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     lockstep = m.run.clock == "lockstep"
     channel_of = scenario.sensor_channels(m)
     tiles = m.sensors.transport == "tiles"
-    pubs = {int(c): traffic.publisher(scope, scenario.channel_key(m, int(c)), lossless=m.run.clock == "lockstep")
+    pubs = {int(c): traffic.publisher(scope, scenario.channel_key(m, int(c)), lossless=lockstep)
             for c in np.unique(channel_of)}
     members = {c: np.flatnonzero(channel_of == c) for c in pubs}
     pos = scenario.start_positions(m)

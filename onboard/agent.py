@@ -407,15 +407,14 @@ class Agent:
         self.failsafe_active = key
         self.failsafe_kind = fs.kind
         log.warning("failsafe %s: %s → stop spraying, %s", fs.kind, fs.reason, fs.action, extra={"vehicle": self.vid})
-        done = {}
+        spray = "spray stopped"
         for step in (ap.stop_spray, ap.hold if fs.action == "hold" else ap.rtl):
             try:
                 step()
-                done[step.__name__] = True
             except Exception as e:  # noqa: BLE001 - keep trying the rest of the failsafe
-                done[step.__name__] = False
+                if step == ap.stop_spray:
+                    spray = "spray stop REFUSED"
                 log.error("failsafe step %s failed: %s", step.__name__, e)
-        spray = "spray stopped" if done["stop_spray"] else "spray stop REFUSED"
         try:
             event("critical", "failsafe", f"vehicle {self.vid}: {fs.kind}: {fs.reason}; {spray}, {fs.action}")
         except Exception:  # noqa: BLE001 - the link may be what failed

@@ -45,7 +45,7 @@ from sim_bridge.flavours import FLAVOURS, Z_MASK, Flavour  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
-from sprayswarm.signing import SIGNING_EPOCH_S, signing_timestamp_now  # noqa: E402,F401 - re-exported
+from sprayswarm.signing import SIGNING_EPOCH_S, enable_signing, signing_timestamp_now  # noqa: E402,F401 - re-exported
 
 log = logging.getLogger(__name__)
 
@@ -53,10 +53,10 @@ __all__ = ["MockAutopilot", "MockGroup", "Truth", "SIGNING_EPOCH_S", "signing_ti
 
 LANDED_ON_GROUND = mav.MAV_LANDED_STATE_ON_GROUND
 LANDED_IN_AIR = mav.MAV_LANDED_STATE_IN_AIR
-OFFBOARD_TAKEOFF_MIN_M = 0.3
-"""PX4 takes off in OFFBOARD when the setpoint is this much above the vehicle (m)."""
 LANDED_TAKEOFF = mav.MAV_LANDED_STATE_TAKEOFF
 LANDED_LANDING = mav.MAV_LANDED_STATE_LANDING
+OFFBOARD_TAKEOFF_MIN_M = 0.3
+"""PX4 takes off in OFFBOARD when the setpoint is this much above the vehicle (m)."""
 FORCE_DISARM_MAGIC = 21196
 
 SENSORS = (
@@ -253,12 +253,7 @@ class MockAutopilot:
         self.rx.robust_parsing = True
         self.signing_key = signing_key
         if signing_key is not None:
-            for m in (self.tx, self.rx):
-                m.signing.secret_key = signing_key
-                m.signing.link_id = 0
-                m.signing.timestamp = signing_timestamp_now()
-                m.signing.allow_unsigned_callback = None
-            self.tx.signing.sign_outgoing = True
+            enable_signing(signing_key, self.tx, self.rx)
         self._t0 = self._now()
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,

@@ -6,7 +6,8 @@ import string
 import time
 from pathlib import Path
 
-__all__ = ["SigningKeyError", "load_signing_key", "parse_signing_key", "SIGNING_EPOCH_S", "signing_timestamp_now"]
+__all__ = ["SigningKeyError", "load_signing_key", "parse_signing_key", "SIGNING_EPOCH_S", "signing_timestamp_now",
+           "enable_signing"]
 
 SIGNING_EPOCH_S = 1420070400
 """MAVLink 2 signing timestamps count 10 µs since 2015-01-01 UTC."""
@@ -39,3 +40,15 @@ def load_signing_key(path: str | Path) -> bytes:
     except OSError as e:
         raise SigningKeyError(f"{p}: cannot read signing key: {e.strerror or e}") from None
     return parse_signing_key(data, str(p))
+
+
+def enable_signing(key: bytes, signer, *verifiers) -> None:
+    """MAVLink 2 signing on pymavlink ``MAVLink`` objects: ``signer`` signs what it packs, and
+    it and every one of ``verifiers`` accept only frames signed with ``key`` (link id 0,
+    timestamps from now)."""
+    for m in (signer, *verifiers):
+        m.signing.secret_key = key
+        m.signing.link_id = 0
+        m.signing.timestamp = signing_timestamp_now()
+        m.signing.allow_unsigned_callback = None
+    signer.signing.sign_outgoing = True

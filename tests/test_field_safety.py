@@ -111,6 +111,19 @@ def _wait_flying(out: Path, p: subprocess.Popen, timeout_s: float = 120) -> None
     raise AssertionError("mission never started")
 
 
+def _vehicle_2_external(tmp_path: Path, duration_s: float) -> tuple[Path, int]:
+    """A real-time paper mission whose vehicle 2 is an autopilot `run` does not start (the test
+    starts it, on the returned port): the config file and the port."""
+    port = with_free_ports(load_mission(CONFIG)).vehicles[1].port
+    cfg = tmp_path / "field.toml"
+    cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = {duration_s}\n'
+                   + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {v.start_east_m}\n"
+                             f"start_north_m = {v.start_north_m}\n"
+                             + (f'connection = "udpin:127.0.0.1:{port}"\n' if v.id == 2 else "")
+                             for v in load_mission(CONFIG).vehicles))
+    return cfg, port
+
+
 def _router(out: Path) -> str:
     return load_mission(out / "mission.toml").run.router_listen[0]
 
@@ -176,13 +189,7 @@ def test_real_autopilot_needs_arm_and_is_flown_from_its_telemetry(tmp_path):
     """Vehicle 2 points at an autopilot that `run` does not start (here a mock started by the
     test, standing in for a SITL): without --arm the run refuses with one line; with --arm it
     starts no mock for it and the plume takes its position from its telemetry."""
-    port = with_free_ports(load_mission(CONFIG)).vehicles[1].port
-    cfg = tmp_path / "field.toml"
-    cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = 3.0\n'
-                   + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {v.start_east_m}\n"
-                             f"start_north_m = {v.start_north_m}\n"
-                             + (f'connection = "udpin:127.0.0.1:{port}"\n' if v.id == 2 else "")
-                             for v in load_mission(CONFIG).vehicles))
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
     r = subprocess.run([sys.executable, "-m", "ground_station", "run", str(cfg), "--out", str(tmp_path / "x"),
                         "--auto-ports", "--quiet"], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r.returncode == 2 and "pass --arm" in r.stderr and len(r.stderr.strip().splitlines()) == 1
@@ -202,13 +209,7 @@ def test_refused_spray_command_mid_mission_stops_and_returns_to_launch(tmp_path)
     """The autopilot of vehicle 2 (a mock the test owns) starts refusing every spray command
     mid-mission. Its agent does not crash: it goes to the spray_refused failsafe (tries to
     stop the pump, says it could not, returns to launch) and the swarm flies on to the end."""
-    port = with_free_ports(load_mission(CONFIG)).vehicles[1].port
-    cfg = tmp_path / "field.toml"
-    cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = 4.0\n'
-                   + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {v.start_east_m}\n"
-                             f"start_north_m = {v.start_north_m}\n"
-                             + (f'connection = "udpin:127.0.0.1:{port}"\n' if v.id == 2 else "")
-                             for v in load_mission(CONFIG).vehicles))
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=4.0)
     m = with_free_ports(load_mission(cfg))
     as_mock = load_mission(CONFIG, ["run.clock=realtime"])
     with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:

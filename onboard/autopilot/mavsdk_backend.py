@@ -108,15 +108,13 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         self._tap = None
         if tlog_path is not None or signing_key is not None:
             # MAVSDK's Python binding writes no tlog and cannot sign: a UDP tap in front of it does
-            from .tlog_tap import UdpTlogTap, parse_udp_url
+            from .tlog_tap import UdpTlogTap, tap_supported
 
-            what = "signs MAVLink 2" if signing_key is not None else "writes a tlog"
-            try:
-                parse_udp_url(url)
-            except ValueError:
+            if not tap_supported(url):
+                what = "signs MAVLink 2" if signing_key is not None else "writes a tlog"
                 raise UnsupportedAutopilot(
                     f"vehicle {self.vehicle_id}: backend 'mavsdk' {what} only over UDP (udpin:/udpout:), "
-                    f"got {url!r}; use backend = 'pymavlink'") from None
+                    f"got {url!r}; use backend = 'pymavlink'")
             try:
                 self._tap = UdpTlogTap(url, tlog_path, signing_key=signing_key)
             except OSError as e:  # a port in use, an unwritable tlog: one line, not a traceback

@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["UdpTlogTap", "split_frames", "parse_udp_url"]
+__all__ = ["UdpTlogTap", "split_frames", "parse_udp_url", "tap_supported"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,15 @@ def parse_udp_url(url: str) -> tuple[str, str, int]:
     if not sep or scheme not in ("udpin", "udpout") or not host or not port.isdigit():
         raise ValueError(f"tlog tap: expected udpin:HOST:PORT or udpout:HOST:PORT, got {url!r}")
     return scheme, host, int(port)
+
+
+def tap_supported(url: str) -> bool:
+    """Whether a tap can sit on this connection string (UDP only)."""
+    try:
+        parse_udp_url(url)
+    except ValueError:
+        return False
+    return True
 
 
 class UdpTlogTap:
@@ -188,7 +197,7 @@ class _Signer:
     def __init__(self, key: bytes):
         from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-        from sprayswarm.signing import signing_timestamp_now
+        from sprayswarm.signing import enable_signing
 
         if len(key) != 32:
             raise ValueError(f"signing_key: expected 32 bytes, got {len(key)}")
@@ -197,12 +206,7 @@ class _Signer:
         self._plain = dialect.MAVLink(None)  # reads the library's unsigned frames
         for m in (self._rx, self._plain, self._tx):
             m.robust_parsing = True
-        for m in (self._rx, self._tx):
-            m.signing.secret_key = key
-            m.signing.link_id = 0
-            m.signing.timestamp = signing_timestamp_now()
-            m.signing.allow_unsigned_callback = None
-        self._tx.signing.sign_outgoing = True
+        enable_signing(key, self._tx, self._rx)
         self.unsignable = 0
         """Library frames of a message this dialect does not know: relayed unsigned."""
 
