@@ -194,11 +194,18 @@ def rows(quick: bool = False) -> list[dict]:
     work) for 4/16/64 UAVs, lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
     or 2 × 2 tiles; 64 UAVs also with a limited communication range), then real-time latency
     at 16 (``quick``: 4 UAVs, 1 s)."""
+    from .budget import budget_row
     from .floor import floor_latency_row, floor_row
 
+    def budget(n: int, floor: dict, duration_s: float = 5.0) -> dict:
+        return budget_row(n, SPEED_TARGET_X.get(n), floor, _mission_for(n, [f"run.duration_s={duration_s}"]))
+
     if quick:
-        return [floor_row(4, 30), lockstep_row(LockstepCase(4, 1.0)), floor_latency_row(4, 10), latency_row(4, 1.0)]
-    out = [floor_row(4, 300), floor_row(16, 100), floor_row(64, 40),
+        floor4 = floor_row(4, 30)
+        return [floor4, budget(4, floor4, 1.0), lockstep_row(LockstepCase(4, 1.0)), floor_latency_row(4, 10),
+                latency_row(4, 1.0)]
+    floors = {n: floor_row(n, ticks) for n, ticks in ((4, 300), (16, 100), (64, 40))}
+    out = [*floors.values(), *(budget(n, f) for n, f in floors.items()),
            lockstep_row(LockstepCase(4, 5.0, repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),

@@ -37,7 +37,7 @@ import time
 from sprayswarm import wire
 from sprayswarm.zenoh_conf import client_config, free_tcp_port, open_session, router_config
 
-from .common import REPO, failed_row, load_avg, median, percentile
+from .common import REPO, failed_row, load_avg, median, percentile, proc_cpu_s
 
 __all__ = ["floor_row", "floor_latency_row"]
 
@@ -206,9 +206,16 @@ def _tiles() -> list[tuple[int, tuple[int, ...]]]:
     return [(c, tuple(range(c * per, min(SENSORS, (c + 1) * per)))) for c in range(TILES)]
 
 
-def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], list[float]]:
+def _cpu_now(procs: list[subprocess.Popen]) -> float | None:
+    """CPU seconds used so far by this process and ``procs`` (None if any is unreadable)."""
+    parts = [proc_cpu_s(p.pid) for p in procs]
+    return None if None in parts else time.process_time() + sum(parts)
+
+
+def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], list[float], float | None]:
     """One floor run: (tick completion stamps, lockstep) or (sensor-to-status latencies in
-    ms, real time). Children are killed on the way out, whatever happened."""
+    ms, real time), and the CPU seconds every floor process used between the first and the
+    last tick stamp. Children are killed on the way out, whatever happened."""
     port = free_tcp_port()
     router = f"tcp/127.0.0.1:{port}"
     procs: list[subprocess.Popen] = []
@@ -216,6 +223,7 @@ def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], lis
     sent: dict[int, float] = {}
     lat_ms: list[float] = []
     lock = threading.Lock()
+    cpu: list[float | None] = []
 
     def on_status(sample):
         st = wire.decode(sample.payload.to_bytes(), expected=wire.UavStatus)
@@ -261,6 +269,8 @@ def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], lis
                 if not realtime:
                     w.wait("truth", k + 1, n_uav)
                 stamps.append(time.monotonic())
+                if k in (0, ticks - 1):
+                    cpu.append(_cpu_now(procs))
             if realtime:
                 time.sleep(0.5)  # the last statuses
         for p in procs:
@@ -271,7 +281,8 @@ def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], lis
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    return stamps, lat_ms
+    used = None if len(cpu) != 2 or None in cpu else cpu[1] - cpu[0]
+    return stamps, lat_ms, used
 
 
 def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
@@ -280,12 +291,15 @@ def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
     base = {"table": "lockstep speed (simulated s per wall s, ticks only)", "benchmark": name, "n_uav": n_uav,
             "sim_s": ticks * PERIOD_S}
     try:
-        stamps, _ = _run_floor(n_uav, ticks, realtime=False)
+        stamps, _, cpu_s = _run_floor(n_uav, ticks, realtime=False)
     except Exception as e:  # noqa: BLE001 - reported as a failed row
         return failed_row(name, e, **{k: v for k, v in base.items() if k != "benchmark"})
     gaps = [b - a for a, b in zip(stamps, stamps[1:])]
-    return {**base, "runs": 1, "ticks": ticks, "x_real_time": (ticks - 1) * PERIOD_S / (stamps[-1] - stamps[0]),
-            "tick_median_ms": median(gaps) * 1e3, "load_avg": load_avg(),
+    span = stamps[-1] - stamps[0]
+    return {**base, "runs": 1, "ticks": ticks, "x_real_time": (ticks - 1) * PERIOD_S / span,
+            "tick_median_ms": median(gaps) * 1e3,
+            "cpu_ms_per_tick": None if cpu_s is None else cpu_s / (ticks - 1) * 1e3,
+            "cores_used": None if cpu_s is None else cpu_s / span, "load_avg": load_avg(),
             "target": "(the ceiling: no work)", "met": None}
 
 
@@ -296,7 +310,7 @@ def floor_latency_row(n_uav: int = 16, ticks: int = 100) -> dict:
     base = {"table": "real-time sensor-to-setpoint latency", "benchmark": name, "n_uav": n_uav,
             "sim_s": ticks * PERIOD_S}
     try:
-        _, lat = _run_floor(n_uav, ticks, realtime=True)
+        _, lat, _ = _run_floor(n_uav, ticks, realtime=True)
         if not lat:
             raise RuntimeError("no status matched a published tick")
     except Exception as e:  # noqa: BLE001 - reported as a failed row

@@ -1,0 +1,82 @@
+"""The CPU budget of one lockstep tick: what a speed target leaves for the work.
+
+A speed of X× real time gives one tick ``period_s / X`` of wall time, and so at most
+``nproc · period_s / X`` CPU seconds on this machine. Two measured costs come out of it:
+
+* **transport**: the CPU per tick of every process of the transport floor
+  (:mod:`benchmarks.floor`: the same processes and wire messages, no work), over its tick loop;
+* **work**: the thread CPU per tick of the one-process simulation (``simulate``) of the same
+  mission, median over its ticks. It is the plume step, the sensing, the controller of the
+  whole swarm, the link model and the vehicle model: the work a distributed run shares out
+  among its processes, counted once, with no transport, no MAVLink and no logging. The
+  distributed run does at least this work (each agent redoes its own part of the controller
+  on what it received).
+
+Of the work, the **plume step** cannot overlap anything in lockstep: it needs every vehicle's
+spray of the tick, and every agent waits for the readings it produces. So a tick also takes
+at least the floor's tick plus the plume step (the critical path).
+
+``bound_x_cpu = nproc · period / (transport + work)`` and ``bound_x_path = period / (floor
+tick + plume)`` are upper bounds on the speed: they assume both cores always busy and nothing
+else on the path. A target above either is out of reach of this process layout here.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .common import _nproc, failed_row, median
+
+__all__ = ["budget_row", "work_ms"]
+
+TABLE = "CPU budget of a lockstep tick (what the speed targets leave for the work)"
+
+
+def work_ms(mission) -> tuple[float, float]:
+    """(median thread-CPU ms per tick of ``simulate(mission)``, median ms of its plume step).
+
+    The plume step is timed by replaying the run's own sinks (positions and actual spray
+    rates, tick by tick) on a fresh plume with the same seed, so it is the same computation."""
+    from ground_station.simulate import PlumeTracker, simulate
+
+    stamps: list[float] = []
+    res = simulate(mission, observers=[lambda rec: stamps.append(time.thread_time())],
+                   rng=np.random.default_rng(mission.run.seed))
+    tick_ms = median([b - a for a, b in zip(stamps, stamps[1:])]) * 1e3
+    tracker = PlumeTracker(mission, np.random.default_rng(mission.run.seed))
+    ends = [r.pos for r in res.ticks[1:]] + [res.final_pos]
+    plume: list[float] = []
+    for rec, end_xy in zip(res.ticks, ends):
+        tracker.read_sensors()
+        t0 = time.thread_time()
+        tracker.advance(end_xy, rec.spray_rate)
+        plume.append(time.thread_time() - t0)
+    return tick_ms, median(plume) * 1e3
+
+
+def budget_row(n_uav: int, target_x: float | None, floor: dict, mission) -> dict:
+    """The budget of ``n_uav`` UAVs at ``target_x`` from a :func:`benchmarks.floor.floor_row`
+    result and the mission the distributed rows run."""
+    name = f"CPU budget, {n_uav} UAVs"
+    base = {"table": TABLE, "benchmark": name, "n_uav": n_uav}
+    transport = floor.get("cpu_ms_per_tick")
+    if transport is None or floor.get("status"):
+        return failed_row(name, f"no floor CPU measurement ({floor.get('status', 'CPU not readable')})", **base)
+    try:
+        work, plume = work_ms(mission)
+    except Exception as e:  # noqa: BLE001 - reported as a failed row
+        return failed_row(name, e, **base)
+    period_ms = mission.control.period_s * 1e3
+    cores = _nproc()
+    row = {**base, "cores": cores, "transport_cpu_ms": transport, "work_cpu_ms": work, "plume_ms": plume,
+           "floor_tick_ms": floor["tick_median_ms"],
+           "bound_x_cpu": cores * period_ms / (transport + work),
+           "bound_x_path": period_ms / (floor["tick_median_ms"] + plume)}
+    if target_x is not None:
+        budget = cores * period_ms / target_x
+        row.update(cpu_budget_ms=budget, cpu_left_ms=budget - transport - work,
+                   target=f"{target_x:g}x within both bounds",
+                   met=bool(min(row["bound_x_cpu"], row["bound_x_path"]) >= target_x))
+    return row
