@@ -29,31 +29,38 @@ import numpy as np
 
 from .common import _nproc, failed_row, median
 
-__all__ = ["budget_row", "work_ms"]
+__all__ = ["budget_row", "work_ms", "replay_plume"]
 
 TABLE = "CPU budget of a lockstep tick (what the speed targets leave for the work)"
 
 
-def work_ms(mission) -> tuple[float, float]:
-    """(median thread-CPU ms per tick of ``simulate(mission)``, median ms of its plume step).
+def replay_plume(mission, result):
+    """Replay ``result``'s sinks (each tick's end positions and actual spray rates) on a fresh
+    plume of ``mission`` with the same seed: the same computation as the run's plume steps.
+    Returns (the plume tracker at the end, the thread-CPU seconds of each step)."""
+    from ground_station.simulate import PlumeTracker
 
-    The plume step is timed by replaying the run's own sinks (positions and actual spray
-    rates, tick by tick) on a fresh plume with the same seed, so it is the same computation."""
-    from ground_station.simulate import PlumeTracker, simulate
+    tracker = PlumeTracker(mission, np.random.default_rng(mission.run.seed))
+    ends = [r.pos for r in result.ticks[1:]] + [result.final_pos]
+    steps: list[float] = []
+    for rec, end_xy in zip(result.ticks, ends):
+        tracker.read_sensors()
+        t0 = time.thread_time()
+        tracker.advance(end_xy, rec.spray_rate)
+        steps.append(time.thread_time() - t0)
+    return tracker, steps
+
+
+def work_ms(mission) -> tuple[float, float]:
+    """(median thread-CPU ms per tick of ``simulate(mission)``, median ms of its plume step,
+    timed by :func:`replay_plume`)."""
+    from ground_station.simulate import simulate
 
     stamps: list[float] = []
     res = simulate(mission, observers=[lambda rec: stamps.append(time.thread_time())],
                    rng=np.random.default_rng(mission.run.seed))
     tick_ms = median([b - a for a, b in zip(stamps, stamps[1:])]) * 1e3
-    tracker = PlumeTracker(mission, np.random.default_rng(mission.run.seed))
-    ends = [r.pos for r in res.ticks[1:]] + [res.final_pos]
-    plume: list[float] = []
-    for rec, end_xy in zip(res.ticks, ends):
-        tracker.read_sensors()
-        t0 = time.thread_time()
-        tracker.advance(end_xy, rec.spray_rate)
-        plume.append(time.thread_time() - t0)
-    return tick_ms, median(plume) * 1e3
+    return tick_ms, median(replay_plume(mission, res)[1]) * 1e3
 
 
 def budget_row(n_uav: int, target_x: float | None, floor: dict, mission) -> dict:

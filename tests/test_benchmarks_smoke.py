@@ -56,6 +56,8 @@ def test_quick_run_prints_every_part():
     assert "lockstep speed, 4 UAVs" in out and "sensor-to-setpoint latency, realtime, 4 UAVs" in out
     floor = next(ln for ln in out.splitlines() if ln.startswith("transport floor (no work), 4 UAVs"))
     assert "FAILED" not in floor, floor
+    budget = next(ln for ln in out.splitlines() if ln.startswith("CPU budget, 4 UAVs"))
+    assert "FAILED" not in budget and "20x within both bounds" in budget, budget
     assert "Traceback" not in out
 
 
@@ -67,9 +69,29 @@ def test_transport_floor_runs_every_tick_over_real_processes():
     r = floor_row(4, 20)
     assert "status" not in r, r
     assert r["ticks"] == 20 and r["x_real_time"] > 0 and r["tick_median_ms"] > 0
+    # the floor's CPU was counted over its processes: some was used, and no more than the
+    # machine's cores could give in the wall time (plus the /proc clock-tick granularity)
+    wall_s = (r["ticks"] - 1) * 0.1 / r["x_real_time"]
+    slack = 7 * 0.01 / wall_s  # seven processes, each read to 1/100 s at each end
+    assert 0 < r["cpu_ms_per_tick"] and r["cores_used"] <= len(os.sched_getaffinity(0)) + slack, r
     r = floor_latency_row(3, 10)
     assert "status" not in r, r
     assert r["samples"] == 30 and 0 < r["latency_median_ms"] <= r["latency_p99_ms"]
+
+
+def test_budget_plume_replay_is_the_runs_own_plume():
+    """The budget times the plume step by replaying a run's sinks; the replay is that run's
+    computation: it ends on the same field, bit for bit."""
+    from benchmarks import budget
+    from ground_station.simulate import simulate
+
+    m = load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=0.5"])
+    res = simulate(m, rng=np.random.default_rng(m.run.seed))
+    tracker, steps = budget.replay_plume(m, res)
+    assert len(steps) == len(res.ticks) == 5 and min(steps) >= 0
+    np.testing.assert_array_equal(tracker.plume.rho, res.final_rho)
+    tick_ms, plume_ms = budget.work_ms(m)
+    assert tick_ms > 0 and plume_ms > 0
 
 
 def test_markdown_and_only():
