@@ -326,8 +326,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                          "--vehicles", ",".join(map(str, mock_ids))])
             agents = []
             for v in m.vehicles:
-                # the agent's own MAVLink log (MAVSDK through a UDP tap: over serial or TCP it
-                # has none, and the mock's log in tlogs/mock/ is all there is)
+                # the agent's own MAVLink log (MAVSDK writes it through a tap on UDP, TCP or
+                # serial; a connection string no tap can sit on gets none)
                 tap_ok = v.backend == "pymavlink" or tap_supported(default_url(v))
                 tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if tap_ok else []
                 arm = ["--arm"] if v.connection != "mock" else []

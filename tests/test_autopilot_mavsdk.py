@@ -32,7 +32,7 @@ pytestmark = pytest.mark.timeout(60)
 ALT = 4.0
 
 
-def mission_for(port, flavour="px4", frame="global_int", extra=""):
+def mission_for(port, flavour="px4", frame="global_int", extra="", backend="mavsdk"):
     return load_mission_text(
         f"""
 [domain]
@@ -46,7 +46,7 @@ id = 3
 start_east_m = 0.3
 start_north_m = 0.4
 flavour = "{flavour}"
-backend = "mavsdk"
+backend = "{backend}"
 mavlink_port = {port}
 {extra}
 """
@@ -211,9 +211,11 @@ def test_tap_port_in_use_is_one_clear_line(tmp_path):
     assert "\n" not in str(ei.value)
 
 
-def test_tlog_needs_a_udp_connection(tmp_path):
-    m = mission_for(free_udp_port(), extra='connection = "tcp:127.0.0.1:5760"')
-    with pytest.raises(UnsupportedAutopilot, match="tlog only over UDP"):
+def test_tlog_needs_a_connection_a_tap_can_sit_on(tmp_path):
+    """UDP, TCP and serial take a tap (tests/test_tlog_tap_streams.py); a broadcast or other
+    connection string does not, and the error says what does."""
+    m = mission_for(free_udp_port(), extra='connection = "udpbcast:255.255.255.255:14550"')
+    with pytest.raises(UnsupportedAutopilot, match="writes a tlog through a tap on udpin:/udpout:/tcp:/tcpin"):
         open_autopilot(m.vehicles[0], m, tlog_path=str(tmp_path / "x.tlog"))
 
 

@@ -246,9 +246,9 @@ def test_run_with_security_bundle_agrees_with_sim(tmp_path):
 @pytest.mark.parametrize("url, device, baud", [
     ("/dev/ttyUSB0:57600", "/dev/ttyUSB0", 57600), ("/dev/ttyACM0", "/dev/ttyACM0", 57600),
     ("COM3,115200", "COM3", 115200), ("tcp:127.0.0.1:5760", "tcp:127.0.0.1:5760", 115200),
-    ("udpin:0.0.0.0:14541", "udpin:0.0.0.0:14541", 115200)])
+    ("udpin:0.0.0.0:14541", "udpin:0.0.0.0:14541", 115200), ("serial:///dev/ttyS0:921600", "/dev/ttyS0", 921600)])
 def test_serial_connection_strings_are_not_mistaken_for_udp(url, device, baud):
-    from onboard.autopilot.pymavlink_backend import serial_device
+    from onboard.autopilot.tlog_tap import serial_device
 
     assert serial_device(url) == (device, baud)
 

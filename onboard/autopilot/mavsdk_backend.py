@@ -45,6 +45,7 @@ from .base import (
     UnsupportedAutopilot,
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour
+from .tlog_tap import serial_device
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +71,9 @@ def mavsdk_url(url: str) -> str:
             rest = url[len(scheme) + 1 :]
             scheme = {"tcp": "tcpout", "udp": "udpin"}.get(scheme, scheme)
             return f"{scheme}://{rest}"
-    if url.startswith("/dev/"):
-        return f"serial://{url}"
+    device, baud = serial_device(url)
+    if device != url or url.startswith("/dev/"):
+        return f"serial://{device}:{baud}"
     raise ValueError(f"connection: cannot map {url!r} to a MAVSDK URL (expected udpin:/udpout:/tcp:HOST:PORT or /dev/...)")
 
 
@@ -107,16 +109,16 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
             )
         self._tap = None
         if tlog_path is not None or signing_key is not None:
-            # MAVSDK's Python binding writes no tlog and cannot sign: a UDP tap in front of it does
-            from .tlog_tap import UdpTlogTap, tap_supported
+            # MAVSDK's Python binding writes no tlog and cannot sign: a tap in front of it does
+            from .tlog_tap import TlogTap, tap_supported
 
             if not tap_supported(url):
                 what = "signs MAVLink 2" if signing_key is not None else "writes a tlog"
                 raise UnsupportedAutopilot(
-                    f"vehicle {self.vehicle_id}: backend 'mavsdk' {what} only over UDP (udpin:/udpout:), "
-                    f"got {url!r}; use backend = 'pymavlink'")
+                    f"vehicle {self.vehicle_id}: backend 'mavsdk' {what} through a tap on udpin:/udpout:/tcp:/"
+                    f"tcpin:HOST:PORT or /dev/DEVICE[:BAUD], got {url!r}")
             try:
-                self._tap = UdpTlogTap(url, tlog_path, signing_key=signing_key)
+                self._tap = TlogTap(url, tlog_path, signing_key=signing_key)
             except OSError as e:  # a port in use, an unwritable tlog: one line, not a traceback
                 raise AutopilotError(f"vehicle {self.vehicle_id}: cannot open MAVLink connection {url!r} "
                                      f"(tlog {tlog_path}): {e.strerror or e}") from None

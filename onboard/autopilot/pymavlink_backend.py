@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import re
 import os
 import struct
 import threading
@@ -46,6 +45,7 @@ from .base import (  # noqa: E402
     TelemetryTracker,
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour  # noqa: E402
+from .tlog_tap import serial_device  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -62,18 +62,6 @@ _ACK_IN_PROGRESS = 5
 _POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
 
 
-
-_SERIAL = re.compile(r"^(?P<dev>(/dev/\S+?|COM\d+))(?:[:,](?P<baud>\d+))?$")
-
-
-def serial_device(url: str) -> tuple[str, int]:
-    """``/dev/ttyUSB0:57600`` (or ``,57600``, or ``COM3:115200``) → (device, baud). pymavlink
-    would read ``DEVICE:BAUD`` as a UDP address, so serial URLs are split here. Other URLs pass
-    through with the default baud."""
-    m = _SERIAL.match(url)
-    if m is None:
-        return url, 115200
-    return m.group("dev"), int(m.group("baud") or 57600)
 
 class _Periodic:
     """Calls ``fn`` every ``period_s`` in a daemon thread until :meth:`stop`."""

@@ -1,44 +1,69 @@
-"""A UDP tap that writes a tlog for a MAVLink library that writes none (MAVSDK).
+"""A tap that writes a tlog, and signs, for a MAVLink library that does neither (MAVSDK).
 
-The tap sits between the autopilot and the library and relays every datagram unchanged,
-both ways. It writes each MAVLink frame it relays to a tlog in pymavlink's format (an 8-byte
-big-endian timestamp in µs since the epoch, then the frame's bytes), so ``mavlogdump.py``
-and MAVProxy read it. A datagram may carry several frames: each gets its own record.
+The tap sits between the autopilot and the library and relays every MAVLink frame, both
+ways. It writes each frame it relays to a tlog in pymavlink's format (an 8-byte big-endian
+timestamp in µs since the epoch, then the frame's bytes), so ``mavlogdump.py`` and MAVProxy
+read it. A datagram may carry several frames: each gets its own record.
 
-The autopilot side follows the connection string:
+The autopilot side follows the connection string (:func:`parse_link_url`):
 
 * ``udpin:HOST:PORT``: the tap listens there (the autopilot sends to it) and answers the
   address it last heard from;
-* ``udpout:HOST:PORT``: the tap sends to that address from a port of its own.
+* ``udpout:HOST:PORT``: the tap sends to that address from a port of its own;
+* ``tcp:HOST:PORT`` (or ``tcpout:``): the tap connects to the autopilot's TCP port (SITL's
+  5760, a telemetry radio's TCP bridge) and connects again if the connection drops;
+* ``tcpin:HOST:PORT``: the tap listens and takes the autopilot's connection;
+* ``/dev/ttyX[:BAUD]`` (or ``,BAUD``; ``COM3:BAUD``; MAVSDK's ``serial:///dev/ttyX:BAUD``):
+  the tap opens the serial port (pyserial), as on a companion computer wired to the flight
+  controller's TELEM port.
 
-The library side is a loopback port of the tap's own; the library connects to it with
-``udpout://127.0.0.1:PORT`` (:attr:`UdpTlogTap.library_url`) and is learned from its first
+A byte stream (TCP, serial) is cut back into whole frames before they are relayed or
+logged (:class:`FrameStream`); bytes that are no frame are skipped.
+
+The library side is always a loopback UDP port of the tap's own; the library connects to it
+with ``udpout://127.0.0.1:PORT`` (:attr:`TlogTap.library_url`) and is learned from its first
 datagram (MAVSDK's heartbeat).
 
 With a ``signing_key`` the tap also does MAVLink 2 signing for the library (the MAVSDK
 Python binding has no signing API): every frame to the autopilot is signed (same system,
 component and sequence number, a new signature), and a frame from the autopilot without a
-valid signature is dropped and counted (:attr:`UdpTlogTap.rejected`), never relayed. The
+valid signature is dropped and counted (:attr:`TlogTap.rejected`), never relayed. The
 tlog holds what crossed the wire: signed frames.
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import selectors
 import socket
 import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["UdpTlogTap", "split_frames", "parse_udp_url", "tap_supported"]
+__all__ = ["TlogTap", "FrameStream", "LinkUrl", "split_frames", "parse_link_url", "serial_device", "tap_supported"]
 
 log = logging.getLogger(__name__)
 
 _V2, _V1 = 0xFD, 0xFE
 _SIGNED = 0x01
+_RECONNECT_S = 1.0
+"""How often a dropped TCP connection to the autopilot is tried again (s)."""
+
+
+def _frame_size(data, i: int) -> int | None:
+    """The size of the frame starting at ``data[i]``, 0 if no frame starts there, or None if
+    its header is not all there yet."""
+    b = data[i]
+    n = len(data) - i
+    if b == _V2:
+        return 10 + data[i + 1] + 2 + (13 if data[i + 2] & _SIGNED else 0) if n >= 10 else None
+    if b == _V1:
+        return 6 + data[i + 1] + 2 if n >= 6 else None
+    return 0
 
 
 def split_frames(data: bytes) -> Iterator[bytes]:
@@ -46,66 +71,234 @@ def split_frames(data: bytes) -> Iterator[bytes]:
     truncated frame at the end are skipped (a tlog holds whole frames only)."""
     i, n = 0, len(data)
     while i < n:
-        b = data[i]
-        if b == _V2 and i + 10 <= n:
-            size = 10 + data[i + 1] + 2 + (13 if data[i + 2] & _SIGNED else 0)
-        elif b == _V1 and i + 6 <= n:
-            size = 6 + data[i + 1] + 2
-        else:
+        size = _frame_size(data, i)
+        if size == 0:
             i += 1
             continue
-        if i + size > n:
+        if size is None or i + size > n:
             return
         yield data[i:i + size]
         i += size
 
 
-def parse_udp_url(url: str) -> tuple[str, str, int]:
-    """``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` (``://`` also accepted; ``udp:`` is
-    ``udpin``) -> (mode, host, port); ValueError for anything else."""
+class FrameStream:
+    """Whole MAVLink frames out of a byte stream that arrives in arbitrary pieces.
+
+    :meth:`feed` returns the frames completed by the new bytes and keeps an unfinished one
+    for the next call. Bytes outside a frame are skipped and counted (:attr:`skipped`)."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.skipped = 0
+
+    def feed(self, data: bytes) -> list[bytes]:
+        buf = self._buf
+        buf += data
+        out, i = [], 0
+        while i < len(buf):
+            size = _frame_size(buf, i)
+            if size == 0:
+                self.skipped += 1
+                i += 1
+                continue
+            if size is None or i + size > len(buf):
+                break
+            out.append(bytes(buf[i:i + size]))
+            i += size
+        del buf[:i]
+        return out
+
+
+_SERIAL = re.compile(r"^(?:serial:(?://)?)?(?P<dev>(/dev/\S+?|COM\d+))(?:[:,](?P<baud>\d+))?$")
+
+
+def serial_device(url: str) -> tuple[str, int]:
+    """``/dev/ttyUSB0:57600`` (or ``,57600``, ``COM3:115200``, ``serial:///dev/ttyS0:921600``)
+    → (device, baud), 57600 when no baud is given. pymavlink would read ``DEVICE:BAUD`` as a
+    UDP address, so serial URLs are split here. Other URLs pass through with baud 115200."""
+    m = _SERIAL.match(url)
+    if m is None:
+        return url, 115200
+    return m.group("dev"), int(m.group("baud") or 57600)
+
+
+@dataclass(frozen=True)
+class LinkUrl:
+    """The autopilot side of a tap: ``kind`` is udpin, udpout, tcp, tcpin or serial; ``host``
+    and ``port``, or for serial the ``device`` and ``baud``."""
+
+    kind: str
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 0
+
+
+def parse_link_url(url: str) -> LinkUrl:
+    """A pymavlink- or MAVSDK-style connection string → :class:`LinkUrl`; ValueError (one
+    line, naming what is accepted) for anything else."""
+    if _SERIAL.match(url):
+        device, baud = serial_device(url)
+        return LinkUrl("serial", device=device, baud=baud)
     scheme, sep, rest = url.replace("://", ":", 1).partition(":")
     host, _, port = rest.rpartition(":")
-    scheme = {"udp": "udpin"}.get(scheme, scheme)
-    if not sep or scheme not in ("udpin", "udpout") or not host or not port.isdigit():
-        raise ValueError(f"tlog tap: expected udpin:HOST:PORT or udpout:HOST:PORT, got {url!r}")
-    return scheme, host, int(port)
+    scheme = {"udp": "udpin", "tcpout": "tcp"}.get(scheme, scheme)
+    if not sep or scheme not in ("udpin", "udpout", "tcp", "tcpin") or not host or not port.isdigit():
+        raise ValueError(f"tlog tap: expected udpin:/udpout:/tcp:/tcpin:HOST:PORT or /dev/DEVICE[:BAUD], got {url!r}")
+    return LinkUrl(scheme, host=host, port=int(port))
 
 
 def tap_supported(url: str) -> bool:
-    """Whether a tap can sit on this connection string (UDP only)."""
+    """Whether a tap can sit on this connection string (UDP, TCP or serial)."""
     try:
-        parse_udp_url(url)
+        parse_link_url(url)
     except ValueError:
         return False
     return True
 
 
-class UdpTlogTap:
-    """Relay between the autopilot (``url``) and a library on loopback, writing a tlog.
+class _Autopilot:
+    """The tap's autopilot side: a UDP socket, a TCP connection or a serial port.
 
-    ``wall_clock`` gives the tlog timestamps (s since the epoch; injectable for tests)."""
+    ``read`` returns the whole frames that arrived (streams are reassembled); ``write``
+    sends bytes, or drops them while there is nothing to send to (no peer yet, a TCP
+    connection being made again)."""
+
+    def __init__(self, link: LinkUrl):
+        self.link = link
+        self._stream = FrameStream()
+        self._sock: socket.socket | None = None
+        self._server: socket.socket | None = None
+        self._serial = None
+        self._peer: tuple[str, int] | None = None
+        self._next_connect = 0.0
+        if link.kind in ("udpin", "udpout"):
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                if link.kind == "udpin":
+                    self._sock.bind((link.host, link.port))
+                else:
+                    local = "127.0.0.1" if link.host in ("127.0.0.1", "localhost") else "0.0.0.0"
+                    self._sock.bind((local, 0))
+                    self._peer = (link.host, link.port)
+            except OSError:
+                self._sock.close()
+                raise
+        elif link.kind == "tcpin":
+            self._server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                self._server.bind((link.host, link.port))
+                self._server.listen(1)
+            except OSError:
+                self._server.close()
+                raise
+        elif link.kind == "tcp":
+            self._sock = socket.create_connection((link.host, link.port), timeout=5.0)
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        else:
+            import serial  # pyserial
+
+            try:
+                self._serial = serial.Serial(link.device, link.baud, timeout=0)
+            except (serial.SerialException, ValueError) as e:
+                raise OSError(str(e)) from None
+
+    def selectables(self) -> list:
+        """What to wait on for reading now."""
+        if self._serial is not None:
+            return [self._serial]
+        out = [s for s in (self._sock, self._server) if s is not None]
+        return out
+
+    def fix(self) -> None:
+        """Make a dropped TCP connection again (at most every ``_RECONNECT_S``)."""
+        if self.link.kind != "tcp" or self._sock is not None or time.monotonic() < self._next_connect:
+            return
+        self._next_connect = time.monotonic() + _RECONNECT_S
+        try:
+            self._sock = socket.create_connection((self.link.host, self.link.port), timeout=1.0)
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._stream = FrameStream()
+            log.info("tlog tap: connected again to %s:%d", self.link.host, self.link.port)
+        except OSError as e:
+            log.debug("tlog tap: reconnect to %s:%d failed: %s", self.link.host, self.link.port, e)
+
+    def _drop(self, why: str) -> None:
+        log.warning("tlog tap: autopilot connection %s:%d %s", self.link.host, self.link.port, why)
+        if self._sock is not None:
+            self._sock.close()
+        self._sock = None
+        self._stream = FrameStream()
+
+    def read(self, ready) -> list[bytes]:
+        """The whole frames readable on ``ready`` (one of :meth:`selectables`)."""
+        if ready is self._server:
+            conn, addr = self._server.accept()
+            if self._sock is not None:
+                self._sock.close()
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._sock, self._stream = conn, FrameStream()
+            log.info("tlog tap: autopilot connected from %s:%d", *addr)
+            return []
+        if self._serial is not None:
+            return self._stream.feed(self._serial.read(self._serial.in_waiting or 1))
+        if self.link.kind in ("udpin", "udpout"):
+            data, addr = self._sock.recvfrom(65535)
+            if self.link.kind == "udpin":
+                self._peer = addr  # answer whom we heard last
+            return list(split_frames(data))
+        try:
+            data = self._sock.recv(65536)
+        except OSError as e:
+            data, why = b"", f"failed: {e}"
+        else:
+            why = "closed by the autopilot"
+        if not data:
+            self._drop(why)
+            return []
+        return self._stream.feed(data)
+
+    def write(self, data: bytes) -> None:
+        if self._serial is not None:
+            self._serial.write(data)
+        elif self.link.kind in ("udpin", "udpout"):
+            if self._peer is not None:
+                self._sock.sendto(data, self._peer)
+        elif self._sock is not None:
+            try:
+                self._sock.sendall(data)
+            except OSError as e:
+                self._drop(f"failed: {e}")
+
+    def close(self) -> None:
+        for s in (self._sock, self._server, self._serial):
+            if s is not None:
+                s.close()
+
+
+class TlogTap:
+    """Relay between the autopilot (``url``, see :func:`parse_link_url`) and a library on
+    loopback UDP, writing a tlog and optionally signing.
+
+    ``wall_clock`` gives the tlog timestamps (s since the epoch; injectable for tests).
+    OSError if the autopilot side cannot be opened (a port in use, a missing serial device,
+    a TCP port nobody listens on) or the tlog cannot be written."""
 
     def __init__(self, url: str, tlog_path: str | Path | None, *, signing_key: bytes | None = None,
                  wall_clock: Callable[[], float] = time.time):
-        mode, host, port = parse_udp_url(url)
+        link = parse_link_url(url)
         self._signer = _Signer(signing_key) if signing_key is not None else None
         self.rejected = 0
         """Frames from the autopilot dropped for a missing or wrong signature."""
-        self._listen = mode == "udpin"
         self._wall = wall_clock
-        self._outer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._autopilot = _Autopilot(link)
         self._inner = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            if mode == "udpin":
-                self._outer.bind((host, port))
-                self._autopilot: tuple[str, int] | None = None
-            else:
-                self._outer.bind(("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0))
-                self._autopilot = (host, port)
             self._inner.bind(("127.0.0.1", 0))
             self._tlog = open(tlog_path, "wb") if tlog_path is not None else None
         except OSError:
-            self._outer.close()
+            self._autopilot.close()
             self._inner.close()
             raise
         self._library: tuple[str, int] | None = None
@@ -114,10 +307,7 @@ class UdpTlogTap:
         self.frames = 0
         """Frames written to the tlog."""
         self.unrelayed = 0
-        """Datagrams from the autopilot before the library was heard from (logged, not relayed)."""
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(self._outer, selectors.EVENT_READ, "outer")
-        self._sel.register(self._inner, selectors.EVENT_READ, "inner")
+        """Frames from the autopilot before the library was heard from (logged, not relayed)."""
         self._thread = threading.Thread(target=self._run, name="tlog-tap", daemon=True)
         self._thread.start()
 
@@ -137,9 +327,8 @@ class UdpTlogTap:
                 self._tlog.write(stamp + frame)
                 self.frames += 1
 
-    def _filter(self, data: bytes, to_autopilot: bool) -> bytes:
-        """The bytes to relay: as they came, or signed / verified with a signing key."""
-        frames = list(split_frames(data))
+    def _filter(self, frames: list[bytes], to_autopilot: bool) -> bytes:
+        """The bytes to relay: the frames as they came, or signed / verified with a key."""
         if self._signer is not None:
             if to_autopilot:
                 frames = [self._signer.sign(f) for f in frames]
@@ -147,44 +336,54 @@ class UdpTlogTap:
                 ok = [f for f in frames if self._signer.verify(f)]
                 self.rejected += len(frames) - len(ok)
                 frames = ok
-            data = b"".join(frames)
         self._record(frames)
-        return data
+        return b"".join(frames)
 
     def _run(self) -> None:
-        while not self._stop.is_set():
-            for key, _ in self._sel.select(0.2):
-                sock = key.fileobj
-                try:
-                    data, addr = sock.recvfrom(65535)
-                except OSError:
-                    continue
-                data = self._filter(data, to_autopilot=key.data == "inner")
-                if not data:
-                    continue
-                try:
-                    if key.data == "outer":
-                        if self._listen:
-                            self._autopilot = addr  # udpin: answer whom we heard last
-                        if self._library is None:
-                            self.unrelayed += 1
-                        else:
-                            self._inner.sendto(data, self._library)
-                    else:
-                        self._library = addr
-                        if self._autopilot is not None:
-                            self._outer.sendto(data, self._autopilot)
-                except OSError as e:  # the far side is gone for a moment: the tlog has it anyway
-                    log.debug("tlog tap: relay failed: %s", e)
+        sel = selectors.DefaultSelector()
+        sel.register(self._inner, selectors.EVENT_READ, "inner")
+        watched: list = []
+        try:
+            while not self._stop.is_set():
+                self._autopilot.fix()
+                now = self._autopilot.selectables()
+                if now != watched:  # a TCP connection came, went or was made again
+                    for s in watched:
+                        sel.unregister(s)
+                    for s in now:
+                        sel.register(s, selectors.EVENT_READ, "outer")
+                    watched = now
+                for key, _ in sel.select(0.2):
+                    try:
+                        self._relay(key)
+                    except OSError as e:  # the far side is gone for a moment: the tlog has it anyway
+                        log.debug("tlog tap: relay failed: %s", e)
+        finally:
+            sel.close()
+
+    def _relay(self, key) -> None:
+        if key.data == "outer":
+            data = self._filter(self._autopilot.read(key.fileobj), to_autopilot=False)
+            if not data:
+                return
+            if self._library is None:
+                self.unrelayed += 1
+            else:
+                self._inner.sendto(data, self._library)
+            return
+        data, addr = self._inner.recvfrom(65535)
+        self._library = addr
+        data = self._filter(list(split_frames(data)), to_autopilot=True)
+        if data:
+            self._autopilot.write(data)
 
     def close(self) -> None:
-        """Stop relaying, close both sockets and the tlog (idempotent)."""
+        """Stop relaying, close both sides and the tlog (idempotent)."""
         if self._stop.is_set():
             return
         self._stop.set()
         self._thread.join(timeout=2.0)
-        self._sel.close()
-        self._outer.close()
+        self._autopilot.close()
         self._inner.close()
         with self._lock:
             if self._tlog is not None:
