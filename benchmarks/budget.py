@@ -51,39 +51,44 @@ def replay_plume(mission, result):
     return tracker, steps
 
 
-def work_ms(mission) -> tuple[float, float]:
-    """(median thread-CPU ms per tick of ``simulate(mission)``, median ms of its plume step,
-    timed by :func:`replay_plume`)."""
+def work_ms(mission, repeats: int = 3) -> tuple[float, float]:
+    """(thread-CPU ms per tick of ``simulate(mission)``, ms of its plume step timed by
+    :func:`replay_plume`): the median over ticks of each run, the least of ``repeats`` runs
+    (the least is the cost of the work itself; more is the machine's noise)."""
     from ground_station.simulate import simulate
 
-    stamps: list[float] = []
-    res = simulate(mission, observers=[lambda rec: stamps.append(time.thread_time())],
-                   rng=np.random.default_rng(mission.run.seed))
-    tick_ms = median([b - a for a, b in zip(stamps, stamps[1:])]) * 1e3
-    return tick_ms, median(replay_plume(mission, res)[1]) * 1e3
+    ticks, plumes = [], []
+    for _ in range(repeats):
+        stamps: list[float] = []
+        res = simulate(mission, observers=[lambda rec: stamps.append(time.thread_time())],
+                       rng=np.random.default_rng(mission.run.seed))
+        ticks.append(median([b - a for a, b in zip(stamps, stamps[1:])]) * 1e3)
+        plumes.append(median(replay_plume(mission, res)[1]) * 1e3)
+    return min(ticks), min(plumes)
 
 
-def budget_row(n_uav: int, target_x: float | None, floor: dict, mission) -> dict:
+def budget_row(n_uav: int, target_x: float | None, floor: dict, work: tuple[float, float] | Exception,
+               period_s: float) -> dict:
     """The budget of ``n_uav`` UAVs at ``target_x`` from a :func:`benchmarks.floor.floor_row`
-    result and the mission the distributed rows run."""
+    result and the :func:`work_ms` of the mission the distributed rows run (or the exception
+    that measurement raised)."""
     name = f"CPU budget, {n_uav} UAVs"
     base = {"table": TABLE, "benchmark": name, "n_uav": n_uav}
     transport = floor.get("cpu_ms_per_tick")
     if transport is None or floor.get("status"):
         return failed_row(name, f"no floor CPU measurement ({floor.get('status', 'CPU not readable')})", **base)
-    try:
-        work, plume = work_ms(mission)
-    except Exception as e:  # noqa: BLE001 - reported as a failed row
-        return failed_row(name, e, **base)
-    period_ms = mission.control.period_s * 1e3
+    if isinstance(work, Exception):
+        return failed_row(name, work, **base)
+    work_cpu, plume = work
+    period_ms = period_s * 1e3
     cores = _nproc()
-    row = {**base, "cores": cores, "transport_cpu_ms": transport, "work_cpu_ms": work, "plume_ms": plume,
+    row = {**base, "cores": cores, "transport_cpu_ms": transport, "work_cpu_ms": work_cpu, "plume_ms": plume,
            "floor_tick_ms": floor["tick_median_ms"],
-           "bound_x_cpu": cores * period_ms / (transport + work),
+           "bound_x_cpu": cores * period_ms / (transport + work_cpu),
            "bound_x_path": period_ms / (floor["tick_median_ms"] + plume)}
     if target_x is not None:
         budget = cores * period_ms / target_x
-        row.update(cpu_budget_ms=budget, cpu_left_ms=budget - transport - work,
+        row.update(cpu_budget_ms=budget, cpu_left_ms=budget - transport - work_cpu,
                    target=f"{target_x:g}x within both bounds",
                    met=bool(min(row["bound_x_cpu"], row["bound_x_path"]) >= target_x))
     return row

@@ -194,18 +194,30 @@ def rows(quick: bool = False) -> list[dict]:
     work) for 4/16/64 UAVs, lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
     or 2 × 2 tiles; 64 UAVs also with a limited communication range), then real-time latency
     at 16 (``quick``: 4 UAVs, 1 s)."""
-    from .budget import budget_row
+    from .budget import budget_row, work_ms
     from .floor import floor_latency_row, floor_row
 
-    def budget(n: int, floor: dict, duration_s: float = 5.0) -> dict:
-        return budget_row(n, SPEED_TARGET_X.get(n), floor, _mission_for(n, [f"run.duration_s={duration_s}"]))
+    def work(n: int, duration_s: float) -> tuple[float, tuple[float, float] | Exception]:
+        """(the mission's control period, its work_ms or the exception), measured on a quiet
+        machine: before any process of the rows below runs."""
+        m = _mission_for(n, [f"run.duration_s={duration_s}"])
+        try:
+            return m.control.period_s, work_ms(m)
+        except Exception as e:  # noqa: BLE001 - becomes a failed budget row
+            return m.control.period_s, e
+
+    def budget(n: int, floor: dict, w) -> dict:
+        period_s, measured = w
+        return budget_row(n, SPEED_TARGET_X.get(n), floor, measured, period_s)
 
     if quick:
+        w4 = work(4, 1.0)
         floor4 = floor_row(4, 30)
-        return [floor4, budget(4, floor4, 1.0), lockstep_row(LockstepCase(4, 1.0)), floor_latency_row(4, 10),
+        return [floor4, budget(4, floor4, w4), lockstep_row(LockstepCase(4, 1.0)), floor_latency_row(4, 10),
                 latency_row(4, 1.0)]
+    works = {n: work(n, 5.0) for n in (4, 16, 64)}
     floors = {n: floor_row(n, ticks) for n, ticks in ((4, 300), (16, 100), (64, 40))}
-    out = [*floors.values(), *(budget(n, f) for n, f in floors.items()),
+    out = [*floors.values(), *(budget(n, f, works[n]) for n, f in floors.items()),
            lockstep_row(LockstepCase(4, 5.0, repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),

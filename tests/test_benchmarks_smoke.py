@@ -90,7 +90,7 @@ def test_budget_plume_replay_is_the_runs_own_plume():
     tracker, steps = budget.replay_plume(m, res)
     assert len(steps) == len(res.ticks) == 5 and min(steps) >= 0
     np.testing.assert_array_equal(tracker.plume.rho, res.final_rho)
-    tick_ms, plume_ms = budget.work_ms(m)
+    tick_ms, plume_ms = budget.work_ms(m, repeats=1)
     assert tick_ms > 0 and plume_ms > 0
 
 
