@@ -22,3 +22,20 @@ def wait_until(pred, timeout_s: float = 5.0, every=None) -> bool:
             return True
         time.sleep(0.02)
     return pred()
+
+
+def ack_frames(frames) -> list[bytes]:
+    """MAVLink 2 COMMAND_ACK frames, one per ``(seq, signed)``; a signed one carries the
+    signed flag and 13 (zero) signature bytes. For tests that cut frames out of bytes."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    out = []
+    for seq, signed in frames:
+        mav.seq = seq
+        buf = bytearray(mav.command_ack_encode(400, 0, 0, 0, 255, 190).pack(mav))
+        if signed:
+            buf[2] |= 0x01
+            buf += bytes(13)
+        out.append(bytes(buf))
+    return out

@@ -18,7 +18,6 @@ from hypothesis import strategies as st
 pytest.importorskip("mavsdk")
 
 from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from onboard.autopilot import AutopilotError, AutopilotTimeout, UnsupportedAutopilot, open_autopilot  # noqa: E402
 from onboard.autopilot.tlog_tap import split_frames  # noqa: E402
@@ -26,7 +25,7 @@ from sim_bridge import MockAutopilot  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm.config import load_mission_text  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
-from tests.helpers import free_udp_port, wait_until  # noqa: E402
+from tests.helpers import ack_frames, free_udp_port, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
 ALT = 4.0
@@ -224,15 +223,7 @@ def test_tlog_needs_a_connection_a_tap_can_sit_on(tmp_path):
 def test_split_frames_returns_each_frame_of_a_datagram(frames, junk):
     """Concatenated MAVLink 2 frames (some signed) come back one by one; junk between them is
     skipped. A V2 start byte inside the junk is avoided: it would begin a (bogus) frame."""
-    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
-    out = []
-    for seq, signed in frames:
-        mav.seq = seq
-        buf = bytearray(mav.command_ack_encode(400, 0, 0, 0, 255, 190).pack(mav))
-        if signed:
-            buf[2] |= 0x01
-            buf += bytes(13)
-        out.append(bytes(buf))
+    out = ack_frames(frames)
     junk = bytes(b for b in junk if b not in (0xFD, 0xFE))
     assert list(split_frames(junk + b"".join(out))) == out
     assert list(split_frames(b"".join(out)[:-1])) == out[:-1]  # a truncated last frame is dropped

@@ -31,7 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as dialect  # noqa: E402
 from onboard.autopilot import AutopilotError, open_autopilot  # noqa: E402
 from onboard.autopilot.tlog_tap import FrameStream, parse_link_url  # noqa: E402
 from sim_bridge import MockAutopilot  # noqa: E402
-from tests.helpers import free_udp_port, wait_until  # noqa: E402
+from tests.helpers import ack_frames, free_udp_port, wait_until  # noqa: E402
 from tests.test_autopilot_mavsdk import ALT, mission_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(60)
@@ -111,72 +111,91 @@ class StreamPeer:
             os.close(self._slave)
 
 
+@pytest.fixture
+def over_stream(tmp_path):
+    """``make(mission, tcp)``: the mock of ``mission``'s vehicle 3 behind a stream peer, and a
+    connected link to it over TCP or the pty with a tlog; everything stopped afterwards."""
+    made = []
+
+    def make(m, tcp: bool):
+        peer = StreamPeer(m.vehicles[0].port, tcp=tcp)
+        made.append(peer.close)
+        mock = MockAutopilot.from_mission(m, 3).start()
+        made.append(mock.stop)
+        link = open_autopilot(m.vehicles[0], m, url=peer.url, tlog_path=str(tmp_path / "uav3.tlog"))
+        made.append(link.close)
+        link.connect(10)
+        link.wait_ready(5)
+        return peer, mock, link
+
+    yield make
+    for fn in reversed(made):
+        fn()
+
+
+def _fly(link, target=(0.9, 0.7)) -> None:
+    """Pre-flight, then one setpoint, reached."""
+    link.preflight(ALT, (0.3, 0.4))
+    link.send_setpoint(target, ALT)
+    assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - target)) < 0.02, 5.0)
+
+
+def _tlog_frames(path) -> list:
+    mlog = mavutil.mavlink_connection(str(path))
+    frames = []
+    while (msg := mlog.recv_msg()) is not None:
+        frames.append(msg)
+    assert frames and all(f.get_type() != "BAD_DATA" for f in frames)
+    return frames
+
+
 @pytest.mark.parametrize("tcp", [True, False], ids=["tcp", "serial"])
-def test_mavsdk_flies_through_a_stream_tap_with_tlog_and_signing(tmp_path, tcp):
+def test_mavsdk_flies_through_a_stream_tap_with_tlog_and_signing(tmp_path, over_stream, tcp):
     """Over TCP and over a serial port, the tap signs MAVSDK's frames and checks the mock's;
     the vehicle takes off and flies an offboard setpoint, and the tlog holds whole signed
     frames both ways that mavlogdump reads."""
     key = tmp_path / "link.key"
     key.write_bytes(bytes(range(32)))
-    port = free_udp_port()
-    m = mission_for(port, extra=f'signing_key_file = "{key}"')
-    peer = StreamPeer(port, tcp=tcp)
-    mock = MockAutopilot.from_mission(m, 3).start()
-    tlog = tmp_path / "uav3.tlog"
-    try:
-        link = open_autopilot(m.vehicles[0], m, url=peer.url, tlog_path=str(tlog))
-        try:
-            link.connect(10)
-            link.wait_ready(5)
-            link.preflight(ALT, (0.3, 0.4))
-            link.set_spray(2.0)
-            link.send_setpoint((0.9, 0.7), ALT)
-            assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - (0.9, 0.7))) < 0.02, 5.0)
-            assert mock.mode == "OFFBOARD" and mock.armed
-            assert mock.counters["bad_signature"] == 0 and link._tap.rejected == 0 and peer.bad == 0
-        finally:
-            link.close()
-    finally:
-        mock.stop()
-        peer.close()
-    frames = []
-    mlog = mavutil.mavlink_connection(str(tlog))
-    while (msg := mlog.recv_msg()) is not None:
-        frames.append(msg)
-    assert len(frames) > 20 and all(f.get_type() != "BAD_DATA" for f in frames)
-    assert all(bytes(f.get_msgbuf())[2] & 0x01 for f in frames)  # signed, both ways
+    peer, mock, link = over_stream(mission_for(free_udp_port(), extra=f'signing_key_file = "{key}"'), tcp)
+    link.set_spray(2.0)
+    _fly(link)
+    assert mock.mode == "OFFBOARD" and mock.armed
+    assert mock.counters["bad_signature"] == 0 and link._tap.rejected == 0 and peer.bad == 0
+    link.close()
+    frames = _tlog_frames(tmp_path / "uav3.tlog")
+    assert len(frames) > 20 and all(bytes(f.get_msgbuf())[2] & 0x01 for f in frames)  # signed, both ways
     assert {f.get_srcSystem() for f in frames} == {3, 255}
     mavlogdump = Path(sys.executable).parent / "mavlogdump.py"
     d = subprocess.run([sys.executable, str(mavlogdump), "--types", "COMMAND_LONG,SET_POSITION_TARGET_GLOBAL_INT",
-                        str(tlog)], capture_output=True, text=True, timeout=60)
+                        str(tmp_path / "uav3.tlog")], capture_output=True, text=True, timeout=60)
     assert d.returncode == 0 and "SET_POSITION_TARGET_GLOBAL_INT" in d.stdout, d.stderr
 
 
-def test_tcp_tap_reconnects_when_the_autopilot_drops_the_connection(tmp_path):
+@pytest.mark.parametrize("tcp", [True, False], ids=["tcp", "serial"])
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_pymavlink_backend_flies_over_tcp_and_serial(tmp_path, over_stream, tcp, flavour):
+    """The pymavlink backend over a TCP port (SITL's ``tcp:127.0.0.1:5760`` form) and over a
+    serial port: pre-flight, an offboard/guided setpoint, and a tlog of whole frames."""
+    peer, mock, link = over_stream(mission_for(free_udp_port(), flavour=flavour, backend="pymavlink"), tcp)
+    _fly(link)
+    assert mock.armed and mock.mode == ("GUIDED" if flavour == "ardupilot" else "OFFBOARD")
+    assert peer.bad == 0
+    link.close()
+    types = {f.get_type() for f in _tlog_frames(tmp_path / "uav3.tlog")}
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "COMMAND_ACK"} <= types, types
+
+
+def test_tcp_tap_reconnects_when_the_autopilot_drops_the_connection(over_stream):
     """A TCP autopilot that closes the connection (a reboot, a radio bridge restarting) is
-    connected to again, and telemetry flows again."""
-    port = free_udp_port()
-    m = mission_for(port)
-    peer = StreamPeer(port, tcp=True)
-    mock = MockAutopilot.from_mission(m, 3).start()
-    try:
-        link = open_autopilot(m.vehicles[0], m, url=peer.url, tlog_path=str(tmp_path / "x.tlog"))
-        try:
-            link.connect(10)
-            link.wait_ready(5)
-            assert wait_until(lambda: peer.conn is not None, 2.0)
-            first = peer.conn
-            first.shutdown(socket.SHUT_RDWR)  # the autopilot's side goes away
-            assert wait_until(lambda: peer.conn is not None and peer.conn is not first, 5.0)
-            n = link._tap.frames
-            assert wait_until(lambda: link._tap.frames > n + 10, 5.0)  # frames flow again
-            t = link.telemetry()
-            assert t is not None
-        finally:
-            link.close()
-    finally:
-        mock.stop()
-        peer.close()
+    connected to again, and frames flow again."""
+    peer, mock, link = over_stream(mission_for(free_udp_port()), tcp=True)
+    assert wait_until(lambda: peer.conn is not None, 2.0)
+    first = peer.conn
+    first.shutdown(socket.SHUT_RDWR)  # the autopilot's side goes away
+    assert wait_until(lambda: peer.conn is not None and peer.conn is not first, 5.0)
+    n = link._tap.frames
+    assert wait_until(lambda: link._tap.frames > n + 10, 5.0)  # frames flow again
+    _fly(link)
 
 
 def test_stream_tap_errors_are_one_line(tmp_path):
@@ -218,15 +237,7 @@ def test_bad_link_urls_name_what_is_accepted(url):
 def test_frame_stream_reassembles_frames_cut_anywhere(frames, cuts, junk):
     """Frames (some signed) fed in pieces cut at arbitrary points come out whole, in order,
     each exactly once; junk before them is skipped and counted."""
-    mav = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
-    want = []
-    for seq, signed in frames:
-        mav.seq = seq
-        buf = bytearray(mav.command_ack_encode(400, 0, 0, 0, 255, 190).pack(mav))
-        if signed:
-            buf[2] |= 0x01
-            buf += bytes(13)
-        want.append(bytes(buf))
+    want = ack_frames(frames)
     junk = bytes(b for b in junk if b not in (0xFD, 0xFE))
     data = junk + b"".join(want)
     fs, got, i, c = FrameStream(), [], 0, 0
@@ -236,35 +247,3 @@ def test_frame_stream_reassembles_frames_cut_anywhere(frames, cuts, junk):
         i, c = i + step, c + 1
     assert got == want and fs.skipped == len(junk)
 
-
-@pytest.mark.parametrize("tcp", [True, False], ids=["tcp", "serial"])
-@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
-def test_pymavlink_backend_flies_over_tcp_and_serial(tmp_path, tcp, flavour):
-    """The pymavlink backend over a TCP port (SITL's ``tcp:127.0.0.1:5760`` form) and over a
-    serial port: pre-flight, an offboard/guided setpoint, and a tlog of whole frames."""
-    port = free_udp_port()
-    m = mission_for(port, flavour=flavour, backend="pymavlink")
-    peer = StreamPeer(port, tcp=tcp)
-    mock = MockAutopilot.from_mission(m, 3).start()
-    tlog = tmp_path / "uav3.tlog"
-    try:
-        link = open_autopilot(m.vehicles[0], m, url=peer.url, tlog_path=str(tlog))
-        try:
-            link.connect(10)
-            link.wait_ready(5)
-            link.preflight(ALT, (0.3, 0.4))
-            link.send_setpoint((0.9, 0.7), ALT)
-            assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - (0.9, 0.7))) < 0.02, 5.0)
-            assert mock.armed and mock.mode == ("GUIDED" if flavour == "ardupilot" else "OFFBOARD")
-            assert peer.bad == 0
-        finally:
-            link.close()
-    finally:
-        mock.stop()
-        peer.close()
-    mlog = mavutil.mavlink_connection(str(tlog))
-    types = set()
-    while (msg := mlog.recv_msg()) is not None:
-        assert msg.get_type() != "BAD_DATA"
-        types.add(msg.get_type())
-    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "COMMAND_ACK"} <= types, types
