@@ -247,3 +247,28 @@ def test_frame_stream_reassembles_frames_cut_anywhere(frames, cuts, junk):
         i, c = i + step, c + 1
     assert got == want and fs.skipped == len(junk)
 
+
+
+def test_serial_device_that_goes_away_is_logged_and_costs_no_spin(tmp_path, caplog):
+    """The serial adapter vanishes (the pty's far side closes, as an unplugged USB adapter
+    does): the tap logs it once and waits to open the port again, without spinning on it."""
+    from onboard.autopilot.tlog_tap import TlogTap
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    tap = TlogTap(f"{os.ttyname(slave)}:57600", tmp_path / "t.tlog")
+    try:
+        os.write(master, ack_frames([(1, False)])[0])
+        assert wait_until(lambda: tap.frames == 1, 2.0)
+        os.close(master)
+        with caplog.at_level("WARNING", logger="onboard.autopilot.tlog_tap"):
+            assert wait_until(lambda: "failed" in caplog.text, 3.0), caplog.text
+        stat = Path(f"/proc/self/task/{tap._thread.native_id}/stat")
+        cpu = lambda: sum(int(x) for x in stat.read_text().rsplit(")", 1)[1].split()[11:13])  # noqa: E731
+        before = cpu()
+        threading.Event().wait(1.5)
+        assert cpu() - before <= 20, "the tap spins on a vanished device"  # clock ticks: 0.2 s of 1.5
+        assert tap._thread.is_alive()
+    finally:
+        tap.close()
+        os.close(slave)

@@ -15,7 +15,8 @@ The autopilot side follows the connection string (:func:`parse_link_url`):
 * ``tcpin:HOST:PORT``: the tap listens and takes the autopilot's connection;
 * ``/dev/ttyX[:BAUD]`` (or ``,BAUD``; ``COM3:BAUD``; MAVSDK's ``serial:///dev/ttyX:BAUD``):
   the tap opens the serial port (pyserial), as on a companion computer wired to the flight
-  controller's TELEM port.
+  controller's TELEM port, and opens it again if the device goes away (a USB adapter
+  unplugged and plugged back).
 
 A byte stream (TCP, serial) is cut back into whole frames before they are relayed or
 logged (:class:`FrameStream`); bytes that are no frame are skipped.
@@ -197,39 +198,53 @@ class _Autopilot:
             self._sock = socket.create_connection((link.host, link.port), timeout=5.0)
             self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         else:
-            import serial  # pyserial
-
-            try:
-                self._serial = serial.Serial(link.device, link.baud, timeout=0)
-            except (serial.SerialException, ValueError) as e:
-                raise OSError(str(e)) from None
+            self._serial = self._open_serial()
 
     def selectables(self) -> list:
         """What to wait on for reading now."""
-        if self._serial is not None:
-            return [self._serial]
-        out = [s for s in (self._sock, self._server) if s is not None]
-        return out
+        return [s for s in (self._serial, self._sock, self._server) if s is not None]
+
+    def _open_serial(self):
+        import serial  # pyserial
+
+        try:
+            return serial.Serial(self.link.device, self.link.baud, timeout=0)
+        except (serial.SerialException, ValueError) as e:
+            raise OSError(str(e)) from None
+
+    def _where(self) -> str:
+        return self.link.device if self.link.kind == "serial" else f"{self.link.host}:{self.link.port}"
 
     def fix(self) -> None:
-        """Make a dropped TCP connection again (at most every ``_RECONNECT_S``)."""
-        if self.link.kind != "tcp" or self._sock is not None or time.monotonic() < self._next_connect:
+        """Open a dropped TCP connection or serial port again (at most every ``_RECONNECT_S``)."""
+        if self.link.kind not in ("tcp", "serial") or self._sock is not None or self._serial is not None:
+            return
+        if time.monotonic() < self._next_connect:
             return
         self._next_connect = time.monotonic() + _RECONNECT_S
         try:
-            self._sock = socket.create_connection((self.link.host, self.link.port), timeout=1.0)
-            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self.link.kind == "serial":
+                self._serial = self._open_serial()
+            else:
+                self._sock = socket.create_connection((self.link.host, self.link.port), timeout=1.0)
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._stream = FrameStream()
-            log.info("tlog tap: connected again to %s:%d", self.link.host, self.link.port)
+            log.info("tlog tap: autopilot link %s open again", self._where())
         except OSError as e:
-            log.debug("tlog tap: reconnect to %s:%d failed: %s", self.link.host, self.link.port, e)
+            log.debug("tlog tap: reopening %s failed: %s", self._where(), e)
 
     def _drop(self, why: str) -> None:
-        log.warning("tlog tap: autopilot connection %s:%d %s", self.link.host, self.link.port, why)
-        if self._sock is not None:
-            self._sock.close()
-        self._sock = None
+        """The stream is gone (closed, unplugged): close it; :meth:`fix` opens it again."""
+        log.warning("tlog tap: autopilot link %s %s", self._where(), why)
+        for s in (self._sock, self._serial):
+            if s is not None:
+                try:
+                    s.close()
+                except OSError:
+                    pass
+        self._sock = self._serial = None
         self._stream = FrameStream()
+        self._next_connect = time.monotonic() + _RECONNECT_S
 
     def read(self, ready) -> list[bytes]:
         """The whole frames readable on ``ready`` (one of :meth:`selectables`)."""
@@ -241,8 +256,14 @@ class _Autopilot:
             self._sock, self._stream = conn, FrameStream()
             log.info("tlog tap: autopilot connected from %s:%d", *addr)
             return []
-        if self._serial is not None:
-            return self._stream.feed(self._serial.read(self._serial.in_waiting or 1))
+        if self.link.kind == "serial":
+            if self._serial is None:
+                return []
+            try:
+                return self._stream.feed(self._serial.read(self._serial.in_waiting or 1))
+            except OSError as e:  # pyserial's SerialException: the device went away
+                self._drop(f"failed: {e}")
+                return []
         if self.link.kind in ("udpin", "udpout"):
             data, addr = self._sock.recvfrom(65535)
             if self.link.kind == "udpin":
@@ -260,8 +281,12 @@ class _Autopilot:
         return self._stream.feed(data)
 
     def write(self, data: bytes) -> None:
-        if self._serial is not None:
-            self._serial.write(data)
+        if self.link.kind == "serial":
+            if self._serial is not None:
+                try:
+                    self._serial.write(data)
+                except OSError as e:
+                    self._drop(f"failed: {e}")
         elif self.link.kind in ("udpin", "udpout"):
             if self._peer is not None:
                 self._sock.sendto(data, self._peer)
@@ -341,29 +366,33 @@ class TlogTap:
 
     def _run(self) -> None:
         sel = selectors.DefaultSelector()
-        sel.register(self._inner, selectors.EVENT_READ, "inner")
-        watched: list = []
+        sel.register(self._inner, selectors.EVENT_READ, None)
+        # the autopilot side by file descriptor: a port that closed under us can still be
+        # unregistered by its number, where asking a closed pyserial port for it raises
+        watched: list[tuple[int, object]] = []
         try:
             while not self._stop.is_set():
                 self._autopilot.fix()
-                now = self._autopilot.selectables()
-                if now != watched:  # a TCP connection came, went or was made again
-                    for s in watched:
-                        sel.unregister(s)
-                    for s in now:
-                        sel.register(s, selectors.EVENT_READ, "outer")
+                now = [(s.fileno(), s) for s in self._autopilot.selectables()]
+                if [o for _, o in now] != [o for _, o in watched]:  # a link came, went or came back
+                    for fd, _ in watched:
+                        sel.unregister(fd)
+                    for fd, obj in now:
+                        sel.register(fd, selectors.EVENT_READ, obj)
                     watched = now
                 for key, _ in sel.select(0.2):
                     try:
-                        self._relay(key)
+                        self._relay(key.data)
                     except OSError as e:  # the far side is gone for a moment: the tlog has it anyway
                         log.debug("tlog tap: relay failed: %s", e)
         finally:
             sel.close()
 
-    def _relay(self, key) -> None:
-        if key.data == "outer":
-            data = self._filter(self._autopilot.read(key.fileobj), to_autopilot=False)
+    def _relay(self, autopilot_side) -> None:
+        """Relay what is readable: from the autopilot (``autopilot_side``, one of its
+        selectables) or, for None, from the library."""
+        if autopilot_side is not None:
+            data = self._filter(self._autopilot.read(autopilot_side), to_autopilot=False)
             if not data:
                 return
             if self._library is None:
