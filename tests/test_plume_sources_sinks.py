@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import quad
 
 from ground_station.plume import (
@@ -235,3 +237,19 @@ def test_plume_ledger_tracks_sinks_per_uav():
     assert p.ledger.neutralized_per_uav[3] > p.ledger.neutralized_per_uav[1]  # the UAV on the source removes most
     with pytest.raises(ValueError, match="sink_rate"):
         p.advance(0.1, xy, -rate)
+
+
+@given(st.lists(st.tuples(st.floats(-0.1, 1.1), st.floats(-0.1, 1.1)), min_size=1, max_size=24),
+       st.floats(0.0, 0.2), st.sampled_from(["gaussian", "disc"]))
+@settings(max_examples=60, deadline=None)
+def test_sink_operator_triplets_are_exactly_the_dense_footprints(xy, radius, kind):
+    """The prepared operator's (uav, cell, weight) triplets put back on the grid give the
+    dense footprints exactly, and its touched cells are sorted and distinct (np.unique's)."""
+    from ground_station.plume.sinks import SinkOperator, footprint_boxes
+
+    g = Grid(1.0, 1.0, 37, 29)
+    op = SinkOperator(g, footprint_boxes(g, xy, radius, kind))
+    dense = np.zeros((len(xy), g.ny * g.nx))
+    np.add.at(dense, (op.rows, op.cells[op.col]), op.vals)
+    np.testing.assert_array_equal(dense.reshape(len(xy), g.ny, g.nx), footprint_weights(g, xy, radius, kind))
+    np.testing.assert_array_equal(op.cells, np.unique(op.cells[op.col]))

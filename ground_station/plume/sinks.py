@@ -162,8 +162,15 @@ class SinkOperator:
             flat.append((jj + j0) * grid.nx + (ii + i0))
             vals.append(b[jj, ii])
         flat_all = np.concatenate(flat) if flat else np.zeros(0, np.intp)
-        # (rows, col, vals): the non-zero weights as triplets, col indexing `cells`
-        self.cells, self.col = np.unique(flat_all, return_inverse=True)
+        # (rows, col, vals): the non-zero weights as triplets, col indexing `cells`, the
+        # touched cells in ascending order (np.unique's answer, by marking the grid instead of
+        # sorting: linear in the grid, where the sort of ~700 cells a UAV cost most of the set-up)
+        touched = np.zeros(grid.nx * grid.ny, dtype=bool)
+        touched[flat_all] = True
+        self.cells = np.flatnonzero(touched)
+        where = np.empty(touched.size, dtype=np.intp)
+        where[self.cells] = np.arange(self.cells.size)
+        self.col = where[flat_all]
         self.rows = np.concatenate(rows) if rows else np.zeros(0, np.intp)
         self.vals = np.concatenate(vals) if vals else np.zeros(0)
         self.wsum = np.bincount(self.rows, weights=self.vals, minlength=self.n)
