@@ -174,6 +174,7 @@ class SinkOperator:
         self.rows = np.concatenate(rows) if rows else np.zeros(0, np.intp)
         self.vals = np.concatenate(vals) if vals else np.zeros(0)
         self.wsum = np.bincount(self.rows, weights=self.vals, minlength=self.n)
+        self._demand: tuple[np.ndarray, np.ndarray] | None = None  # (amounts, demand per cell) last used
 
     def apply(self, rho: np.ndarray, amounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rho = self.grid.check_field(rho)
@@ -185,7 +186,11 @@ class SinkOperator:
         if self.n == 0 or not np.any(a):
             return rho.copy(), np.zeros(self.n), a.copy()
         area = self.grid.cell_area_m2
-        demand = np.bincount(self.col, weights=self.vals * a[self.rows], minlength=self.cells.size)
+        if self._demand is not None and np.array_equal(a, self._demand[0]):
+            demand = self._demand[1]  # the same amounts at every sub-step of a period
+        else:
+            demand = np.bincount(self.col, weights=self.vals * a[self.rows], minlength=self.cells.size)
+            self._demand = (a.copy(), demand)
         sub = rho.ravel()[self.cells]
         avail = np.maximum(sub, 0.0) * area
         removed_c = np.minimum(avail, demand)
