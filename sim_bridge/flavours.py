@@ -289,7 +289,7 @@ class ArduPilot(Flavour):
     FUNC_PUMP, FUNC_SPINNER = 22, 23
 
     def default_params(self, spray_cfg, tank_capacity):
-        i8, i16, i32, f = mav.MAV_PARAM_TYPE_INT8, mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_INT32, mav.MAV_PARAM_TYPE_REAL32
+        i8, i16, f = mav.MAV_PARAM_TYPE_INT8, mav.MAV_PARAM_TYPE_INT16, mav.MAV_PARAM_TYPE_REAL32
         if spray_cfg.servo_output > self.N_SERVOS:
             raise ValueError(f"spray.servo_output: the ArduPilot mock has outputs 1..{self.N_SERVOS}, got {spray_cfg.servo_output}")
         p = {
