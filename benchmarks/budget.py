@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from .common import _nproc, failed_row, median
+from .common import usable_cores, failed_row, median
 
 __all__ = ["budget_row", "work_ms", "replay_plume"]
 
@@ -81,7 +81,7 @@ def budget_row(n_uav: int, target_x: float | None, floor: dict, work: tuple[floa
         return failed_row(name, work, **base)
     work_cpu, plume = work
     period_ms = period_s * 1e3
-    cores = _nproc()
+    cores = usable_cores()
     row = {**base, "cores": cores, "transport_cpu_ms": transport, "work_cpu_ms": work_cpu, "plume_ms": plume,
            "floor_tick_ms": floor["tick_median_ms"],
            "bound_x_cpu": cores * period_ms / (transport + work_cpu),

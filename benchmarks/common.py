@@ -28,6 +28,7 @@ __all__ = [
     "failed_row",
     "split_tables",
     "proc_cpu_s",
+    "usable_cores",
 ]
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,7 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def _nproc() -> int:
+def usable_cores() -> int:
     try:
         return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
@@ -65,7 +66,7 @@ def machine_info() -> dict:
     return {
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
         "cpu": _cpu_model(),
-        "nproc": _nproc(),
+        "nproc": usable_cores(),
         "python": platform.python_version(),
         "numpy": np.__version__,
         "load_avg_1_5_15": load_avg(),

@@ -45,7 +45,7 @@ from .base import (
     UnsupportedAutopilot,
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour
-from .tlog_tap import serial_device
+from .tlog_tap import is_serial, serial_device
 
 log = logging.getLogger(__name__)
 
@@ -71,8 +71,8 @@ def mavsdk_url(url: str) -> str:
             rest = url[len(scheme) + 1 :]
             scheme = {"tcp": "tcpout", "udp": "udpin"}.get(scheme, scheme)
             return f"{scheme}://{rest}"
-    device, baud = serial_device(url)
-    if device != url or url.startswith("/dev/"):
+    if is_serial(url):
+        device, baud = serial_device(url)
         return f"serial://{device}:{baud}"
     raise ValueError(f"connection: cannot map {url!r} to a MAVSDK URL (expected udpin:/udpout:/tcp:HOST:PORT or /dev/...)")
 

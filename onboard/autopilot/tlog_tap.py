@@ -41,18 +41,19 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["TlogTap", "FrameStream", "LinkUrl", "split_frames", "parse_link_url", "serial_device", "tap_supported"]
+__all__ = ["TlogTap", "FrameStream", "LinkUrl", "split_frames", "parse_link_url", "is_serial", "serial_device",
+           "tap_supported"]
 
 log = logging.getLogger(__name__)
 
 _V2, _V1 = 0xFD, 0xFE
 _SIGNED = 0x01
 _RECONNECT_S = 1.0
-"""How often a dropped TCP connection to the autopilot is tried again (s)."""
+"""How often a dropped TCP connection or a vanished serial port is tried again (s)."""
 
 
 def _frame_size(data, i: int) -> int | None:
@@ -67,19 +68,10 @@ def _frame_size(data, i: int) -> int | None:
     return 0
 
 
-def split_frames(data: bytes) -> Iterator[bytes]:
-    """The MAVLink 1/2 frames in ``data``, in order. Bytes before a start marker and a
-    truncated frame at the end are skipped (a tlog holds whole frames only)."""
-    i, n = 0, len(data)
-    while i < n:
-        size = _frame_size(data, i)
-        if size == 0:
-            i += 1
-            continue
-        if size is None or i + size > n:
-            return
-        yield data[i:i + size]
-        i += size
+def split_frames(data: bytes) -> list[bytes]:
+    """The MAVLink 1/2 frames in ``data`` (one datagram), in order. Bytes before a start
+    marker and a truncated frame at the end are skipped (a tlog holds whole frames only)."""
+    return FrameStream().feed(data)
 
 
 class FrameStream:
@@ -113,6 +105,11 @@ class FrameStream:
 _SERIAL = re.compile(r"^(?:serial:(?://)?)?(?P<dev>(/dev/\S+?|COM\d+))(?:[:,](?P<baud>\d+))?$")
 
 
+def is_serial(url: str) -> bool:
+    """Whether ``url`` names a serial port (see :func:`serial_device`)."""
+    return _SERIAL.match(url) is not None
+
+
 def serial_device(url: str) -> tuple[str, int]:
     """``/dev/ttyUSB0:57600`` (or ``,57600``, ``COM3:115200``, ``serial:///dev/ttyS0:921600``)
     → (device, baud), 57600 when no baud is given. pymavlink would read ``DEVICE:BAUD`` as a
@@ -138,7 +135,7 @@ class LinkUrl:
 def parse_link_url(url: str) -> LinkUrl:
     """A pymavlink- or MAVSDK-style connection string → :class:`LinkUrl`; ValueError (one
     line, naming what is accepted) for anything else."""
-    if _SERIAL.match(url):
+    if is_serial(url):
         device, baud = serial_device(url)
         return LinkUrl("serial", device=device, baud=baud)
     scheme, sep, rest = url.replace("://", ":", 1).partition(":")
@@ -268,7 +265,7 @@ class _Autopilot:
             data, addr = self._sock.recvfrom(65535)
             if self.link.kind == "udpin":
                 self._peer = addr  # answer whom we heard last
-            return list(split_frames(data))
+            return split_frames(data)
         try:
             data = self._sock.recv(65536)
         except OSError as e:
@@ -402,7 +399,7 @@ class TlogTap:
             return
         data, addr = self._inner.recvfrom(65535)
         self._library = addr
-        data = self._filter(list(split_frames(data)), to_autopilot=True)
+        data = self._filter(split_frames(data), to_autopilot=True)
         if data:
             self._autopilot.write(data)
 
