@@ -35,8 +35,9 @@ from sprayswarm.zenoh_conf import client_config, open_session
 from .brain import Brain, Knowledge
 from .control.ledger import ledger_merge, ledger_publish, swarm_bound
 from .neighbours import NeighbourLinks
-from .autopilot.base import AutopilotTimeout, CommandFailed, PreflightFailed
+from .autopilot.base import AutopilotTimeout, CommandFailed, PreflightFailed, request_telemetry
 from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks
+from .pump_check import PumpCheck
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +121,9 @@ class Agent:
         """The autopilot's first refusal of a spray command (then: failsafe, return to launch)."""
         self.spray_refusals = 0
         self.fence_clips = 0
+        self.pump = PumpCheck()
+        """The pump output read back (SERVO_OUTPUT_RAW) against the spray commands."""
+        self._pump_seen: float | None = None
         self._last_sent = None  # (spray rate, xy, stamp ms, wall time) of the last tick sent
         self._state_sent: tuple[int, object] | None = None  # (tick, telemetry) of the last UavState
         self.links: NeighbourLinks | None = None  # set up with the Zenoh session
@@ -269,10 +273,7 @@ class Agent:
                 # in lockstep the mock sends the position right after each step, so the periodic
                 # stream only has to keep the link alive; in real time it is the control input
                 pos_hz = 2 if self.lockstep else 20
-                # what the agent reads; streams it does not use are switched off (a rate < 0 is
-                # interval -1), as a companion computer should: parsing them costs CPU
-                ap.set_rates({"LOCAL_POSITION_NED": pos_hz, "GLOBAL_POSITION_INT": pos_hz, "SYS_STATUS": 2,
-                              "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2, "ATTITUDE": -1, "VFR_HUD": -1})
+                request_telemetry(ap, pos_hz)
                 ap.wait_ready(self.m.run.autopilot_timeout_s)
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
                 try:  # a position report, for the geofence check
@@ -423,13 +424,30 @@ class Agent:
     def _send_tick(self, ap, rate: float, xy_sp, t_ms: int) -> float:
         """``ap.send_tick``; returns the rate sent. If the previous spray command was refused,
         that verdict (consumed by the call) puts the UAV in failsafe and rate 0 goes instead."""
+        self._check_pump(ap)
         try:
             ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)
-            return rate
         except CommandFailed as e:
             self._on_spray_refused(e)
             ap.send_tick(0.0, xy_sp, self.alt_m, time_boot_ms=t_ms)
-            return 0.0
+            rate = 0.0
+        self.pump.command(ap.flavour.pump_expected_us(rate, self.m.spray, self.pump_max), time.monotonic())
+        return rate
+
+    def _check_pump(self, ap) -> None:
+        """Fold the newest pump-output report into :attr:`pump`; say so when the output stops
+        following the command, and when it follows again."""
+        tel = ap.telemetry()
+        if tel.outputs_time_s is None or tel.outputs_time_s == self._pump_seen:
+            return
+        self._pump_seen = tel.outputs_time_s
+        before = self.pump.state
+        state = self.pump.observe(ap.flavour.pump_output_us(tel, self.m.spray), time.monotonic())
+        if state == "mismatch" and before != "mismatch":
+            log.error("pump output %s µs does not follow the commanded %.0f µs",
+                      ap.flavour.pump_output_us(tel, self.m.spray), self.pump.expected_us)
+        elif state == "confirmed" and before == "mismatch":
+            log.warning("pump output follows the command again")
 
     def _on_spray_refused(self, e: CommandFailed) -> None:
         """Note a refused spray command; the mission loop's failsafe check then stops the spray
@@ -603,6 +621,11 @@ class Agent:
             time.sleep(0.05)
         if ap.telemetry().mode != want:
             log.warning("autopilot still reports %s, expected %s", ap.telemetry().mode, want)
+        self._check_pump(ap)
+        p = self.pump
+        pump = (f"pump output confirmed in {p.confirmed} reports, off the command in {p.mismatched}"
+                + (f" (worst {p.worst_error_us:.0f} µs)" if p.mismatched else "")
+                if p.confirmed or p.mismatched else "pump output never reported")
         event("info" if why == "end" and not self.spray_refused else "warning", "mission_end",
-              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; {spray}")
+              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; {spray}; {pump}")
         return 0

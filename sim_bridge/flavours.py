@@ -50,6 +50,13 @@ class Flavour:
     prearm_delay_s: float = 0.0
     needs_offboard_stream: bool = False
     flight_sw_version: int = 0
+    unasked_intervals_s: dict[str, float] = {"HEARTBEAT": 1.0}
+    """What the autopilot streams on a new link before anyone asks (message -> interval, s).
+    Everything else is sent only once asked for with SET_MESSAGE_INTERVAL or REQUEST_MESSAGE,
+    as on the real autopilots: a mock that streams everything hides a client that never asks."""
+    origin_on_change_only: bool = False
+    """PX4 sends GPS_GLOBAL_ORIGIN only when the EKF origin changes: never on request, never on
+    a stream, so a client that waits for it waits forever."""
 
     # Modes --------------------------------------------------------------
     def custom_mode(self, mode: str) -> int:
@@ -113,7 +120,8 @@ class Flavour:
         """A pre-arm failure text, or None if arming is allowed."""
         return None
 
-    def takeoff(self, m: "MockAutopilot", param7: float) -> int:
+    def takeoff(self, m: "MockAutopilot", params: list[float]) -> int:
+        """MAV_CMD_NAV_TAKEOFF with its seven params."""
         return R.MAV_RESULT_UNSUPPORTED
 
     def accepts_target(self, type_mask: int) -> bool:
@@ -172,9 +180,19 @@ class PX4(Flavour):
     roles = {"guided": "OFFBOARD", "hold": "LOITER", "rtl": "RTL", "land": "LAND", "takeoff": "TAKEOFF", "initial": "POSCTL"}
     armable_modes = frozenset({"MANUAL", "ALTCTL", "POSCTL", "LOITER", "TAKEOFF", "OFFBOARD", "STABILIZED", "ACRO", "MISSION"})
     param_encoding = "bytewise"
-    output_message = "ACTUATOR_OUTPUT_STATUS"
+    output_message = "SERVO_OUTPUT_RAW"
     needs_offboard_stream = True
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 official
+    # PX4's onboard-mode link streams all of this unasked (measured on SIH: GPS_RAW_INT,
+    # HOME_POSITION and SERVO_OUTPUT_RAW among it), but not GPS_GLOBAL_ORIGIN
+    unasked_intervals_s = {
+        "HEARTBEAT": 1.0, "SYS_STATUS": 0.2, "GPS_RAW_INT": 0.2, "GLOBAL_POSITION_INT": 0.02,
+        "LOCAL_POSITION_NED": 0.02, "ATTITUDE": 0.01, "HOME_POSITION": 2.0, "BATTERY_STATUS": 2.0,
+        "EXTENDED_SYS_STATE": 0.2, "SERVO_OUTPUT_RAW": 0.1, "VFR_HUD": 0.1,
+    }
+    origin_on_change_only = True
+    TAKEOFF_FAR_M = 1000.0
+    """A NAV_TAKEOFF whose finite param5/6 lie farther than this never leaves the ground."""
 
     # COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Manual, 3 RTL, 4 Land, 5 Hold, 6 Terminate, 7 Disarm.
     # The mock has no RC, so Position/Altitude/Manual fall back to Hold like PX4 without RC.
@@ -194,6 +212,7 @@ class PX4(Flavour):
             "COM_OBL_RC_ACT": (0, i),
             "COM_RCL_EXCEPT": (4, i),
             "MIS_TAKEOFF_ALT": (2.5, f),
+            "COM_DISARM_PRFLT": (10.0, f),
             "NAV_DLL_ACT": (0, i),
             "COM_DL_LOSS_T": (10, i),
             "MPC_XY_VEL_MAX": (12.0, f),
@@ -202,10 +221,10 @@ class PX4(Flavour):
             "MAV_SYS_ID": (1, i),
             "SYS_AUTOSTART": (10016, i),
         }
-        for k in range(1, 7):
-            p[f"PWM_MAIN_FUNC{k + 4}"] = (0, i)
+        for k in range(5, self.N_OUTPUTS + 1):
+            p[f"PWM_MAIN_FUNC{k}"] = (0, i)
         # The pump output: "Peripheral via Actuator Set n" is function 300 + n (PX4 1.13+).
-        p[f"PWM_MAIN_FUNC{spray_cfg.actuator_index + 4}"] = (300 + spray_cfg.actuator_index, i)
+        p[f"PWM_MAIN_FUNC{spray_cfg.px4_pump_output}"] = (300 + spray_cfg.actuator_index, i)
         return p
 
     def mode_refusal(self, m, mode):
@@ -220,10 +239,21 @@ class PX4(Flavour):
             return "Arming denied: offboard signal lost"
         return None
 
-    def takeoff(self, m, param7):
+    def takeoff(self, m, params):
+        param7 = params[6]
         if not m.armed:
             m.statustext("Takeoff denied: disarmed", mav.MAV_SEVERITY_CRITICAL)
             return R.MAV_RESULT_DENIED
+        lat, lon = params[4], params[5]
+        if math.isfinite(lat) and math.isfinite(lon):
+            # PX4's navigator takes finite param5/6 as the take-off position (0/0 is latitude 0,
+            # longitude 0): it accepts, enters AUTO.TAKEOFF and never climbs, then disarms
+            here = m.geo.to_latlon(*m.state.pos[0])
+            far_m = math.hypot((lat - here[0]) * m.geo.m_per_deg_lat, (lon - here[1]) * m.geo.m_per_deg_lon)
+            if far_m > self.TAKEOFF_FAR_M:
+                m.set_mode("TAKEOFF", announce=False)
+                m.stuck_takeoff_since = m.uptime_s()
+                return R.MAV_RESULT_ACCEPTED
         if math.isnan(param7):
             alt_rel = m.param("MIS_TAKEOFF_ALT")
         else:
@@ -253,18 +283,29 @@ class PX4(Flavour):
         return linkmodel.actuator_to_spray(m.actuator[m.spray_cfg.actuator_index - 1], m.params_vehicle.pump_max_rate)
 
     def on_tick(self, m, now_s):
+        stuck = getattr(m, "stuck_takeoff_since", None)
+        if stuck is not None and m.armed and m.on_ground() and m.uptime_s() - stuck > m.param("COM_DISARM_PRFLT"):
+            m.armed = False
+            m.stuck_takeoff_since = None
+            m.statustext("Disarmed by auto preflight disarming", mav.MAV_SEVERITY_INFO)
         if m.mode == "OFFBOARD" and not m.offboard_signal_ok():
             action = self.OBL_ACTIONS.get(int(m.param("COM_OBL_RC_ACT")), "LOITER")
             m.statustext(f"Failsafe activated: no offboard, {action}", mav.MAV_SEVERITY_WARNING)
             m.set_mode(action, announce=False)
 
+    N_OUTPUTS = 16
+
     def send_outputs(self, m):
-        arr = [0.0] * 32
+        """SERVO_OUTPUT_RAW: motors on 1–4; an output whose PWM_MAIN_FUNCn is "Peripheral via
+        Actuator Set k" (300 + k) carries actuator k mapped from [−1, 1] to 1000–2000 µs."""
+        pwm = [0] * self.N_OUTPUTS
         for k in range(4):
-            arr[k] = 1500.0 if m.armed else 900.0
-        for k, a in enumerate(m.actuator):
-            arr[4 + k] = a
-        m.send(m.tx.actuator_output_status_encode(m.time_usec(), 0xFFFFFFFF >> (32 - 10), arr))
+            pwm[k] = 1500 if m.armed else 900
+        for n in range(5, self.N_OUTPUTS + 1):
+            func = int(m.param(f"PWM_MAIN_FUNC{n}", 0))
+            if 301 <= func <= 306:
+                pwm[n - 1] = int(round(1500 + 500 * m.actuator[func - 301]))
+        m.send(m.tx.servo_output_raw_encode(m.time_usec() & 0xFFFFFFFF, 0, *pwm))
 
 
 class ArduPilot(Flavour):
@@ -328,7 +369,8 @@ class ArduPilot(Flavour):
             return "Arm: Mode not armable"
         return None
 
-    def takeoff(self, m, param7):
+    def takeoff(self, m, params):
+        param7 = params[6]
         if m.mode != "GUIDED" or not m.armed or not m.on_ground():
             return R.MAV_RESULT_FAILED
         if math.isnan(param7) or param7 <= 0:

@@ -93,6 +93,7 @@ class SpraySettings:
     pwm_max_us: int = 2000
     servo_output: int = 9
     actuator_index: int = 1
+    px4_pump_output: int = 5
 
 
 @dataclass(frozen=True)
@@ -226,8 +227,9 @@ class MockAutopilot:
         self.gcs_failsafe = False
         self._origin_announced = False
         self._params: dict[str, list] = {k: [float(v), t] for k, (v, t) in flavour.default_params(spray_cfg, tank_capacity).items()}
-        self._intervals: dict[str, float | None] = {k: v for k, v in DEFAULT_INTERVALS_S.items()}
-        self._intervals[self._other_output_message()] = None
+        # what a new link gets unasked; SET_MESSAGE_INTERVAL with interval 0 gives DEFAULT_INTERVALS_S
+        self._intervals: dict[str, float | None] = dict(flavour.unasked_intervals_s)
+        self.stuck_takeoff_since: float | None = None
         self._next_due: dict[str, float] = {}
 
         # Lockstep
@@ -273,7 +275,7 @@ class MockAutopilot:
         self._commands = {
             mav.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             mav.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
-            mav.MAV_CMD_NAV_TAKEOFF: lambda p, msg: self.flavour.takeoff(self, p[6]),
+            mav.MAV_CMD_NAV_TAKEOFF: lambda p, msg: self.flavour.takeoff(self, list(p)),
             mav.MAV_CMD_NAV_LAND: self._cmd_land,
             mav.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
             mav.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
@@ -700,9 +702,6 @@ class MockAutopilot:
             self._request(name)
 
     # Telemetry ------------------------------------------------------------------
-    def _other_output_message(self) -> str:
-        return "ACTUATOR_OUTPUT_STATUS" if self.flavour.output_message == "SERVO_OUTPUT_RAW" else "SERVO_OUTPUT_RAW"
-
     def _telemetry(self, now: float) -> None:
         for name, interval in self._intervals.items():
             if interval is None or name not in self._producers:
@@ -813,6 +812,8 @@ class MockAutopilot:
     def _msg_origin(self):
         if not self.flavour.origin_ready(self):
             return None
+        if self.flavour.origin_on_change_only:
+            return True  # PX4: sent when the origin changes, which it never does here
         lat, lon, alt = self.geo.to_global_int(self.origin_xy, 0.0)
         return self.tx.gps_global_origin_encode(lat, lon, alt, self.time_usec())
 

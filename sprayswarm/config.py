@@ -160,6 +160,11 @@ class Spray(_Model):
     pwm_max_us: int = Field(2000, ge=500, le=2500, description="ArduPilot: PWM for the pump's max rate, µs.")
     servo_output: int = Field(9, ge=1, le=32, description="ArduPilot: servo output driving the pump (SERVOn_FUNCTION=0).")
     actuator_index: int = Field(1, ge=1, le=6, description="PX4: DO_SET_ACTUATOR index (Peripheral via Actuator Set n).")
+    px4_pump_output: int = Field(
+        5, ge=1, le=16,
+        description="PX4: the output wired to the pump, whose function (PWM_MAIN_FUNCn or the SITL's output "
+                    "function) is Peripheral via Actuator Set n = 300 + actuator_index. The agent reads it back "
+                    "from SERVO_OUTPUT_RAW to confirm the pump follows the command.")
 
     @model_validator(mode="after")
     def _pwm_order(self) -> "Spray":

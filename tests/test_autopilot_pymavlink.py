@@ -13,6 +13,7 @@ import pytest
 from pymavlink import mavutil
 
 from onboard.autopilot import AutopilotError, AutopilotTimeout, CommandFailed, open_autopilot
+from onboard.autopilot.base import request_telemetry
 from onboard.autopilot.flavours import AUTOPILOTS
 from sim_bridge import MockAutopilot
 from sprayswarm import linkmodel
@@ -134,15 +135,20 @@ def test_px4_preflight_ends_in_offboard_at_altitude(rig):
     assert mock._intervals["GLOBAL_POSITION_INT"] == pytest.approx(0.05)
     t = link.wait_ready(5)
     assert t.home_set and t.origin_set and t.gps_fix >= 3
+    # PX4 never sends GPS_GLOBAL_ORIGIN to a link that connects after the origin was set: the
+    # origin comes from HOME_POSITION (home's lat/lon less its local x/y/z)
+    assert t.origin_source == "HOME_POSITION"
+    geo = GeoFrame.from_mission(m.geo)
+    assert (t.origin_lat_e7, t.origin_lon_e7) == geo.to_global_int(mock.origin_xy)[:2]
     t = link.preflight(ALT, (0.3, 0.4))
     assert t.mode == "OFFBOARD" and t.armed
     assert mock.mode == "OFFBOARD" and mock.armed
-    # param7 AMSL was interpreted as home + ALT: the climb settles there (pre-flight returns
+    # the streamed setpoint sits ALT above home: the climb settles there (pre-flight returns
     # within its tolerance of the target, the mock may still be finishing the climb)
     assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m
-    assert link.preflight_log[:2] == ["mode OFFBOARD", "armed"]
-    p7 = float(link.preflight_log[2].split()[-1])
-    assert p7 == pytest.approx(m.geo.origin_alt_m + ALT)
+    # armed in OFFBOARD, PX4 climbs to the streamed setpoint: no NAV_TAKEOFF, whose finite
+    # param5/6 PX4 would read as latitude/longitude
+    assert link.preflight_log == ["mode OFFBOARD", "armed", "airborne"]
     # Proof of life keeps PX4 in OFFBOARD after pre-flight (COM_OF_LOSS_T = 1 s).
     time.sleep(1.5)
     assert mock.mode == "OFFBOARD"
@@ -158,6 +164,7 @@ def test_ardupilot_preflight_retries_prearm_and_takes_off_relative(rig):
     mock.faults.arm_refusal = "PreArm: Battery below minimum arming voltage"
     threading.Timer(1.5, lambda: setattr(mock.faults, "arm_refusal", None)).start()
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     link.wait_ready(5)
     t = link.preflight(ALT, (0.3, 0.4))
     assert t.mode == "GUIDED" and t.armed
@@ -172,6 +179,7 @@ def test_ardupilot_preflight_retries_prearm_and_takes_off_relative(rig):
 def test_ardupilot_mode_refused_until_ekf_origin(rig):
     m, mock, link = rig("ardupilot", prearm_delay_s=2.5)
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     t = link.preflight(ALT, (0.3, 0.4))
     assert t.mode == "GUIDED"
     assert any(e.startswith("mode refused") for e in link.preflight_log), link.preflight_log
@@ -182,6 +190,7 @@ def test_ardupilot_mode_refused_until_ekf_origin(rig):
 def test_setpoints_fly_vehicle_to_mission_target(rig, flavour, frame):
     m, mock, link = rig(flavour, frame, prearm_delay_s=0.0)
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     link.wait_ready(5)
     link.preflight(ALT, (0.3, 0.4))
     target = (1.1, 0.9)
@@ -198,6 +207,7 @@ def test_setpoints_fly_vehicle_to_mission_target(rig, flavour, frame):
 def test_spray_commands_reach_mock(rig, flavour):
     m, mock, link = rig(flavour, prearm_delay_s=0.0)
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     pump = m.vehicle_model.pump_max_rate
     for rate in (0.0, 1.234, 7.5, pump, 2 * pump):
         link.set_spray(rate)
@@ -217,6 +227,7 @@ def test_spray_commands_reach_mock(rig, flavour):
 def test_ardupilot_spray_on_used_output_is_refused(rig):
     m, mock, link = rig("ardupilot", prearm_delay_s=0.0)
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     mock.set_param(f"SERVO{m.spray.servo_output}_FUNCTION", 22)
     with pytest.raises(CommandFailed) as ei:
         link.set_spray(1.0)
@@ -265,6 +276,7 @@ def test_lockstep_telemetry_matches_linkmodel_observation(rig):
     truths = []
     m, mock, link = rig("px4", clock="lockstep", truth_callback=truths.append)  # pre-flight setpoints are NO_TICK_MS
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     link.wait_ready(5)
     link.preflight(ALT, (0.3, 0.4))
     mock.begin_lockstep(0.1)
@@ -290,6 +302,7 @@ def test_lockstep_step_survives_a_lost_setpoint_and_lost_telemetry(rig):
     truths = []
     m, mock, link = rig("px4", clock="lockstep", truth_callback=truths.append)
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     link.wait_ready(5)
     link.preflight(ALT, (0.3, 0.4))
     link.stop_setpoint_stream()  # as the agent does in lockstep: only the wait re-sends
@@ -343,6 +356,7 @@ def test_signing_right_key_works_wrong_key_rejected(rig, tmp_path):
 def test_garbage_frames_are_counted_and_link_keeps_running(rig):
     m, mock, link = rig("px4")
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         rng = np.random.default_rng(1)
         for k in range(50):
@@ -361,6 +375,7 @@ def test_gcs_heartbeat_and_tlog(rig, tmp_path):
     tlog = tmp_path / "v2.tlog"
     m, mock, link = rig("ardupilot", prearm_delay_s=0.0, link_kw={"tlog_path": tlog})
     link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     link.send_gcs_heartbeat()
     assert wait_until(lambda: mock.last_gcs_heartbeat is not None, 3.0)
     link.set_spray(2.0)

@@ -273,8 +273,58 @@ def test_px4_takes_off_in_offboard_on_a_setpoint_above_ardupilot_waits_for_takeo
         s.stop()
 
 
+def ask(c: Client, **interval_s: float) -> None:
+    """SET_MESSAGE_INTERVAL for each message (as a client must: ArduPilot streams nothing unasked)."""
+    for name, dt in interval_s.items():
+        msg_id = getattr(mav, f"MAVLINK_MSG_ID_{name}")
+        assert c.cmd(511, msg_id, dt * 1e6).result == mav.MAV_RESULT_ACCEPTED, name
+
+
+def test_ardupilot_streams_nothing_until_asked(rig):
+    """Measured on ArduCopter SITL: a new link gets HEARTBEAT (and STATUSTEXT, and answers) only."""
+    m, c = rig("ardupilot", prearm_delay_s=0.0)
+    seen: set[str] = set()
+    end = time.monotonic() + 1.5
+    while time.monotonic() < end:
+        msg = c.c.recv_match(blocking=True, timeout=0.05)
+        if msg is not None:
+            seen.add(msg.get_type())
+    assert seen <= {"HEARTBEAT", "STATUSTEXT"}, seen
+    ask(c, GPS_RAW_INT=0.2, SERVO_OUTPUT_RAW=0.2)
+    assert c.recv(["GPS_RAW_INT"], 1.0, lambda g: g.fix_type >= 3) is not None
+    assert c.recv(["SERVO_OUTPUT_RAW"], 1.0) is not None
+    assert c.cmd(511, mav.MAVLINK_MSG_ID_GPS_RAW_INT, -1).result == mav.MAV_RESULT_ACCEPTED  # off again
+    time.sleep(0.3)
+    assert c.count("GPS_RAW_INT", 0.8) == 0
+
+
+def test_px4_never_sends_gps_global_origin(rig):
+    """Measured on PX4 SIH: GPS_GLOBAL_ORIGIN only when the origin changes; not unasked, not on a
+    stream PX4 accepted. HOME_POSITION, GPS_RAW_INT and SERVO_OUTPUT_RAW stream unasked."""
+    m, c = rig("px4")
+    assert c.recv(["HOME_POSITION"], 3.0) is not None
+    assert c.recv(["GPS_RAW_INT"], 1.0) is not None
+    assert c.recv(["SERVO_OUTPUT_RAW"], 1.0) is not None
+    ask(c, GPS_GLOBAL_ORIGIN=0.1)
+    c.cmd(512, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    assert c.count("GPS_GLOBAL_ORIGIN", 1.0) == 0
+
+
+def test_px4_takeoff_with_finite_lat_lon_never_leaves_the_ground(rig):
+    """NAV_TAKEOFF with param5/6 = 0: PX4 takes them as latitude 0, longitude 0. It accepts,
+    enters AUTO.TAKEOFF, never climbs, and disarms after COM_DISARM_PRFLT."""
+    m, c = rig("px4")
+    m.set_param("COM_DISARM_PRFLT", 1.0)
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(22, 0, 0, 0, float("nan"), 0.0, 0.0, GEO.alt0_m + 5.0).result == mav.MAV_RESULT_ACCEPTED
+    assert wait_until(lambda: m.mode == "TAKEOFF", 1.0)
+    assert c.recv(["STATUSTEXT"], 3.0, lambda t: "preflight disarming" in t.text) is not None
+    assert not m.armed and m.alt_m == 0.0
+
+
 def test_ardupilot_prearm_guided_takeoff_servo_sprayer(rig):
     m, c = rig("ardupilot", prearm_delay_s=2.0)
+    ask(c, LOCAL_POSITION_NED=0.1, GLOBAL_POSITION_INT=0.1, GPS_GLOBAL_ORIGIN=0.5, SERVO_OUTPUT_RAW=0.2)
     # before the EKF origin: no LOCAL_POSITION_NED, arming refused with a PreArm reason
     assert c.count("LOCAL_POSITION_NED", 0.3) == 0
     ack = c.cmd(400, 1)

@@ -23,6 +23,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
+from sprayswarm.geo import offset_global_int
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -40,6 +42,7 @@ __all__ = [
     "MAV_RESULT_NAMES",
     "NO_TICK_MS",
     "LANDED_STATE_NAMES",
+    "request_telemetry",
 ]
 
 NO_TICK_MS = 0xFFFFFFFF
@@ -123,10 +126,21 @@ class Telemetry:
     """GPS_RAW_INT fix_type (3 = 3D fix)."""
     home_set: bool = False
     home_alt_amsl_m: float | None = None
+    home_lat_e7: int | None = None
+    home_lon_e7: int | None = None
     origin_set: bool = False
     origin_lat_e7: int | None = None
     origin_lon_e7: int | None = None
     origin_alt_mm: int | None = None
+    origin_source: str = ""
+    """Where the EKF origin came from: "GPS_GLOBAL_ORIGIN", or "HOME_POSITION" (home's lat/lon
+    less its local x/y/z: PX4 sends GPS_GLOBAL_ORIGIN only when the origin changes)."""
+    servo_raw_us: tuple[int, ...] = ()
+    """SERVO_OUTPUT_RAW servo1..16 (µs), index 0 = output 1."""
+    actuator_outputs: tuple[float, ...] = ()
+    """ACTUATOR_OUTPUT_STATUS actuator values, index 0 = output 1."""
+    outputs_time_s: float | None = None
+    """Clock time (``clock()``) of the newest output report."""
     heartbeat_age_s: float = float("inf")
     status_texts: tuple[str, ...] = ()
     """The most recent STATUSTEXT messages, oldest first."""
@@ -193,6 +207,8 @@ class TelemetryTracker:
             "GPS_GLOBAL_ORIGIN": self._origin,
             "HOME_POSITION": self._home,
             "GPS_RAW_INT": lambda f: {"gps_fix": int(f["fix_type"])},
+            "SERVO_OUTPUT_RAW": self._servo_outputs,
+            "ACTUATOR_OUTPUT_STATUS": self._actuator_outputs,
             "SYS_STATUS": self._sys_status,
             "BATTERY_STATUS": self._battery_status,
             "EXTENDED_SYS_STATE": self._ext_state,
@@ -248,11 +264,32 @@ class TelemetryTracker:
             "origin_lat_e7": int(f["latitude"]),
             "origin_lon_e7": int(f["longitude"]),
             "origin_alt_mm": int(f["altitude"]),
+            "origin_source": "GPS_GLOBAL_ORIGIN",
         }
 
-    @staticmethod
-    def _home(f: dict[str, Any]) -> dict[str, Any]:
-        return {"home_set": True, "home_alt_amsl_m": int(f["altitude"]) / 1000.0}
+    def _home(self, f: dict[str, Any]) -> dict[str, Any]:
+        lat, lon, alt_mm = int(f["latitude"]), int(f["longitude"]), int(f["altitude"])
+        out: dict[str, Any] = {"home_set": True, "home_alt_amsl_m": alt_mm / 1000.0,
+                               "home_lat_e7": lat, "home_lon_e7": lon}
+        if self._t.origin_source != "GPS_GLOBAL_ORIGIN":
+            # home sits at local (x north, y east, z down) from the EKF origin
+            x, y, z = float(f["x"]), float(f["y"]), float(f["z"])
+            if all(map(math.isfinite, (x, y, z))):
+                o_lat, o_lon = offset_global_int(lat, lon, -x, -y)
+                out.update(origin_set=True, origin_lat_e7=o_lat, origin_lon_e7=o_lon,
+                           origin_alt_mm=int(round(alt_mm + 1000.0 * z)), origin_source="HOME_POSITION")
+        return out
+
+    def _servo_outputs(self, f: dict[str, Any]) -> dict[str, Any]:
+        if int(f.get("port", 0)) != 0:
+            return {}
+        raw = tuple(int(f.get(f"servo{k}_raw", 0)) for k in range(1, 17))
+        return {"servo_raw_us": raw, "outputs_time_s": self._clock()}
+
+    def _actuator_outputs(self, f: dict[str, Any]) -> dict[str, Any]:
+        n = int(f["active"]).bit_length()
+        return {"actuator_outputs": tuple(float(v) for v in list(f["actuator"])[:n]),
+                "outputs_time_s": self._clock()}
 
     @staticmethod
     def _sys_status(f: dict[str, Any]) -> dict[str, Any]:
@@ -421,6 +458,22 @@ class AutopilotLink(abc.ABC):
         self.close()
 
 
+def request_telemetry(link: "AutopilotLink", position_hz: float) -> None:
+    """Ask for every stream the agent reads, each ACK checked (:class:`CommandFailed` /
+    :class:`CommandTimeout` if one is refused): ArduPilot sends nothing on a new link but
+    HEARTBEAT and STATUSTEXT until asked. Streams the agent does not read are switched off
+    (interval -1), as a companion computer should, since parsing them costs CPU; an autopilot
+    that refuses that is only logged."""
+    link.set_rates({"GPS_RAW_INT": 1, "LOCAL_POSITION_NED": position_hz, "GLOBAL_POSITION_INT": position_hz,
+                    "SYS_STATUS": 2, "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2,
+                    link.flavour.output_message: 2})
+    for name in ("ATTITUDE", "VFR_HUD"):
+        try:
+            link.set_rates({name: -1})
+        except AutopilotError as e:
+            log.warning("%s (that stream stays on)", e)
+
+
 RESEND_AFTER_S = 0.25
 """``wait_telemetry_after`` sends the latest setpoint again after this long without it (s)."""
 
@@ -454,6 +507,46 @@ class PreflightSequences:
     """
 
     NAV_TAKEOFF = 22
+    REQUEST_MESSAGE = 512
+    MSG_ID = {"HOME_POSITION": 242, "GPS_GLOBAL_ORIGIN": 49}
+    READY_REQUEST_EVERY_S = 2.0
+
+    def ready_missing(self, t: Telemetry) -> list[str]:
+        """What :meth:`wait_ready` still waits for. The EKF origin matters only to local NED
+        setpoints; with global ones the vehicle's own origin never enters the mission frame."""
+        missing = [n for n, ok in (("3D GPS fix (GPS_RAW_INT)", t.gps_fix >= 3), ("HOME_POSITION", t.home_set))
+                   if not ok]
+        if self.setpoint_frame == "local_ned" and not t.origin_set:
+            missing.append("EKF origin (GPS_GLOBAL_ORIGIN or HOME_POSITION)")
+        return missing
+
+    def wait_ready(self, timeout_s: float) -> Telemetry:
+        """Wait for a 3D fix and HOME_POSITION (and the EKF origin, for local NED setpoints).
+
+        Streams must have been asked for (:meth:`set_rates`): ArduPilot sends nothing unasked.
+        HOME_POSITION (and GPS_GLOBAL_ORIGIN) is also asked for with MAV_CMD_REQUEST_MESSAGE
+        every :data:`READY_REQUEST_EVERY_S` while missing: an autopilot that sends them only when
+        they change (PX4's origin) has sent them long before a companion computer that rebooted
+        connects. The origin then comes from HOME_POSITION's lat/lon less its local x/y/z."""
+        deadline = self._clock() + timeout_s
+        while True:
+            t = self._tracker.snapshot()
+            missing = self.ready_missing(t)
+            if not missing:
+                return t
+            left = deadline - self._clock()
+            if left <= 0:
+                raise AutopilotTimeout(
+                    f"vehicle {self.vehicle_id}: not ready within {timeout_s:g} s, missing {', '.join(missing)}")
+            name = ("HOME_POSITION" if not t.home_set else
+                    "GPS_GLOBAL_ORIGIN" if self.setpoint_frame == "local_ned" and not t.origin_set else None)
+            if name is not None:
+                try:
+                    self.command_long(self.REQUEST_MESSAGE, (float(self.MSG_ID[name]),), f"REQUEST_MESSAGE {name}")
+                except AutopilotError as e:  # refused before the fix, or unsupported: the stream may still come
+                    log.debug("vehicle %s: %s", self.vehicle_id, e)
+            self._tracker.wait_for(lambda t: not self.ready_missing(t),
+                                   min(self.READY_REQUEST_EVERY_S, max(0.0, deadline - self._clock())))
 
     def _wait_airborne(self, alt_m: float, mode: str | None, timeout_s: float) -> Telemetry:
         tol = max(0.3, 0.05 * alt_m)
@@ -508,8 +601,11 @@ class PreflightSequences:
     ) -> Telemetry:
         """Run the flavour's pre-flight (see :meth:`AutopilotLink.preflight`).
 
-        PX4 ("offboard"): stream the hold setpoint at >= 5 Hz for 1.2 s, OFFBOARD, arm,
-        NAV_TAKEOFF with param7 AMSL (home AMSL + alt), then OFFBOARD again once at altitude.
+        PX4 ("offboard"): stream the hold setpoint, at the take-off altitude, at >= 5 Hz for
+        1.2 s, OFFBOARD, then arm (each retried while refused: "heading estimate not stable"
+        comes first on a fresh PX4). Armed in OFFBOARD, PX4 climbs to the streamed setpoint.
+        No NAV_TAKEOFF: PX4's navigator reads finite param5/6 as the take-off latitude and
+        longitude, and AUTO.TAKEOFF would need OFFBOARD again afterwards.
         ArduPilot ("guided"): GUIDED and arm, each retried while refused (EKF origin, pre-arm
         checks), NAV_TAKEOFF with a relative param7, then the hold setpoint.
         """
@@ -528,9 +624,6 @@ class PreflightSequences:
             self.preflight_log.append(f"mode {mode}")
             self._retry_refused("arm", self.arm, deadline, retry_s)
             self.preflight_log.append("armed")
-            self._takeoff(takeoff_alt_m)
-            self._wait_airborne(takeoff_alt_m, None, left())
-            self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)
             t = self._wait_airborne(takeoff_alt_m, mode, left())
         elif self.flavour.preflight_kind == "guided":
             self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)

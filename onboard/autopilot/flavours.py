@@ -104,9 +104,26 @@ class Flavour:
         return float(home_alt_amsl_m + alt_rel_m)
 
     # -- spray ------------------------------------------------------------------
+    output_message: str = "SERVO_OUTPUT_RAW"
+    """The stream that reports the pump's output (µs), asked for by the agent."""
+
     def spray_command(self, rate: float, spray_cfg, pump_max_rate: float) -> tuple[int, tuple[float, ...]]:
         """(MAV_CMD id, params 1–7) commanding spray ``rate`` (units/s)."""
         raise NotImplementedError
+
+    def pump_output_index(self, spray_cfg) -> int:
+        """1-based output (SERVO_OUTPUT_RAW servo n) wired to the pump."""
+        raise NotImplementedError
+
+    def pump_expected_us(self, rate: float, spray_cfg, pump_max_rate: float) -> float:
+        """The pump output (µs) that the spray command for ``rate`` should produce."""
+        raise NotImplementedError
+
+    def pump_output_us(self, telem, spray_cfg) -> float | None:
+        """The pump output reported in ``telem.servo_raw_us`` (µs), or None before any report."""
+        k = self.pump_output_index(spray_cfg)
+        raw = telem.servo_raw_us
+        return float(raw[k - 1]) if len(raw) >= k else None
 
 
 class _PX4(Flavour):
@@ -126,6 +143,13 @@ class _PX4(Flavour):
         params[spray_cfg.actuator_index - 1] = value
         return MAV_CMD["DO_SET_ACTUATOR"], tuple(params)
 
+    def pump_output_index(self, spray_cfg) -> int:
+        return int(spray_cfg.px4_pump_output)
+
+    def pump_expected_us(self, rate: float, spray_cfg, pump_max_rate: float) -> float:
+        # PX4 maps an actuator-set value in [-1, 1] onto the output's PWM min..max, 1000..2000 µs by default
+        return 1500.0 + 500.0 * float(linkmodel.spray_to_actuator(rate, pump_max_rate))
+
 
 class _ArduPilot(Flavour):
     def mode_name(self, base_mode: int, custom_mode: int) -> str:
@@ -134,6 +158,12 @@ class _ArduPilot(Flavour):
     def spray_command(self, rate: float, spray_cfg, pump_max_rate: float) -> tuple[int, tuple[float, ...]]:
         pwm = int(linkmodel.spray_to_pwm(rate, pump_max_rate, spray_cfg.pwm_min_us, spray_cfg.pwm_max_us))
         return MAV_CMD["DO_SET_SERVO"], (float(spray_cfg.servo_output), float(pwm), 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def pump_output_index(self, spray_cfg) -> int:
+        return int(spray_cfg.servo_output)
+
+    def pump_expected_us(self, rate: float, spray_cfg, pump_max_rate: float) -> float:
+        return float(linkmodel.spray_to_pwm(rate, pump_max_rate, spray_cfg.pwm_min_us, spray_cfg.pwm_max_us))
 
 
 PX4 = _PX4(

@@ -59,6 +59,7 @@ _MSG_IDS = {
     "HEARTBEAT": 0, "SYS_STATUS": 1, "GPS_RAW_INT": 24, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32,
     "GLOBAL_POSITION_INT": 33, "SERVO_OUTPUT_RAW": 36, "GPS_GLOBAL_ORIGIN": 49, "VFR_HUD": 74,
     "BATTERY_STATUS": 147, "HOME_POSITION": 242, "EXTENDED_SYS_STATE": 245, "STATUSTEXT": 253,
+    "ACTUATOR_OUTPUT_STATUS": 375,
 }
 
 
@@ -314,15 +315,6 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
                 raise ValueError(f"set_rates: rate of {name} must be finite Hz, got {rate!r}")
             interval_us = -1.0 if rate < 0 else (0.0 if rate == 0 else 1e6 / rate)
             self.command_long(MAV_CMD["SET_MESSAGE_INTERVAL"], (float(msg_id), interval_us), f"SET_MESSAGE_INTERVAL {name}")
-
-    def wait_ready(self, timeout_s: float) -> Telemetry:
-        t = self._tracker.wait_for(lambda t: t.gps_fix >= 3 and t.origin_set and t.home_set, timeout_s)
-        if t is None:
-            s = self._tracker.snapshot()
-            missing = [n for n, ok in (("3D GPS fix", s.gps_fix >= 3), ("GPS_GLOBAL_ORIGIN", s.origin_set),
-                                       ("HOME_POSITION", s.home_set)) if not ok]
-            raise AutopilotTimeout(f"vehicle {self.vehicle_id}: not ready within {timeout_s:g} s, missing {', '.join(missing)}")
-        return t
 
     def _setpoint_message(self, xy_mission, alt_m: float, time_boot_ms: int):
         xy = (float(xy_mission[0]), float(xy_mission[1]))

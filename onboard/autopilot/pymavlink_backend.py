@@ -368,23 +368,6 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             interval_us = -1.0 if rate < 0 else (0.0 if rate == 0 else 1e6 / rate)
             self.command_long(MAV_CMD["SET_MESSAGE_INTERVAL"], (float(msg_id), interval_us), f"SET_MESSAGE_INTERVAL {name}")
 
-    def wait_ready(self, timeout_s: float) -> Telemetry:
-        def ready(t: Telemetry) -> bool:
-            return t.gps_fix >= 3 and t.origin_set and t.home_set
-
-        t = self._tracker.wait_for(ready, timeout_s)
-        if t is None:
-            s = self._tracker.snapshot()
-            missing = [
-                n
-                for n, ok in (("3D GPS fix", s.gps_fix >= 3), ("GPS_GLOBAL_ORIGIN", s.origin_set), ("HOME_POSITION", s.home_set))
-                if not ok
-            ]
-            raise AutopilotTimeout(
-                f"vehicle {self.vehicle_id}: not ready within {timeout_s:g} s, missing {', '.join(missing)}"
-            )
-        return t
-
     def _build_setpoint(self, xy_mission, alt_m: float, time_boot_ms: int):
         xy = (float(xy_mission[0]), float(xy_mission[1]))
         if not (math.isfinite(xy[0]) and math.isfinite(xy[1]) and math.isfinite(alt_m)):
