@@ -4,9 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 JOBS ?= auto
+SITL_JOBS ?= 1
 OUT ?= out
 
-.PHONY: demo test bench venv clean mavproxy-test
+.PHONY: demo test bench venv clean mavproxy-test sitl-test
 
 venv: $(STAMP)
 
@@ -26,6 +27,12 @@ test: $(STAMP)
 mavproxy-test: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[mavproxy]'
 	$(BIN)/python -m pytest tests/test_mock_tools.py -k mavproxy -rs
+
+# Real ArduCopter and PX4 (SIH) SITL, built from source into ~/.cache/sprayswarm/sitl by
+# tools/sitl/build_*.sh, flown by the stack. The whole session runs in a network namespace with
+# only loopback (SITL listens on every address). A test whose binary is missing is skipped.
+sitl-test: $(STAMP)
+	SPRAYSWARM_SITL=1 tools/sitl/isolated $(BIN)/python -m pytest -p no:cacheprovider -n $(SITL_JOBS) tests/sitl -rs
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks

@@ -411,14 +411,15 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     ticks: list[TickRecord] = []
     seq = 0
     wall0 = time.monotonic()
+    wall_per_s = 1.0 / m.run.speedup  # wall seconds per mission second (run.speedup, real time)
     debug = log.isEnabledFor(logging.DEBUG)
     for k in range(n_ticks):
         t = k * dt
         check_stop()
         perf = [time.perf_counter()]
         if not lockstep:
-            while time.monotonic() < wall0 + t:
-                time.sleep(min(0.005, max(0.0, wall0 + t - time.monotonic())))
+            while time.monotonic() < wall0 + t * wall_per_s:
+                time.sleep(min(0.005, max(0.0, wall0 + t * wall_per_s - time.monotonic())))
         values = tracker.read_sensors()
         if tiles:  # one batch per tile, as a mesh gateway forwards its nodes' readings
             for c, idx in members.items():
@@ -453,8 +454,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                 raise RunFailed(f"tick {k}: no vehicle truth from {missing} within {opts.tick_timeout_s:.0f} s")
         else:
             check()
-            while time.monotonic() < wall0 + t_next:
-                time.sleep(min(0.005, max(0.0, wall0 + t_next - time.monotonic())))
+            while time.monotonic() < wall0 + t_next * wall_per_s:
+                time.sleep(min(0.005, max(0.0, wall0 + t_next * wall_per_s - time.monotonic())))
         perf.append(time.perf_counter())
         with inbox.cond:
             truths = [inbox.truth.get(v) if v in mock_set else _from_telemetry(inbox, v, sprayed[j], dt)

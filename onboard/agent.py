@@ -28,6 +28,7 @@ import numpy as np
 
 from ground_station import scenario
 from sprayswarm import keys, linkmodel, wire
+from sprayswarm.clock import stack_time
 from sprayswarm.config import Mission, load_mission_text
 from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import client_config, open_session
@@ -74,6 +75,9 @@ def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0,
 class Agent:
     def __init__(self, mission: Mission, vehicle_id: int, opts: AgentOptions, autopilot=None):
         self.m = mission
+        self.speedup = mission.run.speedup
+        self._now = stack_time(self.speedup)
+        """The stack's seconds: wall seconds × ``run.speedup`` (SITL at N× real time)."""
         self.vid = vehicle_id
         self.veh = mission.vehicle(vehicle_id)
         self.opts = opts
@@ -114,7 +118,7 @@ class Agent:
         self._tick_no = -10  # subscriptions made before the mission count as long established
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
-        self.last_clock_rx_s = time.monotonic()
+        self.last_clock_rx_s = self._now()
         self.failsafe_active: tuple[str, str] | None = None
         self.failsafe_kind = ""
         self.spray_refused: str | None = None
@@ -138,22 +142,22 @@ class Agent:
     def _on_sensor(self, sample):
         msg = self._decode(sample, wire.SensorReading)
         if msg is not None:
-            self.know.reading(msg, time.monotonic())
+            self.know.reading(msg, self._now())
 
     def _on_batch(self, sample):
         msg = self._decode(sample, wire.SensorBatch)
         if msg is not None:
-            self.know.batch(msg, time.monotonic())
+            self.know.batch(msg, self._now())
 
     def _on_state(self, sample):
         msg = self._decode(sample, wire.UavState)
         if msg is not None and msg.vehicle_id != self.vid:
-            self.know.state(msg, time.monotonic())
+            self.know.state(msg, self._now())
 
     def _on_cell(self, sample):
         msg = self._decode(sample, wire.UavCell)
         if msg is not None and msg.vehicle_id != self.vid:
-            self.know.cell(msg, time.monotonic())
+            self.know.cell(msg, self._now())
 
     def _on_clock(self, sample):
         msg = self._decode(sample, wire.ClockTick)
@@ -269,7 +273,7 @@ class Agent:
             self.autopilot = ap
             try:
                 ap.connect(self.m.run.autopilot_timeout_s)
-                ap.send_gcs_heartbeat(1.0)
+                ap.send_gcs_heartbeat(1.0 * self.speedup)  # what the autopilot's FS_GCS counts
                 # in lockstep the mock sends the position right after each step, so the periodic
                 # stream only has to keep the link alive; in real time it is the control input
                 pos_hz = 2 if self.lockstep else 20
@@ -292,7 +296,8 @@ class Agent:
                     raise PreflightFailed(f"vehicle {self.vid} is a real autopilot ({self.veh.connection}): "
                                           "pass --arm to confirm arming")
                 hold_xy = start_xy if self.veh.connection == "mock" else np.asarray(ap.telemetry().position_xy_m)
-                ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True)
+                ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup,
+                             timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
                 pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
                 event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
                 with deferred_interrupts():
@@ -316,9 +321,9 @@ class Agent:
 
     def _mission_loop(self, scope, ap, pub_status, pub_ready, event) -> int:
         # wait for the ground station to start the mission
-        deadline = time.monotonic() + self.opts.start_timeout_s
+        deadline = self._now() + self.opts.start_timeout_s
         while True:
-            tick = self._wait_tick(max(0.1, deadline - time.monotonic()))
+            tick = self._wait_tick(max(0.1, deadline - self._now()))
             if self.stop_evt.is_set():
                 return self._end(ap, event, "abort")
             if tick is None:
@@ -332,13 +337,13 @@ class Agent:
             ap.stop_setpoint_stream()
             # the mock's stamps restart at mission time 0: wait until telemetry shows it, so a
             # stale wall-clock stamp can never satisfy a later tick's wait
-            t_end = time.monotonic() + self.opts.wait_timeout_s
-            while time.monotonic() < t_end:
+            t_end = self._now() + self.opts.wait_timeout_s
+            while self._now() < t_end:
                 ms = ap.telemetry().position_time_boot_ms
                 if ms is not None and ms < 1000 * self.period:
                     break
                 time.sleep(0.005)
-        self.last_clock_rx_s = time.monotonic()
+        self.last_clock_rx_s = self._now()
         while not self.stop_evt.is_set():
             check_stop()  # Ctrl-C / SIGTERM, at a safe point
             tick = self._wait_tick(0.1)  # short, so the failsafe watchdog runs while starved
@@ -346,14 +351,14 @@ class Agent:
                 # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
                 # steps once per stamp, so a duplicate of one it already used changes nothing.
                 rate, xy, t_ms, sent_at = self._last_sent
-                if time.monotonic() - sent_at > 0.5:
-                    silent_s = time.monotonic() - self.last_clock_rx_s
+                if self._now() - sent_at > 0.5:
+                    silent_s = self._now() - self.last_clock_rx_s
                     log.log(logging.WARNING if 5.0 < silent_s < 5.6 else logging.DEBUG,
                             "no clock tick for %.1f s after the setpoint stamped %d ms: re-sending it", silent_s, t_ms)
                     rate = self._send_tick(ap, rate, xy, t_ms)
-                    self._last_sent = (rate, xy, t_ms, time.monotonic())
+                    self._last_sent = (rate, xy, t_ms, self._now())
             if tick is not None:
-                self.last_clock_rx_s = time.monotonic()
+                self.last_clock_rx_s = self._now()
                 if tick.phase == "end":
                     break
                 if not self.lockstep:  # real time: late data is late, run only the newest tick
@@ -380,7 +385,7 @@ class Agent:
         return self._end(ap, event, "end")
 
     def _check_failsafe(self, ap) -> Failsafe:
-        now = time.monotonic()
+        now = self._now()
         states, rx_s = self.know.neighbour_snapshot("state")
         expected = self.links.expected(self._prev_xy, states) if self.links else set()
         others = [t for v, t in rx_s.items() if v in expected]
@@ -431,7 +436,7 @@ class Agent:
             self._on_spray_refused(e)
             ap.send_tick(0.0, xy_sp, self.alt_m, time_boot_ms=t_ms)
             rate = 0.0
-        self.pump.command(ap.flavour.pump_expected_us(rate, self.m.spray, self.pump_max), time.monotonic())
+        self.pump.command(ap.flavour.pump_expected_us(rate, self.m.spray, self.pump_max), self._now())
         return rate
 
     def _check_pump(self, ap) -> None:
@@ -442,7 +447,7 @@ class Agent:
             return
         self._pump_seen = tel.outputs_time_s
         before = self.pump.state
-        state = self.pump.observe(ap.flavour.pump_output_us(tel, self.m.spray), time.monotonic())
+        state = self.pump.observe(ap.flavour.pump_output_us(tel, self.m.spray), self._now())
         if state == "mismatch" and before != "mismatch":
             log.error("pump output %s µs does not follow the commanded %.0f µs",
                       ap.flavour.pump_output_us(tel, self.m.spray), self.pump.expected_us)
@@ -506,7 +511,7 @@ class Agent:
             if missing:
                 log.warning("tick %d: no state from %s; continuing without them", k, sorted(missing))
         perf.append(time.perf_counter())
-        now = time.monotonic()
+        now = self._now()
         max_age = self.m.sensors.max_age_s
         latest, rx_s = self.know.neighbour_snapshot("state")
         states = {v: s for v, s in latest.items() if (s.tick == k if self.lockstep else now - rx_s[v] <= max_age)}
@@ -570,7 +575,7 @@ class Agent:
         xy_sp = (float(setpoint[0]), float(setpoint[1]))
         if self._send_tick(ap, rate, xy_sp, t_ms) != rate:
             rate, spray = 0.0, linkmodel.roundtrip_spray(0.0, self.veh.flavour, self.m.spray, self.pump_max)
-        self._last_sent = (rate, xy_sp, t_ms, time.monotonic())
+        self._last_sent = (rate, xy_sp, t_ms, self._now())
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period
         if self.lockstep:
@@ -599,7 +604,7 @@ class Agent:
     def link_age_s(self) -> float:
         """Seconds since the last Zenoh message from anyone (inf before the first)."""
         last = self.know.last_rx_s
-        return max(0.0, time.monotonic() - last) if np.isfinite(last) else float("inf")
+        return max(0.0, self._now() - last) if np.isfinite(last) else float("inf")
 
     def _end(self, ap, event, why: str) -> int:
         spray = "spray stopped"
@@ -616,8 +621,8 @@ class Agent:
         else:
             ap.land()
             want = ap.flavour.land_mode
-        deadline = time.monotonic() + 3.0  # see the autopilot's heartbeat confirm the mode
-        while ap.telemetry().mode != want and time.monotonic() < deadline:
+        deadline = self._now() + 3.0  # see the autopilot's heartbeat confirm the mode
+        while ap.telemetry().mode != want and self._now() < deadline:
             time.sleep(0.05)
         if ap.telemetry().mode != want:
             log.warning("autopilot still reports %s, expected %s", ap.telemetry().mode, want)

@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 from sim_bridge.mock import MockAutopilot, MockGroup, Truth
+from sprayswarm.clock import stack_time
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +127,9 @@ class Bridge:
             # only climbs, lands and streams, so it need not run fast (64 mocks share a core)
             rate = min(self.physics_rate_hz, 10.0) if self.clock == "lockstep" else self.physics_rate_hz
             for vid in self.ids:
-                kw = dict(clock=self.clock, physics_rate_hz=rate)
+                # SITL-style speed-up: the mock's seconds (physics, failsafe timers, streams) run
+                # speedup times faster than the wall clock, as the autopilot's do in SITL
+                kw = dict(clock=self.clock, physics_rate_hz=rate, now=stack_time(self.mission.run.speedup))
                 if self.tlog_dir is not None:
                     kw["tlog_path"] = self.tlog_dir / f"vehicle{vid}.tlog"
                 if self._session is not None:

@@ -184,11 +184,12 @@ class PX4(Flavour):
     needs_offboard_stream = True
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 official
     # PX4's onboard-mode link streams all of this unasked (measured on SIH: GPS_RAW_INT,
-    # HOME_POSITION and SERVO_OUTPUT_RAW among it), but not GPS_GLOBAL_ORIGIN
+    # HOME_POSITION and SERVO_OUTPUT_RAW among it), but not GPS_GLOBAL_ORIGIN. The rates are
+    # lower than PX4's own (50 Hz positions): many mocks share a core, and clients set them.
     unasked_intervals_s = {
-        "HEARTBEAT": 1.0, "SYS_STATUS": 0.2, "GPS_RAW_INT": 0.2, "GLOBAL_POSITION_INT": 0.02,
-        "LOCAL_POSITION_NED": 0.02, "ATTITUDE": 0.01, "HOME_POSITION": 2.0, "BATTERY_STATUS": 2.0,
-        "EXTENDED_SYS_STATE": 0.2, "SERVO_OUTPUT_RAW": 0.1, "VFR_HUD": 0.1,
+        "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "GPS_RAW_INT": 1.0, "GLOBAL_POSITION_INT": 0.1,
+        "LOCAL_POSITION_NED": 0.1, "ATTITUDE": 0.1, "HOME_POSITION": 1.0, "BATTERY_STATUS": 1.0,
+        "EXTENDED_SYS_STATE": 1.0, "SERVO_OUTPUT_RAW": 0.2, "VFR_HUD": 0.5,
     }
     origin_on_change_only = True
     TAKEOFF_FAR_M = 1000.0

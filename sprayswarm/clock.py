@@ -17,7 +17,7 @@ import threading
 import time
 from typing import Callable, Protocol, runtime_checkable
 
-__all__ = ["Clock", "WallClock", "SimClock"]
+__all__ = ["Clock", "WallClock", "SimClock", "stack_time"]
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +35,21 @@ def _check_timeout(timeout_s: float | None) -> float | None:
     if t < 0:
         raise ValueError(f"timeout_s: expected >= 0 seconds or None, got {timeout_s!r}")
     return t
+
+
+def stack_time(speedup: float = 1.0, time_fn: Callable[[], float] = time.monotonic) -> Callable[[], float]:
+    """The stack's monotonic seconds in a real-time run: ``time_fn() * speedup``.
+
+    With SITL started ``--speedup N`` the autopilot's seconds pass N times faster than the
+    wall clock; every timer of the stack that the autopilot's timers are set against (the
+    offboard proof of life, the GCS heartbeat, the control period, the link timeouts) runs on
+    this clock, so the whole mission keeps its proportions at N× real time."""
+    s = _check_time(speedup, "speedup")
+    if not (math.isfinite(s) and s > 0):
+        raise ValueError(f"speedup: expected a finite factor > 0, got {speedup!r}")
+    if s == 1.0:
+        return time_fn
+    return lambda: time_fn() * s
 
 
 @runtime_checkable

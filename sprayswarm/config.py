@@ -220,6 +220,11 @@ class Run(_Model):
     autopilot_timeout_s: PosFloat = Field(15.0, description="Agent exits if its autopilot never answers, s.")
     battery_low_pct: float = Field(20.0, ge=0, le=100, description="Agent failsafe: battery below this → stop spraying, RTL, %.")
     battery_min_arm_pct: float = Field(50.0, ge=0, le=100, description="Pre-flight check: battery needed to arm, %.")
+    speedup: float = Field(
+        1.0, ge=1.0, le=100.0,
+        description="Real-time runs: the stack's clock runs this many times faster than the wall clock, to fly "
+                    "SITL started with --speedup N (ArduPilot) or PX4_SIM_SPEED_FACTOR=N: control periods, the "
+                    "rates the stack sends at (setpoints, heartbeats) and its timeouts scale by N.")
 
 
 class Mission(_Model):
@@ -284,6 +289,9 @@ class Mission(_Model):
             real = [v.id for v in self.vehicles if v.connection != "mock"]
             raise _FieldError("run.clock", f"vehicles {real} are real autopilots: they cannot run in lockstep; "
                               "use clock = 'realtime'")
+        if self.run.clock == "lockstep" and self.run.speedup != 1.0:
+            raise _FieldError("run.speedup", "lockstep runs as fast as the CPU allows: speedup applies to "
+                              "clock = 'realtime'")
         if self.plume.solver.startswith("dct") and (self.plume.wind_east_mps or self.plume.wind_north_mps):
             raise _FieldError("plume.solver", f"the '{self.plume.solver}' fast path cannot model wind; "
                               "use 'sparse' or 'auto'")

@@ -5,6 +5,10 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
+# The SITL tests fly real autopilot binaries and must run in a loopback-only network namespace:
+# `make sitl-test` runs them, `make test` does not collect them.
+collect_ignore = [] if os.environ.get("SPRAYSWARM_SITL") else ["sitl"]
+
 
 @pytest.fixture
 def rng():

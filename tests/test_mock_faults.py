@@ -95,6 +95,7 @@ def test_delay(rig):
 def test_refuse_arming_and_battery_low(rig):
     f = Faults(arm_refusal="PreArm: Battery below minimum")
     m, c = rig(f, flavour="ardupilot")
+    assert cmd(c, 511, mav.MAVLINK_MSG_ID_SYS_STATUS, 2e5).result == mav.MAV_RESULT_ACCEPTED  # ArduPilot: ask first
     time.sleep(2.2)  # past the default ArduPilot pre-arm delay
     texts = []
     c.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)

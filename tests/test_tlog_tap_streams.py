@@ -28,6 +28,7 @@ pytest.importorskip("serial")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as dialect  # noqa: E402
 
+from onboard.autopilot.base import request_telemetry  # noqa: E402
 from onboard.autopilot import AutopilotError, open_autopilot  # noqa: E402
 from onboard.autopilot.tlog_tap import FrameStream, parse_link_url  # noqa: E402
 from sim_bridge import MockAutopilot  # noqa: E402
@@ -125,6 +126,7 @@ def over_stream(tmp_path):
         link = open_autopilot(m.vehicles[0], m, url=peer.url, tlog_path=str(tmp_path / "uav3.tlog"))
         made.append(link.close)
         link.connect(10)
+        request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
         link.wait_ready(5)
         return peer, mock, link
 

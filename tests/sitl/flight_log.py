@@ -1,0 +1,74 @@
+"""Read what an agent's tlog shows a vehicle did: modes, arming, altitude, spray commands and the
+pump output, from the real frames both ways (pymavlink's tlog reader)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+
+@dataclass
+class FlightLog:
+    modes: list[tuple[float, int, bool]] = field(default_factory=list)
+    """(t, custom_mode, armed) of every vehicle HEARTBEAT."""
+    max_rel_alt_m: float = 0.0
+    setpoints: int = 0
+    spray_commands: list[tuple[float, int, tuple]] = field(default_factory=list)
+    """(t, command, params) sent by the agent (DO_SET_SERVO 183 / DO_SET_ACTUATOR 187)."""
+    acks: dict[int, list[int]] = field(default_factory=dict)
+    """command -> results of its COMMAND_ACKs."""
+    outputs: list[tuple[float, tuple[int, ...]]] = field(default_factory=list)
+    """(t, servo1..16 raw) of every SERVO_OUTPUT_RAW."""
+    texts: list[str] = field(default_factory=list)
+
+
+def read_flight(tlog: Path, vehicle_sysid: int) -> FlightLog:
+    log = FlightLog()
+    conn = mavutil.mavlink_connection(str(tlog), robust_parsing=True)
+    while True:
+        m = conn.recv_match()
+        if m is None:
+            break
+        t, src, kind = getattr(m, "_timestamp", 0.0), m.get_srcSystem(), m.get_type()
+        if src == vehicle_sysid and m.get_srcComponent() == 1:
+            if kind == "HEARTBEAT" and m.type != mavutil.mavlink.MAV_TYPE_GCS:
+                log.modes.append((t, m.custom_mode, bool(m.base_mode & 128)))
+            elif kind == "GLOBAL_POSITION_INT":
+                log.max_rel_alt_m = max(log.max_rel_alt_m, m.relative_alt / 1000.0)
+            elif kind == "COMMAND_ACK":
+                log.acks.setdefault(m.command, []).append(m.result)
+            elif kind == "SERVO_OUTPUT_RAW" and m.port == 0:
+                log.outputs.append((t, tuple(getattr(m, f"servo{k}_raw", 0) for k in range(1, 17))))
+            elif kind == "STATUSTEXT":
+                log.texts.append(m.text)
+        elif src != vehicle_sysid:
+            if kind.startswith("SET_POSITION_TARGET"):
+                log.setpoints += 1
+            elif kind == "COMMAND_LONG" and m.command in (183, 187):
+                log.spray_commands.append((t, m.command, (m.param1, m.param2, m.param3, m.param4, m.param5,
+                                                          m.param6, m.param7)))
+    return log
+
+
+def output_follows(log: FlightLog, output: int, expected_us, lag_s: float, tol_us: float = 2.0) -> tuple[int, int]:
+    """(reports that match the command in force ``lag_s`` earlier, reports checked). Only reports
+    after the first spray command and while a command stood for at least ``lag_s`` count."""
+    cmds = [(t, expected_us(p)) for t, _, p in log.spray_commands]
+    if not cmds:
+        return 0, 0
+    ok = n = 0
+    j = 0
+    for t, raw in log.outputs:
+        while j + 1 < len(cmds) and cmds[j + 1][0] <= t - lag_s:
+            j += 1
+        if cmds[j][0] > t - lag_s:
+            continue  # the first command is still settling
+        if j + 1 < len(cmds) and cmds[j + 1][0] <= t:
+            continue  # a newer command is in flight
+        n += 1
+        ok += abs(raw[output - 1] - cmds[j][1]) <= tol_us
+    return ok, n

@@ -1,0 +1,55 @@
+"""PX4 SITL with SIH (sihsim_quadx), built from PX4's source, flown by `run --arm` with both
+backends: OFFBOARD take-off on the streamed setpoint, DO_SET_ACTUATOR, the pump output read back."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.sitl.flight_log import output_follows, read_flight
+from tests.sitl.harness import require_isolated, start_px4
+from tests.sitl.missions import sitl_mission
+from tests.sitl.test_arducopter import run_mission
+
+SPEEDUP = 1  # set from what SIH supports (tools/sitl/README.md)
+PX4_OFFBOARD = 6 << 16
+PX4_LAND, PX4_RTL = (4 << 16) | (6 << 24), (4 << 16) | (5 << 24)
+PUMP_OUTPUT = 5
+PARAMS = {  # the pump on output 5: "Peripheral via Actuator Set 1"
+    "PWM_MAIN_FUNC5": 301,
+}
+
+
+@pytest.fixture
+def px4(tmp_path):
+    require_isolated()
+    started = []
+
+    def start(instance=0):
+        s = start_px4(tmp_path / f"px4_{instance}", instance, SPEEDUP, PARAMS)
+        started.append(s)
+        return s
+
+    yield start
+    for s in started:
+        s.stop()
+
+
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_px4_sih_flies_offboard_sprays_and_lands(tmp_path, px4, backend):
+    sitl = px4(0)
+    mission = sitl_mission(tmp_path / "mission.toml",
+                           [{"flavour": "px4", "connection": sitl.connection, "backend": backend}],
+                           speedup=SPEEDUP, duration_s=30.0, extra=f"")
+    proc, out = run_mission(tmp_path, mission, extra=("--set", f"spray.px4_pump_output={PUMP_OUTPUT}"))
+    assert proc.returncode == 0, f"run failed:\n{proc.stderr[-3000:]}\n--- px4\n{sitl.log_tail(15)}"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["spray_sum"] > 0, summary
+    log = read_flight(out / "tlogs" / "uav1.tlog", 1)
+    assert any(mode == PX4_OFFBOARD and armed for _, mode, armed in log.modes), "never armed in OFFBOARD"
+    assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
+    assert log.spray_commands and set(log.acks.get(187, [])) == {0}, log.acks
+    ok, n = output_follows(log, PUMP_OUTPUT, lambda p: round(1500 + 500 * p[0]), lag_s=0.5, tol_us=3.0)
+    assert n > 10 and ok >= 0.9 * n, f"output {PUMP_OUTPUT} followed DO_SET_ACTUATOR in {ok} of {n} reports"
+    assert log.modes[-1][1] in (PX4_LAND, PX4_RTL), log.modes[-1]
