@@ -278,3 +278,21 @@ def test_agent_without_autopilot_exits_with_one_line(tmp_path):
     assert r.returncode == 3
     err = [line for line in r.stderr.splitlines() if line.startswith("error:")]
     assert len(err) == 1 and "no heartbeat from sysid 2" in err[0] and "Traceback" not in r.stderr
+
+
+def test_speedup_runs_the_mocks_and_the_mission_clock_n_times_faster(tmp_path):
+    """run.speedup = 4 (as for SITL at --speedup 4): the mission's 4 s take about 1 s of wall
+    time, and the mock autopilot's own seconds (its time_boot_ms stamps, against the wall
+    clock of its tlog) run 4 times faster than the wall clock."""
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml",
+                                     ["run.clock=realtime", "run.duration_s=4.0", "run.speedup=4",
+                                      "run.link_timeout_s=12"]))  # 3 s of wall time: a loaded machine stalls
+    res = run_mission(m, RunOptions(out=tmp_path))
+    assert len(res.ticks) == 40 and res.summary()["t_final"] == pytest.approx(4.0)
+    log = mavutil.mavlink_connection(str(tmp_path / "tlogs" / "mock" / "vehicle1.tlog"))
+    stamps = []
+    while (msg := log.recv_match(type="GLOBAL_POSITION_INT")) is not None:
+        stamps.append((msg._timestamp, msg.time_boot_ms / 1000.0))
+    wall, boot = np.array(stamps).T
+    slope = np.polyfit(wall - wall[0], boot - boot[0], 1)[0]
+    assert slope == pytest.approx(4.0, rel=0.05), slope

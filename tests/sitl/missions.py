@@ -81,7 +81,7 @@ speedup = {speedup:g}
 duration_s = {duration_s:g}
 setpoint_frame = "global_int"
 end_action = "{end_action}"
-link_timeout_s = 3.0
+link_timeout_s = {2.0 * speedup:g}   # stack seconds: 2 s of wall time on a loaded machine
 autopilot_timeout_s = 120.0
 {extra}
 """ + "".join(vs))
