@@ -245,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_keys_parser(sub)
     from .dashboard.server import add_parsers
     add_parsers(sub)
+    from .vehicle_fit import add_parser as add_fit_vehicle
+    add_fit_vehicle(sub)
     return p
 
 

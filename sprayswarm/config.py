@@ -176,6 +176,10 @@ class Spray(_Model):
 class VehicleModel(_Model):
     max_speed_mps: PosFloat = Field(1.0, description="Airframe speed limit used by the vehicle model, m/s.")
     max_accel_mps2: PosFloat = Field(10.0, description="Airframe acceleration limit, m/s².")
+    response_time_s: PosFloat | None = Field(
+        None, description="Time constant of the vehicle's first-order response to a position setpoint, s "
+                          "(default: control.period_s, the paper's model ṗ = u). `python -m ground_station "
+                          "fit-vehicle RUN` fits it, with the two limits, to a real or SITL vehicle.")
     pump_max_rate: PosOrInf = Field(10.0, description="Pump's largest spray rate, units/s (maps to pwm_max_us / +1).")
     climb_rate_mps: PosFloat = Field(5.0, description="Mock autopilot climb/descent rate, m/s.")
     battery_drain_pct_per_s: NonNegFloat = Field(0.05, description="Mock battery drain, % per s.")

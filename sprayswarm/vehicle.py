@@ -35,10 +35,11 @@ class VehicleParams:
     @classmethod
     def from_mission(cls, m) -> "VehicleParams":
         """The airframe of a mission (``vehicle_model``), with the position controller's time
-        constant equal to the control period (see the module docstring)."""
+        constant ``response_time_s``, by default the control period (see the module docstring)."""
         vm = m.vehicle_model
+        tau = vm.response_time_s if vm.response_time_s is not None else m.control.period_s
         return cls(max_speed_mps=vm.max_speed_mps, max_accel_mps2=vm.max_accel_mps2,
-                   time_constant_s=m.control.period_s, pump_max_rate=vm.pump_max_rate)
+                   time_constant_s=tau, pump_max_rate=vm.pump_max_rate)
 
 
 @dataclass(frozen=True)
