@@ -3,6 +3,7 @@ pump output, from the real frames both ways (pymavlink's tlog reader)."""
 
 from __future__ import annotations
 
+import bisect
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,20 +56,21 @@ def read_flight(tlog: Path, vehicle_sysid: int) -> FlightLog:
 
 
 def output_follows(log: FlightLog, output: int, expected_us, lag_s: float, tol_us: float = 2.0) -> tuple[int, int]:
-    """(reports that match the command in force ``lag_s`` earlier, reports checked). Only reports
-    after the first spray command and while a command stood for at least ``lag_s`` count."""
+    """(reports that show a command the agent sent, reports checked). A report at ``t`` may show
+    the command in force at ``t - lag_s`` or any sent since (the output lags by up to ``lag_s``).
+    Reports before the first command has settled, and while disarmed, do not count."""
     cmds = [(t, expected_us(p)) for t, _, p in log.spray_commands]
     if not cmds:
         return 0, 0
+    times = [t for t, _ in cmds]
+    hb_t = [t for t, _, _ in log.modes]
     ok = n = 0
-    j = 0
     for t, raw in log.outputs:
-        while j + 1 < len(cmds) and cmds[j + 1][0] <= t - lag_s:
-            j += 1
-        if cmds[j][0] > t - lag_s:
-            continue  # the first command is still settling
-        if j + 1 < len(cmds) and cmds[j + 1][0] <= t:
-            continue  # a newer command is in flight
+        first = bisect.bisect_right(times, t - lag_s) - 1
+        k = bisect.bisect_right(hb_t, t) - 1
+        if first < 0 or k < 0 or not log.modes[k][2]:
+            continue  # not yet commanded, or disarmed (the output then shows its disarmed value)
+        last = bisect.bisect_right(times, t) - 1
         n += 1
-        ok += abs(raw[output - 1] - cmds[j][1]) <= tol_us
+        ok += any(abs(raw[output - 1] - cmds[j][1]) <= tol_us for j in range(first, last + 1))
     return ok, n

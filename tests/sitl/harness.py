@@ -114,9 +114,14 @@ def start_arducopter(workdir: Path, instance: int, sysid: int, home: tuple[float
     return sitl
 
 
-def start_px4(workdir: Path, instance: int, speedup: float, params: dict[str, float] | None = None) -> Sitl:
+PX4_AIRFRAME = "sihsim_quadx"
+
+
+def start_px4(workdir: Path, instance: int, home: tuple[float, float, float, float], speedup: float,
+              params: dict[str, float] | None = None) -> Sitl:
     """PX4 SITL with SIH (``sihsim_quadx``), instance ``instance``; the offboard link streams to
-    UDP 14540+instance. ``params`` are set at start-up through the rootfs' ``etc/extras.txt``."""
+    UDP 14540+instance. SIH's home (``SIH_LOC_*``) and ``params`` are appended to the airframe
+    file of this instance's copy of the rootfs, which rcS sources before the simulator starts."""
     root = CACHE / "px4"
     binary = require_binary(root / "bin" / "px4", "tools/sitl/build_px4.sh")
     workdir.mkdir(parents=True, exist_ok=True)
@@ -129,9 +134,12 @@ def start_px4(workdir: Path, instance: int, speedup: float, params: dict[str, fl
     if etc.exists():
         shutil.rmtree(etc)
     shutil.copytree(root / "etc", etc)
-    if params:
-        (etc / "extras.txt").write_text("".join(f"param set {k} {v:g}\n" for k, v in params.items()))
-    env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim",
+    lat, lon, alt, _ = home
+    every = {"SIH_LOC_LAT0": lat, "SIH_LOC_LON0": lon, "SIH_LOC_H0": alt, **(params or {})}
+    airframe = next((etc / "init.d-posix" / "airframes").glob(f"*_{PX4_AIRFRAME}"))
+    with airframe.open("a") as f:
+        f.write("\n# sprayswarm SITL test\n" + "".join(f"param set {k} {v:.7g}\n" for k, v in every.items()))
+    env = dict(os.environ, PX4_SIM_MODEL=PX4_AIRFRAME, PX4_SIMULATOR="sihsim",
                PX4_SIM_SPEED_FACTOR=f"{speedup:g}")
     log_path = workdir / "px4.log"
     cmd = [str(binary), "-d", "-i", str(instance), str(etc), "-s", "etc/init.d-posix/rcS"]

@@ -9,7 +9,7 @@ import pytest
 
 from tests.sitl.flight_log import output_follows, read_flight
 from tests.sitl.harness import require_isolated, start_px4
-from tests.sitl.missions import sitl_mission
+from tests.sitl.missions import home_of, sitl_mission
 from tests.sitl.test_arducopter import run_mission
 
 SPEEDUP = 1  # set from what SIH supports (tools/sitl/README.md)
@@ -26,8 +26,8 @@ def px4(tmp_path):
     require_isolated()
     started = []
 
-    def start(instance=0):
-        s = start_px4(tmp_path / f"px4_{instance}", instance, SPEEDUP, PARAMS)
+    def start(mission, instance=0):
+        s = start_px4(tmp_path / f"px4_{instance}", instance, home_of(mission, instance), SPEEDUP, PARAMS)
         started.append(s)
         return s
 
@@ -38,10 +38,10 @@ def px4(tmp_path):
 
 @pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
 def test_px4_sih_flies_offboard_sprays_and_lands(tmp_path, px4, backend):
-    sitl = px4(0)
     mission = sitl_mission(tmp_path / "mission.toml",
-                           [{"flavour": "px4", "connection": sitl.connection, "backend": backend}],
-                           speedup=SPEEDUP, duration_s=30.0, extra=f"")
+                           [{"flavour": "px4", "connection": "udpin:127.0.0.1:14540", "backend": backend}],
+                           speedup=SPEEDUP, duration_s=30.0)
+    sitl = px4(mission)
     proc, out = run_mission(tmp_path, mission, extra=("--set", f"spray.px4_pump_output={PUMP_OUTPUT}"))
     assert proc.returncode == 0, f"run failed:\n{proc.stderr[-3000:]}\n--- px4\n{sitl.log_tail(15)}"
     summary = json.loads((out / "summary.json").read_text())
@@ -51,5 +51,6 @@ def test_px4_sih_flies_offboard_sprays_and_lands(tmp_path, px4, backend):
     assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
     assert log.spray_commands and set(log.acks.get(187, [])) == {0}, log.acks
     ok, n = output_follows(log, PUMP_OUTPUT, lambda p: round(1500 + 500 * p[0]), lag_s=0.5, tol_us=3.0)
-    assert n > 10 and ok >= 0.9 * n, f"output {PUMP_OUTPUT} followed DO_SET_ACTUATOR in {ok} of {n} reports"
+    seen = sorted({raw[PUMP_OUTPUT - 1] for _, raw in log.outputs})
+    assert n > 10 and ok >= 0.9 * n, f"output {PUMP_OUTPUT} followed DO_SET_ACTUATOR in {ok} of {n} reports: {seen}"
     assert log.modes[-1][1] in (PX4_LAND, PX4_RTL), log.modes[-1]
