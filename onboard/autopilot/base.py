@@ -198,6 +198,7 @@ class TelemetryTracker:
         self._t = Telemetry()
         self._last_hb: float | None = None
         self._texts: deque[str] = deque(maxlen=max_status_texts)
+        self._chunks: dict[int, dict[int, str]] = {}  # STATUSTEXT id -> chunk_seq -> text
         self._cond = threading.Condition()
         self._on_status_text = on_status_text
         self._handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
@@ -305,11 +306,25 @@ class TelemetryTracker:
     def _ext_state(f: dict[str, Any]) -> dict[str, Any]:
         return {"landed_state": LANDED_STATE_NAMES.get(int(f["landed_state"]), "undefined")}
 
+    STATUSTEXT_LEN = 50
+    """Characters in one STATUSTEXT; a longer text comes in chunks with one ``id``."""
+
     def _statustext(self, f: dict[str, Any]) -> dict[str, Any]:
         text = f["text"]
         if isinstance(text, (bytes, bytearray)):
             text = bytes(text).split(b"\0", 1)[0].decode("utf-8", "replace")
         text = str(text).rstrip("\0")
+        sid = int(f.get("id", 0) or 0)
+        if sid:  # MAVLink 2 chunks (PX4's long texts): join them; a short chunk ends the text
+            parts = self._chunks.setdefault(sid, {})
+            parts[int(f.get("chunk_seq", 0) or 0)] = text
+            if len(text) >= self.STATUSTEXT_LEN and len(parts) < 16:
+                while len(self._chunks) > 8:  # a text whose last chunk was lost
+                    self._chunks.pop(next(iter(self._chunks)))
+                return {}
+            text = "".join(parts[k] for k in sorted(parts))
+            del self._chunks[sid]
+        text = text.rstrip()  # PX4 ends texts that are also events with a tab
         severity = int(f.get("severity", 6))
         self._texts.append(text)
         log.info("autopilot: %s", text, extra={"severity": severity})
@@ -563,24 +578,33 @@ class PreflightSequences:
             )
         return t
 
+    REASON_WINDOW = 8
+    """STATUSTEXTs before a refusal that may carry its reason (PX4 reports its failed checks
+    when they fail, and answers an arm request only "Resolve system health failures first")."""
+
     def _retry_refused(self, step: str, fn: Callable[[], None], deadline: float, retry_s: float) -> None:
-        """Run ``fn`` until accepted; each refusal's STATUSTEXT reasons are logged and kept."""
+        """Run ``fn`` until accepted; each refusal's STATUSTEXT reasons are logged and kept. A
+        command that goes unanswered is sent again the same way, until ``deadline``; the error
+        then carries the autopilot's own words, not only the result code."""
+        reasons: list[str] = []
         while True:
-            n_texts = len(self._tracker.snapshot().status_texts)
+            texts = self._tracker.snapshot().status_texts
+            before = list(texts[-self.REASON_WINDOW:])
             try:
                 fn()
                 return
-            except CommandFailed as e:
+            except (CommandFailed, CommandTimeout) as e:
                 time.sleep(0.2)  # the STATUSTEXT reason follows the ack
-                texts = self._tracker.snapshot().status_texts
-                reasons = list(texts[n_texts:]) or [e.result]
-                for r in reasons:
+                now_texts = list(self._tracker.snapshot().status_texts)
+                new = now_texts[len(texts):] if len(now_texts) >= len(texts) else now_texts
+                reasons = [r for r in dict.fromkeys(before + new) if r] or [getattr(e, "result", "") or str(e)]
+                for r in new or [reasons[-1]]:
                     self.preflight_log.append(f"{step} refused: {r}")
                     log.warning("vehicle %s: %s refused: %s", self.vehicle_id, step, r)
                 if self._clock() + retry_s > deadline:
                     raise PreflightFailed(
-                        f"vehicle {self.vehicle_id}: {step} refused until timeout, last reason: {reasons[-1]}"
-                    ) from None
+                        f"vehicle {self.vehicle_id}: {step} refused until timeout; the autopilot said: "
+                        + "; ".join(reasons[-4:])) from None
                 time.sleep(retry_s)
 
     def _takeoff(self, alt_m: float) -> None:
