@@ -1,0 +1,59 @@
+"""TelemetryTracker: what the agent folds out of real autopilots' messages (pure, no I/O)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from onboard.autopilot.base import TelemetryTracker
+from sprayswarm.geo import GeoFrame
+
+GEO = GeoFrame(-35.363261, 149.165230, 584.0)
+
+
+def tracker():
+    return TelemetryTracker(lambda b, c: "X", lambda *a: None, "GLOBAL_POSITION_INT", clock=lambda: 0.0)
+
+
+def test_statustext_chunks_are_joined_and_the_event_tab_dropped():
+    """PX4 sends texts longer than 50 characters in chunks sharing one id, and ends texts that
+    are also events with a tab (measured on PX4 SIH)."""
+    t = tracker()
+    t.update("STATUSTEXT", {"severity": 2, "text": "Arming denied: Resolve system health failures firs", "id": 7,
+                            "chunk_seq": 0})
+    assert t.snapshot().status_texts == ()  # more to come
+    t.update("STATUSTEXT", {"severity": 2, "text": "t\t", "id": 7, "chunk_seq": 1})
+    t.update("STATUSTEXT", {"severity": 6, "text": "Takeoff detected", "id": 0, "chunk_seq": 0})
+    assert t.snapshot().status_texts == ("Arming denied: Resolve system health failures first", "Takeoff detected")
+
+
+def test_a_text_whose_last_chunk_was_lost_does_not_pile_up():
+    t = tracker()
+    for sid in range(1, 40):
+        t.update("STATUSTEXT", {"severity": 6, "text": "x" * 50, "id": sid, "chunk_seq": 0})
+    assert len(t._chunks) <= 9 and t.snapshot().status_texts == ()
+
+
+@given(north=st.floats(-300, 300), east=st.floats(-300, 300), down=st.floats(-50, 50),
+       ox=st.floats(0, 500), oy=st.floats(0, 500))
+def test_origin_from_home_position(north, east, down, ox, oy):
+    """PX4 never sends GPS_GLOBAL_ORIGIN to a link that connects late: the origin is home's
+    lat/lon less home's local x/y (and its altitude less z), within the 1e-7° quantization."""
+    origin_xy = np.array([ox, oy])
+    home_xy = origin_xy + (east, north)
+    lat, lon, alt = GEO.to_global_int(home_xy, -down)
+    t = tracker()
+    t.update("HOME_POSITION", {"latitude": lat, "longitude": lon, "altitude": alt, "x": north, "y": east, "z": down})
+    s = t.snapshot()
+    assert s.origin_set and s.origin_source == "HOME_POSITION"
+    got = GEO.from_global_int(s.origin_lat_e7, s.origin_lon_e7)
+    np.testing.assert_allclose(got, origin_xy, atol=0.05)
+    assert s.origin_alt_mm == pytest.approx(GEO.alt0_m * 1000, abs=2)
+
+
+def test_gps_global_origin_wins_over_home():
+    t = tracker()
+    t.update("GPS_GLOBAL_ORIGIN", {"latitude": 1, "longitude": 2, "altitude": 3})
+    t.update("HOME_POSITION", {"latitude": 10, "longitude": 20, "altitude": 30, "x": 1.0, "y": 1.0, "z": 0.0})
+    s = t.snapshot()
+    assert (s.origin_lat_e7, s.origin_lon_e7, s.origin_alt_mm, s.origin_source) == (1, 2, 3, "GPS_GLOBAL_ORIGIN")
+    assert s.home_set and (s.home_lat_e7, s.home_lon_e7) == (10, 20)
