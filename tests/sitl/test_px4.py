@@ -12,7 +12,7 @@ from tests.sitl.harness import require_isolated, start_px4
 from tests.sitl.missions import home_of, sitl_mission
 from tests.sitl.test_arducopter import run_mission
 
-SPEEDUP = 1  # set from what SIH supports (tools/sitl/README.md)
+SPEEDUP = 4  # PX4_SIM_SPEED_FACTOR; rcS scales the COM_*_LOSS_T timeouts by it
 PX4_OFFBOARD = 6 << 16
 PX4_LAND, PX4_RTL = (4 << 16) | (6 << 24), (4 << 16) | (5 << 24)
 PUMP_OUTPUT = 5
