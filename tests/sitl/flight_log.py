@@ -18,6 +18,8 @@ class FlightLog:
     """(t, custom_mode, armed) of every vehicle HEARTBEAT."""
     max_rel_alt_m: float = 0.0
     setpoints: int = 0
+    setpoint_ll_e7: list[tuple[int, int]] = field(default_factory=list)
+    """(lat_int, lon_int) of every SET_POSITION_TARGET_GLOBAL_INT the agent sent."""
     spray_commands: list[tuple[float, int, tuple]] = field(default_factory=list)
     """(t, command, params) sent by the agent (DO_SET_SERVO 183 / DO_SET_ACTUATOR 187)."""
     acks: dict[int, list[int]] = field(default_factory=dict)
@@ -49,6 +51,8 @@ def read_flight(tlog: Path, vehicle_sysid: int) -> FlightLog:
         elif src != vehicle_sysid:
             if kind.startswith("SET_POSITION_TARGET"):
                 log.setpoints += 1
+                if kind == "SET_POSITION_TARGET_GLOBAL_INT":
+                    log.setpoint_ll_e7.append((m.lat_int, m.lon_int))
             elif kind == "COMMAND_LONG" and m.command in (183, 187):
                 log.spray_commands.append((t, m.command, (m.param1, m.param2, m.param3, m.param4, m.param5,
                                                           m.param6, m.param7)))
@@ -74,3 +78,16 @@ def output_follows(log: FlightLog, output: int, expected_us, lag_s: float, tol_u
         n += 1
         ok += any(abs(raw[output - 1] - cmds[j][1]) <= tol_us for j in range(first, last + 1))
     return ok, n
+
+
+def outside_fence(log: FlightLog, mission) -> tuple[int, float]:
+    """(setpoints outside the mission's geofence, the largest coordinate sent, m). The fence is
+    the domain less ``control.geofence_margin_m``; 1 cm of slack for the 1e-7° ints."""
+    from sprayswarm.geo import GeoFrame
+
+    geo = GeoFrame.from_mission(mission.geo)
+    xy = geo.from_global_int([a for a, _ in log.setpoint_ll_e7], [b for _, b in log.setpoint_ll_e7])
+    mg = mission.control.geofence_margin_m
+    hi = (mission.domain.width_m - mg, mission.domain.height_m - mg)
+    bad = (xy[:, 0] < mg - 0.01) | (xy[:, 1] < mg - 0.01) | (xy[:, 0] > hi[0] + 0.01) | (xy[:, 1] > hi[1] + 0.01)
+    return int(bad.sum()), float(xy.max())

@@ -44,9 +44,9 @@ k = 2.0
 grid_nx = 40
 grid_ny = 40
 substeps = 2
-[[plume.sources]]
-east_m = 28.0
-north_m = 28.0
+[[plume.sources]]          # beyond the geofence (3 m inside the domain): centroids are fenced
+east_m = 38.5
+north_m = 38.5
 profile = "exp"
 amplitude = 20.0
 decay_per_s = 0.05

@@ -9,7 +9,8 @@ import time
 
 import pytest
 
-from tests.sitl.flight_log import output_follows, read_flight
+from sprayswarm.config import load_mission
+from tests.sitl.flight_log import output_follows, outside_fence, read_flight
 from tests.sitl.harness import require_isolated, start_arducopter
 from tests.sitl.missions import home_of, sitl_mission
 
@@ -64,6 +65,8 @@ def test_three_arducopters_fly_spray_and_land(tmp_path, copters):
         assert any(mode == COPTER_GUIDED and armed for _, mode, armed in log.modes), f"uav{i + 1} never armed in GUIDED"
         assert log.max_rel_alt_m > 9.0, f"uav{i + 1} climbed to {log.max_rel_alt_m} m only"
         assert log.setpoints >= 0.8 * 60.0 / 0.5, log.setpoints
+        bad, top = outside_fence(log, load_mission(mission))
+        assert bad == 0, f"uav{i + 1}: {bad} setpoints outside the geofence (largest coordinate {top:.2f} m)"
         assert log.spray_commands and set(log.acks.get(183, [])) == {0}, log.acks  # every DO_SET_SERVO accepted
         assert any(p[1] > 1000 for _, _, p in log.spray_commands), "never commanded the pump on"
         ok, n = output_follows(log, 9, lambda p: p[1], lag_s=0.5)

@@ -7,7 +7,8 @@ import json
 
 import pytest
 
-from tests.sitl.flight_log import output_follows, read_flight
+from sprayswarm.config import load_mission
+from tests.sitl.flight_log import output_follows, outside_fence, read_flight
 from tests.sitl.harness import require_isolated, start_px4
 from tests.sitl.missions import home_of, sitl_mission
 from tests.sitl.test_arducopter import run_mission
@@ -49,6 +50,8 @@ def test_px4_sih_flies_offboard_sprays_and_lands(tmp_path, px4, backend):
     log = read_flight(out / "tlogs" / "uav1.tlog", 1)
     assert any(mode == PX4_OFFBOARD and armed for _, mode, armed in log.modes), "never armed in OFFBOARD"
     assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
+    bad, top = outside_fence(log, load_mission(mission))
+    assert bad == 0, f"{bad} setpoints outside the geofence (largest coordinate {top:.2f} m)"
     assert log.spray_commands and set(log.acks.get(187, [])) == {0}, log.acks
     ok, n = output_follows(log, PUMP_OUTPUT, lambda p: round(1500 + 500 * p[0]), lag_s=0.5, tol_us=3.0)
     seen = sorted({raw[PUMP_OUTPUT - 1] for _, raw in log.outputs})
