@@ -112,3 +112,16 @@ def test_prearm_refusal_is_reported_with_the_autopilots_own_text(tmp_path, sitls
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("error: ") and "arm refused until timeout; the autopilot said: " in last, last
     assert "Arming denied: Resolve system health failures first" in last, last  # both chunks, joined
+
+
+def test_arducopter_prearm_failure_is_reported_with_its_own_text(tmp_path, sitls):
+    """ArduCopter refuses to arm below BATT_ARM_VOLT: the one-line error carries its PreArm text."""
+    mission = sitl_mission(tmp_path / "m.toml", [{"flavour": "ardupilot", "connection": "tcp:127.0.0.1:5760"}],
+                           speedup=ac.SPEEDUP)
+    sitls.append(start_arducopter(tmp_path / "copter", 0, 1, home_of(mission, 0), ac.SPEEDUP,
+                                  {**ac.PARAMS, "BATT_ARM_VOLT": 30.0}))
+    proc, out = ac.run_mission(tmp_path, mission, timeout_s=300, extra=("--set", "run.autopilot_timeout_s=20"))
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "arm refused until timeout; the autopilot said: " in last, last
+    assert "PreArm" in last and "arming voltage" in last.lower(), last
