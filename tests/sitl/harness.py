@@ -124,6 +124,8 @@ def start_px4(workdir: Path, instance: int, home: tuple[float, float, float, flo
     file of this instance's copy of the rootfs, which rcS sources before the simulator starts."""
     root = CACHE / "px4"
     binary = require_binary(root / "bin" / "px4", "tools/sitl/build_px4.sh")
+    if speedup != 1 and shutil.which("bc") is None:
+        pytest.skip("PX4's rcS scales its timeouts by PX4_SIM_SPEED_FACTOR with bc: apt-get install bc")
     workdir.mkdir(parents=True, exist_ok=True)
     for stale in list(workdir.glob("parameters*.bson")) + [workdir / "dataman", workdir / "eeprom"]:
         if stale.is_dir():
