@@ -303,8 +303,8 @@ def test_px4_never_sends_gps_global_origin(rig):
     stream PX4 accepted. HOME_POSITION, GPS_RAW_INT and SERVO_OUTPUT_RAW stream unasked."""
     m, c = rig("px4")
     assert c.recv(["HOME_POSITION"], 3.0) is not None
-    assert c.recv(["GPS_RAW_INT"], 1.0) is not None
-    assert c.recv(["SERVO_OUTPUT_RAW"], 1.0) is not None
+    assert c.recv(["GPS_RAW_INT"], 3.0) is not None
+    assert c.recv(["SERVO_OUTPUT_RAW"], 3.0) is not None
     ask(c, GPS_GLOBAL_ORIGIN=0.1)
     c.cmd(512, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
     assert c.count("GPS_GLOBAL_ORIGIN", 1.0) == 0

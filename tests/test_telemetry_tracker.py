@@ -33,8 +33,11 @@ def test_a_text_whose_last_chunk_was_lost_does_not_pile_up():
     assert len(t._chunks) <= 9 and t.snapshot().status_texts == ()
 
 
-@given(north=st.floats(-300, 300), east=st.floats(-300, 300), down=st.floats(-50, 50),
-       ox=st.floats(0, 500), oy=st.floats(0, 500))
+def metres(lo, hi):  # centimetre steps: no subnormal floats (another module sets np.seterr to raise)
+    return st.integers(lo * 100, hi * 100).map(lambda c: c / 100)
+
+
+@given(north=metres(-300, 300), east=metres(-300, 300), down=metres(-50, 50), ox=metres(0, 500), oy=metres(0, 500))
 def test_origin_from_home_position(north, east, down, ox, oy):
     """PX4 never sends GPS_GLOBAL_ORIGIN to a link that connects late: the origin is home's
     lat/lon less home's local x/y (and its altitude less z), within the 1e-7° quantization."""

@@ -122,6 +122,8 @@ class Telemetry:
     armed: bool = False
     landed_state: str = "undefined"
     battery_pct: float | None = None
+    sys_status_seen: bool = False
+    """A SYS_STATUS arrived (the battery, and the health the checklist reads)."""
     gps_fix: int = 0
     """GPS_RAW_INT fix_type (3 = 3D fix)."""
     home_set: bool = False
@@ -295,7 +297,7 @@ class TelemetryTracker:
     @staticmethod
     def _sys_status(f: dict[str, Any]) -> dict[str, Any]:
         pct = int(f["battery_remaining"])
-        return {"battery_pct": float(pct)} if pct >= 0 else {}
+        return {"battery_pct": float(pct), "sys_status_seen": True} if pct >= 0 else {"sys_status_seen": True}
 
     @staticmethod
     def _battery_status(f: dict[str, Any]) -> dict[str, Any]:
@@ -529,14 +531,15 @@ class PreflightSequences:
     def ready_missing(self, t: Telemetry) -> list[str]:
         """What :meth:`wait_ready` still waits for. The EKF origin matters only to local NED
         setpoints; with global ones the vehicle's own origin never enters the mission frame."""
-        missing = [n for n, ok in (("3D GPS fix (GPS_RAW_INT)", t.gps_fix >= 3), ("HOME_POSITION", t.home_set))
-                   if not ok]
+        missing = [n for n, ok in (("3D GPS fix (GPS_RAW_INT)", t.gps_fix >= 3), ("HOME_POSITION", t.home_set),
+                                   ("SYS_STATUS", t.sys_status_seen)) if not ok]
         if self.setpoint_frame == "local_ned" and not t.origin_set:
             missing.append("EKF origin (GPS_GLOBAL_ORIGIN or HOME_POSITION)")
         return missing
 
     def wait_ready(self, timeout_s: float) -> Telemetry:
-        """Wait for a 3D fix and HOME_POSITION (and the EKF origin, for local NED setpoints).
+        """Wait for a 3D fix, HOME_POSITION and a SYS_STATUS (the checklist reads the battery from
+        it), and the EKF origin for local NED setpoints.
 
         Streams must have been asked for (:meth:`set_rates`): ArduPilot sends nothing unasked.
         HOME_POSITION (and GPS_GLOBAL_ORIGIN) is also asked for with MAV_CMD_REQUEST_MESSAGE
