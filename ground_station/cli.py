@@ -41,12 +41,12 @@ def _progress(total: int, desc: str, quiet: bool):
 
 def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: bool = False,
             figures: bool = True) -> dict:
-    from . import scenario
+    from sprayswarm import layout
     from .outputs import from_sim_result, write_run
     from .simulate import simulate
 
     mission = load_mission(config, overrides)
-    n_ticks = scenario.tick_count(mission)
+    n_ticks = layout.tick_count(mission)
     with _progress(n_ticks, mission.name, quiet) as bar:
         res = simulate(mission, observers=[lambda rec: bar.update(1)])
     data = from_sim_result(res)
@@ -115,7 +115,7 @@ def cmd_demo(a) -> int:
 
 def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True,
                     security=None, dashboard_port=None, arm=False) -> dict:
-    from . import scenario
+    from sprayswarm import layout
     from .mission_run import RunOptions, run_mission, with_free_ports
     from .outputs import from_sim_result, write_run
 
@@ -125,7 +125,7 @@ def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_p
         raise UsageError(f"{config}: vehicles {', '.join(real)} are real autopilots: pass --arm to confirm arming")
     if auto_ports:
         mission = with_free_ports(mission)
-    n_ticks = scenario.tick_count(mission)
+    n_ticks = layout.tick_count(mission)
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
         res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
                                               security_dir=security, dashboard_port=dashboard_port, arm=arm))

@@ -28,12 +28,11 @@ import numpy as np
 
 from onboard.autopilot import default_url
 from onboard.autopilot.tlog_tap import tap_supported
-from sprayswarm import keys, wire
+from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import open_session, router_config
 
-from . import scenario
 from .simulate import PlumeTracker, SimResult, TickRecord
 from .supervisor import ChildFailed, Supervisor
 
@@ -389,7 +388,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                 traffic: TrafficLog) -> SimResult:
     rng = np.random.default_rng(m.run.seed)
     dt = m.control.period_s
-    n_ticks = scenario.tick_count(m)
+    n_ticks = layout.tick_count(m)
     tracker = PlumeTracker(m, rng)
     mesh = tracker.mesh
     ids = m.vehicle_ids
@@ -401,12 +400,12 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             sup.check()
     n = len(ids)
     lockstep = m.run.clock == "lockstep"
-    channel_of = scenario.sensor_channels(m)
+    channel_of = layout.sensor_channels(m)
     tiles = m.sensors.transport == "tiles"
-    pubs = {int(c): traffic.publisher(scope, scenario.channel_key(m, int(c)), lossless=lockstep)
+    pubs = {int(c): traffic.publisher(scope, layout.channel_key(m, int(c)), lossless=lockstep)
             for c in np.unique(channel_of)}
     members = {c: np.flatnonzero(channel_of == c) for c in pubs}
-    pos = scenario.start_positions(m)
+    pos = layout.start_positions(m)
     sprayed = np.zeros(n)
     ticks: list[TickRecord] = []
     seq = 0

@@ -14,9 +14,9 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from onboard.control import CONTROLLERS, adjacency_from_range, cell_stats
-from onboard.control.ledger import ledger_step, swarm_bound
-from sprayswarm import linkmodel, vehicle
+from onboard.control import CONTROLLERS, ControlParams, adjacency_from_range, cell_stats
+from onboard.control.ledger import ledger_step, mission_per_tick_bound, swarm_bound
+from sprayswarm import layout, linkmodel, vehicle
 from sprayswarm.config import Mission
 
 from . import scenario
@@ -167,24 +167,24 @@ def simulate(
     rng = rng if rng is not None else np.random.default_rng(mission.run.seed)
     m = mission
     dt = m.control.period_s
-    n_ticks = scenario.tick_count(m)
+    n_ticks = layout.tick_count(m)
     tracker = PlumeTracker(m, rng)
     sensor_xy = tracker.mesh.positions
-    area = scenario.sensor_area_m2(m)
-    params = scenario.control_params(m)
-    vparams = scenario.vehicle_params(m)
-    geo = scenario.geo_frame(m)
-    origins = scenario.vehicle_origins(m)
+    area = layout.sensor_area_m2(m)
+    params = ControlParams.from_mission(m)
+    vparams = layout.vehicle_params(m)
+    geo = layout.geo_frame(m)
+    origins = layout.vehicle_origins(m)
     frame = m.run.setpoint_frame
     flavours = [v.flavour for v in m.vehicles]
     ids = np.array(m.vehicle_ids)
     plan_fn = CONTROLLERS[m.control.algorithm]
-    state = vehicle.VehicleState.at_rest(scenario.start_positions(m), scenario.tank_capacities(m))
+    state = vehicle.VehicleState.at_rest(layout.start_positions(m), layout.tank_capacities(m))
     agent_sprayed = np.zeros(len(ids))  # what each agent believes it has sprayed (commands sent)
     ledger = None  # swarm budget: each agent's spray ledger, as the agents keep and pass it on
     if m.spray.budget == "swarm" and m.spray.swarm_count == "ledger":
         ledger = (np.zeros((len(ids), len(ids)), np.int64), np.zeros((len(ids), len(ids))))
-        per_tick = scenario.ledger_per_tick(m)
+        per_tick = mission_per_tick_bound(m)
 
     ticks: list[TickRecord] = []
 

@@ -26,15 +26,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ground_station import scenario
-from sprayswarm import keys, linkmodel, wire
+from sprayswarm import keys, layout, linkmodel, wire
 from sprayswarm.clock import stack_time
 from sprayswarm.config import Mission, load_mission_text
 from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import client_config, open_session
 
 from .brain import Brain, Knowledge
-from .control.ledger import ledger_merge, ledger_publish, swarm_bound
+from .control import ControlParams
+from .control.ledger import ledger_merge, ledger_publish, mission_per_tick_bound, swarm_bound
 from .neighbours import NeighbourLinks
 from .autopilot.base import AutopilotTimeout, CommandFailed, PreflightFailed, request_telemetry
 from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks
@@ -84,12 +84,12 @@ class Agent:
         self.name = mission.name
         self.period = mission.control.period_s
         self.lockstep = mission.run.clock == "lockstep"
-        self.sensor_xy = scenario.sensor_positions(mission)
-        self.params = scenario.control_params(mission)
-        self.brain = Brain(mission, vehicle_id, self.sensor_xy, scenario.sensor_area_m2(mission), self.params)
+        self.sensor_xy = layout.sensor_positions(mission)
+        self.params = ControlParams.from_mission(mission)
+        self.brain = Brain(mission, vehicle_id, self.sensor_xy, layout.sensor_area_m2(mission), self.params)
         self.know = Knowledge(len(self.sensor_xy))
-        self.geo = scenario.geo_frame(mission)
-        self.origin = scenario.vehicle_origins(mission)[mission.vehicle_ids.index(vehicle_id)]
+        self.geo = layout.geo_frame(mission)
+        self.origin = layout.vehicle_origins(mission)[mission.vehicle_ids.index(vehicle_id)]
         self.frame = mission.run.setpoint_frame
         self.pump_max = mission.vehicle_model.pump_max_rate
         self.alt_m = mission.geo.flight_alt_m
@@ -99,13 +99,13 @@ class Agent:
         if mission.spray.budget == "swarm" and mission.spray.swarm_count == "ledger":
             n = len(mission.vehicles)
             self.ledger = (np.zeros(n, np.int64), np.zeros(n))
-            self.ledger_per_tick = scenario.ledger_per_tick(mission)
+            self.ledger_per_tick = mission_per_tick_bound(mission)
         self.ticks: "queue.Queue[wire.ClockTick]" = queue.Queue()
         self.drops = wire.DropCounter()
         self.stop_evt = threading.Event()
         self.abort_reason: str | None = None
         self.autopilot = autopilot
-        self.channel_of = scenario.sensor_channels(mission)  # sensor → the key its reading comes on
+        self.channel_of = layout.sensor_channels(mission)  # sensor → the key its reading comes on
         self._on_channel = self._on_sensor if mission.sensors.transport == "per_sensor" else self._on_batch
         self._sensor_subs: dict[int, object] = {}  # channel → subscriber
         self._sub_center: np.ndarray | None = None
@@ -196,7 +196,7 @@ class Agent:
             with self._sub_lock:
                 have = set(self._sensor_subs)
             for sid in sorted(want - have):
-                sub = scope.subscriber(scenario.channel_key(self.m, sid), self._on_channel)
+                sub = scope.subscriber(layout.channel_key(self.m, sid), self._on_channel)
                 with self._sub_lock:
                     self._sensor_subs[sid] = sub
                     self._declared_tick[sid] = self._tick_no
@@ -219,7 +219,7 @@ class Agent:
                 with self._sub_lock:
                     missing = sorted(need - set(self._sensor_subs))
                 for sid in missing:
-                    sub = scope.subscriber(scenario.channel_key(self.m, sid), self._on_channel)
+                    sub = scope.subscriber(layout.channel_key(self.m, sid), self._on_channel)
                     with self._sub_lock:
                         self._sensor_subs[sid] = sub
                         self._declared_tick[sid] = self._tick_no

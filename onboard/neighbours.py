@@ -3,7 +3,7 @@ of the other UAVs' it subscribes to.
 
 With a communication range that spans the domain (the paper's set-up) every agent hears
 every state and cell (``…/uav/*/state/**``). With a shorter range the domain is cut into
-zones (:func:`ground_station.scenario.zone_grid`): the agent publishes on the key of the
+zones (:func:`sprayswarm.layout.zone_grid`): the agent publishes on the key of the
 zone it is in and subscribes only to the zones within its range plus a look-ahead, so the
 router forwards it nothing from farther away and its traffic grows with its neighbours,
 not with the swarm.
@@ -20,8 +20,7 @@ import math
 
 import numpy as np
 
-from ground_station import scenario
-from sprayswarm import keys, wire
+from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission
 
 log = logging.getLogger(__name__)
@@ -36,7 +35,7 @@ class NeighbourLinks:
         self.m, self.vid, self.scope = mission, vid, scope
         self.lockstep = lockstep
         self._on = {"state": on_state, "cell": on_cell}
-        self.grid = scenario.zone_grid(mission)
+        self.grid = layout.zone_grid(mission)
         self.range_m = float(mission.control.comm_range_m)
         step = min(mission.vehicle_model.max_speed_mps, mission.control.max_speed_mps) * mission.control.period_s
         self.step_m = step

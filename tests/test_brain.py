@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ground_station import scenario
 from onboard.brain import Brain, Knowledge
-from onboard.control import CONTROLLERS, adjacency_from_range, cell_stats
-from sprayswarm import wire
+from onboard.control import CONTROLLERS, ControlParams, adjacency_from_range, cell_stats
+from sprayswarm import layout, wire
 from sprayswarm.config import load_mission
 
 REPO = Path(__file__).resolve().parent.parent
@@ -18,7 +17,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 def _setup(rng):
     m = load_mission(REPO / "config/paper/consensus.toml")
-    sensors = scenario.sensor_positions(m)
+    sensors = layout.sensor_positions(m)
     values = np.exp(-((sensors - [0.7, 0.3]) ** 2).sum(1) / 0.02) * 50 + rng.uniform(0, 0.1, len(sensors))
     pos = np.array([[0.3, 0.3], [0.35, 0.62], [0.62, 0.35], [0.64, 0.63]])
     return m, sensors, values, pos
@@ -34,8 +33,8 @@ def _messages(m, pos, stats, params):
 
 def test_brain_row_equals_the_swarm_plan(rng):
     m, sensors, values, pos = _setup(rng)
-    params = scenario.control_params(m)
-    area = scenario.sensor_area_m2(m)
+    params = ControlParams.from_mission(m)
+    area = layout.sensor_area_m2(m)
     stats = cell_stats(sensors, values, pos, params.r_s, area)
     ref = CONTROLLERS["consensus"](params, np.array(m.vehicle_ids), pos, np.zeros((4, 2)), stats,
                                    adjacency_from_range(pos, params.comm_range_m), np.zeros(4))
@@ -51,8 +50,8 @@ def test_brain_row_equals_the_swarm_plan(rng):
 
 def test_missing_neighbour_and_missing_sensors_degrade_gracefully(rng):
     m, sensors, values, pos = _setup(rng)
-    params = scenario.control_params(m)
-    area = scenario.sensor_area_m2(m)
+    params = ControlParams.from_mission(m)
+    area = layout.sensor_area_m2(m)
     stats = cell_stats(sensors, values, pos, params.r_s, area)
     states, cells = _messages(m, pos, stats, params)
     brain = Brain(m, 1, sensors, area, params)

@@ -54,7 +54,7 @@ def screenshot(pg, path):
 def test_live_mission_over_zenoh(page, tmp_path):
     from ground_station.dashboard import DashboardServer
     from ground_station.router import Router
-    from ground_station.scenario import sensor_positions
+    from sprayswarm.layout import sensor_positions
     from ground_station.simulate import simulate
     from sprayswarm import keys, wire
     from sprayswarm.config import load_mission

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from ground_station.dashboard.state import P_LABEL_SENSORS, DashboardState, heat_weights, jsonable
-from ground_station.scenario import sensor_area_m2, sensor_positions
+from sprayswarm.layout import sensor_area_m2, sensor_positions
 from sprayswarm import keys, wire
 from sprayswarm.config import load_mission
 

@@ -7,7 +7,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ground_station.scenario import ZoneGrid, zone_grid
+from sprayswarm.layout import ZoneGrid, zone_grid
 from onboard.neighbours import NeighbourLinks
 from sprayswarm import keys, wire
 from sprayswarm.config import load_mission

@@ -20,7 +20,7 @@ from pymavlink import mavutil
 from ground_station.mission_run import RunFailed, RunOptions, run_mission, with_free_ports
 from ground_station.outputs import load_run
 from ground_station.simulate import simulate
-from ground_station.scenario import zone_grid
+from sprayswarm.layout import zone_grid
 from sprayswarm.config import Vehicle, load_mission
 
 REPO = Path(__file__).resolve().parent.parent

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ground_station.plume import Grid, Sampler, SensorMesh, grid_positions, sample
+from ground_station.plume import Grid, Sampler, SensorMesh, sample
+from sprayswarm.layout import grid_positions
 
 
 @pytest.fixture(autouse=True)

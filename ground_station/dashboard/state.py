@@ -185,7 +185,7 @@ class DashboardState:
         event_alert_s: float = 10.0,
         source: str = "live",
     ) -> None:
-        from ground_station.scenario import sensor_area_m2, sensor_positions
+        from sprayswarm.layout import sensor_area_m2, sensor_positions
 
         if not (isinstance(link_timeout_s, (int, float)) and link_timeout_s > 0):
             raise ValueError(f"link_timeout_s: expected a number > 0 (seconds), got {link_timeout_s!r}")

@@ -8,7 +8,7 @@ import importlib
 
 from .grid import Grid, PlumeInputError
 from .ledger import Ledger
-from .sensors import Sampler, SensorMesh, grid_positions, sample
+from .sensors import Sampler, SensorMesh, sample
 from .sinks import FOOTPRINT_KINDS, Footprints, SinkOperator, apply_sinks, footprint_boxes, footprint_weights
 from .sources import ConstantSource, ExpSource, PulseSource, Source, deposit, source_increment, total_mass_between
 
@@ -36,7 +36,6 @@ __all__ = [
     "substep",
     "Sampler",
     "SensorMesh",
-    "grid_positions",
     "sample",
     "FOOTPRINT_KINDS",
     "apply_sinks",

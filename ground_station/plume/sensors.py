@@ -1,9 +1,10 @@
 """Static pollution sensors read from the plume field.
 
 The paper's Section 5 uses a 29x29 mesh evenly spaced in the open unit square
-(:func:`grid_positions`). A sensor reads the field by bilinear interpolation between
-cell centres (clamped at the walls), plus optional seeded Gaussian noise (readings are
-clipped at 0); a failed sensor reads NaN.
+(:func:`sprayswarm.layout.grid_positions`: every process knows where the sensors are). A
+sensor reads the field by bilinear interpolation between cell centres (clamped at the
+walls), plus optional seeded Gaussian noise (readings are clipped at 0); a failed sensor
+reads NaN.
 """
 
 from __future__ import annotations
@@ -15,24 +16,9 @@ import numpy as np
 
 from .grid import Grid, PlumeInputError
 
-__all__ = ["grid_positions", "Sampler", "sample", "SensorMesh"]
+__all__ = ["Sampler", "sample", "SensorMesh"]
 
 log = logging.getLogger(__name__)
-
-
-def grid_positions(width_m: float, height_m: float, nx: int = 29, ny: int = 29) -> np.ndarray:
-    """``nx·ny`` sensor positions ``(east_m, north_m)`` evenly spaced in the open domain:
-    ``x_i = (i+1)·W/(nx+1)``, ``y_j = (j+1)·H/(ny+1)``. Row ``j·nx + i`` (east fastest)."""
-    for name, v in (("width_m", width_m), ("height_m", height_m)):
-        if not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) or v <= 0:
-            raise PlumeInputError(f"sensor grid {name}: expected a finite number > 0, got {v!r}")
-    for name, v in (("nx", nx), ("ny", ny)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise PlumeInputError(f"sensor grid {name}: expected an integer >= 1, got {v!r}")
-    x = (np.arange(nx) + 1) * (width_m / (nx + 1))
-    y = (np.arange(ny) + 1) * (height_m / (ny + 1))
-    X, Y = np.meshgrid(x, y, indexing="xy")
-    return np.column_stack([X.ravel(), Y.ravel()])
 
 
 class Sampler:

@@ -25,13 +25,20 @@ from collections.abc import Iterable
 
 import numpy as np
 
-__all__ = ["ledger_publish", "ledger_merge", "ledger_step", "swarm_bound", "per_tick_bound"]
+__all__ = ["ledger_publish", "ledger_merge", "ledger_step", "swarm_bound", "per_tick_bound", "mission_per_tick_bound"]
 
 
 def per_tick_bound(max_rate: float, pump_max_rate: float, dt_s: float, k_s: float, n_swarm: int) -> float:
     """The most any UAV can add to its cumulative spray in one tick under the swarm rule:
     its saturated rate over ``dt_s``, and never more than a ``1/n_swarm`` share of ``k_s``."""
     return float(min(min(max_rate, pump_max_rate) * dt_s, k_s / n_swarm))
+
+
+def mission_per_tick_bound(m) -> float:
+    """:func:`per_tick_bound` of a mission (a ``sprayswarm.config.Mission``): the saturated
+    rate or the pump, over one control period, and at most a 1/n share of the swarm budget."""
+    return per_tick_bound(m.spray.max_rate, m.vehicle_model.pump_max_rate, m.control.period_s, m.spray.k_s,
+                          len(m.vehicles))
 
 
 def ledger_publish(ticks: np.ndarray, totals: np.ndarray, me: int, k: int, own_sprayed: float):

@@ -11,8 +11,12 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from sprayswarm.config import Mission
 
 __all__ = [
     "ControlError",
@@ -213,6 +217,39 @@ class ControlParams:
                 raise _bad(f"explicit_topology[{k}].inside", "a set not used by an earlier entry", sorted(e.inside))
             entries.append(e)
         put("explicit_topology", tuple(entries))
+
+    @classmethod
+    def from_mission(cls, m: "Mission") -> "ControlParams":
+        """The controller of a mission: its ``control`` and ``spray`` sections, the domain,
+        and the vehicles in mission order (the rows of explicit ``L1``/``L2``). ``sim`` and
+        every agent build it this way, so they run the same controller."""
+        c, s = m.control, m.spray
+        explicit = tuple(
+            TopologyEntry(inside=frozenset(t.inside), L1=np.asarray(t.L1, float), L2=np.asarray(t.L2, float))
+            for t in c.explicit
+        ) if c.topology == "explicit" else ()
+        return cls(
+            algorithm=c.algorithm,
+            dynamics=c.dynamics,
+            dt_s=c.period_s,
+            k_p=c.k_p,
+            k_d=c.k_d,
+            k_c=c.k_c,
+            k_a=c.k_a,
+            r_s=c.r_s,
+            comm_range_m=c.comm_range_m,
+            max_speed_mps=c.max_speed_mps,
+            max_accel_mps2=c.max_accel_mps2,
+            domain=(m.domain.width_m, m.domain.height_m),
+            geofence_margin_m=c.geofence_margin_m,
+            k_pr=s.k_pr,
+            max_spray_rate=s.max_rate,
+            budget_mode=s.budget,
+            k_s=s.k_s,
+            n_swarm=len(m.vehicles),
+            explicit_topology=explicit,
+            vehicle_order=tuple(m.vehicle_ids),
+        )
 
     @property
     def fence_lo_m(self) -> np.ndarray:
