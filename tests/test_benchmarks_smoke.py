@@ -94,6 +94,17 @@ def test_budget_plume_replay_is_the_runs_own_plume():
     assert tick_ms > 0 and plume_ms > 0
 
 
+def test_startup_row_times_a_real_agent_to_its_first_heartbeat():
+    """The start-up part execs a real agent against a mock and a router and stops the clock
+    at the heartbeat the mock received: a measured row, not a failure."""
+    r = _bench("--quick", "--only", "startup", timeout=150)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (row,) = _table_rows(r.stdout, "5. onboard agent start-up")
+    assert row[:3] == ["agent", "start-up,", "autopilot"] and "FAILED" not in " ".join(row), row
+    runs, med, lo, hi, cpu = (float(x) for x in row[7:12])
+    assert runs == 2 and 0 < lo <= med <= hi and 0 < cpu, row
+
+
 def test_markdown_and_only():
     r = _bench("--quick", "--only", "paper", "--markdown", timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
