@@ -1,4 +1,6 @@
 import os
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,6 +10,32 @@ os.environ.setdefault("MAVLINK20", "1")
 # The SITL tests fly real autopilot binaries and must run in a loopback-only network namespace:
 # `make sitl-test` runs them, `make test` does not collect them.
 collect_ignore = [] if os.environ.get("SPRAYSWARM_SITL") else ["sitl"]
+
+CHROMIUM = "/usr/bin/chromium"
+"""Debian's chromium (``apt-get install chromium``; ``.ci/run`` installs it): Playwright drives
+it, and downloads no browser of its own."""
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture
+def page():
+    """A page of a fresh headless chromium profile (1500 × 820). ``page.js_errors`` collects
+    the page's uncaught errors. Skips when chromium or Playwright is not installed."""
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"{CHROMIUM} not installed (apt-get install -y chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="pip install 'playwright>=1.40,<2'")
+    with tempfile.TemporaryDirectory(prefix="sw-chromium-") as profile, sync_api.sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS,
+                                                   headless=True, viewport={"width": 1500, "height": 820})
+        try:
+            pg = ctx.new_page()
+            errors = []
+            pg.on("pageerror", lambda e: errors.append(str(e)))
+            pg.js_errors = errors
+            yield pg
+        finally:
+            ctx.close()
 
 
 @pytest.fixture

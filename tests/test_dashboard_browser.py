@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -13,32 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config/paper/consensus.toml"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
+CHROMIUM = "/usr/bin/chromium"  # the `page` fixture (conftest.py) drives it
 if not Path(CHROMIUM).exists():
     pytest.skip(f"{CHROMIUM} not installed (apt-get install -y chromium)", allow_module_level=True)
 from sprayswarm.zenoh_conf import free_tcp_port  # noqa: E402
 
-sync_api = pytest.importorskip("playwright.sync_api", reason="pip install 'playwright>=1.40,<2'")
-
-
-@pytest.fixture
-def page():
-    with tempfile.TemporaryDirectory(prefix="sw-chromium-") as profile, sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=ARGS, headless=True,
-                                                   viewport={"width": 1500, "height": 820})
-        try:
-            pg = ctx.new_page()
-            errors = []
-            pg.on("pageerror", lambda e: errors.append(str(e)))
-            pg.js_errors = errors
-            yield pg
-        finally:
-            ctx.close()
+pytest.importorskip("playwright.sync_api", reason="pip install 'playwright>=1.40,<2'")
 
 
 def rows(pg):
@@ -54,8 +36,8 @@ def screenshot(pg, path):
 def test_live_mission_over_zenoh(page, tmp_path):
     from ground_station.dashboard import DashboardServer
     from ground_station.router import Router
-    from sprayswarm.layout import sensor_positions
     from ground_station.simulate import simulate
+    from sprayswarm.layout import sensor_positions
     from sprayswarm import keys, wire
     from sprayswarm.config import load_mission
     from sprayswarm.zenoh_conf import client_config, free_tcp_port, open_session

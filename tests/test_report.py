@@ -277,7 +277,7 @@ def test_run_link_quality_matches_traffic_csv_and_tlogs(run_dir):
     ids = s["vehicle_ids"]
     with (run_dir / "zenoh_traffic.csv").open() as f:
         rows = list(csv.DictReader(f))
-    # the mission window: samples with a tick number, else the ClockTicks (as documented in report.py)
+    # the mission window: samples with a tick number, else the ClockTicks (as documented in ground_station/report)
     ticked = [float(r["wall_s"]) for r in rows if r["tick"] != ""] or \
         [float(r["wall_s"]) for r in rows if r["kind"] == "ClockTick"]
     w0, w1 = min(ticked), max(ticked)
@@ -380,6 +380,21 @@ def test_bad_input_exit_2_one_line(sim_dir, tmp_path):
     _one_line_error(gs("report", d), "pollutant.png")
 
 
+def test_text_from_the_run_directory_is_escaped(sim_dir, tmp_path):
+    """A mission name with markup shows as text wherever it appears (title, summary, tables)."""
+    d = tmp_path / "markup"
+    shutil.copytree(sim_dir, d)
+    s = json.loads((d / "summary.json").read_text())
+    s["mission"] = "<script>alert('x')</script> & <b>bold</b>"
+    (d / "summary.json").write_text(json.dumps(s))
+    page = report(d)
+    assert not page.find_all("script") and not page.find_all("b")
+    assert page.find("title").all_text().startswith(f"sprayswarm report: {s['mission']}")
+    assert section(page, "summary").find("td", data_key="mission").all_text() == s["mission"]
+    t1 = section(page, "tables").find_all("table")[0]
+    assert t1.find_all("td")[0].all_text() == s["mission"]
+
+
 # --------------------------------------------------------------------------- pure functions
 
 def _traffic(samples):
@@ -427,8 +442,10 @@ def test_link_quality_gaps_and_rates_on_a_known_stream():
 
 
 def test_markdown_tables_render_as_html_tables():
-    md = "# Top\n\n## Table A\n\n| a | b `c` |\n|---|---|\n| 1 | <x> |\n| 2 | 3 |\n\nsome `code` text\n"
+    md = ("# Top\n\n## Table A\n\n| a | b `c` |\n|---|---|\n| 1 | <x> |\n| 2 | 3 |\n\nsome `code` text\n\n"
+          "![overlay](pollutant_overlay.png)\n")
     root = Tree(markdown_to_html(md, heading_offset=3)).root
+    assert not root.find_all("img") and len(root.find_all("p")) == 1  # the image and its paragraph are gone
     assert not root.find_all("h1") and not root.find_all("h2")
     assert root.find("h4").all_text() == "Table A"
     tab = root.find("table")
