@@ -142,7 +142,7 @@ def zone_grid(m: Mission) -> ZoneGrid | None:
 
 # ----------------------------------------------------------------------------- vehicles
 def geo_frame(m: Mission) -> GeoFrame:
-    return GeoFrame(m.geo.origin_lat_deg, m.geo.origin_lon_deg, m.geo.origin_alt_m)
+    return GeoFrame.from_mission(m.geo)
 
 
 def vehicle_params(m: Mission) -> VehicleParams:
