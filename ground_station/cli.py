@@ -239,6 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sc = sub.add_parser("schema", help="print the mission JSON schema (config/schema.json)")
     sc.set_defaults(func=cmd_schema)
+    from .sweep import add_parser as add_sweep
+    add_sweep(sub)
+    from .calibrate import add_parser as add_calibrate
+    add_calibrate(sub)
     from .report import add_parser as add_report
     add_report(sub)
     from .keys import add_parser as _add_keys_parser

@@ -1,0 +1,511 @@
+"""``calibrate``: fit open parameters, within bounds, to the paper's Tables 1 and 2 (or to any
+target numbers), then predict held-out rows with the same parameters.
+
+1. **Search** (``scipy.optimize.differential_evolution``, seeded, Latin-hypercube start, the
+   population evaluated as one batch of missions) on a coarse PDE grid.
+2. **Refine** (Nelder–Mead within the bounds) from the search's best point on the full grid:
+   the coarse grid finds the basin, the full one confirms and polishes it.
+3. **Report** on the full grid: the residual of every number (fitted and held-out rows apart),
+   a sensitivity table (each fitted parameter ×0.8 and ×1.2, the change in every number), the
+   paper's four claims under the calibrated parameters, and one calibrated config per row.
+
+The cost is the sum of squared relative errors over the fitted rows and fields; it never looks
+at the held-out rows or at the claims. Parameters live in the unit cube (log-scaled where the
+spec says ``log:``), so the optimiser sees every axis alike. Every mission is one task of
+:mod:`ground_station.executors`, so the search runs on a local pool or a Dask cluster alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import inspect
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sprayswarm.config import apply_overrides, load_mission
+
+from . import paper_targets as pt
+from .sweep import ParamSpec, SweepError, add_executor_args, mission_tasks, parse_param, run_task
+
+__all__ = ["Case", "Problem", "calibrate", "DEFAULT_PARAMS", "COARSE", "CALIBRATED_DIR", "CALIBRATED_CONFIGS",
+           "add_parser", "write_fidelity"]
+
+REPO = Path(__file__).resolve().parent.parent
+CALIBRATED_DIR = REPO / "config/paper_calibrated"
+CALIBRATED_CONFIGS = [CALIBRATED_DIR / f"{s}.toml" for s in ("cvt", "consensus", "cvt_spray_limit", "consensus_spray_limit")]
+DEFAULT_PARAMS = ["control.k_p=0.2:5", "spray.k_pr=log:0.01:1", "control.r_s=0.1:0.6",
+                  "spray.footprint_radius_m=0.02:0.15", "control.max_speed_mps=0.1:1"]
+PAPER_TIES = ["control.k_c=control.k_p"]  # the printed L1/L2 carry one gain (README)
+COARSE = ["plume.grid_nx=50", "plume.grid_ny=50", "plume.substeps=5"]
+FAILED_COST = 1e3  # a mission that failed, or a NaN number: finite, so the search can go on
+TOLERANCE = 0.15  # the issue's target on the fitted rows
+
+
+@dataclass(frozen=True)
+class Case:
+    config: str
+    row: pt.PaperRow
+    role: str  # "fit" or "held-out"
+
+
+@dataclass
+class Problem:
+    """What is fitted to what. ``point(u)`` maps the unit cube to config values (with ties)."""
+
+    cases: list[Case]
+    specs: list[ParamSpec]
+    fields: list[str]
+    fixed: list[str] = field(default_factory=list)  # --set, for every mission
+    ties: list[tuple[str, str]] = field(default_factory=list)  # (dest, src): dest takes src's value
+    coarse: list[str] = field(default_factory=lambda: list(COARSE))
+    missions_run: int = 0
+
+    @property
+    def fit_cases(self) -> list[Case]:
+        return [c for c in self.cases if c.role == "fit"]
+
+    def point(self, u) -> dict[str, float]:
+        u = np.clip(np.asarray(u, float), 0.0, 1.0)
+        p = {s.name: float(_sig(s.from_unit(ui))) for s, ui in zip(self.specs, u)}
+        for dest, src in self.ties:
+            p[dest] = p[src]
+        return p
+
+    def tasks(self, points: list[dict[str, float]], cases: list[Case], coarse: bool) -> list[dict]:
+        base = self.fixed + (self.coarse if coarse else [])
+        out = []
+        for p in points:
+            for c in cases:
+                out += mission_tasks(c.config, [p], [None], base, start_index=len(out))
+        return out
+
+    def run(self, ex, points: list[dict[str, float]], cases: list[Case], coarse: bool, desc: str = "",
+            quiet: bool = True) -> list[list[dict]]:
+        """Rows per point, one per case, all points' missions in one batch."""
+        tasks = self.tasks(points, cases, coarse)
+        rows = ex.map(run_task, tasks, desc=desc, quiet=quiet)
+        self.missions_run += len(tasks)
+        k = len(cases)
+        return [rows[i * k:(i + 1) * k] for i in range(len(points))]
+
+    def cost(self, rows: list[dict], cases: list[Case] | None = None) -> float:
+        cases = cases or self.fit_cases
+        total = 0.0
+        for r, c in zip(rows, cases):
+            if r.get("error"):
+                return FAILED_COST
+            tgt = pt.target_values(c.row, self.fields)
+            got = pt.model_values(r, self.fields)
+            for f in self.fields:
+                e = (got[f] - tgt[f]) / abs(tgt[f]) if tgt[f] else got[f]
+                if not math.isfinite(e):
+                    return FAILED_COST
+                total += e * e
+        return total
+
+
+def _sig(v: float, digits: int = 6) -> float:
+    """Round to ``digits`` significant digits: the configs hold what was evaluated."""
+    return float(f"{float(v):.{digits}g}")
+
+
+def _de_kwargs(seed: int) -> dict:
+    params = inspect.signature(__import__("scipy.optimize", fromlist=["x"]).differential_evolution).parameters
+    return {"rng": np.random.default_rng(seed)} if "rng" in params else {"seed": seed}
+
+
+def calibrate(prob: Problem, ex, *, seed: int = 0, popsize: int = 8, maxiter: int = 20, local_maxfev: int = 60,
+              search_budget_s: float = 600.0, quiet: bool = False, x0: dict[str, float] | None = None) -> dict:
+    """Global search on the coarse grid, then a local refinement on the full grid. Returns the
+    result as plain data: the point, the cost at each stage, the history and the timings."""
+    from scipy.optimize import differential_evolution, minimize
+    from tqdm import tqdm
+
+    d = len(prob.specs)
+    fit = prob.fit_cases
+    history: list[dict] = []
+    t0 = time.perf_counter()
+
+    def batch(func, xs):  # differential_evolution's map: the whole population as one batch
+        xs = [np.asarray(x) for x in xs]
+        rows = prob.run(ex, [prob.point(x) for x in xs], fit, coarse=True)
+        return [prob.cost(r) for r in rows]
+
+    bar = tqdm(total=maxiter, desc="search (coarse grid)", unit="gen", disable=quiet, file=sys.stderr, leave=False)
+
+    def on_generation(intermediate_result):
+        history.append({"stage": "search", "generation": len(history) + 1, "cost": float(intermediate_result.fun),
+                        "elapsed_s": time.perf_counter() - t0, **prob.point(intermediate_result.x)})
+        bar.update(1)
+        bar.set_postfix(cost=f"{intermediate_result.fun:.4f}")
+        return time.perf_counter() - t0 > search_budget_s  # True stops the search
+
+    start = None
+    if x0:
+        start = np.clip([float(s.to_unit(x0[s.name])) for s in prob.specs], 0, 1)
+    with bar:
+        de = differential_evolution(
+            lambda x: batch(None, [x])[0], [(0.0, 1.0)] * d, popsize=popsize, maxiter=maxiter, tol=1e-3,
+            init="latinhypercube", updating="deferred", workers=batch, polish=False, callback=on_generation,
+            x0=start, **_de_kwargs(seed))
+    t_search = time.perf_counter() - t0
+    search_missions = prob.missions_run
+
+    # confirm on the full grid, then refine there
+    t1 = time.perf_counter()
+    full_cache: dict[tuple, float] = {}
+
+    def full_cost(u):
+        key = tuple(np.round(np.clip(u, 0, 1), 12))
+        if key not in full_cache:
+            full_cache[key] = prob.cost(prob.run(ex, [prob.point(u)], fit, coarse=False)[0])
+            history.append({"stage": "refine", "evaluation": len(full_cache), "cost": full_cache[key],
+                            "elapsed_s": time.perf_counter() - t0, **prob.point(u)})
+        return full_cache[key]
+
+    confirmed = full_cost(de.x)
+    step = 0.05
+    simplex = [np.asarray(de.x)]
+    for i in range(d):
+        v = np.array(de.x, float)
+        v[i] = v[i] + step if v[i] + step <= 1 else v[i] - step
+        simplex.append(v)
+    loc = minimize(full_cost, de.x, method="Nelder-Mead", bounds=[(0.0, 1.0)] * d,
+                   options={"maxfev": local_maxfev, "xatol": 1e-3, "fatol": 1e-5, "initial_simplex": np.array(simplex)})
+    best_u = loc.x if loc.fun <= confirmed else de.x
+    t_refine = time.perf_counter() - t1
+    return {
+        "point": prob.point(best_u), "unit": [float(x) for x in np.clip(best_u, 0, 1)],
+        "search": {"cost_coarse": float(de.fun), "generations": int(de.nit), "evaluations": int(de.nfev),
+                   "missions": search_missions, "wall_s": t_search, "message": str(de.message),
+                   "point": prob.point(de.x)},
+        "refine": {"cost_full_at_search_best": confirmed, "cost_full": float(min(loc.fun, confirmed)),
+                   "evaluations": len(full_cache), "missions": prob.missions_run - search_missions,
+                   "wall_s": t_refine, "message": str(loc.message)},
+        "history": history,
+    }
+
+
+# -- reports -----------------------------------------------------------------------------------
+def residual_rows(prob: Problem, summaries: list[dict]) -> list[dict]:
+    out = []
+    for c, s in zip(prob.cases, summaries):
+        tgt = pt.target_values(c.row, pt.expand_fields(["P_max", "t_max", "P_final", "S"], len(c.row.S)))
+        got = pt.model_values(s, list(tgt)) if not s.get("error") else {k: math.nan for k in tgt}
+        for f, v in tgt.items():
+            rel = (got[f] - v) / abs(v)
+            out.append({"row": c.row.name, "role": c.role, "field": f, "fitted": f in prob.fields,
+                        "paper": v, "model": got[f], "rel_error": rel, "within_15pct": bool(abs(rel) <= TOLERANCE)})
+    return out
+
+
+def _rms(rows: list[dict], role: str, fields: list[str] | None = None) -> float:
+    e = [r["rel_error"] for r in rows if r["role"] == role and (fields is None or r["field"] in fields)]
+    return float(np.sqrt(np.mean(np.square(e)))) if e else math.nan
+
+
+def sensitivity(prob: Problem, ex, point: dict[str, float], base: list[dict], quiet: bool = True) -> list[dict]:
+    """Each fitted parameter ×0.8 and ×1.2 (ties follow), every row, the change in every number."""
+    pts = []
+    for s in prob.specs:
+        for f in (0.8, 1.2):
+            p = dict(point)
+            p[s.name] = _sig(point[s.name] * f)
+            for dest, src in prob.ties:
+                p[dest] = p[src]
+            pts.append((s.name, f, p))
+    rows = prob.run(ex, [p for _, _, p in pts], prob.cases, coarse=False, desc="sensitivity", quiet=quiet)
+    out = []
+    fields = ["P_max", "t_max", "P_final", "S1", "S2", "S3", "S4"]
+    for (name, f, _), rr in zip(pts, rows):
+        for c, r, b in zip(prob.cases, rr, base):
+            if r.get("error") or b.get("error"):
+                continue
+            got, ref = pt.model_values(r, fields), pt.model_values(b, fields)
+            for k in fields:
+                out.append({"param": name, "factor": f, "row": c.row.name, "role": c.role, "field": k,
+                            "base": ref[k], "value": got[k], "change": got[k] - ref[k],
+                            "rel_change": (got[k] - ref[k]) / abs(ref[k]) if ref[k] else math.nan})
+    return out
+
+
+def _write_csv(rows: list[dict], path: Path) -> None:
+    if not rows:
+        path.write_text("")
+        return
+    with path.open("w", newline="") as f:
+        names = list(dict.fromkeys(k for r in rows for k in r))
+        w = csv.DictWriter(f, fieldnames=names)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _pct(v: float) -> str:
+    return "–" if not math.isfinite(v) else f"{100 * v:+.0f} %"
+
+
+def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[dict], claim_rows: list[dict],
+                    timings: dict) -> str:
+    L = ["# Calibration", "", f"Fitted to: {', '.join(c.row.name for c in prob.fit_cases)}; "
+         f"held out: {', '.join(c.row.name for c in prob.cases if c.role == 'held-out') or 'none'}.",
+         f"Fields fitted: {', '.join(prob.fields)}. Fixed: {', '.join(prob.fixed) or 'none'}. "
+         f"Ties: {', '.join(f'{a} = {b}' for a, b in prob.ties) or 'none'}.", "",
+         "| parameter | bounds | calibrated |", "|---|---|---|"]
+    for s in prob.specs:
+        L.append(f"| {s.name} | {'log ' if s.log else ''}[{s.lo:g}, {s.hi:g}] | {result['point'][s.name]:.6g} |")
+    for dest, src in prob.ties:
+        L.append(f"| {dest} | = {src} | {result['point'][dest]:.6g} |")
+    se, rf = result["search"], result["refine"]
+    L += ["", f"Search: {se['generations']} generations, {se['missions']} missions on the coarse grid, "
+          f"cost {se['cost_coarse']:.4f}, {se['wall_s']:.0f} s. Refine: {rf['evaluations']} evaluations, "
+          f"{rf['missions']} missions on the full grid, cost {rf['cost_full_at_search_best']:.4f} → {rf['cost_full']:.4f}, "
+          f"{rf['wall_s']:.0f} s. Report and sensitivity: {timings['report_s']:.0f} s. Total {timings['total_s']:.0f} s "
+          f"on {timings['executor']} (load average at the start {timings['load_start']}, at the end {timings['load_end']}).",
+          "", "## Residuals (full grid)", "",
+          "| row | role | P_max | t_max | P_final | S1 | S2 | S3 | S4 |", "|---|---|---|---|---|---|---|---|---|"]
+    for c in prob.cases:
+        cells = {r["field"]: r for r in resid if r["row"] == c.row.name}
+        fmt = lambda r: f"{r['model']:.3g} / {r['paper']:.3g} ({_pct(r['rel_error'])}){'' if r['within_15pct'] else ' ✗'}"  # noqa: E731
+        L.append(f"| {c.row.name} | {c.role} | " + " | ".join(fmt(cells[f]) for f in
+                                                                ("P_max", "t_max", "P_final", "S1", "S2", "S3", "S4")) + " |")
+    key = ["P_max", "P_final", "S1", "S2", "S3", "S4"]
+    fit_ok = [r for r in resid if r["role"] == "fit" and r["field"] in key]
+    L += ["", "Each cell: ours / paper (relative error); ✗ marks an error beyond ±15 %.", "",
+          f"Fitted rows: {sum(r['within_15pct'] for r in fit_ok)} of {len(fit_ok)} of P_max, P_final, S_i within ±15 %; "
+          f"RMS relative error {_rms(resid, 'fit'):.3f} (all fields). Held-out rows: RMS relative error "
+          f"{_rms(resid, 'held-out'):.3f}.", "", "## The paper's claims under the calibrated parameters", "",
+          "| claim | holds? | evidence |", "|---|---|---|"]
+    for cl in claim_rows:
+        v = "not tested" if cl["holds"] is None else ("**yes**" if cl["holds"] else "**no**")
+        L.append(f"| {cl['claim']} | {v} | {cl['evidence']} |")
+    L += ["", "## Sensitivity (full grid): relative change of each number for a parameter ×0.8 / ×1.2", ""]
+    for c in prob.cases:
+        L += [f"**{c.row.name}** ({c.role})", "", "| parameter | factor | P_max | t_max | P_final | S1 | S2 | S3 | S4 |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for s in prob.specs:
+            for f in (0.8, 1.2):
+                cells = {r["field"]: r for r in sens if r["row"] == c.row.name and r["param"] == s.name and r["factor"] == f}
+                if cells:
+                    L.append(f"| {s.name} | ×{f} | " + " | ".join(_pct(cells[k]["rel_change"]) for k in
+                                                                  ("P_max", "t_max", "P_final", "S1", "S2", "S3", "S4")) + " |")
+        L.append("")
+    return "\n".join(L) + "\n"
+
+
+def write_configs(prob: Problem, point: dict[str, float], dest: Path, header: str) -> list[Path]:
+    """One TOML per case: ``extends`` its original (by a relative path) with the calibrated values."""
+    import tomli_w
+
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    out = []
+    values = apply_overrides({}, prob.fixed + [f"{k}={v!r}" for k, v in point.items()])
+    for c in prob.cases:
+        m = load_mission(c.config)
+        data = {"extends": os.path.relpath(Path(c.config).resolve(), dest.resolve()),
+                "name": f"{m.name}{pt.CALIBRATED_SUFFIX}",
+                "description": f"{m.description} (calibrated: README 'Paper fidelity')"[:200], **values}
+        p = dest / Path(c.config).name
+        p.write_text(header + tomli_w.dumps(data))
+        load_mission(p)  # it must load
+        out.append(p)
+    return out
+
+
+# -- the command ---------------------------------------------------------------------------------
+def _load_avg() -> str:
+    try:
+        return " ".join(f"{x:.1f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def build_problem(a) -> Problem:
+    try:
+        rows = pt.load_targets(a.target)
+        fields = pt.expand_fields(a.fit.split(","))
+    except ValueError as e:
+        raise SweepError(str(e)) from None
+    cases = []
+    for role, cfgs in (("fit", a.configs), ("held-out", a.predict or [])):
+        for cfg in cfgs:
+            m = load_mission(cfg)
+            key = pt.row_key(m.name)
+            if key not in rows:
+                raise SweepError(f"{cfg}: mission {m.name!r} has no row in the targets ({', '.join(rows)})")
+            cases.append(Case(str(cfg), rows[key], role))
+    specs = [parse_param(p, need_count=False) for p in (a.param or DEFAULT_PARAMS)]
+    paper = a.target == "paper"
+    fixed = ([f"run.duration_s={pt.implied_final_time()['T_s']!r}"] if paper else []) + list(a.set or [])
+    fixed = list({f.split("=", 1)[0].strip(): f for f in fixed}.values())  # a later --set wins
+    tie_args = a.tie if a.tie is not None else (PAPER_TIES if paper else [])
+    ties = []
+    for t in tie_args:
+        if t == "none":
+            continue
+        dest, _, src = t.partition("=")
+        if src not in [s.name for s in specs]:
+            raise SweepError(f"--tie {t}: expected DEST=SRC with SRC one of the fitted parameters")
+        ties.append((dest.strip(), src.strip()))
+    prob = Problem(cases, specs, fields, fixed, ties, list(a.coarse) if a.coarse else list(COARSE))
+    # every mission must validate at both grids, at the bounds, before anything runs
+    for u in (np.zeros(len(specs)), np.ones(len(specs))):
+        prob.tasks([prob.point(u)], cases, coarse=True)
+        prob.tasks([prob.point(u)], cases, coarse=False)
+    return prob
+
+
+def cmd_calibrate(a) -> int:
+    from .executors import open_executor
+
+    t0 = time.perf_counter()
+    load_start = _load_avg()
+    try:
+        prob = build_problem(a)
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        base = load_mission(prob.fit_cases[0].config) if prob.fit_cases else None
+        x0 = None
+        if base is not None:  # the scales-chosen values start the search (clipped into the bounds)
+            dump = base.model_dump()
+            x0 = {s.name: min(max(_get(dump, s.name), s.lo), s.hi) for s in prob.specs}
+        with open_executor(a.scheduler, a.workers) as ex:
+            res = calibrate(prob, ex, seed=a.seed, popsize=a.popsize, maxiter=a.maxiter, local_maxfev=a.local_maxfev,
+                            search_budget_s=a.search_budget_s, quiet=a.quiet, x0=x0)
+            t2 = time.perf_counter()
+            final = prob.run(ex, [res["point"]], prob.cases, coarse=False, desc="report", quiet=a.quiet)[0]
+            sens = [] if a.no_sensitivity else sensitivity(prob, ex, res["point"], final, quiet=a.quiet)
+            executor = ex.describe()
+    except SweepError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    resid = residual_rows(prob, final)
+    by_row = {c.row.name: r for c, r in zip(prob.cases, final)}
+    claim_rows = pt.claims(by_row)
+    timings = {"total_s": time.perf_counter() - t0, "report_s": time.perf_counter() - t2, "executor": executor,
+               "load_start": load_start, "load_end": _load_avg(), "cpu_count": os.cpu_count()}
+    _write_csv(resid, out / "residuals.csv")
+    _write_csv(sens, out / "sensitivity.csv")
+    _write_csv(res["history"], out / "history.csv")
+    md = report_markdown(prob, res, resid, sens, claim_rows, timings)
+    (out / "calibration.md").write_text(md)
+    cmdline = _command_line(a)
+    meta = {"command": cmdline, "fit": [c.config for c in prob.fit_cases],
+            "held_out": [c.config for c in prob.cases if c.role == "held-out"], "fields": prob.fields,
+            "fixed": prob.fixed, "ties": prob.ties, "coarse": prob.coarse, "seed": a.seed,
+            "params": [{"name": s.name, "lo": s.lo, "hi": s.hi, "log": s.log} for s in prob.specs],
+            **{k: v for k, v in res.items() if k != "history"}, "timings": timings,
+            "rms_fit": _rms(resid, "fit"), "rms_held_out": _rms(resid, "held-out"), "claims": claim_rows,
+            "summaries": {c.row.name: r for c, r in zip(prob.cases, final)}}
+    (out / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+    header = (f"# Calibrated by: {cmdline}\n# {time.strftime('%Y-%m-%d')}: fitted to {', '.join(c.row.name for c in prob.fit_cases)} "
+              f"(cost {res['refine']['cost_full']:.4f}); see README 'Paper fidelity'.\n")
+    configs = write_configs(prob, res["point"], Path(a.configs_out) if a.configs_out else out / "configs", header)
+    if a.configs_out:
+        (Path(a.configs_out) / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+        (Path(a.configs_out) / "calibration.md").write_text(md)
+    print(md)
+    print(f"calibrate: {timings['total_s']:.0f} s; wrote {out}/calibration.md, calibration.json, residuals.csv, "
+          f"sensitivity.csv, history.csv and {len(configs)} configs in {configs[0].parent}")
+    return 0
+
+
+def _command_line(a) -> str:
+    parts = ["python -m ground_station calibrate", *map(str, a.configs)]
+    if a.predict:
+        parts += ["--predict", *map(str, a.predict)]
+    parts += ["--target", a.target, "--fit", a.fit, "--seed", str(a.seed), "--popsize", str(a.popsize),
+              "--maxiter", str(a.maxiter), "--local-maxfev", str(a.local_maxfev)]
+    for opt in ("param", "tie", "set", "coarse"):
+        for v in getattr(a, opt) or []:
+            parts += [f"--{opt}", v]
+    return " ".join(parts)
+
+
+def _get(d: dict, dotted: str) -> float:
+    for part in dotted.split("."):
+        d = d[part]
+    return float(d)
+
+
+def add_parser(sub) -> None:
+    c = sub.add_parser("calibrate", help="fit open parameters to the paper's tables; predict held-out rows")
+    c.add_argument("configs", nargs="+", help="the configs whose rows are fitted")
+    c.add_argument("--target", default="paper", help="'paper' (Tables 1 and 2) or a JSON file {mission: {P_max, t_max, P_final, S}}")
+    c.add_argument("--fit", default="P_final,P_max,t_max,S", help="the numbers fitted: some of P_final,P_max,t_max,S (or S1..S4)")
+    c.add_argument("--predict", nargs="+", metavar="CONFIG", help="held-out configs: predicted with the fitted parameters, never fitted")
+    c.add_argument("--param", action="append", metavar="SECTION.FIELD=[log:]LO:HI",
+                   help=f"a fitted parameter and its bounds (default: {' '.join(DEFAULT_PARAMS)})")
+    c.add_argument("--tie", action="append", metavar="DEST=SRC",
+                   help="DEST takes the fitted SRC's value (default for --target paper: control.k_c=control.k_p; 'none' for no tie)")
+    c.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE",
+                   help="fixed for every mission (--target paper adds run.duration_s = the implied final time)")
+    c.add_argument("--coarse", action="append", metavar="SECTION.FIELD=VALUE",
+                   help=f"the search grid's overrides (default: {' '.join(COARSE)})")
+    c.add_argument("--seed", type=int, default=0, help="seed of the search")
+    c.add_argument("--popsize", type=int, default=8, help="differential evolution: population per parameter")
+    c.add_argument("--maxiter", type=int, default=20, help="differential evolution: generations at most")
+    c.add_argument("--search-budget-s", type=float, default=600.0, help="stop the search after this long")
+    c.add_argument("--local-maxfev", type=int, default=60, help="Nelder–Mead: full-grid evaluations at most")
+    c.add_argument("--no-sensitivity", action="store_true")
+    c.add_argument("--configs-out", type=Path, help="where the calibrated configs go (default: OUT/configs)")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--quiet", action="store_true")
+    add_executor_args(c)
+    c.set_defaults(func=cmd_calibrate)
+
+
+# -- the demo's three-way table -------------------------------------------------------------------
+def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
+    """``fidelity.md``: the paper, the scales-chosen configs and the calibrated ones, side by side,
+    with the held-out rows marked, and the four claims under each parameter set."""
+    rows = pt.paper_rows()
+    meta_p = CALIBRATED_DIR / "calibration.json"
+    held = set()
+    if meta_p.exists():
+        meta = json.loads(meta_p.read_text())
+        held = {pt.row_key(load_mission(c).name) for c in meta.get("held_out", [])}
+
+    def summaries(d: Path) -> dict[str, dict]:
+        out = {}
+        for p in sorted(Path(d).glob("*/summary.json")):
+            s = json.loads(p.read_text())
+            out[pt.row_key(s["mission"])] = s
+        return out
+
+    a, b = summaries(scales_dir), summaries(calibrated_dir)
+    L = ["# The paper, the scales-chosen parameters and the calibrated ones", "",
+         "Each cell: value (relative error against the paper). `config/paper/` runs to 10 s with the "
+         "parameters chosen from scales; `config/paper_calibrated/` runs to the final time the tables imply, "
+         "with the parameters fitted to the rows marked *fit* (README 'Paper fidelity').", "",
+         "| row | number | paper | config/paper | config/paper_calibrated |", "|---|---|---|---|---|"]
+    fields = ["P_max", "t_max", "P_final", "S1", "S2", "S3", "S4"]
+    for k, r in rows.items():
+        role = "held out" if k in held else "fit"
+        tgt = pt.target_values(r, fields)
+        for f in fields:
+            cells = []
+            for src in (a, b):
+                if k in src:
+                    v = pt.model_values(src[k], [f])[f]
+                    cells.append(f"{v:.3f} ({_pct((v - tgt[f]) / abs(tgt[f]))})")
+                else:
+                    cells.append("–")
+            L.append(f"| {k} ({role}) | {f} | {tgt[f]:.4g} | " + " | ".join(cells) + " |")
+    for title, src in (("config/paper", a), ("config/paper_calibrated", b)):
+        L += ["", f"## The paper's claims under {title}", "", "| claim | holds? | evidence |", "|---|---|---|"]
+        for cl in pt.claims(src):
+            v = "not tested" if cl["holds"] is None else ("yes" if cl["holds"] else "no")
+            L.append(f"| {cl['claim']} | {v} | {cl['evidence']} |")
+    p = Path(out) / "fidelity.md"
+    p.write_text("\n".join(L) + "\n")
+    return p
+
