@@ -14,7 +14,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[ground,test,bench]'
+	$(BIN)/python -m pip install --quiet -e '.[ground,test,bench,sweep]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -41,7 +41,7 @@ __all__ = ["Case", "Problem", "calibrate", "DEFAULT_PARAMS", "COARSE", "CALIBRAT
 REPO = Path(__file__).resolve().parent.parent
 CALIBRATED_DIR = REPO / "config/paper_calibrated"
 CALIBRATED_CONFIGS = [CALIBRATED_DIR / f"{s}.toml" for s in ("cvt", "consensus", "cvt_spray_limit", "consensus_spray_limit")]
-DEFAULT_PARAMS = ["control.k_p=0.2:5", "spray.k_pr=log:0.01:1", "control.r_s=0.1:0.6",
+DEFAULT_PARAMS = ["control.k_p=0.2:5", "spray.k_pr=log:0.01:1", "control.r_s=0.1:0.8",
                   "spray.footprint_radius_m=0.02:0.15", "control.max_speed_mps=0.1:1"]
 PAPER_TIES = ["control.k_c=control.k_p"]  # the printed L1/L2 carry one gain (README)
 COARSE = ["plume.grid_nx=50", "plume.grid_ny=50", "plume.substeps=5"]
@@ -268,7 +268,8 @@ def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[d
           f"cost {se['cost_coarse']:.4f}, {se['wall_s']:.0f} s. Refine: {rf['evaluations']} evaluations, "
           f"{rf['missions']} missions on the full grid, cost {rf['cost_full_at_search_best']:.4f} → {rf['cost_full']:.4f}, "
           f"{rf['wall_s']:.0f} s. Report and sensitivity: {timings['report_s']:.0f} s. Total {timings['total_s']:.0f} s "
-          f"on {timings['executor']} (load average at the start {timings['load_start']}, at the end {timings['load_end']}).",
+          f"wall and {timings['cpu_s']:.0f} s CPU ({timings['missions']} missions) on {timings['executor']} "
+          f"(load average at the start {timings['load_start']}, at the end {timings['load_end']}).",
           "", "## Residuals (full grid)", "",
           "| row | role | P_max | t_max | P_final | S1 | S2 | S3 | S4 |", "|---|---|---|---|---|---|---|---|---|"]
     for c in prob.cases:
@@ -321,6 +322,13 @@ def write_configs(prob: Problem, point: dict[str, float], dest: Path, header: st
 
 
 # -- the command ---------------------------------------------------------------------------------
+def _cpu_s() -> float:
+    import resource
+
+    return sum(resource.getrusage(w).ru_utime + resource.getrusage(w).ru_stime
+               for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+
+
 def _load_avg() -> str:
     try:
         return " ".join(f"{x:.1f}" for x in os.getloadavg())
@@ -367,6 +375,7 @@ def cmd_calibrate(a) -> int:
     from .executors import open_executor
 
     t0 = time.perf_counter()
+    cpu0 = _cpu_s()
     load_start = _load_avg()
     try:
         prob = build_problem(a)
@@ -387,11 +396,13 @@ def cmd_calibrate(a) -> int:
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    cpu = _cpu_s()  # this process and every finished pool worker (a Dask cluster's CPU is not counted)
     resid = residual_rows(prob, final)
     by_row = {c.row.name: r for c, r in zip(prob.cases, final)}
     claim_rows = pt.claims(by_row)
     timings = {"total_s": time.perf_counter() - t0, "report_s": time.perf_counter() - t2, "executor": executor,
-               "load_start": load_start, "load_end": _load_avg(), "cpu_count": os.cpu_count()}
+               "load_start": load_start, "load_end": _load_avg(), "cpu_count": os.cpu_count(),
+               "cpu_s": cpu - cpu0, "missions": prob.missions_run}
     _write_csv(resid, out / "residuals.csv")
     _write_csv(sens, out / "sensitivity.csv")
     _write_csv(res["history"], out / "history.csv")

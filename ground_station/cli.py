@@ -96,6 +96,13 @@ def cmd_demo(a) -> int:
     out = Path(a.out)
     ns = argparse.Namespace(configs=[str(p) for p in PAPER_CONFIGS], out=out / "paper", set=None, quiet=a.quiet)
     cmd_compare(ns)
+    from .calibrate import CALIBRATED_CONFIGS, write_fidelity
+
+    ns = argparse.Namespace(configs=[str(p) for p in CALIBRATED_CONFIGS], out=out / "paper_calibrated", set=None,
+                            quiet=a.quiet)
+    cmd_compare(ns)  # the committed calibrated configs (README "Paper fidelity"); no recalibration here
+    fidelity = write_fidelity(out, out / "paper", out / "paper_calibrated")
+    print(fidelity.read_text())
     dist = out / "distributed"
     print("\ndemo: flying consensus-CVT with the distributed stack (lockstep) ...", flush=True)
     try:
@@ -108,7 +115,8 @@ def cmd_demo(a) -> int:
     from .report import build_report
 
     report = build_report(dist)
-    print(f"\ndemo: the paper comparison is in {out / 'paper' / 'comparison.md'} (figures beside it)")
+    print(f"\ndemo: the paper comparison is in {out / 'paper' / 'comparison.md'} (figures beside it), the "
+          f"calibrated one in {out / 'paper_calibrated' / 'comparison.md'}, both beside the paper in {fidelity}")
     print(f"demo: the distributed run is in {dist}, its report in {report}")
     return 0
 

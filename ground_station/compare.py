@@ -27,7 +27,7 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
     lines += ["| mission | algorithm | P_max | t_max | P_final | paper P_max | paper t_max | paper P_final |",
               "|---|---|---|---|---|---|---|---|"]
     for s in summaries:
-        ref = PAPER_TABLE1.get(s["mission"])
+        ref = PAPER_TABLE1.get(s["mission"].removesuffix("-calibrated"))
         refs = [f"{x:.4f}" for x in ref] if ref else ["–"] * 3
         lines.append(
             f"| {s['mission']} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} | "
@@ -39,7 +39,7 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
     lines += [f"| mission | {head} | ΣS | wasted | spray CV | paper |", "|---|" + "---|" * (n + 4)]
     for s in summaries:
         sp = s["spray_total"] + [float("nan")] * (n - len(s["spray_total"]))
-        ref = PAPER_TABLE2.get(s["mission"])
+        ref = PAPER_TABLE2.get(s["mission"].removesuffix("-calibrated"))
         refs = " / ".join(f"{x:.2f}" for x in ref) if ref else "–"
         lines.append(
             f"| {s['mission']} | " + " | ".join(f"{x:.2f}" for x in sp)

@@ -102,7 +102,7 @@ class LocalExecutor:
 
 
 class DaskExecutor:
-    def __init__(self, address: str, retries: int = 3, timeout_s: float = 20.0):
+    def __init__(self, address: str, retries: int = 3, timeout_s: float = 10.0):
         from .sweep import SweepError
 
         try:
@@ -135,7 +135,7 @@ class DaskExecutor:
         by_fut = {f.key: t for f, t in zip(futs, tasks)}
         tries = {t["index"]: 0 for t in tasks}
         results: dict[int, dict] = {}
-        ac = as_completed(futs)
+        ac = as_completed(futs, loop=self.client.loop)
         with _bar(len(tasks), desc, quiet) as bar:
             for f in ac:
                 t = by_fut[f.key]

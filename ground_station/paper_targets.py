@@ -190,8 +190,12 @@ MUCH_LESS = 0.20  # "much less": the paper's own gap is 37 %
 
 
 def _approach(summary: dict) -> list[float]:
-    arr = list(summary.get("source_approach_time_s", {}).values())
-    return [math.inf if a is None else float(a) for a in arr]
+    """Each UAV's time to come near the source (inf: never), from a summary or a flat sweep row."""
+    if "source_approach_time_s" in summary:
+        arr = list(summary["source_approach_time_s"].values())
+    else:
+        arr = [summary[k] for k in summary if k.startswith("source_approach_") and k[16:].isdigit()]
+    return [math.inf if a is None or (isinstance(a, float) and math.isnan(a)) else float(a) for a in arr]
 
 
 def claims(by_row: dict[str, dict]) -> list[dict]:

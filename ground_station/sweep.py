@@ -328,6 +328,7 @@ def run_sweep(config: str | Path, specs: list[ParamSpec], seeds: list[int], out:
     t0 = time.perf_counter()
     with open_executor(scheduler, workers) as ex:
         rows = ex.map(run_task, tasks, desc=f"sweep {Path(config).stem}", quiet=quiet, on_result=on_row)
+        where, retried = ex.describe(), ex.retried
     wall = time.perf_counter() - t0
     rows = sorted(rows, key=lambda r: r["run"])
     out = Path(out)
@@ -335,8 +336,8 @@ def run_sweep(config: str | Path, specs: list[ParamSpec], seeds: list[int], out:
     meta = {"config": str(config), "method": method, "n": len(tasks), "sample_seed": sample_seed,
             "seeds": seeds, "overrides": overrides or [],
             "params": [{"name": s.name, "lo": s.lo, "hi": s.hi, "n": s.n, "log": s.log} for s in specs],
-            "executor": ex.describe(), "wall_s": wall, "missions_per_s": len(tasks) / wall if wall else None,
-            "failed": sum(1 for r in rows if r.get("error")), "retried": ex.retried}
+            "executor": where, "wall_s": wall, "missions_per_s": len(tasks) / wall if wall else None,
+            "failed": sum(1 for r in rows if r.get("error")), "retried": retried}
     (out / "sweep.json").write_text(json.dumps(meta, indent=2) + "\n")
     if figures:
         write_plots(rows, specs, out)

@@ -3,6 +3,8 @@ test_config, test_run_e2e, test_field_safety, test_report, test_keys, test_dashb
 test_mock_* and test_benchmarks_smoke)."""
 
 import json
+
+import pytest
 import signal
 import subprocess
 import sys
@@ -62,6 +64,11 @@ def test_demo_runs_the_paper_comparison_and_a_distributed_run(tmp_path):
     assert abs(dist["P_final"] - sim["P_final"]) <= 1e-6 * sim["P_max"]
     assert (tmp_path / "distributed" / "report.html").stat().st_size > 10_000
     assert "comparison.md" in r.stdout and "report.html" in r.stdout
+    # the committed calibrated configs beside the paper and the scales-chosen ones
+    fid = (tmp_path / "fidelity.md").read_text()
+    assert "config/paper_calibrated" in fid and "held out" in fid and fid.count("| paper-cvt (fit) |") == 7
+    cal = json.loads((tmp_path / "paper_calibrated" / "paper-cvt-calibrated" / "summary.json").read_text())
+    assert cal["t_final"] == pytest.approx(5.4)
 
 
 def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):

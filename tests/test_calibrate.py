@@ -1,0 +1,120 @@
+"""Calibration: identifiability on numbers made by `sim` itself, the reports, the configs, and
+what the paper's tables pin down."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+
+from ground_station import paper_targets as pt
+from ground_station.cli import main
+from ground_station.outputs import from_sim_result
+from ground_station.simulate import simulate
+from sprayswarm.config import load_mission
+
+from .sweep_helpers import tiny_config
+
+TRUE = {"control.k_p": 1.7, "spray.k_pr": 0.12}
+
+
+def test_calibrate_recovers_known_parameters_from_sim_numbers(tmp_path, capsys):
+    """Identifiability: numbers made by sim with known parameters are fitted back to them."""
+    cfgs = [tiny_config(tmp_path, "cvt", duration_s=2.0), tiny_config(tmp_path, "cvt_spray_limit", duration_s=2.0)]
+    held = tiny_config(tmp_path, "consensus", duration_s=2.0, algorithm="consensus")
+    targets = {}
+    for c in cfgs + [held]:
+        made = [f"{k}={v}" for k, v in TRUE.items()] + [f"control.k_c={TRUE['control.k_p']}"]
+        s = from_sim_result(simulate(load_mission(c, made))).summary
+        targets[s["mission"]] = {"P_max": s["P_max"], "t_max": s["t_max"], "P_final": s["P_final"], "S": s["spray_total"]}
+    tfile = tmp_path / "targets.json"
+    tfile.write_text(json.dumps(targets))
+    out = tmp_path / "cal"
+    rc = main(["calibrate", *map(str, cfgs), "--predict", str(held), "--target", str(tfile),
+               "--fit", "P_final,P_max,t_max,S", "--param", "control.k_p=0.5:3", "--param", "spray.k_pr=log:0.03:0.5",
+               "--tie", "control.k_c=control.k_p", "--coarse", "plume.substeps=2", "--popsize", "6", "--maxiter", "12", "--local-maxfev", "40",
+               "--workers", "1", "--quiet", "--out", str(out)])
+    assert rc == 0
+    meta = json.loads((out / "calibration.json").read_text())
+    for k, v in TRUE.items():
+        assert meta["point"][k] == pytest.approx(v, rel=0.03), meta["point"]
+    assert meta["refine"]["cost_full"] < 1e-3
+    assert meta["rms_held_out"] < 0.03  # the held-out row, made with the same parameters, is predicted
+    # the reports: every number of every row, and each parameter ×0.8 / ×1.2 on every row
+    resid = list(csv.DictReader((out / "residuals.csv").open()))
+    assert len(resid) == 3 * 7 and {r["role"] for r in resid} == {"fit", "held-out"}
+    sens = list(csv.DictReader((out / "sensitivity.csv").open()))
+    assert len(sens) == 2 * 2 * 3 * 7
+    kpr_up = [float(r["rel_change"]) for r in sens if r["param"] == "spray.k_pr" and r["factor"] == "1.2"
+              and r["field"] == "P_final"]
+    assert all(v < 0 for v in kpr_up)  # more spray gain leaves less pollutant
+    # the calibrated configs load, extend their originals, and reproduce the fitted numbers
+    for c in cfgs + [held]:
+        p = out / "configs" / c.name
+        m = load_mission(p)
+        assert m.name.endswith("-calibrated") and m.control.k_c == m.control.k_p
+        assert m.spray.k_pr == meta["point"]["spray.k_pr"]
+    s = from_sim_result(simulate(load_mission(out / "configs" / cfgs[0].name))).summary
+    assert s["P_final"] == pytest.approx(meta["summaries"]["paper-cvt"]["P_final"], rel=1e-12)
+    assert "Residuals" in (out / "calibration.md").read_text()
+
+
+def test_calibrate_rejects_a_config_without_a_paper_row(tmp_path, capsys):
+    cfg = tmp_path / "other.toml"
+    cfg.write_text(f'extends = "{tiny_config(tmp_path)}"\nname = "not-in-the-paper"\n')
+    assert main(["calibrate", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "not-in-the-paper" in err and "no row" in err and len(err.strip().splitlines()) == 1
+
+
+def test_calibrate_rejects_unknown_fields(tmp_path, capsys):
+    assert main(["calibrate", str(tiny_config(tmp_path)), "--fit", "P_max,Q", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown field 'Q'" in capsys.readouterr().err
+
+
+def test_final_time_from_the_ledger():
+    """A row made from a known final time gives that time back, and the paper's rows agree on one."""
+    T = 5.4
+    row = pt.PaperRow("x", 10.0, 1.0, 2.0, (4.0, 4.0, 4.0, 20 - 2.0 - 12.0 - 20 * math.exp(-T)))
+    t, lo, hi = pt.final_time_bounds(row)
+    assert t == pytest.approx(T, abs=1e-12) and lo < T < hi
+    assert pt.final_time_bounds(row, waste=0.01)[0] < T  # waste means an earlier end
+    ft = pt.implied_final_time()
+    assert 5.25 < ft["lo"] < ft["hi"] < 5.6 and ft["T_s"] == pytest.approx(5.4)
+    for r in pt.paper_rows().values():  # ten seconds is ruled out by every row: it would need negative waste
+        assert pt.final_time_bounds(r)[2] < 10
+    cvt = pt.paper_rows()["paper-cvt"]
+    assert pt.neutralized_by_peak(cvt) == pytest.approx(20 * (1 - math.exp(-1.798)) - 12.9186)
+    assert pt.spray_rate_at_peak(cvt) == pytest.approx(20 * math.exp(-1.798))
+
+
+def test_claims_verdicts():
+    def s(pf, cv, approach):
+        return {"P_final": pf, "spray_balance_cv": cv, "source_approach_time_s": dict(zip("1234", approach))}
+    rows = {"paper-cvt": s(2.0, 1.0, [3, None, 0.5, 3]), "paper-consensus": s(1.5, 0.8, [2, 4, 0.5, 2]),
+            "paper-cvt-spray-limit": s(4.7, 0.6, [3, 5, 0.5, 3]), "paper-consensus-spray-limit": s(4.0, 0.5, [2, 4, 0.5, 2])}
+    v = [c["holds"] for c in pt.claims(rows)]
+    assert v == [True, False, True, True]  # 15 % less is not "much less"
+    rows["paper-consensus-spray-limit"]["P_final"] = 2.9
+    assert pt.claims(rows)[1]["holds"] is True
+    assert all(c["holds"] is None for c in pt.claims({"paper-cvt": rows["paper-cvt"]}))
+
+
+def test_committed_calibrated_configs_reproduce_their_calibration():
+    """config/paper_calibrated/ is what a real calibration wrote: each config loads, extends its
+    config/paper original, runs to the final time the tables imply, and reproduces the numbers
+    recorded in calibration.json bit for bit (the demo shows these without recalibrating)."""
+    from ground_station.calibrate import CALIBRATED_CONFIGS, CALIBRATED_DIR
+
+    meta = json.loads((CALIBRATED_DIR / "calibration.json").read_text())
+    assert sorted(meta["fit"]) == ["config/paper/cvt.toml", "config/paper/cvt_spray_limit.toml"]
+    for p in CALIBRATED_CONFIGS:
+        m = load_mission(p)
+        assert m.run.duration_s == pytest.approx(pt.implied_final_time()["T_s"])
+        assert m.control.k_c == m.control.k_p
+        assert p.read_text().splitlines()[0].startswith("# Calibrated by: python -m ground_station calibrate")
+    s = from_sim_result(simulate(load_mission(CALIBRATED_CONFIGS[0]))).summary
+    ref = meta["summaries"]["paper-cvt"]
+    assert s["P_final"] == ref["P_final"] and s["spray_total"] == [ref[f"S{i}"] for i in range(1, 5)]

@@ -1,0 +1,119 @@
+"""Sweeps: the design, the one task, the table and the command, on a local pool."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ground_station.cli import main
+from ground_station.sweep import SweepError, design, flatten_summary, parse_param, read_table, run_sweep
+
+from .sweep_helpers import REPO, same_rows, tiny_config
+
+
+def test_param_forms():
+    a = parse_param("control.k_p=0.5:4:8")
+    assert np.allclose(a.grid(), np.linspace(0.5, 4, 8)) and not a.log
+    b = parse_param("spray.k_pr=log:0.01:1:3")
+    assert np.allclose(b.grid(), [0.01, 0.1, 1.0]) and b.log
+    c = parse_param("control.r_s=0.3,0.2,0.25")
+    assert c.grid().tolist() == [0.3, 0.2, 0.25]
+    d = parse_param("control.k_p=0.5:4", need_count=False)
+    assert d.n is None and d.from_unit(1.0) == 4.0
+
+
+@pytest.mark.parametrize("bad", ["k_p=1:2:3", "control.k_p", "control.k_p=2:1:3", "control.k_p=1:2",
+                                 "spray.k_pr=log:0:1:3", "control.k_p=a:b:3", "control.k_p=1:2:0"])
+def test_bad_param_specs_are_one_line_errors(bad):
+    with pytest.raises(SweepError) as e:
+        parse_param(bad)
+    assert "\n" not in str(e.value) and bad.split("=")[0] in str(e.value)
+
+
+def test_grid_is_the_product_first_parameter_slowest():
+    specs = [parse_param("a.x=0:1:2"), parse_param("b.y=1,2,3")]
+    pts = design(specs, "grid")
+    assert [(p["a.x"], p["b.y"]) for p in pts] == [(0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3)]
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(1, 40), seed=st.integers(0, 2**31), d=st.integers(1, 4))
+def test_latin_hypercube_fills_every_stratum_once(n, seed, d):
+    specs = [parse_param(f"s.p{i}=0:1", need_count=False) for i in range(d)]
+    pts = design(specs, "lhs", n, seed)
+    for i in range(d):
+        strata = sorted(int(math.floor(p[f"s.p{i}"] * n)) for p in pts)
+        assert strata == list(range(n))
+    assert design(specs, "lhs", n, seed) == pts  # seeded: repeatable
+
+
+def test_log_sample_stays_in_bounds_and_is_log_uniform():
+    s = parse_param("spray.k_pr=log:0.01:1", need_count=False)
+    v = np.array([p["spray.k_pr"] for p in design([s], "random", 4000, 1)])
+    assert v.min() >= 0.01 and v.max() <= 1.0
+    assert abs(np.mean(v < 0.1) - 0.5) < 0.03  # half the points below the geometric middle
+
+
+def test_flatten_summary():
+    row = flatten_summary({"P_max": 1, "spray_total": [1.0, 2.0], "spray_wasted": [0.5, 0.25],
+                           "arrival_time_s": {"1": 0.3, "2": None}, "mission": "m", "vehicle_ids": [1, 2]})
+    assert row["S1"] == 1.0 and row["S2"] == 2.0 and row["W2"] == 0.25 and row["wasted_total"] == 0.75
+    assert row["arrival_1"] == 0.3 and math.isnan(row["arrival_2"]) and row["mission"] == "m"
+    assert "vehicle_ids" not in row
+
+
+def test_sweep_table_obeys_the_mass_ledger_and_the_pool_equals_one_process(tmp_path):
+    cfg = tiny_config(tmp_path)
+    specs = [parse_param("control.k_p=0.5:3:2"), parse_param("spray.k_pr=log:0.03:0.3:3")]
+    one = run_sweep(cfg, specs, [0, 1], tmp_path / "one", workers=1, quiet=True, figures=False)
+    pool = run_sweep(cfg, specs, [0, 1], tmp_path / "pool", workers=2, quiet=True)
+    assert len(one) == 12 and same_rows(one, pool)
+    for r in one:
+        # P(T) = injected − neutralized, and 20 − ΣS − P(T) = 20·e^{−T} − W (the ledger the paper's
+        # final time is read from)
+        n_sum = sum(r[f"N{i}"] for i in range(1, 5))
+        assert r["P_final"] == pytest.approx(r["injected"] - n_sum, rel=1e-10, abs=1e-10)
+        assert 20 - r["spray_sum"] - r["P_final"] == pytest.approx(20 * math.exp(-r["t_final"]) - r["wasted_total"], abs=1e-9)
+    # more spray gain, less pollutant left (at each k_p and seed)
+    for kp in (0.5, 3.0):
+        pf = [r["P_final"] for r in one if r["control.k_p"] == kp and r["seed"] == 0]
+        assert pf == sorted(pf, reverse=True)
+    assert same_rows(read_table(tmp_path / "pool" / "sweep.csv"), pool)
+    pa = pytest.importorskip("pyarrow.parquet")
+    t = pa.read_table(tmp_path / "pool" / "sweep.parquet").to_pylist()
+    assert same_rows([{k: v for k, v in r.items()} for r in t], pool)
+    assert sorted(p.name for p in (tmp_path / "pool" / "plots").iterdir()) == ["vs_control_k_p.png", "vs_spray_k_pr.png"]
+
+
+def test_sweep_command(tmp_path):
+    cfg = tiny_config(tmp_path, duration_s=1.0)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "ground_station", "sweep", str(cfg), "--param", "control.k_p=0.5:4:2",
+                        "--param", "spray.k_pr=log:0.01:1:2", "--seeds", "2", "--sample", "grid", "--workers", "1",
+                        "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr
+    rows = read_table(out / "sweep.csv")
+    assert len(rows) == 8 and {r["seed"] for r in rows} == {0.0, 1.0}
+    assert "8 missions" in r.stdout
+    assert main(["sweep", str(cfg), "--param", "control.k_p=0.5:4", "--sample", "lhs", "--n", "3", "--workers", "1",
+                 "--no-plots", "--quiet", "--out", str(out / "lhs")]) == 0
+    assert len(read_table(out / "lhs" / "sweep.csv")) == 3
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--param", "control.k_p=-1:1:3"], "control.k_p"),  # fails the config schema, before any run
+    (["--param", "control.k_p=1:2"], "lo:hi:N"),
+    (["--param", "control.k_p=1:2:2", "--scheduler", "tcp://127.0.0.1:9"], "cannot connect"),
+])
+def test_sweep_bad_input_is_one_line(tmp_path, capsys, args, msg):
+    cfg = tiny_config(tmp_path, duration_s=0.5)
+    assert main(["sweep", str(cfg), *args, "--quiet", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert msg in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "o" / "sweep.csv").exists()
