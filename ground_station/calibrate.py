@@ -17,7 +17,6 @@ spec says ``log:``), so the optimiser sees every axis alike. Every mission is on
 
 from __future__ import annotations
 
-import argparse
 import csv
 import inspect
 import json
@@ -33,7 +32,7 @@ import numpy as np
 from sprayswarm.config import apply_overrides, load_mission
 
 from . import paper_targets as pt
-from .sweep import ParamSpec, SweepError, add_executor_args, mission_tasks, parse_param, run_task
+from .sweep import ParamSpec, SweepError, add_executor_args, columns, mission_tasks, parse_param, run_task
 
 __all__ = ["Case", "Problem", "calibrate", "DEFAULT_PARAMS", "COARSE", "CALIBRATED_DIR", "CALIBRATED_CONFIGS",
            "add_parser", "write_fidelity"]
@@ -242,8 +241,7 @@ def _write_csv(rows: list[dict], path: Path) -> None:
         path.write_text("")
         return
     with path.open("w", newline="") as f:
-        names = list(dict.fromkeys(k for r in rows for k in r))
-        w = csv.DictWriter(f, fieldnames=names)
+        w = csv.DictWriter(f, fieldnames=columns(rows))
         w.writeheader()
         w.writerows(rows)
 

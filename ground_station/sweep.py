@@ -28,7 +28,7 @@ import numpy as np
 
 from sprayswarm.config import Mission, load_mission
 
-__all__ = ["ParamSpec", "parse_param", "design", "mission_tasks", "run_task", "flatten_summary",
+__all__ = ["ParamSpec", "parse_param", "design", "mission_tasks", "run_task", "flatten_summary", "columns",
            "run_sweep", "write_table", "read_table", "add_parser", "SweepError"]
 
 
@@ -193,23 +193,17 @@ def run_task(task: dict) -> dict:
 
 
 # -- tables ------------------------------------------------------------------------------------
-def _columns(rows: list[dict]) -> list[str]:
-    cols: list[str] = []
-    for r in rows:
-        for k in r:
-            if k not in cols:
-                cols.append(k)
-    if "error" in cols:  # last
-        cols.remove("error")
-        cols.append("error")
-    return cols
+def columns(rows: list[dict]) -> list[str]:
+    """Every key of every row, in first-seen order, ``error`` last."""
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    return [c for c in cols if c != "error"] + (["error"] if "error" in cols else [])
 
 
 def write_table(rows: list[dict], out: Path, stem: str = "sweep") -> list[Path]:
     """``stem.csv`` and, when pyarrow is installed, ``stem.parquet``; rows in run order."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cols = _columns(rows)
+    cols = columns(rows)
     written = []
     p = out / f"{stem}.csv"
     with p.open("w", newline="") as f:
@@ -260,7 +254,7 @@ def read_table(path: Path) -> list[dict]:
 def _numeric_outputs(rows: list[dict], params: list[str]) -> list[str]:
     skip = set(params) | {"run", "seed", "error"}
     out = []
-    for c in _columns(rows):
+    for c in columns(rows):
         if c in skip:
             continue
         v = np.array([r.get(c) if isinstance(r.get(c), (int, float)) and not isinstance(r.get(c), bool) else np.nan

@@ -3,14 +3,14 @@ test_config, test_run_e2e, test_field_safety, test_report, test_keys, test_dashb
 test_mock_* and test_benchmarks_smoke)."""
 
 import json
-
-import pytest
 import signal
 import subprocess
 import sys
 import time
 import urllib.request
 from pathlib import Path
+
+import pytest
 
 from ground_station.router import Router
 from sprayswarm.config import json_schema, load_mission
