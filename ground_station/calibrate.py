@@ -415,8 +415,7 @@ def cmd_calibrate(a) -> int:
             "rms_fit": _rms(resid, "fit"), "rms_held_out": _rms(resid, "held-out"), "claims": claim_rows,
             "summaries": {c.row.name: r for c, r in zip(prob.cases, final)}}
     (out / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
-    header = (f"# Calibrated by: {cmdline}\n# {time.strftime('%Y-%m-%d')}: fitted to {', '.join(c.row.name for c in prob.fit_cases)} "
-              f"(cost {res['refine']['cost_full']:.4f}); see README 'Paper fidelity'.\n")
+    header = calibrated_header(cmdline, prob, res)
     configs = write_configs(prob, res["point"], Path(a.configs_out) if a.configs_out else out / "configs", header)
     if a.configs_out:
         (Path(a.configs_out) / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
@@ -427,12 +426,19 @@ def cmd_calibrate(a) -> int:
     return 0
 
 
+def calibrated_header(cmdline: str, prob: Problem, res: dict) -> str:
+    g = res["search"]["generations"]
+    return (f"# Calibrated by: {cmdline}\n# {time.strftime('%Y-%m-%d')}: fitted to {', '.join(c.row.name for c in prob.fit_cases)} "
+            f"(cost {res['refine']['cost_full']:.4f}); the search ran {g} generations (--maxiter {g} stops it at "
+            f"the same point). See calibration.md and README 'Paper fidelity'.\n")
+
+
 def _command_line(a) -> str:
     parts = ["python -m ground_station calibrate", *map(str, a.configs)]
     if a.predict:
         parts += ["--predict", *map(str, a.predict)]
     parts += ["--target", a.target, "--fit", a.fit, "--seed", str(a.seed), "--popsize", str(a.popsize),
-              "--maxiter", str(a.maxiter), "--local-maxfev", str(a.local_maxfev)]
+              "--maxiter", str(a.maxiter), "--search-budget-s", f"{a.search_budget_s:g}", "--local-maxfev", str(a.local_maxfev)]
     for opt in ("param", "tie", "set", "coarse"):
         for v in getattr(a, opt) or []:
             parts += [f"--{opt}", v]
