@@ -487,7 +487,7 @@ def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
     held = set()
     if meta_p.exists():
         meta = json.loads(meta_p.read_text())
-        held = {pt.row_key(load_mission(c).name) for c in meta.get("held_out", [])}
+        held = {pt.row_key(load_mission(REPO / c).name) for c in meta.get("held_out", [])}  # paths from the repo
 
     def summaries(d: Path) -> dict[str, dict]:
         out = {}

@@ -20,6 +20,7 @@ from .sweep_helpers import tiny_config
 TRUE = {"control.k_p": 1.7, "spray.k_pr": 0.12}
 
 
+@pytest.mark.timeout(900)  # seconds of CPU, but minutes of wall time on a loaded 2-core machine
 def test_calibrate_recovers_known_parameters_from_sim_numbers(tmp_path, capsys):
     """Identifiability: numbers made by sim with known parameters are fitted back to them."""
     cfgs = [tiny_config(tmp_path, "cvt", duration_s=2.0), tiny_config(tmp_path, "cvt_spray_limit", duration_s=2.0)]

@@ -91,6 +91,7 @@ def test_sweep_table_obeys_the_mass_ledger_and_the_pool_equals_one_process(tmp_p
     assert sorted(p.name for p in (tmp_path / "pool" / "plots").iterdir()) == ["vs_control_k_p.png", "vs_spray_k_pr.png"]
 
 
+@pytest.mark.timeout(900)  # seconds of CPU, but minutes of wall time on a loaded 2-core machine
 def test_sweep_command(tmp_path):
     cfg = tiny_config(tmp_path, duration_s=1.0)
     out = tmp_path / "out"

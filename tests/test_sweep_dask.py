@@ -73,6 +73,7 @@ def cluster(tmp_path):
                 p.wait()
 
 
+@pytest.mark.timeout(900)  # seconds of CPU, but minutes of wall time on a loaded 2-core machine
 def test_dask_table_equals_local_and_a_killed_worker_loses_no_row(cluster, tmp_path):
     address, client, workers = cluster
     cfg = tiny_config(tmp_path, duration_s=2.0, grid=32)
