@@ -35,7 +35,7 @@ from . import paper_targets as pt
 from .sweep import ParamSpec, SweepError, add_executor_args, columns, mission_tasks, parse_param, run_task
 
 __all__ = ["Case", "Problem", "calibrate", "DEFAULT_PARAMS", "COARSE", "CALIBRATED_DIR", "CALIBRATED_CONFIGS",
-           "add_parser", "write_fidelity"]
+           "add_parser"]
 
 REPO = Path(__file__).resolve().parent.parent
 CALIBRATED_DIR = REPO / "config/paper_calibrated"
@@ -246,7 +246,7 @@ def _write_csv(rows: list[dict], path: Path) -> None:
         w.writerows(rows)
 
 
-def _pct(v: float) -> str:
+def pct(v: float) -> str:
     return "–" if not math.isfinite(v) else f"{100 * v:+.0f} %"
 
 
@@ -272,7 +272,7 @@ def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[d
           "| row | role | P_max | t_max | P_final | S1 | S2 | S3 | S4 |", "|---|---|---|---|---|---|---|---|---|"]
     for c in prob.cases:
         cells = {r["field"]: r for r in resid if r["row"] == c.row.name}
-        fmt = lambda r: f"{r['model']:.3g} / {r['paper']:.3g} ({_pct(r['rel_error'])}){'' if r['within_15pct'] else ' ✗'}"  # noqa: E731
+        fmt = lambda r: f"{r['model']:.3g} / {r['paper']:.3g} ({pct(r['rel_error'])}){'' if r['within_15pct'] else ' ✗'}"  # noqa: E731
         L.append(f"| {c.row.name} | {c.role} | " + " | ".join(fmt(cells[f]) for f in
                                                                 ("P_max", "t_max", "P_final", "S1", "S2", "S3", "S4")) + " |")
     key = ["P_max", "P_final", "S1", "S2", "S3", "S4"]
@@ -293,7 +293,7 @@ def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[d
             for f in (0.8, 1.2):
                 cells = {r["field"]: r for r in sens if r["row"] == c.row.name and r["param"] == s.name and r["factor"] == f}
                 if cells:
-                    L.append(f"| {s.name} | ×{f} | " + " | ".join(_pct(cells[k]["rel_change"]) for k in
+                    L.append(f"| {s.name} | ×{f} | " + " | ".join(pct(cells[k]["rel_change"]) for k in
                                                                   ("P_max", "t_max", "P_final", "S1", "S2", "S3", "S4")) + " |")
         L.append("")
     return "\n".join(L) + "\n"
@@ -476,51 +476,3 @@ def add_parser(sub) -> None:
     c.add_argument("--quiet", action="store_true")
     add_executor_args(c)
     c.set_defaults(func=cmd_calibrate)
-
-
-# -- the demo's three-way table -------------------------------------------------------------------
-def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
-    """``fidelity.md``: the paper, the scales-chosen configs and the calibrated ones, side by side,
-    with the held-out rows marked, and the four claims under each parameter set."""
-    rows = pt.paper_rows()
-    meta_p = CALIBRATED_DIR / "calibration.json"
-    held = set()
-    if meta_p.exists():
-        meta = json.loads(meta_p.read_text())
-        held = {pt.row_key(load_mission(REPO / c).name) for c in meta.get("held_out", [])}  # paths from the repo
-
-    def summaries(d: Path) -> dict[str, dict]:
-        out = {}
-        for p in sorted(Path(d).glob("*/summary.json")):
-            s = json.loads(p.read_text())
-            out[pt.row_key(s["mission"])] = s
-        return out
-
-    a, b = summaries(scales_dir), summaries(calibrated_dir)
-    L = ["# The paper, the scales-chosen parameters and the calibrated ones", "",
-         "Each cell: value (relative error against the paper). `config/paper/` runs to 10 s with the "
-         "parameters chosen from scales; `config/paper_calibrated/` runs to the final time the tables imply, "
-         "with the parameters fitted to the rows marked *fit* (README 'Paper fidelity').", "",
-         "| row | number | paper | config/paper | config/paper_calibrated |", "|---|---|---|---|---|"]
-    fields = ["P_max", "t_max", "P_final", "S1", "S2", "S3", "S4"]
-    for k, r in rows.items():
-        role = "held out" if k in held else "fit"
-        tgt = pt.target_values(r, fields)
-        for f in fields:
-            cells = []
-            for src in (a, b):
-                if k in src:
-                    v = pt.model_values(src[k], [f])[f]
-                    cells.append(f"{v:.3f} ({_pct((v - tgt[f]) / abs(tgt[f]))})")
-                else:
-                    cells.append("–")
-            L.append(f"| {k} ({role}) | {f} | {tgt[f]:.4g} | " + " | ".join(cells) + " |")
-    for title, src in (("config/paper", a), ("config/paper_calibrated", b)):
-        L += ["", f"## The paper's claims under {title}", "", "| claim | holds? | evidence |", "|---|---|---|"]
-        for cl in pt.claims(src):
-            v = "not tested" if cl["holds"] is None else ("yes" if cl["holds"] else "no")
-            L.append(f"| {cl['claim']} | {v} | {cl['evidence']} |")
-    p = Path(out) / "fidelity.md"
-    p.write_text("\n".join(L) + "\n")
-    return p
-

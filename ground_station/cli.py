@@ -96,7 +96,8 @@ def cmd_demo(a) -> int:
     out = Path(a.out)
     ns = argparse.Namespace(configs=[str(p) for p in PAPER_CONFIGS], out=out / "paper", set=None, quiet=a.quiet)
     cmd_compare(ns)
-    from .calibrate import CALIBRATED_CONFIGS, write_fidelity
+    from .calibrate import CALIBRATED_CONFIGS
+    from .fidelity import write_fidelity
 
     ns = argparse.Namespace(configs=[str(p) for p in CALIBRATED_CONFIGS], out=out / "paper_calibrated", set=None,
                             quiet=a.quiet)
