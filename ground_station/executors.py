@@ -16,6 +16,7 @@ back in task order whatever order they finished in. A progress bar (tqdm) counts
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -29,9 +30,11 @@ __all__ = ["LocalExecutor", "DaskExecutor", "open_executor", "usable_cores"]
 
 
 def usable_cores() -> int:
-    from benchmarks.common import usable_cores as cores
-
-    return cores()
+    """The cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _bar(total: int, desc: str, quiet: bool):
