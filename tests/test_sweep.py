@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import math
+import multiprocessing as mp
+import os
+import signal
 import subprocess
 import sys
 
@@ -118,3 +122,24 @@ def test_sweep_bad_input_is_one_line(tmp_path, capsys, args, msg):
     err = capsys.readouterr().err
     assert msg in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "o" / "sweep.csv").exists()
+
+
+def test_a_killed_local_worker_loses_no_row(tmp_path):
+    """A pool process killed mid-sweep breaks the pool; it is started again and only the
+    unfinished missions run again, so the table equals the one-process table."""
+    cfg = tiny_config(tmp_path)
+    specs = [parse_param("control.k_p=0.5:3:3"), parse_param("spray.k_pr=log:0.03:0.3:3")]
+    one = run_sweep(cfg, specs, [0], tmp_path / "one", workers=1, quiet=True, figures=False)
+    killed = []
+
+    def kill_one(row):
+        if not killed:
+            kids = mp.active_children()
+            assert kids
+            os.kill(kids[0].pid, signal.SIGKILL)
+            killed.append(kids[0].pid)
+
+    pool = run_sweep(cfg, specs, [0], tmp_path / "pool", workers=2, quiet=True, figures=False, on_row=kill_one)
+    assert killed and same_rows(pool, one)
+    meta = json.loads((tmp_path / "pool" / "sweep.json").read_text())
+    assert meta["retried"] >= 1 and meta["failed"] == 0
