@@ -49,3 +49,19 @@ def strict_numpy():
     old = np.seterr(all="raise")
     yield
     np.seterr(**old)
+
+
+@pytest.fixture
+def netns():
+    """A :class:`tests.netns.Net` (namespaces, veth links, processes inside them), removed at
+    the end even when the test fails; skipped, with the reason, where namespaces cannot be made."""
+    from tests.netns import Net, unavailable
+
+    reason = unavailable()
+    if reason:
+        pytest.skip(reason)
+    net = Net()
+    try:
+        yield net
+    finally:
+        net.close()
