@@ -2,8 +2,10 @@
 
 The ground-station process hosts the Zenoh router (a router-mode session), the
 plume simulator and the mission-config queryable. It starts the mock autopilots
-(``python -m sim_bridge``) and one agent per UAV (``python -m onboard``), and
-supervises them: a child that crashes is reported and the run ends cleanly.
+(``python -m sim_bridge``) and the agents (``python -m onboard``: one process per UAV, or
+agent hosts of several, ``run.agent_hosts``), and supervises them: a child that crashes is
+reported (an agent process with the vehicles it held, :func:`vehicles_lost`) and the run
+ends cleanly.
 
 Lockstep tick ``k`` (deterministic; mirrors ``simulate``):
   publish every sensor reading of ρ(t_k), then ``ClockTick(k, "sense")``;
@@ -26,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.autopilot import default_url
-from onboard.autopilot.tlog_tap import tap_supported
+from onboard.host import host_groups
 from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission, mission_to_toml
+from sprayswarm.vehicle_ids import format_ids
 from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import open_session, router_config
 
@@ -60,6 +62,9 @@ class RunOptions:
     arm: bool = False
     """The operator's confirmation that real autopilots may arm."""
     on_dashboard: object = None
+    external: tuple[int, ...] = ()
+    """Vehicles whose agents and mock autopilots run elsewhere (agent hosts on other
+    machines, started by the operator): ``run`` starts nothing for them and waits for them."""
 
 
 def with_free_ports(m: Mission) -> Mission:
@@ -217,6 +222,9 @@ class TrafficLog:
 
 
 def run_mission(m: Mission, opts: RunOptions) -> SimResult:
+    """Fly ``m`` with the distributed stack. ``result.extra["timing_s"]`` holds where the
+    wall time went (:func:`timing_line` prints it as ``run`` shows a user)."""
+    marks = {"call": time.monotonic()}
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "tlogs").mkdir(exist_ok=True)
@@ -264,7 +272,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         if ev.severity in ("error", "critical"):
             log.warning("event from %s: %s", ev.source, ev.text)
 
-    sup = Supervisor(out / "logs")
+    sup = Supervisor(out / "logs", on_lost=vehicles_lost)
     try:
         with deferred_interrupts(), open_session(router_config(listen, tls=router_tls, acl=acl)) as scope:
             cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
@@ -317,24 +325,21 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 if opts.on_dashboard:
                     opts.on_dashboard(dash.url)
 
-            # children: the mock autopilots, then one agent per UAV
-            if mock_ids:
+            # children: the mock autopilots, then the agents (alone or in hosts)
+            local_mocks = [v for v in mock_ids if v not in opts.external]
+            if local_mocks:
                 sup.start("sim_bridge", ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
                                          "--clock", m.run.clock, "--zenoh", endpoint,
                                          "--tlog-dir", str(out / "tlogs" / "mock"), *sec,
-                                         "--vehicles", ",".join(map(str, mock_ids))])
-            agents = []
-            for v in m.vehicles:
-                # the agent's own MAVLink log (MAVSDK writes it through a tap on UDP, TCP or
-                # serial; a connection string no tap can sit on gets none)
-                tap_ok = v.backend == "pymavlink" or tap_supported(default_url(v))
-                tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if tap_ok else []
-                arm = ["--arm"] if v.connection != "mock" else []
-                agents.append(sup.start(f"agent{v.id}", ["-m", "onboard", "--mission", m.name, "--router", endpoint,
-                                                         "--vehicle", str(v.id), *tlog, *arm, *sec,
-                                                         *opts.extra_agent_args]))
-            ok = inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
+                                         "--vehicles", format_ids(local_mocks)])
+            agents = start_agents(sup, m, endpoint, out / "tlogs", [*sec, *opts.extra_agent_args], opts.external)
+            marks["spawned"] = time.monotonic()
+            ok = inbox.wait(lambda: all("connected" in inbox.ready.get(v, ()) for v in ids),
                             opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
+            marks["connected"] = time.monotonic()
+            left_s = opts.start_timeout_s - (marks["connected"] - marks["spawned"])
+            ok = ok and inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
+                                   left_s, check=lambda: (check_stop(), sup.check()))
             if not ok:
                 missing = [v for v in ids if "airborne" not in inbox.ready.get(v, ())]
                 raise RunFailed(f"vehicles {missing} not airborne within {opts.start_timeout_s:.0f} s "
@@ -346,7 +351,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                 opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
                 if not ok:
                     raise RunFailed("sim_bridge did not confirm lockstep start")
-            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic)
+            marks["airborne"] = time.monotonic()
+            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic, marks)
             pub_clock(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
                                                  period_s=m.control.period_s, mode=m.run.clock, phase="end")))
             still = sup.wait_exit(agents, 30.0)
@@ -354,12 +360,14 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 log.warning("agents %s did not exit after the end of the mission", [c.name for c in still])
             for c in agents:
                 if c.proc.returncode not in (0, None):
-                    raise RunFailed(f"{c.name} exited with code {c.proc.returncode}: {c.stderr_tail()}")
+                    sup.lost(c)
             result.extra["events"] = [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind,
                                            text=e.text, vehicle_id=e.vehicle_id) for e in inbox.events]
             result.extra["dropped_messages"] = inbox.drops.as_dict()
             if inbox.aborted:
                 result.extra["aborted"] = inbox.aborted
+            marks["end"] = time.monotonic()
+            result.extra["timing_s"] = run_timing(marks, len(result.ticks), m.control.period_s)
             lat = np.asarray(inbox.latency_s) * 1e3
             result.extra["sensor_to_setpoint_ms"] = (
                 {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "n": int(lat.size)}
@@ -370,6 +378,33 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     finally:
         sup.close()
         traffic.close()
+
+
+def vehicles_lost(child, vehicles: tuple[int, ...], reason: str) -> None:
+    """The agents of ``vehicles`` are gone: their process (``child``, an agent or an agent
+    host) ended. The one place that decides what that does to the mission: today the run
+    fails, with one line naming the process and its vehicles."""
+    raise RunFailed(f"{child.name} (vehicles {format_ids(vehicles)}) {reason}")
+
+
+def start_agents(sup: Supervisor, m: Mission, endpoint: str, tlog_dir: Path, extra: list[str],
+                 external=()) -> list:
+    """One child per group of :func:`onboard.host.host_groups`: ``agent<id>`` for a process
+    with one agent, ``host<i>`` for an agent host. Each writes its agents' tlogs into
+    ``tlog_dir`` (MAVSDK through a tap on UDP, TCP or serial; a link no tap can sit on gets
+    none)."""
+    children = []
+    hosts = 0
+    for group in host_groups(m, exclude=external):
+        if len(group) == 1:
+            name, who = f"agent{group[0]}", ["--vehicle", str(group[0])]
+        else:
+            hosts += 1
+            name, who = f"host{hosts}", ["--vehicles", format_ids(group)]
+        arm = ["--arm"] if any(m.vehicle(v).connection != "mock" for v in group) else []
+        children.append(sup.start(name, ["-m", "onboard", "--mission", m.name, "--router", endpoint, *who,
+                                         "--tlog-dir", str(tlog_dir), *arm, *extra], vehicles=group))
+    return children
 
 
 def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
@@ -384,8 +419,41 @@ def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
                              sprayed_total=sprayed + rate * dt)
 
 
+def run_timing(marks: dict[str, float], n_ticks: int, period_s: float) -> dict[str, float]:
+    """Where a run's wall time went, from its monotonic ``marks``:
+
+    * ``startup``: ``run_mission`` called → the first tick starts. Of it, ``spawn`` (until
+      every child is started), ``connect`` (→ every agent connected to its autopilot:
+      interpreter, imports, config fetch, heartbeat, fix and home), ``takeoff`` (→ every
+      vehicle airborne: checks, mode, arming, climb) and ``clock`` (→ the first tick: the
+      plume set up, the mocks switched to lockstep);
+    * ``mission``: the first tick starts (its readings go out) → the last tick ends (the
+      plume advanced to the final time); ``x_real_time`` = simulated time / ``mission``;
+    * ``end``: the last tick ends → every agent process has exited (landing confirmed)."""
+    t = marks
+    mission = t["last_tick"] - t["first_tick"]
+    return {
+        "startup": t["first_tick"] - t["call"],
+        "spawn": t["spawned"] - t["call"],
+        "connect": t["connected"] - t["spawned"],
+        "takeoff": t["airborne"] - t["connected"],
+        "clock": t["first_tick"] - t["airborne"],
+        "mission": mission,
+        "x_real_time": n_ticks * period_s / mission if mission > 0 else math.nan,
+        "end": t["end"] - t["last_tick"],
+        "total": t["end"] - t["call"],
+    }
+
+
+def timing_line(timing: dict[str, float]) -> str:
+    """The one line ``run`` prints about its time (the benchmark reports the same numbers)."""
+    return (f"start-up {timing['startup']:.1f} s (spawn {timing['spawn']:.1f}, connect {timing['connect']:.1f}, "
+            f"take-off {timing['takeoff']:.1f}, clock {timing['clock']:.1f}); mission {timing['mission']:.1f} s "
+            f"({timing['x_real_time']:.1f}x real time); end {timing['end']:.1f} s")
+
+
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock,
-                traffic: TrafficLog) -> SimResult:
+                traffic: TrafficLog, marks: dict[str, float]) -> SimResult:
     rng = np.random.default_rng(m.run.seed)
     dt = m.control.period_s
     n_ticks = layout.tick_count(m)
@@ -409,7 +477,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     sprayed = np.zeros(n)
     ticks: list[TickRecord] = []
     seq = 0
-    wall0 = time.monotonic()
+    wall0 = marks["first_tick"] = time.monotonic()
     wall_per_s = 1.0 / m.run.speedup  # wall seconds per mission second (run.speedup, real time)
     debug = log.isEnabledFor(logging.DEBUG)
     for k in range(n_ticks):
@@ -479,4 +547,5 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             perf.append(time.perf_counter())
             log.debug("tick %d phases ms (read+publish, wait truths, plume, record): %s",
                       k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])))
+    marks["last_tick"] = time.monotonic()
     return tracker.result(ticks, pos, sprayed)

@@ -2,6 +2,11 @@
 
 A child that exits early is reported with the tail of its stderr; ``close``
 sends SIGTERM, waits, then SIGKILLs, so no run leaves orphans, also on Ctrl-C.
+
+A child that holds vehicles (an agent process: one agent, or an agent host with several)
+is started with their ids. Its exit, whenever it was not expected, is the loss of each of
+those vehicles, and goes to one hook, ``on_lost(child, vehicles, reason)``; a child without
+vehicles (the mock autopilots' bridge) that exits raises :class:`ChildFailed`.
 """
 
 from __future__ import annotations
@@ -33,6 +38,9 @@ class Child:
     log_path: Path
     expected_exit: bool = False
     tail: deque = field(default_factory=lambda: deque(maxlen=20))
+    vehicles: tuple[int, ...] = ()
+    """The vehicles whose agents this process holds (empty: it holds none)."""
+    reported: bool = False
 
     def stderr_tail(self) -> str:
         try:
@@ -43,13 +51,15 @@ class Child:
 
 
 class Supervisor:
-    def __init__(self, log_dir: Path):
+    def __init__(self, log_dir: Path, on_lost=None):
         self.log_dir = Path(log_dir)
+        self.on_lost = on_lost
+        """``on_lost(child, vehicles, reason)``: the vehicles of ``child`` were lost (it exited)."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
         self._lock = threading.Lock()
 
-    def start(self, name: str, argv: list[str], env: dict | None = None) -> Child:
+    def start(self, name: str, argv: list[str], env: dict | None = None, vehicles: tuple[int, ...] = ()) -> Child:
         log_path = self.log_dir / f"{name}.log"
         f = log_path.open("wb")
         full_env = dict(os.environ)
@@ -66,18 +76,27 @@ class Supervisor:
             start_new_session=True,  # Ctrl-C reaches us; we end the children ourselves
         )
         f.close()
-        child = Child(name, proc, log_path)
+        child = Child(name, proc, log_path, vehicles=tuple(vehicles))
         with self._lock:
             self.children.append(child)
         log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
         return child
 
     def check(self) -> None:
-        """Raise :class:`ChildFailed` if a child exited that was not expected to."""
+        """Report every child that exited and was not expected to: the loss of its vehicles
+        (``on_lost``), or :class:`ChildFailed` for one without vehicles."""
         for c in self.children:
             rc = c.proc.poll()
-            if rc is not None and not (c.expected_exit and rc == 0):
-                raise ChildFailed(f"{c.name} exited with code {rc}: {c.stderr_tail() or '(no output)'}")
+            if rc is not None and not (c.expected_exit and rc == 0) and not c.reported:
+                self.lost(c)
+
+    def lost(self, c: Child) -> None:
+        """``c`` has ended with a failure: hand its vehicles to ``on_lost`` (once)."""
+        reason = f"exited with code {c.proc.returncode}: {c.stderr_tail() or '(no output)'}"
+        if not (c.vehicles and self.on_lost):
+            raise ChildFailed(f"{c.name} {reason}")
+        c.reported = True
+        self.on_lost(c, c.vehicles, reason)
 
     def wait_exit(self, children: list[Child], timeout_s: float) -> list[Child]:
         """Wait for ``children`` to exit by themselves; return those still running."""

@@ -1,11 +1,16 @@
-"""``python -m onboard``: one onboard agent (one per UAV, on its companion computer).
+"""``python -m onboard``: onboard agents. One per UAV on its companion computer, or several in
+one process (an agent host, :mod:`onboard.host`) in a software run.
 
-  python -m onboard --config CONFIG --vehicle ID [--mavlink URL]
-  python -m onboard --mission NAME --router tcp/HOST:PORT --vehicle ID [--mavlink URL]
+  python -m onboard --config CONFIG --vehicle ID [--mavlink URL] [--tlog FILE]
+  python -m onboard --config CONFIG --vehicles 1-16 [--tlog-dir DIR]
+  python -m onboard --mission NAME --router tcp/HOST:PORT (--vehicle ID | --vehicles LIST)
 
-With ``--mission`` the agent starts with only the mission name and a router
-endpoint and fetches the mission config from the ground station's queryable.
-Exit codes: 0 mission done, 2 bad config or arguments, 3 autopilot/link failure.
+With ``--mission`` the agents start with only the mission name and a router endpoint and
+fetch the mission config from the ground station's queryable. ``--router`` also overrides
+the mission's endpoint with ``--config``: an agent host on another machine connects to the
+ground station's router, or to a router of its own (``python -m ground_station router``).
+Exit codes: 0 mission done, 2 bad config or arguments, 3 autopilot/link failure (a host:
+the first failing agent's code).
 """
 
 from __future__ import annotations
@@ -17,39 +22,65 @@ import sys
 from sprayswarm.config import ConfigError, load_mission
 from sprayswarm.process import install_stop_handlers
 
-EXIT_USAGE = 2
-EXIT_LINK = 3
+from .host import EXIT_LINK, EXIT_USAGE, build_agents, format_ids, parse_ids, run_host
+
+__all__ = ["main", "EXIT_USAGE", "EXIT_LINK"]
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m onboard", description="sprayswarm onboard agent")
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m onboard", description="sprayswarm onboard agents")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--config", help="mission TOML (or resolved JSON) file")
     src.add_argument("--mission", help="mission name: fetch the config from the router's queryable")
     p.add_argument("--router", action="append", help="Zenoh router endpoint (default: the mission's)")
-    p.add_argument("--vehicle", type=int, required=True, help="this UAV's vehicle id")
-    p.add_argument("--mavlink", help="autopilot URL (default: the vehicle's connection / mock port)")
-    p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) here")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--vehicle", type=int, help="this UAV's vehicle id")
+    who.add_argument("--vehicles", help="several vehicle ids in one process, e.g. 1-16 or 1,3,5-8")
+    p.add_argument("--mavlink", help="autopilot URL (default: the vehicle's connection / mock port; one vehicle only)")
+    p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) here (one vehicle only)")
+    p.add_argument("--tlog-dir", help="write uav<id>.tlog here for every vehicle")
     p.add_argument("--arm", action="store_true", help="confirm arming a real autopilot (required for real vehicles)")
     p.add_argument("--security", help="mission security bundle (python -m ground_station keys): mTLS + signing")
     p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
     a = p.parse_args(argv)
+    try:
+        vids = [a.vehicle] if a.vehicle is not None else parse_ids(a.vehicles)
+    except ValueError as e:
+        print(f"error: --vehicles: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    if len(vids) > 1 and (a.mavlink or a.tlog):
+        print("error: --mavlink and --tlog name one vehicle's link; with --vehicles use --tlog-dir", file=sys.stderr)
+        return EXIT_USAGE
+    who = f"agent{vids[0]}" if len(vids) == 1 else f"host[{format_ids(vids)}] %(threadName)s"
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
-                        format=f"%(asctime)s agent{a.vehicle} %(levelname)s %(name)s: %(message)s")
-    from onboard.agent import Agent, AgentOptions, fetch_mission
+                        format=f"%(asctime)s {who} %(levelname)s %(name)s: %(message)s")
+    import time
+
+    from sprayswarm.process import process_age_s
+
+    from onboard.agent import fetch_mission
     from onboard.autopilot.base import AutopilotError
+
+    up_s = process_age_s()
+    t0 = time.monotonic()
 
     # SIGTERM → the same clean shutdown as Ctrl-C (deferred to a safe point during the mission)
     install_stop_handlers()
-    tls = None
+    scope = None
     try:
+        bundle = None
         if a.security:
             from sprayswarm.security import load_bundle, tls_endpoints
 
             bundle = load_bundle(a.security)
-            tls = bundle.client_tls(a.vehicle)
             if a.router:
                 a.router = tls_endpoints(a.router)
+        tls_of = (lambda vid: bundle.client_tls(vid)) if bundle else (lambda vid: None)
         if a.config:
             mission = load_mission(a.config)
             router = a.router or [e.replace("0.0.0.0", "127.0.0.1") for e in mission.run.router_listen]
@@ -58,18 +89,28 @@ def main(argv: list[str] | None = None) -> int:
                 print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
                 return EXIT_USAGE
             router = a.router
-            mission = fetch_mission(router, a.mission, tls=tls)
-        if a.security:  # the vehicle signs MAVLink with its key from the bundle
-            vehicles = [v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))})
-                        if v.id == a.vehicle else v for v in mission.vehicles]
-            mission = mission.model_copy(update={"vehicles": vehicles})
-        if a.vehicle not in mission.vehicle_ids:
-            print(f"error: vehicle {a.vehicle} is not in mission {mission.name!r} "
+            if bundle is None:  # the session the agents will share fetches the config too
+                import zenoh
+
+                from sprayswarm.zenoh_conf import SessionScope, client_config
+
+                scope = SessionScope(zenoh.open(client_config(router)))
+            mission = fetch_mission(router, a.mission, tls=tls_of(vids[0]), scope=scope)
+        missing = [v for v in vids if v not in mission.vehicle_ids]
+        if missing:
+            print(f"error: vehicle {format_ids(missing)} is not in mission {mission.name!r} "
                   f"(vehicles {mission.vehicle_ids})", file=sys.stderr)
             return EXIT_USAGE
-        agent = Agent(mission, a.vehicle, AgentOptions(router=router, mavlink_url=a.mavlink, tlog_path=a.tlog,
-                                                       arm_confirmed=a.arm, tls=tls))
-        return agent.run()
+        if bundle is not None:  # each vehicle signs MAVLink with its own key from the bundle
+            vehicles = [v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))})
+                        if v.id in vids else v for v in mission.vehicles]
+            mission = mission.model_copy(update={"vehicles": vehicles})
+        log = logging.getLogger("onboard")
+        log.info("start-up of the process: interpreter and imports %s s, mission config %.2f s",
+                 "?" if up_s is None else f"{up_s:.2f}", time.monotonic() - t0)
+        agents = build_agents(mission, vids, router, mavlink=a.mavlink, tlog=a.tlog, tlog_dir=a.tlog_dir,
+                              arm=a.arm, tls_of=tls_of)
+        return run_host(mission, agents, router, tls_of, session=scope)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -80,8 +121,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_LINK
     except KeyboardInterrupt:
-        print(f"agent {a.vehicle}: interrupted, stopped", file=sys.stderr)
+        print(f"agent {format_ids(vids)}: interrupted, stopped", file=sys.stderr)
         return 130
+    finally:
+        if scope is not None:
+            scope.close()
 
 
 if __name__ == "__main__":

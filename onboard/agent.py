@@ -33,6 +33,7 @@ from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import client_config, open_session
 
 from .brain import Brain, Knowledge
+from .bus import AgentBus, SharedSession
 from .control import ControlParams
 from .control.ledger import ledger_merge, ledger_publish, mission_per_tick_bound, swarm_bound
 from .neighbours import NeighbourLinks
@@ -58,17 +59,20 @@ class AgentOptions:
     """Real autopilots arm only with the operator's explicit confirmation (--arm)."""
 
 
-def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None) -> Mission:
-    """Fetch the mission config from the ground station's queryable."""
-    with open_session(client_config(router, tls=tls)) as scope:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for reply in scope.session.get(keys.config(mission_name), timeout=2.0):
-                if reply.ok is None:
-                    continue
-                msg = wire.decode(reply.ok.payload.to_bytes(), expected=wire.MissionConfig)
-                return load_mission_text(msg.toml, f"mission {mission_name!r} from {router[0]}")
-            time.sleep(0.2)
+def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None, scope=None) -> Mission:
+    """Fetch the mission config from the ground station's queryable (on ``scope``, an open
+    session scope, or on a session opened for it)."""
+    if scope is None:
+        with open_session(client_config(router, tls=tls)) as own:
+            return fetch_mission(router, mission_name, timeout_s, scope=own)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in scope.session.get(keys.config(mission_name), timeout=2.0):
+            if reply.ok is None:
+                continue
+            msg = wire.decode(reply.ok.payload.to_bytes(), expected=wire.MissionConfig)
+            return load_mission_text(msg.toml, f"mission {mission_name!r} from {router[0]}")
+        time.sleep(0.2)
     raise TimeoutError(f"mission {mission_name!r}: no config served on {router} within {timeout_s:.0f} s")
 
 
@@ -101,12 +105,14 @@ class Agent:
             self.ledger = (np.zeros(n, np.int64), np.zeros(n))
             self.ledger_per_tick = mission_per_tick_bound(mission)
         self.ticks: "queue.Queue[wire.ClockTick]" = queue.Queue()
-        self.drops = wire.DropCounter()
         self.stop_evt = threading.Event()
+        self._interrupted = False
         self.abort_reason: str | None = None
         self.autopilot = autopilot
         self.channel_of = layout.sensor_channels(mission)  # sensor → the key its reading comes on
-        self._on_channel = self._on_sensor if mission.sensors.transport == "per_sensor" else self._on_batch
+        per_sensor = mission.sensors.transport == "per_sensor"
+        self._on_channel = self._on_sensor if per_sensor else self._on_batch
+        self._channel_cls = wire.SensorReading if per_sensor else wire.SensorBatch
         self._sensor_subs: dict[int, object] = {}  # channel → subscriber
         self._sub_center: np.ndarray | None = None
         self._sub_lock = threading.Lock()
@@ -135,38 +141,26 @@ class Agent:
         self._prev_xy = self.start_xy[vehicle_id]  # own position at the last tick run
 
     # ------------------------------------------------------------------ zenoh
-    def _decode(self, sample, expected):
-        data = sample.payload.to_bytes()
-        return wire.decode_or_count(data, self.drops, log, expected=expected)
+    # handlers get messages the bus decoded (once for every agent of a host that subscribes)
+    def _on_sensor(self, msg: wire.SensorReading):
+        self.know.reading(msg, self._now())
 
-    def _on_sensor(self, sample):
-        msg = self._decode(sample, wire.SensorReading)
-        if msg is not None:
-            self.know.reading(msg, self._now())
+    def _on_batch(self, msg: wire.SensorBatch):
+        self.know.batch(msg, self._now())
 
-    def _on_batch(self, sample):
-        msg = self._decode(sample, wire.SensorBatch)
-        if msg is not None:
-            self.know.batch(msg, self._now())
-
-    def _on_state(self, sample):
-        msg = self._decode(sample, wire.UavState)
-        if msg is not None and msg.vehicle_id != self.vid:
+    def _on_state(self, msg: wire.UavState):
+        if msg.vehicle_id != self.vid:
             self.know.state(msg, self._now())
 
-    def _on_cell(self, sample):
-        msg = self._decode(sample, wire.UavCell)
-        if msg is not None and msg.vehicle_id != self.vid:
+    def _on_cell(self, msg: wire.UavCell):
+        if msg.vehicle_id != self.vid:
             self.know.cell(msg, self._now())
 
-    def _on_clock(self, sample):
-        msg = self._decode(sample, wire.ClockTick)
-        if msg is not None:
-            self.ticks.put(msg)
+    def _on_clock(self, msg: wire.ClockTick):
+        self.ticks.put(msg)
 
-    def _on_command(self, sample):
-        msg = self._decode(sample, wire.Command)
-        if msg is not None and msg.kind in ("abort", "stop"):
+    def _on_command(self, msg: wire.Command):
+        if msg.kind in ("abort", "stop"):
             log.warning("ground station command %s: %s", msg.kind, msg.reason, extra={"vehicle": self.vid})
             self.abort_reason = f"{msg.kind}: {msg.reason}"
             self.stop_evt.set()
@@ -196,7 +190,7 @@ class Agent:
             with self._sub_lock:
                 have = set(self._sensor_subs)
             for sid in sorted(want - have):
-                sub = scope.subscriber(layout.channel_key(self.m, sid), self._on_channel)
+                sub = scope.subscriber(layout.channel_key(self.m, sid), self._channel_cls, self._on_channel)
                 with self._sub_lock:
                     self._sensor_subs[sid] = sub
                     self._declared_tick[sid] = self._tick_no
@@ -219,7 +213,7 @@ class Agent:
                 with self._sub_lock:
                     missing = sorted(need - set(self._sensor_subs))
                 for sid in missing:
-                    sub = scope.subscriber(layout.channel_key(self.m, sid), self._on_channel)
+                    sub = scope.subscriber(layout.channel_key(self.m, sid), self._channel_cls, self._on_channel)
                     with self._sub_lock:
                         self._sensor_subs[sid] = sub
                         self._declared_tick[sid] = self._tick_no
@@ -244,74 +238,102 @@ class Agent:
             return set(self._sensor_subs)
 
     # ------------------------------------------------------------------ main
-    def run(self) -> int:
+    def run(self, bus: AgentBus | None = None) -> int:
+        """Fly the mission. ``bus``: this agent's view of its host's shared Zenoh session;
+        without one, the agent opens a session of its own."""
+        if bus is None:
+            with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope:
+                return self.run(SharedSession(scope, shared=False).view())
+        try:
+            return self._run(bus)
+        finally:
+            bus.close()  # its subscriptions and liveliness token go; the host's session stays
+
+    def interrupt(self) -> None:
+        """Stop at the next safe point, as SIGTERM stops a lone agent (the host calls this)."""
+        self._interrupted = True
+        self.stop_evt.set()
+        self.ticks.put(None)
+
+    def _check_stop(self) -> None:
+        check_stop()
+        if self._interrupted:
+            raise KeyboardInterrupt
+
+    def _run(self, scope: AgentBus) -> int:
         from .autopilot import open_autopilot
 
-        with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope:
-            self.links = NeighbourLinks(self.m, self.vid, scope, self._on_state, self._on_cell, self.lockstep)
-            pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
-            pub_ready = scope.publisher(keys.ready(self.name, self.vid))
-            pub_event = scope.publisher(keys.uav_event(self.name, self.vid))
-            scope.subscriber(keys.clock(self.name), self._on_clock)
-            scope.subscriber(keys.command(self.name), self._on_command)
-            scope.liveliness_token(keys.uav_alive(self.name, self.vid))
-            start_xy = np.array([self.veh.start_east_m, self.veh.start_north_m])
-            self._update_sensor_subscriptions(scope, start_xy)
-            self.links.update(start_xy, self._tick_no)
-            if self.links.zoned:
-                g = self.links.grid
-                log.info("neighbour exchange: %d x %d zones, zones subscribed: %d (within %.2f m)",
-                         g.nx, g.ny, len(self.links.zones()), self.links.want_m)
+        self.links = NeighbourLinks(self.m, self.vid, scope, self._on_state, self._on_cell, self.lockstep)
+        pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
+        pub_ready = scope.publisher(keys.ready(self.name, self.vid))
+        pub_event = scope.publisher(keys.uav_event(self.name, self.vid))
+        scope.subscriber(keys.clock(self.name), wire.ClockTick, self._on_clock)
+        scope.subscriber(keys.command(self.name), wire.Command, self._on_command)
+        scope.liveliness_token(keys.uav_alive(self.name, self.vid))
+        start_xy = np.array([self.veh.start_east_m, self.veh.start_north_m])
+        self._update_sensor_subscriptions(scope, start_xy)
+        self.links.update(start_xy, self._tick_no)
+        if self.links.zoned:
+            g = self.links.grid
+            log.info("neighbour exchange: %d x %d zones, zones subscribed: %d (within %.2f m)",
+                     g.nx, g.ny, len(self.links.zones()), self.links.want_m)
 
-            def event(severity, kind, text):
-                ev = wire.Event(t_s=max(self.mission_t, 0.0), source=f"agent{self.vid}", severity=severity,
-                                kind=kind, text=text, vehicle_id=self.vid)
-                pub_event.put(wire.encode(ev))
+        def event(severity, kind, text):
+            ev = wire.Event(t_s=max(self.mission_t, 0.0), source=f"agent{self.vid}", severity=severity,
+                            kind=kind, text=text, vehicle_id=self.vid)
+            pub_event.put(wire.encode(ev))
 
-            ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
-                                                  tlog_path=self.opts.tlog_path)
-            self.autopilot = ap
+        ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
+                                              tlog_path=self.opts.tlog_path)
+        self.autopilot = ap
+        marks = [("start", time.monotonic())]  # the start-up, phase by phase (logged once airborne)
+        try:
+            ap.connect(self.m.run.autopilot_timeout_s)
+            marks.append(("heartbeat", time.monotonic()))
+            ap.send_gcs_heartbeat(1.0 * self.speedup)  # what the autopilot's FS_GCS counts
+            # in lockstep the mock sends the position right after each step, so the periodic
+            # stream only has to keep the link alive; in real time it is the control input
+            pos_hz = 2 if self.lockstep else 20
+            request_telemetry(ap, pos_hz)
+            ap.wait_ready(self.m.run.autopilot_timeout_s)
+            marks.append(("ready (fix, home)", time.monotonic()))
+            pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
+            try:  # a position report, for the geofence check
+                tel = ap.wait_telemetry_after(0, self.m.run.autopilot_timeout_s)
+            except AutopilotTimeout:
+                tel = ap.telemetry()
+            checks = preflight_checks(tel, self.m, self.veh, start_xy)
+            text = format_checklist(self.vid, checks)
+            print(text, flush=True)
+            failed = [c for c in checks if not c.ok]
+            event("error" if failed else "info", "preflight", text)
+            if failed:
+                raise PreflightFailed(f"vehicle {self.vid}: pre-flight check failed: "
+                                      + "; ".join(f"{c.name} ({c.detail})" for c in failed))
+            if self.veh.connection != "mock" and not self.opts.arm_confirmed:
+                raise PreflightFailed(f"vehicle {self.vid} is a real autopilot ({self.veh.connection}): "
+                                      "pass --arm to confirm arming")
+            hold_xy = start_xy if self.veh.connection == "mock" else np.asarray(ap.telemetry().position_xy_m)
+            marks.append(("pre-flight checks", time.monotonic()))
+            ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup,
+                         timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
+            marks.append(("mode, arm, take-off", time.monotonic()))
+            log.info("start-up of vehicle %d: %s", self.vid, ", ".join(
+                f"{name} {b - a:.2f} s" for (_, a), (name, b) in zip(marks, marks[1:])))
+            pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
+            event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
+            with deferred_interrupts():
+                return self._mission_loop(scope, ap, pub_status, pub_ready, event)
+        finally:
+            self.stop_evt.set()
+            self._sub_queue.put(None)
+            if self._sub_thread is not None:
+                self._sub_thread.join(timeout=5)
             try:
-                ap.connect(self.m.run.autopilot_timeout_s)
-                ap.send_gcs_heartbeat(1.0 * self.speedup)  # what the autopilot's FS_GCS counts
-                # in lockstep the mock sends the position right after each step, so the periodic
-                # stream only has to keep the link alive; in real time it is the control input
-                pos_hz = 2 if self.lockstep else 20
-                request_telemetry(ap, pos_hz)
-                ap.wait_ready(self.m.run.autopilot_timeout_s)
-                pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
-                try:  # a position report, for the geofence check
-                    tel = ap.wait_telemetry_after(0, self.m.run.autopilot_timeout_s)
-                except AutopilotTimeout:
-                    tel = ap.telemetry()
-                checks = preflight_checks(tel, self.m, self.veh, start_xy)
-                text = format_checklist(self.vid, checks)
-                print(text, flush=True)
-                failed = [c for c in checks if not c.ok]
-                event("error" if failed else "info", "preflight", text)
-                if failed:
-                    raise PreflightFailed(f"vehicle {self.vid}: pre-flight check failed: "
-                                          + "; ".join(f"{c.name} ({c.detail})" for c in failed))
-                if self.veh.connection != "mock" and not self.opts.arm_confirmed:
-                    raise PreflightFailed(f"vehicle {self.vid} is a real autopilot ({self.veh.connection}): "
-                                          "pass --arm to confirm arming")
-                hold_xy = start_xy if self.veh.connection == "mock" else np.asarray(ap.telemetry().position_xy_m)
-                ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup,
-                             timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
-                pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
-                event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
-                with deferred_interrupts():
-                    return self._mission_loop(scope, ap, pub_status, pub_ready, event)
-            finally:
-                self.stop_evt.set()
-                self._sub_queue.put(None)
-                if self._sub_thread is not None:
-                    self._sub_thread.join(timeout=5)
-                try:
-                    ap.stop_spray()
-                except Exception:  # noqa: BLE001 - best effort on the way out
-                    log.debug("stop_spray at exit failed", exc_info=True)
-                ap.close()
+                ap.stop_spray()
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                log.debug("stop_spray at exit failed", exc_info=True)
+            ap.close()
 
     def _wait_tick(self, timeout_s: float):
         try:
@@ -323,10 +345,14 @@ class Agent:
         # wait for the ground station to start the mission
         deadline = self._now() + self.opts.start_timeout_s
         while True:
-            tick = self._wait_tick(max(0.1, deadline - self._now()))
+            self._check_stop()
+            tick = self._wait_tick(min(0.5, max(0.1, deadline - self._now())))
             if self.stop_evt.is_set():
+                self._check_stop()
                 return self._end(ap, event, "abort")
             if tick is None:
+                if self._now() < deadline:
+                    continue
                 raise TimeoutError(f"vehicle {self.vid}: mission never started")
             if tick.phase == "start":
                 break
@@ -345,7 +371,7 @@ class Agent:
                 time.sleep(0.005)
         self.last_clock_rx_s = self._now()
         while not self.stop_evt.is_set():
-            check_stop()  # Ctrl-C / SIGTERM, at a safe point
+            self._check_stop()  # Ctrl-C / SIGTERM, at a safe point
             tick = self._wait_tick(0.1)  # short, so the failsafe watchdog runs while starved
             if tick is None and self.lockstep and self._last_sent is not None:
                 # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
@@ -379,6 +405,7 @@ class Agent:
             if tick is not None and tick.phase == "sense":
                 self._silent = set(tick.silent)
                 self._tick(scope, ap, tick.tick, tick.t_s, pub_status)
+        self._check_stop()
         if self.stop_evt.is_set() and self.abort_reason:
             self._enter_failsafe(ap, Failsafe("abort", "rtl", self.abort_reason), event)
             return self._end(ap, event, "abort")

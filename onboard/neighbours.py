@@ -27,9 +27,12 @@ log = logging.getLogger(__name__)
 
 __all__ = ["NeighbourLinks"]
 
+_CLS = {"state": wire.UavState, "cell": wire.UavCell}
+
 
 class NeighbourLinks:
-    """Publishers and subscriptions for ``UavState`` / ``UavCell`` of vehicle ``vid``."""
+    """Publishers and subscriptions for ``UavState`` / ``UavCell`` of vehicle ``vid``, on
+    ``scope``, the agent's :class:`onboard.bus.AgentBus` (handlers get decoded messages)."""
 
     def __init__(self, mission: Mission, vid: int, scope, on_state, on_cell, lockstep: bool):
         self.m, self.vid, self.scope = mission, vid, scope
@@ -52,7 +55,7 @@ class NeighbourLinks:
         self._centre: np.ndarray | None = None
         if self.grid is None:
             for kind in ("state", "cell"):
-                scope.subscriber(keys.uav_all(mission.name, kind), self._on[kind])
+                scope.subscriber(keys.uav_all(mission.name, kind), _CLS[kind], self._on[kind])
 
     @property
     def zoned(self) -> bool:
@@ -72,8 +75,7 @@ class NeighbourLinks:
         pub = self._pubs.get(k)
         if pub is None:
             key = (keys.uav_state if kind == "state" else keys.uav_cell)(self.m.name, self.vid, k[1])
-            pub = self._pubs[k] = self.scope.publisher(key, remote_only=True,  # own subscribers skip it
-                                                       lossless=self.lockstep)
+            pub = self._pubs[k] = self.scope.publisher(key, lossless=self.lockstep)
         return pub, wire.encode(msg)
 
     def put(self, kind: str, xy, msg) -> None:
@@ -92,7 +94,7 @@ class NeighbourLinks:
         self._centre = xy.copy()
         want = self.grid.within(xy, self.want_m)
         for z in sorted(want - set(self._subs)):
-            subs = tuple(self.scope.subscriber(keys.uav_zone(self.m.name, kind, z), self._on[kind])
+            subs = tuple(self.scope.subscriber(keys.uav_zone(self.m.name, kind, z), _CLS[kind], self._on[kind])
                          for kind in ("state", "cell"))
             self._subs[z] = subs
             self.declared_tick[z] = tick

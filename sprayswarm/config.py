@@ -229,6 +229,17 @@ class Run(_Model):
         description="Real-time runs: the stack's clock runs this many times faster than the wall clock, to fly "
                     "SITL started with --speedup N (ArduPilot) or PX4_SIM_SPEED_FACTOR=N: control periods, the "
                     "rates the stack sends at (setpoints, heartbeats) and its timeouts scale by N.")
+    agent_hosts: Literal["auto", "per_vehicle"] | Annotated[int, Field(ge=1)] = Field(
+        "auto", description="How `run` lays out the agents of mock vehicles: \"per_vehicle\" (one process each, "
+        "as on companion computers), N (that many agent hosts, each several agents in one process) or \"auto\" "
+        "(one host per usable core). A vehicle whose connection is not mock always gets a process of its own.")
+
+    @field_validator("agent_hosts", mode="before")
+    @classmethod
+    def _hosts(cls, v):
+        if v in ("auto", "per_vehicle") or (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+            return v
+        raise ValueError(f"expected \"auto\", \"per_vehicle\" or a number of hosts >= 1")
 
 
 class Mission(_Model):

@@ -15,7 +15,20 @@ import sys
 import threading
 from contextlib import contextmanager
 
-__all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP"]
+__all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP",
+           "process_age_s"]
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux ``/proc``, 10 ms resolution), or None: the
+    start-up log lines count the interpreter's start and the imports with it."""
+    try:
+        stat = open("/proc/self/stat").read()
+        start_ticks = int(stat[stat.rindex(")") + 2:].split()[19])
+        uptime_s = float(open("/proc/uptime").read().split()[0])
+        return max(0.0, uptime_s - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def hard_exit(code: int) -> None:

@@ -39,16 +39,41 @@ def _assert_agree(sim_res, run_res, rel=1e-6):
     np.testing.assert_allclose(run_res.spray_total, sim_res.spray_total, rtol=rel, atol=1e-9)
 
 
+def _assert_identical(a, b):
+    """Bit for bit: the same ∫ρ at every sub-step, the same final field, every UAV at the
+    same position with the same spray at every tick."""
+    np.testing.assert_array_equal(a.mass_t, b.mass_t)
+    np.testing.assert_array_equal(a.mass, b.mass)
+    np.testing.assert_array_equal(a.final_rho, b.final_rho)
+    np.testing.assert_array_equal(np.array([r.pos for r in a.ticks]), np.array([r.pos for r in b.ticks]))
+    np.testing.assert_array_equal(np.array([r.spray_rate for r in a.ticks]),
+                                  np.array([r.spray_rate for r in b.ticks]))
+    np.testing.assert_array_equal(a.spray_total, b.spray_total)
+
+
+def _with_hosts(m, hosts):
+    return m.model_copy(update={"run": m.run.model_copy(update={"agent_hosts": hosts})})
+
+
 def _no_children_left(out: Path):
     ps = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
     assert str(out) not in ps, f"processes of {out} still running:\n{ps}"
 
 
 @pytest.mark.parametrize("name", PAPER)
-def test_lockstep_run_agrees_with_sim(tmp_path, name):
+def test_lockstep_run_with_agent_hosts_equals_per_vehicle_run_and_sim(tmp_path, name):
+    """The layout changes nothing: two agent hosts of two agents, one process per agent
+    and the one-process sim give the same mission bit for bit."""
     m = with_free_ports(load_mission(REPO / "config/paper" / f"{name}.toml"))
-    run_res = run_mission(m, RunOptions(out=tmp_path))
-    _assert_agree(simulate(m), run_res)
+    hosted = run_mission(_with_hosts(m, 2), RunOptions(out=tmp_path / "hosts"))
+    assert sorted(p.name for p in (tmp_path / "hosts" / "logs").iterdir()) == ["host1.log", "host2.log",
+                                                                                "sim_bridge.log"]
+    alone = run_mission(_with_hosts(m, "per_vehicle"), RunOptions(out=tmp_path / "alone"))
+    assert (tmp_path / "alone" / "logs" / "agent4.log").exists()
+    sim_res = simulate(m)
+    _assert_agree(sim_res, hosted)
+    _assert_identical(hosted, alone)
+    _assert_identical(hosted, sim_res)
     _no_children_left(tmp_path)
 
 
@@ -98,14 +123,20 @@ def test_limited_comm_range_zoned_exchange_agrees_with_sim(tmp_path):
     vehicles = [Vehicle(id=1 + 3 * j + i, start_east_m=(i + 0.5) / 3, start_north_m=(j + 0.5) / 3)
                 for j in range(3) for i in range(3)]
     m = with_free_ports(base.model_copy(update={"vehicles": vehicles}))
-    run_res = run_mission(m, RunOptions(out=tmp_path))
-    _assert_agree(simulate(m), run_res)
-    traffic = (tmp_path / "zenoh_traffic.csv").read_text()
+    run_res = run_mission(_with_hosts(m, 3), RunOptions(out=tmp_path / "hosts"))
+    sim_res = simulate(m)
+    _assert_agree(sim_res, run_res)
+    traffic = (tmp_path / "hosts" / "zenoh_traffic.csv").read_text()
     assert "/uav/1/state/z" in traffic and "/uav/9/cell/z" in traffic
     grid = zone_grid(m)
-    log1 = (tmp_path / "logs" / "agent1.log").read_text()
-    subscribed = int(log1.split("zones subscribed: ")[1].split()[0])
+    log1 = (tmp_path / "hosts" / "logs" / "host1.log").read_text()
+    subscribed = int(log1.split("agent1 INFO onboard.agent: neighbour exchange:")[1]
+                     .split("zones subscribed: ")[1].split()[0])
     assert 0 < subscribed < grid.nx * grid.ny  # the far corner's zones are not
+    # three agent hosts of three, and one process per agent: the same mission, bit for bit
+    alone = run_mission(_with_hosts(m, "per_vehicle"), RunOptions(out=tmp_path / "alone"))
+    _assert_identical(run_res, alone)
+    _assert_identical(run_res, sim_res)
 
 
 def test_swarm_budget_ledger_over_limited_comm_agrees_with_sim_and_holds(tmp_path):
@@ -163,19 +194,25 @@ def test_realtime_run_completes(tmp_path):
     assert np.linalg.norm(res.final_pos[2] - [0.8, 0.2]) < np.linalg.norm(np.array([0.66, 0.33]) - [0.8, 0.2])
 
 
-def test_crashed_agent_is_reported_and_the_run_ends_cleanly(tmp_path):
-    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=60.0"]))
+@pytest.mark.parametrize("hosts, pattern, lost", [("per_vehicle", "--vehicle 2", r"agent2 \(vehicles 2\)"),
+                                                  (2, "--vehicles 1-2", r"host1 \(vehicles 1-2\)")])
+def test_crashed_agent_process_is_reported_with_its_vehicles_and_the_run_ends_cleanly(tmp_path, hosts, pattern,
+                                                                                      lost):
+    """A lone agent or an agent host killed mid-mission: the run fails at once with one line
+    naming the process and every vehicle it held."""
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml",
+                                     ["run.duration_s=60.0", f"run.agent_hosts={hosts}"]))
     killed = {}
 
     def progress(rec):
         if rec.tick == 5 and not killed:
             ps = subprocess.run(["pgrep", "-f", f"onboard --mission {m.name} --router {m.run.router_listen[0]} "
-                                               "--vehicle 2"], capture_output=True, text=True).stdout.split()
-            assert ps, "agent 2 not found"
+                                               f"{pattern} "], capture_output=True, text=True).stdout.split()
+            assert ps, f"{pattern} not found"
             os.kill(int(ps[0]), signal.SIGKILL)
             killed["t"] = time.monotonic()
 
-    with pytest.raises(RunFailed, match="agent2 exited with code -9"):
+    with pytest.raises(RunFailed, match=lost + " exited with code -9"):
         run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
     assert time.monotonic() - killed["t"] < 15
     _no_children_left(tmp_path)
@@ -259,7 +296,7 @@ def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
     assert sent["zenoh"] > 100 and sent["udp"] > 20
     assert sum(res.extra["dropped_messages"].values()) > 0
     _assert_agree(simulate(m), res)
-    logs = " ".join((tmp_path / "logs" / f"agent{v}.log").read_text() for v in m.vehicle_ids)
+    logs = " ".join(p.read_text() for p in (tmp_path / "logs").glob("*.log") if p.name != "sim_bridge.log")
     assert "dropped" in logs.lower() or "bad" in logs.lower()
     _no_children_left(tmp_path)
 

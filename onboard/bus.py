@@ -1,0 +1,161 @@
+"""One Zenoh session shared by the agents of a host, and each agent's view of it.
+
+An agent declares its subscribers, publishers and liveliness token through an
+:class:`AgentBus` (its view of a :class:`SharedSession`), never through the session itself:
+
+* A key expression that several hosted agents subscribe to (the clock, the commands, the
+  neighbours' states and cells, a sensor tile) gets **one** Zenoh subscriber. Each sample on
+  it is decoded once and the same immutable message is handed to every agent subscribed, so
+  eight agents cost one decode, not eight. What an agent learns still arrives only over
+  Zenoh: the handler runs on what the session received.
+* With several agents on the session, publications are delivered to the session's own
+  subscribers as well as to the router (``Locality.ANY``): a hosted neighbour hears a state
+  through Zenoh exactly as a remote one does. Alone on its session, an agent publishes
+  remote-only, as before (no local subscriber wants its own samples).
+* :meth:`AgentBus.close` releases everything that agent declared (its token goes, so the
+  ground station and dashboards see it leave), while the session and the other agents stay.
+
+A handler that raises is logged and counted; it never stops the others (the dispatch loop
+isolates every message).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any, Callable
+
+from sprayswarm import wire
+from sprayswarm.zenoh_conf import SessionScope
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SharedSession", "AgentBus"]
+
+
+class _Fanout:
+    """One Zenoh subscriber on ``key``: decode each sample as ``cls`` once, then call every
+    handler. The handler tuple is replaced, never mutated, so the callback reads it unlocked."""
+
+    def __init__(self, session: "SharedSession", key: str, cls: type):
+        self.key, self.cls = key, cls
+        self.handlers: tuple[Callable[[Any], None], ...] = ()
+        self.drops = session.drops
+        self.sub = session.scope.subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        msg = wire.decode_or_count(sample.payload.to_bytes(), self.drops, log, expected=self.cls,
+                                   key=sample.key_expr)
+        if msg is None:
+            return
+        for h in self.handlers:
+            try:
+                h(msg)
+            except Exception:  # noqa: BLE001 - one agent's bug must not starve the others
+                n = self.drops.add("HandlerError")
+                log.log(logging.ERROR if n <= 3 else logging.DEBUG, "handler for %s failed", self.key,
+                        exc_info=True)
+
+
+class SharedSession:
+    """A Zenoh session (a :class:`SessionScope`) that several agents use through views.
+
+    ``shared``: more than one agent will use it, so publications reach local subscribers."""
+
+    def __init__(self, scope: SessionScope, shared: bool):
+        self.scope = scope
+        self.shared = shared
+        self.drops = wire.DropCounter()
+        self._fanouts: dict[tuple[str, type], _Fanout] = {}
+        self._lock = threading.Lock()
+
+    def view(self) -> "AgentBus":
+        return AgentBus(self)
+
+    def _subscribe(self, key: str, cls: type, handler) -> tuple[_Fanout, Callable]:
+        with self._lock:
+            f = self._fanouts.get((key, cls))
+            if f is None:
+                f = self._fanouts[(key, cls)] = _Fanout(self, key, cls)
+            f.handlers = (*f.handlers, handler)
+        return f, handler
+
+    def _unsubscribe(self, fanout: _Fanout, handler) -> None:
+        with self._lock:
+            hs = list(fanout.handlers)
+            if handler in hs:
+                hs.remove(handler)
+            fanout.handlers = tuple(hs)
+            if hs or self._fanouts.get((fanout.key, fanout.cls)) is not fanout:
+                return
+            del self._fanouts[(fanout.key, fanout.cls)]
+        self.scope.release(fanout.sub)
+
+    def subscriptions(self) -> int:
+        """Zenoh subscribers this session holds for its agents (for tests and logs)."""
+        with self._lock:
+            return len(self._fanouts)
+
+
+class AgentBus:
+    """One agent's declarations on a :class:`SharedSession` (the same calls as a
+    :class:`SessionScope`, but handlers get decoded messages)."""
+
+    def __init__(self, shared: SharedSession):
+        self.shared = shared
+        self._lock = threading.Lock()
+        self._owned: list[tuple[str, Any]] = []
+        self._closed = False
+
+    @property
+    def drops(self) -> wire.DropCounter:
+        return self.shared.drops
+
+    def _own(self, kind: str, entity: Any) -> Any:
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("agent bus is closed")
+            self._owned.append((kind, entity))
+        return entity
+
+    def subscriber(self, key: str, cls: type, handler: Callable[[Any], None]):
+        """``handler(msg)`` for every ``cls`` message on ``key``; returns a handle for
+        :meth:`release`."""
+        return self._own("sub", self.shared._subscribe(key, cls, handler))
+
+    def publisher(self, key: str, *, lossless: bool = False):
+        return self._own("pub", self.shared.scope.publisher(key, remote_only=not self.shared.shared,
+                                                             lossless=lossless))
+
+    def liveliness_token(self, key: str):
+        return self._own("token", self.shared.scope.liveliness_token(key))
+
+    def get(self, key: str, timeout_s: float):
+        return self.shared.scope.session.get(key, timeout=timeout_s)
+
+    def release(self, handle: Any) -> None:
+        with self._lock:
+            item = next((it for it in self._owned if it[1] is handle), None)
+            if item is None:
+                return
+            self._owned.remove(item)
+        self._drop(*item)
+
+    def _drop(self, kind: str, entity: Any) -> None:
+        if kind == "sub":
+            self.shared._unsubscribe(*entity)
+        else:
+            self.shared.scope.release(entity)
+
+    def close(self) -> None:
+        """Release everything this agent declared, newest first; idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            owned, self._owned = self._owned[::-1], []
+        for kind, entity in owned:
+            try:
+                self._drop(kind, entity)
+            except Exception as err:  # noqa: BLE001 - the session may be closing too
+                log.debug("release of %s failed: %s", kind, err)

@@ -1,0 +1,190 @@
+"""An agent host: several onboard agents in one process, for software runs.
+
+In the field every agent runs alone on its own companion computer. A software swarm on a
+few cores cannot afford a Python process per UAV (README, *Benchmarks*), so ``run`` puts
+several agents in one process. The host is only a shell around unchanged agents:
+
+* each hosted agent is an :class:`onboard.agent.Agent` with its own ``Brain``, its own
+  MAVLink link to its own autopilot, its own thread, and what it knows only from Zenoh;
+* the agents share one Zenoh session (:class:`onboard.bus.SharedSession`), on which a
+  sample several of them subscribe to is decoded once. With a security bundle each agent
+  keeps its own certificate, so each gets a session of its own: the router's ACL still
+  lets a vehicle speak only for itself;
+* an agent that fails is reported with its vehicle id and ends alone; the others fly on.
+  The host's exit code is the first failure's (in vehicle order), 0 when all finished.
+
+:func:`host_groups` is the layout ``run`` uses (``run.agent_hosts``): ``"per_vehicle"``, a
+number of hosts, or ``"auto"`` (one per usable core). A vehicle whose ``connection`` is not
+``mock`` always gets a process of its own: it stands for a real companion computer.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from sprayswarm.config import ConfigError, Mission
+from sprayswarm.vehicle_ids import format_ids, parse_ids
+
+log = logging.getLogger(__name__)
+
+__all__ = ["parse_ids", "format_ids", "host_groups", "usable_cores", "HostedAgent", "run_host",
+           "EXIT_USAGE", "EXIT_LINK"]
+
+EXIT_USAGE = 2
+EXIT_LINK = 3
+EXIT_INTERRUPTED = 130
+
+
+def usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def host_groups(mission: Mission, cores: int | None = None, exclude=()) -> list[tuple[int, ...]]:
+    """The vehicle ids of each agent process ``run`` starts, in vehicle order.
+
+    Mock vehicles are cut into ``run.agent_hosts`` contiguous groups of near-equal size
+    (``"auto"``: one per usable core; ``"per_vehicle"``: one each); every other vehicle
+    gets a group of its own. Vehicles in ``exclude`` (run elsewhere) are in none."""
+    ours = [v for v in mission.vehicles if v.id not in set(exclude)]
+    mock = [v.id for v in ours if v.connection == "mock"]
+    real = [(v.id,) for v in ours if v.connection != "mock"]
+    setting = mission.run.agent_hosts
+    if setting == "per_vehicle":
+        n = len(mock)
+    elif setting == "auto":
+        n = min(len(mock), cores or usable_cores())
+    else:
+        n = min(len(mock), int(setting))
+    groups: list[tuple[int, ...]] = []
+    start = 0
+    for i in range(n):
+        size = len(mock) // n + (1 if i < len(mock) % n else 0)
+        groups.append(tuple(mock[start:start + size]))
+        start += size
+    order = {v: i for i, v in enumerate(mission.vehicle_ids)}
+    return sorted(groups + real, key=lambda g: order[g[0]])
+
+
+@dataclass
+class HostedAgent:
+    """One agent of a host: its vehicle, the options it runs with, and how it ended."""
+
+    vid: int
+    agent: object
+    code: int | None = None
+    error: str | None = None
+
+
+def _exit_code(e: BaseException) -> int:
+    from onboard.autopilot.base import AutopilotError
+
+    if isinstance(e, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    if isinstance(e, (ConfigError, ValueError)):  # SecurityError, bad keys and the like
+        return EXIT_USAGE
+    if isinstance(e, (AutopilotError, TimeoutError)):
+        return EXIT_LINK
+    return 1
+
+
+def _run_one(h: HostedAgent, bus, prefix: str) -> None:
+    try:
+        h.code = h.agent.run(bus)
+    except BaseException as e:  # noqa: BLE001 - every ending of an agent is reported
+        h.code = _exit_code(e)
+        if h.code == EXIT_INTERRUPTED:
+            h.error = f"agent {h.vid}: interrupted, stopped"
+        else:
+            h.error = f"error: {prefix}{e}"
+            if h.code == 1:
+                log.error("agent %d failed", h.vid, exc_info=True)
+        print(h.error, file=sys.stderr, flush=True)
+
+
+def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls_of: Callable[[int], object],
+             session=None) -> int:
+    """Fly every agent of ``agents`` (already built) until each has finished; returns the
+    host's exit code. ``tls_of(vid)``: the vehicle's TLS identity or None; agents without
+    one share one Zenoh session (``session``: an open scope to use for them)."""
+    import zenoh
+
+    from sprayswarm.process import STOP, deferred_interrupts
+    from sprayswarm.zenoh_conf import SessionScope, client_config
+
+    from .bus import SharedSession
+
+    prefix = "" if len(agents) == 1 else "vehicle {vid}: "
+    scopes = []
+    try:
+        shared = None
+        buses = {}
+        for h in agents:
+            tls = tls_of(h.vid)
+            if tls is None:
+                if shared is None:
+                    scope = session
+                    if scope is None:
+                        scope = SessionScope(zenoh.open(client_config(router)))
+                        scopes.append(scope)
+                    shared = SharedSession(scope, shared=len(agents) > 1)
+                buses[h.vid] = shared.view()
+            else:  # its own identity, its own session
+                scope = SessionScope(zenoh.open(client_config(router, tls=tls)))
+                scopes.append(scope)
+                buses[h.vid] = SharedSession(scope, shared=False).view()
+        if len(agents) == 1:  # a lone agent runs in the main thread, exactly as it always did
+            h = agents[0]
+            _run_one(h, buses[h.vid], prefix)
+            return h.code
+        threads = [threading.Thread(target=_run_one, args=(h, buses[h.vid], prefix.format(vid=h.vid)),
+                                    name=f"agent{h.vid}", daemon=True) for h in agents]
+        interrupted = False
+        try:
+            with deferred_interrupts():  # a signal sets STOP; every agent stops at a safe point
+                for t in threads:
+                    t.start()
+                while any(t.is_alive() for t in threads):
+                    for t in threads:
+                        t.join(0.2)
+                    if STOP.is_set() and not interrupted:
+                        interrupted = True
+                        for h in agents:
+                            h.agent.interrupt()
+        except KeyboardInterrupt:
+            interrupted = True
+        failed = [h for h in agents if h.code not in (0, None)]
+        if interrupted:
+            return EXIT_INTERRUPTED
+        return failed[0].code if failed else 0
+    finally:
+        for scope in reversed(scopes):
+            scope.close()
+
+
+def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlink: str | None = None,
+                 tlog: str | None = None, tlog_dir: str | None = None, arm: bool = False,
+                 tls_of: Callable[[int], object] = lambda vid: None) -> list[HostedAgent]:
+    """One :class:`HostedAgent` per vehicle id. ``tlog_dir`` gets ``uav<id>.tlog`` for each
+    vehicle whose link can write one (the MAVSDK backend only through a tap)."""
+    from onboard.agent import Agent, AgentOptions
+    from onboard.autopilot import default_url
+    from onboard.autopilot.tlog_tap import tap_supported
+
+    out = []
+    for vid in vids:
+        v = mission.vehicle(vid)
+        path = tlog
+        if tlog_dir is not None and (v.backend == "pymavlink" or tap_supported(default_url(v))):
+            path = str(Path(tlog_dir) / f"uav{vid}.tlog")
+        opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=path, arm_confirmed=arm, tls=tls_of(vid))
+        out.append(HostedAgent(vid, Agent(mission, vid, opts)))
+    return out

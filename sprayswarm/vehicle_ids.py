@@ -1,0 +1,32 @@
+"""Vehicle id lists on command lines: ``1-16``, ``1,3,5-8``."""
+
+from __future__ import annotations
+
+import re
+
+__all__ = ["parse_ids", "format_ids"]
+
+
+def parse_ids(text: str) -> list[int]:
+    """``"1-4,7"`` → ``[1, 2, 3, 4, 7]`` (sorted, no repeats); ``ValueError`` naming the
+    bad part otherwise."""
+    out: set[int] = set()
+    for part in (p.strip() for p in str(text).split(",")):
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
+            raise ValueError(f"vehicle ids: expected a list like 1-16 or 1,3,5-8, got {text!r} (bad part {part!r})")
+        lo = int(m.group(1))
+        out.update(range(lo, int(m.group(2) or lo) + 1))
+    return sorted(out)
+
+
+def format_ids(ids) -> str:
+    """The inverse of :func:`parse_ids`: ``[1, 2, 3, 7]`` → ``"1-3,7"``."""
+    ids = sorted(ids)
+    runs: list[list[int]] = []
+    for v in ids:
+        if runs and v == runs[-1][1] + 1:
+            runs[-1][1] = v
+        else:
+            runs.append([v, v])
+    return ",".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
