@@ -1,0 +1,134 @@
+"""Agent hosts: the layout ``run`` chooses, vehicle-id lists, and the shared Zenoh session
+(real sessions on loopback): a sample several hosted agents subscribe to is decoded once,
+hosted agents hear each other through Zenoh, and an agent that leaves takes only its own
+declarations with it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from ground_station.router import Router
+from onboard.bus import SharedSession
+from onboard.host import host_groups
+from sprayswarm import keys, wire
+from sprayswarm.config import load_mission
+from sprayswarm.vehicle_ids import format_ids, parse_ids
+from sprayswarm.zenoh_conf import client_config, free_tcp_port, open_session
+from tests.helpers import wait_until
+
+REPO = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(60)
+
+
+@given(st.sets(st.integers(1, 300), min_size=1, max_size=40))
+def test_vehicle_id_lists_round_trip(ids):
+    assert parse_ids(format_ids(ids)) == sorted(ids)
+
+
+@pytest.mark.parametrize("bad", ["", "1-", "a", "3-1", "1,,2", "-2"])
+def test_bad_vehicle_id_lists_name_the_bad_part(bad):
+    with pytest.raises(ValueError, match="expected a list like 1-16"):
+        parse_ids(bad)
+
+
+def _sixteen(hosts, real=()):
+    m = load_mission(REPO / "config/examples/sixteen_uavs.toml", [f"run.agent_hosts={hosts}"])
+    vehicles = [v.model_copy(update={"connection": "udpin:0.0.0.0:14550"}) if v.id in real else v
+                for v in m.vehicles]
+    return m.model_copy(update={"vehicles": vehicles})
+
+
+def test_host_groups_cut_mock_vehicles_into_contiguous_near_equal_hosts():
+    assert host_groups(_sixteen("auto"), cores=2) == [tuple(range(1, 9)), tuple(range(9, 17))]
+    assert host_groups(_sixteen(3)) == [tuple(range(1, 7)), tuple(range(7, 12)), tuple(range(12, 17))]
+    assert host_groups(_sixteen("per_vehicle")) == [(v,) for v in range(1, 17)]
+    assert host_groups(_sixteen(40)) == [(v,) for v in range(1, 17)]  # never more hosts than agents
+
+
+def test_a_real_vehicle_always_gets_a_process_of_its_own_and_external_ones_none():
+    groups = host_groups(_sixteen(2, real={5}), exclude={15, 16})
+    assert (5,) in groups
+    flat = [v for g in groups for v in g]
+    assert sorted(flat) == [v for v in range(1, 15)] and len(flat) == len(set(flat))
+    assert [len(g) for g in groups if g != (5,)] == [7, 6]
+
+
+def test_agent_hosts_config_field_rejects_nonsense_in_one_line():
+    from sprayswarm.config import ConfigError
+
+    for bad in ("0", "-1", "many", "true"):
+        with pytest.raises(ConfigError, match=r"run\.agent_hosts: .*expected \"auto\", \"per_vehicle\" or a number"):
+            load_mission(REPO / "config/paper/cvt.toml", [f"run.agent_hosts={bad}"])
+
+
+@pytest.fixture
+def router_ep():
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with Router([ep]):
+        yield ep
+
+
+def _tick(k):
+    return wire.ClockTick(tick=k, t_s=0.1 * k, period_s=0.1, mode="lockstep", phase="sense")
+
+
+def test_shared_session_decodes_a_sample_once_for_every_hosted_agent(router_ep):
+    got: dict[str, list] = {"a": [], "b": []}
+    with open_session(client_config([router_ep])) as host, open_session(client_config([router_ep])) as gs:
+        shared = SharedSession(host, shared=True)
+        a, b = shared.view(), shared.view()
+        a.subscriber(keys.clock("m"), wire.ClockTick, got["a"].append)
+        b.subscriber(keys.clock("m"), wire.ClockTick, got["b"].append)
+        assert shared.subscriptions() == 1  # one Zenoh subscriber for both agents
+        pub = gs.publisher(keys.clock("m"))
+        assert wait_until(lambda: got["a"] and got["b"], every=lambda: pub.put(wire.encode(_tick(1))))
+        assert got["a"][0] is got["b"][0]  # the same decoded message: one decode
+        pub.put(b"garbage")
+        assert wait_until(lambda: shared.drops.total >= 1)
+        b.close()
+        n = len(got["b"])
+        pub.put(wire.encode(_tick(2)))
+        assert wait_until(lambda: got["a"][-1].tick == 2)
+        assert len(got["b"]) == n and shared.subscriptions() == 1  # b left; a's subscriber stays
+        a.close()
+        assert shared.subscriptions() == 0
+
+
+def test_hosted_agents_hear_each_other_through_the_session_and_a_leaver_takes_its_token(router_ep):
+    """One agent's state, published on the host's session, reaches its hosted neighbour
+    (local delivery) and a remote one (through the router), and each liveliness token goes
+    with its own agent."""
+    heard_local, heard_remote, alive = [], [], set()
+    with open_session(client_config([router_ep])) as host, open_session(client_config([router_ep])) as other:
+        shared = SharedSession(host, shared=True)
+        a, b = shared.view(), shared.view()
+        b.subscriber(keys.uav_all("m", "state"), wire.UavState, heard_local.append)
+        other.subscriber(keys.uav_all("m", "state"), lambda s: heard_remote.append(s))
+
+        def on_alive(sample):
+            vid = int(str(sample.key_expr).split("/")[3])
+            (alive.add if sample.kind == __import__("zenoh").SampleKind.PUT else alive.discard)(vid)
+        other.liveliness_subscriber(keys.uav_all("m", "alive"), on_alive)
+        a.liveliness_token(keys.uav_alive("m", 1))
+        b.liveliness_token(keys.uav_alive("m", 2))
+        assert wait_until(lambda: alive == {1, 2})
+        pub = a.publisher(keys.uav_state("m", 1), lossless=True)
+        st = wire.UavState(vehicle_id=1, tick=0, t_s=0.0, east_m=0.5, north_m=0.5, alt_m=10.0,
+                           vel_east_mps=0.0, vel_north_mps=0.0)
+        assert wait_until(lambda: heard_local and heard_remote, every=lambda: pub.put(wire.encode(st)))
+        assert heard_local[0] == st
+        a.close()
+        assert wait_until(lambda: alive == {2})
+
+
+def test_onboard_vehicles_flag_rejects_a_bad_list_and_a_single_vehicle_option_in_one_line():
+    for args, text in ((["--vehicles", "3-1"], "bad part"), (["--vehicles", "1-2", "--tlog", "x.tlog"], "--tlog-dir")):
+        r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(REPO / "config/paper/cvt.toml"), *args],
+                           capture_output=True, text=True, cwd=REPO, timeout=60)
+        assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
