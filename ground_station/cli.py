@@ -114,7 +114,7 @@ def cmd_demo(a) -> int:
 
 
 def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True,
-                    security=None, dashboard_port=None, arm=False) -> dict:
+                    security=None, dashboard_port=None, arm=False, external=()) -> dict:
     from sprayswarm import layout
     from .mission_run import RunOptions, run_mission, with_free_ports
     from .outputs import from_sim_result, write_run
@@ -128,25 +128,37 @@ def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_p
     n_ticks = layout.tick_count(mission)
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
         res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
-                                              security_dir=security, dashboard_port=dashboard_port, arm=arm))
+                                              security_dir=security, dashboard_port=dashboard_port, arm=arm,
+                                              external=tuple(external)))
     data = from_sim_result(res)
     data.summary["config"] = str(config)
     data.summary["mode"] = f"run/{mission.run.clock}"
+    data.summary["timing_s"] = res.extra.get("timing_s", {})
     write_run(data, out, figures=figures)
     return data.summary
 
 
 def cmd_run(a) -> int:
+    from sprayswarm.vehicle_ids import parse_ids
+
     from .mission_run import RunFailed
 
     try:
+        external = parse_ids(a.external) if a.external else []
+    except ValueError as e:
+        raise UsageError(f"--external: {e}") from None
+    try:
         s = run_distributed(a.config, a.out, a.set, a.quiet, a.auto_ports, security=a.security,
-                            dashboard_port=a.dashboard_port, arm=a.arm)
+                            dashboard_port=a.dashboard_port, arm=a.arm, external=external)
     except RunFailed as e:
         print(f"error: run failed: {e}", file=sys.stderr)
         return 1
     print(f"{s['mission']} (distributed, {s['mode']}): P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, "
           f"P_final={s['P_final']:.4f}, spray={', '.join(f'{x:.2f}' for x in s['spray_total'])}")
+    if s.get("timing_s"):
+        from .mission_run import timing_line
+
+        print(timing_line(s["timing_s"]))
     if s.get("aborted"):
         print(f"mission aborted by the operator: {s['aborted']}")
     print(f"wrote {a.out}/summary.json, timeseries.csv, figures, tlogs/ and zenoh_traffic.csv")
@@ -185,6 +197,12 @@ def cmd_abort(a) -> int:
         return 1
     print(f"abort sent to mission {name!r}: every vehicle stops spraying and returns to launch")
     return 0
+
+
+def cmd_router(a) -> int:
+    from .router import serve
+
+    return serve(a)
 
 
 def cmd_schema(a) -> int:
@@ -226,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--security", type=Path, help="mission security bundle (keys): mTLS + ACL + MAVLink signing")
     r.add_argument("--dashboard-port", type=int, help="serve the live dashboard on this port (0 = any)")
     r.add_argument("--arm", action="store_true", help="confirm arming; required when any vehicle is real")
+    r.add_argument("--external", metavar="VEHICLES",
+                   help="vehicles (e.g. 5-8) whose agents and mock autopilots run on other hosts: start nothing "
+                        "for them, wait for them on the router")
     r.set_defaults(func=cmd_run)
 
     ab = sub.add_parser("abort", help="every vehicle of a live mission stops spraying and returns to launch")
@@ -236,6 +257,11 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--security", type=Path, help="security bundle (publishes as the ground station)")
     ab.add_argument("--repeat", type=int, default=3, help=argparse.SUPPRESS)
     ab.set_defaults(func=cmd_abort)
+
+    ro = sub.add_parser("router", help="a stand-alone Zenoh router, e.g. an agent host's, linked to an upstream one")
+    from .router import add_arguments as add_router_arguments
+    add_router_arguments(ro)
+    ro.set_defaults(func=cmd_router)
 
     sc = sub.add_parser("schema", help="print the mission JSON schema (config/schema.json)")
     sc.set_defaults(func=cmd_schema)

@@ -3,7 +3,11 @@
 Agents and the ground station are clients of this router (since Zenoh 1.9 a
 router no longer relays between peers). Run it alone with::
 
-    python -m ground_station.router --listen tcp/127.0.0.1:7447
+    python -m ground_station router --listen tcp/127.0.0.1:7447 [--connect tcp/GS:7447]
+
+(or ``python -m ground_station.router``). With ``--connect`` it is an agent host's own
+router, linked to the ground station's upstream one: the host's agents and mocks are its
+clients, and only one link crosses the network between the hosts.
 
 It prints ``router listening on <endpoint>`` per endpoint and runs until
 SIGINT or SIGTERM, then closes its session and exits 0.
@@ -91,10 +95,16 @@ class Router:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ground_station.router", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return p
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The router's options (shared by ``python -m ground_station router``)."""
     p.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="another router to chain to (repeatable)")
+                   help="an upstream router to connect to, e.g. the ground station's (repeatable)")
     p.add_argument("--lease-ms", type=int, default=None, help="transport lease in milliseconds")
     p.add_argument("--tls-root-ca", type=Path, help="root CA certificate (PEM) for tls/ endpoints")
     p.add_argument("--tls-cert", type=Path, help="router certificate (PEM)")
@@ -102,11 +112,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mtls", action="store_true", help="require client certificates")
     p.add_argument("--acl", type=Path, help="JSON file holding the access_control object")
     p.add_argument("--log-level", default="INFO")
-    return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    return serve(_parser().parse_args(argv))
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Run the router of ``args`` (see :func:`add_arguments`) until SIGINT/SIGTERM."""
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     tls = None
     if args.tls_root_ca is not None:

@@ -1,5 +1,8 @@
-"""``python -m sim_bridge --config CONFIG [--clock lockstep|realtime] [--zenoh ENDPOINT]
-[--tlog-dir DIR] [--vehicles 1,2]``: run the mission's mock autopilots until SIGINT/SIGTERM."""
+"""``python -m sim_bridge --config CONFIG [--clock lockstep|realtime] [--router ENDPOINT]
+[--tlog-dir DIR] [--vehicles 1-4,7]``: run the mission's mock autopilots until SIGINT/SIGTERM.
+
+``--router`` (or ``--zenoh``) is the Zenoh router the bridge publishes ``VehicleTruth`` on:
+the ground station's, or the router of the agent host it runs on."""
 
 from __future__ import annotations
 
@@ -11,17 +14,20 @@ import threading
 
 
 def _ids(text: str) -> list[int]:
+    from sprayswarm.vehicle_ids import parse_ids
+
     try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated vehicle ids like 1,2, got {text!r}") from None
+        return parse_ids(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim_bridge", description="Mock MAVLink 2 autopilots (PX4/ArduPilot).")
     ap.add_argument("--config", required=True, help="mission TOML file")
     ap.add_argument("--clock", choices=["lockstep", "realtime"], help="override run.clock")
-    ap.add_argument("--zenoh", metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--zenoh", "--router", dest="zenoh", metavar="ENDPOINT",
+                    help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (the ground station's, or this host's own)")
     ap.add_argument("--tlog-dir", metavar="DIR", help="write vehicle<id>.tlog telemetry logs here")
     ap.add_argument("--vehicles", type=_ids, help="only these vehicle ids, e.g. 1,2")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE", help="config override")
