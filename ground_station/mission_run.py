@@ -334,6 +334,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                          "--vehicles", format_ids(local_mocks)])
             agents = start_agents(sup, m, endpoint, out / "tlogs", [*sec, *opts.extra_agent_args], opts.external)
             marks["spawned"] = time.monotonic()
+            # the plume (solver set-up, sensor mesh) is made while the vehicles start up
+            tracker = PlumeTracker(m, np.random.default_rng(m.run.seed))
             ok = inbox.wait(lambda: all("connected" in inbox.ready.get(v, ()) for v in ids),
                             opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
             marks["connected"] = time.monotonic()
@@ -352,7 +354,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 if not ok:
                     raise RunFailed("sim_bridge did not confirm lockstep start")
             marks["airborne"] = time.monotonic()
-            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic, marks)
+            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic, marks, tracker)
             pub_clock(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
                                                  period_s=m.control.period_s, mode=m.run.clock, phase="end")))
             still = sup.wait_exit(agents, 30.0)
@@ -453,11 +455,9 @@ def timing_line(timing: dict[str, float]) -> str:
 
 
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock,
-                traffic: TrafficLog, marks: dict[str, float]) -> SimResult:
-    rng = np.random.default_rng(m.run.seed)
+                traffic: TrafficLog, marks: dict[str, float], tracker: PlumeTracker) -> SimResult:
     dt = m.control.period_s
     n_ticks = layout.tick_count(m)
-    tracker = PlumeTracker(m, rng)
     mesh = tracker.mesh
     ids = m.vehicle_ids
     mock_set = {v.id for v in m.vehicles if v.connection == "mock"}
