@@ -6,13 +6,22 @@ process with every mock autopilot, and one ``onboard`` agent process per UAV.
 
 * Lockstep speed for 4 (``config/paper/consensus.toml``), 16
   (``config/examples/sixteen_uavs.toml``) and 64 UAVs (an 8 × 8 start grid built here from the
-  16-UAV mission, r_s = 0.08 m). The progress callback stamps each completed tick with
-  ``time.monotonic()``; speed = ``(ticks − 1) · period_s / (t_last − t_first)`` simulated
-  seconds per wall second, ticks only. Start-up (call → first tick done: spawning, Zenoh,
-  MAVLink connect, pre-flight, take-off) and shutdown (last tick → return) are reported
-  separately. Targets: 4 UAVs ≥ 20× real time, 64 UAVs ≥ 1×. Rows vary the sensor
-  transport (per-sensor keys; 8 × 8 or 2 × 2 tiles) and, at 64 UAVs, the communication
-  range (0.25 m: the zoned neighbour exchange). The 4-UAV rows are medians of 3 runs.
+  16-UAV mission, r_s = 0.08 m). Every figure is the run's own ``result.extra["timing_s"]``
+  (:func:`ground_station.mission_run.run_timing`), the numbers ``run`` prints to its user:
+  speed = ``ticks · period_s / mission``, where ``mission`` runs from the start of the first
+  tick (its readings go out) to the end of the last (the plume advanced to the final time);
+  start-up = ``run_mission`` called → the first tick starts (spawning, imports, Zenoh, MAVLink
+  connect, pre-flight, take-off, the lockstep switch); end = last tick → every agent process
+  exited. Targets: 4 UAVs ≥ 20× real time, 64 UAVs ≥ 1× with start-up ≤ 10 s. Rows vary the
+  agent layout (``run.agent_hosts``: the default ``auto``, one host per core, or
+  ``per_vehicle``), the sensor transport (per-sensor keys; 8 × 8 or 2 × 2 tiles) and, at 64
+  UAVs, the communication range (0.25 m: the zoned neighbour exchange). The 4-UAV rows are
+  medians of 3 runs.
+* End to end, as a user runs them: ``python -m ground_station run`` and ``sim`` of the paper's
+  consensus case, as subprocesses, from ``exec`` to exit (imports, the mission, outputs and
+  figures). Targets: ``run`` ≤ 4 s, ``sim`` ≤ 1 s.
+* The 64-UAV mission on two agent hosts in network namespaces, B behind its own router
+  (:mod:`benchmarks.multihost`; root only).
 * Sensor-to-setpoint latency at 16 UAVs with ``run.clock = "realtime"``:
   ``result.extra["sensor_to_setpoint_ms"]`` (ground station publishing tick k's readings →
   receiving each agent's ``UavStatus`` of tick k, sent right after its MAVLink setpoint).
@@ -40,11 +49,15 @@ from sprayswarm.config import Mission, Vehicle, load_mission
 
 from .common import REPO, failed_row, load_avg, median, percentile
 
-__all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "LockstepCase", "TILES_2X2", "ZONED"]
+__all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "end_to_end_row", "LockstepCase", "TILES_2X2",
+           "ZONED", "PER_VEHICLE"]
 
 log = logging.getLogger(__name__)
 
 SPEED_TARGET_X = {4: 20.0, 64: 1.0}
+STARTUP_TARGET_S = {64: 10.0}
+END_TO_END_TARGET_S = {"run": 4.0, "sim": 1.0}
+END_TO_END_TABLE = "end to end, as a user runs it (exec -> exit)"
 LATENCY_P99_TARGET_MS = 20.0
 SPEED_TABLE = "lockstep speed (simulated s per wall s, ticks only)"
 LATENCY_TABLE = "real-time sensor-to-setpoint latency"
@@ -123,14 +136,15 @@ def lockstep_row(case: LockstepCase) -> dict:
     period = m.control.period_s
     speeds, gaps, startups, shutdowns, status = [], [], [], [], None
     for res, t_call, stamps, t_ret in runs:
-        span = stamps[-1] - stamps[0] if len(stamps) >= 2 else math.nan
-        speeds.append((len(stamps) - 1) * period / span if span and span > 0 else math.nan)
+        timing = res.extra["timing_s"]  # what run prints to its user
+        speeds.append(timing["x_real_time"])
         gaps += [b - a for a, b in zip(stamps, stamps[1:])]
-        startups.append(stamps[0] - t_call if stamps else math.nan)
-        shutdowns.append(t_ret - stamps[-1] if stamps else math.nan)
+        startups.append(timing["startup"])
+        shutdowns.append(timing["end"])
         if len(res.ticks) != len(stamps):
             status = f"progress saw {len(stamps)} of {len(res.ticks)} ticks"
     speed = median(speeds)
+    start_target = STARTUP_TARGET_S.get(case.n_uav)
     row = {
         **base,
         "runs": len(runs),
@@ -143,8 +157,11 @@ def lockstep_row(case: LockstepCase) -> dict:
         "shutdown_s": median(shutdowns),
         "load_avg": load_avg(),
         "target": None if target is None else f">= {target:g}x real time",
-        "met": None if target is None else bool(speed >= target),
+        "met": None if target is None else bool(speed >= target and (start_target is None
+                                                                      or median(startups) <= start_target)),
     }
+    if start_target is not None:
+        row["target"] += f", start-up <= {start_target:g} s"
     if status:
         row["status"] = status
     return row
@@ -182,6 +199,39 @@ def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0, t
     }
 
 
+def end_to_end_row(command: str, repeats: int = 3) -> dict:
+    """``python -m ground_station {command}`` of the paper's consensus case (``run``: free
+    ports, the default layout), wall time from ``exec`` to exit, the median of ``repeats``."""
+    import subprocess
+    import sys
+
+    name = f"{command} of a paper case (consensus, 10 s), end to end with figures"
+    target = END_TO_END_TARGET_S[command]
+    walls, cpus = [], []
+    try:
+        for _ in range(repeats):
+            with tempfile.TemporaryDirectory(prefix="sprayswarm-bench-") as tmp:
+                argv = [sys.executable, "-m", "ground_station", command, str(REPO / "config/paper/consensus.toml"),
+                        "--out", tmp, "--quiet"] + (["--auto-ports"] if command == "run" else [])
+                import resource
+
+                before = resource.getrusage(resource.RUSAGE_CHILDREN)
+                t0 = time.monotonic()
+                r = subprocess.run(argv, capture_output=True, text=True, cwd=REPO, timeout=600)
+                walls.append(time.monotonic() - t0)
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+                if r.returncode != 0:
+                    raise RuntimeError(f"exit {r.returncode}: {r.stderr.strip().splitlines()[-1:]}")
+    except Exception as e:  # noqa: BLE001
+        return failed_row(name, e, table=END_TO_END_TABLE, target=f"<= {target:g} s")
+    return {"table": END_TO_END_TABLE, "benchmark": name, "runs": len(walls), "wall_s": median(walls),
+            "wall_range_s": f"{min(walls):.1f}-{max(walls):.1f}", "cpu_s": median(cpus), "load_avg": load_avg(),
+            "target": f"<= {target:g} s", "met": bool(median(walls) <= target)}
+
+
+PER_VEHICLE = ("run.agent_hosts=per_vehicle",)
+"""One agent process per UAV, as on companion computers (the layout before agent hosts)."""
 TILES_2X2 = ("sensors.tiles_x=2", "sensors.tiles_y=2")
 """Four mesh gateways of ~210 readings each instead of 64 of ~13: fewer, larger messages."""
 ZONED = ("control.comm_range_m=0.25",)
@@ -196,6 +246,7 @@ def rows(quick: bool = False) -> list[dict]:
     at 16 (``quick``: 4 UAVs, 1 s)."""
     from .budget import budget_row, work_ms
     from .floor import floor_latency_row, floor_row
+    from .multihost import namespaced_row
 
     def work(n: int, duration_s: float) -> tuple[float, tuple[float, float] | Exception]:
         """(the mission's control period, its work_ms or the exception), measured on a quiet
@@ -218,14 +269,18 @@ def rows(quick: bool = False) -> list[dict]:
     works = {n: work(n, 5.0) for n in (4, 16, 64)}
     floors = {n: floor_row(n, ticks) for n, ticks in ((4, 300), (16, 100), (64, 40))}
     out = [*floors.values(), *(budget(n, f, works[n]) for n, f in floors.items()),
-           lockstep_row(LockstepCase(4, 5.0, repeats=3)),
-           lockstep_row(LockstepCase(4, 10.0, transport="tiles", repeats=3)),
+           end_to_end_row("sim"), end_to_end_row("run"),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),
-           lockstep_row(LockstepCase(16, 5.0)),
-           lockstep_row(LockstepCase(16, 5.0, transport="tiles")),
+           lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE, repeats=3)),
+           lockstep_row(LockstepCase(4, 5.0, extra=PER_VEHICLE, repeats=3)),
+           lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=PER_VEHICLE, repeats=3)),
            lockstep_row(LockstepCase(16, 5.0, transport="tiles", extra=TILES_2X2)),
+           lockstep_row(LockstepCase(16, 5.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE)),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles")),
-           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED))]
-    out += [floor_latency_row(16, 100), latency_row(16, 10.0), latency_row(16, 10.0, transport="tiles"),
-            latency_row(16, 10.0, transport="tiles", extra=TILES_2X2)]
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED)),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=PER_VEHICLE)),
+           namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles"]), "64 UAVs, tiles")]
+    out += [floor_latency_row(16, 100), latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
+            latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE),
+            latency_row(16, 10.0, transport="tiles")]
     return out
