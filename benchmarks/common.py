@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sprayswarm.process import proc_cpu_s
+
 __all__ = [
     "REPO",
     "machine_info",
@@ -71,17 +73,6 @@ def machine_info() -> dict:
         "numpy": np.__version__,
         "load_avg_1_5_15": load_avg(),
     }
-
-
-def proc_cpu_s(pid: int) -> float | None:
-    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``), or None where
-    that cannot be read (another OS, a process that has gone)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        fields = stat[stat.rindex(")") + 2:].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return None
 
 
 def median(xs: Sequence[float]) -> float:

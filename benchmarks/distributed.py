@@ -47,7 +47,7 @@ from pathlib import Path
 
 from sprayswarm.config import Mission, Vehicle, load_mission
 
-from .common import REPO, failed_row, load_avg, median, percentile
+from .common import REPO, failed_row, load_avg, median, percentile, usable_cores
 
 __all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "end_to_end_row", "LockstepCase", "TILES_2X2",
            "ZONED", "PER_VEHICLE"]
@@ -134,13 +134,14 @@ def lockstep_row(case: LockstepCase) -> dict:
         return failed_row(name, e, table=SPEED_TABLE, n_uav=case.n_uav, sim_s=case.duration_s,
                           target=None if target is None else f">= {target:g}x real time")
     period = m.control.period_s
-    speeds, gaps, startups, shutdowns, status = [], [], [], [], None
+    speeds, gaps, startups, shutdowns, cpus, status = [], [], [], [], [], None
     for res, t_call, stamps, t_ret in runs:
         timing = res.extra["timing_s"]  # what run prints to its user
         speeds.append(timing["x_real_time"])
         gaps += [b - a for a, b in zip(stamps, stamps[1:])]
         startups.append(timing["startup"])
         shutdowns.append(timing["end"])
+        cpus.append(timing["cpu_ms_per_tick"])
         if len(res.ticks) != len(stamps):
             status = f"progress saw {len(stamps)} of {len(res.ticks)} ticks"
     speed = median(speeds)
@@ -155,6 +156,8 @@ def lockstep_row(case: LockstepCase) -> dict:
         "tick_median_ms": median(gaps) * 1e3,
         "tick_p99_ms": percentile(gaps, 99) * 1e3,
         "shutdown_s": median(shutdowns),
+        "cpu_ms_per_tick": median(cpus),
+        "x_cpu_bound": (usable_cores() * period * 1e3 / median(cpus)) if median(cpus) > 0 else math.nan,
         "load_avg": load_avg(),
         "target": None if target is None else f">= {target:g}x real time",
         "met": None if target is None else bool(speed >= target and (start_target is None

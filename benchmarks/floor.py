@@ -11,7 +11,9 @@ pymavlink and the mock's physics cost nothing? The topology and every message of
 * one "bridge" process holds a UDP socket per vehicle; a datagram from an agent is answered
   with three (COMMAND_ACK, GLOBAL_POSITION_INT, LOCAL_POSITION_NED sized) and a
   ``VehicleTruth`` on Zenoh;
-* one "agent" process per UAV, a Zenoh client: on the tick's clock it waits for the tiles
+* one "agent" process per UAV (or, with ``hosts``, that many agent processes of several
+  agents each on one shared session, :class:`onboard.bus.SharedSession`, as ``run``'s agent
+  hosts), a Zenoh client: on the tick's clock it waits for the tiles
   and its neighbours' states, publishes its ``UavCell``, waits for theirs, sends one
   datagram (COMMAND_LONG + SET_POSITION_TARGET_LOCAL_NED sized), waits for the replies and
   publishes the next tick's ``UavState``.
@@ -81,28 +83,62 @@ def _subscriber(scope, key: str, cls, w: _Waiter, kind: str, skip_vid: int | Non
     scope.subscriber(key, cb)
 
 
-def _agent(args) -> int:
-    vid, n = args.vid, args.n
+def _on(w: _Waiter, kind: str, skip_vid: int | None = None):
+    """A bus handler (the message is already decoded, once for the whole host)."""
+    def handler(msg):
+        if skip_vid is None or getattr(msg, "vehicle_id", None) != skip_vid:
+            w.add(kind, msg.tick)
+    return handler
+
+
+def _host(args) -> int:
+    """Several floor agents in one process, on one shared Zenoh session (the layout of
+    ``onboard.host``, with its :class:`onboard.bus.SharedSession`)."""
+    from onboard.bus import SharedSession
+    from sprayswarm.vehicle_ids import parse_ids
+
+    vids = parse_ids(args.vids)
+    ports = [int(p) for p in args.udp_ports.split(",")]
+    codes: dict[int, int] = {}
+    with open_session(client_config([args.router])) as scope:
+        shared = SharedSession(scope, shared=len(vids) > 1)
+
+        def one(vid, port):
+            try:
+                codes[vid] = _agent(args, vid, port, shared.view())
+            except Exception as e:  # noqa: BLE001 - the parent sees the exit code
+                print(f"floor agent {vid}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+                codes[vid] = 1
+        threads = [threading.Thread(target=one, args=(v, p), daemon=True) for v, p in zip(vids, ports)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    return max(codes.values(), default=1)
+
+
+def _agent(args, vid: int, udp_port: int, bus) -> int:
+    n = args.n
     w = _Waiter()
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
     udp.settimeout(30.0)
-    bridge = ("127.0.0.1", args.udp_port)
+    bridge = ("127.0.0.1", udp_port)
     out = bytes(DATAGRAM_OUT)
-    with open_session(client_config([args.router])) as scope:
-        _subscriber(scope, f"{NS}/clock", wire.ClockTick, w, "clock")
-        _subscriber(scope, f"{NS}/tile/*", wire.SensorBatch, w, "tile")
-        _subscriber(scope, f"{NS}/uav/*/state", wire.UavState, w, "state", skip_vid=vid)
-        _subscriber(scope, f"{NS}/uav/*/cell", wire.UavCell, w, "cell", skip_vid=vid)
-        pub_state = scope.publisher(f"{NS}/uav/{vid}/state", remote_only=True)
-        pub_cell = scope.publisher(f"{NS}/uav/{vid}/cell", remote_only=True)
-        pub_ready = scope.publisher(f"{NS}/ready/{vid}")
+    try:
+        bus.subscriber(f"{NS}/clock", wire.ClockTick, _on(w, "clock"))
+        bus.subscriber(f"{NS}/tile/*", wire.SensorBatch, _on(w, "tile"))
+        bus.subscriber(f"{NS}/uav/*/state", wire.UavState, _on(w, "state", skip_vid=vid))
+        bus.subscriber(f"{NS}/uav/*/cell", wire.UavCell, _on(w, "cell", skip_vid=vid))
+        pub_state = bus.publisher(f"{NS}/uav/{vid}/state")
+        pub_cell = bus.publisher(f"{NS}/uav/{vid}/cell")
+        pub_ready = bus.publisher(f"{NS}/ready/{vid}")
         udp.sendto(b"hello", bridge)  # the bridge learns this agent's address
         udp.recv(64)
         time.sleep(1.0)  # every declaration reaches the router
         pub_ready.put(b"1")
         if args.realtime:
-            return _agent_realtime(args, w, udp, bridge, pub_state, pub_cell, scope)
+            return _agent_realtime(args, vid, w, udp, bridge, pub_state, pub_cell, bus)
         for k in range(args.ticks):
             w.wait("clock", k, 1)
             w.wait("tile", k, TILES)
@@ -117,6 +153,9 @@ def _agent(args) -> int:
                 udp.recv(512)
             pub_state.put(wire.encode(wire.UavState(vehicle_id=vid, tick=k + 1, t_s=(k + 1) * PERIOD_S, east_m=0.5,
                                                     north_m=0.5, alt_m=2.0, vel_east_mps=0.0, vel_north_mps=0.0)))
+    finally:
+        bus.close()
+        udp.close()
     return 0
 
 
@@ -126,11 +165,10 @@ def _status(vid: int, k: int) -> bytes:
                                       setpoint_north_m=0.5, controller_mode=1, link_age_s=0.0, failsafe=""))
 
 
-def _agent_realtime(args, w: _Waiter, udp, bridge, pub_state, pub_cell, scope) -> int:
+def _agent_realtime(args, vid: int, w: _Waiter, udp, bridge, pub_state, pub_cell, bus) -> int:
     """Real time: nothing waits but for the clock. Setpoint datagram, then ``UavStatus``, then
     state and cell for the others; a thread drains the telemetry stream."""
-    vid = args.vid
-    pub_status = scope.publisher(f"{NS}/uav/{vid}/status")
+    pub_status = bus.publisher(f"{NS}/uav/{vid}/status")
     udp.settimeout(0.5)
     stop = threading.Event()
 
@@ -212,7 +250,8 @@ def _cpu_now(procs: list[subprocess.Popen]) -> float | None:
     return None if None in parts else time.process_time() + sum(parts)
 
 
-def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], list[float], float | None]:
+def _run_floor(n_uav: int, ticks: int, realtime: bool, hosts: int | None = None
+               ) -> tuple[list[float], list[float], float | None]:
     """One floor run: (tick completion stamps, lockstep) or (sensor-to-status latencies in
     ms, real time), and the CPU seconds every floor process used between the first and the
     last tick stamp. Children are killed on the way out, whatever happened."""
@@ -245,9 +284,12 @@ def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], lis
             ports = bridge.stdout.readline().strip().split(",")  # one line, or "" if it died
             if len(ports) != n_uav:
                 raise RuntimeError(f"floor bridge gave no ports (exit {bridge.poll()})")
-            for vid, udp in zip(range(1, n_uav + 1), ports):
-                procs.append(subprocess.Popen([sys.executable, "-m", "benchmarks.floor", "agent", "--vid", str(vid),
-                                               "--udp-port", udp, *common], cwd=REPO))
+            n_proc = n_uav if hosts is None else min(hosts, n_uav)
+            for h in range(n_proc):  # contiguous blocks of vehicles, as onboard.host.host_groups cuts them
+                lo, hi = h * n_uav // n_proc, (h + 1) * n_uav // n_proc
+                procs.append(subprocess.Popen([sys.executable, "-m", "benchmarks.floor", "agent",
+                                               "--vids", f"{lo + 1}-{hi}", "--udp-ports", ",".join(ports[lo:hi]),
+                                               *common], cwd=REPO))
             ready.wait("ready", 0, n_uav, timeout_s=60.0)
             pubs = {c: scope.publisher(f"{NS}/tile/{c}", remote_only=True) for c in range(TILES)}
             clock = scope.publisher(f"{NS}/clock", remote_only=True)
@@ -285,13 +327,15 @@ def _run_floor(n_uav: int, ticks: int, realtime: bool) -> tuple[list[float], lis
     return stamps, lat_ms, used
 
 
-def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
-    """The transport-floor lockstep speed for ``n_uav`` agents over ``ticks`` ticks."""
-    name = f"transport floor (no work), {n_uav} UAVs, tiles 2x2"
+def floor_row(n_uav: int = 4, ticks: int = 200, hosts: int | None = None) -> dict:
+    """The transport-floor lockstep speed for ``n_uav`` agents over ``ticks`` ticks, one
+    process per agent or in ``hosts`` agent hosts."""
+    layout = "per_vehicle" if hosts is None else f"{hosts} agent hosts"
+    name = f"transport floor (no work), {n_uav} UAVs, tiles 2x2, {layout}"
     base = {"table": "lockstep speed (simulated s per wall s, ticks only)", "benchmark": name, "n_uav": n_uav,
             "sim_s": ticks * PERIOD_S}
     try:
-        stamps, _, cpu_s = _run_floor(n_uav, ticks, realtime=False)
+        stamps, _, cpu_s = _run_floor(n_uav, ticks, realtime=False, hosts=hosts)
     except Exception as e:  # noqa: BLE001 - reported as a failed row
         return failed_row(name, e, **{k: v for k, v in base.items() if k != "benchmark"})
     gaps = [b - a for a, b in zip(stamps, stamps[1:])]
@@ -303,14 +347,15 @@ def floor_row(n_uav: int = 4, ticks: int = 200) -> dict:
             "target": "(the ceiling: no work)", "met": None}
 
 
-def floor_latency_row(n_uav: int = 16, ticks: int = 100) -> dict:
+def floor_latency_row(n_uav: int = 16, ticks: int = 100, hosts: int | None = None) -> dict:
     """The transport-floor sensor-to-status latency in real time (the burst of every agent
     answering one tick's readings at once, with a 20 Hz telemetry stream per vehicle)."""
-    name = f"transport floor (no work), realtime, {n_uav} UAVs, tiles 2x2"
+    layout = "per_vehicle" if hosts is None else f"{hosts} agent hosts"
+    name = f"transport floor (no work), realtime, {n_uav} UAVs, tiles 2x2, {layout}"
     base = {"table": "real-time sensor-to-setpoint latency", "benchmark": name, "n_uav": n_uav,
             "sim_s": ticks * PERIOD_S}
     try:
-        _, lat, _ = _run_floor(n_uav, ticks, realtime=True)
+        _, lat, _ = _run_floor(n_uav, ticks, realtime=True, hosts=hosts)
         if not lat:
             raise RuntimeError("no status matched a published tick")
     except Exception as e:  # noqa: BLE001 - reported as a failed row
@@ -326,14 +371,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--router", default="")
     ap.add_argument("--n", type=int, default=4)
     ap.add_argument("--ticks", type=int, default=200)
-    ap.add_argument("--udp-port", type=int, default=0, help="agent: the bridge's UDP port for this vehicle")
-    ap.add_argument("--vid", type=int, default=1)
+    ap.add_argument("--udp-ports", default="", help="agent: the bridge's UDP port for each of --vids")
+    ap.add_argument("--vids", default="1", help="agent: the vehicle ids this agent process hosts, e.g. 1-8")
+    ap.add_argument("--hosts", type=int, default=None, help="run: agent hosts (default: one process per agent)")
     ap.add_argument("--realtime", action="store_true", help="the real-time pattern (run: the latency row)")
     args = ap.parse_args(argv)
     if args.role == "run":
-        print((floor_latency_row if args.realtime else floor_row)(args.n, args.ticks))
+        print((floor_latency_row if args.realtime else floor_row)(args.n, args.ticks, args.hosts))
         return 0
-    return (_agent if args.role == "agent" else _bridge)(args)
+    return (_host if args.role == "agent" else _bridge)(args)
 
 
 if __name__ == "__main__":

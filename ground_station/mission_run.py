@@ -32,7 +32,7 @@ from onboard.host import host_groups
 from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.vehicle_ids import format_ids
-from sprayswarm.process import check_stop, deferred_interrupts
+from sprayswarm.process import check_stop, deferred_interrupts, proc_cpu_s
 from sprayswarm.zenoh_conf import open_session, router_config
 
 from .simulate import PlumeTracker, SimResult, TickRecord
@@ -421,6 +421,11 @@ def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
                              sprayed_total=sprayed + rate * dt)
 
 
+def _cpu_s(sup: Supervisor) -> float:
+    """CPU seconds used so far by this process (every thread) and every live child."""
+    return time.process_time() + sum(proc_cpu_s(c.proc.pid) or 0.0 for c in sup.children)
+
+
 def run_timing(marks: dict[str, float], n_ticks: int, period_s: float) -> dict[str, float]:
     """Where a run's wall time went, from its monotonic ``marks``:
 
@@ -431,7 +436,10 @@ def run_timing(marks: dict[str, float], n_ticks: int, period_s: float) -> dict[s
       plume set up, the mocks switched to lockstep);
     * ``mission``: the first tick starts (its readings go out) → the last tick ends (the
       plume advanced to the final time); ``x_real_time`` = simulated time / ``mission``;
-    * ``end``: the last tick ends → every agent process has exited (landing confirmed)."""
+    * ``end``: the last tick ends → every agent process has exited (landing confirmed);
+    * ``cpu_ms_per_tick``: the CPU of the ground station and of every child (``/proc``) over
+      the mission, per tick. On a quiet machine with C cores, ``x_real_time`` cannot exceed
+      ``C · period / cpu_ms_per_tick``; on a shared one, compare the two."""
     t = marks
     mission = t["last_tick"] - t["first_tick"]
     return {
@@ -443,6 +451,7 @@ def run_timing(marks: dict[str, float], n_ticks: int, period_s: float) -> dict[s
         "mission": mission,
         "x_real_time": n_ticks * period_s / mission if mission > 0 else math.nan,
         "end": t["end"] - t["last_tick"],
+        "cpu_ms_per_tick": (t["cpu_last_tick"] - t["cpu_first_tick"]) * 1e3 / max(n_ticks, 1),
         "total": t["end"] - t["call"],
     }
 
@@ -451,7 +460,8 @@ def timing_line(timing: dict[str, float]) -> str:
     """The one line ``run`` prints about its time (the benchmark reports the same numbers)."""
     return (f"start-up {timing['startup']:.1f} s (spawn {timing['spawn']:.1f}, connect {timing['connect']:.1f}, "
             f"take-off {timing['takeoff']:.1f}, clock {timing['clock']:.1f}); mission {timing['mission']:.1f} s "
-            f"({timing['x_real_time']:.1f}x real time); end {timing['end']:.1f} s")
+            f"({timing['x_real_time']:.1f}x real time, CPU {timing['cpu_ms_per_tick']:.1f} ms a tick over all "
+            f"processes); end {timing['end']:.1f} s")
 
 
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock,
@@ -479,6 +489,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     seq = 0
     wall0 = marks["first_tick"] = time.monotonic()
     wall_per_s = 1.0 / m.run.speedup  # wall seconds per mission second (run.speedup, real time)
+    marks["cpu_first_tick"] = _cpu_s(sup)
     debug = log.isEnabledFor(logging.DEBUG)
     for k in range(n_ticks):
         t = k * dt
@@ -548,4 +559,5 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             log.debug("tick %d phases ms (read+publish, wait truths, plume, record): %s",
                       k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])))
     marks["last_tick"] = time.monotonic()
+    marks["cpu_last_tick"] = _cpu_s(sup)
     return tracker.result(ticks, pos, sprayed)

@@ -104,7 +104,8 @@ def _run_one(h: HostedAgent, bus, prefix: str) -> None:
         if h.code == EXIT_INTERRUPTED:
             h.error = f"agent {h.vid}: interrupted, stopped"
         else:
-            h.error = f"error: {prefix}{e}"
+            text = str(e)
+            h.error = f"error: {text}" if text.startswith(f"vehicle {h.vid}") else f"error: {prefix}{text}"
             if h.code == 1:
                 log.error("agent %d failed", h.vid, exc_info=True)
         print(h.error, file=sys.stderr, flush=True)

@@ -37,6 +37,9 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, ser_json_inf_nan="constants")
 
 
+MAX_VEHICLE_ID = 50000
+"""Vehicle ids are 1..50000 (the wire allows 1..65535); a mock's default UDP port is 14540 + id."""
+
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -186,11 +189,14 @@ class VehicleModel(_Model):
 
 
 class Vehicle(_Model):
-    id: int = Field(ge=1, le=250, description="Vehicle id (1-based, unique), also the default MAVLink system id.")
+    id: int = Field(ge=1, le=MAX_VEHICLE_ID, description="Vehicle id (1-based, unique). Up to 250 it is also the "
+                    "default MAVLink system id; above, the default is (id - 1) mod 250 + 1.")
     start_east_m: NonNegFloat = Field(description="p_i(0): start position, east metres.")
     start_north_m: NonNegFloat = Field(description="p_i(0): start position, north metres.")
     flavour: Literal["px4", "ardupilot"] = Field("px4", description="Autopilot flavour.")
-    system_id: int | None = Field(None, ge=1, le=254, description="MAVLink system id (default: id).")
+    system_id: int | None = Field(None, ge=1, le=254, description="MAVLink system id (default: id, see id). "
+                                  "Unique among vehicles that are not mock: real autopilots may share a radio "
+                                  "network, while each mock has a link of its own.")
     component_id: int = Field(1, ge=1, le=255, description="Autopilot MAVLink component id.")
     connection: str = Field(
         "mock", description="'mock' (sim_bridge) or a MAVLink URL: udpin:/udpout:/tcp:HOST:PORT, /dev/ttyUSB0:57600."
@@ -202,7 +208,9 @@ class Vehicle(_Model):
 
     @property
     def sysid(self) -> int:
-        return self.system_id if self.system_id is not None else self.id
+        if self.system_id is not None:
+            return self.system_id
+        return self.id if self.id <= 250 else (self.id - 1) % 250 + 1
 
     @property
     def port(self) -> int:
@@ -261,9 +269,9 @@ class Mission(_Model):
         ids = [x.id for x in v]
         if len(set(ids)) != len(ids):
             raise ValueError(f"vehicle ids must be unique, got {ids}")
-        sysids = [x.sysid for x in v]
+        sysids = [x.sysid for x in v if x.connection != "mock"]
         if len(set(sysids)) != len(sysids):
-            raise ValueError(f"MAVLink system ids must be unique, got {sysids}")
+            raise ValueError(f"MAVLink system ids of real vehicles must be unique, got {sysids}")
         return v
 
     @model_validator(mode="after")

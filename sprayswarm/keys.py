@@ -64,8 +64,8 @@ __all__ = [
 ]
 
 ROOT = "sprayswarm"
-MAX_VEHICLE_ID = 255
-"""Vehicle ids are MAVLink system ids, 1..255."""
+MAX_VEHICLE_ID = 65535
+"""Vehicle ids are 1..65535 (up to 250 also the default MAVLink system id)."""
 
 UAV_KINDS: dict[str, str] = {
     "state": "uav_state",

@@ -14,9 +14,21 @@ import signal
 import sys
 import threading
 from contextlib import contextmanager
+from pathlib import Path
 
 __all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP",
-           "process_age_s"]
+           "process_age_s", "proc_cpu_s"]
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``), or None where
+    that cannot be read (another OS, a process that has gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        fields = stat[stat.rindex(")") + 2:].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def process_age_s() -> float | None:

@@ -109,7 +109,7 @@ class IdentityFiles:
 
 def vehicle_identity(vehicle_id: int) -> str:
     """``uav-<vehicle_id>``: the CN of vehicle ``vehicle_id``'s certificate."""
-    keys.uav_state("m", vehicle_id)  # validates 1..255 with a one-line ValueError
+    keys.uav_state("m", vehicle_id)  # validates 1..65535 with a one-line ValueError
     return f"uav-{vehicle_id}"
 
 

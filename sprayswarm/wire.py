@@ -71,7 +71,7 @@ HEADER_LEN = 3
 MAX_MESSAGE_BYTES = 64 * 1024
 """Largest accepted payload, envelope included (bytes)."""
 
-MAX_VEHICLE_ID = 255
+MAX_VEHICLE_ID = 65535
 MAX_SENSOR_ID = 2**32 - 1
 MAX_COUNTER = 2**63 - 1
 MAX_LABEL_CHARS = 64

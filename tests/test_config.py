@@ -112,3 +112,16 @@ def test_cli_bad_config_exits_2_with_one_line(tmp_path, content, expect):
     assert len(lines) == 1, r.stderr
     assert "Traceback" not in r.stderr
     assert str(p) in lines[0] and expect in lines[0]
+
+
+def test_a_swarm_beyond_250_vehicles_takes_repeated_system_ids_only_for_mocks():
+    """Mock vehicles each own a link, so ids above 250 may reuse MAVLink system ids; real
+    autopilots may share a radio network, so theirs stay unique."""
+    m = load_mission(REPO / "config/examples/uavs_256.toml")
+    assert len(m.vehicles) == 256 and m.vehicle(251).sysid == 1 and m.vehicle(256).port == 14540 + 256
+    vehicles = [v.model_copy(update={"connection": "udpin:0.0.0.0:14550"}) if v.id in (1, 251) else v
+                for v in m.vehicles]
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="system ids of real vehicles must be unique"):
+        type(m).model_validate({**m.model_dump(), "vehicles": [v.model_dump() for v in vehicles]})

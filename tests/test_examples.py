@@ -83,3 +83,17 @@ def test_wind_carries_the_plume_downwind():
     # moved with the wind (the source releases over time, so less than wind·T)
     assert shift @ wind > 0 and np.linalg.norm(shift) < np.linalg.norm(wind) * 6.0
     assert rw.summary()["mass_balance_error"] < 1e-10
+
+
+def test_256_uavs_over_4_m_conserve_mass_and_only_uavs_near_a_source_spray():
+    """The swarm-scale example: 256 UAVs with a 0.6 m communication range. The ledger holds,
+    UAVs near the two sources spray, and the far corner's UAVs, out of sensing and
+    communication range of both, spray nothing."""
+    m = load_mission(EX / "uavs_256.toml", ["run.duration_s=2.0"])
+    res = simulate(m)
+    assert res.summary()["mass_balance_error"] < 1e-10
+    start = np.array([[v.start_east_m, v.start_north_m] for v in m.vehicles])
+    src = np.array([[s.east_m, s.north_m] for s in m.plume.sources])
+    near = np.linalg.norm(start[:, None] - src[None], axis=-1).min(axis=1)
+    assert res.spray_total[near < 0.3].min() > 0
+    assert res.spray_total[near > 2.0].max() == 0

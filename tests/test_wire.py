@@ -256,7 +256,7 @@ def test_size_limit_boundary() -> None:
         (raw("SensorReading", 7, 1.0, 2.0, 3.0), MalformedMessage, "expected 7 fields"),
         (raw("SensorReading", 7, 1.0, 2.0, 3.0, 4.0, 5, 6, 7), MalformedMessage, "expected 7 fields"),
         (raw("UavState", 0, 1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0), MalformedMessage, "UavState.vehicle_id"),
-        (raw("UavState", 256, 1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0), MalformedMessage, "1..255"),
+        (raw("UavState", 65536, 1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0), MalformedMessage, "1..65535"),
         (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, 1, 0.0), MalformedMessage, "UavCell.in_area"),
         (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, -1.0), MalformedMessage, "UavCell.sprayed_total"),
         (raw("UavCell", 1, 1, 1.0, 1.0, 1.0, 1.0, 1.0, True, 0.0, [0], [0.0, 0.5]), MalformedMessage,
@@ -309,7 +309,7 @@ def test_construction_validates() -> None:
     with pytest.raises(MalformedMessage, match="SensorReading.value"):
         SensorReading(1, 0.0, 0.0, math.nan, 0.0, 0, 0)
     with pytest.raises(MalformedMessage, match="UavState.vehicle_id"):
-        UavState(256, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        UavState(65536, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     with pytest.raises(MalformedMessage, match="UavState.tick"):
         UavState(1, True, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # type: ignore[arg-type]
     with pytest.raises(MalformedMessage, match="VehicleTruth.tank_left"):
@@ -412,7 +412,7 @@ def test_key_builders_reject_bad_mission(bad: object) -> None:
         keys.uav_state(bad, 1)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("bad", [0, 256, -1, True, "3", 1.0])
+@pytest.mark.parametrize("bad", [0, 65536, -1, True, "3", 1.0])
 def test_key_builders_reject_bad_vehicle_id(bad: object) -> None:
     with pytest.raises(ValueError, match="vehicle_id"):
         keys.uav_cell("m", bad)  # type: ignore[arg-type]
@@ -472,7 +472,7 @@ def test_parse_roundtrip(mission: str, vehicle_id: int, sensor_id: int) -> None:
         "sprayswarm/m/uav/3",
         "sprayswarm/m/uav/3/position",
         "sprayswarm/m/uav/0/state",
-        "sprayswarm/m/uav/256/state",
+        "sprayswarm/m/uav/65536/state",
         "sprayswarm/m/uav/03/state",
         "sprayswarm/m/uav/*/state",
         "sprayswarm/m/sensor/x",
