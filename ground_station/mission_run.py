@@ -43,6 +43,10 @@ log = logging.getLogger(__name__)
 __all__ = ["RunOptions", "run_mission", "RunFailed", "with_free_ports"]
 
 
+MOCKS_PER_BRIDGE = 64
+"""Mock autopilots per ``sim_bridge`` process (up to 64 vehicles: one bridge, as before)."""
+
+
 class RunFailed(RuntimeError):
     """The distributed run could not complete (a child failed, a timeout). One line."""
 
@@ -327,11 +331,15 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
 
             # children: the mock autopilots, then the agents (alone or in hosts)
             local_mocks = [v for v in mock_ids if v not in opts.external]
-            if local_mocks:
-                sup.start("sim_bridge", ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
-                                         "--clock", m.run.clock, "--zenoh", endpoint,
-                                         "--tlog-dir", str(out / "tlogs" / "mock"), *sec,
-                                         "--vehicles", format_ids(local_mocks)])
+            # one bridge per MOCKS_PER_BRIDGE mock vehicles: a large swarm's autopilots spread
+            # over processes (cores), as they would over vehicles
+            n_bridges = -(-len(local_mocks) // MOCKS_PER_BRIDGE)
+            for i in range(n_bridges):
+                part = local_mocks[i * len(local_mocks) // n_bridges:(i + 1) * len(local_mocks) // n_bridges]
+                sup.start("sim_bridge" if n_bridges == 1 else f"sim_bridge{i + 1}",
+                          ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
+                           "--clock", m.run.clock, "--zenoh", endpoint,
+                           "--tlog-dir", str(out / "tlogs" / "mock"), *sec, "--vehicles", format_ids(part)])
             agents = start_agents(sup, m, endpoint, out / "tlogs", [*sec, *opts.extra_agent_args], opts.external)
             marks["spawned"] = time.monotonic()
             # the plume (solver set-up, sensor mesh) is made while the vehicles start up
@@ -421,12 +429,12 @@ def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
                              sprayed_total=sprayed + rate * dt)
 
 
-def _cpu_s(sup: Supervisor) -> float:
-    """CPU seconds used so far by this process (every thread) and every live child."""
-    return time.process_time() + sum(proc_cpu_s(c.proc.pid) or 0.0 for c in sup.children)
+def _cpu_s(sup: Supervisor) -> dict[str, float]:
+    """CPU seconds used so far by this process (every thread) and by every live child."""
+    return {"ground_station": time.process_time(), **{c.name: proc_cpu_s(c.proc.pid) or 0.0 for c in sup.children}}
 
 
-def run_timing(marks: dict[str, float], n_ticks: int, period_s: float) -> dict[str, float]:
+def run_timing(marks: dict, n_ticks: int, period_s: float) -> dict:
     """Where a run's wall time went, from its monotonic ``marks``:
 
     * ``startup``: ``run_mission`` called → the first tick starts. Of it, ``spawn`` (until
@@ -442,6 +450,7 @@ def run_timing(marks: dict[str, float], n_ticks: int, period_s: float) -> dict[s
       ``C · period / cpu_ms_per_tick``; on a shared one, compare the two."""
     t = marks
     mission = t["last_tick"] - t["first_tick"]
+    cpu = {k: (t["cpu_last_tick"][k] - v) * 1e3 / max(n_ticks, 1) for k, v in t["cpu_first_tick"].items()}
     return {
         "startup": t["first_tick"] - t["call"],
         "spawn": t["spawned"] - t["call"],
@@ -451,7 +460,8 @@ def run_timing(marks: dict[str, float], n_ticks: int, period_s: float) -> dict[s
         "mission": mission,
         "x_real_time": n_ticks * period_s / mission if mission > 0 else math.nan,
         "end": t["end"] - t["last_tick"],
-        "cpu_ms_per_tick": (t["cpu_last_tick"] - t["cpu_first_tick"]) * 1e3 / max(n_ticks, 1),
+        "cpu_ms_per_tick": sum(cpu.values()),
+        "cpu_ms_per_tick_of": cpu,
         "total": t["end"] - t["call"],
     }
 
@@ -465,7 +475,7 @@ def timing_line(timing: dict[str, float]) -> str:
 
 
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock,
-                traffic: TrafficLog, marks: dict[str, float], tracker: PlumeTracker) -> SimResult:
+                traffic: TrafficLog, marks: dict, tracker: PlumeTracker) -> SimResult:
     dt = m.control.period_s
     n_ticks = layout.tick_count(m)
     mesh = tracker.mesh

@@ -18,6 +18,7 @@ neighbours it hears is :class:`onboard.neighbours.NeighbourLinks`' business.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -57,6 +58,10 @@ class AgentOptions:
     tls: object | None = None
     arm_confirmed: bool = False
     """Real autopilots arm only with the operator's explicit confirmation (--arm)."""
+    startup_gate: object = None
+    """A context manager held from connecting to the autopilot until airborne (an agent host
+    brings its agents up a few at a time, so a burst of start-ups cannot starve the
+    autopilots' command acknowledgements); None: no gate."""
 
 
 def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None, scope=None) -> Mission:
@@ -286,6 +291,9 @@ class Agent:
         ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
                                               tlog_path=self.opts.tlog_path)
         self.autopilot = ap
+        gate = self.opts.startup_gate or contextlib.nullcontext()
+        gate.__enter__()
+        gated = True
         marks = [("start", time.monotonic())]  # the start-up, phase by phase (logged once airborne)
         try:
             ap.connect(self.m.run.autopilot_timeout_s)
@@ -320,11 +328,15 @@ class Agent:
             marks.append(("mode, arm, take-off", time.monotonic()))
             log.info("start-up of vehicle %d: %s", self.vid, ", ".join(
                 f"{name} {b - a:.2f} s" for (_, a), (name, b) in zip(marks, marks[1:])))
+            gated = False
+            gate.__exit__(None, None, None)
             pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
             event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
             with deferred_interrupts():
                 return self._mission_loop(scope, ap, pub_status, pub_ready, event)
         finally:
+            if gated:
+                gate.__exit__(None, None, None)
             self.stop_evt.set()
             self._sub_queue.put(None)
             if self._sub_thread is not None:

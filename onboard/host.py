@@ -39,6 +39,8 @@ __all__ = ["parse_ids", "format_ids", "host_groups", "usable_cores", "HostedAgen
 EXIT_USAGE = 2
 EXIT_LINK = 3
 EXIT_INTERRUPTED = 130
+STARTUP_SLOTS = 16
+"""Agents of one host between connecting to their autopilot and being airborne at once."""
 
 
 def usable_cores() -> int:
@@ -181,11 +183,13 @@ def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlin
     from onboard.autopilot.tlog_tap import tap_supported
 
     out = []
+    gate = threading.BoundedSemaphore(STARTUP_SLOTS) if len(vids) > STARTUP_SLOTS else None
     for vid in vids:
         v = mission.vehicle(vid)
         path = tlog
         if tlog_dir is not None and (v.backend == "pymavlink" or tap_supported(default_url(v))):
             path = str(Path(tlog_dir) / f"uav{vid}.tlog")
-        opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=path, arm_confirmed=arm, tls=tls_of(vid))
+        opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=path, arm_confirmed=arm, tls=tls_of(vid),
+                            startup_gate=gate)
         out.append(HostedAgent(vid, Agent(mission, vid, opts)))
     return out
