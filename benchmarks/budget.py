@@ -72,7 +72,7 @@ def budget_row(n_uav: int, target_x: float | None, floor: dict, work: tuple[floa
     """The budget of ``n_uav`` UAVs at ``target_x`` from a :func:`benchmarks.floor.floor_row`
     result and the :func:`work_ms` of the mission the distributed rows run (or the exception
     that measurement raised)."""
-    name = f"CPU budget, {n_uav} UAVs"
+    name = f"CPU budget, {n_uav} UAVs" + (", agent hosts" if "agent hosts" in floor.get("benchmark", "") else "")
     base = {"table": TABLE, "benchmark": name, "n_uav": n_uav}
     transport = floor.get("cpu_ms_per_tick")
     if transport is None or floor.get("status"):

@@ -270,8 +270,11 @@ def rows(quick: bool = False) -> list[dict]:
         return [floor4, budget(4, floor4, w4), lockstep_row(LockstepCase(4, 1.0)), floor_latency_row(4, 10),
                 latency_row(4, 1.0)]
     works = {n: work(n, 5.0) for n in (4, 16, 64)}
-    floors = {n: floor_row(n, ticks) for n, ticks in ((4, 300), (16, 100), (64, 40))}
-    out = [*floors.values(), *(budget(n, f, works[n]) for n, f in floors.items()),
+    sizes = ((4, 300), (16, 100), (64, 40))
+    floors = {n: floor_row(n, ticks) for n, ticks in sizes}
+    hosted = {n: floor_row(n, ticks, hosts=usable_cores()) for n, ticks in sizes}  # the layout of "auto"
+    out = [*floors.values(), *hosted.values(), *(budget(n, f, works[n]) for n, f in floors.items()),
+           *(budget(n, f, works[n]) for n, f in hosted.items()),
            end_to_end_row("sim"), end_to_end_row("run"),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE, repeats=3)),
@@ -283,7 +286,8 @@ def rows(quick: bool = False) -> list[dict]:
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED)),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=PER_VEHICLE)),
            namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles"]), "64 UAVs, tiles")]
-    out += [floor_latency_row(16, 100), latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
+    out += [floor_latency_row(16, 100), floor_latency_row(16, 100, hosts=usable_cores()),
+            latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE),
             latency_row(16, 10.0, transport="tiles")]
     return out
