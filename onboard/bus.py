@@ -26,7 +26,7 @@ import threading
 from typing import Any, Callable
 
 from sprayswarm import wire
-from sprayswarm.zenoh_conf import SessionScope
+from sprayswarm.zenoh_conf import Owner, SessionScope
 
 log = logging.getLogger(__name__)
 
@@ -97,65 +97,34 @@ class SharedSession:
             return len(self._fanouts)
 
 
-class AgentBus:
+class AgentBus(Owner):
     """One agent's declarations on a :class:`SharedSession` (the same calls as a
     :class:`SessionScope`, but handlers get decoded messages)."""
 
     def __init__(self, shared: SharedSession):
+        super().__init__()
         self.shared = shared
-        self._lock = threading.Lock()
-        self._owned: list[tuple[str, Any]] = []
-        self._closed = False
 
     @property
     def drops(self) -> wire.DropCounter:
         return self.shared.drops
 
-    def _own(self, kind: str, entity: Any) -> Any:
-        with self._lock:
-            if self._closed:
-                raise RuntimeError("agent bus is closed")
-            self._owned.append((kind, entity))
-        return entity
-
     def subscriber(self, key: str, cls: type, handler: Callable[[Any], None]):
         """``handler(msg)`` for every ``cls`` message on ``key``; returns a handle for
         :meth:`release`."""
-        return self._own("sub", self.shared._subscribe(key, cls, handler))
+        handle = self.shared._subscribe(key, cls, handler)
+        return self.own(handle, lambda: self.shared._unsubscribe(*handle))
 
     def publisher(self, key: str, *, lossless: bool = False):
-        return self._own("pub", self.shared.scope.publisher(key, remote_only=not self.shared.shared,
-                                                             lossless=lossless))
+        scope = self.shared.scope
+        pub = scope.publisher(key, remote_only=not self.shared.shared, lossless=lossless)
+        return self.own(pub, lambda: scope.release(pub))
 
     def liveliness_token(self, key: str):
-        return self._own("token", self.shared.scope.liveliness_token(key))
-
-    def get(self, key: str, timeout_s: float):
-        return self.shared.scope.session.get(key, timeout=timeout_s)
-
-    def release(self, handle: Any) -> None:
-        with self._lock:
-            item = next((it for it in self._owned if it[1] is handle), None)
-            if item is None:
-                return
-            self._owned.remove(item)
-        self._drop(*item)
-
-    def _drop(self, kind: str, entity: Any) -> None:
-        if kind == "sub":
-            self.shared._unsubscribe(*entity)
-        else:
-            self.shared.scope.release(entity)
+        scope = self.shared.scope
+        token = scope.liveliness_token(key)
+        return self.own(token, lambda: scope.release(token))
 
     def close(self) -> None:
         """Release everything this agent declared, newest first; idempotent."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            owned, self._owned = self._owned[::-1], []
-        for kind, entity in owned:
-            try:
-                self._drop(kind, entity)
-            except Exception as err:  # noqa: BLE001 - the session may be closing too
-                log.debug("release of %s failed: %s", kind, err)
+        self.undeclare_all()

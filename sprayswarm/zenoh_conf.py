@@ -33,6 +33,7 @@ __all__ = [
     "router_config",
     "client_config",
     "peer_config",
+    "Owner",
     "SessionScope",
     "open_session",
     "free_tcp_port",
@@ -298,7 +299,50 @@ the sample is dropped silently, and a lockstep run stalls on it. BLOCK waits for
 link is closed after ``wait_before_close``, 5 s, if the peer never reads)."""
 
 
-class SessionScope:
+class Owner:
+    """Entities declared through something, undeclared by it: one at a time
+    (:meth:`release`) or all at once, newest first (:meth:`undeclare_all`); thread-safe."""
+
+    def __init__(self) -> None:
+        self._owned: list[tuple[Any, Callable[[], Any]]] = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def own(self, entity: Any, undeclare: Callable[[], Any] | None = None) -> Any:
+        """Register ``entity`` (undone by ``undeclare``, default ``entity.undeclare``); returns it."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError(f"{type(self).__name__} is closed")
+            self._owned.append((entity, undeclare or entity.undeclare))
+        return entity
+
+    def release(self, entity: Any) -> None:
+        """Undeclare one owned entity now."""
+        with self._lock:
+            item = next((it for it in self._owned if it[0] is entity), None)
+            self._owned = [it for it in self._owned if it[0] is not entity]
+        (item[1] if item is not None else entity.undeclare)()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def undeclare_all(self) -> bool:
+        """Undeclare every owned entity, newest first; False if that was done already."""
+        with self._lock:
+            if self._closed:
+                return False
+            self._closed = True
+            owned, self._owned = self._owned[::-1], []
+        for entity, undeclare in owned:
+            try:
+                undeclare()
+            except Exception as err:  # already undeclared, or session gone
+                log.debug("undeclare %r failed: %s", entity, err)
+        return True
+
+
+class SessionScope(Owner):
     """A ``zenoh.Session`` plus the entities declared through it.
 
     :meth:`close` undeclares owned entities in reverse order, then closes the
@@ -306,18 +350,8 @@ class SessionScope:
     """
 
     def __init__(self, session: zenoh.Session) -> None:
+        super().__init__()
         self.session = session
-        self._owned: list[Any] = []
-        self._lock = threading.Lock()
-        self._closed = False
-
-    def own(self, entity: Any) -> Any:
-        """Register anything with ``undeclare()`` to be undeclared at close; returns it."""
-        with self._lock:
-            if self._closed:
-                raise RuntimeError("session scope is closed")
-            self._owned.append(entity)
-        return entity
 
     def subscriber(self, key: str, handler: Callable[[zenoh.Sample], Any], **kw: Any) -> zenoh.Subscriber:
         """A subscriber whose callback runs directly on Zenoh's receive task.
@@ -350,28 +384,9 @@ class SessionScope:
     ) -> zenoh.Subscriber:
         return self.own(self.session.liveliness().declare_subscriber(key, handler, history=history))
 
-    def release(self, entity: Any) -> None:
-        """Undeclare one owned entity now."""
-        with self._lock:
-            self._owned = [e for e in self._owned if e is not entity]
-        entity.undeclare()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def close(self) -> None:
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            owned, self._owned = self._owned[::-1], []
-        for entity in owned:
-            try:
-                entity.undeclare()
-            except Exception as err:  # already undeclared, or session gone
-                log.debug("undeclare %r failed: %s", entity, err)
-        self.session.close()
+        if self.undeclare_all():
+            self.session.close()
 
     def __enter__(self) -> "SessionScope":
         return self
