@@ -340,7 +340,10 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                           ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
                            "--clock", m.run.clock, "--zenoh", endpoint,
                            "--tlog-dir", str(out / "tlogs" / "mock"), *sec, "--vehicles", format_ids(part)])
-            agents = start_agents(sup, m, endpoint, out / "tlogs", [*sec, *opts.extra_agent_args], opts.external)
+            # an airborne agent waits for the start as long as this run waits for every vehicle
+            wait = ["--start-timeout", f"{max(300.0, 2 * opts.start_timeout_s):g}"]
+            agents = start_agents(sup, m, endpoint, out / "tlogs", [*sec, *wait, *opts.extra_agent_args],
+                                  opts.external)
             marks["spawned"] = time.monotonic()
             # the plume (solver set-up, sensor mesh) is made while the vehicles start up
             tracker = PlumeTracker(m, np.random.default_rng(m.run.seed))

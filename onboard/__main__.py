@@ -40,6 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) here (one vehicle only)")
     p.add_argument("--tlog-dir", help="write uav<id>.tlog here for every vehicle")
     p.add_argument("--arm", action="store_true", help="confirm arming a real autopilot (required for real vehicles)")
+    p.add_argument("--start-timeout", type=float, default=300.0, metavar="S",
+                   help="longest wait, once airborne, for the ground station to start the mission (default 300 s)")
     p.add_argument("--security", help="mission security bundle (python -m ground_station keys): mTLS + signing")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -109,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("start-up of the process: interpreter and imports %s s, mission config %.2f s",
                  "?" if up_s is None else f"{up_s:.2f}", time.monotonic() - t0)
         agents = build_agents(mission, vids, router, mavlink=a.mavlink, tlog=a.tlog, tlog_dir=a.tlog_dir,
-                              arm=a.arm, tls_of=tls_of)
+                              arm=a.arm, tls_of=tls_of, start_timeout_s=a.start_timeout)
         return run_host(mission, agents, router, tls_of, session=scope)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

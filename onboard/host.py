@@ -175,7 +175,8 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
 
 def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlink: str | None = None,
                  tlog: str | None = None, tlog_dir: str | None = None, arm: bool = False,
-                 tls_of: Callable[[int], object] = lambda vid: None) -> list[HostedAgent]:
+                 tls_of: Callable[[int], object] = lambda vid: None,
+                 start_timeout_s: float = 300.0) -> list[HostedAgent]:
     """One :class:`HostedAgent` per vehicle id. ``tlog_dir`` gets ``uav<id>.tlog`` for each
     vehicle whose link can write one (the MAVSDK backend only through a tap)."""
     from onboard.agent import Agent, AgentOptions
@@ -190,6 +191,6 @@ def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlin
         if tlog_dir is not None and (v.backend == "pymavlink" or tap_supported(default_url(v))):
             path = str(Path(tlog_dir) / f"uav{vid}.tlog")
         opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=path, arm_confirmed=arm, tls=tls_of(vid),
-                            startup_gate=gate)
+                            startup_gate=gate, start_timeout_s=start_timeout_s)
         out.append(HostedAgent(vid, Agent(mission, vid, opts)))
     return out
