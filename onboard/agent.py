@@ -115,6 +115,7 @@ class Agent:
         self.abort_reason: str | None = None
         self.autopilot = autopilot
         self.channel_of = layout.sensor_channels(mission)  # sensor → the key its reading comes on
+        self._n_channels = int(self.channel_of.max()) + 1 if len(self.channel_of) else 0
         per_sensor = mission.sensors.transport == "per_sensor"
         self._on_channel = self._on_sensor if per_sensor else self._on_batch
         self._channel_cls = wire.SensorReading if per_sensor else wire.SensorBatch
@@ -180,7 +181,7 @@ class Agent:
         if self._sub_center is not None and np.hypot(*(xy - self._sub_center)) < margin / 3.0:
             return
         d = np.hypot(*(self.sensor_xy - xy).T)
-        want = set(np.unique(self.channel_of[d <= self.params.r_s + margin]).tolist())
+        want = self._channels_within(d, self.params.r_s + margin)
         self._sub_center = xy.copy()
         if self._sub_thread is None:  # first call: synchronous, before the mission starts
             self._apply_subscriptions(scope, want)
@@ -189,6 +190,13 @@ class Agent:
             self._sub_thread.start()
         else:
             self._sub_queue.put(want)
+
+    def _channels_within(self, d: np.ndarray, radius_m: float) -> set[int]:
+        """The channels of the sensors at distance ``d`` <= ``radius_m`` (marked, not sorted:
+        this runs every tick)."""
+        mark = np.zeros(self._n_channels, bool)
+        mark[self.channel_of[d <= radius_m]] = True
+        return set(np.flatnonzero(mark).tolist())
 
     def _apply_subscriptions(self, scope, want: set[int]) -> None:
         with self._declare_lock:  # the worker and the tick's own top-up never declare twice
@@ -211,7 +219,7 @@ class Agent:
         declared at least two ticks before its reading is needed."""
         speed = min(self.m.vehicle_model.max_speed_mps, self.params.max_speed_mps)
         d = np.hypot(*(self.sensor_xy - xy).T)
-        need = set(np.unique(self.channel_of[d <= self.params.r_s + 3.0 * speed * self.period]).tolist())
+        need = self._channels_within(d, self.params.r_s + 3.0 * speed * self.period)
         self._must_have = need
         if need - self.subscribed():
             with self._declare_lock:

@@ -39,6 +39,8 @@ __all__ = ["parse_ids", "format_ids", "host_groups", "usable_cores", "HostedAgen
 EXIT_USAGE = 2
 EXIT_LINK = 3
 EXIT_INTERRUPTED = 130
+SWITCH_INTERVAL_S = 0.0005
+"""The interpreter's thread switch interval in a host of several agents (default 0.005 s)."""
 STARTUP_SLOTS = 16
 """Agents of one host between connecting to their autopilot and being airborne at once."""
 
@@ -99,8 +101,21 @@ def _exit_code(e: BaseException) -> int:
 
 
 def _run_one(h: HostedAgent, bus, prefix: str) -> None:
+    from sprayswarm.process import PROFILE_ENV
+
+    prof_dir = os.environ.get(PROFILE_ENV) if threading.current_thread() is not threading.main_thread() else None
     try:
-        h.code = h.agent.run(bus)
+        if prof_dir:  # a hosted agent's own thread, profiled on its own (cProfile sees one thread)
+            import cProfile
+
+            prof = cProfile.Profile()
+            try:
+                h.code = prof.runcall(h.agent.run, bus)
+            finally:
+                os.makedirs(prof_dir, exist_ok=True)
+                prof.dump_stats(os.path.join(prof_dir, f"agent{h.vid}-{os.getpid()}.prof"))
+        else:
+            h.code = h.agent.run(bus)
     except BaseException as e:  # noqa: BLE001 - every ending of an agent is reported
         h.code = _exit_code(e)
         if h.code == EXIT_INTERRUPTED:
@@ -148,6 +163,9 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
             h = agents[0]
             _run_one(h, buses[h.vid], prefix)
             return h.code
+        # a thread that blocked on I/O (a datagram, a put) takes the GIL back within 0.5 ms, not
+        # the 5 ms default: with many agents one is nearly always running Python
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         threads = [threading.Thread(target=_run_one, args=(h, buses[h.vid], prefix.format(vid=h.vid)),
                                     name=f"agent{h.vid}", daemon=True) for h in agents]
         interrupted = False
