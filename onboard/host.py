@@ -39,8 +39,6 @@ __all__ = ["parse_ids", "format_ids", "host_groups", "usable_cores", "HostedAgen
 EXIT_USAGE = 2
 EXIT_LINK = 3
 EXIT_INTERRUPTED = 130
-SWITCH_INTERVAL_S = 0.0005
-"""The interpreter's thread switch interval in a host of several agents (default 0.005 s)."""
 STARTUP_SLOTS = 16
 """Agents of one host between connecting to their autopilot and being airborne at once."""
 
@@ -163,9 +161,6 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
             h = agents[0]
             _run_one(h, buses[h.vid], prefix)
             return h.code
-        # a thread that blocked on I/O (a datagram, a put) takes the GIL back within 0.5 ms, not
-        # the 5 ms default: with many agents one is nearly always running Python
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
         threads = [threading.Thread(target=_run_one, args=(h, buses[h.vid], prefix.format(vid=h.vid)),
                                     name=f"agent{h.vid}", daemon=True) for h in agents]
         interrupted = False
