@@ -309,11 +309,13 @@ class Owner:
         self._closed = False
 
     def own(self, entity: Any, undeclare: Callable[[], Any] | None = None) -> Any:
-        """Register ``entity`` (undone by ``undeclare``, default ``entity.undeclare``); returns it."""
+        """Register ``entity`` (undone by ``undeclare``; by default its ``undeclare()``, or its
+        ``close()`` for an object that has no ``undeclare``, e.g. a dashboard); returns it."""
+        undo = undeclare or getattr(entity, "undeclare", None) or entity.close
         with self._lock:
             if self._closed:
                 raise RuntimeError(f"{type(self).__name__} is closed")
-            self._owned.append((entity, undeclare or entity.undeclare))
+            self._owned.append((entity, undo))
         return entity
 
     def release(self, entity: Any) -> None:
@@ -321,7 +323,7 @@ class Owner:
         with self._lock:
             item = next((it for it in self._owned if it[0] is entity), None)
             self._owned = [it for it in self._owned if it[0] is not entity]
-        (item[1] if item is not None else entity.undeclare)()
+        (item[1] if item is not None else getattr(entity, "undeclare", None) or entity.close)()
 
     @property
     def closed(self) -> bool:
