@@ -28,8 +28,8 @@ mavproxy-test: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[mavproxy]'
 	$(BIN)/python -m pytest tests/test_mock_tools.py -k mavproxy -rs
 
-# Real ArduCopter and PX4 (SIH) SITL, built from source into ~/.cache/sprayswarm/sitl by
-# tools/sitl/build_*.sh, flown by the stack. The whole session runs in a network namespace with
+# Real ArduCopter and PX4 (SIH) SITL, built from source into ~/.cache/sprayswarm/sitl
+# (tools/sitl/README.md), flown by the stack. The whole session runs in a network namespace with
 # only loopback (SITL listens on every address). A test whose binary is missing is skipped.
 sitl-test: $(STAMP)
 	SPRAYSWARM_SITL=1 tools/sitl/isolated $(BIN)/python -m pytest -p no:cacheprovider -n $(SITL_JOBS) tests/sitl -rs

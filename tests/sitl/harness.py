@@ -2,9 +2,9 @@
 
 Both SITLs listen on every address, so ``make sitl-test`` runs the whole session in a network
 namespace that has only loopback (``tools/sitl/isolated``); :func:`require_isolated` skips a
-test that finds itself outside one. Binaries come from the cache the build scripts fill
-(``$SPRAYSWARM_SITL_CACHE``, default ``~/.cache/sprayswarm/sitl``); a missing one skips the test
-with the command that builds it.
+test that finds itself outside one. Binaries come from the cache (``$SPRAYSWARM_SITL_CACHE``,
+default ``~/.cache/sprayswarm/sitl``, layout in ``tools/sitl/README.md``); a missing one skips
+the test with the file it looked for.
 """
 
 from __future__ import annotations
@@ -34,9 +34,9 @@ def require_isolated() -> None:
                     f"network namespace); interfaces here: {', '.join(nets)}")
 
 
-def require_binary(path: Path, build: str) -> Path:
+def require_binary(path: Path, what: str) -> Path:
     if not path.exists():
-        pytest.skip(f"{path} not found: build it with `{build}` (see tools/sitl/README.md)")
+        pytest.skip(f"{path} not found: build {what} from its source and install it there (tools/sitl/README.md)")
     return path
 
 
@@ -91,7 +91,7 @@ def write_params(path: Path, params: dict[str, float]) -> Path:
 def start_arducopter(workdir: Path, instance: int, sysid: int, home: tuple[float, float, float, float],
                      speedup: float, params: dict[str, float], pump_guard: bool = True) -> Sitl:
     """ArduCopter SITL instance ``instance`` (MAVLink on tcp:127.0.0.1:5760+10·instance)."""
-    binary = require_binary(CACHE / "ardupilot" / "bin" / "arducopter", "tools/sitl/build_ardupilot.sh")
+    binary = require_binary(CACHE / "ardupilot" / "bin" / "arducopter", "ArduCopter SITL")
     defaults = CACHE / "ardupilot" / "copter.parm"
     workdir.mkdir(parents=True, exist_ok=True)
     if pump_guard:
@@ -123,7 +123,7 @@ def start_px4(workdir: Path, instance: int, home: tuple[float, float, float, flo
     UDP 14540+instance. SIH's home (``SIH_LOC_*``) and ``params`` are appended to the airframe
     file of this instance's copy of the rootfs, which rcS sources before the simulator starts."""
     root = CACHE / "px4"
-    binary = require_binary(root / "bin" / "px4", "tools/sitl/build_px4.sh")
+    binary = require_binary(root / "bin" / "px4", "PX4 SITL (SIH)")
     if speedup != 1 and shutil.which("bc") is None:
         pytest.skip("PX4's rcS scales its timeouts by PX4_SIM_SPEED_FACTOR with bc: apt-get install bc")
     workdir.mkdir(parents=True, exist_ok=True)
