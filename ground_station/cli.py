@@ -114,7 +114,7 @@ def cmd_demo(a) -> int:
 
 
 def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True,
-                    security=None, dashboard_port=None, arm=False) -> dict:
+                    security=None, dashboard_port=None, arm=False, insecure=False) -> dict:
     from sprayswarm import layout
     from .mission_run import RunOptions, run_mission, with_free_ports
     from .outputs import from_sim_result, write_run
@@ -123,12 +123,17 @@ def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_p
     real = [f"{v.id} ({v.connection})" for v in mission.vehicles if v.connection != "mock"]
     if real and not arm:
         raise UsageError(f"{config}: vehicles {', '.join(real)} are real autopilots: pass --arm to confirm arming")
+    if real and security is None and not insecure:
+        raise UsageError(f"{config}: vehicles {', '.join(real)} are real autopilots: refusing to fly them without a "
+                         "security bundle (--security DIR, from `keys`), since anyone on the network could read and "
+                         "command the mission; pass --insecure to fly without one")
     if auto_ports:
         mission = with_free_ports(mission)
     n_ticks = layout.tick_count(mission)
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
         res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
-                                              security_dir=security, dashboard_port=dashboard_port, arm=arm))
+                                              security_dir=security, dashboard_port=dashboard_port, arm=arm,
+                                              insecure=insecure))
     data = from_sim_result(res)
     data.summary["config"] = str(config)
     data.summary["mode"] = f"run/{mission.run.clock}"
@@ -141,7 +146,7 @@ def cmd_run(a) -> int:
 
     try:
         s = run_distributed(a.config, a.out, a.set, a.quiet, a.auto_ports, security=a.security,
-                            dashboard_port=a.dashboard_port, arm=a.arm)
+                            dashboard_port=a.dashboard_port, arm=a.arm, insecure=a.insecure)
     except RunFailed as e:
         print(f"error: run failed: {e}", file=sys.stderr)
         return 1
@@ -226,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--security", type=Path, help="mission security bundle (keys): mTLS + ACL + MAVLink signing")
     r.add_argument("--dashboard-port", type=int, help="serve the live dashboard on this port (0 = any)")
     r.add_argument("--arm", action="store_true", help="confirm arming; required when any vehicle is real")
+    r.add_argument("--insecure", action="store_true",
+                   help="fly real vehicles without a security bundle (plain Zenoh, unsigned MAVLink)")
     r.set_defaults(func=cmd_run)
 
     ab = sub.add_parser("abort", help="every vehicle of a live mission stops spraying and returns to launch")

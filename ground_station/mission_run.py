@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from onboard.autopilot import default_url
 from onboard.autopilot.tlog_tap import tap_supported
@@ -33,6 +34,7 @@ from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import open_session, router_config
 
+from .lost import LostVehicles
 from .simulate import PlumeTracker, SimResult, TickRecord
 from .supervisor import ChildFailed, Supervisor
 
@@ -59,6 +61,8 @@ class RunOptions:
     """Serve the live dashboard on this port during the run (0 = any free port)."""
     arm: bool = False
     """The operator's confirmation that real autopilots may arm."""
+    insecure: bool = False
+    """Fly real vehicles without a security bundle (refused otherwise)."""
     on_dashboard: object = None
 
 
@@ -107,9 +111,11 @@ class _Inbox:
         self.events: list[wire.Event] = []
         self.state: dict[int, wire.UavState] = {}
         self.aborted: str | None = None
+        self.t_s = 0.0  # mission time of the tick being run
         self.sense_wall: dict[int, float] = {}  # tick → wall time its sensor readings went out
         self.latency_s: list[float] = []  # sensor-to-setpoint: readings out → agent's UavStatus in
         self.drops = wire.DropCounter()
+        self.lost: LostVehicles | None = None
 
     def put_truth(self, m: wire.VehicleTruth):
         with self.cond:
@@ -146,6 +152,8 @@ class _Inbox:
         with self.cond:
             self.ready.setdefault(m.vehicle_id, set()).add(m.stage)
             self.cond.notify_all()
+        if m.stage in ("rejoined", "stays_out") and self.lost is not None:
+            self.lost.back(m.vehicle_id, m.stage)
 
     def wait(self, pred, timeout_s: float, check=None) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -224,6 +232,9 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     if real and not opts.arm:
         raise RunFailed(f"vehicles {[v.id for v in real]} are real autopilots "
                         f"({', '.join(v.connection for v in real)}): pass --arm to confirm arming")
+    if real and opts.security_dir is None and not opts.insecure:
+        raise RunFailed(f"vehicles {[v.id for v in real]} are real autopilots: refusing to fly them without a "
+                        "security bundle (--security DIR); pass --insecure to fly without one")
     bundle = None
     listen = list(m.run.router_listen)
     router_tls = acl = None
@@ -265,6 +276,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             log.warning("event from %s: %s", ev.source, ev.text)
 
     sup = Supervisor(out / "logs")
+    lost = None
     try:
         with deferred_interrupts(), open_session(router_config(listen, tls=router_tls, acl=acl)) as scope:
             cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
@@ -306,6 +318,30 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
 
             scope.subscriber(keys.mission_all(m.name), on_sample)
             pub_clock = traffic.publisher(scope, keys.clock(m.name), lossless=lockstep)
+            pub_events = traffic.publisher(scope, keys.events(m.name), lossless=True)
+
+            def record(ev: wire.Event):  # the ground station does not hear its own samples
+                with inbox.cond:
+                    inbox.events.append(ev)
+
+            def mission_now():
+                return inbox.t_s
+
+            # the one hook for a process that flew vehicles and died (and for a liveliness token
+            # that went away): the mission flies on without them
+            lost = inbox.lost = LostVehicles(ids, lambda ev: pub_events(wire.encode(ev)), record, mission_now)
+            sup.on_lost = lost.lose
+
+            def on_alive(sample):
+                if sample.kind == zenoh.SampleKind.DELETE and lost.state == "flying" and inbox.aborted is None:
+                    try:
+                        info = keys.parse(str(sample.key_expr), m.name)
+                    except ValueError:
+                        return
+                    if info.kind == "uav_alive":
+                        lost.lose([info.id], "its liveliness token went away")
+
+            scope.liveliness_subscriber(keys.uav_all(m.name, "alive"), on_alive)
             sec = ["--security", str(opts.security_dir)] if bundle is not None else []
             if opts.dashboard_port is not None:
                 from .dashboard.server import start_dashboard
@@ -330,9 +366,12 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 tap_ok = v.backend == "pymavlink" or tap_supported(default_url(v))
                 tlog = ["--tlog", str(out / "tlogs" / f"uav{v.id}.tlog")] if tap_ok else []
                 arm = ["--arm"] if v.connection != "mock" else []
+                if v.connection != "mock" and bundle is None:
+                    arm.append("--insecure")  # run refused to start without the operator's --insecure
+                journal = ["--journal", str(out / "tlogs" / f"uav{v.id}.journal")]
                 agents.append(sup.start(f"agent{v.id}", ["-m", "onboard", "--mission", m.name, "--router", endpoint,
-                                                         "--vehicle", str(v.id), *tlog, *arm, *sec,
-                                                         *opts.extra_agent_args]))
+                                                         "--vehicle", str(v.id), *tlog, *journal, *arm, *sec,
+                                                         *opts.extra_agent_args], vehicle_ids=[v.id]))
             ok = inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
                             opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
             if not ok:
@@ -346,15 +385,20 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                 opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
                 if not ok:
                     raise RunFailed("sim_bridge did not confirm lockstep start")
-            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic)
+            lost.state = "flying"
+            try:
+                result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic)
+            finally:
+                lost.state = "over"
             pub_clock(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
                                                  period_s=m.control.period_s, mode=m.run.clock, phase="end")))
             still = sup.wait_exit(agents, 30.0)
             if still:
                 log.warning("agents %s did not exit after the end of the mission", [c.name for c in still])
             for c in agents:
-                if c.proc.returncode not in (0, None):
+                if c.proc.returncode not in (0, None) and not c.lost_reported:
                     raise RunFailed(f"{c.name} exited with code {c.proc.returncode}: {c.stderr_tail()}")
+            result.extra.update(lost.summary())
             result.extra["events"] = [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind,
                                            text=e.text, vehicle_id=e.vehicle_id) for e in inbox.events]
             result.extra["dropped_messages"] = inbox.drops.as_dict()
@@ -414,6 +458,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     debug = log.isEnabledFor(logging.DEBUG)
     for k in range(n_ticks):
         t = k * dt
+        inbox.t_s = t
         check_stop()
         perf = [time.perf_counter()]
         if not lockstep:

@@ -2,6 +2,11 @@
 
 A child that exits early is reported with the tail of its stderr; ``close``
 sends SIGTERM, waits, then SIGKILLs, so no run leaves orphans, also on Ctrl-C.
+
+A child that flies vehicles (an agent, started with ``vehicle_ids``) is different: when it
+dies, :meth:`Supervisor.check` hands its vehicle ids to the one hook ``on_lost(ids, reason)``
+instead of failing the run, and the mission goes on without them. Any process that hosts
+agents (one per process today, several later) reports its vehicles the same way.
 """
 
 from __future__ import annotations
@@ -33,6 +38,9 @@ class Child:
     log_path: Path
     expected_exit: bool = False
     tail: deque = field(default_factory=lambda: deque(maxlen=20))
+    vehicle_ids: tuple[int, ...] = ()
+    """The vehicles this child flies: its death is a lost vehicle, not a failed run."""
+    lost_reported: bool = False
 
     def stderr_tail(self) -> str:
         try:
@@ -43,13 +51,16 @@ class Child:
 
 
 class Supervisor:
-    def __init__(self, log_dir: Path):
+    def __init__(self, log_dir: Path, on_lost=None):
         self.log_dir = Path(log_dir)
+        self.on_lost = on_lost
+        """``on_lost(vehicle_ids, reason)``: the hook for a dead child that flies vehicles
+        (None: such a death fails the run like any other). It may raise :class:`ChildFailed`."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
         self._lock = threading.Lock()
 
-    def start(self, name: str, argv: list[str], env: dict | None = None) -> Child:
+    def start(self, name: str, argv: list[str], env: dict | None = None, vehicle_ids=()) -> Child:
         log_path = self.log_dir / f"{name}.log"
         f = log_path.open("wb")
         full_env = dict(os.environ)
@@ -66,17 +77,25 @@ class Supervisor:
             start_new_session=True,  # Ctrl-C reaches us; we end the children ourselves
         )
         f.close()
-        child = Child(name, proc, log_path)
+        child = Child(name, proc, log_path, vehicle_ids=tuple(vehicle_ids))
         with self._lock:
             self.children.append(child)
         log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
         return child
 
     def check(self) -> None:
-        """Raise :class:`ChildFailed` if a child exited that was not expected to."""
+        """Raise :class:`ChildFailed` if a child exited that was not expected to; a child that
+        flies vehicles goes to ``on_lost`` instead (once)."""
         for c in self.children:
             rc = c.proc.poll()
             if rc is not None and not (c.expected_exit and rc == 0):
+                if c.vehicle_ids and self.on_lost is not None and not c.expected_exit:
+                    if not c.lost_reported:
+                        c.lost_reported = True
+                        tail = c.stderr_tail()
+                        self.on_lost(list(c.vehicle_ids), f"{c.name} exited with code {rc}"
+                                     + (f": {tail}" if tail and rc > 0 else ""))
+                    continue
                 raise ChildFailed(f"{c.name} exited with code {rc}: {c.stderr_tail() or '(no output)'}")
 
     def wait_exit(self, children: list[Child], timeout_s: float) -> list[Child]:

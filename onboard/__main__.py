@@ -32,11 +32,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tlog", help="write a MAVLink telemetry log (.tlog) here")
     p.add_argument("--arm", action="store_true", help="confirm arming a real autopilot (required for real vehicles)")
     p.add_argument("--security", help="mission security bundle (python -m ground_station keys): mTLS + signing")
+    p.add_argument("--insecure", action="store_true",
+                   help="fly a real autopilot without a security bundle (plain Zenoh, unsigned MAVLink)")
+    p.add_argument("--journal", help="spray journal file: rewritten every tick, read back after a restart")
     p.add_argument("-v", "--verbose", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
                         format=f"%(asctime)s agent{a.vehicle} %(levelname)s %(name)s: %(message)s")
     from onboard.agent import Agent, AgentOptions, fetch_mission
+    from onboard.linkfaults import link_faults
     from onboard.autopilot.base import AutopilotError
 
     # SIGTERM → the same clean shutdown as Ctrl-C (deferred to a safe point during the mission)
@@ -67,8 +71,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: vehicle {a.vehicle} is not in mission {mission.name!r} "
                   f"(vehicles {mission.vehicle_ids})", file=sys.stderr)
             return EXIT_USAGE
+        veh = mission.vehicle(a.vehicle)
+        if veh.connection != "mock" and not a.security and not a.insecure:
+            print(f"error: vehicle {a.vehicle} is a real autopilot ({veh.connection}): refusing to fly it without "
+                  "a security bundle (--security DIR, from `python -m ground_station keys`): anyone on the "
+                  "network could read and command the mission; pass --insecure to fly without one",
+                  file=sys.stderr)
+            return EXIT_USAGE
         agent = Agent(mission, a.vehicle, AgentOptions(router=router, mavlink_url=a.mavlink, tlog_path=a.tlog,
-                                                       arm_confirmed=a.arm, tls=tls))
+                                                       arm_confirmed=a.arm, tls=tls, journal_path=a.journal,
+                                                       link_faults=link_faults(mission, a.vehicle)))
         return agent.run()
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -18,7 +18,9 @@ neighbours it hears is :class:`onboard.neighbours.NeighbourLinks`' business.
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -37,7 +39,7 @@ from .control import ControlParams
 from .control.ledger import ledger_merge, ledger_publish, mission_per_tick_bound, swarm_bound
 from .neighbours import NeighbourLinks
 from .autopilot.base import AutopilotTimeout, CommandFailed, PreflightFailed, request_telemetry
-from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks
+from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks, rejoin_decision
 from .pump_check import PumpCheck
 
 log = logging.getLogger(__name__)
@@ -56,6 +58,11 @@ class AgentOptions:
     tls: object | None = None
     arm_confirmed: bool = False
     """Real autopilots arm only with the operator's explicit confirmation (--arm)."""
+    journal_path: str | None = None
+    """Where the agent keeps its cumulative spray (rewritten every tick); read back when the
+    agent restarts mid-mission, so a rebooted companion computer knows what its pump spent."""
+    link_faults: object | None = None
+    """Seeded Zenoh receive faults (:class:`onboard.linkfaults.SampleFaults`), for tests and benchmarks."""
 
 
 def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None) -> Mission:
@@ -107,6 +114,12 @@ class Agent:
         self.autopilot = autopilot
         self.channel_of = layout.sensor_channels(mission)  # sensor → the key its reading comes on
         self._on_channel = self._on_sensor if mission.sensors.transport == "per_sensor" else self._on_batch
+        self._rx_state, self._rx_cell, self._rx_clock = self._on_state, self._on_cell, self._on_clock
+        self.faults = opts.link_faults  # seeded receive faults (tests, benchmarks), from the mission clock's start
+        if self.faults is not None:
+            self._on_channel = self.faults.wrap(self._on_channel)
+            self._rx_state, self._rx_cell = self.faults.wrap(self._on_state), self.faults.wrap(self._on_cell)
+            self._rx_clock = self.faults.wrap(self._on_clock, when=lambda smp: b"sense" in smp.payload.to_bytes())
         self._sensor_subs: dict[int, object] = {}  # channel → subscriber
         self._sub_center: np.ndarray | None = None
         self._sub_lock = threading.Lock()
@@ -133,6 +146,12 @@ class Agent:
         self.links: NeighbourLinks | None = None  # set up with the Zenoh session
         self.start_xy = {v.id: np.array([v.start_east_m, v.start_north_m]) for v in mission.vehicles}
         self._prev_xy = self.start_xy[vehicle_id]  # own position at the last tick run
+        self.ids = set(mission.vehicle_ids)
+        self._lost_at: dict[int, float] = {}  # neighbour → wall time its liveliness token went
+        self._alive_again: set[int] = set()  # lost neighbours whose token came back
+        self._journal_resume = None  # (tick, t_s, sprayed, rate) from the last life, until applied
+        self.rejoined = False
+        self._lost_reported: set[int] = set()
 
     # ------------------------------------------------------------------ zenoh
     def _decode(self, sample, expected):
@@ -149,15 +168,55 @@ class Agent:
         if msg is not None:
             self.know.batch(msg, self._now())
 
+    def _neighbour_msg(self, sample, cls):
+        """A neighbour's state or cell, or None: a vehicle of another mission, or one whose
+        message came on another vehicle's key, is dropped and counted."""
+        msg = self._decode(sample, cls)
+        if msg is None or msg.vehicle_id == self.vid:
+            return None
+        key_vid = str(sample.key_expr).split("/")[3:4]
+        if msg.vehicle_id not in self.ids or key_vid != [str(msg.vehicle_id)]:
+            kind = "UnknownVehicle" if msg.vehicle_id not in self.ids else "IdMismatch"
+            n = self.drops.add(kind)
+            log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped %s of vehicle %d on %s (%s #%d)",
+                    cls.__name__, msg.vehicle_id, sample.key_expr, kind, n)
+            return None
+        if msg.vehicle_id in self._alive_again:  # a restarted agent: it is back
+            self._alive_again.discard(msg.vehicle_id)
+            self._lost_at.pop(msg.vehicle_id, None)
+            self.know.unforget(msg.vehicle_id)
+            log.warning("vehicle %d is back in the swarm", msg.vehicle_id)
+        return msg
+
     def _on_state(self, sample):
-        msg = self._decode(sample, wire.UavState)
-        if msg is not None and msg.vehicle_id != self.vid:
+        msg = self._neighbour_msg(sample, wire.UavState)
+        if msg is not None:
             self.know.state(msg, self._now())
 
     def _on_cell(self, sample):
-        msg = self._decode(sample, wire.UavCell)
-        if msg is not None and msg.vehicle_id != self.vid:
+        msg = self._neighbour_msg(sample, wire.UavCell)
+        if msg is not None:
             self.know.cell(msg, self._now())
+
+    def _on_alive(self, sample):
+        """A neighbour's liveliness token: gone (its agent died or left) or back (restarted)."""
+        import zenoh
+
+        try:
+            info = keys.parse(str(sample.key_expr), self.name)
+        except ValueError:
+            return
+        vid = info.id
+        if info.kind != "uav_alive" or vid == self.vid or vid not in self.ids:
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            if vid not in self._lost_at:
+                self._lost_at[vid] = time.time()
+                self._alive_again.discard(vid)
+                self.know.forget(vid)
+                log.warning("vehicle %d: its agent is gone (liveliness); planning without it", vid)
+        elif vid in self._lost_at:
+            self._alive_again.add(vid)
 
     def _on_clock(self, sample):
         msg = self._decode(sample, wire.ClockTick)
@@ -180,8 +239,7 @@ class Agent:
         margin = max(6.0 * speed * self.period, 0.05 * self.params.r_s)
         if self._sub_center is not None and np.hypot(*(xy - self._sub_center)) < margin / 3.0:
             return
-        d = np.hypot(*(self.sensor_xy - xy).T)
-        want = set(np.unique(self.channel_of[d <= self.params.r_s + margin]).tolist())
+        want = self._sensor_channels_near(xy)
         self._sub_center = xy.copy()
         if self._sub_thread is None:  # first call: synchronous, before the mission starts
             self._apply_subscriptions(scope, want)
@@ -248,13 +306,14 @@ class Agent:
         from .autopilot import open_autopilot
 
         with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope:
-            self.links = NeighbourLinks(self.m, self.vid, scope, self._on_state, self._on_cell, self.lockstep)
+            self.links = NeighbourLinks(self.m, self.vid, scope, self._rx_state, self._rx_cell, self.lockstep)
             pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
             pub_ready = scope.publisher(keys.ready(self.name, self.vid))
             pub_event = scope.publisher(keys.uav_event(self.name, self.vid))
-            scope.subscriber(keys.clock(self.name), self._on_clock)
+            scope.subscriber(keys.clock(self.name), self._rx_clock)
             scope.subscriber(keys.command(self.name), self._on_command)
             scope.liveliness_token(keys.uav_alive(self.name, self.vid))
+            scope.liveliness_subscriber(keys.uav_all(self.name, "alive"), self._on_alive)
             start_xy = np.array([self.veh.start_east_m, self.veh.start_north_m])
             self._update_sensor_subscriptions(scope, start_xy)
             self.links.update(start_xy, self._tick_no)
@@ -284,6 +343,9 @@ class Agent:
                     tel = ap.wait_telemetry_after(0, self.m.run.autopilot_timeout_s)
                 except AutopilotTimeout:
                     tel = ap.telemetry()
+                if self._mission_underway(tel):  # a restart mid-mission (a rebooted companion computer)
+                    with deferred_interrupts():
+                        return self._rejoin(scope, ap, pub_status, pub_ready, event)
                 checks = preflight_checks(tel, self.m, self.veh, start_xy)
                 text = format_checklist(self.vid, checks)
                 print(text, flush=True)
@@ -304,6 +366,9 @@ class Agent:
                     return self._mission_loop(scope, ap, pub_status, pub_ready, event)
             finally:
                 self.stop_evt.set()
+                if self.faults is not None:
+                    self.faults.stop()
+                    log.info("link faults: %s", dict(self.faults.counts))
                 self._sub_queue.put(None)
                 if self._sub_thread is not None:
                     self._sub_thread.join(timeout=5)
@@ -319,7 +384,73 @@ class Agent:
         except queue.Empty:
             return None
 
-    def _mission_loop(self, scope, ap, pub_status, pub_ready, event) -> int:
+    def _mission_underway(self, tel) -> bool:
+        """Whether this agent starts into a running mission: the ground station's clock is
+        already sensing (it starts only once every vehicle is airborne). A vehicle in the air
+        waits up to ``run.link_timeout_s`` for a tick; one on the ground only looks."""
+        airborne = tel.armed and tel.landed_state != "on_ground"
+        deadline = time.monotonic() + (self.m.run.link_timeout_s if airborne else 0.0)
+        seen = []
+        while True:
+            try:
+                seen.append(self.ticks.get(timeout=max(0.0, deadline - time.monotonic())))
+            except queue.Empty:
+                break
+            if seen[-1] is not None and seen[-1].phase == "sense":
+                return True  # stale ticks are dropped: the loop runs the next one
+        for tk in seen:
+            self.ticks.put(tk)
+        return False
+
+    def _rejoin(self, scope, ap, pub_status, pub_ready, event) -> int:
+        """Restarted mid-mission: rejoin the swarm if the vehicle is airborne, healthy and not in
+        a failsafe the operator must clear (:func:`onboard.preflight.rejoin_decision`), else
+        stay out and say why (exit 0: a service manager must not restart it again and again)."""
+        tel = ap.telemetry()
+        ok, why = rejoin_decision(tel, ap.flavour, self.m.run.battery_low_pct)
+        if ok and not self.opts.journal_path and (self.m.spray.budget == "per_uav" or (
+                self.m.spray.budget == "swarm" and self.ledger is None) or np.isfinite(self.veh.tank_capacity)):
+            ok, why = False, "no spray journal (--journal): what its pump has spent is unknown"
+        if not ok:
+            text = f"vehicle {self.vid}: restarted mid-mission; stays out of the swarm: {why}"
+            print(text, flush=True)
+            log.warning("%s", text)
+            event("warning", "stays_out", text)
+            pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="stays_out")))
+            return 0
+        self.read_journal()
+        if self._journal_resume is None:  # no journal of this mission: the neighbours' ledgers
+            self._journal_resume = "ledger" if self.ledger is not None else (0, 0.0, 0.0, 0.0)
+        xy = np.asarray(tel.position_xy_m, float)
+        self._prev_xy = xy
+        self._sub_center = None
+        self._apply_subscriptions(scope, self._sensor_channels_near(xy))  # before any tick needs them
+        self.links.update(xy, self._tick_no)
+        ap.send_setpoint(tuple(xy), self.alt_m)
+        ap.start_setpoint_stream(10.0)  # PX4: proof of life before OFFBOARD
+        if tel.mode != ap.flavour.control_mode:
+            if ap.flavour.preflight_kind == "offboard":
+                time.sleep(1.2)
+            ap.set_mode(ap.flavour.control_mode)
+        self.rejoined = True
+        text = f"vehicle {self.vid}: restarted mid-mission; rejoins the swarm ({why})"
+        print(text, flush=True)
+        log.warning("%s", text)
+        event("warning", "rejoined", text)
+        pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="rejoined")))
+        return self._mission_loop(scope, ap, pub_status, pub_ready, event, started=True)
+
+    def _sensor_channels_near(self, xy: np.ndarray) -> set[int]:
+        speed = min(self.m.vehicle_model.max_speed_mps, self.params.max_speed_mps)
+        margin = max(6.0 * speed * self.period, 0.05 * self.params.r_s)
+        d = np.hypot(*(self.sensor_xy - xy).T)
+        return set(np.unique(self.channel_of[d <= self.params.r_s + margin]).tolist())
+
+    def _mission_loop(self, scope, ap, pub_status, pub_ready, event, started: bool = False) -> int:
+        if started:  # rejoined: the mission is running (the clock's start went by long ago)
+            if self.lockstep:
+                ap.stop_setpoint_stream()
+            return self._run_ticks(scope, ap, pub_status, event)
         # wait for the ground station to start the mission
         deadline = self._now() + self.opts.start_timeout_s
         while True:
@@ -343,7 +474,12 @@ class Agent:
                 if ms is not None and ms < 1000 * self.period:
                     break
                 time.sleep(0.005)
+        return self._run_ticks(scope, ap, pub_status, event)
+
+    def _run_ticks(self, scope, ap, pub_status, event) -> int:
         self.last_clock_rx_s = self._now()
+        if self.faults is not None:
+            self.faults.start()
         while not self.stop_evt.is_set():
             check_stop()  # Ctrl-C / SIGTERM, at a safe point
             tick = self._wait_tick(0.1)  # short, so the failsafe watchdog runs while starved
@@ -490,6 +626,8 @@ class Agent:
     def _tick(self, scope, ap, k, t, pub_status):
         self.mission_t = t
         self._tick_no = k
+        if self._journal_resume is not None:
+            self._resume_spray_total(k, t)
         perf = [time.perf_counter()]
         t_ms = int(round(t * 1000))
         # lockstep: every message goes out at once, the others wait for it. Real time: the
@@ -563,6 +701,10 @@ class Agent:
             self.ledger = ledger_merge(*sent, rows)
             bound = swarm_bound(*self.ledger, k, self.ledger_per_tick)
         plan = self.brain.plan(xy, vel, cellres, self.sprayed, states, cells, swarm_sprayed=bound)
+        for v in [v for v in self._lost_at if v not in self._lost_reported]:
+            self._lost_reported.add(v)  # the measurement of how fast the swarm drops a dead agent
+            log.warning("tick %d: plans without vehicle %d (its agent is gone; %.3f s after the liveliness "
+                        "token went; wall %.6f)", k, v, time.time() - self._lost_at[v], time.time())
         rate = 0.0 if self.failsafe_kind else plan.spray_rate
         setpoint, clipped = fence(xy if self.failsafe_kind else plan.setpoint, self.m)
         if clipped:
@@ -578,6 +720,7 @@ class Agent:
         self._last_sent = (rate, xy_sp, t_ms, self._now())
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period
+        self._write_journal(k, t, spray)
         if self.lockstep:
             # the mock steps on this setpoint: publish the next tick's state as soon as its
             # position arrives, so the state exchange overlaps the ground station's plume step
@@ -600,6 +743,61 @@ class Agent:
         if log.isEnabledFor(logging.DEBUG):
             log.debug("tick %d phases ms (telemetry+state, wait states, cell, wait cells, plan, spray+setpoint): %s",
                       k, " ".join(f"{(b - a) * 1e3:.1f}" for a, b in zip(perf, perf[1:])))
+
+    def _write_journal(self, k: int, t: float, rate: float) -> None:
+        """The spray journal: this tick's cumulative spray and the rate the pump was left at."""
+        path = self.opts.journal_path
+        if not path:
+            return
+        tmp = f"{path}.tmp"
+        try:
+            with open(tmp, "w") as f:
+                f.write(json.dumps({"vehicle_id": self.vid, "mission": self.name, "tick": k, "t_s": t,
+                                    "sprayed": self.sprayed, "rate": rate, "period_s": self.period}))
+            os.replace(tmp, path)
+        except OSError as e:
+            self._journal_errors = getattr(self, "_journal_errors", 0) + 1
+            if self._journal_errors == 1:
+                log.error("spray journal %s not written: %s", path, e)
+
+    def read_journal(self) -> None:
+        """The last life's journal, if this mission's: applied at the first tick (mission time
+        is known then), see :meth:`_resume_spray_total`."""
+        path = self.opts.journal_path
+        if not path or not os.path.exists(path):
+            return
+        try:
+            j = json.loads(open(path).read())
+            if j.get("mission") == self.name and j.get("vehicle_id") == self.vid:
+                self._journal_resume = (int(j["tick"]), float(j["t_s"]), float(j["sprayed"]), float(j["rate"]))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            log.error("spray journal %s unreadable (%s): counting the whole tank as spent", path, e)
+            self._journal_resume = (0, 0.0, float(self.veh.tank_capacity) if np.isfinite(self.veh.tank_capacity)
+                                    else 0.0, float(self.pump_max))
+
+    def _resume_spray_total(self, k: int, t: float) -> None:
+        """After a restart, before this UAV publishes anything: what its pump has spent. From
+        the journal, the last life's total plus the most the pump can have sprayed since (left
+        at its last rate until now); else (``"ledger"``) the newest entry of this UAV in its
+        neighbours' spray ledgers plus the ledger's per-tick bound since. Capped by the tank."""
+        resume, self._journal_resume = self._journal_resume, None
+        if resume == "ledger":
+            cells, _rx = self.know.neighbour_snapshot("cell")
+            me, n = self.brain.index[self.vid], len(self.m.vehicles)
+            entries = [(c.ledger_ticks[me], c.ledger_totals[me]) for c in cells.values() if len(c.ledger_ticks) == n]
+            t_j, sprayed = max(entries) if entries else (0, 0.0)
+            since = self.ledger_per_tick * max(0, k - t_j)
+            how = f"the neighbours' ledgers (tick {t_j})"
+        else:
+            _k, t_j, sprayed, rate = resume
+            since = rate * max(0.0, t - (t_j + self.period))
+            how = f"the journal (t = {t_j:.2f} s)"
+        self.sprayed = min(sprayed + since, self.veh.tank_capacity)
+        if self.ledger is not None:  # this UAV's own entry is the first thing its ledger knows
+            me = self.brain.index[self.vid]
+            self.ledger[0][me], self.ledger[1][me] = k, self.sprayed
+        log.warning("restarted: %.4f units sprayed before, from %s, and at most %.4f since: counting %.4f",
+                    sprayed, how, since, self.sprayed)
 
     def link_age_s(self) -> float:
         """Seconds since the last Zenoh message from anyone (inf before the first)."""

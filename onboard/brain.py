@@ -50,6 +50,8 @@ class Knowledge:
         self._cond = threading.Condition(self._lock)
         self._want_readings: tuple[np.ndarray, int] | None = None  # (ids, tick) a tick waits for
         self._want: dict[str, tuple[set[int], int]] = {}  # kind -> (ids still missing, tick)
+        self.gone: set[int] = set()
+        """Vehicles whose agent is gone (liveliness): never waited for, never planned with."""
 
     def reading(self, r: wire.SensorReading, rx_s: float) -> None:
         with self._cond:
@@ -105,6 +107,8 @@ class Knowledge:
         """Keep ``msg`` if it is the newest of its vehicle, then wake a complete wait."""
         store, rx = (self.states, self.state_rx_s) if kind == "state" else (self.cells, self.cell_rx_s)
         with self._cond:
+            if msg.vehicle_id in self.gone:
+                return
             old = store.get(msg.vehicle_id)
             if old is None or msg.tick >= old.tick:
                 store[msg.vehicle_id] = msg
@@ -120,6 +124,22 @@ class Knowledge:
                 del self._want[kind]
                 self._cond.notify_all()
 
+    def forget(self, vid: int) -> None:
+        """Vehicle ``vid``'s agent is gone: drop what it sent, and stop waiting for it."""
+        with self._cond:
+            self.gone.add(vid)
+            self.states.pop(vid, None)
+            self.cells.pop(vid, None)
+            for kind, (missing, _tick) in list(self._want.items()):
+                missing.discard(vid)
+                if not missing:
+                    del self._want[kind]
+            self._cond.notify_all()
+
+    def unforget(self, vid: int) -> None:
+        with self._cond:
+            self.gone.discard(vid)
+
     def wait_for(self, kind: str, ids: set[int], tick: int, timeout_s: float) -> set[int]:
         """Block until every vehicle in ``ids`` has a ``kind`` ('state'/'cell') message of
         ``tick`` or later. Returns the ids still missing (empty on success)."""
@@ -128,7 +148,7 @@ class Knowledge:
         with self._cond:
             try:
                 while True:
-                    missing = {v for v in ids if v not in store or store[v].tick < tick}
+                    missing = {v for v in ids if v not in self.gone and (v not in store or store[v].tick < tick)}
                     left = deadline - time.monotonic()
                     if not missing or left <= 0:
                         return missing

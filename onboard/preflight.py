@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Check", "preflight_checks", "format_checklist", "Failsafe", "failsafe", "fence"]
+__all__ = ["Check", "preflight_checks", "format_checklist", "Failsafe", "failsafe", "fence", "rejoin_decision"]
 
 
 @dataclass(frozen=True)
@@ -111,3 +111,28 @@ def fence(setpoint: np.ndarray, mission) -> tuple[np.ndarray, bool]:
     hi = np.array([mission.domain.width_m - m, mission.domain.height_m - m])
     sp = np.clip(np.asarray(setpoint, float), lo, hi)
     return sp, bool(np.any(sp != setpoint))
+
+
+def rejoin_decision(tel, flavour, battery_low_pct: float) -> tuple[bool, str]:
+    """Whether an agent restarted mid-mission may take its vehicle back into the swarm:
+    ``(True, state)`` if it is armed, in the air, healthy, and in the control mode or the hold
+    mode (a hold is what a lost companion leaves on PX4 with COM_OBL_RC_ACT = Hold, or the
+    agent's own link failsafe); ``(False, why)`` otherwise. A vehicle returning or landing is in
+    a failsafe the operator must clear (ArduPilot's GCS failsafe, PX4's offboard-loss Land, a
+    battery or tank RTL), and any other mode means someone else has it."""
+    if not math.isfinite(tel.heartbeat_age_s) or tel.heartbeat_age_s > 3.0:
+        return False, "no heartbeat from its autopilot"
+    if not tel.armed:
+        return False, "its vehicle is disarmed (on the ground): the operator relaunches it"
+    if tel.landed_state != "in_air":
+        return False, f"its vehicle is not flying (landed state {tel.landed_state})"
+    if tel.mode in (flavour.rtl_mode, flavour.land_mode):
+        return False, f"its vehicle is in {tel.mode}, a failsafe the operator must clear"
+    if tel.mode not in (flavour.control_mode, flavour.hold_mode):
+        return False, f"its vehicle is in {tel.mode}, not {flavour.control_mode} or {flavour.hold_mode}: " \
+                      "someone else has it"
+    if tel.battery_pct is not None and tel.battery_pct < battery_low_pct:
+        return False, f"battery {tel.battery_pct:.0f} % < {battery_low_pct:.0f} %"
+    if tel.position_xy_m is None:
+        return False, "no position from its autopilot"
+    return True, f"airborne in {tel.mode}, battery {tel.battery_pct if tel.battery_pct is not None else -1:.0f} %"

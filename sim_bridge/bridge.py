@@ -11,6 +11,7 @@ import logging
 import threading
 from pathlib import Path
 
+from sim_bridge import failsafe
 from sim_bridge.mock import MockAutopilot, MockGroup, Truth
 from sprayswarm.clock import stack_time
 
@@ -58,6 +59,8 @@ class Bridge:
         self._session = None
         self._pubs: dict[int, object] = {}
         self._sub = None
+        self._alive_sub = None
+        self._swarm_tick: int | None = None  # lockstep: the last tick the ground station sensed
         self._lockstep_started = threading.Event()
         self._group: MockGroup | None = None
         from sprayswarm.wire import DropCounter
@@ -76,6 +79,10 @@ class Bridge:
         for vid in self.ids:
             self._pubs[vid] = self._session.declare_publisher(keys.uav_truth(self.mission.name, vid), **kw)
         self._sub = self._session.declare_subscriber(keys.clock(self.mission.name), self._on_clock)
+        # an agent that dies leaves its mock to its failsafe; in lockstep the mock then steps on
+        # the ground station's clock (sim_bridge.failsafe)
+        self._alive_sub = self._session.liveliness().declare_subscriber(
+            keys.uav_all(self.mission.name, "alive"), self._on_alive, history=True)
 
     def _on_clock(self, sample) -> None:
         from sprayswarm import wire
@@ -84,6 +91,15 @@ class Bridge:
                                     key=sample.key_expr)
         if tick is None:
             return
+        if tick.phase == "sense" and self.clock == "lockstep" and self._lockstep_started.is_set():
+            self._swarm_tick = tick.tick
+            for m in list(self.mocks.values()):
+                if m.orphaned:
+                    failsafe.catch_up(m, tick.tick)
+            return
+        if tick.phase in ("start", "end") and self.mission.link_faults.active:
+            for m in self.mocks.values():  # the link faults run with the mission clock only
+                m.faults.link(self.mission.link_faults, on=tick.phase == "start")
         if tick.phase != "start" or tick.mode != "lockstep" or self.clock != "lockstep":
             return
         if self._lockstep_started.is_set():
@@ -97,6 +113,21 @@ class Bridge:
         for vid in self.ids:  # tell the ground station each mock now runs on mission time
             self._session.put(keys.ready(self.mission.name, vid),
                               wire.encode(wire.Ready(vehicle_id=vid, t_s=0.0, stage="lockstep")))
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        from sprayswarm import keys
+
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        try:
+            info = keys.parse(str(sample.key_expr))
+        except ValueError:
+            return
+        mock = self.mocks.get(info.id) if info.kind == "uav_alive" else None
+        if mock is not None:
+            failsafe.orphan(mock, self._swarm_tick if self.clock == "lockstep" else None)
 
     def _publish_truth(self, t: Truth) -> None:
         from sprayswarm import wire
@@ -134,6 +165,10 @@ class Bridge:
                     kw["tlog_path"] = self.tlog_dir / f"vehicle{vid}.tlog"
                 if self._session is not None:
                     kw["truth_callback"] = self._publish_truth
+                if self.mission.link_faults.active:
+                    from sim_bridge.faults import Faults
+
+                    kw["faults"] = Faults(seed=self.mission.run.seed * 1000 + vid)
                 self.mocks[vid] = MockAutopilot.from_mission(self.mission, vid, **kw)
             # every mock on one receive and one timer thread (not two threads each)
             self._group = MockGroup(list(self.mocks.values()), rate).start()
@@ -153,9 +188,10 @@ class Bridge:
         for m in self.mocks.values():
             m.stop()
         self.mocks.clear()
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
+        for sub in (self._sub, self._alive_sub):
+            if sub is not None:
+                sub.undeclare()
+        self._sub = self._alive_sub = None
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()

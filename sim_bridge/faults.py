@@ -25,7 +25,10 @@ class Faults:
     a STATUSTEXT reason with which arming is refused (None = allowed); ``link_lost``:
     send and receive nothing; ``battery_low``: battery reports ≤10 % and MAV_STATE_CRITICAL;
     ``spray_refusal``: a STATUSTEXT reason with which every spray command is refused (DENIED),
-    the pump keeping its last rate (None = accepted).
+    the pump keeping its last rate (None = accepted). ``delay_fraction``: the fraction of outgoing
+    messages ``delay_s`` applies to (1 = all); ``delay_in_s``/``delay_in_fraction``: the same for
+    incoming datagrams; ``duplicate_out``/``duplicate_in``: probability of a message sent, or a
+    datagram handled, twice.
     """
 
     drop_out: float = 0.0
@@ -35,17 +38,27 @@ class Faults:
     link_lost: bool = False
     battery_low: bool = False
     spray_refusal: str | None = None
+    delay_fraction: float = 1.0
+    delay_in_s: float = 0.0
+    delay_in_fraction: float = 1.0
+    duplicate_out: float = 0.0
+    duplicate_in: float = 0.0
     seed: int = 0
     _rng: np.random.Generator = field(init=False, repr=False)
     _lock: threading.Lock = field(init=False, repr=False, default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
-        for name in ("drop_out", "drop_in"):
+        for name in ("drop_out", "drop_in", "duplicate_out", "duplicate_in"):
             v = getattr(self, name)
             if not 0.0 <= v < 1.0:
                 raise FaultError(f"{name}: expected a probability in [0, 1), got {v!r}")
-        if not self.delay_s >= 0.0:
-            raise FaultError(f"delay_s: expected >= 0 seconds, got {self.delay_s!r}")
+        for name in ("delay_fraction", "delay_in_fraction"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise FaultError(f"{name}: expected a fraction in [0, 1], got {v!r}")
+        for name in ("delay_s", "delay_in_s"):
+            if not getattr(self, name) >= 0.0:
+                raise FaultError(f"{name}: expected >= 0 seconds, got {getattr(self, name)!r}")
         self._rng = np.random.default_rng(self.seed)
 
     def _draw(self, p: float) -> bool:
@@ -61,3 +74,26 @@ class Faults:
     def drop_incoming(self) -> bool:
         """Whether to drop the next incoming message."""
         return self._draw(self.drop_in)
+
+    def delay_outgoing(self) -> float:
+        """Seconds to hold the next outgoing message (0: send now)."""
+        return self.delay_s if self.delay_s > 0 and (self.delay_fraction >= 1.0 or self._draw(self.delay_fraction)) else 0.0
+
+    def delay_incoming(self) -> float:
+        """Seconds to hold the next incoming datagram (0: handle now)."""
+        return self.delay_in_s if self.delay_in_s > 0 and (self.delay_in_fraction >= 1.0
+                                                           or self._draw(self.delay_in_fraction)) else 0.0
+
+    def duplicate_outgoing(self) -> bool:
+        return self._draw(self.duplicate_out)
+
+    def duplicate_incoming(self) -> bool:
+        return self._draw(self.duplicate_in)
+
+    def link(self, lf, on: bool = True) -> None:
+        """Apply (``on``) or lift a mission's ``[link_faults]`` MAVLink part, both directions."""
+        p = (lambda x: x) if on else (lambda x: 0.0)
+        self.drop_out = self.drop_in = p(lf.mavlink_drop)
+        self.duplicate_out = self.duplicate_in = p(lf.mavlink_duplicate)
+        self.delay_fraction = self.delay_in_fraction = lf.mavlink_delay
+        self.delay_s = self.delay_in_s = p(lf.mavlink_delay_s) if lf.mavlink_delay > 0 else 0.0

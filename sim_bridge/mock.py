@@ -40,6 +40,7 @@ import numpy as np
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
+from sim_bridge import failsafe  # noqa: E402
 from sim_bridge.faults import Faults  # noqa: E402
 from sim_bridge.flavours import FLAVOURS, Z_MASK, Flavour  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
@@ -225,6 +226,8 @@ class MockAutopilot:
         self.setpoints_received = 0
         self.last_gcs_heartbeat: float | None = None
         self.gcs_failsafe = False
+        self.orphaned = False
+        """Lockstep: its agent is gone and the bridge steps it on the ground-station clock."""
         self._origin_announced = False
         self._params: dict[str, list] = {k: [float(v), t] for k, (v, t) in flavour.default_params(spray_cfg, tank_capacity).items()}
         # what a new link gets unasked; SET_MESSAGE_INTERVAL with interval 0 gives DEFAULT_INTERVALS_S
@@ -247,6 +250,8 @@ class MockAutopilot:
         self._dest = (host, self.port)
         self._peers: set[tuple[str, int]] = set()
         self._delayed: list[tuple[float, int, bytes]] = []
+        self._delayed_in: list[tuple[float, int, bytes]] = []
+        self._rx_lock = threading.Lock()
         self._delay_seq = 0
         self._tlog = open(tlog_path, "wb") if tlog_path else None
         self._tlog_lock = threading.Lock()
@@ -328,7 +333,9 @@ class MockAutopilot:
             signing_key=load_signing_key(v.signing_key_file) if v.signing_key_file else None,
         )
         args.update(kw)
-        return cls(**args)
+        mock = cls(**args)
+        failsafe.apply_params(mock, {**failsafe.mission_params(mock.flavour.name, mission.spray), **v.autopilot_params})
+        return mock
 
     # Lifecycle -------------------------------------------------------------------
     def start(self, threads: bool = True) -> "MockAutopilot":
@@ -492,11 +499,13 @@ class MockAutopilot:
         if f.link_lost or f.drop_outgoing():
             self.counters["dropped_out"] += 1
             return
-        if f.delay_s > 0:
-            self._delay_seq += 1
-            heapq.heappush(self._delayed, (self._now() + f.delay_s, self._delay_seq, buf))
-            return
-        self._sendto(buf)
+        for _ in range(2 if f.duplicate_outgoing() else 1):
+            delay = f.delay_outgoing()
+            if delay > 0:
+                self._delay_seq += 1
+                heapq.heappush(self._delayed, (self._now() + delay, self._delay_seq, buf))
+            else:
+                self._sendto(buf)
 
     def _sendto(self, buf: bytes) -> None:
         sock = self._sock
@@ -539,10 +548,20 @@ class MockAutopilot:
             return True
         if addr != self._dest:
             self._peers.add(addr)
-        self._handle_datagram(data)
+        delay = self.faults.delay_incoming()
+        if delay > 0:
+            self._delay_seq += 1
+            heapq.heappush(self._delayed_in, (self._now() + delay, self._delay_seq, data))
+            return True
+        for _ in range(2 if self.faults.duplicate_incoming() else 1):
+            self._handle_datagram(data)
         return True
 
     def _handle_datagram(self, data: bytes) -> None:
+        with self._rx_lock:  # the receive thread, and the tick thread for delayed datagrams
+            self._parse_and_dispatch(data)
+
+    def _parse_and_dispatch(self, data: bytes) -> None:
         try:
             msgs = self.rx.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - the parser must never kill the loop
@@ -605,6 +624,7 @@ class MockAutopilot:
                 if dt > 0:
                     self._physics(dt)
                 self.flavour.on_tick(self, self.clock_s())
+                failsafe.on_tick(self)
                 self._announce()
                 self._telemetry(now)
                 if self.clock != "lockstep" and now >= self._next_truth:
@@ -623,6 +643,9 @@ class MockAutopilot:
         while self._delayed and self._delayed[0][0] <= now:
             _, _, buf = heapq.heappop(self._delayed)
             self._sendto(buf)
+        while self._delayed_in and self._delayed_in[0][0] <= now:
+            _, _, data = heapq.heappop(self._delayed_in)
+            self._handle_datagram(data)
 
     def _announce(self) -> None:
         if not self._origin_announced and self.flavour.origin_ready(self):
@@ -663,7 +686,7 @@ class MockAutopilot:
             if dist < 0.05 and not self.rtl_landing and self.landed_state == LANDED_IN_AIR:
                 self.rtl_landing = True
                 self.landed_state = LANDED_LANDING
-        frozen = self.clock == "lockstep" and role != "rtl"
+        frozen = self.clock == "lockstep" and (role != "rtl" or self.orphaned)  # orphan: on the GS clock
         if frozen:
             return
         self.state, rate = vmodel.step(self.state, self.target_xy, np.array([self._spray_cmd()]), dt, self.params_vehicle)
@@ -1072,11 +1095,13 @@ class MockAutopilot:
             self.begin_takeoff(alt)  # PX4: armed in OFFBOARD, a setpoint above: it takes off, stays OFFBOARD
         if self.lockstep_active:
             if stamp_ms == int(round(self.mission_t * 1000.0)):
+                failsafe.adopt(self)
                 self._lockstep_step()
             elif self.tick > 0 and stamp_ms == int(round((self.tick - 1) * self.period_s * 1000.0)):
                 # the stamp of the step just taken, again: its telemetry was lost on the way
                 # to the agent (UDP). Send the position again; never step twice on one stamp
                 self.counters["lockstep_repeat"] += 1
+                failsafe.adopt(self)  # an orphan stepped on the clock first: the agent is back
                 for name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
                     self._request(name)
 

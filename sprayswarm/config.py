@@ -199,6 +199,11 @@ class Vehicle(_Model):
     tank_capacity: NonNegOrInf = Field(math.inf, description="Physical neutralizer tank, units (inf = unlimited).")
     backend: Literal["pymavlink", "mavsdk"] = Field("pymavlink", description="Agent's autopilot backend.")
     signing_key_file: str | None = Field(None, description="MAVLink 2 signing key file (32 bytes or 64 hex chars).")
+    autopilot_params: dict[str, float] = Field(
+        default_factory=dict,
+        description="Mock: autopilot parameters set on top of the documented companion-loss set "
+        "(sim_bridge/failsafe.py), e.g. {COM_OBL_RC_ACT = 5}. A real vehicle's are set on the vehicle.",
+    )
 
     @property
     def sysid(self) -> int:
@@ -231,6 +236,30 @@ class Run(_Model):
                     "rates the stack sends at (setpoints, heartbeats) and its timeouts scale by N.")
 
 
+Fraction = Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]
+
+
+class LinkFaults(_Model):
+    """Seeded faults on the links, for tests and benchmarks (off by default). They start with the
+    mission clock and stop at its end, so pre-flight and landing run on a clean link. Zenoh:
+    what every agent receives (sensor readings, states, cells, the clock's sense ticks). MAVLink:
+    every frame between each mock autopilot and its agent, in both directions."""
+
+    zenoh_drop: Fraction = Field(0.0, description="Fraction of Zenoh samples an agent drops on receipt.")
+    zenoh_duplicate: Fraction = Field(0.0, description="Fraction of Zenoh samples an agent receives twice.")
+    zenoh_delay: Fraction = Field(0.0, description="Fraction of Zenoh samples an agent receives late.")
+    zenoh_delay_s: NonNegFloat = Field(0.05, description="How late a delayed Zenoh sample arrives, s.")
+    mavlink_drop: Fraction = Field(0.0, description="Fraction of MAVLink frames lost, each direction.")
+    mavlink_duplicate: Fraction = Field(0.0, description="Fraction of MAVLink frames delivered twice, each direction.")
+    mavlink_delay: Fraction = Field(0.0, description="Fraction of MAVLink frames delivered late, each direction.")
+    mavlink_delay_s: NonNegFloat = Field(0.05, description="How late a delayed MAVLink frame arrives, s.")
+
+    @property
+    def active(self) -> bool:
+        return any(getattr(self, f) > 0 for f in ("zenoh_drop", "zenoh_duplicate", "zenoh_delay", "mavlink_drop",
+                                                     "mavlink_duplicate", "mavlink_delay"))
+
+
 class Mission(_Model):
     name: str = Field("sprayswarm", pattern=r"^[A-Za-z0-9_\-]+$", description="Mission name (Zenoh namespace chunk).")
     description: str = Field("", description="Free text.")
@@ -243,6 +272,7 @@ class Mission(_Model):
     vehicle_model: VehicleModel = Field(default_factory=VehicleModel)
     vehicles: list[Vehicle] = Field(min_length=1, description="The UAVs, in vehicle order.")
     run: Run = Field(default_factory=Run)
+    link_faults: LinkFaults = Field(default_factory=LinkFaults)
 
     @field_validator("vehicles")
     @classmethod

@@ -196,7 +196,7 @@ def test_real_autopilot_needs_arm_and_is_flown_from_its_telemetry(tmp_path):
     m = with_free_ports(load_mission(cfg))
     as_mock = load_mission(CONFIG, ["run.clock=realtime"])
     with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
-        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True))
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True))
         bridge_log = (tmp_path / "run" / "logs" / "sim_bridge.log").read_text()
         assert "vehicle 2" not in bridge_log  # run started no mock for the real vehicle
         truth = sitl.state.pos[0]
@@ -216,7 +216,7 @@ def test_refused_spray_command_mid_mission_stops_and_returns_to_launch(tmp_path)
         def refuse_from_tick_10(rec):
             if rec.tick == 10:
                 sitl.faults.spray_refusal = "Sprayer: pump fault"
-        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, progress=refuse_from_tick_10))
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=refuse_from_tick_10))
         final_mode = sitl.mode
     assert len(res.ticks) == 40  # the run went on to the end
     assert final_mode == sitl.flavour.roles["rtl"]

@@ -66,7 +66,8 @@ EXPECTED: dict[str, type[wire.WireMessage]] = {
 
 @dataclass(frozen=True)
 class Alert:
-    """One active alert. ``kind`` is ``failsafe``, ``link_lost``, ``geofence`` or ``tank_empty``."""
+    """One active alert. ``kind`` is ``failsafe``, ``link_lost``, ``vehicle_lost``, ``geofence`` or
+    ``tank_empty``."""
 
     kind: str
     severity: str
@@ -104,6 +105,7 @@ class UavView:
     last_heard_s: float | None = None  # on the shell's now_s base
     alive: bool | None = None  # liveliness token: None unknown, True PUT, False DELETE
     event_failsafe: tuple[float, str] | None = None  # (t_s, text) from an Event
+    lost: str = ""  # the ground station's vehicle_lost event text, until vehicle_rejoined
     trail: deque = field(default_factory=lambda: deque(maxlen=300))
 
     def link_age_s(self, now_s: float) -> float:
@@ -315,6 +317,8 @@ class DashboardState:
         elif isinstance(msg, wire.Event):
             self.events.append({"t_s": msg.t_s, "source": msg.source, "severity": msg.severity,
                                 "kind": msg.kind, "text": msg.text, "vehicle_id": msg.vehicle_id})
+            if msg.kind in ("vehicle_lost", "vehicle_rejoined") and msg.vehicle_id is not None:
+                self._uav(msg.vehicle_id).lost = msg.text if msg.kind == "vehicle_lost" else ""
             if "failsafe" in msg.kind.lower():
                 if msg.vehicle_id is not None:
                     self._uav(msg.vehicle_id).event_failsafe = (msg.t_s, msg.text or msg.kind)
@@ -419,6 +423,8 @@ class DashboardState:
             fs = u.failsafe or (u.event_failsafe[1] if u.event_failsafe else "")
             if fs:
                 out.append(Alert("failsafe", "critical", vid, f"UAV {vid}: failsafe {fs}"))
+            if u.lost:
+                out.append(Alert("vehicle_lost", "critical", vid, f"UAV {vid}: {u.lost}"))
             age = u.link_age_s(now_s)
             if u.alive is False:
                 out.append(Alert("link_lost", "critical", vid, f"UAV {vid}: link lost (liveliness token gone)"))

@@ -91,7 +91,7 @@ class _Tlog:
     """Telemetry log: 8-byte big-endian µs timestamp + raw frame, both directions."""
 
     def __init__(self, path: str | Path, wall_clock: Callable[[], float] = time.time):
-        self._f = open(path, "wb")
+        self._f = open(path, "ab")  # appended: a restarted agent's tlog covers both lives
         self._lock = threading.Lock()
         self._wall = wall_clock
 

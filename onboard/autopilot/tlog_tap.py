@@ -318,7 +318,7 @@ class TlogTap:
         self._inner = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._inner.bind(("127.0.0.1", 0))
-            self._tlog = open(tlog_path, "wb") if tlog_path is not None else None
+            self._tlog = open(tlog_path, "ab") if tlog_path is not None else None
         except OSError:
             self._autopilot.close()
             self._inner.close()
