@@ -305,7 +305,10 @@ class Agent:
     def run(self) -> int:
         from .autopilot import open_autopilot
 
-        with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope:
+        # two sessions: the data one, and a small one for the swarm's liveliness, so that news of
+        # a dead agent never queues behind a backlog of readings on the data link
+        with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope, \
+                open_session(client_config(self.opts.router, tls=self.opts.tls)) as ctl:
             self.links = NeighbourLinks(self.m, self.vid, scope, self._rx_state, self._rx_cell, self.lockstep)
             pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
             pub_ready = scope.publisher(keys.ready(self.name, self.vid))
@@ -313,7 +316,7 @@ class Agent:
             scope.subscriber(keys.clock(self.name), self._rx_clock)
             scope.subscriber(keys.command(self.name), self._on_command)
             scope.liveliness_token(keys.uav_alive(self.name, self.vid))
-            scope.liveliness_subscriber(keys.uav_all(self.name, "alive"), self._on_alive)
+            ctl.liveliness_subscriber(keys.uav_all(self.name, "alive"), self._on_alive)
             start_xy = np.array([self.veh.start_east_m, self.veh.start_north_m])
             self._update_sensor_subscriptions(scope, start_xy)
             self.links.update(start_xy, self._tick_no)
