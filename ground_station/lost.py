@@ -73,7 +73,8 @@ class LostVehicles:
         """Vehicle ``vid``'s agent is back: ``stage`` "rejoined" (flying in the swarm again) or
         "stays_out" (it stays out, ``text`` says why)."""
         with self._lock:
-            if vid not in self.lost or self.state != "flying":
+            if vid not in self.lost or self.state != "flying" or (self.history and self.history[-1]["vehicle_id"] == vid
+                                                                   and self.history[-1]["event"] == stage):
                 return
             rec = {"vehicle_id": vid, "t_s": float(self._mission_t()), "wall_s": time.time(), "event": stage,
                    "reason": text}

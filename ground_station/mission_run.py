@@ -153,7 +153,7 @@ class _Inbox:
             self.ready.setdefault(m.vehicle_id, set()).add(m.stage)
             self.cond.notify_all()
         if m.stage in ("rejoined", "stays_out") and self.lost is not None:
-            self.lost.back(m.vehicle_id, m.stage)
+            self.lost.back(m.vehicle_id, m.stage)  # (its event says the same, with the reason)
 
     def wait(self, pred, timeout_s: float, check=None) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -301,6 +301,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                             "dropped Event on uav/%s/event: vehicle_id %s", key_vid, ev.vehicle_id)
                     return
                 on_event(ev)
+                if ev.kind in ("rejoined", "stays_out") and inbox.lost is not None:
+                    inbox.lost.back(ev.vehicle_id, ev.kind, ev.text)
 
             def on_sample(sample):
                 parts = traffic(sample)

@@ -152,6 +152,7 @@ class Agent:
         self._journal_resume = None  # (tick, t_s, sprayed, rate) from the last life, until applied
         self.rejoined = False
         self._lost_reported: set[int] = set()
+        self._last_cmd: tuple[float, int] | None = None  # (spray rate sent, tick) of the last tick run
 
     # ------------------------------------------------------------------ zenoh
     def _decode(self, sample, expected):
@@ -400,7 +401,14 @@ class Agent:
             except queue.Empty:
                 break
             if seen[-1] is not None and seen[-1].phase == "sense":
-                return True  # stale ticks are dropped: the loop runs the next one
+                while True:  # every tick queued so far is stale: the loop runs the next one
+                    try:
+                        if self.ticks.get_nowait() is None:
+                            self.ticks.put(None)  # a stop request stays
+                            break
+                    except queue.Empty:
+                        return True
+                return True
         for tk in seen:
             self.ticks.put(tk)
         return False
@@ -500,7 +508,8 @@ class Agent:
                 self.last_clock_rx_s = self._now()
                 if tick.phase == "end":
                     break
-                if not self.lockstep:  # real time: late data is late, run only the newest tick
+                if not self.lockstep or self.rejoined:  # real time: late data is late, run only the newest
+                    # tick (and a rejoined agent catches up with the mission's lockstep the same way)
                     while tick.phase == "sense":
                         try:
                             newer = self.ticks.get_nowait()
@@ -631,6 +640,10 @@ class Agent:
         self._tick_no = k
         if self._journal_resume is not None:
             self._resume_spray_total(k, t)
+            self._last_cmd = None
+        if self._last_cmd is not None and k > self._last_cmd[1] + 1:
+            # ticks this agent did not run (it skipped stale ones): the pump kept its last rate
+            self.sprayed += self._last_cmd[0] * self.period * (k - self._last_cmd[1] - 1)
         perf = [time.perf_counter()]
         t_ms = int(round(t * 1000))
         # lockstep: every message goes out at once, the others wait for it. Real time: the
@@ -723,6 +736,7 @@ class Agent:
         self._last_sent = (rate, xy_sp, t_ms, self._now())
         perf.append(time.perf_counter())
         self.sprayed += spray * self.period
+        self._last_cmd = (spray, k)
         self._write_journal(k, t, spray)
         if self.lockstep:
             # the mock steps on this setpoint: publish the next tick's state as soon as its

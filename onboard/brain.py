@@ -76,19 +76,20 @@ class Knowledge:
 
     def _wake_readings(self) -> None:
         w = self._want_readings
-        if w is not None and bool(np.all(self.reading_tick[w[0]] == w[1])):
+        if w is not None and bool(np.all(self.reading_tick[w[0]] >= w[1])):
             self._want_readings = None
             self._cond.notify_all()
 
     def wait_readings(self, ids: np.ndarray, tick: int, timeout_s: float) -> np.ndarray:
         """Block until every sensor in ``ids`` has its reading of ``tick``; returns the ids
-        still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys)."""
+        still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys). A
+        sensor already past ``tick`` (a rejoining agent catching up) is not waited for."""
         deadline = time.monotonic() + timeout_s
         ids = np.asarray(ids, dtype=np.int64)
         with self._cond:
             try:
                 while True:
-                    missing = ids[self.reading_tick[ids] != tick]
+                    missing = ids[self.reading_tick[ids] < tick]
                     left = deadline - time.monotonic()
                     if missing.size == 0 or left <= 0:
                         return missing

@@ -60,6 +60,7 @@ class Bridge:
         self._pubs: dict[int, object] = {}
         self._sub = None
         self._alive_sub = None
+        self._ready_sub = None
         self._swarm_tick: int | None = None  # lockstep: the last tick the ground station sensed
         self._lockstep_started = threading.Event()
         self._group: MockGroup | None = None
@@ -83,6 +84,8 @@ class Bridge:
         # the ground station's clock (sim_bridge.failsafe)
         self._alive_sub = self._session.liveliness().declare_subscriber(
             keys.uav_all(self.mission.name, "alive"), self._on_alive, history=True)
+        # a restarted agent says it rejoins: its mock stops stepping on the clock and waits for it
+        self._ready_sub = self._session.declare_subscriber(keys.uav_all(self.mission.name, "ready"), self._on_ready)
 
     def _on_clock(self, sample) -> None:
         from sprayswarm import wire
@@ -128,6 +131,15 @@ class Bridge:
         mock = self.mocks.get(info.id) if info.kind == "uav_alive" else None
         if mock is not None:
             failsafe.orphan(mock, self._swarm_tick if self.clock == "lockstep" else None)
+
+    def _on_ready(self, sample) -> None:
+        from sprayswarm import wire
+
+        msg = wire.decode_or_count(sample.payload.to_bytes(), self.drops, log, expected=wire.Ready, key=sample.key_expr)
+        mock = self.mocks.get(msg.vehicle_id) if msg is not None and msg.stage == "rejoined" else None
+        if mock is not None and str(sample.key_expr).split("/")[3:4] == [str(msg.vehicle_id)]:
+            with mock._lock:
+                failsafe.adopt(mock)
 
     def _publish_truth(self, t: Truth) -> None:
         from sprayswarm import wire
@@ -188,10 +200,10 @@ class Bridge:
         for m in self.mocks.values():
             m.stop()
         self.mocks.clear()
-        for sub in (self._sub, self._alive_sub):
+        for sub in (self._sub, self._alive_sub, self._ready_sub):
             if sub is not None:
                 sub.undeclare()
-        self._sub = self._alive_sub = None
+        self._sub = self._alive_sub = self._ready_sub = None
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()

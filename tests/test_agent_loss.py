@@ -133,3 +133,119 @@ def test_agent_killed_realtime_measures_the_swarm_dropping_it(tmp_path):
     res.extra["loss_latency_s"] = latency
     print(f"\nkill -> every other agent plans without vehicle 2 (real time): {latency:.3f} s (target <= 1 s)")
     assert [e["vehicle_id"] for e in res.extra["events"] if e["kind"] == "vehicle_lost"] == [2]
+
+
+def _restart(argv: list[str], log: Path) -> subprocess.Popen:
+    """Start an agent again with its own command line, as systemd would."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
+    return subprocess.Popen(argv, cwd=REPO, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def _stop(p: subprocess.Popen | None, timeout_s: float = 30.0) -> int | None:
+    if p is None:
+        return None
+    try:
+        return p.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=10)
+        return None
+
+
+def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
+    """A rebooted companion computer, in lockstep (a wall-clock stall on this shared machine
+    must not fire the link failsafes): agent 2 (ArduPilot, GCS failsafe after 60 s of wall time)
+    is SIGKILLed at t = 1.5 s and started again at once
+    with its own command line; meanwhile its mock steps on the ground station's clock. It fetches the config,
+    reconnects, sees its vehicle still flying in GUIDED, rebuilds its spray total (journal) and
+    ledger (neighbours), and flies in the swarm again to the end. Its tank and the swarm budget
+    hold, it never counts less than it sprayed, and its tlog holds both lives."""
+    m = load_mission(CONSENSUS, ["run.duration_s=8.0", "spray.budget=swarm", "spray.k_s=30.0",
+                                 "spray.swarm_count=ledger"])
+    vehicles = list(m.vehicles)
+    vehicles[1] = vehicles[1].model_copy(update={"flavour": "ardupilot", "tank_capacity": 20.0,
+                                                 "autopilot_params": {"FS_GCS_TIMEOUT": 60.0}})
+    m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
+    state = {}
+
+    def progress(rec):
+        if rec.tick == 15 and not state:
+            state["wall"], argv = _kill_agent(m, 2)
+            state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
+
+    try:
+        res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
+        rc = _stop(state.get("proc"))
+    finally:
+        _stop(state.get("proc"), 1.0)
+    log2 = (tmp_path / "agent2-restarted.log").read_text()
+    assert rc == 0, log2[-2000:]
+    assert "rejoins the swarm" in log2 and "Traceback" not in log2
+    assert len(res.ticks) == 80
+    kinds = [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
+    assert ("vehicle_lost", 2) in kinds and ("rejoined", 2) in kinds and ("vehicle_rejoined", 2) in kinds
+    assert res.extra["lost_vehicles"] == []
+    assert all("vehicle 2 is back in the swarm" in (tmp_path / "logs" / f"agent{v}.log").read_text() for v in (1, 3, 4))
+    # it flies with the swarm again: after rejoining, vehicle 2 follows new setpoints
+    back_t = next(e["t_s"] for e in res.extra["events"] if e["kind"] == "vehicle_rejoined")
+    pos2 = np.array([r.pos[1] for r in res.ticks if r.t_s > back_t + 0.5])
+    assert np.linalg.norm(pos2[-1] - pos2[0]) > 0.01, "vehicle 2 did not move after rejoining"
+    # no GCS failsafe on vehicle 2 while its agent was away: its mock stayed in GUIDED
+    hb = _heartbeats(tmp_path / "tlogs" / "mock" / "vehicle2.tlog", 2)
+    assert not [mode for t, mode, _ in hb if state["wall"] < t < state["wall"] + 5 and mode == ARDUPILOT_RTL]
+    restarted = re.search(r"restarted: ([0-9.]+) units sprayed before", log2)
+    assert restarted and float(restarted.group(1)) > 0, log2[-1500:]
+    # budgets: the tank and the swarm's k_s hold; the restarted agent never counts less than it sprayed
+    sprayed = np.asarray(res.spray_total)
+    assert sprayed[1] <= 20.0 + 1e-9 and sprayed.sum() <= 30.0 * (1 + 1e-9), sprayed
+    journal = json.loads((tmp_path / "tlogs" / "uav2.journal").read_text())
+    assert journal["sprayed"] >= sprayed[1] - 1e-6, (journal, sprayed[1])
+    # one tlog, both lives: each life set its message rates once, and every frame parses
+    mlog = mavutil.mavlink_connection(str(tmp_path / "tlogs" / "uav2.tlog"))
+    intervals, stamps, bad = 0, [], 0
+    while (msg := mlog.recv_msg()) is not None:
+        stamps.append(msg._timestamp)
+        bad += msg.get_type() == "BAD_DATA"
+        intervals += msg.get_type() == "COMMAND_LONG" and msg.command == 511
+    assert bad == 0 and intervals >= 2 * 7, intervals
+    gap = np.diff(stamps)
+    assert gap.min() >= -0.01 and stamps[0] < state["wall"] < stamps[-1]
+
+
+def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
+    """Agent 2 (PX4, offboard lost → Land) is started again only once its vehicle has landed and
+    disarmed (seen in its mock's tlog): it says in one line why it stays out, publishes that, and
+    exits 0; the mission goes on without it to the end (lockstep)."""
+    m = with_free_ports(load_mission(CONSENSUS, ["run.duration_s=30.0"]))
+    tlog = None
+    state = {}
+
+    def later(argv):
+        deadline = time.time() + 120
+        while time.time() < deadline:  # COM_OF_LOSS_T of mission time, then the landing from 10 m
+            if any(not armed for t, _, armed in _heartbeats(tlog, 2) if t > state["wall"]):
+                break
+            time.sleep(0.5)
+        state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
+
+    def progress(rec):
+        if rec.tick == 20 and not state:
+            import threading
+
+            state["wall"], argv = _kill_agent(m, 2)
+            threading.Thread(target=later, args=(argv,), daemon=True).start()
+
+    tlog = tmp_path / "tlogs" / "mock" / "vehicle2.tlog"
+    try:
+        res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
+        rc = _stop(state.get("proc"))
+    finally:
+        _stop(state.get("proc"), 1.0)
+    out = (tmp_path / "agent2-restarted.log").read_text()
+    assert rc == 0, out[-2000:]
+    line = [ln for ln in out.splitlines() if "stays out of the swarm" in ln]
+    assert line and "disarmed" in line[0], out[-2000:]
+    assert len(res.ticks) == 300 and res.extra["lost_vehicles"] == [2]
+    assert ("stays_out", 2) in [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
+    assert "stays_out" in [e["event"] for e in res.extra["vehicle_events"]]
