@@ -1,11 +1,12 @@
 """``python -m benchmarks`` (``make bench``): one table per part, targets reported, never asserted.
 
-  python -m benchmarks [--quick] [--only plume,controller,paper,distributed,startup] [--markdown]
+  python -m benchmarks [--quick] [--only plume,controller,paper,distributed,startup,faults] [--markdown]
 
 Parts: ``plume`` (benchmarks.plume: ours vs py-pde), ``controller`` (benchmarks.controller:
 one consensus-CVT tick), ``paper`` (benchmarks.paper_case: one whole paper case) and
 ``distributed`` (benchmarks.distributed: real processes, lockstep speed and real-time
-latency) and ``startup`` (benchmarks.startup: an agent from exec to its first heartbeat). ``--quick`` runs tiny sizes (the smoke test); ``--markdown`` prints tables to paste
+latency) and ``startup`` (benchmarks.startup: an agent from exec to its first heartbeat) and ``faults``
+(benchmarks.faults: a lost agent, lossy links). ``--quick`` runs tiny sizes (the smoke test); ``--markdown`` prints tables to paste
 into the README. Exit code 0 even when a target is missed; 2 on bad arguments.
 """
 
@@ -21,13 +22,14 @@ from .common import failed_row, format_header, format_table, load_avg, machine_i
 
 log = logging.getLogger("benchmarks")
 
-PARTS = ("plume", "controller", "paper", "distributed", "startup")
+PARTS = ("plume", "controller", "paper", "distributed", "startup", "faults")
 TITLES = {
     "plume": "1. plume solver vs py-pde (wall s per simulated s)",
     "controller": "2. controller tick, whole swarm (consensus-CVT)",
     "paper": "3. one whole paper case in one process (simulate, no figures)",
     "distributed": "4. distributed stack, real processes",
     "startup": "5. onboard agent start-up, exec to its first heartbeat sent",
+    "faults": "6. faults: a lost agent, lossy links (real processes, real time)",
 }
 
 
@@ -97,12 +99,19 @@ def _startup_rows(quick: bool) -> list[dict]:
     return startup.rows(quick=quick)
 
 
+def _faults_rows(quick: bool) -> list[dict]:
+    from . import faults
+
+    return faults.rows(quick=quick)
+
+
 RUNNERS: dict[str, Callable[[bool], list[dict]]] = {
     "plume": _plume_rows,
     "controller": _controller_rows,
     "paper": _paper_rows,
     "distributed": _distributed_rows,
     "startup": _startup_rows,
+    "faults": _faults_rows,
 }
 
 

@@ -12,7 +12,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,38 +19,13 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
+from benchmarks.faults import kill_agent, plans_without
 from ground_station.mission_run import RunOptions, run_mission, with_free_ports
 from ground_station.outputs import from_sim_result, load_run, write_run
 from sprayswarm.config import load_mission
 
 REPO = Path(__file__).resolve().parent.parent
 CONSENSUS = REPO / "config/paper/consensus.toml"
-
-
-def _agent_pid(m, vid: int) -> int:
-    out = subprocess.run(["pgrep", "-f", f"onboard --mission {m.name} --router {m.run.router_listen[0]} "
-                                         f"--vehicle {vid} "], capture_output=True, text=True).stdout.split()
-    assert out, f"agent {vid} not found"
-    return int(out[0])
-
-
-def _kill_agent(m, vid: int) -> tuple[float, list[str]]:
-    """SIGKILL agent ``vid``; returns the wall time and its command line (to restart it)."""
-    pid = _agent_pid(m, vid)
-    argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[:-1]
-    os.kill(pid, signal.SIGKILL)
-    return time.time(), [a.decode() for a in argv]
-
-
-def _plans_without(log_dir: Path, lost: int, vids) -> dict[int, float]:
-    """Wall time at which each agent first planned without vehicle ``lost`` (from its log)."""
-    out = {}
-    for v in vids:
-        text = (log_dir / f"agent{v}.log").read_text()
-        m = re.search(rf"plans without vehicle {lost} \(.*?wall ([0-9.]+)\)", text)
-        assert m, f"agent {v} never planned without vehicle {lost}"
-        out[v] = float(m.group(1))
-    return out
 
 
 def _heartbeats(tlog: Path, sysid: int):
@@ -84,7 +58,7 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
 
     def progress(rec):
         if rec.tick == 30 and not killed:
-            killed["wall"], _ = _kill_agent(m, 2)
+            killed["wall"], _ = kill_agent(m, 2)
 
     res = run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
     assert len(res.ticks) == 60 and res.summary()["mass_balance_error"] < 1e-10
@@ -94,7 +68,7 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
     lost = [e for e in res.extra["events"] if e["kind"] == "vehicle_lost"]
     assert [e["vehicle_id"] for e in lost] == [2] and 2.9 <= lost[0]["t_s"] <= 3.5, lost
     assert res.extra["lost_vehicles"] == [2]
-    when = _plans_without(tmp_path / "logs", 2, (1, 3, 4))
+    when = plans_without(tmp_path / "logs", 2, (1, 3, 4))
     assert all(t > killed["wall"] for t in when.values())
     print(f"\nkill -> every other agent plans without vehicle 2 ({flavour}, lockstep): "
           f"{max(when.values()) - killed['wall']:.3f} s")
@@ -123,11 +97,11 @@ def test_agent_killed_realtime_measures_the_swarm_dropping_it(tmp_path):
 
     def progress(rec):
         if rec.tick == 20 and not killed:
-            killed["wall"], _ = _kill_agent(m, 2)
+            killed["wall"], _ = kill_agent(m, 2)
 
     res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
     assert len(res.ticks) == 50
-    when = _plans_without(tmp_path / "logs", 2, (1, 3, 4))
+    when = plans_without(tmp_path / "logs", 2, (1, 3, 4))
     latency = max(when.values()) - killed["wall"]
     assert latency > 0
     res.extra["loss_latency_s"] = latency
@@ -171,7 +145,7 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
 
     def progress(rec):
         if rec.tick == 15 and not state:
-            state["wall"], argv = _kill_agent(m, 2)
+            state["wall"], argv = kill_agent(m, 2)
             state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
 
     try:
@@ -233,7 +207,7 @@ def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
         if rec.tick == 20 and not state:
             import threading
 
-            state["wall"], argv = _kill_agent(m, 2)
+            state["wall"], argv = kill_agent(m, 2)
             threading.Thread(target=later, args=(argv,), daemon=True).start()
 
     tlog = tmp_path / "tlogs" / "mock" / "vehicle2.tlog"
