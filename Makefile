@@ -7,7 +7,7 @@ JOBS ?= auto
 SITL_JOBS ?= 1
 OUT ?= out
 
-.PHONY: demo test bench venv clean mavproxy-test sitl-test
+.PHONY: demo test bench venv clean mavproxy-test sitl-test fuzz soak
 
 venv: $(STAMP)
 
@@ -36,6 +36,16 @@ sitl-test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
+
+# structured fuzzing of a live mission: FUZZ_INPUTS per process type (a short run is in `make test`)
+FUZZ_INPUTS ?= 100000
+fuzz: $(STAMP)
+	$(BIN)/python -m fuzz --inputs $(FUZZ_INPUTS)
+
+# a 16-UAV real-time mission for SOAK_S seconds, recording every process's RSS, CPU and message rates
+SOAK_S ?= 3600
+soak: $(STAMP)
+	$(BIN)/python -m fuzz.soak --duration-s $(SOAK_S) --out $(OUT)/soak
 
 clean:
 	rm -rf $(VENV) $(OUT)

@@ -79,6 +79,11 @@ def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0,
     raise TimeoutError(f"mission {mission_name!r}: no config served on {router} within {timeout_s:.0f} s")
 
 
+def _pct_or_nan(pct) -> float:
+    """A battery percentage for the wire: NaN (unknown) unless the autopilot reported 0..100."""
+    return float(pct) if pct is not None and 0.0 <= pct <= 100.0 else float("nan")
+
+
 class Agent:
     def __init__(self, mission: Mission, vehicle_id: int, opts: AgentOptions, autopilot=None):
         self.m = mission
@@ -373,6 +378,7 @@ class Agent:
                 if self.faults is not None:
                     self.faults.stop()
                     log.info("link faults: %s", dict(self.faults.counts))
+                log.warning("dropped at exit: zenoh %s; mavlink %s", self.drops.as_dict(), ap.counters.snapshot())
                 self._sub_queue.put(None)
                 if self._sub_thread is not None:
                     self._sub_thread.join(timeout=5)
@@ -626,6 +632,11 @@ class Agent:
             return None
         xy = tel.position_xy_m
         vel = tel.velocity_xy_mps or (0.0, 0.0)
+        if not np.all(np.isfinite([*xy, *vel, tel.alt_m or 0.0])):  # a corrupt report: not this tick's state
+            n = self.drops.add("BadTelemetry")
+            log.log(logging.WARNING if n == 1 else logging.DEBUG, "tick %d: non-finite telemetry %s %s %s ignored "
+                    "(BadTelemetry #%d)", k, xy, vel, tel.alt_m, n)
+            return None
         st = wire.UavState(vehicle_id=self.vid, tick=k, t_s=t, east_m=float(xy[0]), north_m=float(xy[1]),
                            alt_m=float(tel.alt_m or 0.0), vel_east_mps=float(vel[0]), vel_north_mps=float(vel[1]))
         if later is None:
@@ -747,7 +758,7 @@ class Agent:
             except AutopilotTimeout:
                 log.debug("tick %d: no position for the next tick yet; its state goes out with it", k)
         status = wire.UavStatus(vehicle_id=self.vid, tick=k, t_s=t, mode=tel.mode, armed=tel.armed,
-                                battery_pct=float(tel.battery_pct if tel.battery_pct is not None else -1.0),
+                                battery_pct=_pct_or_nan(tel.battery_pct),
                                 spray_rate=float(spray), tank_left=float(self.tank_left()),
                                 setpoint_east_m=float(setpoint[0]), setpoint_north_m=float(setpoint[1]),
                                 controller_mode=plan.mode, link_age_s=self.link_age_s(), failsafe=self.failsafe_kind)

@@ -193,7 +193,16 @@ class Bridge:
         """One line per mock: ``vehicle 1 (px4, sysid 1): udpin://127.0.0.1:14541``."""
         return [f"vehicle {vid} ({m.flavour.name}, sysid {m.sysid}): {m.url}" for vid, m in self.mocks.items()]
 
+    def counts(self) -> dict:
+        """What every mock dropped or refused (its counters) and the Zenoh payloads dropped."""
+        return {"zenoh_dropped": self.drops.as_dict(),
+                **{f"mock{vid}": {k: v for k, v in sorted(m.counters.items())
+                                  if not k.startswith("cmd_") and k not in ("sent", "received")}
+                   for vid, m in self.mocks.items()}}
+
     def stop(self) -> None:
+        if self.mocks:
+            log.warning("bridge counters at exit: %s", self.counts())
         if self._group is not None:
             self._group.stop()  # stops its mocks
             self._group = None

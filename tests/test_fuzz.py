@@ -1,0 +1,19 @@
+"""A short run of ``make fuzz`` (``python -m fuzz``): structured MAVLink 2 frames of every dialect
+type to every mock and agent, and wire messages with random fields and wrong types on every
+Zenoh key, during a live real-time mission. Every process keeps running and counts its drops."""
+
+import re
+
+from fuzz.__main__ import fuzz
+
+
+def test_every_process_survives_structured_fuzzing_and_counts_its_drops(tmp_path):
+    report = fuzz(2000, seed=3, out=tmp_path)
+    assert report["ok"], report
+    assert sum(report["ground_station_dropped"].values()) > 100
+    for v in (1, 2, 3, 4):
+        counted = report[f"agent{v}_counted"]
+        zenoh = int(re.search(r"'MalformedMessage': (\d+)", counted).group(1))
+        unknown = int(re.search(r"'unknown': (\d+)", counted).group(1))
+        assert zenoh > 100 and unknown > 100, counted
+    assert "unknown_type" in report["sim_bridge_counted"]
