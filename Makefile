@@ -45,7 +45,7 @@ fuzz: $(STAMP)
 # a 16-UAV real-time mission for SOAK_S seconds, recording every process's RSS, CPU and message rates
 SOAK_S ?= 3600
 soak: $(STAMP)
-	$(BIN)/python -m fuzz.soak --duration-s $(SOAK_S) --out $(OUT)/soak
+	$(BIN)/python -m benchmarks.soak --duration-s $(SOAK_S) --out $(OUT)/soak
 
 clean:
 	rm -rf $(VENV) $(OUT)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -34,6 +35,7 @@ from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import open_session, router_config
 
+from .live import LiveOutputs
 from .lost import LostVehicles
 from .simulate import PlumeTracker, SimResult, TickRecord
 from .supervisor import ChildFailed, Supervisor
@@ -182,8 +184,10 @@ class TrafficLog:
              "command": "Command", "config": "MissionConfig"}
 
     def __init__(self, path: Path):
-        self.f = path.open("w", buffering=1 << 16)
-        self.f.write("wall_s,key,bytes,kind,vehicle_id,tick\n")
+        # whole lines, written with one os.write per flush: a SIGKILL can never leave half a line
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        self.lines = ["wall_s,key,bytes,kind,vehicle_id,tick\n"]
+        self.closed = False
         self.lock = threading.Lock()
         self.t0 = time.monotonic()
 
@@ -205,9 +209,21 @@ class TrafficLog:
             kind = "?"
         line = f"{time.monotonic() - self.t0:.6f},{key},{n},{kind},{vid},\n"
         with self.lock:
-            if not self.f.closed:
-                self.f.write(line)
+            if not self.closed:
+                self.lines.append(line)
+                if len(self.lines) >= 4096:
+                    self._flush_locked()
         return parts
+
+    def _flush_locked(self) -> None:
+        if self.lines and not self.closed:
+            os.write(self.fd, "".join(self.lines).encode())
+            self.lines = []
+
+    def flush(self) -> None:
+        """Write what was logged (the plume loop calls it every tick)."""
+        with self.lock:
+            self._flush_locked()
 
     def publisher(self, scope, key: str, lossless: bool = False) -> Callable[[bytes], None]:
         """``put`` for ``key`` on ``scope``, logged here and not echoed to the session's own
@@ -221,7 +237,10 @@ class TrafficLog:
 
     def close(self):
         with self.lock:
-            self.f.close()
+            self._flush_locked()
+            if not self.closed:
+                self.closed = True
+                os.close(self.fd)
 
 
 def run_mission(m: Mission, opts: RunOptions) -> SimResult:
@@ -454,6 +473,10 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     pos = layout.start_positions(m)
     sprayed = np.zeros(n)
     ticks: list[TickRecord] = []
+    live = LiveOutputs(opts.out, m, tracker, extra=lambda: {
+        "events": [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind, text=e.text,
+                        vehicle_id=e.vehicle_id) for e in list(inbox.events)],
+        **(inbox.lost.summary() if inbox.lost is not None else {})})
     seq = 0
     wall0 = time.monotonic()
     wall_per_s = 1.0 / m.run.speedup  # wall seconds per mission second (run.speedup, real time)
@@ -520,10 +543,13 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                          removed=rep.removed, wasted=rep.wasted, balance_error=err)
         ticks.append(rec)
         pos, sprayed = new_pos, cum
+        traffic.flush()
+        live.tick(ticks, pos, sprayed)  # the run directory stays valid if this process is killed
         if opts.progress is not None:
             opts.progress(rec)
         if debug:
             perf.append(time.perf_counter())
             log.debug("tick %d phases ms (read+publish, wait truths, plume, record): %s",
                       k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])))
+    live.flush(ticks, pos, sprayed)
     return tracker.result(ticks, pos, sprayed)

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RunData", "write_run", "read_timeseries", "from_sim_result", "TIMESERIES", "SUMMARY"]
+__all__ = ["RunData", "write_run", "read_timeseries", "from_sim_result", "TIMESERIES", "SUMMARY", "MASS_SERIES",
+           "timeseries_header", "timeseries_row", "summary_json"]
 
 TIMESERIES = "timeseries.csv"
 SUMMARY = "summary.json"
@@ -101,39 +102,41 @@ def _clean(o):
     return o
 
 
+def timeseries_header(vehicle_ids) -> list[str]:
+    head = ["t_s", "P_total"]
+    for vid in vehicle_ids:
+        head += [f"uav{vid}_east_m", f"uav{vid}_north_m", f"uav{vid}_spray_rate", f"uav{vid}_spray_cum",
+                 f"uav{vid}_in_area", f"uav{vid}_source_dist_m"]
+    return head
+
+
+def timeseries_row(t, P, east, north, rate, cum, in_area, dist) -> list:
+    """One tick of ``timeseries.csv`` (per-UAV arrays of one tick)."""
+    row = [repr(float(t)), repr(float(P))]
+    for j in range(len(east)):
+        row += [repr(float(east[j])), repr(float(north[j])), repr(float(rate[j])), repr(float(cum[j])),
+                int(bool(in_area[j])), repr(float(dist[j]))]
+    return row
+
+
+def summary_json(summary: dict) -> str:
+    return json.dumps(_clean(summary), indent=2, default=_json_default) + "\n"
+
+
 def write_run(data: RunData, out: Path, figures: bool = True) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     p = out / SUMMARY
-    p.write_text(json.dumps(_clean(data.summary), indent=2, default=_json_default) + "\n")
+    p.write_text(summary_json(data.summary))
     written.append(p)
     p = out / TIMESERIES
     with p.open("w", newline="") as f:
         w = csv.writer(f)
-        head = ["t_s", "P_total"]
-        for vid in data.vehicle_ids:
-            head += [
-                f"uav{vid}_east_m",
-                f"uav{vid}_north_m",
-                f"uav{vid}_spray_rate",
-                f"uav{vid}_spray_cum",
-                f"uav{vid}_in_area",
-                f"uav{vid}_source_dist_m",
-            ]
-        w.writerow(head)
+        w.writerow(timeseries_header(data.vehicle_ids))
         for k in range(len(data.t)):
-            row = [repr(float(data.t[k])), repr(float(data.P[k]))]
-            for j in range(len(data.vehicle_ids)):
-                row += [
-                    repr(float(data.east_m[k, j])),
-                    repr(float(data.north_m[k, j])),
-                    repr(float(data.spray_rate[k, j])),
-                    repr(float(data.spray_cum[k, j])),
-                    int(bool(data.in_area[k, j])),
-                    repr(float(data.source_distance[k, j])),
-                ]
-            w.writerow(row)
+            w.writerow(timeseries_row(data.t[k], data.P[k], data.east_m[k], data.north_m[k], data.spray_rate[k],
+                                      data.spray_cum[k], data.in_area[k], data.source_distance[k]))
     written.append(p)
     p = out / MASS_SERIES
     np.savetxt(p, np.column_stack([data.mass_t, data.mass]), delimiter=",", header="t_s,P_total", comments="")
