@@ -12,9 +12,10 @@ Three pieces, each hooked into :class:`sim_bridge.mock.MockAutopilot` with a lin
     landed and disarmed, so Land is the action that stops the pump soonest.
   - ArduPilot: ``FS_GCS_ENABLE`` 1 (RTL) after ``FS_GCS_TIMEOUT`` without the agent's
     heartbeats. A ``DO_SET_SERVO`` PWM on an output with no function holds through every
-    failsafe and disarm, so the mission loads ``config/field/ardupilot/pump_failsafe.lua``
-    (``SCR_ENABLE`` 1, ``SCR_USER1`` = the pump's output): outside GUIDED, or disarmed, it
-    puts the pump output at its ``SERVOn_MIN`` (off). :func:`pump_script` models that script.
+    failsafe and disarm, so the mission loads ``deploy/ardupilot/scripts/sprayswarm_pump_guard.lua``
+    (``SCR_ENABLE`` 1, ``SPRY_ENABLE`` 1, ``SPRY_OUT`` = the pump's output, ``SPRY_OFF_PWM``):
+    outside GUIDED, or disarmed, it puts the pump output at its off PWM. :func:`pump_script`
+    models that script.
 
 - :func:`on_tick`: the per-tick part (the pump script), after the flavour's own failsafes.
 
@@ -55,11 +56,13 @@ def mission_params(flavour: str, spray_cfg) -> dict[str, float]:
         return {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": PX4_OBL_LAND}
     if flavour == "ardupilot":
         return {"FS_GCS_ENABLE": ARDUPILOT_FS_GCS_RTL, "FS_GCS_TIMEOUT": 5.0, "SYSID_MYGCS": 255,
-                "SCR_ENABLE": 1, "SCR_USER1": float(spray_cfg.servo_output)}
+                "SCR_ENABLE": 1, "SPRY_ENABLE": 1, "SPRY_OUT": float(spray_cfg.servo_output),
+                "SPRY_OFF_PWM": float(spray_cfg.pwm_min_us)}
     return {}
 
 
-_EXTRA_TYPES = {"SCR_ENABLE": mav.MAV_PARAM_TYPE_INT8, "SCR_USER1": mav.MAV_PARAM_TYPE_REAL32}
+_EXTRA_TYPES = {"SCR_ENABLE": mav.MAV_PARAM_TYPE_INT8, "SPRY_ENABLE": mav.MAV_PARAM_TYPE_REAL32,
+                "SPRY_OUT": mav.MAV_PARAM_TYPE_REAL32, "SPRY_OFF_PWM": mav.MAV_PARAM_TYPE_REAL32}
 """Parameters that exist on the real autopilot with scripting, absent from the mock's defaults."""
 
 
@@ -76,16 +79,17 @@ def apply_params(mock: "MockAutopilot", params: dict[str, float]) -> None:
 
 
 def pump_script(mock: "MockAutopilot") -> None:
-    """ArduPilot with ``pump_failsafe.lua``: outside GUIDED or disarmed, the pump output
-    (``SCR_USER1``) goes to its ``SERVOn_MIN``. PX4 has no scripting: nothing here."""
-    if mock.flavour.name != "ardupilot" or int(mock.param("SCR_ENABLE", 0)) != 1:
+    """ArduPilot with the pump guard script: outside GUIDED or disarmed, the pump output
+    (``SPRY_OUT``) goes to ``SPRY_OFF_PWM``. PX4 has no scripting: nothing here."""
+    if mock.flavour.name != "ardupilot" or int(mock.param("SCR_ENABLE", 0)) != 1 \
+            or int(mock.param("SPRY_ENABLE", 0)) != 1:
         return
-    out = int(mock.param("SCR_USER1", 0))
+    out = int(mock.param("SPRY_OUT", 0))
     if not 1 <= out <= len(mock.servo_pwm):
         return
     if mock.armed and mock.mode == mock.flavour.roles["guided"]:
         return
-    off = int(mock.param(f"SERVO{out}_MIN", 1000))
+    off = int(mock.param("SPRY_OFF_PWM", 1000))
     if mock.servo_pwm[out - 1] != off:
         mock.servo_pwm[out - 1] = off
         mock.counters["pump_script_off"] += 1

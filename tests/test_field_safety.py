@@ -264,3 +264,18 @@ def test_field_example_is_valid_and_needs_arm(tmp_path):
     bad.write_text(f'extends = "{REPO / "config/field/example.toml"}"\n[run]\nclock = "lockstep"\n')
     with pytest.raises(Exception, match="real autopilots: they cannot run in lockstep"):
         load_mission(bad)
+
+
+def test_real_vehicles_need_a_security_bundle_or_insecure(tmp_path):
+    """`run` with a real vehicle, and `python -m onboard` for one, refuse to start without a
+    security bundle unless --insecure, in one line that says why."""
+    cfg, _port = _vehicle_2_external(tmp_path, duration_s=3.0)
+    r = subprocess.run([sys.executable, "-m", "ground_station", "run", str(cfg), "--out", str(tmp_path / "x"),
+                        "--auto-ports", "--quiet", "--arm"], capture_output=True, text=True, cwd=REPO, timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "without a security bundle" in lines[0] and "--insecure" in lines[0]
+    a = subprocess.run([sys.executable, "-m", "onboard", "--config", str(cfg), "--vehicle", "2", "--arm"],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    err = [ln for ln in a.stderr.splitlines() if ln.strip()]
+    assert a.returncode == 2 and len(err) == 1 and "refusing to fly it without a security bundle" in err[0], a.stderr
