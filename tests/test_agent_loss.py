@@ -127,6 +127,17 @@ def _stop(p: subprocess.Popen | None, timeout_s: float = 30.0) -> int | None:
         return None
 
 
+def _run_restarting(m, tmp_path, progress, state) -> tuple:
+    """Run ``m``; the ``progress`` hook kills an agent and starts it again into ``state["proc"]``.
+    Returns the result, the restarted agent's exit code and its log."""
+    try:
+        res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
+        rc = _stop(state.get("proc"))
+    finally:
+        _stop(state.get("proc"), 1.0)
+    return res, rc, (tmp_path / "agent2-restarted.log").read_text()
+
+
 def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
     """A rebooted companion computer, in lockstep (a wall-clock stall on this shared machine
     must not fire the link failsafes): agent 2 (ArduPilot, GCS failsafe after 60 s of wall time)
@@ -148,12 +159,7 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
             state["wall"], argv = kill_agent(m, 2)
             state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
 
-    try:
-        res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
-        rc = _stop(state.get("proc"))
-    finally:
-        _stop(state.get("proc"), 1.0)
-    log2 = (tmp_path / "agent2-restarted.log").read_text()
+    res, rc, log2 = _run_restarting(m, tmp_path, progress, state)
     assert rc == 0, log2[-2000:]
     assert "rejoins the swarm" in log2 and "Traceback" not in log2
     assert len(res.ticks) == 80
@@ -211,12 +217,7 @@ def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
             threading.Thread(target=later, args=(argv,), daemon=True).start()
 
     tlog = tmp_path / "tlogs" / "mock" / "vehicle2.tlog"
-    try:
-        res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
-        rc = _stop(state.get("proc"))
-    finally:
-        _stop(state.get("proc"), 1.0)
-    out = (tmp_path / "agent2-restarted.log").read_text()
+    res, rc, out = _run_restarting(m, tmp_path, progress, state)
     assert rc == 0, out[-2000:]
     line = [ln for ln in out.splitlines() if "stays out of the swarm" in ln]
     assert line and "disarmed" in line[0], out[-2000:]
