@@ -41,6 +41,8 @@ def _proc_sample(pid: int) -> tuple[float, float] | None:
     except (OSError, IndexError, ValueError):
         return None
     fields = stat.rsplit(")", 1)[1].split()
+    if rss_pages == 0 or fields[0] == "Z":  # exiting: no longer the process that ran
+        return None
     return rss_pages * PAGE / 1e6, (int(fields[11]) + int(fields[12])) / TICKS_S
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+from array import array
 import sys
 import threading
 import time
@@ -115,7 +116,7 @@ class _Inbox:
         self.aborted: str | None = None
         self.t_s = 0.0  # mission time of the tick being run
         self.sense_wall: dict[int, float] = {}  # tick → wall time its sensor readings went out
-        self.latency_s: list[float] = []  # sensor-to-setpoint: readings out → agent's UavStatus in
+        self.latency_s = array("d")  # sensor-to-setpoint: readings out → agent's UavStatus in (8 B each)
         self.drops = wire.DropCounter()
         self.lost: LostVehicles | None = None
 
@@ -505,6 +506,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                 seq += 1
         with inbox.cond:
             inbox.sense_wall[k] = time.monotonic()
+            inbox.sense_wall.pop(k - 100, None)  # a status 10 s late is not a latency sample any more
         perf.append(time.perf_counter())
         silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
         pub_clock(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
@@ -536,6 +538,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         perf.append(time.perf_counter())
         with inbox.cond:
             cells = [inbox.cells.pop((v, k), None) for v in ids]
+            for key in [key for key in inbox.cells if key[1] <= k]:  # late ones (real time) never get used
+                del inbox.cells[key]
         in_area = np.array([bool(c.in_area) if c else False for c in cells])
         p_total = np.array([c.p_total if c else np.nan for c in cells])
         rec = TickRecord(tick=k, t_s=t, pos=pos, setpoint=new_pos, spray_rate=rate, sprayed=cum,
