@@ -153,7 +153,8 @@ def test_px4_preflight_ends_in_offboard_at_altitude(rig):
     time.sleep(1.5)
     assert mock.mode == "OFFBOARD"
     link.stop_setpoint_stream()
-    assert wait_until(lambda: mock.mode == "LOITER", 3.0)  # offboard loss failsafe
+    # offboard loss failsafe: the mission's COM_OBL_RC_ACT = 4 (sim_bridge/failsafe.py) lands
+    assert wait_until(lambda: mock.mode == "LAND", 3.0)
 
 
 def test_ardupilot_preflight_retries_prearm_and_takes_off_relative(rig):

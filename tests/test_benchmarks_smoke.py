@@ -36,7 +36,8 @@ def _table_rows(out: str, title_prefix: str) -> list[list[str]]:
 
 @pytest.mark.timeout(200)
 def test_quick_run_prints_every_part():
-    r = _bench("--quick")
+    # part 5 (faults) has tests of its own: test_agent_loss.py and test_lossy_links.py
+    r = _bench("--quick", "--only", "plume,controller,paper,distributed")
     assert r.returncode == 0, r.stderr[-2000:]
     out = r.stdout
     assert re.search(r"nproc = \d+; Python 3\.\d+\.\d+; numpy \d", out), out[:500]

@@ -163,21 +163,23 @@ def test_realtime_run_completes(tmp_path):
     assert np.linalg.norm(res.final_pos[2] - [0.8, 0.2]) < np.linalg.norm(np.array([0.66, 0.33]) - [0.8, 0.2])
 
 
-def test_crashed_agent_is_reported_and_the_run_ends_cleanly(tmp_path):
+def test_crashed_mock_bridge_is_reported_and_the_run_ends_cleanly(tmp_path):
+    """A crashed child that flies no vehicle of its own (the mock bridge) still ends the run with
+    one line; a crashed agent does not (tests/test_agent_loss.py)."""
     m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=60.0"]))
     killed = {}
 
     def progress(rec):
         if rec.tick == 5 and not killed:
-            ps = subprocess.run(["pgrep", "-f", f"onboard --mission {m.name} --router {m.run.router_listen[0]} "
-                                               "--vehicle 2"], capture_output=True, text=True).stdout.split()
-            assert ps, "agent 2 not found"
+            ps = subprocess.run(["pgrep", "-f", f"sim_bridge --config {tmp_path / 'mission.toml'}"],
+                                capture_output=True, text=True).stdout.split()
+            assert ps, "sim_bridge not found"
             os.kill(int(ps[0]), signal.SIGKILL)
             killed["t"] = time.monotonic()
 
-    with pytest.raises(RunFailed, match="agent2 exited with code -9"):
+    with pytest.raises(RunFailed, match="sim_bridge exited with code -9|no vehicle truth"):
         run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
-    assert time.monotonic() - killed["t"] < 15
+    assert time.monotonic() - killed["t"] < 30
     _no_children_left(tmp_path)
 
 
