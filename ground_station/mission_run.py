@@ -4,8 +4,9 @@ The ground-station process hosts the Zenoh router (a router-mode session), the
 plume simulator and the mission-config queryable. It starts the mock autopilots
 (``python -m sim_bridge``) and the agents (``python -m onboard``: one process per UAV, or
 agent hosts of several, ``run.agent_hosts``), and supervises them: a child that crashes is
-reported (an agent process with the vehicles it held, :func:`vehicles_lost`) and the run
-ends cleanly.
+reported: an agent process (one agent or a host of several) that dies is the loss of each
+vehicle it held (:func:`vehicles_lost` → :meth:`LostVehicles.lose`) and the mission flies
+on without them; any other child that dies ends the run cleanly.
 
 Lockstep tick ``k`` (deterministic; mirrors ``simulate``):
   publish every sensor reading of ρ(t_k), then ``ClockTick(k, "sense")``;
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+from array import array
 import sys
 import threading
 import time
@@ -27,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from onboard.host import host_groups
 from sprayswarm import keys, layout, wire
@@ -35,6 +39,8 @@ from sprayswarm.vehicle_ids import format_ids
 from sprayswarm.process import check_stop, deferred_interrupts, proc_cpu_s
 from sprayswarm.zenoh_conf import open_session, router_config
 
+from .live import LiveOutputs
+from .lost import LostVehicles
 from .simulate import PlumeTracker, SimResult, TickRecord
 from .supervisor import ChildFailed, Supervisor
 
@@ -65,6 +71,8 @@ class RunOptions:
     """Serve the live dashboard on this port during the run (0 = any free port)."""
     arm: bool = False
     """The operator's confirmation that real autopilots may arm."""
+    insecure: bool = False
+    """Fly real vehicles without a security bundle (refused otherwise)."""
     on_dashboard: object = None
     external: tuple[int, ...] = ()
     """Vehicles whose agents and mock autopilots run elsewhere (agent hosts on other
@@ -116,9 +124,11 @@ class _Inbox:
         self.events: list[wire.Event] = []
         self.state: dict[int, wire.UavState] = {}
         self.aborted: str | None = None
+        self.t_s = 0.0  # mission time of the tick being run
         self.sense_wall: dict[int, float] = {}  # tick → wall time its sensor readings went out
-        self.latency_s: list[float] = []  # sensor-to-setpoint: readings out → agent's UavStatus in
+        self.latency_s = array("d")  # sensor-to-setpoint: readings out → agent's UavStatus in (8 B each)
         self.drops = wire.DropCounter()
+        self.lost: LostVehicles | None = None
 
     def put_truth(self, m: wire.VehicleTruth):
         with self.cond:
@@ -155,6 +165,8 @@ class _Inbox:
         with self.cond:
             self.ready.setdefault(m.vehicle_id, set()).add(m.stage)
             self.cond.notify_all()
+        if m.stage in ("rejoined", "stays_out") and self.lost is not None:
+            self.lost.back(m.vehicle_id, m.stage)  # (its event says the same, with the reason)
 
     def wait(self, pred, timeout_s: float, check=None) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -183,8 +195,10 @@ class TrafficLog:
              "command": "Command", "config": "MissionConfig"}
 
     def __init__(self, path: Path):
-        self.f = path.open("w", buffering=1 << 16)
-        self.f.write("wall_s,key,bytes,kind,vehicle_id,tick\n")
+        # whole lines, written with one os.write per flush: a SIGKILL can never leave half a line
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        self.lines = ["wall_s,key,bytes,kind,vehicle_id,tick\n"]
+        self.closed = False
         self.lock = threading.Lock()
         self.t0 = time.monotonic()
 
@@ -206,9 +220,21 @@ class TrafficLog:
             kind = "?"
         line = f"{time.monotonic() - self.t0:.6f},{key},{n},{kind},{vid},\n"
         with self.lock:
-            if not self.f.closed:
-                self.f.write(line)
+            if not self.closed:
+                self.lines.append(line)
+                if len(self.lines) >= 4096:
+                    self._flush_locked()
         return parts
+
+    def _flush_locked(self) -> None:
+        if self.lines and not self.closed:
+            os.write(self.fd, "".join(self.lines).encode())
+            self.lines = []
+
+    def flush(self) -> None:
+        """Write what was logged (the plume loop calls it every tick)."""
+        with self.lock:
+            self._flush_locked()
 
     def publisher(self, scope, key: str, lossless: bool = False) -> Callable[[bytes], None]:
         """``put`` for ``key`` on ``scope``, logged here and not echoed to the session's own
@@ -222,7 +248,10 @@ class TrafficLog:
 
     def close(self):
         with self.lock:
-            self.f.close()
+            self._flush_locked()
+            if not self.closed:
+                self.closed = True
+                os.close(self.fd)
 
 
 def run_mission(m: Mission, opts: RunOptions) -> SimResult:
@@ -236,6 +265,9 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     if real and not opts.arm:
         raise RunFailed(f"vehicles {[v.id for v in real]} are real autopilots "
                         f"({', '.join(v.connection for v in real)}): pass --arm to confirm arming")
+    if real and opts.security_dir is None and not opts.insecure:
+        raise RunFailed(f"vehicles {[v.id for v in real]} are real autopilots: refusing to fly them without a "
+                        "security bundle (--security DIR); pass --insecure to fly without one")
     bundle = None
     listen = list(m.run.router_listen)
     router_tls = acl = None
@@ -276,7 +308,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         if ev.severity in ("error", "critical"):
             log.warning("event from %s: %s", ev.source, ev.text)
 
-    sup = Supervisor(out / "logs", on_lost=vehicles_lost)
+    sup = Supervisor(out / "logs")  # its on_lost hook is set with the lost vehicles' record
+    lost = None
     try:
         with deferred_interrupts(), open_session(router_config(listen, tls=router_tls, acl=acl)) as scope:
             cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
@@ -301,6 +334,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                             "dropped Event on uav/%s/event: vehicle_id %s", key_vid, ev.vehicle_id)
                     return
                 on_event(ev)
+                if ev.kind in ("rejoined", "stays_out") and inbox.lost is not None:
+                    inbox.lost.back(ev.vehicle_id, ev.kind, ev.text)
 
             def on_sample(sample):
                 parts = traffic(sample)
@@ -318,6 +353,30 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
 
             scope.subscriber(keys.mission_all(m.name), on_sample)
             pub_clock = traffic.publisher(scope, keys.clock(m.name), lossless=lockstep)
+            pub_events = traffic.publisher(scope, keys.events(m.name), lossless=True)
+
+            def record(ev: wire.Event):  # the ground station does not hear its own samples
+                with inbox.cond:
+                    inbox.events.append(ev)
+
+            def mission_now():
+                return inbox.t_s
+
+            # the one hook for a process that flew vehicles and died (and for a liveliness token
+            # that went away): the mission flies on without them
+            lost = inbox.lost = LostVehicles(ids, lambda ev: pub_events(wire.encode(ev)), record, mission_now)
+            sup.on_lost = lambda child, vehicles, reason: vehicles_lost(lost, child, vehicles, reason)
+
+            def on_alive(sample):
+                if sample.kind == zenoh.SampleKind.DELETE and lost.state == "flying" and inbox.aborted is None:
+                    try:
+                        info = keys.parse(str(sample.key_expr), m.name)
+                    except ValueError:
+                        return
+                    if info.kind == "uav_alive":
+                        lost.lose([info.id], "its liveliness token went away")
+
+            scope.liveliness_subscriber(keys.uav_all(m.name, "alive"), on_alive)
             sec = ["--security", str(opts.security_dir)] if bundle is not None else []
             if opts.dashboard_port is not None:
                 from .dashboard.server import start_dashboard
@@ -343,7 +402,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             # an airborne agent waits for the start as long as this run waits for every vehicle
             wait = ["--start-timeout", f"{max(300.0, 2 * opts.start_timeout_s):g}"]
             agents = start_agents(sup, m, endpoint, out / "tlogs", [*sec, *wait, *opts.extra_agent_args],
-                                  opts.external)
+                                  opts.external, insecure=bundle is None)
             marks["spawned"] = time.monotonic()
             # the plume (solver set-up, sensor mesh) is made while the vehicles start up
             tracker = PlumeTracker(m, np.random.default_rng(m.run.seed))
@@ -365,15 +424,22 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 if not ok:
                     raise RunFailed("sim_bridge did not confirm lockstep start")
             marks["airborne"] = time.monotonic()
-            result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic, marks, tracker)
+            lost.state = "flying"
+            try:
+                result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic, marks, tracker)
+            finally:
+                lost.state = "over"
             pub_clock(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
                                                  period_s=m.control.period_s, mode=m.run.clock, phase="end")))
             still = sup.wait_exit(agents, 30.0)
             if still:
                 log.warning("agents %s did not exit after the end of the mission", [c.name for c in still])
             for c in agents:
-                if c.proc.returncode not in (0, None):
-                    sup.lost(c)
+                # an agent process that failed after the mission, its vehicles never lost (a
+                # host whose agent was lost during it exits with that agent's code)
+                if c.proc.returncode not in (0, None) and not c.reported and not lost.ever_lost(c.vehicles):
+                    raise RunFailed(f"{c.name} exited with code {c.proc.returncode}: {c.stderr_tail()}")
+            result.extra.update(lost.summary())
             result.extra["events"] = [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind,
                                            text=e.text, vehicle_id=e.vehicle_id) for e in inbox.events]
             result.extra["dropped_messages"] = inbox.drops.as_dict()
@@ -393,19 +459,23 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         traffic.close()
 
 
-def vehicles_lost(child, vehicles: tuple[int, ...], reason: str) -> None:
+def vehicles_lost(lost: LostVehicles, child, vehicles: tuple[int, ...], reason: str) -> list[int]:
     """The agents of ``vehicles`` are gone: their process (``child``, an agent or an agent
-    host) ended. The one place that decides what that does to the mission: today the run
-    fails, with one line naming the process and its vehicles."""
-    raise RunFailed(f"{child.name} (vehicles {format_ids(vehicles)}) {reason}")
+    host) ended. The one place that decides what that does to the mission: each vehicle is
+    lost (:meth:`LostVehicles.lose`) and the mission flies on without them; before the mission
+    starts it fails the start-up (:class:`ChildFailed`, one line naming the process and its
+    vehicles). Returns the newly lost vehicles."""
+    who = child.name if len(vehicles) == 1 else f"{child.name} (vehicles {format_ids(vehicles)})"
+    return lost.lose(vehicles, f"{who} {reason}")
 
 
 def start_agents(sup: Supervisor, m: Mission, endpoint: str, tlog_dir: Path, extra: list[str],
-                 external=()) -> list:
+                 external=(), insecure: bool = False) -> list:
     """One child per group of :func:`onboard.host.host_groups`: ``agent<id>`` for a process
-    with one agent, ``host<i>`` for an agent host. Each writes its agents' tlogs into
-    ``tlog_dir`` (MAVSDK through a tap on UDP, TCP or serial; a link no tap can sit on gets
-    none)."""
+    with one agent, ``host<i>`` for an agent host. Each writes its agents' tlogs and spray
+    journals into ``tlog_dir`` (tlogs: MAVSDK through a tap on UDP, TCP or serial; a link no
+    tap can sit on gets none). ``insecure``: no security bundle, which ``run`` refused for real
+    vehicles unless the operator passed ``--insecure``; their agents get it too."""
     children = []
     hosts = 0
     for group in host_groups(m, exclude=external):
@@ -414,9 +484,11 @@ def start_agents(sup: Supervisor, m: Mission, endpoint: str, tlog_dir: Path, ext
         else:
             hosts += 1
             name, who = f"host{hosts}", ["--vehicles", format_ids(group)]
-        arm = ["--arm"] if any(m.vehicle(v).connection != "mock" for v in group) else []
+        real = any(m.vehicle(v).connection != "mock" for v in group)
+        arm = (["--arm"] + (["--insecure"] if insecure else [])) if real else []
         children.append(sup.start(name, ["-m", "onboard", "--mission", m.name, "--router", endpoint, *who,
-                                         "--tlog-dir", str(tlog_dir), *arm, *extra], vehicles=group))
+                                         "--tlog-dir", str(tlog_dir), "--journal-dir", str(tlog_dir), *arm,
+                                         *extra], vehicles=group))
     return children
 
 
@@ -499,6 +571,10 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     pos = layout.start_positions(m)
     sprayed = np.zeros(n)
     ticks: list[TickRecord] = []
+    live = LiveOutputs(opts.out, m, tracker, extra=lambda: {
+        "events": [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind, text=e.text,
+                        vehicle_id=e.vehicle_id) for e in list(inbox.events)],
+        **(inbox.lost.summary() if inbox.lost is not None else {})})
     seq = 0
     wall0 = marks["first_tick"] = time.monotonic()
     wall_per_s = 1.0 / m.run.speedup  # wall seconds per mission second (run.speedup, real time)
@@ -506,6 +582,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     debug = log.isEnabledFor(logging.DEBUG)
     for k in range(n_ticks):
         t = k * dt
+        inbox.t_s = t
         check_stop()
         perf = [time.perf_counter()]
         if not lockstep:
@@ -527,6 +604,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                 seq += 1
         with inbox.cond:
             inbox.sense_wall[k] = time.monotonic()
+            inbox.sense_wall.pop(k - 100, None)  # a status 10 s late is not a latency sample any more
         perf.append(time.perf_counter())
         silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
         pub_clock(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
@@ -558,6 +636,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         perf.append(time.perf_counter())
         with inbox.cond:
             cells = [inbox.cells.pop((v, k), None) for v in ids]
+            for key in [key for key in inbox.cells if key[1] <= k]:  # late ones (real time) never get used
+                del inbox.cells[key]
         in_area = np.array([bool(c.in_area) if c else False for c in cells])
         p_total = np.array([c.p_total if c else np.nan for c in cells])
         rec = TickRecord(tick=k, t_s=t, pos=pos, setpoint=new_pos, spray_rate=rate, sprayed=cum,
@@ -565,6 +645,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                          removed=rep.removed, wasted=rep.wasted, balance_error=err)
         ticks.append(rec)
         pos, sprayed = new_pos, cum
+        traffic.flush()
+        live.tick(ticks, pos, sprayed)  # the run directory stays valid if this process is killed
         if opts.progress is not None:
             opts.progress(rec)
         if debug:
@@ -573,4 +655,5 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                       k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])))
     marks["last_tick"] = time.monotonic()
     marks["cpu_last_tick"] = _cpu_s(sup)
+    live.flush(ticks, pos, sprayed)
     return tracker.result(ticks, pos, sprayed)

@@ -2,7 +2,7 @@
 one process (an agent host, :mod:`onboard.host`) in a software run.
 
   python -m onboard --config CONFIG --vehicle ID [--mavlink URL] [--tlog FILE]
-  python -m onboard --config CONFIG --vehicles 1-16 [--tlog-dir DIR]
+  python -m onboard --config CONFIG --vehicles 1-16 [--tlog-dir DIR] [--journal-dir DIR]
   python -m onboard --mission NAME --router tcp/HOST:PORT (--vehicle ID | --vehicles LIST)
 
 With ``--mission`` the agents start with only the mission name and a router endpoint and
@@ -43,6 +43,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--start-timeout", type=float, default=300.0, metavar="S",
                    help="longest wait, once airborne, for the ground station to start the mission (default 300 s)")
     p.add_argument("--security", help="mission security bundle (python -m ground_station keys): mTLS + signing")
+    p.add_argument("--insecure", action="store_true",
+                   help="fly a real autopilot without a security bundle (plain Zenoh, unsigned MAVLink)")
+    p.add_argument("--journal", help="spray journal file: rewritten every tick, read back after a restart "
+                   "(one vehicle only)")
+    p.add_argument("--journal-dir", help="keep uav<id>.journal here for every vehicle")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -55,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: --vehicles: {e}", file=sys.stderr)
         return EXIT_USAGE
-    if len(vids) > 1 and (a.mavlink or a.tlog):
-        print("error: --mavlink and --tlog name one vehicle's link; with --vehicles use --tlog-dir", file=sys.stderr)
+    if len(vids) > 1 and (a.mavlink or a.tlog or a.journal):
+        print("error: --mavlink, --tlog and --journal name one vehicle's files; with --vehicles use --tlog-dir "
+              "and --journal-dir", file=sys.stderr)
         return EXIT_USAGE
     who = f"agent{vids[0]}" if len(vids) == 1 else f"host[{format_ids(vids)}] %(threadName)s"
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
@@ -103,6 +109,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: vehicle {format_ids(missing)} is not in mission {mission.name!r} "
                   f"(vehicles {mission.vehicle_ids})", file=sys.stderr)
             return EXIT_USAGE
+        real = [v for v in vids if mission.vehicle(v).connection != "mock"]
+        if real and not a.security and not a.insecure:
+            veh = mission.vehicle(real[0])
+            print(f"error: vehicle {veh.id} is a real autopilot ({veh.connection}): refusing to fly it without "
+                  "a security bundle (--security DIR, from `python -m ground_station keys`): anyone on the "
+                  "network could read and command the mission; pass --insecure to fly without one",
+                  file=sys.stderr)
+            return EXIT_USAGE
         if bundle is not None:  # each vehicle signs MAVLink with its own key from the bundle
             vehicles = [v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))})
                         if v.id in vids else v for v in mission.vehicles]
@@ -111,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         log.info("start-up of the process: interpreter and imports %s s, mission config %.2f s",
                  "?" if up_s is None else f"{up_s:.2f}", time.monotonic() - t0)
         agents = build_agents(mission, vids, router, mavlink=a.mavlink, tlog=a.tlog, tlog_dir=a.tlog_dir,
-                              arm=a.arm, tls_of=tls_of, start_timeout_s=a.start_timeout)
+                              journal=a.journal, journal_dir=a.journal_dir, arm=a.arm, tls_of=tls_of,
+                              start_timeout_s=a.start_timeout)
         return run_host(mission, agents, router, tls_of, session=scope)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -50,6 +50,8 @@ class Knowledge:
         self._cond = threading.Condition(self._lock)
         self._want_readings: tuple[np.ndarray, int] | None = None  # (ids, tick) a tick waits for
         self._want: dict[str, tuple[set[int], int]] = {}  # kind -> (ids still missing, tick)
+        self.gone: set[int] = set()
+        """Vehicles whose agent is gone (liveliness): never waited for, never planned with."""
 
     def reading(self, r: wire.SensorReading, rx_s: float) -> None:
         with self._cond:
@@ -74,19 +76,20 @@ class Knowledge:
 
     def _wake_readings(self) -> None:
         w = self._want_readings
-        if w is not None and bool(np.all(self.reading_tick[w[0]] == w[1])):
+        if w is not None and bool(np.all(self.reading_tick[w[0]] >= w[1])):
             self._want_readings = None
             self._cond.notify_all()
 
     def wait_readings(self, ids: np.ndarray, tick: int, timeout_s: float) -> np.ndarray:
         """Block until every sensor in ``ids`` has its reading of ``tick``; returns the ids
-        still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys)."""
+        still missing after ``timeout_s`` (lockstep: Zenoh orders no samples across keys). A
+        sensor already past ``tick`` (a rejoining agent catching up) is not waited for."""
         deadline = time.monotonic() + timeout_s
         ids = np.asarray(ids, dtype=np.int64)
         with self._cond:
             try:
                 while True:
-                    missing = ids[self.reading_tick[ids] != tick]
+                    missing = ids[self.reading_tick[ids] < tick]
                     left = deadline - time.monotonic()
                     if missing.size == 0 or left <= 0:
                         return missing
@@ -105,6 +108,8 @@ class Knowledge:
         """Keep ``msg`` if it is the newest of its vehicle, then wake a complete wait."""
         store, rx = (self.states, self.state_rx_s) if kind == "state" else (self.cells, self.cell_rx_s)
         with self._cond:
+            if msg.vehicle_id in self.gone:
+                return
             old = store.get(msg.vehicle_id)
             if old is None or msg.tick >= old.tick:
                 store[msg.vehicle_id] = msg
@@ -120,6 +125,22 @@ class Knowledge:
                 del self._want[kind]
                 self._cond.notify_all()
 
+    def forget(self, vid: int) -> None:
+        """Vehicle ``vid``'s agent is gone: drop what it sent, and stop waiting for it."""
+        with self._cond:
+            self.gone.add(vid)
+            self.states.pop(vid, None)
+            self.cells.pop(vid, None)
+            for kind, (missing, _tick) in list(self._want.items()):
+                missing.discard(vid)
+                if not missing:
+                    del self._want[kind]
+            self._cond.notify_all()
+
+    def unforget(self, vid: int) -> None:
+        with self._cond:
+            self.gone.discard(vid)
+
     def wait_for(self, kind: str, ids: set[int], tick: int, timeout_s: float) -> set[int]:
         """Block until every vehicle in ``ids`` has a ``kind`` ('state'/'cell') message of
         ``tick`` or later. Returns the ids still missing (empty on success)."""
@@ -128,7 +149,7 @@ class Knowledge:
         with self._cond:
             try:
                 while True:
-                    missing = {v for v in ids if v not in store or store[v].tick < tick}
+                    missing = {v for v in ids if v not in self.gone and (v not in store or store[v].tick < tick)}
                     left = deadline - time.monotonic()
                     if not missing or left <= 0:
                         return missing

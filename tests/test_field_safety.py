@@ -196,7 +196,7 @@ def test_real_autopilot_needs_arm_and_is_flown_from_its_telemetry(tmp_path):
     m = with_free_ports(load_mission(cfg))
     as_mock = load_mission(CONFIG, ["run.clock=realtime"])
     with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
-        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True))
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True))
         bridge_log = (tmp_path / "run" / "logs" / "sim_bridge.log").read_text()
         assert "vehicle 2" not in bridge_log  # run started no mock for the real vehicle
         truth = sitl.state.pos[0]
@@ -216,7 +216,7 @@ def test_refused_spray_command_mid_mission_stops_and_returns_to_launch(tmp_path)
         def refuse_from_tick_10(rec):
             if rec.tick == 10:
                 sitl.faults.spray_refusal = "Sprayer: pump fault"
-        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, progress=refuse_from_tick_10))
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=refuse_from_tick_10))
         final_mode = sitl.mode
     assert len(res.ticks) == 40  # the run went on to the end
     assert final_mode == sitl.flavour.roles["rtl"]
@@ -264,3 +264,18 @@ def test_field_example_is_valid_and_needs_arm(tmp_path):
     bad.write_text(f'extends = "{REPO / "config/field/example.toml"}"\n[run]\nclock = "lockstep"\n')
     with pytest.raises(Exception, match="real autopilots: they cannot run in lockstep"):
         load_mission(bad)
+
+
+def test_real_vehicles_need_a_security_bundle_or_insecure(tmp_path):
+    """`run` with a real vehicle, and `python -m onboard` for one, refuse to start without a
+    security bundle unless --insecure, in one line that says why."""
+    cfg, _port = _vehicle_2_external(tmp_path, duration_s=3.0)
+    r = subprocess.run([sys.executable, "-m", "ground_station", "run", str(cfg), "--out", str(tmp_path / "x"),
+                        "--auto-ports", "--quiet", "--arm"], capture_output=True, text=True, cwd=REPO, timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "without a security bundle" in lines[0] and "--insecure" in lines[0]
+    a = subprocess.run([sys.executable, "-m", "onboard", "--config", str(cfg), "--vehicle", "2", "--arm"],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    err = [ln for ln in a.stderr.splitlines() if ln.strip()]
+    assert a.returncode == 2 and len(err) == 1 and "refusing to fly it without a security bundle" in err[0], a.stderr

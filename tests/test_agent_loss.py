@@ -1,0 +1,227 @@
+"""An agent dies mid-mission (SIGKILL), and a companion computer reboots: real subprocesses,
+real Zenoh liveliness, the mocks' companion-loss failsafes (sim_bridge/failsafe.py).
+
+The mission must go on with the rest of the swarm, end with every output written, drop the
+dead vehicle from every other agent's partition, and fly the lost vehicle by its autopilot's
+failsafe with the pump stopped. A restarted agent rejoins when its vehicle is still flying,
+healthy and in a mode it may take back, and stays out (saying why) otherwise.
+"""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from benchmarks.faults import kill_agent, plans_without
+from ground_station.mission_run import RunOptions, run_mission, with_free_ports
+from ground_station.outputs import from_sim_result, load_run, write_run
+from sprayswarm.config import load_mission
+
+REPO = Path(__file__).resolve().parent.parent
+CONSENSUS = REPO / "config/paper/consensus.toml"
+PER_VEHICLE = ["run.agent_hosts=per_vehicle"]  # one process per vehicle: a companion computer each
+
+
+def _heartbeats(tlog: Path, sysid: int):
+    """(wall time, custom_mode, armed) of every HEARTBEAT from ``sysid`` in a tlog."""
+    mlog = mavutil.mavlink_connection(str(tlog))
+    out = []
+    while (msg := mlog.recv_match(type="HEARTBEAT")) is not None:
+        if msg.get_srcSystem() == sysid:
+            out.append((msg._timestamp, msg.custom_mode, bool(msg.base_mode & 128)))
+    return out
+
+
+PX4_LAND = (4 << 16) | (6 << 24)
+ARDUPILOT_RTL = 6
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour):
+    """Lockstep: agent 2 is SIGKILLed at t = 3 s of 6. The run does not fail: every other agent
+    drops vehicle 2 (liveliness) and plans without it, the ground station records the loss,
+    vehicle 2's mock steps on the ground station's clock under its autopilot's failsafe (PX4:
+    offboard lost → Land; ArduPilot: GCS failsafe → RTL) with the pump off, the plume keeps its
+    true position, and summary, time series and figures are written."""
+    m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=6.0"])
+    vehicles = list(m.vehicles)
+    params = {"FS_GCS_TIMEOUT": 1.0} if flavour == "ardupilot" else {}  # the lockstep run is ~5x real time
+    vehicles[1] = vehicles[1].model_copy(update={"flavour": flavour, "autopilot_params": params})
+    m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
+    killed = {}
+
+    def progress(rec):
+        if rec.tick == 30 and not killed:
+            killed["wall"], _ = kill_agent(m, 2)
+
+    res = run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
+    assert len(res.ticks) == 60 and res.summary()["mass_balance_error"] < 1e-10
+    write_run(from_sim_result(res), tmp_path)
+    data = load_run(tmp_path)
+    assert len(data.t) == 60 and (tmp_path / "trajectories.png").stat().st_size > 0
+    lost = [e for e in res.extra["events"] if e["kind"] == "vehicle_lost"]
+    assert [e["vehicle_id"] for e in lost] == [2] and 2.9 <= lost[0]["t_s"] <= 3.5, lost
+    assert res.extra["lost_vehicles"] == [2]
+    when = plans_without(tmp_path / "logs", 2, (1, 3, 4))
+    assert all(t > killed["wall"] for t in when.values())
+    print(f"\nkill -> every other agent plans without vehicle 2 ({flavour}, lockstep): "
+          f"{max(when.values()) - killed['wall']:.3f} s")
+    # the autopilot's failsafe, in its own tlog: PX4 lands, ArduPilot returns to launch
+    hb = [h for h in _heartbeats(tmp_path / "tlogs" / "mock" / "vehicle2.tlog", 2) if h[0] > killed["wall"]]
+    want = PX4_LAND if flavour == "px4" else ARDUPILOT_RTL
+    assert any(mode == want for _, mode, _ in hb), hb[-3:]
+    # the pump stopped: vehicle 2's true spray rate is zero by the end, and the plume saw it
+    rate2 = np.array([r.spray_rate[1] for r in res.ticks])
+    assert rate2[-5:].max() == 0.0 and rate2[25:30].max() > 0.0
+    # the plume took vehicle 2's true position from its mock after the kill (RTL moves it home)
+    pos2 = np.array([r.pos[1] for r in res.ticks])
+    if flavour == "ardupilot":
+        home = np.array([m.vehicles[1].start_east_m, m.vehicles[1].start_north_m])
+        assert np.linalg.norm(pos2[-1] - home) < np.linalg.norm(pos2[35] - home)
+    # the other agents did not stop: they finished the mission normally
+    for v in (1, 3, 4):
+        assert "mission_end" in " ".join(e["kind"] for e in res.extra["events"] if e["vehicle_id"] == v)
+
+
+def test_agent_killed_realtime_measures_the_swarm_dropping_it(tmp_path):
+    """Real time: agent 2 is SIGKILLed at t ≈ 2 s; report how long until every other agent plans
+    without it (the target is ≤ 1 s: liveliness tells in milliseconds, the next tick plans)."""
+    m = with_free_ports(load_mission(CONSENSUS, [*PER_VEHICLE, "run.clock=realtime", "run.duration_s=5.0"]))
+    killed = {}
+
+    def progress(rec):
+        if rec.tick == 20 and not killed:
+            killed["wall"], _ = kill_agent(m, 2)
+
+    res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
+    assert len(res.ticks) == 50
+    when = plans_without(tmp_path / "logs", 2, (1, 3, 4))
+    latency = max(when.values()) - killed["wall"]
+    assert latency > 0
+    res.extra["loss_latency_s"] = latency
+    print(f"\nkill -> every other agent plans without vehicle 2 (real time): {latency:.3f} s (target <= 1 s)")
+    assert [e["vehicle_id"] for e in res.extra["events"] if e["kind"] == "vehicle_lost"] == [2]
+
+
+def _restart(argv: list[str], log: Path) -> subprocess.Popen:
+    """Start an agent again with its own command line, as systemd would."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
+    return subprocess.Popen(argv, cwd=REPO, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+
+
+def _stop(p: subprocess.Popen | None, timeout_s: float = 30.0) -> int | None:
+    if p is None:
+        return None
+    try:
+        return p.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=10)
+        return None
+
+
+def _run_restarting(m, tmp_path, progress, state) -> tuple:
+    """Run ``m``; the ``progress`` hook kills an agent and starts it again into ``state["proc"]``.
+    Returns the result, the restarted agent's exit code and its log."""
+    try:
+        res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
+        rc = _stop(state.get("proc"))
+    finally:
+        _stop(state.get("proc"), 1.0)
+    return res, rc, (tmp_path / "agent2-restarted.log").read_text()
+
+
+def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
+    """A rebooted companion computer, in lockstep (a wall-clock stall on this shared machine
+    must not fire the link failsafes): agent 2 (ArduPilot, GCS failsafe after 60 s of wall time)
+    is SIGKILLed at t = 1.5 s and started again at once
+    with its own command line; meanwhile its mock steps on the ground station's clock. It fetches the config,
+    reconnects, sees its vehicle still flying in GUIDED, rebuilds its spray total (journal) and
+    ledger (neighbours), and flies in the swarm again to the end. Its tank and the swarm budget
+    hold, it never counts less than it sprayed, and its tlog holds both lives."""
+    m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=8.0", "spray.budget=swarm", "spray.k_s=30.0",
+                                 "spray.swarm_count=ledger"])
+    vehicles = list(m.vehicles)
+    vehicles[1] = vehicles[1].model_copy(update={"flavour": "ardupilot", "tank_capacity": 20.0,
+                                                 "autopilot_params": {"FS_GCS_TIMEOUT": 60.0}})
+    m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
+    state = {}
+
+    def progress(rec):
+        if rec.tick == 15 and not state:
+            state["wall"], argv = kill_agent(m, 2)
+            state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
+
+    res, rc, log2 = _run_restarting(m, tmp_path, progress, state)
+    assert rc == 0, log2[-2000:]
+    assert "rejoins the swarm" in log2 and "Traceback" not in log2
+    assert len(res.ticks) == 80
+    kinds = [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
+    assert ("vehicle_lost", 2) in kinds and ("rejoined", 2) in kinds and ("vehicle_rejoined", 2) in kinds
+    assert res.extra["lost_vehicles"] == []
+    assert all("vehicle 2 is back in the swarm" in (tmp_path / "logs" / f"agent{v}.log").read_text() for v in (1, 3, 4))
+    # it flies with the swarm again: after rejoining, vehicle 2 follows new setpoints
+    back_t = next(e["t_s"] for e in res.extra["events"] if e["kind"] == "vehicle_rejoined")
+    pos2 = np.array([r.pos[1] for r in res.ticks if r.t_s > back_t + 0.5])
+    assert np.linalg.norm(pos2[-1] - pos2[0]) > 0.01, "vehicle 2 did not move after rejoining"
+    # no GCS failsafe on vehicle 2 while its agent was away: its mock stayed in GUIDED
+    hb = _heartbeats(tmp_path / "tlogs" / "mock" / "vehicle2.tlog", 2)
+    assert not [mode for t, mode, _ in hb if state["wall"] < t < state["wall"] + 5 and mode == ARDUPILOT_RTL]
+    restarted = re.search(r"restarted: ([0-9.]+) units sprayed before", log2)
+    assert restarted and float(restarted.group(1)) > 0, log2[-1500:]
+    # budgets: the tank and the swarm's k_s hold; the restarted agent never counts less than it sprayed
+    sprayed = np.asarray(res.spray_total)
+    assert sprayed[1] <= 20.0 + 1e-9 and sprayed.sum() <= 30.0 * (1 + 1e-9), sprayed
+    journal = json.loads((tmp_path / "tlogs" / "uav2.journal").read_text())
+    assert journal["sprayed"] >= sprayed[1] - 1e-6, (journal, sprayed[1])
+    # one tlog, both lives: each life set its message rates once, and every frame parses
+    mlog = mavutil.mavlink_connection(str(tmp_path / "tlogs" / "uav2.tlog"))
+    intervals, stamps, bad = 0, [], 0
+    while (msg := mlog.recv_msg()) is not None:
+        stamps.append(msg._timestamp)
+        bad += msg.get_type() == "BAD_DATA"
+        intervals += msg.get_type() == "COMMAND_LONG" and msg.command == 511
+    assert bad == 0 and intervals >= 2 * 7, intervals
+    gap = np.diff(stamps)
+    assert gap.min() >= -0.01 and stamps[0] < state["wall"] < stamps[-1]
+
+
+def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
+    """Agent 2 (PX4, offboard lost → Land) is started again only once its vehicle has landed and
+    disarmed (seen in its mock's tlog): it says in one line why it stays out, publishes that, and
+    exits 0; the mission goes on without it to the end (lockstep)."""
+    m = with_free_ports(load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=30.0"]))
+    tlog = None
+    state = {}
+
+    def later(argv):
+        deadline = time.time() + 120
+        while time.time() < deadline:  # COM_OF_LOSS_T of mission time, then the landing from 10 m
+            if any(not armed for t, _, armed in _heartbeats(tlog, 2) if t > state["wall"]):
+                break
+            time.sleep(0.5)
+        state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
+
+    def progress(rec):
+        if rec.tick == 20 and not state:
+            import threading
+
+            state["wall"], argv = kill_agent(m, 2)
+            threading.Thread(target=later, args=(argv,), daemon=True).start()
+
+    tlog = tmp_path / "tlogs" / "mock" / "vehicle2.tlog"
+    res, rc, out = _run_restarting(m, tmp_path, progress, state)
+    assert rc == 0, out[-2000:]
+    line = [ln for ln in out.splitlines() if "stays out of the swarm" in ln]
+    assert line and "disarmed" in line[0], out[-2000:]
+    assert len(res.ticks) == 300 and res.extra["lost_vehicles"] == [2]
+    assert ("stays_out", 2) in [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
+    assert "stays_out" in [e["event"] for e in res.extra["vehicle_events"]]
