@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -127,8 +128,43 @@ def test_hosted_agents_hear_each_other_through_the_session_and_a_leaver_takes_it
         assert wait_until(lambda: alive == {2})
 
 
+def test_bus_drops_a_state_on_another_vehicles_key_once_and_sees_liveliness_on_its_control_session(router_ep):
+    """A state naming vehicle 1 on vehicle 3's key is dropped once for every hosted agent
+    (IdMismatch); the genuine one reaches both. Liveliness comes on the control session: a
+    token that goes is a DELETE for each agent that watches."""
+    import zenoh
+
+    heard = {"a": [], "b": []}
+    gone = {"a": [], "b": []}
+    with open_session(client_config([router_ep])) as host, open_session(client_config([router_ep])) as ctl, \
+            open_session(client_config([router_ep])) as other:
+        shared = SharedSession(host, shared=True, ctl=ctl)
+        a, b = shared.view(), shared.view()
+        for name, bus in (("a", a), ("b", b)):
+            bus.subscriber(keys.uav_all("m", "state"), wire.UavState, heard[name].append)
+            bus.liveliness_subscriber(keys.uav_all("m", "alive"),
+                                      lambda s, n=name: s.kind == zenoh.SampleKind.DELETE and gone[n].append(
+                                          str(s.key_expr)))
+        st = wire.UavState(vehicle_id=1, tick=0, t_s=0.0, east_m=0.5, north_m=0.5, alt_m=10.0,
+                           vel_east_mps=0.0, vel_north_mps=0.0)
+        liar = other.publisher(keys.uav_state("m", 3), lossless=True)
+        liar.put(wire.encode(st))
+        assert wait_until(lambda: shared.drops.as_dict().get("IdMismatch", 0) >= 1)
+        assert heard == {"a": [], "b": []} and shared.drops.as_dict()["IdMismatch"] == 1
+        honest = other.publisher(keys.uav_state("m", 1), lossless=True)
+        assert wait_until(lambda: heard["a"] and heard["b"], every=lambda: honest.put(wire.encode(st)))
+        token = other.liveliness_token(keys.uav_alive("m", 7))
+        time.sleep(0.3)
+        other.release(token)
+        assert wait_until(lambda: gone["a"] and gone["b"])
+        assert gone["a"] == [keys.uav_alive("m", 7)] == gone["b"]
+        a.close()
+        b.close()
+
+
 def test_onboard_vehicles_flag_rejects_a_bad_list_and_a_single_vehicle_option_in_one_line():
-    for args, text in ((["--vehicles", "3-1"], "bad part"), (["--vehicles", "1-2", "--tlog", "x.tlog"], "--tlog-dir")):
+    for args, text in ((["--vehicles", "3-1"], "bad part"), (["--vehicles", "1-2", "--tlog", "x.tlog"], "--tlog-dir"),
+                       (["--vehicles", "1-2", "--journal", "x.journal"], "--journal-dir")):
         r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(REPO / "config/paper/cvt.toml"), *args],
                            capture_output=True, text=True, cwd=REPO, timeout=60)
         assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
