@@ -5,8 +5,10 @@ sends SIGTERM, waits, then SIGKILLs, so no run leaves orphans, also on Ctrl-C.
 
 A child that holds vehicles (an agent process: one agent, or an agent host with several)
 is started with their ids. Its exit, whenever it was not expected, is the loss of each of
-those vehicles, and goes to one hook, ``on_lost(child, vehicles, reason)``; a child without
-vehicles (the mock autopilots' bridge) that exits raises :class:`ChildFailed`.
+those vehicles, and goes to one hook, ``on_lost(child, vehicles, reason)``, instead of
+failing the run (``run`` hands them to :meth:`ground_station.lost.LostVehicles.lose`: the
+mission goes on without them); a child without vehicles (the mock autopilots' bridge) that
+exits raises :class:`ChildFailed`.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ class Supervisor:
     def __init__(self, log_dir: Path, on_lost=None):
         self.log_dir = Path(log_dir)
         self.on_lost = on_lost
-        """``on_lost(child, vehicles, reason)``: the vehicles of ``child`` were lost (it exited)."""
+        """``on_lost(child, vehicles, reason)``: the vehicles of ``child`` were lost (it exited);
+        None: such an exit fails the run like any other. It may raise :class:`ChildFailed`."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
         self._lock = threading.Lock()
@@ -91,12 +94,14 @@ class Supervisor:
                 self.lost(c)
 
     def lost(self, c: Child) -> None:
-        """``c`` has ended with a failure: hand its vehicles to ``on_lost`` (once)."""
-        reason = f"exited with code {c.proc.returncode}: {c.stderr_tail() or '(no output)'}"
+        """``c`` has ended with a failure: hand its vehicles to ``on_lost`` (once). The reason
+        carries the tail of its stderr unless a signal ended it (then the tail is not why)."""
+        rc = c.proc.returncode
+        tail = c.stderr_tail()
         if not (c.vehicles and self.on_lost):
-            raise ChildFailed(f"{c.name} {reason}")
+            raise ChildFailed(f"{c.name} exited with code {rc}: {tail or '(no output)'}")
         c.reported = True
-        self.on_lost(c, c.vehicles, reason)
+        self.on_lost(c, c.vehicles, f"exited with code {rc}" + (f": {tail}" if tail and rc > 0 else ""))
 
     def wait_exit(self, children: list[Child], timeout_s: float) -> list[Child]:
         """Wait for ``children`` to exit by themselves; return those still running."""

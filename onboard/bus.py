@@ -15,7 +15,8 @@ An agent declares its subscribers, publishers and liveliness token through an
 * :meth:`AgentBus.close` releases everything that agent declared (its token goes, so the
   ground station and dashboards see it leave), while the session and the other agents stay.
 
-A handler that raises is logged and counted; it never stops the others (the dispatch loop
+A message on a vehicle's own key (``…/uav/<id>/…``) that names another vehicle is dropped and
+counted (``IdMismatch``) once, for every agent. A handler that raises is logged and counted; it never stops the others (the dispatch loop
 isolates every message).
 """
 
@@ -41,6 +42,7 @@ class _Fanout:
         self.key, self.cls = key, cls
         self.handlers: tuple[Callable[[Any], None], ...] = ()
         self.drops = session.drops
+        self.per_uav = key.split("/")[2:3] == ["uav"]
         self.sub = session.scope.subscriber(key, self._on_sample)
 
     def _on_sample(self, sample) -> None:
@@ -48,6 +50,14 @@ class _Fanout:
                                    key=sample.key_expr)
         if msg is None:
             return
+        vid = getattr(msg, "vehicle_id", None)
+        if vid is not None and self.per_uav:  # …/uav/<id>/…: a vehicle speaks only for itself
+            key_vid = str(sample.key_expr).split("/")[3:4]
+            if key_vid != [str(vid)]:
+                n = self.drops.add("IdMismatch")
+                log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped %s of vehicle %s on %s (IdMismatch #%d)",
+                        type(msg).__name__, vid, sample.key_expr, n)
+                return
         for h in self.handlers:
             try:
                 h(msg)
@@ -60,10 +70,13 @@ class _Fanout:
 class SharedSession:
     """A Zenoh session (a :class:`SessionScope`) that several agents use through views.
 
-    ``shared``: more than one agent will use it, so publications reach local subscribers."""
+    ``shared``: more than one agent will use it, so publications reach local subscribers.
+    ``ctl``: a second, quiet session for liveliness subscriptions (news of a dead agent must not
+    queue behind a backlog of readings on the data session); None: the data session."""
 
-    def __init__(self, scope: SessionScope, shared: bool):
+    def __init__(self, scope: SessionScope, shared: bool, ctl: SessionScope | None = None):
         self.scope = scope
+        self.ctl = ctl if ctl is not None else scope
         self.shared = shared
         self.drops = wire.DropCounter()
         self._fanouts: dict[tuple[str, type], _Fanout] = {}
@@ -124,6 +137,13 @@ class AgentBus(Owner):
         scope = self.shared.scope
         token = scope.liveliness_token(key)
         return self.own(token, lambda: scope.release(token))
+
+    def liveliness_subscriber(self, key: str, handler: Callable[[Any], None]):
+        """``handler(sample)`` for every liveliness change (PUT: a token appeared, DELETE: it
+        went) on ``key``, on the control session; each agent gets its own (they are rare)."""
+        ctl = self.shared.ctl
+        sub = ctl.liveliness_subscriber(key, handler)
+        return self.own(sub, lambda: ctl.release(sub))
 
     def close(self) -> None:
         """Release everything this agent declared, newest first; idempotent."""

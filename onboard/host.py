@@ -7,11 +7,13 @@ several agents in one process. The host is only a shell around unchanged agents:
 * each hosted agent is an :class:`onboard.agent.Agent` with its own ``Brain``, its own
   MAVLink link to its own autopilot, its own thread, and what it knows only from Zenoh;
 * the agents share one Zenoh session (:class:`onboard.bus.SharedSession`), on which a
-  sample several of them subscribe to is decoded once. With a security bundle each agent
-  keeps its own certificate, so each gets a session of its own: the router's ACL still
-  lets a vehicle speak only for itself;
-* an agent that fails is reported with its vehicle id and ends alone; the others fly on.
-  The host's exit code is the first failure's (in vehicle order), 0 when all finished.
+  sample several of them subscribe to is decoded once, plus one quiet session for the
+  swarm's liveliness tokens (a dead agent is news that must not wait behind readings). With
+  a security bundle each agent keeps its own certificate, so each gets sessions of its own:
+  the router's ACL still lets a vehicle speak only for itself;
+* an agent that fails is reported with its vehicle id and ends alone (its liveliness token
+  goes: the ground station and the swarm fly on without it); the others fly on. The host's
+  exit code is the first failure's (in vehicle order), 0 when all finished.
 
 :func:`host_groups` is the layout ``run`` uses (``run.agent_hosts``): ``"per_vehicle"``, a
 number of hosts, or ``"auto"`` (one per usable core). A vehicle whose ``connection`` is not
@@ -151,12 +153,15 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
                     if scope is None:
                         scope = SessionScope(zenoh.open(client_config(router)))
                         scopes.append(scope)
-                    shared = SharedSession(scope, shared=len(agents) > 1)
+                    ctl = SessionScope(zenoh.open(client_config(router)))  # the swarm's liveliness
+                    scopes.append(ctl)
+                    shared = SharedSession(scope, shared=len(agents) > 1, ctl=ctl)
                 buses[h.vid] = shared.view()
-            else:  # its own identity, its own session
+            else:  # its own identity, its own sessions
                 scope = SessionScope(zenoh.open(client_config(router, tls=tls)))
-                scopes.append(scope)
-                buses[h.vid] = SharedSession(scope, shared=False).view()
+                ctl = SessionScope(zenoh.open(client_config(router, tls=tls)))
+                scopes += [scope, ctl]
+                buses[h.vid] = SharedSession(scope, shared=False, ctl=ctl).view()
         if len(agents) == 1:  # a lone agent runs in the main thread, exactly as it always did
             h = agents[0]
             _run_one(h, buses[h.vid], prefix)
@@ -187,12 +192,16 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
 
 
 def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlink: str | None = None,
-                 tlog: str | None = None, tlog_dir: str | None = None, arm: bool = False,
+                 tlog: str | None = None, tlog_dir: str | None = None, journal: str | None = None,
+                 journal_dir: str | None = None, arm: bool = False,
                  tls_of: Callable[[int], object] = lambda vid: None,
                  start_timeout_s: float = 300.0) -> list[HostedAgent]:
     """One :class:`HostedAgent` per vehicle id. ``tlog_dir`` gets ``uav<id>.tlog`` for each
-    vehicle whose link can write one (the MAVSDK backend only through a tap)."""
+    vehicle whose link can write one (the MAVSDK backend only through a tap); ``journal_dir``
+    gets each vehicle's spray journal ``uav<id>.journal``. Each agent gets its own seeded link
+    faults (``[link_faults]``)."""
     from onboard.agent import Agent, AgentOptions
+    from onboard.linkfaults import link_faults
     from onboard.autopilot import default_url
     from onboard.autopilot.tlog_tap import tap_supported
 
@@ -203,7 +212,9 @@ def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlin
         path = tlog
         if tlog_dir is not None and (v.backend == "pymavlink" or tap_supported(default_url(v))):
             path = str(Path(tlog_dir) / f"uav{vid}.tlog")
+        jpath = str(Path(journal_dir) / f"uav{vid}.journal") if journal_dir is not None else journal
         opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=path, arm_confirmed=arm, tls=tls_of(vid),
-                            startup_gate=gate, start_timeout_s=start_timeout_s)
+                            startup_gate=gate, start_timeout_s=start_timeout_s, journal_path=jpath,
+                            link_faults=link_faults(mission, vid))
         out.append(HostedAgent(vid, Agent(mission, vid, opts)))
     return out

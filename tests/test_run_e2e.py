@@ -7,6 +7,7 @@ distributed data (they have no access to the plume or to each other's internals)
 """
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -194,27 +195,55 @@ def test_realtime_run_completes(tmp_path):
     assert np.linalg.norm(res.final_pos[2] - [0.8, 0.2]) < np.linalg.norm(np.array([0.66, 0.33]) - [0.8, 0.2])
 
 
-@pytest.mark.parametrize("hosts, pattern, lost", [("per_vehicle", "--vehicle 2", r"agent2 \(vehicles 2\)"),
-                                                  (2, "--vehicles 1-2", r"host1 \(vehicles 1-2\)")])
-def test_crashed_agent_process_is_reported_with_its_vehicles_and_the_run_ends_cleanly(tmp_path, hosts, pattern,
-                                                                                      lost):
-    """A lone agent or an agent host killed mid-mission: the run fails at once with one line
-    naming the process and every vehicle it held."""
+@pytest.mark.parametrize("hosts, pattern, vids, who", [("per_vehicle", "--vehicle 2", [2], r"agent2"),
+                                                       (2, "--vehicles 1-2", [1, 2], r"host1 \(vehicles 1-2\)")])
+def test_crashed_agent_process_loses_its_vehicles_and_the_mission_flies_on(tmp_path, hosts, pattern, vids, who):
+    """A lone agent or an agent host SIGKILLed mid-mission (lockstep, t = 2 s of 6): the run does
+    not fail. Every vehicle the process held is lost (recorded once each, with the process
+    named, or its liveliness token gone, whichever the ground station heard first), the others
+    finish the mission, and no child is left."""
     m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml",
-                                     ["run.duration_s=60.0", f"run.agent_hosts={hosts}"]))
+                                     ["run.duration_s=6.0", f"run.agent_hosts={hosts}"]))
     killed = {}
 
     def progress(rec):
-        if rec.tick == 5 and not killed:
+        if rec.tick == 20 and not killed:
             ps = subprocess.run(["pgrep", "-f", f"onboard --mission {m.name} --router {m.run.router_listen[0]} "
                                                f"{pattern} "], capture_output=True, text=True).stdout.split()
             assert ps, f"{pattern} not found"
             os.kill(int(ps[0]), signal.SIGKILL)
             killed["t"] = time.monotonic()
 
-    with pytest.raises(RunFailed, match=lost + " exited with code -9"):
+    res = run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
+    assert killed and len(res.ticks) == 60 and res.summary()["mass_balance_error"] < 1e-10
+    assert res.extra["lost_vehicles"] == vids
+    lost = [e for e in res.extra["events"] if e["kind"] == "vehicle_lost"]
+    assert sorted(e["vehicle_id"] for e in lost) == vids and all(1.9 <= e["t_s"] <= 2.6 for e in lost), lost
+    for rec in res.extra["vehicle_events"]:
+        assert rec["event"] == "lost" and re.fullmatch(who + r" exited with code -9|its liveliness token went away",
+                                                       rec["reason"]), rec
+    ended = {e["vehicle_id"] for e in res.extra["events"] if e["kind"] == "mission_end"}
+    assert ended >= set(m.vehicle_ids) - set(vids), ended
+    _no_children_left(tmp_path)
+
+
+def test_crashed_mock_bridge_is_reported_and_the_run_ends_cleanly(tmp_path):
+    """A crashed child that flies no vehicle of its own (the mock bridge) still ends the run with
+    one line; a crashed agent process does not (above, and tests/test_agent_loss.py)."""
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=60.0"]))
+    killed = {}
+
+    def progress(rec):
+        if rec.tick == 5 and not killed:
+            ps = subprocess.run(["pgrep", "-f", f"sim_bridge --config {tmp_path / 'mission.toml'}"],
+                                capture_output=True, text=True).stdout.split()
+            assert ps, "sim_bridge not found"
+            os.kill(int(ps[0]), signal.SIGKILL)
+            killed["t"] = time.monotonic()
+
+    with pytest.raises(RunFailed, match="sim_bridge exited with code -9|no vehicle truth"):
         run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
-    assert time.monotonic() - killed["t"] < 15
+    assert time.monotonic() - killed["t"] < 30
     _no_children_left(tmp_path)
 
 
