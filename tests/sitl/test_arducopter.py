@@ -28,7 +28,7 @@ PARAMS = {
 def run_mission(tmp_path, mission, timeout_s=600.0, extra=()):
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "ground_station", "run", str(mission), "--out", str(out),
-                           "--arm", "--auto-ports", *extra],
+                           "--arm", "--insecure", "--auto-ports", *extra],
                           capture_output=True, text=True, timeout=timeout_s)
     return proc, out
 
