@@ -15,6 +15,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,36 +56,61 @@ def _wait_port(net, host, addr: str, port: int, timeout_s: float = 60.0) -> None
         raise RuntimeError(f"{addr}:{port} not reachable from {host.label}")
 
 
-def fly(net, mission: Mission, work: Path, timeout_s: float = 600.0) -> Flight:
-    """Fly ``mission`` (lockstep) over three new hosts of ``net``; its router endpoints are
-    replaced by the ground station's veth addresses. Returns when the ground station exits."""
+def fly(net, mission: Mission, work: Path, timeout_s: float = 600.0, *, clock: str = "lockstep",
+        split: tuple[list[int], list[int]] | None = None, during=None, tlogs: bool = False,
+        agent_args: tuple[str, ...] = ()) -> Flight:
+    """Fly ``mission`` over three new hosts of ``net``; its router endpoints are replaced by the
+    ground station's veth addresses and its clock by ``clock``. ``split`` gives the vehicles of
+    agent hosts A and B (default: the first half, the rest). ``during(net, links, run_dir)`` runs
+    in a thread once every process has started (``links`` maps "a" and "b" to the ground
+    station's link with each host), to cut links mid-mission. ``tlogs`` keeps the mocks' tlogs in
+    ``work/mock-tlogs`` and the agents' in ``work/agent-tlogs``. Returns when the ground station
+    exits."""
     gs, a, b = net.host("gs"), net.host("a"), net.host("b")
     la, lb = net.link(gs, a), net.link(gs, b)
     ep_a, ep_b = f"tcp/{gs.addr(la)}:{PORT}", f"tcp/{gs.addr(lb)}:{PORT}"
     m = mission.model_copy(update={"run": mission.run.model_copy(update={"router_listen": [ep_a, ep_b],
-                                                                         "clock": "lockstep"})})
+                                                                         "clock": clock})})
     ids = m.vehicle_ids
-    half_a, half_b = format_ids(ids[:len(ids) // 2]), format_ids(ids[len(ids) // 2:])
+    ids_a, ids_b = split or (ids[:len(ids) // 2], ids[len(ids) // 2:])
+    half_a, half_b = format_ids(sorted(ids_a)), format_ids(sorted(ids_b))
     cfg = work / "mission.toml"
     cfg.write_text(mission_to_toml(m))
     names = ("gs", "a-bridge", "a-agents", "b-router", "b-bridge", "b-agents")
     files = {n: (work / f"{n}.log").open("w") for n in names}
 
     def start(host, name, argv):
+        if name.endswith("agents"):
+            argv = [*argv, *agent_args]
+        if tlogs and name.endswith(("bridge", "agents")):
+            argv = [*argv, "--tlog-dir", str(work / ("mock-tlogs" if name.endswith("bridge") else "agent-tlogs"))]
         return net.popen(host, [sys.executable, *argv], stdout=files[name], stderr=subprocess.STDOUT, cwd=REPO)
 
+    worker = None
     try:
         ground = start(gs, "gs", ["-m", "ground_station", "run", str(cfg), "--out", str(work / "gs-run"), "--quiet",
                                   "--external", format_ids(ids)])
         _wait_port(net, a, gs.addr(la), PORT)
         start(a, "a-bridge", ["-m", "sim_bridge", "--config", str(cfg), "--router", ep_a, "--vehicles", half_a])
-        start(a, "a-agents", ["-m", "onboard", "--mission", m.name, "--router", ep_a, "--vehicles", half_a])
+        agents = [start(a, "a-agents", ["-m", "onboard", "--mission", m.name, "--router", ep_a, "--vehicles", half_a])]
         local = f"tcp/127.0.0.1:{PORT + 1}"
         start(b, "b-router", ["-m", "ground_station", "router", "--listen", local, "--connect", ep_b])
         _wait_port(net, b, "127.0.0.1", PORT + 1)
         start(b, "b-bridge", ["-m", "sim_bridge", "--config", str(cfg), "--router", local, "--vehicles", half_b])
-        start(b, "b-agents", ["-m", "onboard", "--mission", m.name, "--router", local, "--vehicles", half_b])
+        agents.append(start(b, "b-agents", ["-m", "onboard", "--mission", m.name, "--router", local,
+                                            "--vehicles", half_b]))
+        if during is not None:
+            worker = threading.Thread(target=during, args=(net, {"a": la, "b": lb}, work / "gs-run"), daemon=True)
+            worker.start()
         rc = ground.wait(timeout=timeout_s)
+        if worker is not None:
+            worker.join(timeout=30)
+        # the agents end their missions after the ground station's end: let them finish their logs
+        for p in agents:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                pass
     finally:
         for f in files.values():
             f.close()

@@ -416,21 +416,38 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 missing = [v for v in ids if "airborne" not in inbox.ready.get(v, ())]
                 raise RunFailed(f"vehicles {missing} not airborne within {opts.start_timeout_s:.0f} s "
                                 f"(see {out / 'logs'})")
-            pub_clock(wire.encode(wire.ClockTick(tick=0, t_s=0.0, period_s=m.control.period_s,
-                                                 mode=m.run.clock, phase="start")))
-            if lockstep and mock_ids:
-                ok = inbox.wait(lambda: all("lockstep" in inbox.ready.get(v, ()) for v in mock_ids),
-                                opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
-                if not ok:
-                    raise RunFailed("sim_bridge did not confirm lockstep start")
-            marks["airborne"] = time.monotonic()
-            lost.state = "flying"
+
+            def start_clock():  # once the plume loop is set up: its first tick follows at once
+                pub_clock(wire.encode(wire.ClockTick(tick=0, t_s=0.0, period_s=m.control.period_s,
+                                                     mode=m.run.clock, phase="start")))
+                if lockstep and mock_ids:
+                    ok = inbox.wait(lambda: all("lockstep" in inbox.ready.get(v, ()) for v in mock_ids),
+                                    opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
+                    if not ok:
+                        raise RunFailed("sim_bridge did not confirm lockstep start")
+                marks["airborne"] = time.monotonic()
+                lost.state = "flying"
+
             try:
-                result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic, marks, tracker)
+                result = _plume_loop(m, scope, inbox, sup, opts, pub_clock, traffic, marks, tracker, start_clock)
             finally:
                 lost.state = "over"
-            pub_clock(wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
-                                                 period_s=m.control.period_s, mode=m.run.clock, phase="end")))
+            end_tick = wire.encode(wire.ClockTick(tick=len(result.ticks), t_s=result.t_final,
+                                                  period_s=m.control.period_s, mode=m.run.clock, phase="end"))
+            # the end must arrive even where the real-time clock's samples may be dropped (a
+            # congested or just-restored link): it goes lossless, and again until every agent
+            # run elsewhere (--external) has reported its mission's end, or 15 s have passed
+            pub_end = traffic.publisher(scope, keys.clock(m.name), lossless=True)
+            pub_end(end_tick)
+            elsewhere = [v for v in opts.external if v in ids and not lost.ever_lost([v])]
+
+            def ended() -> bool:
+                done = {e.vehicle_id for e in inbox.events if e.kind == "mission_end"}
+                return all(v in done for v in elsewhere)
+
+            deadline = time.monotonic() + 15.0
+            while elsewhere and not inbox.wait(ended, 2.0) and time.monotonic() < deadline:
+                pub_end(end_tick)
             still = sup.wait_exit(agents, 30.0)
             if still:
                 log.warning("agents %s did not exit after the end of the mission", [c.name for c in still])
@@ -550,7 +567,10 @@ def timing_line(timing: dict[str, float]) -> str:
 
 
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock,
-                traffic: TrafficLog, marks: dict, tracker: PlumeTracker) -> SimResult:
+                traffic: TrafficLog, marks: dict, tracker: PlumeTracker, start_clock=lambda: None) -> SimResult:
+    """The mission's ticks. ``start_clock`` publishes the start once the loop's publishers and
+    outputs exist, so that the first tick follows the start without a set-up gap (a real-time
+    agent would count that gap as a silent link)."""
     dt = m.control.period_s
     n_ticks = layout.tick_count(m)
     mesh = tracker.mesh
@@ -576,6 +596,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                         vehicle_id=e.vehicle_id) for e in list(inbox.events)],
         **(inbox.lost.summary() if inbox.lost is not None else {})})
     seq = 0
+    start_clock()
     wall0 = marks["first_tick"] = time.monotonic()
     wall_per_s = 1.0 / m.run.speedup  # wall seconds per mission second (run.speedup, real time)
     marks["cpu_first_tick"] = _cpu_s(sup)

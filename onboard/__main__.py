@@ -137,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     except (AutopilotError, TimeoutError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_LINK
+    except OSError as e:  # a log or journal directory that cannot be made or written
+        print(f"error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"agent {format_ids(vids)}: interrupted, stopped", file=sys.stderr)
         return 130

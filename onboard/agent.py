@@ -25,7 +25,7 @@ import os
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -107,6 +107,16 @@ class Agent:
         self.lockstep = mission.run.clock == "lockstep"
         self.sensor_xy = layout.sensor_positions(mission)
         self.params = ControlParams.from_mission(mission)
+        # real time: a spray command stays in force until the next tick's, which may be late. The
+        # agent stops the pump itself once a command is this old (its lease), counts its spray in
+        # its own clock's time, and the budget caps spread what is left over the lease
+        self.spray_lease_s = 2.0 * self.period
+        if not self.lockstep:
+            self.params = replace(self.params, spray_hold_s=self.spray_lease_s)
+        self._rt_rate = 0.0  # real time: the spray rate in force, since _rt_since (accrued) ...
+        self._rt_since: float | None = None
+        self._rt_cmd_at = 0.0  # ... and when it was commanded
+        self.lease_stops = 0
         self.brain = Brain(mission, vehicle_id, self.sensor_xy, layout.sensor_area_m2(mission), self.params)
         self.know = Knowledge(len(self.sensor_xy))
         self.geo = layout.geo_frame(mission)
@@ -152,6 +162,8 @@ class Agent:
         self.last_clock_rx_s = self._now()
         self.failsafe_active: tuple[str, str] | None = None
         self.failsafe_kind = ""
+        self._held_since: float | None = None  # when a link-loss hold began (it may resume)
+        self._ticks_from_s = self._now()  # when the mission loop began listening for ticks
         self.spray_refused: str | None = None
         """The autopilot's first refusal of a spray command (then: failsafe, return to launch)."""
         self.spray_refusals = 0
@@ -226,6 +238,9 @@ class Agent:
             self._alive_again.add(vid)
 
     def _on_clock(self, msg: wire.ClockTick):
+        # the link watchdog counts from a tick's arrival, not from when the loop got to it: a
+        # CPU-starved loop is late, not cut off, and a backlog must not hide a cut link
+        self.last_clock_rx_s = self._now()
         self.ticks.put(msg)
 
     def _on_command(self, msg: wire.Command):
@@ -361,6 +376,7 @@ class Agent:
         def event(severity, kind, text):
             ev = wire.Event(t_s=max(self.mission_t, 0.0), source=f"agent{self.vid}", severity=severity,
                             kind=kind, text=text, vehicle_id=self.vid)
+            log.info("event %s: %s", kind, text)  # the agent's own record, which a cut link cannot lose
             pub_event.put(wire.encode(ev))
 
         ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
@@ -542,12 +558,13 @@ class Agent:
         return self._run_ticks(scope, ap, pub_status, event)
 
     def _run_ticks(self, scope, ap, pub_status, event) -> int:
-        self.last_clock_rx_s = self._now()
+        self.last_clock_rx_s = self._ticks_from_s = self._now()
         if self.faults is not None:
             self.faults.start()
         while not self.stop_evt.is_set():
             self._check_stop()  # Ctrl-C / SIGTERM, at a safe point
-            tick = self._wait_tick(0.1)  # short, so the failsafe watchdog runs while starved
+            tick = self._wait_tick(min(0.1, self.spray_lease_s / 4))  # short: the watchdogs run while starved
+            self._check_lease(ap)
             if tick is None and self.lockstep and self._last_sent is not None:
                 # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
                 # steps once per stamp, so a duplicate of one it already used changes nothing.
@@ -558,8 +575,7 @@ class Agent:
                             "no clock tick for %.1f s after the setpoint stamped %d ms: re-sending it", silent_s, t_ms)
                     rate = self._send_tick(ap, rate, xy, t_ms)
                     self._last_sent = (rate, xy, t_ms, self._now())
-            if tick is not None:
-                self.last_clock_rx_s = self._now()
+            if tick is not None:  # (last_clock_rx_s: stamped on its arrival, by _on_clock)
                 if tick.phase == "end":
                     break
                 if not self.lockstep or self.rejoined:  # real time: late data is late, run only the newest
@@ -578,6 +594,8 @@ class Agent:
                 self._enter_failsafe(ap, fs, event)
                 if fs.action == "rtl" and fs.kind in ("abort", "link_lost"):
                     return self._end(ap, event, fs.kind)
+            elif self.failsafe_active == ("link_lost", "hold"):
+                self._resume(ap, event)
             if tick is not None and tick.phase == "sense":
                 self._silent = set(tick.silent)
                 self._tick(scope, ap, tick.tick, tick.t_s, pub_status)
@@ -592,7 +610,10 @@ class Agent:
         states, rx_s = self.know.neighbour_snapshot("state")
         expected = self.links.expected(self._prev_xy, states) if self.links else set()
         others = [t for v, t in rx_s.items() if v in expected]
-        last_nb = max(others) if others else (self.last_clock_rx_s if len(self.m.vehicles) > 1 else None)
+        # a neighbour is missed only from the mission's start: states from before it (pre-flight)
+        # are not a silence to hold for
+        last_nb = (max([*others, self._ticks_from_s]) if others else
+                   (self.last_clock_rx_s if len(self.m.vehicles) > 1 else None))
         return failsafe(
             now_s=now,
             last_clock_rx_s=self.last_clock_rx_s,
@@ -615,19 +636,93 @@ class Agent:
             return
         self.failsafe_active = key
         self.failsafe_kind = fs.kind
+        if key == ("link_lost", "hold"):
+            self._held_since = self._now()
         log.warning("failsafe %s: %s → stop spraying, %s", fs.kind, fs.reason, fs.action, extra={"vehicle": self.vid})
         spray = "spray stopped"
-        for step in (ap.stop_spray, ap.hold if fs.action == "hold" else ap.rtl):
+
+        def stop_spray():
+            self._pump_off(ap)
+
+        for step in (stop_spray, ap.hold if fs.action == "hold" else ap.rtl):
             try:
                 step()
             except Exception as e:  # noqa: BLE001 - keep trying the rest of the failsafe
-                if step == ap.stop_spray:
+                if step is stop_spray:
                     spray = "spray stop REFUSED"
                 log.error("failsafe step %s failed: %s", step.__name__, e)
         try:
             event("critical", "failsafe", f"vehicle {self.vid}: {fs.kind}: {fs.reason}; {spray}, {fs.action}")
         except Exception:  # noqa: BLE001 - the link may be what failed
             log.debug("failsafe event not published", exc_info=True)
+
+    def _accrue(self) -> None:
+        """Real time: add what the pump delivered at the rate in force since the last accrual."""
+        now = self._now()
+        if self._rt_since is not None:
+            self.sprayed += self._rt_rate * max(0.0, now - self._rt_since)
+        self._rt_since = now
+
+    def _set_rt_rate(self, spray: float) -> None:
+        """Real time: a new rate is in force from now (what was in force until now is counted)."""
+        self._accrue()
+        self._rt_rate = float(spray)
+        self._rt_cmd_at = self._now()
+
+    def _check_lease(self, ap) -> None:
+        """Real time: stop the pump when its command is older than the spray lease (the next
+        tick is late: a loaded ground station or a link that is about to fail)."""
+        if self.lockstep or self._rt_rate <= 0.0 or self._now() - self._rt_cmd_at <= self.spray_lease_s:
+            return
+        age_s = self._now() - self._rt_cmd_at
+        try:
+            self._pump_off(ap)
+        except CommandFailed as e:
+            self._on_spray_refused(e)
+            return
+        self.lease_stops += 1
+        log.log(logging.WARNING if self.lease_stops == 1 else logging.DEBUG,
+                "no tick for %.2f s: spray stopped until the next one (lease %.2f s; %d so far)",
+                age_s, self.spray_lease_s, self.lease_stops)
+
+    def _pump_off(self, ap) -> None:
+        """Spray rate 0 now (``ap.stop_spray``), and everything that tracks the pump knows it."""
+        ap.stop_spray()
+        self.pump.command(ap.flavour.pump_expected_us(0.0, self.m.spray, self.pump_max), self._now())
+        if not self.lockstep:
+            self._set_rt_rate(0.0)
+
+    def _resume(self, ap, event) -> None:
+        """The link is back before the hold escalated to a return to launch: take the vehicle
+        back into the control mode and fly the mission again (the next tick plans and sprays).
+        Only a link-loss hold ends this way; every other failsafe is the operator's to clear."""
+        held_s = self._now() - self._held_since if self._held_since is not None else float("nan")
+        xy = tuple(np.asarray(ap.telemetry().position_xy_m, float))
+        try:
+            # PX4 takes OFFBOARD back only with setpoints arriving: the keep-alive stream runs in
+            # real time; in lockstep this one (the hold position) is the newest it has seen
+            ap.send_setpoint(xy, self.alt_m)
+            self._retry_control_mode(ap)
+        except Exception as e:  # noqa: BLE001 - stay in the hold; the next pass tries again
+            log.error("link back, but %s refused: %s; holding", ap.flavour.control_mode, e)
+            return
+        self.failsafe_active, self.failsafe_kind, self._held_since = None, "", None
+        text = f"vehicle {self.vid}: link back after {held_s:.1f} s in hold; resumes the mission in {ap.flavour.control_mode}"
+        log.warning("%s", text)
+        try:
+            event("warning", "resumed", text)
+        except Exception:  # noqa: BLE001
+            log.debug("resume event not published", exc_info=True)
+
+    def _retry_control_mode(self, ap, attempts: int = 3) -> None:
+        for i in range(attempts):
+            try:
+                ap.set_mode(ap.flavour.control_mode)
+                return
+            except Exception:  # noqa: BLE001 - retried, the last error goes up
+                if i == attempts - 1:
+                    raise
+                time.sleep(0.2)
 
     def _send_tick(self, ap, rate: float, xy_sp, t_ms: int) -> float:
         """``ap.send_tick``; returns the rate sent. If the previous spray command was refused,
@@ -701,7 +796,9 @@ class Agent:
         if self._journal_resume is not None:
             self._resume_spray_total(k, t)
             self._last_cmd = None
-        if self._last_cmd is not None and k > self._last_cmd[1] + 1:
+        if not self.lockstep:
+            self._accrue()  # what the pump delivered since the last command, in this clock's time
+        elif self._last_cmd is not None and k > self._last_cmd[1] + 1:
             # ticks this agent did not run (it skipped stale ones): the pump kept its last rate
             self.sprayed += self._last_cmd[0] * self.period * (k - self._last_cmd[1] - 1)
         perf = [time.perf_counter()]
@@ -795,7 +892,10 @@ class Agent:
             rate, spray = 0.0, linkmodel.roundtrip_spray(0.0, self.veh.flavour, self.m.spray, self.pump_max)
         self._last_sent = (rate, xy_sp, t_ms, self._now())
         perf.append(time.perf_counter())
-        self.sprayed += spray * self.period
+        if self.lockstep:
+            self.sprayed += spray * self.period  # the mock steps one period on this command
+        else:
+            self._set_rt_rate(spray)
         self._last_cmd = (spray, k)
         self._write_journal(k, t, spray)
         if self.lockstep:
@@ -884,7 +984,7 @@ class Agent:
     def _end(self, ap, event, why: str) -> int:
         spray = "spray stopped"
         try:
-            ap.stop_spray()
+            self._pump_off(ap)
         except CommandFailed as e:  # still land or return to launch
             self._on_spray_refused(e)
             spray = "spray stop REFUSED"

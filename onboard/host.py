@@ -205,6 +205,9 @@ def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlin
     from onboard.autopilot import default_url
     from onboard.autopilot.tlog_tap import tap_supported
 
+    for d in (tlog_dir, journal_dir):  # like the mocks' --tlog-dir: made if missing
+        if d is not None:
+            Path(d).mkdir(parents=True, exist_ok=True)
     out = []
     gate = threading.BoundedSemaphore(STARTUP_SLOTS) if len(vids) > STARTUP_SLOTS else None
     for vid in vids:

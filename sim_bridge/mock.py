@@ -523,6 +523,10 @@ class MockAutopilot:
         with self._tlog_lock:
             if self._tlog is not None:
                 self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+                now = time.monotonic()
+                if now - getattr(self, "_tlog_flushed", 0.0) > 0.5:  # a reader (or a kill) sees all but 0.5 s
+                    self._tlog.flush()
+                    self._tlog_flushed = now
 
     # Threads ----------------------------------------------------------------------
     def _rx_loop(self) -> None:

@@ -17,6 +17,7 @@ import ipaddress
 import json
 import logging
 import re
+import os
 import socket
 import threading
 from contextlib import contextmanager
@@ -289,6 +290,11 @@ def peer_config(
         connect_timeout_ms=None,
         extra=extra,
     )
+
+
+if os.environ.get("RUST_LOG"):
+    # Zenoh's own log (session open/close, lease expiry, link errors) on stderr, as RUST_LOG says
+    zenoh.init_log_from_env_or("error")
 
 
 LOSSLESS: dict[str, Any] = {"congestion_control": zenoh.CongestionControl.BLOCK}

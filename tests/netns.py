@@ -12,7 +12,8 @@ to them never leaves the namespaces a test made.
 
 Creating namespaces needs root (``CAP_SYS_ADMIN``) and ``ip``; :func:`unavailable` says
 why not, for ``pytest.skip``. Issue 11's cut-network tests reuse :meth:`Net.link_down` and
-:meth:`Net.link_up` (``ip link set DEV down`` on both ends; this kernel has no netem).
+:meth:`Net.link_up` (``ip link set DEV down`` on one end, which takes the pair's carrier down; this kernel has
+no netem).
 
     with Net() as net:
         gs, a1 = net.host("gs"), net.host("a1")
@@ -137,14 +138,16 @@ class Net:
 
     # ------------------------------------------------------------------ links up and down
     def link_down(self, name: str) -> None:
-        """Cut link ``name``: both veth ends down (nothing passes either way)."""
-        for host, dev in self.links[name].ends:
-            _ip("-n", host.name, "link", "set", dev, "down")
+        """Cut link ``name``: one ``ip`` command sets its first veth end down, and the peer
+        loses its carrier with it, so nothing passes either way from that moment."""
+        host, dev = self.links[name].ends[0]
+        _ip("-n", host.name, "link", "set", dev, "down")
 
     def link_up(self, name: str) -> None:
-        """Restore link ``name`` (its addresses stay; routes through it come back with it)."""
-        for host, dev in self.links[name].ends:
-            _ip("-n", host.name, "link", "set", dev, "up")
+        """Restore link ``name`` (its addresses stay; routes through it come back with it): the
+        end :meth:`link_down` set down comes up, and the pair's carrier with it."""
+        host, dev = self.links[name].ends[0]
+        _ip("-n", host.name, "link", "set", dev, "up")
 
     # ------------------------------------------------------------------ processes
     def _argv(self, host: Host, argv: list[str]) -> list[str]:

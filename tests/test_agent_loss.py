@@ -45,14 +45,17 @@ ARDUPILOT_RTL = 6
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour):
-    """Lockstep: agent 2 is SIGKILLed at t = 3 s of 6. The run does not fail: every other agent
+    """Lockstep: agent 2 is SIGKILLed at t = 3 s of 20. The run does not fail: every other agent
     drops vehicle 2 (liveliness) and plans without it, the ground station records the loss,
     vehicle 2's mock steps on the ground station's clock under its autopilot's failsafe (PX4:
     offboard lost → Land; ArduPilot: GCS failsafe → RTL) with the pump off, the plume keeps its
     true position, and summary, time series and figures are written."""
-    m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=6.0"])
+    # ArduPilot's GCS failsafe counts wall seconds from the agent's last 1 Hz heartbeat: 2.5 s
+    # rides out a loaded machine's late heartbeat before the kill, and the 17 s of mission after
+    # it last long enough in wall time (lockstep runs at most ~5x real time) for it to fire
+    m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=20.0"])
     vehicles = list(m.vehicles)
-    params = {"FS_GCS_TIMEOUT": 1.0} if flavour == "ardupilot" else {}  # the lockstep run is ~5x real time
+    params = {"FS_GCS_TIMEOUT": 2.5} if flavour == "ardupilot" else {}
     vehicles[1] = vehicles[1].model_copy(update={"flavour": flavour, "autopilot_params": params})
     m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
     killed = {}
@@ -62,10 +65,10 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
             killed["wall"], _ = kill_agent(m, 2)
 
     res = run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
-    assert len(res.ticks) == 60 and res.summary()["mass_balance_error"] < 1e-10
+    assert len(res.ticks) == 200 and res.summary()["mass_balance_error"] < 1e-10
     write_run(from_sim_result(res), tmp_path)
     data = load_run(tmp_path)
-    assert len(data.t) == 60 and (tmp_path / "trajectories.png").stat().st_size > 0
+    assert len(data.t) == 200 and (tmp_path / "trajectories.png").stat().st_size > 0
     lost = [e for e in res.extra["events"] if e["kind"] == "vehicle_lost"]
     assert [e["vehicle_id"] for e in lost] == [2] and 2.9 <= lost[0]["t_s"] <= 3.5, lost
     assert res.extra["lost_vehicles"] == [2]

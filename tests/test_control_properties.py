@@ -313,3 +313,37 @@ def test_plan_rejects_bad_inputs():
     with pytest.raises(ControlInputError, match="n_swarm"):
         plan(ControlParams(budget_mode="swarm", n_swarm=1), np.array([1, 2]), pos, np.zeros((2, 2)), cs, adj,
              np.zeros(2))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 8),
+    budget_mode=st.sampled_from(["per_uav", "swarm"]),
+    k_s=st.floats(1e-2, 50.0),
+    dt=st.floats(0.01, 1.0),
+    lease=st.floats(1.0, 4.0),
+)
+def test_a_real_time_spray_lease_keeps_the_budget_when_ticks_come_late(seed, n, budget_mode, k_s, dt, lease):
+    """Real time: each command stays in force until the next tick's, which comes after a random
+    time up to the lease (the agent stops the pump itself then). With ``spray_hold_s`` = the
+    lease, the budget holds however late the ticks are; with the lockstep cap (one period per
+    command) the same late ticks overspend it."""
+    rng = np.random.default_rng(seed)
+    hold = lease * dt
+    kw = dict(algorithm="cvt", dt_s=dt, k_pr=1e6, budget_mode=budget_mode, k_s=k_s, n_swarm=n, k_a=1.0)
+    adj = ~np.eye(n, dtype=bool)
+    pos = rng.random((n, 2))
+    stats = manual_stats(pos, np.full(n, 1e3))
+    for prm, must_hold in ((ControlParams(spray_hold_s=hold, **kw), True), (ControlParams(**kw), False)):
+        sprayed, over = np.zeros(n), False
+        for _ in range(50):
+            rate = CONTROLLERS["cvt"](prm, np.arange(n), pos, np.zeros((n, 2)), stats, adj, sprayed).spray_rate
+            lasted = hold if not must_hold else rng.uniform(0.0, hold)  # the worst case for the lockstep cap
+            sprayed = sprayed + rate * lasted
+            spent = sprayed.max() if budget_mode == "per_uav" else sprayed.sum()
+            over |= spent > k_s * (1 + 1e-9)
+            if must_hold:
+                assert not over, (spent, k_s)
+        if not must_hold and lease > 1.05:
+            assert over  # why the lease is needed

@@ -94,12 +94,19 @@ class _Tlog:
         self._f = open(path, "ab")  # appended: a restarted agent's tlog covers both lives
         self._lock = threading.Lock()
         self._wall = wall_clock
+        self._flushed = time.monotonic()
+
+    FLUSH_S = 0.5
+    """Longest a written frame waits in the buffer: a process killed or hung loses at most this."""
 
     def write(self, frame: bytes) -> None:
         usec = int(self._wall() * 1e6) & ~3
         with self._lock:
             if not self._f.closed:
                 self._f.write(struct.pack(">Q", usec) + bytes(frame))
+                if time.monotonic() - self._flushed > self.FLUSH_S:
+                    self._f.flush()
+                    self._flushed = time.monotonic()
 
     def close(self) -> None:
         with self._lock:

@@ -151,6 +151,10 @@ class ControlParams:
     """Spray budget ``k_s`` (units): a tank size for ``per_uav``, the swarm total for ``swarm``."""
     n_swarm: int = 1
     """Number of UAVs in the mission (every agent knows it from the config)."""
+    spray_hold_s: float | None = None
+    """Longest a spray command can stay in force (s); the budget caps spread what is left over
+    it. None = ``dt_s`` (lockstep and ``sim``: each command lasts one tick exactly). A real-time
+    agent sets its spray lease (the next tick may be late; then it stops the pump itself)."""
     explicit_topology: tuple[TopologyEntry, ...] = field(default=())
     """Explicit switching topologies (paper (5.1)); entries may be ``TopologyEntry`` or mappings."""
     vehicle_order: tuple[int, ...] = ()
@@ -167,6 +171,8 @@ class ControlParams:
         if self.budget_mode not in BUDGET_MODES:
             raise _bad("budget_mode", f"one of {BUDGET_MODES}", self.budget_mode)
         put("dt_s", _number("dt_s", self.dt_s, lo=0.0, lo_open=True))
+        if self.spray_hold_s is not None:
+            put("spray_hold_s", _number("spray_hold_s", self.spray_hold_s, lo=0.0, lo_open=True))
         for name in ("k_p", "k_d", "k_c", "k_a", "k_pr", "geofence_margin_m"):
             put(name, _number(name, getattr(self, name), lo=0.0))
         put("r_s", _number("r_s", self.r_s, lo=0.0, lo_open=True, allow_inf=True))

@@ -44,13 +44,19 @@ def no_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
 
 def per_uav_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
                    swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
-    """Per-UAV budget cap ``max(k_s - sprayed_i, 0) / dt`` (units/s)."""
-    return np.maximum(params.k_s - np.asarray(sprayed, dtype=float), 0.0) / params.dt_s
+    """Per-UAV budget cap ``max(k_s - sprayed_i, 0) / hold`` (units/s); ``hold`` is how long a
+    command may last (``spray_hold_s``, by default ``dt``)."""
+    return np.maximum(params.k_s - np.asarray(sprayed, dtype=float), 0.0) / _hold_s(params)
+
+
+def _hold_s(params: ControlParams) -> float:
+    return params.dt_s if params.spray_hold_s is None else params.spray_hold_s
 
 
 def swarm_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
                  swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
-    """Swarm budget cap ``max(k_s - E_i, 0) / (n_swarm dt)`` (units/s). ``E_i`` is row ``i``'s
+    """Swarm budget cap ``max(k_s - E_i, 0) / (n_swarm hold)`` (units/s; ``hold`` as in
+    :func:`per_uav_budget`). ``E_i`` is row ``i``'s
     upper bound on the swarm's total (``swarm_sprayed``, from :mod:`onboard.control.ledger`),
     or when not given what it sees, ``Σ_{K_i} sprayed_j``: exact only if it sees everyone."""
     if swarm_sprayed is not None:
@@ -58,7 +64,7 @@ def swarm_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarr
     else:
         s = np.asarray(sprayed, dtype=float)
         seen = s + neighbour_sum(adjacency, s)
-    return np.maximum(params.k_s - seen, 0.0) / (params.n_swarm * params.dt_s)
+    return np.maximum(params.k_s - seen, 0.0) / (params.n_swarm * _hold_s(params))
 
 
 BUDGETS: dict[str, Callable[[ControlParams, np.ndarray, np.ndarray], np.ndarray]] = {
