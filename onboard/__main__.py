@@ -22,7 +22,7 @@ import sys
 from sprayswarm.config import ConfigError, load_mission
 from sprayswarm.process import install_stop_handlers
 
-from .host import EXIT_LINK, EXIT_USAGE, build_agents, format_ids, parse_ids, run_host
+from .host import EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, close_links, format_ids, parse_ids, run_host
 
 __all__ = ["main", "EXIT_USAGE", "EXIT_LINK"]
 
@@ -71,7 +71,6 @@ def main(argv: list[str] | None = None) -> int:
 
     from sprayswarm.process import process_age_s
 
-    from onboard.agent import fetch_mission
     from onboard.autopilot.base import AutopilotError
 
     up_s = process_age_s()
@@ -97,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
                 print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
                 return EXIT_USAGE
             router = a.router
+            from onboard.agent import fetch_mission
+
             if bundle is None:  # the session the agents will share fetches the config too
                 import zenoh
 
@@ -127,14 +128,17 @@ def main(argv: list[str] | None = None) -> int:
         agents = build_agents(mission, vids, router, mavlink=a.mavlink, tlog=a.tlog, tlog_dir=a.tlog_dir,
                               journal=a.journal, journal_dir=a.journal_dir, arm=a.arm, tls_of=tls_of,
                               start_timeout_s=a.start_timeout)
-        return run_host(mission, agents, router, tls_of, session=scope)
+        try:
+            return run_host(mission, agents, router, tls_of, session=scope)
+        finally:  # a link the host opened for an agent that never ran (its Zenoh session failed)
+            close_links(h.agent.autopilot for h in agents if h.agent.autopilot is not None)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except ValueError as e:  # SecurityError, bad keys and the like: a user error
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    except (AutopilotError, TimeoutError) as e:
+    except (AutopilotError, TimeoutError, RouterUnreachable) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_LINK
     except KeyboardInterrupt:

@@ -36,13 +36,17 @@ from sprayswarm.vehicle_ids import format_ids, parse_ids
 log = logging.getLogger(__name__)
 
 __all__ = ["parse_ids", "format_ids", "host_groups", "usable_cores", "HostedAgent", "run_host",
-           "EXIT_USAGE", "EXIT_LINK"]
+           "EXIT_USAGE", "EXIT_LINK", "RouterUnreachable", "hear_autopilot"]
 
 EXIT_USAGE = 2
 EXIT_LINK = 3
 EXIT_INTERRUPTED = 130
 STARTUP_SLOTS = 16
 """Agents of one host between connecting to their autopilot and being airborne at once."""
+
+
+class RouterUnreachable(ConnectionError):
+    """No Zenoh router answered the agents' session (exit code :data:`EXIT_LINK`)."""
 
 
 def usable_cores() -> int:
@@ -136,9 +140,15 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
     import zenoh
 
     from sprayswarm.process import STOP, deferred_interrupts
-    from sprayswarm.zenoh_conf import SessionScope, client_config
+    from sprayswarm.zenoh_conf import SessionScope, client_config, zerror_text
 
     from .bus import SharedSession
+
+    def open_scope(tls=None) -> SessionScope:
+        try:
+            return SessionScope(zenoh.open(client_config(router, tls=tls)))
+        except zenoh.ZError as err:  # no router answers: a one-line error, the agents' link failure
+            raise RouterUnreachable(f"zenoh router {', '.join(router)}: {zerror_text(err)}") from None
 
     prefix = "" if len(agents) == 1 else "vehicle {vid}: "
     scopes = []
@@ -151,16 +161,17 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
                 if shared is None:
                     scope = session
                     if scope is None:
-                        scope = SessionScope(zenoh.open(client_config(router)))
+                        scope = open_scope()
                         scopes.append(scope)
-                    ctl = SessionScope(zenoh.open(client_config(router)))  # the swarm's liveliness
+                    ctl = open_scope()  # the swarm's liveliness
                     scopes.append(ctl)
                     shared = SharedSession(scope, shared=len(agents) > 1, ctl=ctl)
                 buses[h.vid] = shared.view()
             else:  # its own identity, its own sessions
-                scope = SessionScope(zenoh.open(client_config(router, tls=tls)))
-                ctl = SessionScope(zenoh.open(client_config(router, tls=tls)))
-                scopes += [scope, ctl]
+                scope = open_scope(tls)
+                scopes.append(scope)
+                ctl = open_scope(tls)
+                scopes.append(ctl)
                 buses[h.vid] = SharedSession(scope, shared=False, ctl=ctl).view()
         if len(agents) == 1:  # a lone agent runs in the main thread, exactly as it always did
             h = agents[0]
@@ -191,6 +202,30 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
             scope.close()
 
 
+def hear_autopilot(mission: Mission, vid: int, *, url: str | None = None, tlog_path: str | None = None):
+    """Open vehicle ``vid``'s autopilot link, wait for the autopilot's heartbeat and start
+    sending the GCS heartbeat its failsafe counts (``FS_GCS``): a lone agent's first step, so
+    that on a companion computer the autopilot hears its GCS before the agent loads its
+    controller and joins the swarm (Zenoh sessions, sensor subscriptions). The agent then
+    runs its pre-flight on this link exactly as on one it opened itself. Raises
+    :class:`~onboard.autopilot.base.AutopilotTimeout` (the link closed) if no heartbeat
+    comes within ``run.autopilot_timeout_s``."""
+    import time
+
+    from onboard.autopilot import open_autopilot
+
+    t0 = time.monotonic()
+    ap = open_autopilot(mission.vehicle(vid), mission, url=url, tlog_path=tlog_path)
+    try:
+        ap.connect(mission.run.autopilot_timeout_s)
+        ap.send_gcs_heartbeat(1.0 * mission.run.speedup)
+    except BaseException:
+        ap.close()
+        raise
+    log.info("autopilot heard %.2f s after opening its link; GCS heartbeat started", time.monotonic() - t0)
+    return ap
+
+
 def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlink: str | None = None,
                  tlog: str | None = None, tlog_dir: str | None = None, journal: str | None = None,
                  journal_dir: str | None = None, arm: bool = False,
@@ -199,22 +234,43 @@ def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlin
     """One :class:`HostedAgent` per vehicle id. ``tlog_dir`` gets ``uav<id>.tlog`` for each
     vehicle whose link can write one (the MAVSDK backend only through a tap); ``journal_dir``
     gets each vehicle's spray journal ``uav<id>.journal``. Each agent gets its own seeded link
-    faults (``[link_faults]``)."""
-    from onboard.agent import Agent, AgentOptions
-    from onboard.linkfaults import link_faults
+    faults (``[link_faults]``). A lone agent hears its autopilot first (:func:`hear_autopilot`),
+    before the agent's own modules load; the agents of a host connect in :meth:`Agent.run`,
+    a few at a time (the start-up gate)."""
     from onboard.autopilot import default_url
     from onboard.autopilot.tlog_tap import tap_supported
 
-    out = []
-    gate = threading.BoundedSemaphore(STARTUP_SLOTS) if len(vids) > STARTUP_SLOTS else None
+    tlogs = {}
     for vid in vids:
         v = mission.vehicle(vid)
-        path = tlog
+        tlogs[vid] = tlog
         if tlog_dir is not None and (v.backend == "pymavlink" or tap_supported(default_url(v))):
-            path = str(Path(tlog_dir) / f"uav{vid}.tlog")
-        jpath = str(Path(journal_dir) / f"uav{vid}.journal") if journal_dir is not None else journal
-        opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=path, arm_confirmed=arm, tls=tls_of(vid),
-                            startup_gate=gate, start_timeout_s=start_timeout_s, journal_path=jpath,
-                            link_faults=link_faults(mission, vid))
-        out.append(HostedAgent(vid, Agent(mission, vid, opts)))
-    return out
+            tlogs[vid] = str(Path(tlog_dir) / f"uav{vid}.tlog")
+    links = {}
+    if len(vids) == 1:
+        links[vids[0]] = hear_autopilot(mission, vids[0], url=mavlink, tlog_path=tlogs[vids[0]])
+    try:
+        from onboard.agent import Agent, AgentOptions
+        from onboard.linkfaults import link_faults
+
+        out = []
+        gate = threading.BoundedSemaphore(STARTUP_SLOTS) if len(vids) > STARTUP_SLOTS else None
+        for vid in vids:
+            jpath = str(Path(journal_dir) / f"uav{vid}.journal") if journal_dir is not None else journal
+            opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=tlogs[vid], arm_confirmed=arm,
+                                tls=tls_of(vid), startup_gate=gate, start_timeout_s=start_timeout_s,
+                                journal_path=jpath, link_faults=link_faults(mission, vid))
+            out.append(HostedAgent(vid, Agent(mission, vid, opts, autopilot=links.get(vid))))
+        return out
+    except BaseException:
+        close_links(links.values())
+        raise
+
+
+def close_links(links) -> None:
+    """Close autopilot links (each at most once: closing a closed link does nothing)."""
+    for ap in links:
+        try:
+            ap.close()
+        except Exception:  # noqa: BLE001 - best effort on the way out
+            log.debug("closing an autopilot link failed", exc_info=True)

@@ -168,3 +168,26 @@ def test_onboard_vehicles_flag_rejects_a_bad_list_and_a_single_vehicle_option_in
         r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(REPO / "config/paper/cvt.toml"), *args],
                            capture_output=True, text=True, cwd=REPO, timeout=60)
         assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_lone_agent_is_its_autopilots_gcs_before_it_joins_the_swarm(tmp_path):
+    """A lone agent (a companion computer) hears its autopilot and starts the GCS heartbeat
+    before it opens its Zenoh sessions: with no router to join, the (real MAVLink) mock has
+    still had its GCS heartbeat. The agent then ends with one line naming the router, the
+    link-failure code, and no traceback."""
+    from ground_station.mission_run import with_free_ports
+    from onboard.host import EXIT_LINK
+    from sim_bridge import MockAutopilot
+    from sprayswarm.config import mission_to_toml
+
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml"))  # its router port: nobody listens
+    vid = m.vehicle_ids[0]
+    cfg = tmp_path / "mission.toml"
+    cfg.write_text(mission_to_toml(m))
+    with MockAutopilot.from_mission(m, vid, clock="realtime") as mock:
+        r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(cfg), "--vehicle", str(vid)],
+                           capture_output=True, text=True, cwd=tmp_path, timeout=60)
+        assert mock.last_gcs_heartbeat is not None, r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert r.returncode == EXIT_LINK and "Traceback" not in r.stderr, r.stderr
+    assert len(errors) == 1 and m.run.router_listen[0].replace("0.0.0.0", "127.0.0.1") in errors[0], r.stderr

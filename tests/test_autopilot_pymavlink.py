@@ -401,3 +401,24 @@ def test_flavour_registry_encodings():
     with pytest.raises(ValueError, match="HOME_POSITION"):
         px4.takeoff_param7(10.0, None)
     assert all(math.isnan(x) for x in px4.spray_command(1.0, type("S", (), {"actuator_index": 3})(), 10.0)[1][:2])
+
+
+def test_the_link_loads_only_the_mavlink2_dialect_and_leaves_the_other_importable():
+    """In a fresh process (an agent's start-up) the pymavlink backend skips the MAVLink 1 ``all``
+    dialect mavutil imports for PyInstaller bundles; mavutil still speaks MAVLink 2 with the
+    full dialect, and the skipped module can still be imported afterwards."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from onboard.autopilot import pymavlink_backend as b\n"
+        "assert 'pymavlink.dialects.v10.all' not in sys.modules, 'v10 loaded'\n"
+        "assert b.mavutil.mavlink.WIRE_PROTOCOL_VERSION == '2.0'\n"
+        "assert b.mavutil.mavlink.__name__ == 'pymavlink.dialects.v20.all', b.mavutil.mavlink.__name__\n"
+        "import pymavlink.dialects.v10.all as v1\n"
+        "assert v1.WIRE_PROTOCOL_VERSION == '1.0'\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MAVLINK")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 0, r.stderr

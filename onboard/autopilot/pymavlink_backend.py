@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -21,7 +22,27 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # must precede the first pymavlink import
 
-from pymavlink import mavutil  # noqa: E402
+
+def _import_mavutil():
+    """``pymavlink.mavutil``, without the MAVLink 1 ``all`` dialect it imports for PyInstaller
+    bundles (and tolerates the absence of): this link speaks MAVLink 2 only, and that module
+    alone costs an agent's start-up about 35 ms of CPU. A ``None`` in ``sys.modules`` makes
+    that one import fail; it is importable as usual right after."""
+    v1_all = "pymavlink.dialects.v10.all"
+    if "pymavlink.mavutil" in sys.modules or v1_all in sys.modules:
+        from pymavlink import mavutil
+
+        return mavutil
+    sys.modules[v1_all] = None
+    try:
+        from pymavlink import mavutil
+    finally:
+        if v1_all in sys.modules and sys.modules[v1_all] is None:
+            del sys.modules[v1_all]
+    return mavutil
+
+
+mavutil = _import_mavutil()
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier without MAVLINK20
     os.environ["MAVLINK20"] = "1"
