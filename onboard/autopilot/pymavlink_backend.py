@@ -315,11 +315,11 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 mav.seq = (mav.seq + 1) % 256
                 mav.total_packets_sent += 1
                 mav.total_bytes_sent += len(bufs[-1])
-            self._conn.write(b"".join(bufs))
-            self._counters.sent += len(msgs)
-            if self._tlog is not None:
+            if self._tlog is not None:  # logged before it goes: a reply is never logged before it
                 for msg in msgs:
                     self._tlog.write(msg.get_msgbuf())
+            self._conn.write(b"".join(bufs))
+            self._counters.sent += len(msgs)
 
     def _name(self, command: int) -> str:
         return MAV_CMD_NAMES.get(command, f"MAV_CMD {command}")
