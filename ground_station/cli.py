@@ -41,18 +41,25 @@ def _progress(total: int, desc: str, quiet: bool):
 
 def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: bool = False,
             figures: bool = True) -> dict:
-    from sprayswarm import layout
-    from .outputs import from_sim_result, write_run
-    from .simulate import simulate
+    from .figure_worker import FigureWorker
 
-    mission = load_mission(config, overrides)
-    n_ticks = layout.tick_count(mission)
-    with _progress(n_ticks, mission.name, quiet) as bar:
-        res = simulate(mission, observers=[lambda rec: bar.update(1)])
-    data = from_sim_result(res)
-    data.summary["config"] = str(config)
-    write_run(data, out, figures=figures)
-    return data.summary
+    worker = FigureWorker() if figures else None  # first, so matplotlib's import overlaps the mission
+    try:
+        from sprayswarm import layout
+        from .outputs import from_sim_result, write_run
+        from .simulate import simulate
+
+        mission = load_mission(config, overrides)
+        n_ticks = layout.tick_count(mission)
+        with _progress(n_ticks, mission.name, quiet) as bar:
+            res = simulate(mission, observers=[lambda rec: bar.update(1)])
+        data = from_sim_result(res)
+        data.summary["config"] = str(config)
+        write_run(data, out, figures=figures, worker=worker)
+        return data.summary
+    finally:
+        if worker is not None:
+            worker.close()
 
 
 def cmd_sim(a) -> int:
@@ -225,7 +232,8 @@ def cmd_schema(a) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(core_only: bool = False) -> argparse.ArgumentParser:
+    """The command line; ``core_only``: only the commands defined in this module."""
     p = argparse.ArgumentParser(prog="python -m ground_station", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -280,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sc = sub.add_parser("schema", help="print the mission JSON schema (config/schema.json)")
     sc.set_defaults(func=cmd_schema)
+    if core_only:  # `sim`/`run`/...: the other commands' modules (and their imports) are not needed
+        return p
     from .sweep import add_parser as add_sweep
     add_sweep(sub)
     from .calibrate import add_parser as add_calibrate
@@ -295,8 +305,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+CORE_COMMANDS = frozenset({"sim", "compare", "demo", "run", "abort", "router", "schema"})
+"""Commands defined in this module: for these the parser skips importing the other commands'
+modules (sweep, calibrate, report, keys, dashboard, fit-vehicle), about 0.2 s of a `sim`."""
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The sub-command in ``argv``: its first argument that is not an option (the top-level
+    options take no values)."""
+    return next((x for x in argv if not x.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(core_only=_command_of(argv) in CORE_COMMANDS)
     a = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

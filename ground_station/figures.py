@@ -4,35 +4,43 @@
 - ``pollutant.png``: total pollutant ∫ρ against time (Figs 8, 11);
 - ``spray_rates.png``: each UAV's spray rate against time (Figs 4, 12);
 - ``source_distance.png``: each UAV's distance to the nearest source (Fig 9).
+
+Drawn with matplotlib's object API (``Figure`` on the Agg canvas, no ``pyplot`` state) and
+fixed margins instead of ``tight_layout``, which draws every figure once more to measure it:
+together about half the cost of a figure. matplotlib is imported only when a figure is drawn,
+so :data:`FIGURES` is cheap to read; :mod:`ground_station.figure_worker` renders the figures
+in forked children that import matplotlib while the mission runs.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+from typing import TYPE_CHECKING
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
+__all__ = ["FIGURES", "write_figures", "overlay_pollutant"]
 
-__all__ = ["write_figures", "overlay_pollutant"]
+DPI = 110
+_MARGINS = dict(left=0.12, right=0.97, bottom=0.12, top=0.91)
+"""Fixed subplot margins (fractions of the figure) with room for the tick labels, the axis
+labels and a one-line title at these sizes; the trajectory map has its own (two-line title,
+colour bar)."""
 
 
 def _colors(n):
-    cmap = plt.get_cmap("tab10" if n <= 10 else "tab20")
+    from matplotlib import colormaps
+
+    cmap = colormaps["tab10" if n <= 10 else "tab20"]
     return [cmap(i % cmap.N) for i in range(n)]
 
 
-def write_figures(data, out: Path) -> list[Path]:
-    out = Path(out)
-    paths = []
-    n = len(data.vehicle_ids)
-    cols = _colors(n)
+def _trajectories(data, fig: Figure) -> None:
+    ax = fig.add_subplot()
+    cols = _colors(len(data.vehicle_ids))
     w, h = data.domain
-    title = data.summary.get("mission", "")
-
-    fig, ax = plt.subplots(figsize=(6, 5.4))
     if data.concentration_map is not None:
         im = ax.imshow(data.concentration_map, origin="lower", extent=(0, w, 0, h), cmap="viridis", aspect="equal")
         fig.colorbar(im, ax=ax, label="concentration ρ")
@@ -46,47 +54,71 @@ def write_figures(data, out: Path) -> list[Path]:
     ax.set_ylim(0, h)
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.set_title(f"{title}: trajectories (o start, □ end)\n{data.field_label}", fontsize=9)
+    ax.set_title(f"{data.summary.get('mission', '')}: trajectories (o start, □ end)\n{data.field_label}", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
-    paths.append(_save(fig, out / "trajectories.png"))
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(data.mass_t, data.mass, "k-")
+
+def _pollutant(data, fig: Figure) -> None:
+    ax = fig.add_subplot()
     s = data.summary
+    ax.plot(data.mass_t, data.mass, "k-")
     ax.plot([s["t_max"]], [s["P_max"]], "ro")
     ax.annotate(f"P_max={s['P_max']:.3f} at t={s['t_max']:.2f}", (s["t_max"], s["P_max"]), fontsize=8,
                 xytext=(5, 5), textcoords="offset points")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("total pollutant P = ∫ρ")
-    ax.set_title(f"{title}: total pollutant (P_final={s['P_final']:.3f})", fontsize=9)
+    ax.set_title(f"{s.get('mission', '')}: total pollutant (P_final={s['P_final']:.3f})", fontsize=9)
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out / "pollutant.png"))
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for j, vid in enumerate(data.vehicle_ids):
-        ax.step(data.t, data.spray_rate[:, j], where="post", color=cols[j], label=f"UAV {vid}")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("spray rate (units/s)")
-    ax.set_title(f"{title}: spray rates", fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    paths.append(_save(fig, out / "spray_rates.png"))
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for j, vid in enumerate(data.vehicle_ids):
-        ax.plot(data.t, data.source_distance[:, j], color=cols[j], label=f"UAV {vid}")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("distance to nearest source (m)")
-    ax.set_title(f"{title}: distance to the source", fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    paths.append(_save(fig, out / "source_distance.png"))
+def _per_uav(series: str, ylabel: str, what: str, step: bool = False):
+    def draw(data, fig: Figure) -> None:
+        ax = fig.add_subplot()
+        cols = _colors(len(data.vehicle_ids))
+        y = getattr(data, series)
+        for j, vid in enumerate(data.vehicle_ids):
+            if step:
+                ax.step(data.t, y[:, j], where="post", color=cols[j], label=f"UAV {vid}")
+            else:
+                ax.plot(data.t, y[:, j], color=cols[j], label=f"UAV {vid}")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{data.summary.get('mission', '')}: {what}", fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    return draw
+
+
+FIGURES = {
+    # name: (draw(data, fig), figure size in inches, margins)
+    "trajectories.png": (_trajectories, (6, 5.4), dict(left=0.11, right=0.98, bottom=0.1, top=0.9)),
+    "pollutant.png": (_pollutant, (6, 4), _MARGINS),
+    "spray_rates.png": (_per_uav("spray_rate", "spray rate (units/s)", "spray rates", step=True), (6, 4), _MARGINS),
+    "source_distance.png": (_per_uav("source_distance", "distance to nearest source (m)", "distance to the source"),
+                            (6, 4), _MARGINS),
+}
+
+
+def write_figures(data, out: Path, names=None) -> list[Path]:
+    """Write ``names`` (default: every one of :data:`FIGURES`, in that order) into ``out``."""
+    from matplotlib.figure import Figure
+
+    out = Path(out)
+    paths = []
+    for name in FIGURES if names is None else names:
+        draw, size, margins = FIGURES[name]
+        fig = Figure(figsize=size)
+        draw(data, fig)
+        paths.append(_save(fig, out / name, margins))
     return paths
 
 
 def overlay_pollutant(runs: list, out: Path) -> Path:
     """P(t) of several runs on one axis (the compare command's overlay)."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.add_subplot()
     for data in runs:
         ax.plot(data.mass_t, data.mass, label=data.summary.get("mission", "?"))
     ax.set_xlabel("t (s)")
@@ -94,11 +126,10 @@ def overlay_pollutant(runs: list, out: Path) -> Path:
     ax.set_title("total pollutant against time")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, Path(out))
+    return _save(fig, Path(out), dict(left=0.11, right=0.97, bottom=0.11, top=0.92))
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def _save(fig: Figure, path: Path, margins: dict) -> Path:
+    fig.subplots_adjust(**margins)
+    fig.savefig(path, dpi=DPI)  # a bare Figure draws on the Agg canvas: no backend to select
     return path

@@ -123,7 +123,9 @@ def summary_json(summary: dict) -> str:
     return json.dumps(_clean(summary), indent=2, default=_json_default) + "\n"
 
 
-def write_run(data: RunData, out: Path, figures: bool = True) -> list[Path]:
+def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> list[Path]:
+    """Write a run directory. ``worker`` (a :class:`~ground_station.figure_worker.FigureWorker`
+    made when the command started) draws the figures; without one they are drawn here."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -143,10 +145,14 @@ def write_run(data: RunData, out: Path, figures: bool = True) -> list[Path]:
     written.append(p)
     if data.concentration_map is not None:
         np.save(out / "field.npy", data.concentration_map)
-    if figures:
+    if figures and worker is not None:
+        written += worker.render(data, out)
+    elif figures:
         from .figures import write_figures
 
         written += write_figures(data, out)
+    elif worker is not None:
+        worker.close()
     return written
 
 

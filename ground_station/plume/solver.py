@@ -30,8 +30,9 @@ import os
 
 import numpy as np
 import scipy.fft
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+
+# scipy.sparse (and its linalg) is imported where the sparse solver needs it: a windless
+# mission never does, and the import is about a tenth of a `sim`
 
 from .grid import Grid, PlumeInputError
 
@@ -87,13 +88,15 @@ def laplacian_eigenvalues(n: int, h: float) -> np.ndarray:
     return -(4.0 / h**2) * np.sin(np.pi * p / (2 * n)) ** 2
 
 
-def fv_operator(grid: Grid, k: float, wind_mps=(0.0, 0.0)) -> sp.csr_matrix:
+def fv_operator(grid: Grid, k: float, wind_mps=(0.0, 0.0)) -> "scipy.sparse.csr_matrix":
     """Finite-volume operator ``A`` (1/s) of ``k∇²ρ − w·∇ρ`` with zero-flux walls.
 
     Unknowns are ``rho.ravel()`` of a ``(ny, nx)`` field (index ``j*nx + i``). Diffusion is
     the 5-point stencil; advection is first-order upwind with a uniform wind
     ``(east_mps, north_mps)``. Only interior faces carry flux, so each column sums to zero.
     """
+    import scipy.sparse as sp
+
     k, _, (u, v) = _validate(grid, k, 1.0, wind_mps)
     nx, ny = grid.nx, grid.ny
     idx = np.arange(nx * ny).reshape(ny, nx)
@@ -173,6 +176,9 @@ class SparseSolver:
         k, dt, wind = _validate(grid, k, dt, wind_mps)
         self.grid, self.k, self.dt, self.wind_mps = grid, k, dt, wind
         self.operator = fv_operator(grid, k, wind)
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
         n = grid.nx * grid.ny
         M = (sp.identity(n, format="csc") - dt * self.operator).tocsc()
         self._lu = spla.splu(M)

@@ -1,0 +1,127 @@
+"""The figure worker (ground_station.figure_worker): figures drawn in forked children are the
+very bytes drawn in-process, a child that dies has its share drawn by the parent, a child's
+error reaches the parent as one line, and a process with other threads does not fork.
+
+The fork path runs in a fresh interpreter (a subprocess with one thread): a pytest worker has
+threads of its own, where the worker draws in-process by design."""
+
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import pytest
+
+from ground_station.figure_worker import FigureWorker
+from ground_station.figures import FIGURES, write_figures
+from ground_station.outputs import load_run
+
+REPO = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    r = subprocess.run([PY, "-m", "ground_station", "sim", "config/paper/consensus.toml", "--out", str(out), "--quiet",
+                        "--set", "run.duration_s=2.0"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def inline_dir(sim_dir, tmp_path_factory):
+    """sim_dir's run, read back and drawn in this process (no fork)."""
+    out = tmp_path_factory.mktemp("inline")
+    write_figures(load_run(sim_dir), out)
+    return out
+
+
+def _script(body: str, sim_dir: Path, out: Path) -> subprocess.CompletedProcess:
+    code = textwrap.dedent(f"""
+        import os, signal, sys, threading
+        from pathlib import Path
+        from ground_station.figure_worker import FigureWorker
+        from ground_station.outputs import load_run
+        assert threading.active_count() == 1
+        data = load_run(Path({str(sim_dir)!r}))
+        out = Path({str(out)!r})
+    """) + textwrap.dedent(body)
+    return subprocess.run([PY, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=300)
+
+
+def test_the_forked_figures_are_the_bytes_drawn_in_process(sim_dir, inline_dir, tmp_path):
+    r = _script("""
+        w = FigureWorker(2)
+        assert w.forked == 2
+        print(" ".join(p.name for p in w.render(data, out)))
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == list(FIGURES)
+    for name in FIGURES:
+        assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
+    # and `sim` itself drew its figures the same way (its own data, not read back)
+    assert all((sim_dir / name).stat().st_size > 10_000 for name in FIGURES)
+
+
+def test_a_dead_child_has_its_share_drawn_by_the_parent(sim_dir, inline_dir, tmp_path):
+    r = _script("""
+        w = FigureWorker(2)
+        assert w.forked == 2
+        os.kill(w._kids[0][0], signal.SIGKILL)
+        paths = w.render(data, out)
+        print(" ".join(p.name for p in paths if p.exists()))
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == list(FIGURES)
+    for name in FIGURES:
+        assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
+
+
+def test_a_childs_error_reaches_the_parent_as_one_line(sim_dir, tmp_path):
+    r = _script("""
+        w = FigureWorker(2)
+        data.summary.pop("P_max")  # the pollutant figure annotates it
+        try:
+            w.render(data, out)
+        except RuntimeError as e:
+            print("error:", e)
+        else:
+            print("no error")
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    line, = r.stdout.splitlines()
+    assert line.startswith("error: figures ") and "pollutant.png" in line and "KeyError: 'P_max'" in line
+
+
+def test_closing_without_figures_ends_the_children(sim_dir, tmp_path):
+    r = _script("""
+        w = FigureWorker(2)
+        pids = [k[0] for k in w._kids]
+        w.close()
+        for pid in pids:
+            try:
+                os.kill(pid, 0)
+                print("alive", pid)
+            except ProcessLookupError:
+                pass
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "" and not list(tmp_path.glob("*.png"))
+
+
+def test_with_other_threads_running_it_draws_in_process(sim_dir, inline_dir, tmp_path):
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        w = FigureWorker(2)
+        assert w.forked == 0
+        paths = w.render(load_run(sim_dir), tmp_path)
+    finally:
+        stop.set()
+        t.join()
+    assert [p.name for p in paths] == list(FIGURES)
+    for name in FIGURES:
+        assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
