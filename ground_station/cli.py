@@ -131,6 +131,20 @@ def cmd_demo(a) -> int:
 
 def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True,
                     security=None, dashboard_port=None, arm=False, external=(), insecure=False) -> dict:
+    from .figure_worker import FigureWorker
+
+    # forked before any thread starts (Zenoh, the supervisor): matplotlib loads during start-up
+    worker = FigureWorker() if figures else None
+    try:
+        return _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm,
+                                external, insecure, worker)
+    finally:
+        if worker is not None:
+            worker.close()
+
+
+def _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm, external,
+                     insecure, worker) -> dict:
     from sprayswarm import layout
     from .mission_run import RunOptions, run_mission, with_free_ports
     from .outputs import from_sim_result, write_run
@@ -154,7 +168,7 @@ def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_p
     data.summary["config"] = str(config)
     data.summary["mode"] = f"run/{mission.run.clock}"
     data.summary["timing_s"] = res.extra.get("timing_s", {})
-    write_run(data, out, figures=figures)
+    write_run(data, out, figures=figures, worker=worker)
     return data.summary
 
 

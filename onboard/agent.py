@@ -897,7 +897,6 @@ class Agent:
         else:
             self._set_rt_rate(spray)
         self._last_cmd = (spray, k)
-        self._write_journal(k, t, spray)
         if self.lockstep:
             # the mock steps on this setpoint: publish the next tick's state as soon as its
             # position arrives, so the state exchange overlaps the ground station's plume step
@@ -906,6 +905,7 @@ class Agent:
                 self._publish_state(ap, k + 1, t + self.period, timeout_s=min(0.5, self.opts.wait_timeout_s))
             except AutopilotTimeout:
                 log.debug("tick %d: no position for the next tick yet; its state goes out with it", k)
+        self._write_journal(k, t, spray)  # after the next state: off the lockstep tick's critical path
         status = wire.UavStatus(vehicle_id=self.vid, tick=k, t_s=t, mode=tel.mode, armed=tel.armed,
                                 battery_pct=_pct_or_nan(tel.battery_pct),
                                 spray_rate=float(spray), tank_left=float(self.tank_left()),
