@@ -40,7 +40,8 @@ from .bus import AgentBus, SharedSession
 from .control import ControlParams
 from .control.ledger import ledger_merge, ledger_publish, mission_per_tick_bound, swarm_bound
 from .neighbours import NeighbourLinks
-from .autopilot.base import AutopilotTimeout, CommandFailed, PreflightFailed, request_telemetry
+from .autopilot.base import (LOCKSTEP_POSITION_HZ, STARTUP_POSITION_HZ, AutopilotTimeout, CommandFailed, PreflightFailed,
+                             request_telemetry, set_position_rate)
 from .preflight import Failsafe, failsafe, fence, format_checklist, preflight_checks, rejoin_decision
 from .pump_check import PumpCheck
 
@@ -390,10 +391,11 @@ class Agent:
             ap.connect(self.m.run.autopilot_timeout_s)
             marks.append(("heartbeat", time.monotonic()))
             ap.send_gcs_heartbeat(1.0 * self.speedup)  # what the autopilot's FS_GCS counts
-            # in lockstep the mock sends the position right after each step, so the periodic
-            # stream only has to keep the link alive; in real time it is the control input
-            pos_hz = 2 if self.lockstep else 20
-            request_telemetry(ap, pos_hz)
+            # in real time the position stream is the control input. In lockstep the mock sends
+            # the position right after each step, so once the mission runs the periodic stream
+            # only keeps the link alive (LOCKSTEP_POSITION_HZ); until then the checks, the climb
+            # and the mission's start wait on it, so it runs at STARTUP_POSITION_HZ
+            request_telemetry(ap, STARTUP_POSITION_HZ if self.lockstep else 20)
             ap.wait_ready(self.m.run.autopilot_timeout_s)
             marks.append(("ready (fix, home)", time.monotonic()))
             pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
@@ -555,6 +557,7 @@ class Agent:
                 if ms is not None and ms < 1000 * self.period:
                     break
                 time.sleep(0.005)
+            set_position_rate(ap, LOCKSTEP_POSITION_HZ)
         return self._run_ticks(scope, ap, pub_status, event)
 
     def _run_ticks(self, scope, ap, pub_status, event) -> int:

@@ -43,6 +43,9 @@ __all__ = [
     "NO_TICK_MS",
     "LANDED_STATE_NAMES",
     "request_telemetry",
+    "set_position_rate",
+    "STARTUP_POSITION_HZ",
+    "LOCKSTEP_POSITION_HZ",
 ]
 
 NO_TICK_MS = 0xFFFFFFFF
@@ -490,6 +493,22 @@ def request_telemetry(link: "AutopilotLink", position_hz: float) -> None:
         except AutopilotError as e:
             log.warning("%s (that stream stays on)", e)
 
+
+def set_position_rate(link: "AutopilotLink", position_hz: float) -> None:
+    """Change the rate of the two position streams :func:`request_telemetry` asked for; a
+    refusal is only logged (the streams go on at the rate asked before)."""
+    try:
+        link.set_rates({"LOCAL_POSITION_NED": position_hz, "GLOBAL_POSITION_INT": position_hz})
+    except AutopilotError as e:
+        log.warning("%s (the position streams stay at their rate)", e)
+
+
+STARTUP_POSITION_HZ = 10.0
+"""A lockstep agent's position streams until the mission starts: the pre-flight checks, the
+climb and the mission's start each wait for a position report, at most 0.1 s late."""
+LOCKSTEP_POSITION_HZ = 2.0
+"""... and once it runs: the mock sends the position right after each step, so the periodic
+stream only keeps the link alive (each report costs every agent a parse)."""
 
 RESEND_AFTER_S = 0.25
 """``wait_telemetry_after`` sends the latest setpoint again after this long without it (s)."""
