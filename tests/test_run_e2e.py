@@ -99,10 +99,8 @@ def test_mixed_flavours_and_mavsdk_backend_agree_with_sim(tmp_path):
 
 
 def test_failed_and_noisy_sensors_agree_with_sim(tmp_path):
-    """Failed sensors never publish; every agent still gets exactly the readings sim uses
-    (each sensor on its own key; the paper configs' default is 2 x 2 tiles)."""
-    m = with_free_ports(load_mission(REPO / "config/examples/sensor_noise.toml",
-                                     ["run.duration_s=3.0", "sensors.transport=per_sensor"]))
+    """Failed sensors never publish; every agent still gets exactly the readings sim uses."""
+    m = with_free_ports(load_mission(REPO / "config/examples/sensor_noise.toml", ["run.duration_s=3.0"]))
     run_res = run_mission(m, RunOptions(out=tmp_path))
     _assert_agree(simulate(m), run_res)
 
@@ -163,7 +161,7 @@ def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run(
         [sys.executable, "-m", "ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--out", str(out),
-         "--auto-ports", "--quiet", "--set", "run.duration_s=1.5", "--set", "sensors.transport=per_sensor"],
+         "--auto-ports", "--quiet", "--set", "run.duration_s=1.5"],
         capture_output=True, text=True, cwd=REPO, timeout=180,
     )
     assert r.returncode == 0, r.stderr
