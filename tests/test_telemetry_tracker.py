@@ -60,3 +60,32 @@ def test_gps_global_origin_wins_over_home():
     s = t.snapshot()
     assert (s.origin_lat_e7, s.origin_lon_e7, s.origin_alt_mm, s.origin_source) == (1, 2, 3, "GPS_GLOBAL_ORIGIN")
     assert s.home_set and (s.home_lat_e7, s.home_lon_e7) == (10, 20)
+
+
+INT32 = st.integers(-2**31, 2**31 - 1)
+FLOAT32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@given(lat=INT32, lon=INT32, x=FLOAT32, y=FLOAT32, z=FLOAT32, gps=st.booleans())
+def test_an_origin_off_the_globe_is_dropped_and_the_last_good_one_kept(lat, lon, x, y, z, gps):
+    """Found by ``make fuzz``: a HOME_POSITION with a huge local x/y (float32 up to 3.4e38) put the
+    derived origin at ~1e39 (1e-7 deg), and the next setpoint's conversion to int64 overflowed and
+    stopped the agent. Any GPS_GLOBAL_ORIGIN or HOME_POSITION now either gives an origin on the
+    globe or is dropped (ValueError, counted by the backend) with the previous origin kept."""
+    t = tracker()
+    good_lat, good_lon, _ = GEO.to_global_int(np.array([100.0, 200.0]), 0.0)
+    t.update("HOME_POSITION", {"latitude": good_lat, "longitude": good_lon, "altitude": 0, "x": 0.0, "y": 0.0,
+                               "z": 0.0})
+    before = t.snapshot()
+    try:
+        if gps:
+            t.update("GPS_GLOBAL_ORIGIN", {"latitude": lat, "longitude": lon, "altitude": 0})
+        else:
+            t.update("HOME_POSITION", {"latitude": lat, "longitude": lon, "altitude": 0, "x": x, "y": y, "z": z})
+    except ValueError:
+        s = t.snapshot()
+        assert (s.origin_lat_e7, s.origin_lon_e7, s.home_lat_e7) == (before.origin_lat_e7, before.origin_lon_e7,
+                                                                      before.home_lat_e7)
+    s = t.snapshot()
+    assert abs(s.origin_lat_e7) <= 900_000_000 and abs(s.origin_lon_e7) <= 1_800_000_000
+    assert np.all(np.isfinite(GEO.from_global_int(s.origin_lat_e7, s.origin_lon_e7)))

@@ -264,24 +264,36 @@ class TelemetryTracker:
         }
 
     @staticmethod
-    def _origin(f: dict[str, Any]) -> dict[str, Any]:
+    def _lat_lon(lat_e7: int, lon_e7: int, what: str) -> tuple[int, int]:
+        """``(lat_e7, lon_e7)`` if they are a place on Earth; ``ValueError`` otherwise (the
+        message is dropped and counted, and the snapshot keeps its last good origin)."""
+        if not (abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000):
+            raise ValueError(f"{what}: latitude/longitude {lat_e7}/{lon_e7} (1e-7 deg) "
+                             "outside ±90/±180 degrees")
+        return lat_e7, lon_e7
+
+    @classmethod
+    def _origin(cls, f: dict[str, Any]) -> dict[str, Any]:
+        lat, lon = cls._lat_lon(int(f["latitude"]), int(f["longitude"]), "GPS_GLOBAL_ORIGIN")
         return {
             "origin_set": True,
-            "origin_lat_e7": int(f["latitude"]),
-            "origin_lon_e7": int(f["longitude"]),
+            "origin_lat_e7": lat,
+            "origin_lon_e7": lon,
             "origin_alt_mm": int(f["altitude"]),
             "origin_source": "GPS_GLOBAL_ORIGIN",
         }
 
     def _home(self, f: dict[str, Any]) -> dict[str, Any]:
-        lat, lon, alt_mm = int(f["latitude"]), int(f["longitude"]), int(f["altitude"])
+        lat, lon = self._lat_lon(int(f["latitude"]), int(f["longitude"]), "HOME_POSITION")
+        alt_mm = int(f["altitude"])
         out: dict[str, Any] = {"home_set": True, "home_alt_amsl_m": alt_mm / 1000.0,
                                "home_lat_e7": lat, "home_lon_e7": lon}
         if self._t.origin_source != "GPS_GLOBAL_ORIGIN":
             # home sits at local (x north, y east, z down) from the EKF origin
             x, y, z = float(f["x"]), float(f["y"]), float(f["z"])
             if all(map(math.isfinite, (x, y, z))):
-                o_lat, o_lon = offset_global_int(lat, lon, -x, -y)
+                # a local x/y that puts the origin off the globe (fuzzed, or corrupt) is dropped
+                o_lat, o_lon = self._lat_lon(*offset_global_int(lat, lon, -x, -y), "HOME_POSITION's origin")
                 out.update(origin_set=True, origin_lat_e7=o_lat, origin_lon_e7=o_lon,
                            origin_alt_mm=int(round(alt_mm + 1000.0 * z)), origin_source="HOME_POSITION")
         return out
