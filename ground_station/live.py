@@ -1,11 +1,15 @@
-"""A run directory that is valid at every moment of a ``run``, so a ground station killed at any
-time (SIGKILL: no clean-up code runs) leaves what was flown readable by ``report``.
+"""A ``run``'s records, streamed to its run directory as it flies: the directory is valid at every
+moment (a ground station killed by SIGKILL, with no clean-up, leaves what was flown readable by
+``report``), and the ground station's memory does not grow with the mission's length.
 
 Every ``every_ticks`` ticks (and at the end) :class:`LiveOutputs` appends the new rows of
-``timeseries.csv`` and ``mass.csv`` with one ``write`` each (whole lines: a kill cannot leave
-half a row) and replaces ``summary.json`` atomically with the summary of what has been flown so
-far, marked ``"partial": true``. The finished run's :func:`outputs.write_run` then rewrites them
-all, figures included.
+``timeseries.csv``, ``mass.csv`` and ``ticks.bin`` (:mod:`.records`) with one ``write`` each
+(whole rows: a kill cannot leave half a row) and replaces ``summary.json`` atomically with the
+summary of what has been flown so far, marked ``"partial": true``. Between flushes it holds at
+most ``every_ticks`` records; what the summary needs (the ∫ρ peak, each UAV's first tick in its
+area, the totals) it keeps as running values. :meth:`LiveOutputs.result` builds the finished
+run's result from the files, so :func:`outputs.write_run` then rewrites them (figures included)
+from exactly what was recorded.
 """
 
 from __future__ import annotations
@@ -19,8 +23,10 @@ import numpy as np
 
 from . import scenario
 from .outputs import MASS_SERIES, SUMMARY, TIMESERIES, summary_json, timeseries_header, timeseries_row
+from .records import TICKS_FILE, TickStore
+from .simulate import SimResult, TickRecord, summary_of
 
-__all__ = ["LiveOutputs"]
+__all__ = ["LiveOutputs", "read_mass"]
 
 
 def _append(path: Path, text: str) -> None:
@@ -31,41 +37,68 @@ def _append(path: Path, text: str) -> None:
         os.close(fd)
 
 
+def read_mass(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(times, ∫ρ) of a ``mass.csv``; the values are ``repr`` of float64, so read back exactly."""
+    data = np.loadtxt(path, delimiter=",", skiprows=1, dtype=float, ndmin=2).reshape(-1, 2)
+    return data[:, 0], data[:, 1]
+
+
 class LiveOutputs:
     def __init__(self, out: Path, mission, tracker, every_ticks: int = 10, extra=None):
         self.out, self.m, self.tracker, self.every = Path(out), mission, tracker, max(1, int(every_ticks))
         self.extra = extra or (lambda: {})
         self.track = scenario.SourceTrack(tuple(tracker.sources))
-        self.rows = 0
-        self.mass_rows = 0
-        ids = mission.vehicle_ids
+        n = len(mission.vehicles)
+        self.ticks = TickStore(self.out / TICKS_FILE, n)
+        self._pending: list[TickRecord] = []  # records not yet in timeseries.csv
+        self._arrival: list[float | None] = [None] * n  # each UAV's first tick in its area
         buf = io.StringIO()
-        csv.writer(buf).writerow(timeseries_header(ids))
+        csv.writer(buf).writerow(timeseries_header(mission.vehicle_ids))
         (self.out / TIMESERIES).write_text(buf.getvalue())
         (self.out / MASS_SERIES).write_text("t_s,P_total\n")
 
-    def tick(self, ticks: list, pos, sprayed) -> None:
-        if len(ticks) % self.every == 0:
-            self.flush(ticks, pos, sprayed)
+    def tick(self, rec: TickRecord, pos, sprayed) -> None:
+        """Record one tick (``pos``, ``sprayed``: positions and cumulative spray at its end)."""
+        self.ticks.append(rec)
+        self._pending.append(rec)
+        for j in np.flatnonzero(rec.in_area):
+            if self._arrival[j] is None:
+                self._arrival[j] = float(rec.t_s)
+        if len(self.ticks) % self.every == 0:
+            self.flush(pos, sprayed)
 
-    def flush(self, ticks: list, pos, sprayed) -> None:
+    def flush(self, pos, sprayed) -> None:
         buf = io.StringIO()
         w = csv.writer(buf)
-        for r in ticks[self.rows:]:
+        for r in self._pending:
             w.writerow(timeseries_row(r.t_s, r.mass_start, r.pos[:, 0], r.pos[:, 1], r.spray_rate, r.sprayed,
                                       r.in_area, self.track.nearest_distance(r.t_s, r.pos)))
-        self.rows = len(ticks)
-        mt, mv = self.tracker.mass_t, self.tracker.mass
-        mass = "".join(f"{t!r},{v!r}\n" for t, v in zip(mt[self.mass_rows:], mv[self.mass_rows:]))
-        self.mass_rows = len(mt)
+        self._pending = []
+        mt, mv = self.tracker.take_mass()
+        mass = "".join(f"{float(t)!r},{float(v)!r}\n" for t, v in zip(mt, mv))
+        self.ticks.flush()
         _append(self.out / TIMESERIES, buf.getvalue())
         _append(self.out / MASS_SERIES, mass)
-        if not ticks:
+        if not len(self.ticks):
             return
-        s = self.tracker.result(ticks, np.asarray(pos), np.asarray(sprayed)).summary()
+        s = self.summary(pos, sprayed)
         s.update(self.extra())
         s.update(partial=True, domain=[self.m.domain.width_m, self.m.domain.height_m],
                  mode=f"run/{self.m.run.clock}")
         tmp = self.out / (SUMMARY + ".tmp")
         tmp.write_text(summary_json(s))
         os.replace(tmp, self.out / SUMMARY)
+
+    def summary(self, pos, sprayed) -> dict:
+        """The summary of what was flown so far, from running values (nothing re-read)."""
+        tr = self.tracker
+        return summary_of(self.m, P_max=tr.P_max, t_max=tr.t_max, P_final=tr.P_last,
+                          t_final=len(self.ticks) * self.m.control.period_s, spray=np.asarray(sprayed),
+                          wasted=tr.wasted, neutralized=tr.removed, injected=tr.plume.ledger.injected,
+                          max_balance_error=tr.max_err, arrival=list(self._arrival), extra={})
+
+    def result(self, pos, sprayed) -> SimResult:
+        """Everything flown, for the end-of-run outputs: the records and ∫ρ as written."""
+        self.flush(pos, sprayed)
+        return self.tracker.result(self.ticks, np.asarray(pos), np.asarray(sprayed),
+                                   mass=read_mass(self.out / MASS_SERIES))

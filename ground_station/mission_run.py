@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-from array import array
 import sys
 import threading
 import time
@@ -40,6 +39,7 @@ from sprayswarm.process import check_stop, deferred_interrupts, proc_cpu_s
 from sprayswarm.zenoh_conf import open_session, router_config
 
 from .live import LiveOutputs
+from .records import LogHistogram
 from .lost import LostVehicles
 from .simulate import PlumeTracker, SimResult, TickRecord
 from .supervisor import ChildFailed, Supervisor
@@ -126,7 +126,7 @@ class _Inbox:
         self.aborted: str | None = None
         self.t_s = 0.0  # mission time of the tick being run
         self.sense_wall: dict[int, float] = {}  # tick → wall time its sensor readings went out
-        self.latency_s = array("d")  # sensor-to-setpoint: readings out → agent's UavStatus in (8 B each)
+        self.latency_s = LogHistogram()  # sensor-to-setpoint: readings out → agent's UavStatus in
         self.drops = wire.DropCounter()
         self.lost: LostVehicles | None = None
 
@@ -405,7 +405,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                   opts.external, insecure=bundle is None)
             marks["spawned"] = time.monotonic()
             # the plume (solver set-up, sensor mesh) is made while the vehicles start up
-            tracker = PlumeTracker(m, np.random.default_rng(m.run.seed))
+            tracker = PlumeTracker(m, np.random.default_rng(m.run.seed), history=False)  # ∫ρ to mass.csv
             ok = inbox.wait(lambda: all("connected" in inbox.ready.get(v, ()) for v in ids),
                             opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
             marks["connected"] = time.monotonic()
@@ -464,10 +464,9 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 result.extra["aborted"] = inbox.aborted
             marks["end"] = time.monotonic()
             result.extra["timing_s"] = run_timing(marks, len(result.ticks), m.control.period_s)
-            lat = np.asarray(inbox.latency_s) * 1e3
+            lat = inbox.latency_s
             result.extra["sensor_to_setpoint_ms"] = (
-                {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "n": int(lat.size)}
-                if lat.size else {})
+                {"median": lat.quantile(0.5) * 1e3, "p99": lat.quantile(0.99) * 1e3, "n": lat.n} if lat.n else {})
             return result
     except ChildFailed as e:
         raise RunFailed(str(e)) from None
@@ -590,7 +589,6 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     members = {c: np.flatnonzero(channel_of == c) for c in pubs}
     pos = layout.start_positions(m)
     sprayed = np.zeros(n)
-    ticks: list[TickRecord] = []
     live = LiveOutputs(opts.out, m, tracker, extra=lambda: {
         "events": [dict(t_s=e.t_s, source=e.source, severity=e.severity, kind=e.kind, text=e.text,
                         vehicle_id=e.vehicle_id) for e in list(inbox.events)],
@@ -664,10 +662,9 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         rec = TickRecord(tick=k, t_s=t, pos=pos, setpoint=new_pos, spray_rate=rate, sprayed=cum,
                          in_area=in_area, mode=np.zeros(n, int), p_total=p_total, mass_start=mass_start,
                          removed=rep.removed, wasted=rep.wasted, balance_error=err)
-        ticks.append(rec)
         pos, sprayed = new_pos, cum
         traffic.flush()
-        live.tick(ticks, pos, sprayed)  # the run directory stays valid if this process is killed
+        live.tick(rec, pos, sprayed)  # to the run directory: valid if this process is killed, and memory stays flat
         if opts.progress is not None:
             opts.progress(rec)
         if debug:
@@ -676,5 +673,4 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                       k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])))
     marks["last_tick"] = time.monotonic()
     marks["cpu_last_tick"] = _cpu_s(sup)
-    live.flush(ticks, pos, sprayed)
-    return tracker.result(ticks, pos, sprayed)
+    return live.result(pos, sprayed)  # read back from the run directory

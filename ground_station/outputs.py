@@ -47,13 +47,14 @@ class RunData:
 
 
 def from_sim_result(res) -> RunData:
-    ticks = res.ticks
-    t = np.array([r.t_s for r in ticks])
-    pos = np.array([r.pos for r in ticks])
+    from .simulate import tick_columns
+
+    m = res.mission
+    cols = tick_columns(res.ticks, len(m.vehicles))
+    t, pos = cols["t_s"], cols["pos"]
     sources = res.source_track.sources
     src0 = np.array([s.position(0.0) for s in sources]).reshape(-1, 2)
-    dist = np.array([res.source_track.nearest_distance(r.t_s, r.pos) for r in ticks])
-    m = res.mission
+    dist = np.array([res.source_track.nearest_distance(tk, p) for tk, p in zip(t, pos)]).reshape(len(t), len(m.vehicles))
     summary = res.summary()
     summary["domain"] = [m.domain.width_m, m.domain.height_m]
     # paper Fig 9: when each UAV first comes within 20 % of the domain's size of a source
@@ -67,12 +68,12 @@ def from_sim_result(res) -> RunData:
         summary=summary,
         vehicle_ids=[v.id for v in m.vehicles],
         t=t,
-        P=np.array([r.mass_start for r in ticks]),
+        P=cols["mass_start"],
         east_m=pos[:, :, 0],
         north_m=pos[:, :, 1],
-        spray_rate=np.array([r.spray_rate for r in ticks]),
-        spray_cum=np.array([r.sprayed for r in ticks]),
-        in_area=np.array([r.in_area for r in ticks]),
+        spray_rate=cols["spray_rate"],
+        spray_cum=cols["sprayed"],
+        in_area=cols["in_area"],
         mass_t=res.mass_t,
         mass=res.mass,
         domain=(m.domain.width_m, m.domain.height_m),

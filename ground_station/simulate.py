@@ -22,7 +22,7 @@ from sprayswarm.config import Mission
 from . import scenario
 from .plume import Plume
 
-__all__ = ["TickRecord", "SimResult", "simulate", "Observer"]
+__all__ = ["TickRecord", "SimResult", "simulate", "Observer", "summary_of", "arrival_times", "tick_columns"]
 
 
 @dataclass(frozen=True)
@@ -68,39 +68,70 @@ class SimResult:
 
     def summary(self) -> dict:
         i = int(np.argmax(self.mass))
-        ids = [v.id for v in self.mission.vehicles]
-        arrival = {}
-        for j, vid in enumerate(ids):
-            t_in = next((r.t_s for r in self.ticks if r.in_area[j]), None)
-            arrival[str(vid)] = t_in
-        spray = self.spray_total
-        balance = float(np.std(spray) / np.mean(spray)) if np.mean(spray) > 0 else float("nan")
-        return {
-            "mission": self.mission.name,
-            "algorithm": self.mission.control.algorithm,
-            "vehicle_ids": ids,
-            "P_max": float(self.mass[i]),
-            "t_max": float(self.mass_t[i]),
-            "P_final": float(self.mass[-1]),
-            "t_final": float(self.t_final),
-            "spray_total": [float(x) for x in spray],
-            "spray_wasted": [float(x) for x in self.spray_wasted],
-            "neutralized": [float(x) for x in self.neutralized],
-            "spray_sum": float(spray.sum()),
-            "injected": float(self.injected),
-            "mass_balance_error": float(self.max_balance_error),
-            "spray_balance_cv": balance,
-            "arrival_time_s": arrival,
-            **self.extra,
-        }
+        cols = tick_columns(self.ticks, len(self.mission.vehicles), ("t_s", "in_area"))
+        return summary_of(self.mission, P_max=self.mass[i], t_max=self.mass_t[i], P_final=self.mass[-1],
+                          t_final=self.t_final, spray=self.spray_total, wasted=self.spray_wasted,
+                          neutralized=self.neutralized, injected=self.injected,
+                          max_balance_error=self.max_balance_error,
+                          arrival=arrival_times(cols["t_s"], cols["in_area"]), extra=self.extra)
+
+
+def tick_columns(ticks, n: int, names=("t_s", "pos", "spray_rate", "sprayed", "in_area", "mass_start")) -> dict:
+    """Fields of ``ticks`` (a list of :class:`TickRecord` or a run's
+    :class:`~.records.TickStore`) as arrays over the ticks: (T,) or (T, n[, 2])."""
+    if hasattr(ticks, "columns"):
+        cols = ticks.columns()
+        return {k: cols[k] for k in names}
+    per_tick = ("tick", "t_s", "mass_start", "balance_error")
+    shapes = {k: (len(ticks),) if k in per_tick else (len(ticks), n, 2) if k in ("pos", "setpoint")
+              else (len(ticks), n) for k in names}
+    return {k: np.array([getattr(r, k) for r in ticks], bool if k == "in_area" else None).reshape(shapes[k])
+            for k in names}
+
+
+def arrival_times(t_s: np.ndarray, in_area: np.ndarray) -> list[float | None]:
+    """When each UAV (column of ``in_area``, (T, n) bool at the ticks ``t_s``) was first in its
+    area; None for one that never was."""
+    first = np.argmax(in_area, axis=0) if len(t_s) else np.zeros(in_area.shape[1], int)
+    return [float(t_s[first[j]]) if len(t_s) and in_area[first[j], j] else None for j in range(in_area.shape[1])]
+
+
+def summary_of(m: Mission, *, P_max, t_max, P_final, t_final, spray, wasted, neutralized, injected,
+               max_balance_error, arrival: list, extra: dict) -> dict:
+    """``summary.json`` of a mission flown so far (the one place that writes its fields)."""
+    ids = [v.id for v in m.vehicles]
+    spray = np.asarray(spray)
+    balance = float(np.std(spray) / np.mean(spray)) if np.mean(spray) > 0 else float("nan")
+    return {
+        "mission": m.name,
+        "algorithm": m.control.algorithm,
+        "vehicle_ids": ids,
+        "P_max": float(P_max),
+        "t_max": float(t_max),
+        "P_final": float(P_final),
+        "t_final": float(t_final),
+        "spray_total": [float(x) for x in spray],
+        "spray_wasted": [float(x) for x in wasted],
+        "neutralized": [float(x) for x in neutralized],
+        "spray_sum": float(spray.sum()),
+        "injected": float(injected),
+        "mass_balance_error": float(max_balance_error),
+        "spray_balance_cv": balance,
+        "arrival_time_s": {str(vid): t for vid, t in zip(ids, arrival)},
+        **extra,
+    }
 
 
 class PlumeTracker:
     """The plume of a mission, its sensor mesh, and what both ``simulate`` and ``run`` record
     about it: ∫ρ at every sub-step, the field at the peak, neutralized and wasted spray per
-    UAV, the ledger error. Sensor noise and failures draw from ``rng``."""
+    UAV, the ledger error. Sensor noise and failures draw from ``rng``.
 
-    def __init__(self, m: Mission, rng: np.random.Generator):
+    With ``history=False`` (``run``, which streams ∫ρ to ``mass.csv``) it keeps only the ∫ρ
+    samples not yet taken by :meth:`take_mass`, and the running peak and last value, so its
+    memory does not grow with the mission."""
+
+    def __init__(self, m: Mission, rng: np.random.Generator, history: bool = True):
         self.m = m
         self.rng = rng
         self.mesh = scenario.build_sensor_mesh(m, rng)
@@ -116,8 +147,11 @@ class PlumeTracker:
             footprint_kind=m.spray.footprint,
         )
         n = len(m.vehicles)
+        self.history = history
         self.mass_t = [self.plume.t]
         self.mass = [self.plume.mass()]
+        self._taken = 0  # samples of mass_t/mass already handed out by take_mass
+        self.P_max, self.t_max, self.P_last = self.mass[0], self.mass_t[0], self.mass[0]
         self.peak_rho = self.plume.rho.copy()
         self.removed = np.zeros(n)
         self.wasted = np.zeros(n)
@@ -140,17 +174,33 @@ class PlumeTracker:
         self.wasted += rep.wasted
         err = self.plume.ledger.balance_error(self.plume.mass())
         self.max_err = max(self.max_err, err)
-        peak = max(self.mass)
+        peak = self.P_max
         for ts, ps in rep.mass_samples:
             self.mass_t.append(ts)
             self.mass.append(ps)
-        if self.mass[-1] > peak:
+            if ps > self.P_max:  # the first of equal maxima, as np.argmax
+                self.P_max, self.t_max = ps, ts
+        self.P_last = self.mass[-1]
+        if self.P_last > peak:
             self.peak_rho = self.plume.rho.copy()
         return mass_start, rep, err
 
-    def result(self, ticks: list, final_pos: np.ndarray, sprayed: np.ndarray) -> "SimResult":
+    def take_mass(self) -> tuple[list, list]:
+        """The ∫ρ samples (times, values) since the last call (all of them at the first);
+        without ``history`` they are forgotten here."""
+        mt, mv = self.mass_t[self._taken:], self.mass[self._taken:]
+        if self.history:
+            self._taken = len(self.mass_t)
+        else:
+            self.mass_t, self.mass = [], []
+        return mt, mv
+
+    def result(self, ticks, final_pos: np.ndarray, sprayed: np.ndarray, mass=None) -> "SimResult":
+        """What was flown: ``ticks`` (a list or a :class:`~.records.TickStore`); ``mass``
+        (times, values) of every ∫ρ sample, by default those kept here (``history``)."""
+        mass_t, mass_v = mass if mass is not None else (self.mass_t, self.mass)
         return SimResult(
-            mission=self.m, ticks=ticks, mass_t=np.asarray(self.mass_t), mass=np.asarray(self.mass),
+            mission=self.m, ticks=ticks, mass_t=np.asarray(mass_t), mass=np.asarray(mass_v),
             final_pos=np.asarray(final_pos).copy(), final_rho=self.plume.rho.copy(), peak_rho=self.peak_rho,
             spray_total=np.asarray(sprayed).copy(), spray_wasted=self.wasted.copy(), neutralized=self.removed.copy(),
             injected=float(self.plume.ledger.injected), max_balance_error=self.max_err,
