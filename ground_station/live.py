@@ -26,7 +26,7 @@ from .outputs import MASS_SERIES, SUMMARY, TIMESERIES, summary_json, timeseries_
 from .records import TICKS_FILE, TickStore
 from .simulate import SimResult, TickRecord, summary_of
 
-__all__ = ["LiveOutputs", "read_mass"]
+__all__ = ["LiveOutputs", "read_mass", "mission_time_reached"]
 
 
 def _append(path: Path, text: str) -> None:
@@ -41,6 +41,23 @@ def read_mass(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(times, ∫ρ) of a ``mass.csv``; the values are ``repr`` of float64, so read back exactly."""
     data = np.loadtxt(path, delimiter=",", skiprows=1, dtype=float, ndmin=2).reshape(-1, 2)
     return data[:, 0], data[:, 1]
+
+
+def mission_time_reached(run_dir: Path) -> float | None:
+    """The mission time of the last row of a (running) run's ``timeseries.csv``, written every
+    second of mission; None before the first row (for tools watching a live run)."""
+    try:
+        with (Path(run_dir) / TIMESERIES).open("rb") as f:
+            f.seek(max(0, f.seek(0, 2) - 65536))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines[1:]):
+        try:
+            return float(line.split(",", 1)[0])
+        except ValueError:
+            continue
+    return None
 
 
 class LiveOutputs:
