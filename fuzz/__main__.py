@@ -12,10 +12,12 @@ the swarm flies, then sends, per process type, N structured inputs (:mod:`fuzz.g
 - N wire payloads of every message type, random field values and wrong types, on every Zenoh
   key of the mission (sensors, tiles, clock, command, events, and every vehicle's keys).
 
-It paces itself to what the mission absorbs (:class:`_Pace`), and the mission's link failsafe
-waits 30 s (``run.link_timeout_s``) instead of 3: on a shared machine a ground station starved of
-CPU for 6 s would otherwise send every agent home, which is the link failsafe working (its own
-tests cover it), not bad input handled. Then it checks that every process is still running, ends the mission with a real ``abort``,
+The mission's link failsafe waits 30 s (``run.link_timeout_s``) instead of 3: on a shared
+machine, a ground station starved of CPU for 6 s (by the flood and the machine's other work)
+would otherwise send every agent home, which is the link failsafe working (its own tests cover
+it), not bad input handled.
+
+Then it checks that every process is still running, ends the mission with a real ``abort``,
 and reads what each process counted as dropped (the summary's ``dropped_messages``, each
 agent's and the bridge's exit line). Exit 0 when nothing crashed; 1 otherwise, with the reason.
 """
@@ -88,46 +90,11 @@ def _wait_flying(out: Path, proc: subprocess.Popen, timeout_s: float = 180.0) ->
     raise RuntimeError("the swarm never started flying")
 
 
-class _Pace:
-    """Sends no faster than the mission absorbs: every ``every`` inputs, if the live mission
-    (its ``timeseries.csv``) has fallen more than ``behind_s`` further behind the wall clock
-    than when fuzzing began, waits (up to ``max_wait_s``) until it is back within half that.
-    The fuzz tests what each process does with bad input; a ground station starved of CPU by
-    the flood (or by a shared machine) would instead stop its clock and trip the agents' link
-    failsafe. A wait that runs out takes the new lag as the baseline (the machine's, then)."""
-
-    def __init__(self, run_dir: Path, every: int = 200, behind_s: float = 2.0, max_wait_s: float = 30.0):
-        from ground_station.live import mission_time_reached
-
-        self.reached, self.run_dir = mission_time_reached, run_dir
-        self.every, self.behind_s, self.max_wait_s = every, behind_s, max_wait_s
-        self.t0 = time.monotonic()
-        self.base = self.lag()
-        self.paused_s = 0.0
-
-    def lag(self) -> float:
-        mt = self.reached(self.run_dir)
-        return (time.monotonic() - self.t0) - (mt or 0.0)
-
-    def __call__(self, i: int) -> None:
-        if i % self.every != self.every - 1:
-            return
-        time.sleep(0.02)
-        if self.lag() - self.base <= self.behind_s:
-            return
-        start = time.monotonic()
-        while self.lag() - self.base > self.behind_s / 2:
-            if time.monotonic() - start > self.max_wait_s:
-                self.base = self.lag()
-                break
-            time.sleep(0.2)
-        self.paused_s += time.monotonic() - start
-
-
 def fuzz(inputs: int, seed: int, out: Path, log=print) -> dict:
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
     from fuzz.generators import mavlink_frame, wire_payload
+    from ground_station.live import mission_time_reached
     from sprayswarm.config import load_mission
     from sprayswarm.zenoh_conf import client_config, open_session
 
@@ -135,7 +102,7 @@ def fuzz(inputs: int, seed: int, out: Path, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     cfg = out / "fuzz.toml"
     cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = 3600.0\nagent_hosts = \"per_vehicle\"\n'
-                   "link_timeout_s = 30.0\n"  # a starved ground station is not what is fuzzed (see _Pace)
+                   "link_timeout_s = 30.0\n"  # a ground station starved of CPU is not what is fuzzed
                    "[sensors]\ntransport = \"tiles\"\n"
                    + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {v.start_east_m}\n"
                              f"start_north_m = {v.start_north_m}\n"
@@ -157,17 +124,18 @@ def fuzz(inputs: int, seed: int, out: Path, log=print) -> dict:
         udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         gcs = mav.MAVLink(None, srcSystem=255, srcComponent=190)
         as_vehicle = {v.id: mav.MAVLink(None, srcSystem=v.sysid, srcComponent=v.component_id) for v in m.vehicles}
-        pace = _Pace(run_dir)
         t0 = time.monotonic()
         for i in range(inputs):  # MAVLink to the mocks, as a ground station would send
             udp.sendto(mavlink_frame(rng, gcs), ("127.0.0.1", mock_ports[i % len(mock_ports)]))
-            pace(i)
+            if i % 200 == 199:
+                time.sleep(0.02)
         report["mavlink_to_mocks_s"] = time.monotonic() - t0
         t0 = time.monotonic()
         for i in range(inputs):  # MAVLink to the agents, as their own autopilot would send
             v = m.vehicles[i % len(m.vehicles)]
             udp.sendto(mavlink_frame(rng, as_vehicle[v.id]), ("127.0.0.1", v.port))
-            pace(i)
+            if i % 200 == 199:
+                time.sleep(0.02)
         udp.close()
         report["mavlink_to_agents_s"] = time.monotonic() - t0
         t0 = time.monotonic()
@@ -175,11 +143,12 @@ def fuzz(inputs: int, seed: int, out: Path, log=print) -> dict:
         with open_session(client_config([router])) as scope:
             for i in range(inputs):
                 scope.session.put(ks[int(rng.integers(len(ks)))], wire_payload(rng))
-                pace(i)
+                if i % 200 == 199:
+                    time.sleep(0.02)
         report["zenoh_s"] = time.monotonic() - t0
         report["sent"] = {"mavlink_to_mocks": inputs, "mavlink_to_agents": inputs, "zenoh": inputs}
-        report["paced_s"] = round(pace.paused_s, 1)
-        report["mission_lag_s"] = round(pace.lag(), 1)
+        mt = mission_time_reached(run_dir)  # how far the mission got while it was fuzzed
+        report["mission_s_at_end_of_fuzz"] = None if mt is None else round(mt, 1)
         time.sleep(2.0)
         dead = [f"agent{v}" for v, pid in agents.items() if not Path(f"/proc/{pid}").exists()]
         dead += ["sim_bridge"] if not Path(f"/proc/{bridge}").exists() else []

@@ -4,9 +4,12 @@ Zenoh key, during a live real-time mission. Every process keeps running and coun
 
 import re
 
+import pytest
+
 from fuzz.__main__ import fuzz
 
 
+@pytest.mark.timeout(600)  # a real-time mission and 6,000 inputs: slow on a loaded machine
 def test_every_process_survives_structured_fuzzing_and_counts_its_drops(tmp_path):
     report = fuzz(2000, seed=3, out=tmp_path)
     assert report["ok"], report

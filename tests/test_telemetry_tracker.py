@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from onboard.autopilot.base import TelemetryTracker
 from sprayswarm.geo import GeoFrame
@@ -37,6 +37,7 @@ def metres(lo, hi):  # centimetre steps: no subnormal floats (another module set
     return st.integers(lo * 100, hi * 100).map(lambda c: c / 100)
 
 
+@settings(deadline=None)  # microseconds a case; a loaded machine stalls one now and then
 @given(north=metres(-300, 300), east=metres(-300, 300), down=metres(-50, 50), ox=metres(0, 500), oy=metres(0, 500))
 def test_origin_from_home_position(north, east, down, ox, oy):
     """PX4 never sends GPS_GLOBAL_ORIGIN to a link that connects late: the origin is home's
@@ -66,6 +67,7 @@ INT32 = st.integers(-2**31, 2**31 - 1)
 FLOAT32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
 
 
+@settings(deadline=None)
 @given(lat=INT32, lon=INT32, x=FLOAT32, y=FLOAT32, z=FLOAT32, gps=st.booleans())
 def test_an_origin_off_the_globe_is_dropped_and_the_last_good_one_kept(lat, lon, x, y, z, gps):
     """Found by ``make fuzz``: a HOME_POSITION with a huge local x/y (float32 up to 3.4e38) put the
