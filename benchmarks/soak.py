@@ -82,6 +82,9 @@ def soak(duration_s: float, every_s: float, out: Path, log=print, agent_hosts: s
     argv = [sys.executable, "-m", "ground_station", "run", str(CONFIG), "--out", str(run_dir), "--auto-ports",
             "--quiet", "--set", "run.clock=realtime", "--set", f"run.duration_s={duration_s}",
             "--set", f"run.agent_hosts={agent_hosts}",
+            # the mocks' batteries last the soak (60 % of a charge over it): at the default
+            # 0.05 %/s every vehicle hit the 20 % failsafe and went home after 1,600 s
+            "--set", f"vehicle_model.battery_drain_pct_per_s={min(0.05, 60.0 / duration_s):.6g}",
             "--set", "sensors.transport=tiles", "--set", "sensors.tiles_x=2", "--set", "sensors.tiles_y=2"]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     rows, traffic_pos, t_start = [], 0, None
@@ -130,16 +133,27 @@ def soak(duration_s: float, every_s: float, out: Path, log=print, agent_hosts: s
     return report
 
 
-def _flying(r: dict, duration_s: float) -> bool:
-    """Sampled while the mission flew (its last row, at duration − one period, not yet written)."""
-    return r["mission_t_s"] != "" and r["mission_t_s"] < duration_s - 0.15
+def _flying_rows(rows: list[dict], duration_s: float) -> list[dict]:
+    """The samples taken while the mission flew: up to its last second (its last row, at
+    duration − one period, not yet written), and before the end-of-run outputs rewrite
+    ``timeseries.csv`` (then its tail reads as an earlier time)."""
+    out, reached = [], -1.0
+    for r in rows:
+        mt = r["mission_t_s"]
+        if mt == "":
+            continue
+        if mt >= duration_s - 0.15 or mt < reached - 1.0:
+            break
+        reached = max(reached, mt)
+        out.append(r)
+    return out
 
 
 def _verdicts(rows: list[dict], run_dir: Path, duration_s: float) -> dict:
     from pymavlink import mavutil
 
     growth, table = {}, {}
-    flying = [r for r in rows if _flying(r, duration_s)]
+    flying = _flying_rows(rows, duration_s)
     span = (flying[0]["t_s"], flying[-1]["t_s"]) if flying else (0.0, 0.0)
     for name in sorted({r["process"] for r in rows} - {"messages"}):
         series = [r for r in flying if r["process"] == name]
@@ -215,7 +229,7 @@ def _plot(rows: list[dict], path: Path, duration_s: float, layout: str = "") -> 
     msgs = [r for r in rows if r["process"] == "messages"]
     if msgs:
         ax3.plot([r["t_s"] for r in msgs], [r["msgs_per_s"] for r in msgs], color="k", lw=1)
-        lag = [(r["t_s"], r["t_s"] - r["mission_t_s"]) for r in msgs if _flying(r, duration_s)]
+        lag = [(r["t_s"], r["t_s"] - r["mission_t_s"]) for r in _flying_rows(msgs, duration_s)]
         if lag:
             ax4.plot(*zip(*lag), color="C3", lw=1.5, label="wall − mission time")
         ax4b = ax4.twinx()
