@@ -117,6 +117,6 @@ def test_log_histogram_quantile_is_within_half_a_bin(values, q):
         h.append(v)
     x = np.sort(values)
     lo, hi = x[int(np.floor(q * (len(x) - 1)))], x[int(np.ceil(q * (len(x) - 1)))]
-    half_bin = 10 ** (0.5 / h.per_decade)
+    half_bin = 10 ** (0.5 / h.per_decade) * (1 + 1e-12)  # (a value on a bin's edge: rounding)
     assert h.n == len(values)
     assert lo / half_bin <= h.quantile(q) <= hi * half_bin
