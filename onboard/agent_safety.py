@@ -1,0 +1,220 @@
+"""An onboard agent's failsafes, its pump and the end of its mission.
+
+A mixin of :class:`onboard.agent.Agent` (its state is made in ``Agent.__init__``):
+- the failsafe check of every pass of the mission loop (:func:`onboard.preflight.failsafe` on
+  the agent's link, battery, tank, abort and spray-refusal state) and the failsafe itself: stop
+  spraying first, then hold or return to launch;
+- a link-loss hold that resumes when the link returns (:meth:`_resume`);
+- real time: spray counted in the agent's own clock's time, and the spray lease that stops the
+  pump when the next tick is late (:meth:`_accrue`, :meth:`_set_rt_rate`, :meth:`_check_lease`);
+- the spray command with each setpoint, a refused one, and the pump output read back;
+- the end: pump off, land or return to launch, the ``mission_end`` event.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from .autopilot.base import CommandFailed
+from .preflight import Failsafe, failsafe
+
+# the agent's log: one logger name for all of the agent's parts, so log filters and the tests
+# that read an agent's log see one source
+log = logging.getLogger("onboard.agent")
+
+
+class AgentSafety:
+    """Failsafes, link-loss hold and resume, the spray lease, the pump and the mission's end
+    (mixed into :class:`onboard.agent.Agent`)."""
+
+    def _check_failsafe(self, ap) -> Failsafe:
+        now = self._now()
+        states, rx_s = self.know.neighbour_snapshot("state")
+        expected = self.links.expected(self._prev_xy, states) if self.links else set()
+        others = [t for v, t in rx_s.items() if v in expected]
+        # a neighbour is missed only from the mission's start: states from before it (pre-flight)
+        # are not a silence to hold for
+        last_nb = (max([*others, self._ticks_from_s]) if others else
+                   (self.last_clock_rx_s if len(self.m.vehicles) > 1 else None))
+        return failsafe(
+            now_s=now,
+            last_clock_rx_s=self.last_clock_rx_s,
+            last_neighbour_rx_s=last_nb,
+            # in lockstep the clock legitimately waits for the slowest process: only a long
+            # silence is a lost link
+            link_timeout_s=(max(self.m.run.link_timeout_s, 2 * self.opts.wait_timeout_s) if self.lockstep
+                            else self.m.run.link_timeout_s),
+            battery_pct=ap.telemetry().battery_pct,
+            battery_low_pct=self.m.run.battery_low_pct,
+            tank_left=self.tank_left(),
+            aborted=self.abort_reason,
+            spray_refused=self.spray_refused,
+        )
+
+    def _enter_failsafe(self, ap, fs: Failsafe, event) -> None:
+        """Stop spraying (always first), then hold or return to launch; once per escalation."""
+        key = (fs.kind, fs.action)
+        if key == self.failsafe_active:
+            return
+        self.failsafe_active = key
+        self.failsafe_kind = fs.kind
+        if key == ("link_lost", "hold"):
+            self._held_since = self._now()
+        log.warning("failsafe %s: %s → stop spraying, %s", fs.kind, fs.reason, fs.action, extra={"vehicle": self.vid})
+        spray = "spray stopped"
+
+        def stop_spray():
+            self._pump_off(ap)
+
+        for step in (stop_spray, ap.hold if fs.action == "hold" else ap.rtl):
+            try:
+                step()
+            except Exception as e:  # noqa: BLE001 - keep trying the rest of the failsafe
+                if step is stop_spray:
+                    spray = "spray stop REFUSED"
+                log.error("failsafe step %s failed: %s", step.__name__, e)
+        try:
+            event("critical", "failsafe", f"vehicle {self.vid}: {fs.kind}: {fs.reason}; {spray}, {fs.action}")
+        except Exception:  # noqa: BLE001 - the link may be what failed
+            log.debug("failsafe event not published", exc_info=True)
+
+    def _accrue(self) -> None:
+        """Real time: add what the pump delivered at the rate in force since the last accrual."""
+        now = self._now()
+        if self._rt_since is not None:
+            self.sprayed += self._rt_rate * max(0.0, now - self._rt_since)
+        self._rt_since = now
+
+    def _set_rt_rate(self, spray: float) -> None:
+        """Real time: a new rate is in force from now (what was in force until now is counted)."""
+        self._accrue()
+        self._rt_rate = float(spray)
+        self._rt_cmd_at = self._now()
+
+    def _check_lease(self, ap) -> None:
+        """Real time: stop the pump when its command is older than the spray lease (the next
+        tick is late: a loaded ground station or a link that is about to fail)."""
+        if self.lockstep or self._rt_rate <= 0.0 or self._now() - self._rt_cmd_at <= self.spray_lease_s:
+            return
+        age_s = self._now() - self._rt_cmd_at
+        try:
+            self._pump_off(ap)
+        except CommandFailed as e:
+            self._on_spray_refused(e)
+            return
+        self.lease_stops += 1
+        log.log(logging.WARNING if self.lease_stops == 1 else logging.DEBUG,
+                "no tick for %.2f s: spray stopped until the next one (lease %.2f s; %d so far)",
+                age_s, self.spray_lease_s, self.lease_stops)
+
+    def _pump_off(self, ap) -> None:
+        """Spray rate 0 now (``ap.stop_spray``), and everything that tracks the pump knows it."""
+        ap.stop_spray()
+        self.pump.command(ap.flavour.pump_expected_us(0.0, self.m.spray, self.pump_max), self._now())
+        if not self.lockstep:
+            self._set_rt_rate(0.0)
+
+    def _resume(self, ap, event) -> None:
+        """The link is back before the hold escalated to a return to launch: take the vehicle
+        back into the control mode and fly the mission again (the next tick plans and sprays).
+        Only a link-loss hold ends this way; every other failsafe is the operator's to clear."""
+        held_s = self._now() - self._held_since if self._held_since is not None else float("nan")
+        xy = tuple(np.asarray(ap.telemetry().position_xy_m, float))
+        try:
+            # PX4 takes OFFBOARD back only with setpoints arriving: the keep-alive stream runs in
+            # real time; in lockstep this one (the hold position) is the newest it has seen
+            ap.send_setpoint(xy, self.alt_m)
+            self._retry_control_mode(ap)
+        except Exception as e:  # noqa: BLE001 - stay in the hold; the next pass tries again
+            log.error("link back, but %s refused: %s; holding", ap.flavour.control_mode, e)
+            return
+        self.failsafe_active, self.failsafe_kind, self._held_since = None, "", None
+        text = f"vehicle {self.vid}: link back after {held_s:.1f} s in hold; resumes the mission in {ap.flavour.control_mode}"
+        log.warning("%s", text)
+        try:
+            event("warning", "resumed", text)
+        except Exception:  # noqa: BLE001
+            log.debug("resume event not published", exc_info=True)
+
+    def _retry_control_mode(self, ap, attempts: int = 3) -> None:
+        for i in range(attempts):
+            try:
+                ap.set_mode(ap.flavour.control_mode)
+                return
+            except Exception:  # noqa: BLE001 - retried, the last error goes up
+                if i == attempts - 1:
+                    raise
+                time.sleep(0.2)
+
+    def _send_tick(self, ap, rate: float, xy_sp, t_ms: int) -> float:
+        """``ap.send_tick``; returns the rate sent. If the previous spray command was refused,
+        that verdict (consumed by the call) puts the UAV in failsafe and rate 0 goes instead."""
+        self._check_pump(ap)
+        try:
+            ap.send_tick(rate, xy_sp, self.alt_m, time_boot_ms=t_ms)
+        except CommandFailed as e:
+            self._on_spray_refused(e)
+            ap.send_tick(0.0, xy_sp, self.alt_m, time_boot_ms=t_ms)
+            rate = 0.0
+        self.pump.command(ap.flavour.pump_expected_us(rate, self.m.spray, self.pump_max), self._now())
+        return rate
+
+    def _check_pump(self, ap) -> None:
+        """Fold the newest pump-output report into :attr:`pump`; say so when the output stops
+        following the command, and when it follows again."""
+        tel = ap.telemetry()
+        if tel.outputs_time_s is None or tel.outputs_time_s == self._pump_seen:
+            return
+        self._pump_seen = tel.outputs_time_s
+        before = self.pump.state
+        state = self.pump.observe(ap.flavour.pump_output_us(tel, self.m.spray), self._now())
+        if state == "mismatch" and before != "mismatch":
+            log.error("pump output %s µs does not follow the commanded %.0f µs",
+                      ap.flavour.pump_output_us(tel, self.m.spray), self.pump.expected_us)
+        elif state == "confirmed" and before == "mismatch":
+            log.warning("pump output follows the command again")
+
+    def _on_spray_refused(self, e: CommandFailed) -> None:
+        """Note a refused spray command; the mission loop's failsafe check then stops the spray
+        (best effort: the autopilot may refuse that too) and returns to launch."""
+        self.spray_refusals += 1
+        if self.spray_refused is None:
+            self.spray_refused = str(e)
+            log.error("%s: spray command refused; failsafe: stop spraying, return to launch", e)
+        else:  # the failsafe keeps commanding 0; each refusal is counted
+            log.debug("%s (refusal %d)", e, self.spray_refusals)
+
+    def tank_left(self) -> float:
+        return max(self.veh.tank_capacity - self.sprayed, 0.0)
+
+    def _end(self, ap, event, why: str) -> int:
+        spray = "spray stopped"
+        try:
+            self._pump_off(ap)
+        except CommandFailed as e:  # still land or return to launch
+            self._on_spray_refused(e)
+            spray = "spray stop REFUSED"
+        if self.failsafe_active and self.failsafe_active[1] == "rtl":
+            want = ap.flavour.rtl_mode  # already returning to launch
+        elif self.m.run.end_action == "rtl" or why != "end":
+            ap.rtl()
+            want = ap.flavour.rtl_mode
+        else:
+            ap.land()
+            want = ap.flavour.land_mode
+        deadline = self._now() + 3.0  # see the autopilot's heartbeat confirm the mode
+        while ap.telemetry().mode != want and self._now() < deadline:
+            time.sleep(0.05)
+        if ap.telemetry().mode != want:
+            log.warning("autopilot still reports %s, expected %s", ap.telemetry().mode, want)
+        self._check_pump(ap)
+        p = self.pump
+        pump = (f"pump output confirmed in {p.confirmed} reports, off the command in {p.mismatched}"
+                + (f" (worst {p.worst_error_us:.0f} µs)" if p.mismatched else "")
+                if p.confirmed or p.mismatched else "pump output never reported")
+        event("info" if why == "end" and not self.spray_refused else "warning", "mission_end",
+              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; {spray}; {pump}")
+        return 0

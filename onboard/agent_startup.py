@@ -1,0 +1,215 @@
+"""An onboard agent's start-up: the mission fetched, the autopilot connected, the pre-flight
+checks, take-off; or, started into a running mission, its rejoining the swarm.
+
+:func:`fetch_mission` gets the mission from the ground station's queryable. The rest is a
+mixin of :class:`onboard.agent.Agent` (its state is made in ``Agent.__init__``): ``_run`` opens
+the agent's publishers and subscriptions on its bus, connects its autopilot (under the host's
+start-up gate), and either flies the pre-flight checklist and takes off, or, when the ground
+station's clock is already sensing (a rebooted companion computer), rejoins if the vehicle is
+airborne and healthy (:func:`onboard.preflight.rejoin_decision`) and otherwise stays out.
+Then it runs the mission loop, and on the way out stops the spray and closes the autopilot.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import time
+
+import numpy as np
+
+from sprayswarm import keys, wire
+from sprayswarm.config import Mission, load_mission_text
+from sprayswarm.process import deferred_interrupts
+from sprayswarm.zenoh_conf import client_config, open_session
+
+from .bus import AgentBus
+from .neighbours import NeighbourLinks
+from .autopilot.base import STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry
+from .preflight import format_checklist, preflight_checks, rejoin_decision
+
+# the agent's log: one logger name for all of the agent's parts, so log filters and the tests
+# that read an agent's log see one source
+log = logging.getLogger("onboard.agent")
+
+
+def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None, scope=None) -> Mission:
+    """Fetch the mission config from the ground station's queryable (on ``scope``, an open
+    session scope, or on a session opened for it)."""
+    if scope is None:
+        with open_session(client_config(router, tls=tls)) as own:
+            return fetch_mission(router, mission_name, timeout_s, scope=own)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in scope.session.get(keys.config(mission_name), timeout=2.0):
+            if reply.ok is None:
+                continue
+            msg = wire.decode(reply.ok.payload.to_bytes(), expected=wire.MissionConfig)
+            return load_mission_text(msg.toml, f"mission {mission_name!r} from {router[0]}")
+        time.sleep(0.2)
+    raise TimeoutError(f"mission {mission_name!r}: no config served on {router} within {timeout_s:.0f} s")
+
+
+class AgentStartup:
+    """Start-up, pre-flight, take-off, or a rejoin mid-mission (mixed into :class:`onboard.agent.Agent`)."""
+
+    def _run(self, scope: AgentBus) -> int:
+        from .autopilot import open_autopilot
+
+        self.links = NeighbourLinks(self.m, self.vid, scope, self._rx_state, self._rx_cell, self.lockstep)
+        pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
+        pub_ready = scope.publisher(keys.ready(self.name, self.vid))
+        pub_event = scope.publisher(keys.uav_event(self.name, self.vid))
+        scope.subscriber(keys.clock(self.name), wire.ClockTick, self._rx_clock)
+        scope.subscriber(keys.command(self.name), wire.Command, self._on_command)
+        scope.liveliness_token(keys.uav_alive(self.name, self.vid))
+        # the swarm's liveliness comes on the bus's control session, so news of a dead agent
+        # never queues behind a backlog of readings on the data link
+        scope.liveliness_subscriber(keys.uav_all(self.name, "alive"), self._on_alive)
+        start_xy = np.array([self.veh.start_east_m, self.veh.start_north_m])
+        self._update_sensor_subscriptions(scope, start_xy)
+        self.links.update(start_xy, self._tick_no)
+        if self.links.zoned:
+            g = self.links.grid
+            log.info("neighbour exchange: %d x %d zones, zones subscribed: %d (within %.2f m)",
+                     g.nx, g.ny, len(self.links.zones()), self.links.want_m)
+
+        def event(severity, kind, text):
+            ev = wire.Event(t_s=max(self.mission_t, 0.0), source=f"agent{self.vid}", severity=severity,
+                            kind=kind, text=text, vehicle_id=self.vid)
+            log.info("event %s: %s", kind, text)  # the agent's own record, which a cut link cannot lose
+            pub_event.put(wire.encode(ev))
+
+        ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
+                                              tlog_path=self.opts.tlog_path)
+        self.autopilot = ap
+        gate = self.opts.startup_gate or contextlib.nullcontext()
+        gate.__enter__()
+        gated = True
+        marks = [("start", time.monotonic())]  # the start-up, phase by phase (logged once airborne)
+        try:
+            ap.connect(self.m.run.autopilot_timeout_s)
+            marks.append(("heartbeat", time.monotonic()))
+            ap.send_gcs_heartbeat(1.0 * self.speedup)  # what the autopilot's FS_GCS counts
+            # in real time the position stream is the control input. In lockstep the mock sends
+            # the position right after each step, so once the mission runs the periodic stream
+            # only keeps the link alive (LOCKSTEP_POSITION_HZ); until then the checks, the climb
+            # and the mission's start wait on it, so it runs at STARTUP_POSITION_HZ
+            request_telemetry(ap, STARTUP_POSITION_HZ if self.lockstep else 20)
+            ap.wait_ready(self.m.run.autopilot_timeout_s)
+            marks.append(("ready (fix, home)", time.monotonic()))
+            pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="connected")))
+            try:  # a position report, for the geofence check
+                tel = ap.wait_telemetry_after(0, self.m.run.autopilot_timeout_s)
+            except AutopilotTimeout:
+                tel = ap.telemetry()
+            if self._mission_underway(tel):  # a restart mid-mission (a rebooted companion computer)
+                gated = False
+                gate.__exit__(None, None, None)
+                with deferred_interrupts():
+                    return self._rejoin(scope, ap, pub_status, pub_ready, event)
+            checks = preflight_checks(tel, self.m, self.veh, start_xy)
+            text = format_checklist(self.vid, checks)
+            print(text, flush=True)
+            failed = [c for c in checks if not c.ok]
+            event("error" if failed else "info", "preflight", text)
+            if failed:
+                raise PreflightFailed(f"vehicle {self.vid}: pre-flight check failed: "
+                                      + "; ".join(f"{c.name} ({c.detail})" for c in failed))
+            if self.veh.connection != "mock" and not self.opts.arm_confirmed:
+                raise PreflightFailed(f"vehicle {self.vid} is a real autopilot ({self.veh.connection}): "
+                                      "pass --arm to confirm arming")
+            hold_xy = start_xy if self.veh.connection == "mock" else np.asarray(ap.telemetry().position_xy_m)
+            marks.append(("pre-flight checks", time.monotonic()))
+            ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup,
+                         timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
+            marks.append(("mode, arm, take-off", time.monotonic()))
+            log.info("start-up of vehicle %d: %s", self.vid, ", ".join(
+                f"{name} {b - a:.2f} s" for (_, a), (name, b) in zip(marks, marks[1:])))
+            gated = False
+            gate.__exit__(None, None, None)
+            pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="airborne")))
+            event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
+            with deferred_interrupts():
+                return self._mission_loop(scope, ap, pub_status, pub_ready, event)
+        finally:
+            if gated:
+                gate.__exit__(None, None, None)
+            self.stop_evt.set()
+            if self.faults is not None:
+                self.faults.stop()
+                log.info("link faults: %s", dict(self.faults.counts))
+            log.warning("dropped at exit: zenoh %s (bus %s); mavlink %s", self.drops.as_dict(),
+                        scope.drops.as_dict(), ap.counters.snapshot())
+            self._sub_queue.put(None)
+            if self._sub_thread is not None:
+                self._sub_thread.join(timeout=5)
+            try:
+                ap.stop_spray()
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                log.debug("stop_spray at exit failed", exc_info=True)
+            ap.close()
+
+    def _mission_underway(self, tel) -> bool:
+        """Whether this agent starts into a running mission: the ground station's clock is
+        already sensing (it starts only once every vehicle is airborne). A vehicle in the air
+        waits up to ``run.link_timeout_s`` for a tick; one on the ground only looks."""
+        airborne = tel.armed and tel.landed_state != "on_ground"
+        deadline = time.monotonic() + (self.m.run.link_timeout_s if airborne else 0.0)
+        seen = []
+        while True:
+            try:
+                seen.append(self.ticks.get(timeout=max(0.0, deadline - time.monotonic())))
+            except queue.Empty:
+                break
+            if seen[-1] is not None and seen[-1].phase == "sense":
+                while True:  # every tick queued so far is stale: the loop runs the next one
+                    try:
+                        if self.ticks.get_nowait() is None:
+                            self.ticks.put(None)  # a stop request stays
+                            break
+                    except queue.Empty:
+                        return True
+                return True
+        for tk in seen:
+            self.ticks.put(tk)
+        return False
+
+    def _rejoin(self, scope, ap, pub_status, pub_ready, event) -> int:
+        """Restarted mid-mission: rejoin the swarm if the vehicle is airborne, healthy and not in
+        a failsafe the operator must clear (:func:`onboard.preflight.rejoin_decision`), else
+        stay out and say why (exit 0: a service manager must not restart it again and again)."""
+        tel = ap.telemetry()
+        ok, why = rejoin_decision(tel, ap.flavour, self.m.run.battery_low_pct)
+        if ok and not self.opts.journal_path and (self.m.spray.budget == "per_uav" or (
+                self.m.spray.budget == "swarm" and self.ledger is None) or np.isfinite(self.veh.tank_capacity)):
+            ok, why = False, "no spray journal (--journal): what its pump has spent is unknown"
+        if not ok:
+            text = f"vehicle {self.vid}: restarted mid-mission; stays out of the swarm: {why}"
+            print(text, flush=True)
+            log.warning("%s", text)
+            event("warning", "stays_out", text)
+            pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="stays_out")))
+            return 0
+        self.read_journal()
+        if self._journal_resume is None:  # no journal of this mission: the neighbours' ledgers
+            self._journal_resume = "ledger" if self.ledger is not None else (0, 0.0, 0.0, 0.0)
+        xy = np.asarray(tel.position_xy_m, float)
+        self._prev_xy = xy
+        self._sub_center = None
+        self._apply_subscriptions(scope, self._sensor_channels_near(xy))  # before any tick needs them
+        self.links.update(xy, self._tick_no)
+        ap.send_setpoint(tuple(xy), self.alt_m)
+        ap.start_setpoint_stream(10.0)  # PX4: proof of life before OFFBOARD
+        if tel.mode != ap.flavour.control_mode:
+            if ap.flavour.preflight_kind == "offboard":
+                time.sleep(1.2)
+            ap.set_mode(ap.flavour.control_mode)
+        self.rejoined = True
+        text = f"vehicle {self.vid}: restarted mid-mission; rejoins the swarm ({why})"
+        print(text, flush=True)
+        log.warning("%s", text)
+        event("warning", "rejoined", text)
+        pub_ready.put(wire.encode(wire.Ready(vehicle_id=self.vid, t_s=0.0, stage="rejoined")))
+        return self._mission_loop(scope, ap, pub_status, pub_ready, event, started=True)
