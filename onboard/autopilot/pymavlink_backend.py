@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import struct
 import sys
 import threading
 import time
@@ -66,6 +65,7 @@ from .base import (  # noqa: E402
     TelemetryTracker,
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour  # noqa: E402
+from .link_io import Periodic, TlogWriter  # noqa: E402
 from .tlog_tap import serial_device  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -81,57 +81,6 @@ MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_MISSIONPLANNER = 190
 _ACK_IN_PROGRESS = 5
 _POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
-
-
-
-class _Periodic:
-    """Calls ``fn`` every ``period_s`` in a daemon thread until :meth:`stop`."""
-
-    def __init__(self, name: str, period_s: float, fn: Callable[[], None]):
-        self._stop = threading.Event()
-        self._period = period_s
-        self._fn = fn
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self._fn()
-            except Exception:
-                log.exception("periodic task %s failed", self._thread.name)
-            self._stop.wait(self._period)
-
-    def stop(self) -> None:
-        self._stop.set()
-        if threading.current_thread() is not self._thread:
-            self._thread.join(timeout=2.0)
-
-
-class _Tlog:
-    """Telemetry log: 8-byte big-endian µs timestamp + raw frame, both directions."""
-
-    def __init__(self, path: str | Path, wall_clock: Callable[[], float] = time.time):
-        self._f = open(path, "ab")  # appended: a restarted agent's tlog covers both lives
-        self._lock = threading.Lock()
-        self._wall = wall_clock
-        self._flushed = time.monotonic()
-
-    FLUSH_S = 0.5
-    """Longest a written frame waits in the buffer: a process killed or hung loses at most this."""
-
-    def write(self, frame: bytes) -> None:
-        usec = int(self._wall() * 1e6) & ~3
-        with self._lock:
-            if not self._f.closed:
-                self._f.write(struct.pack(">Q", usec) + bytes(frame))
-                if time.monotonic() - self._flushed > self.FLUSH_S:
-                    self._f.flush()
-                    self._flushed = time.monotonic()
-
-    def close(self) -> None:
-        with self._lock:
-            self._f.close()
 
 
 class PymavlinkLink(PreflightSequences, AutopilotLink):
@@ -196,8 +145,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._tick_ack: tuple[int, int, float] | None = None  # send_tick's command, ack count, sent at
         self._send_lock = threading.Lock()
         self._latest_setpoint = None
-        self._stream: _Periodic | None = None
-        self._gcs_hb: _Periodic | None = None
+        self._stream: Periodic | None = None
+        self._gcs_hb: Periodic | None = None
         self._stop = threading.Event()
         self._closed = False
         self.preflight_log: list[str] = []
@@ -216,7 +165,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if signing_key is not None:
             self._conn.setup_signing(bytes(signing_key), sign_outgoing=True, allow_unsigned_callback=None)
         self._datagrams = isinstance(self._conn, mavutil.mavudp)
-        self._tlog = _Tlog(tlog_path) if tlog_path is not None else None
+        self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack}
         self._rx = threading.Thread(target=self._rx_loop, name=f"mavlink-rx-{self.vehicle_id}", daemon=True)
         self._rx.start()
@@ -434,7 +383,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"start_setpoint_stream: rate_hz must be > 0, got {rate_hz!r}")
         self.stop_setpoint_stream()
-        self._stream = _Periodic(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz, self._resend_setpoint)
+        self._stream = Periodic(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz, self._resend_setpoint)
 
     def stop_setpoint_stream(self) -> None:
         s, self._stream = self._stream, None
@@ -510,7 +459,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
 
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
         if self._gcs_hb is None:
-            self._gcs_hb = _Periodic(f"gcs-heartbeat-{self.vehicle_id}", 1.0 / rate_hz, self._gcs_heartbeat_once)
+            self._gcs_hb = Periodic(f"gcs-heartbeat-{self.vehicle_id}", 1.0 / rate_hz, self._gcs_heartbeat_once)
 
     def telemetry(self) -> Telemetry:
         return self._tracker.snapshot()
