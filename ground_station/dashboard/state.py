@@ -8,7 +8,8 @@ it with a fake clock. The shell (``server.py``) guards it with a lock.
 Derived views, computed in :meth:`DashboardState.snapshot`:
 
 - the concentration heatmap, linearly interpolated from the sensor readings
-  ρ(x_s, t) on a coarse grid (Delaunay barycentric weights, nearest outside the hull);
+  ρ(x_s, t) on a coarse grid (Delaunay barycentric weights, nearest outside the hull;
+  :func:`ground_station.dashboard.heat.heat_weights`);
 - the Voronoi cells V_i, via :func:`onboard.control.partition` on the same grid and on
   the sensors;
 - the estimated total pollutant Σ_s ρ(x_s)·A_s (live) or the run's ``P_total`` (replay);
@@ -28,6 +29,8 @@ import numpy as np
 from onboard.control import partition
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission
+
+from .heat import heat_weights
 
 __all__ = [
     "LINK_TIMEOUT_S",
@@ -110,40 +113,6 @@ class UavView:
 
     def link_age_s(self, now_s: float) -> float:
         return math.inf if self.last_heard_s is None else max(0.0, now_s - self.last_heard_s)
-
-
-def heat_weights(points_xy: np.ndarray, grid_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Linear interpolation stencil from scattered ``points_xy (S,2)`` to ``grid_xy (G,2)``.
-
-    Returns ``(idx (G,3), w (G,3))`` so that ``f(grid) = Σ_k w[:,k]·v[idx[:,k]]``: barycentric
-    weights inside the Delaunay hull, the nearest point outside it (or for < 3 points).
-    """
-    pts = np.asarray(points_xy, float).reshape(-1, 2)
-    g = np.asarray(grid_xy, float).reshape(-1, 2)
-    if len(pts) == 0:
-        raise ValueError("heat_weights: expected at least one point")
-    from scipy.spatial import cKDTree
-
-    nearest = cKDTree(pts).query(g)[1]
-    idx = np.repeat(nearest[:, None], 3, axis=1)
-    w = np.zeros((len(g), 3))
-    w[:, 0] = 1.0
-    if len(pts) >= 3:
-        from scipy.spatial import Delaunay, QhullError
-
-        try:
-            tri = Delaunay(pts)
-        except QhullError:  # collinear points: nearest only
-            return idx, w
-        simplex = tri.find_simplex(g)
-        inside = simplex >= 0
-        T = tri.transform[simplex[inside]]  # (k, 3, 2)
-        b = np.einsum("kij,kj->ki", T[:, :2, :], g[inside] - T[:, 2, :])
-        bary = np.column_stack([b, 1.0 - b.sum(1)])
-        idx[inside] = tri.simplices[simplex[inside]]
-        w[inside] = np.clip(bary, 0.0, 1.0)
-        w[inside] /= w[inside].sum(1, keepdims=True)
-    return idx, w
 
 
 def jsonable(o: Any) -> Any:
