@@ -1,0 +1,168 @@
+"""The flavours' pre-flight sequences (PX4 OFFBOARD take-off, ArduPilot GUIDED take-off) and the
+wait until the vehicle is ready, shared by every backend."""
+
+from __future__ import annotations
+
+import math
+import logging
+import time
+from collections.abc import Callable
+
+from .errors import AutopilotError, AutopilotTimeout, CommandFailed, CommandTimeout, PreflightFailed  # noqa: F401
+from .telemetry import NO_TICK_MS, Telemetry
+
+log = logging.getLogger(__name__)
+
+class PreflightSequences:
+    """The flavours' pre-flight sequences, shared by every backend.
+
+    Needs from the backend: ``set_mode(name)``, ``arm()``, ``command_long(cmd, params, name)``,
+    ``send_setpoint``, ``start_setpoint_stream``, ``stop_setpoint_stream``, ``_tracker``,
+    ``_clock``, ``flavour``, ``vehicle_id`` and a ``preflight_log`` list.
+    """
+
+    NAV_TAKEOFF = 22
+    REQUEST_MESSAGE = 512
+    MSG_ID = {"HOME_POSITION": 242, "GPS_GLOBAL_ORIGIN": 49}
+    READY_REQUEST_EVERY_S = 2.0
+
+    def ready_missing(self, t: Telemetry) -> list[str]:
+        """What :meth:`wait_ready` still waits for. The EKF origin matters only to local NED
+        setpoints; with global ones the vehicle's own origin never enters the mission frame."""
+        missing = [n for n, ok in (("3D GPS fix (GPS_RAW_INT)", t.gps_fix >= 3), ("HOME_POSITION", t.home_set),
+                                   ("SYS_STATUS", t.sys_status_seen)) if not ok]
+        if self.setpoint_frame == "local_ned" and not t.origin_set:
+            missing.append("EKF origin (GPS_GLOBAL_ORIGIN or HOME_POSITION)")
+        return missing
+
+    def wait_ready(self, timeout_s: float) -> Telemetry:
+        """Wait for a 3D fix, HOME_POSITION and a SYS_STATUS (the checklist reads the battery from
+        it), and the EKF origin for local NED setpoints.
+
+        Streams must have been asked for (:meth:`set_rates`): ArduPilot sends nothing unasked.
+        HOME_POSITION (and GPS_GLOBAL_ORIGIN) is also asked for with MAV_CMD_REQUEST_MESSAGE
+        every :data:`READY_REQUEST_EVERY_S` while missing: an autopilot that sends them only when
+        they change (PX4's origin) has sent them long before a companion computer that rebooted
+        connects. The origin then comes from HOME_POSITION's lat/lon less its local x/y/z."""
+        deadline = self._clock() + timeout_s
+        while True:
+            t = self._tracker.snapshot()
+            missing = self.ready_missing(t)
+            if not missing:
+                return t
+            left = deadline - self._clock()
+            if left <= 0:
+                raise AutopilotTimeout(
+                    f"vehicle {self.vehicle_id}: not ready within {timeout_s:g} s, missing {', '.join(missing)}")
+            name = ("HOME_POSITION" if not t.home_set else
+                    "GPS_GLOBAL_ORIGIN" if self.setpoint_frame == "local_ned" and not t.origin_set else None)
+            if name is not None:
+                try:
+                    self.command_long(self.REQUEST_MESSAGE, (float(self.MSG_ID[name]),), f"REQUEST_MESSAGE {name}")
+                except AutopilotError as e:  # refused before the fix, or unsupported: the stream may still come
+                    log.debug("vehicle %s: %s", self.vehicle_id, e)
+            self._tracker.wait_for(lambda t: not self.ready_missing(t),
+                                   min(self.READY_REQUEST_EVERY_S, max(0.0, deadline - self._clock())))
+
+    def _wait_airborne(self, alt_m: float, mode: str | None, timeout_s: float) -> Telemetry:
+        tol = max(0.3, 0.05 * alt_m)
+
+        def up(t: Telemetry) -> bool:
+            return t.armed and (mode is None or t.mode == mode) and t.alt_m is not None and t.alt_m >= alt_m - tol
+
+        t = self._tracker.wait_for(up, timeout_s)
+        if t is None:
+            s = self._tracker.snapshot()
+            raise PreflightFailed(
+                f"vehicle {self.vehicle_id}: not airborne at {alt_m:g} m in {mode or 'any mode'} within "
+                f"{timeout_s:g} s (mode {s.mode}, armed {s.armed}, alt {s.alt_m})"
+            )
+        return t
+
+    REASON_WINDOW = 8
+    """STATUSTEXTs before a refusal that may carry its reason (PX4 reports its failed checks
+    when they fail, and answers an arm request only "Resolve system health failures first")."""
+
+    def _retry_refused(self, step: str, fn: Callable[[], None], deadline: float, retry_s: float) -> None:
+        """Run ``fn`` until accepted; each refusal's STATUSTEXT reasons are logged and kept. A
+        command that goes unanswered is sent again the same way, until ``deadline``; the error
+        then carries the autopilot's own words, not only the result code."""
+        reasons: list[str] = []
+        while True:
+            texts = self._tracker.snapshot().status_texts
+            before = list(texts[-self.REASON_WINDOW:])
+            try:
+                fn()
+                return
+            except (CommandFailed, CommandTimeout) as e:
+                time.sleep(0.2)  # the STATUSTEXT reason follows the ack
+                now_texts = list(self._tracker.snapshot().status_texts)
+                new = now_texts[len(texts):] if len(now_texts) >= len(texts) else now_texts
+                reasons = [r for r in dict.fromkeys(before + new) if r] or [getattr(e, "result", "") or str(e)]
+                for r in new or [reasons[-1]]:
+                    self.preflight_log.append(f"{step} refused: {r}")
+                    log.warning("vehicle %s: %s refused: %s", self.vehicle_id, step, r)
+                if self._clock() + retry_s > deadline:
+                    raise PreflightFailed(
+                        f"vehicle {self.vehicle_id}: {step} refused until timeout; the autopilot said: "
+                        + "; ".join(reasons[-4:])) from None
+                time.sleep(retry_s)
+
+    def _takeoff(self, alt_m: float) -> None:
+        home = self._tracker.snapshot().home_alt_amsl_m
+        p7 = self.flavour.takeoff_param7(alt_m, home)
+        self.command_long(self.NAV_TAKEOFF, (0.0, 0.0, 0.0, float("nan"), 0.0, 0.0, p7), "NAV_TAKEOFF")
+        self.preflight_log.append(f"takeoff param7 {p7:g}")
+
+    def preflight(
+        self,
+        takeoff_alt_m: float,
+        hold_xy: tuple[float, float],
+        stream_setpoint: bool = True,
+        *,
+        stream_rate_hz: float = 10.0,
+        timeout_s: float = 30.0,
+        retry_s: float = 0.5,
+    ) -> Telemetry:
+        """Run the flavour's pre-flight (see :meth:`AutopilotLink.preflight`).
+
+        PX4 ("offboard"): stream the hold setpoint, at the take-off altitude, at >= 5 Hz for
+        1.2 s, OFFBOARD, then arm (each retried while refused: "heading estimate not stable"
+        comes first on a fresh PX4). Armed in OFFBOARD, PX4 climbs to the streamed setpoint.
+        No NAV_TAKEOFF: PX4's navigator reads finite param5/6 as the take-off latitude and
+        longitude, and AUTO.TAKEOFF would need OFFBOARD again afterwards.
+        ArduPilot ("guided"): GUIDED and arm, each retried while refused (EKF origin, pre-arm
+        checks), NAV_TAKEOFF with a relative param7, then the hold setpoint.
+        """
+        if not (math.isfinite(takeoff_alt_m) and takeoff_alt_m > 0):
+            raise ValueError(f"preflight: takeoff_alt_m must be > 0 m, got {takeoff_alt_m!r}")
+        deadline = self._clock() + timeout_s
+        mode = self.flavour.control_mode
+        left = lambda: max(1.0, deadline - self._clock())  # noqa: E731
+        if self.flavour.preflight_kind == "offboard":
+            self.send_setpoint(hold_xy, takeoff_alt_m, NO_TICK_MS)
+            self.start_setpoint_stream(max(stream_rate_hz, 5.0))
+            t_end = self._clock() + 1.2
+            while self._clock() < t_end:
+                time.sleep(0.05)
+            self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)
+            self.preflight_log.append(f"mode {mode}")
+            self._retry_refused("arm", self.arm, deadline, retry_s)
+            self.preflight_log.append("armed")
+            t = self._wait_airborne(takeoff_alt_m, mode, left())
+        elif self.flavour.preflight_kind == "guided":
+            self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)
+            self.preflight_log.append(f"mode {mode}")
+            self._retry_refused("arm", self.arm, deadline, retry_s)
+            self.preflight_log.append("armed")
+            self._takeoff(takeoff_alt_m)
+            t = self._wait_airborne(takeoff_alt_m, mode, left())
+            self.send_setpoint(hold_xy, takeoff_alt_m, NO_TICK_MS)
+            if stream_setpoint:
+                self.start_setpoint_stream(stream_rate_hz)
+        else:
+            raise PreflightFailed(f"vehicle {self.vehicle_id}: unknown pre-flight kind {self.flavour.preflight_kind!r}")
+        if not stream_setpoint:
+            self.stop_setpoint_stream()
+        self.preflight_log.append("airborne")
+        return t

@@ -1,0 +1,307 @@
+"""The telemetry snapshot shared by every backend, and :class:`TelemetryTracker`, which folds
+decoded MAVLink messages (type name + field dict, already filtered by source) into it and lets
+callers wait for lockstep stamps."""
+
+from __future__ import annotations
+
+import math
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+from sprayswarm.geo import offset_global_int
+
+
+log = logging.getLogger(__name__)
+
+NO_TICK_MS = 0xFFFFFFFF
+"""time_boot_ms of setpoints that are not a lockstep tick (pre-flight, hold): a lockstep mock
+advances only on a setpoint stamped with its current mission ms, which this never is."""
+
+LANDED_STATE_NAMES = {0: "undefined", 1: "on_ground", 2: "in_air", 3: "takeoff", 4: "landing"}
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """One snapshot of what the agent knows about its vehicle.
+
+    ``position_xy_m`` is ``p_i`` in the mission frame (east_m, north_m), decoded from
+    GLOBAL_POSITION_INT (setpoint_frame global_int) or LOCAL_POSITION_NED + the
+    vehicle's EKF origin (local_ned); ``position_time_boot_ms`` is that message's stamp
+    (mission ms in lockstep). ``velocity_xy_mps`` is ``ṗ_i`` (east, north) from
+    LOCAL_POSITION_NED float32.
+    """
+
+    position_xy_m: tuple[float, float] | None = None
+    position_time_boot_ms: int | None = None
+    velocity_xy_mps: tuple[float, float] | None = None
+    velocity_time_boot_ms: int | None = None
+    alt_m: float | None = None
+    """Altitude above the mission origin / home, metres (relative_alt or −z)."""
+    mode: str = "UNKNOWN"
+    custom_mode: int | None = None
+    armed: bool = False
+    landed_state: str = "undefined"
+    battery_pct: float | None = None
+    sys_status_seen: bool = False
+    """A SYS_STATUS arrived (the battery, and the health the checklist reads)."""
+    gps_fix: int = 0
+    """GPS_RAW_INT fix_type (3 = 3D fix)."""
+    home_set: bool = False
+    home_alt_amsl_m: float | None = None
+    home_lat_e7: int | None = None
+    home_lon_e7: int | None = None
+    origin_set: bool = False
+    origin_lat_e7: int | None = None
+    origin_lon_e7: int | None = None
+    origin_alt_mm: int | None = None
+    origin_source: str = ""
+    """Where the EKF origin came from: "GPS_GLOBAL_ORIGIN", or "HOME_POSITION" (home's lat/lon
+    less its local x/y/z: PX4 sends GPS_GLOBAL_ORIGIN only when the origin changes)."""
+    servo_raw_us: tuple[int, ...] = ()
+    """SERVO_OUTPUT_RAW servo1..16 (µs), index 0 = output 1."""
+    actuator_outputs: tuple[float, ...] = ()
+    """ACTUATOR_OUTPUT_STATUS actuator values, index 0 = output 1."""
+    outputs_time_s: float | None = None
+    """Clock time (``clock()``) of the newest output report."""
+    heartbeat_age_s: float = float("inf")
+    status_texts: tuple[str, ...] = ()
+    """The most recent STATUSTEXT messages, oldest first."""
+
+
+@dataclass
+class LinkCounters:
+    """Link health counters. Every bad frame is counted here, never raised."""
+
+    received: int = 0
+    sent: int = 0
+    bad_frames: int = 0
+    bad_signature: int = 0
+    foreign: int = 0
+    """Messages from another system/component (ignored)."""
+    unknown: int = 0
+    """Messages of a type without a handler."""
+    handler_errors: int = 0
+    command_retries: int = 0
+    setpoint_resends: int = 0
+    """Lockstep: the stamped setpoint sent again while its step's telemetry was overdue."""
+
+    def snapshot(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+ModeDecoder = Callable[[int, int], str]
+PositionDecoder = Callable[[str, dict[str, Any], Telemetry], tuple[float, float] | None]
+
+
+class TelemetryTracker:
+    """Thread-safe fold of decoded messages into a :class:`Telemetry` snapshot.
+
+    ``decode_mode(base_mode, custom_mode) -> name`` comes from the flavour;
+    ``decode_position(msg_type, fields, telem)`` returns the mission-frame position
+    if ``msg_type`` is the frame's position message (else ``None``). ``clock`` is a
+    monotonic seconds source (injected).
+    """
+
+    POSITION_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
+
+    def __init__(
+        self,
+        decode_mode: ModeDecoder,
+        decode_position: PositionDecoder,
+        position_msg: str,
+        clock: Callable[[], float] = time.monotonic,
+        max_status_texts: int = 32,
+        on_status_text: Callable[[int, str], None] | None = None,
+    ):
+        self._decode_mode = decode_mode
+        self._decode_position = decode_position
+        self.position_msg = position_msg
+        self._clock = clock
+        self._t = Telemetry()
+        self._last_hb: float | None = None
+        self._texts: deque[str] = deque(maxlen=max_status_texts)
+        self._chunks: dict[int, dict[int, str]] = {}  # STATUSTEXT id -> chunk_seq -> text
+        self._cond = threading.Condition()
+        self._on_status_text = on_status_text
+        self._handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+            "HEARTBEAT": self._heartbeat,
+            "GLOBAL_POSITION_INT": self._global_position,
+            "LOCAL_POSITION_NED": self._local_position,
+            "GPS_GLOBAL_ORIGIN": self._origin,
+            "HOME_POSITION": self._home,
+            "GPS_RAW_INT": lambda f: {"gps_fix": int(f["fix_type"])},
+            "SERVO_OUTPUT_RAW": self._servo_outputs,
+            "ACTUATOR_OUTPUT_STATUS": self._actuator_outputs,
+            "SYS_STATUS": self._sys_status,
+            "BATTERY_STATUS": self._battery_status,
+            "EXTENDED_SYS_STATE": self._ext_state,
+            "STATUSTEXT": self._statustext,
+        }
+
+    # -- folding -------------------------------------------------------------
+    def handles(self, msg_type: str) -> bool:
+        return msg_type in self._handlers
+
+    def update(self, msg_type: str, fields: dict[str, Any]) -> None:
+        """Fold one message (from the right source) into the snapshot. May raise
+        ``KeyError``/``ValueError`` for a malformed field dict (the caller counts it)."""
+        handler = self._handlers[msg_type]
+        with self._cond:
+            changes = handler(fields)
+            if changes:
+                self._t = replace(self._t, **changes)
+            if msg_type in self.POSITION_TYPES:
+                pos = self._decode_position(msg_type, fields, self._t)
+                if pos is not None and msg_type == self.position_msg:
+                    self._t = replace(
+                        self._t, position_xy_m=pos, position_time_boot_ms=int(fields["time_boot_ms"])
+                    )
+            self._cond.notify_all()
+
+    def _heartbeat(self, f: dict[str, Any]) -> dict[str, Any]:
+        self._last_hb = self._clock()
+        base_mode = int(f["base_mode"])
+        custom = int(f["custom_mode"])
+        return {
+            "mode": self._decode_mode(base_mode, custom),
+            "custom_mode": custom,
+            "armed": bool(base_mode & 128),  # MAV_MODE_FLAG_SAFETY_ARMED
+        }
+
+    @staticmethod
+    def _global_position(f: dict[str, Any]) -> dict[str, Any]:
+        return {"alt_m": int(f["relative_alt"]) / 1000.0}
+
+    @staticmethod
+    def _local_position(f: dict[str, Any]) -> dict[str, Any]:
+        # NED: vx north, vy east (float32 on the wire; already float here)
+        return {
+            "velocity_xy_mps": (float(f["vy"]), float(f["vx"])),
+            "velocity_time_boot_ms": int(f["time_boot_ms"]),
+        }
+
+    @staticmethod
+    def _lat_lon(lat_e7: int, lon_e7: int, what: str) -> tuple[int, int]:
+        """``(lat_e7, lon_e7)`` if they are a place on Earth; ``ValueError`` otherwise (the
+        message is dropped and counted, and the snapshot keeps its last good origin)."""
+        if not (abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000):
+            raise ValueError(f"{what}: latitude/longitude {lat_e7}/{lon_e7} (1e-7 deg) "
+                             "outside ±90/±180 degrees")
+        return lat_e7, lon_e7
+
+    @classmethod
+    def _origin(cls, f: dict[str, Any]) -> dict[str, Any]:
+        lat, lon = cls._lat_lon(int(f["latitude"]), int(f["longitude"]), "GPS_GLOBAL_ORIGIN")
+        return {
+            "origin_set": True,
+            "origin_lat_e7": lat,
+            "origin_lon_e7": lon,
+            "origin_alt_mm": int(f["altitude"]),
+            "origin_source": "GPS_GLOBAL_ORIGIN",
+        }
+
+    def _home(self, f: dict[str, Any]) -> dict[str, Any]:
+        lat, lon = self._lat_lon(int(f["latitude"]), int(f["longitude"]), "HOME_POSITION")
+        alt_mm = int(f["altitude"])
+        out: dict[str, Any] = {"home_set": True, "home_alt_amsl_m": alt_mm / 1000.0,
+                               "home_lat_e7": lat, "home_lon_e7": lon}
+        if self._t.origin_source != "GPS_GLOBAL_ORIGIN":
+            # home sits at local (x north, y east, z down) from the EKF origin
+            x, y, z = float(f["x"]), float(f["y"]), float(f["z"])
+            if all(map(math.isfinite, (x, y, z))):
+                # a local x/y that puts the origin off the globe (fuzzed, or corrupt) is dropped
+                o_lat, o_lon = self._lat_lon(*offset_global_int(lat, lon, -x, -y), "HOME_POSITION's origin")
+                out.update(origin_set=True, origin_lat_e7=o_lat, origin_lon_e7=o_lon,
+                           origin_alt_mm=int(round(alt_mm + 1000.0 * z)), origin_source="HOME_POSITION")
+        return out
+
+    def _servo_outputs(self, f: dict[str, Any]) -> dict[str, Any]:
+        if int(f.get("port", 0)) != 0:
+            return {}
+        raw = tuple(int(f.get(f"servo{k}_raw", 0)) for k in range(1, 17))
+        return {"servo_raw_us": raw, "outputs_time_s": self._clock()}
+
+    def _actuator_outputs(self, f: dict[str, Any]) -> dict[str, Any]:
+        n = int(f["active"]).bit_length()
+        return {"actuator_outputs": tuple(float(v) for v in list(f["actuator"])[:n]),
+                "outputs_time_s": self._clock()}
+
+    @staticmethod
+    def _sys_status(f: dict[str, Any]) -> dict[str, Any]:
+        pct = int(f["battery_remaining"])
+        return {"battery_pct": float(pct), "sys_status_seen": True} if pct >= 0 else {"sys_status_seen": True}
+
+    @staticmethod
+    def _battery_status(f: dict[str, Any]) -> dict[str, Any]:
+        pct = int(f["battery_remaining"])
+        return {"battery_pct": float(pct)} if pct >= 0 else {}
+
+    @staticmethod
+    def _ext_state(f: dict[str, Any]) -> dict[str, Any]:
+        return {"landed_state": LANDED_STATE_NAMES.get(int(f["landed_state"]), "undefined")}
+
+    STATUSTEXT_LEN = 50
+    """Characters in one STATUSTEXT; a longer text comes in chunks with one ``id``."""
+
+    def _statustext(self, f: dict[str, Any]) -> dict[str, Any]:
+        text = f["text"]
+        if isinstance(text, (bytes, bytearray)):
+            text = bytes(text).split(b"\0", 1)[0].decode("utf-8", "replace")
+        text = str(text).rstrip("\0")
+        sid = int(f.get("id", 0) or 0)
+        if sid:  # MAVLink 2 chunks (PX4's long texts): join them; a short chunk ends the text
+            parts = self._chunks.setdefault(sid, {})
+            parts[int(f.get("chunk_seq", 0) or 0)] = text
+            if len(text) >= self.STATUSTEXT_LEN and len(parts) < 16:
+                while len(self._chunks) > 8:  # a text whose last chunk was lost
+                    self._chunks.pop(next(iter(self._chunks)))
+                return {}
+            text = "".join(parts[k] for k in sorted(parts))
+            del self._chunks[sid]
+        text = text.rstrip()  # PX4 ends texts that are also events with a tab
+        severity = int(f.get("severity", 6))
+        self._texts.append(text)
+        log.info("autopilot: %s", text, extra={"severity": severity})
+        if self._on_status_text is not None:
+            try:
+                self._on_status_text(severity, text)
+            except Exception:  # a user callback must not kill the receive thread
+                log.exception("status-text callback failed")
+        return {"status_texts": tuple(self._texts)}
+
+    # -- reading -------------------------------------------------------------
+    def snapshot(self) -> Telemetry:
+        with self._cond:
+            age = float("inf") if self._last_hb is None else self._clock() - self._last_hb
+            return replace(self._t, heartbeat_age_s=age)
+
+    def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float) -> Telemetry | None:
+        """Block until ``predicate(snapshot)`` holds; ``None`` on timeout."""
+        deadline = self._clock() + timeout_s
+        with self._cond:
+            while True:
+                t = self.snapshot()
+                if predicate(t):
+                    return t
+                left = deadline - self._clock()
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, 0.05))
+
+    def wait_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry | None:
+        """Block until position AND velocity stamped ``>= time_boot_ms`` arrived."""
+
+        def fresh(t: Telemetry) -> bool:
+            return (
+                t.position_time_boot_ms is not None
+                and t.position_time_boot_ms >= time_boot_ms
+                and t.velocity_time_boot_ms is not None
+                and t.velocity_time_boot_ms >= time_boot_ms
+            )
+
+        return self.wait_for(fresh, timeout_s)
