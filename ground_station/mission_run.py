@@ -20,11 +20,8 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import sys
-import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,11 +32,10 @@ from onboard.host import host_groups
 from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.vehicle_ids import format_ids
-from sprayswarm.process import check_stop, deferred_interrupts, proc_cpu_s
+from sprayswarm.process import check_stop, deferred_interrupts
 from sprayswarm.zenoh_conf import open_session, router_config
 
 from .live import LiveOutputs
-from .records import LogHistogram
 from .lost import LostVehicles
 from .simulate import PlumeTracker, SimResult, TickRecord
 from .supervisor import ChildFailed, Supervisor
@@ -112,146 +108,8 @@ def with_free_ports(m: Mission) -> Mission:
     return m.model_copy(update={"vehicles": vehicles, "run": run})
 
 
-class _Inbox:
-    """Messages the ground station receives, folded under one condition variable."""
-
-    def __init__(self):
-        self.cond = threading.Condition()
-        self.truth: dict[int, wire.VehicleTruth] = {}
-        self.cells: dict[tuple[int, int], wire.UavCell] = {}
-        self.status: dict[int, wire.UavStatus] = {}
-        self.ready: dict[int, set[str]] = {}
-        self.events: list[wire.Event] = []
-        self.state: dict[int, wire.UavState] = {}
-        self.aborted: str | None = None
-        self.t_s = 0.0  # mission time of the tick being run
-        self.sense_wall: dict[int, float] = {}  # tick → wall time its sensor readings went out
-        self.latency_s = LogHistogram()  # sensor-to-setpoint: readings out → agent's UavStatus in
-        self.drops = wire.DropCounter()
-        self.lost: LostVehicles | None = None
-
-    def put_truth(self, m: wire.VehicleTruth):
-        with self.cond:
-            old = self.truth.get(m.vehicle_id)
-            if old is None or m.t_s >= old.t_s:
-                self.truth[m.vehicle_id] = m
-            self.cond.notify_all()
-
-    def put_command(self, m: wire.Command):
-        with self.cond:
-            if m.kind == "abort" and self.aborted is None:
-                self.aborted = m.reason or "abort"
-                log.warning("mission aborted by the operator: %s", self.aborted)
-            self.cond.notify_all()
-
-    def put_state(self, m: wire.UavState):
-        with self.cond:
-            self.state[m.vehicle_id] = m
-
-    def put_status(self, m: wire.UavStatus):
-        now = time.monotonic()
-        with self.cond:
-            self.status[m.vehicle_id] = m
-            sent = self.sense_wall.get(m.tick)
-            if sent is not None:
-                self.latency_s.append(now - sent)
-            self.cond.notify_all()
-
-    def put_cell(self, m: wire.UavCell):
-        with self.cond:
-            self.cells[(m.vehicle_id, m.tick)] = m
-
-    def put_ready(self, m: wire.Ready):
-        with self.cond:
-            self.ready.setdefault(m.vehicle_id, set()).add(m.stage)
-            self.cond.notify_all()
-        if m.stage in ("rejoined", "stays_out") and self.lost is not None:
-            self.lost.back(m.vehicle_id, m.stage)  # (its event says the same, with the reason)
-
-    def wait(self, pred, timeout_s: float, check=None) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self.cond:
-            while not pred():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cond.wait(min(left, 0.2))
-                if check is not None:
-                    self.cond.release()
-                    try:
-                        check()
-                    finally:
-                        self.cond.acquire()
-        return True
-
-
-class TrafficLog:
-    """Every Zenoh sample under the mission, one CSV line each: wall time, key, bytes, kind,
-    vehicle id. The kind comes from the key layout (no decoding: this sees every sample)."""
-
-    KINDS = {"sensor": "SensorReading", "sensor_tile": "SensorBatch", "clock": "ClockTick", "uav_state": "UavState", "uav_cell": "UavCell",
-             "uav_status": "UavStatus", "uav_truth": "VehicleTruth", "ready": "Ready", "events": "Event",
-             "uav_event": "Event",
-             "command": "Command", "config": "MissionConfig"}
-
-    def __init__(self, path: Path):
-        # whole lines, written with one os.write per flush: a SIGKILL can never leave half a line
-        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
-        self.lines = ["wall_s,key,bytes,kind,vehicle_id,tick\n"]
-        self.closed = False
-        self.lock = threading.Lock()
-        self.t0 = time.monotonic()
-
-    def __call__(self, sample) -> list[str]:
-        """Log a received ``sample``; returns its key's chunks."""
-        return self.log(str(sample.key_expr), len(sample.payload))
-
-    def log(self, key: str, n: int) -> list[str]:
-        """Log ``n`` bytes on ``key`` (the ground station's own publications are logged here
-        as they are sent: its subscriber hears only the other processes); returns its chunks."""
-        parts = key.split("/")
-        vid = ""
-        if len(parts) >= 5 and parts[2] == "uav":
-            vid = parts[3]
-            kind = self.KINDS.get("ready" if parts[4] == "ready" else f"uav_{parts[4]}", parts[4])
-        elif len(parts) >= 3:
-            kind = self.KINDS.get(parts[2], parts[2])
-        else:
-            kind = "?"
-        line = f"{time.monotonic() - self.t0:.6f},{key},{n},{kind},{vid},\n"
-        with self.lock:
-            if not self.closed:
-                self.lines.append(line)
-                if len(self.lines) >= 4096:
-                    self._flush_locked()
-        return parts
-
-    def _flush_locked(self) -> None:
-        if self.lines and not self.closed:
-            os.write(self.fd, "".join(self.lines).encode())
-            self.lines = []
-
-    def flush(self) -> None:
-        """Write what was logged (the plume loop calls it every tick)."""
-        with self.lock:
-            self._flush_locked()
-
-    def publisher(self, scope, key: str, lossless: bool = False) -> Callable[[bytes], None]:
-        """``put`` for ``key`` on ``scope``, logged here and not echoed to the session's own
-        subscriber (a local match would run that callback inside every ``put``)."""
-        pub = scope.publisher(key, remote_only=True, lossless=lossless)
-
-        def put(payload: bytes) -> None:
-            pub.put(payload)
-            self.log(key, len(payload))
-        return put
-
-    def close(self):
-        with self.lock:
-            self._flush_locked()
-            if not self.closed:
-                self.closed = True
-                os.close(self.fd)
+from .run_inbox import TrafficLog, _Inbox  # noqa: E402
+from .run_timing import _cpu_s, run_timing, timing_line  # noqa: E402,F401
 
 
 def run_mission(m: Mission, opts: RunOptions) -> SimResult:
@@ -518,51 +376,6 @@ def _from_telemetry(inbox: _Inbox, vid: int, sprayed: float, dt: float):
                              alt_m=st.alt_m, vel_east_mps=st.vel_east_mps, vel_north_mps=st.vel_north_mps,
                              spray_rate=rate, tank_left=status.tank_left if status is not None else math.inf,
                              sprayed_total=sprayed + rate * dt)
-
-
-def _cpu_s(sup: Supervisor) -> dict[str, float]:
-    """CPU seconds used so far by this process (every thread) and by every live child."""
-    return {"ground_station": time.process_time(), **{c.name: proc_cpu_s(c.proc.pid) or 0.0 for c in sup.children}}
-
-
-def run_timing(marks: dict, n_ticks: int, period_s: float) -> dict:
-    """Where a run's wall time went, from its monotonic ``marks``:
-
-    * ``startup``: ``run_mission`` called → the first tick starts. Of it, ``spawn`` (until
-      every child is started), ``connect`` (→ every agent connected to its autopilot:
-      interpreter, imports, config fetch, heartbeat, fix and home), ``takeoff`` (→ every
-      vehicle airborne: checks, mode, arming, climb) and ``clock`` (→ the first tick: the
-      plume set up, the mocks switched to lockstep);
-    * ``mission``: the first tick starts (its readings go out) → the last tick ends (the
-      plume advanced to the final time); ``x_real_time`` = simulated time / ``mission``;
-    * ``end``: the last tick ends → every agent process has exited (landing confirmed);
-    * ``cpu_ms_per_tick``: the CPU of the ground station and of every child (``/proc``) over
-      the mission, per tick. On a quiet machine with C cores, ``x_real_time`` cannot exceed
-      ``C · period / cpu_ms_per_tick``; on a shared one, compare the two."""
-    t = marks
-    mission = t["last_tick"] - t["first_tick"]
-    cpu = {k: (t["cpu_last_tick"][k] - v) * 1e3 / max(n_ticks, 1) for k, v in t["cpu_first_tick"].items()}
-    return {
-        "startup": t["first_tick"] - t["call"],
-        "spawn": t["spawned"] - t["call"],
-        "connect": t["connected"] - t["spawned"],
-        "takeoff": t["airborne"] - t["connected"],
-        "clock": t["first_tick"] - t["airborne"],
-        "mission": mission,
-        "x_real_time": n_ticks * period_s / mission if mission > 0 else math.nan,
-        "end": t["end"] - t["last_tick"],
-        "cpu_ms_per_tick": sum(cpu.values()),
-        "cpu_ms_per_tick_of": cpu,
-        "total": t["end"] - t["call"],
-    }
-
-
-def timing_line(timing: dict[str, float]) -> str:
-    """The one line ``run`` prints about its time (the benchmark reports the same numbers)."""
-    return (f"start-up {timing['startup']:.1f} s (spawn {timing['spawn']:.1f}, connect {timing['connect']:.1f}, "
-            f"take-off {timing['takeoff']:.1f}, clock {timing['clock']:.1f}); mission {timing['mission']:.1f} s "
-            f"({timing['x_real_time']:.1f}x real time, CPU {timing['cpu_ms_per_tick']:.1f} ms a tick over all "
-            f"processes); end {timing['end']:.1f} s")
 
 
 def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOptions, pub_clock,
