@@ -156,7 +156,8 @@ def test_link_loss_holds_then_returns_to_launch_with_spray_off(tmp_path):
     """The ground station dies (SIGKILL, so it cannot say goodbye): each agent stops spraying,
     holds after link_timeout_s and returns to launch after twice that."""
     out = tmp_path / "run"
-    p = _start_run(out, "--set", "run.duration_s=600", "--set", "run.clock=realtime", "--set", "run.link_timeout_s=1.0")
+    # 1.5 s: the hold lasts longer than the mocks' 1 Hz heartbeat, so one reports it
+    p = _start_run(out, "--set", "run.duration_s=600", "--set", "run.clock=realtime", "--set", "run.link_timeout_s=1.5")
     try:
         _wait_flying(out, p)
         pids = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
