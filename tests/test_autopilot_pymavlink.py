@@ -177,6 +177,25 @@ def test_ardupilot_preflight_retries_prearm_and_takes_off_relative(rig):
     assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m  # settles at the target
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_preflight_returns_only_once_the_takeoff_is_over(rig, flavour):
+    """Within the altitude tolerance the autopilot may still be in its take-off (landed state
+    TAKEOFF), where it drops a position target: the first setpoint of the mission would be
+    lost. A slow climb (0.5 m/s) makes that window 0.6 s, longer than the landed-state stream's
+    period."""
+    from sim_bridge.mock import LANDED_IN_AIR
+
+    m, mock, link = rig(flavour, prearm_delay_s=0.0, climb_rate_mps=0.5)
+    link.connect(5)
+    request_telemetry(link, 20)
+    link.wait_ready(5)
+    t = link.preflight(ALT, (0.3, 0.4), timeout_s=30)
+    assert mock.landed_state == LANDED_IN_AIR and t.landed_state == "in_air", (mock.landed_state, mock.alt_m)
+    link.stop_setpoint_stream()  # (the hold stream would overwrite the target)
+    link.send_setpoint((0.9, 0.8), ALT)
+    assert wait_until(lambda: np.allclose(mock.target_xy, (0.9, 0.8), atol=0.02), 2.0), mock.target_xy
+
+
 def test_ardupilot_mode_refused_until_ekf_origin(rig):
     m, mock, link = rig("ardupilot", prearm_delay_s=2.5)
     link.connect(5)

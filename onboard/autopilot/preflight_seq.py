@@ -68,7 +68,11 @@ class PreflightSequences:
         tol = max(0.3, 0.05 * alt_m)
 
         def up(t: Telemetry) -> bool:
-            return t.armed and (mode is None or t.mode == mode) and t.alt_m is not None and t.alt_m >= alt_m - tol
+            # near the altitude, and out of the take-off: an autopilot still in its take-off
+            # (EXTENDED_SYS_STATE landed state TAKEOFF) may not take a position target yet, so
+            # the first one would be lost. One that reports no landed state is judged by altitude
+            return (t.armed and (mode is None or t.mode == mode) and t.alt_m is not None
+                    and t.alt_m >= alt_m - tol and t.landed_state in ("in_air", "undefined"))
 
         t = self._tracker.wait_for(up, timeout_s)
         if t is None:
