@@ -210,7 +210,20 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                     handler(sample)
 
             scope.subscriber(keys.mission_all(m.name), on_sample)
-            pub_clock = traffic.publisher(scope, keys.clock(m.name), lossless=lockstep)
+            clock_pub = traffic.publisher(scope, keys.clock(m.name), lossless=lockstep)
+            last_clock = [None]  # the newest ClockTick sent: what an agent started late asks for
+
+            def pub_clock(payload: bytes) -> None:
+                last_clock[0] = payload
+                clock_pub(payload)
+
+            def serve_clock(query):  # an error reply: the clock has not started yet
+                if last_clock[0] is None:
+                    query.reply_err(b"not started")
+                else:
+                    query.reply(keys.clock(m.name), last_clock[0])
+
+            scope.queryable(keys.clock(m.name), serve_clock)
             pub_events = traffic.publisher(scope, keys.events(m.name), lossless=True)
 
             def record(ev: wire.Event):  # the ground station does not hear its own samples
@@ -296,6 +309,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             # congested or just-restored link): it goes lossless, and again until every agent
             # run elsewhere (--external) has reported its mission's end, or 15 s have passed
             pub_end = traffic.publisher(scope, keys.clock(m.name), lossless=True)
+            last_clock[0] = end_tick
             pub_end(end_tick)
             elsewhere = [v for v in opts.external if v in ids and not lost.ever_lost([v])]
 

@@ -104,7 +104,13 @@ class AgentStartup:
                 tel = ap.wait_telemetry_after(0, self.m.run.autopilot_timeout_s)
             except AutopilotTimeout:
                 tel = ap.telemetry()
-            if self._mission_underway(tel):  # a restart mid-mission (a rebooted companion computer)
+            phase = self._mission_phase(scope, tel)
+            if phase == "ended":  # started again after the end: nothing to fly, and no take-off
+                text = f"vehicle {self.vid}: the mission has ended; nothing to do"
+                print(text, flush=True)
+                event("info", "after_end", text)
+                return 0
+            if phase == "running":  # a restart mid-mission (a rebooted companion computer)
                 gated = False
                 gate.__exit__(None, None, None)
                 with deferred_interrupts():
@@ -150,6 +156,24 @@ class AgentStartup:
             except Exception:  # noqa: BLE001 - best effort on the way out
                 log.debug("stop_spray at exit failed", exc_info=True)
             ap.close()
+
+    def _mission_phase(self, scope, tel) -> str:
+        """``"waiting"`` (the mission has not started), ``"running"`` or ``"ended"``: what the
+        ground station's clock queryable says (the newest tick it sent; an error reply before
+        the start). A vehicle on the ground after its failsafe landed it must know the mission
+        runs, or it would take off again. Without an answer, the ticks tell
+        (:meth:`_mission_underway`)."""
+        try:
+            now = scope.ask(keys.clock(self.name), wire.ClockTick, max(2.0, self.m.run.link_timeout_s))
+        except Exception as e:  # noqa: BLE001 - a session error: the ticks still tell
+            log.warning("clock query failed (%s); watching the ticks instead", e)
+            now = None
+        if now is False:
+            return "waiting"
+        if now is not None:
+            log.info("ground station clock: %s at tick %d", now.phase, now.tick)
+            return "ended" if now.phase == "end" else "running"
+        return "running" if self._mission_underway(tel) else "waiting"
 
     def _mission_underway(self, tel) -> bool:
         """Whether this agent starts into a running mission: the ground station's clock is

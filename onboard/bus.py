@@ -133,6 +133,22 @@ class AgentBus(Owner):
         pub = scope.publisher(key, remote_only=not self.shared.shared, lossless=lossless)
         return self.own(pub, lambda: scope.release(pub))
 
+    def ask(self, key: str, cls: type, timeout_s: float):
+        """Query ``key`` once: the first ``cls`` reply decoded, ``False`` if the queryable
+        answered with an error (it has nothing to give yet), None if nobody answered in
+        ``timeout_s`` (or the reply was malformed: dropped, counted and logged)."""
+        answer = None
+        for reply in self.shared.scope.session.get(key, timeout=timeout_s):
+            if reply.ok is None:
+                answer = False if answer is None else answer
+                continue
+            try:
+                return wire.decode(reply.ok.payload.to_bytes(), expected=cls)
+            except wire.WireError as e:
+                n = self.drops.add(type(e).__name__)
+                log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped reply on %s: %s", key, e)
+        return answer
+
     def liveliness_token(self, key: str):
         scope = self.shared.scope
         token = scope.liveliness_token(key)

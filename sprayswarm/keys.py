@@ -240,7 +240,8 @@ def uav_prefix(mission: str, vehicle_id: int) -> str:
 
 
 def clock(mission: str) -> str:
-    """``sprayswarm/<mission>/clock``: ClockTick from the ground station."""
+    """``sprayswarm/<mission>/clock``: ClockTick from the ground station; also its queryable,
+    which answers with the newest tick sent (an error reply before the start)."""
     return f"{mission_prefix(mission)}/clock"
 
 

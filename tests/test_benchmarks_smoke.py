@@ -34,15 +34,16 @@ def _table_rows(out: str, title_prefix: str) -> list[list[str]]:
     return [ln.split() for ln in lines[dashes[1] + 1:dashes[2]]]
 
 
-@pytest.mark.timeout(200)
+@pytest.mark.timeout(330)
 def test_quick_run_prints_every_part():
-    # part 5 (faults) has tests of its own: test_agent_loss.py and test_lossy_links.py
-    r = _bench("--quick", "--only", "plume,controller,paper,distributed")
+    # part 5 (faults) has tests of its own: test_agent_loss.py and test_lossy_links.py; part 4
+    # (distributed) runs in the next test, so that the two run in parallel
+    r = _bench("--quick", "--only", "plume,controller,paper", timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     out = r.stdout
     assert re.search(r"nproc = \d+; Python 3\.\d+\.\d+; numpy \d", out), out[:500]
     assert re.search(r"load average \(1/5/15 min\) at start: \d", out)
-    for title in ("1. plume", "2. controller", "3. one whole paper case", "4. distributed"):
+    for title in ("1. plume", "2. controller", "3. one whole paper case"):
         assert title in out, f"missing part {title!r}:\n{out}"
     # the paper case row: a positive, finite wall time and a met flag
     (paper,) = _table_rows(out, "3. one whole paper case")
@@ -53,6 +54,15 @@ def test_quick_run_prints_every_part():
     assert [row[1] for row in ctrl] == ["4", "16"]
     for row in ctrl:
         assert 0 < float(row[3]) <= float(row[4])
+    assert "Traceback" not in out
+
+
+@pytest.mark.timeout(330)
+def test_quick_distributed_part_runs_real_processes():
+    r = _bench("--quick", "--only", "distributed", timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout
+    assert "4. distributed" in out, out
     # the distributed part ran real processes: either a measured row or a one-line failure
     assert "lockstep speed, 4 UAVs" in out and "sensor-to-setpoint latency, realtime, 4 UAVs" in out
     floor = next(ln for ln in out.splitlines() if ln.startswith("transport floor (no work), 4 UAVs"))

@@ -79,13 +79,15 @@ def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):
                               f"tcp/127.0.0.1:{port}", "--http-port", str(http)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
         try:
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 60
             while True:
                 try:
                     body = urllib.request.urlopen(f"http://127.0.0.1:{http}/api/mission", timeout=2).read()
                     break
                 except OSError:
-                    assert p.poll() is None and time.monotonic() < deadline, p.stderr.read()
+                    if p.poll() is not None or time.monotonic() > deadline:
+                        p.kill()  # (its stderr can be read only once it is gone)
+                        pytest.fail(f"monitor not serving (exit {p.wait()}): {p.communicate(timeout=10)[1][-2000:]}")
                     time.sleep(0.3)
             info = json.loads(body)
             assert [v["id"] for v in info["vehicles"]] == load_mission(REPO / "config/paper/consensus.toml").vehicle_ids

@@ -352,7 +352,9 @@ def test_lossless_publisher_loses_nothing_to_a_stalled_reader():
                     lambda x, m=m: n.__setitem__(m, n[m] + 1), indirect=False)) for m in n]
         print("ready", flush=True)
         sys.stdin.readline()
-        time.sleep(1.0)
+        end = time.monotonic() + 30.0  # what is still on its way (a loaded machine is slow)
+        while n["block"] < {n} and time.monotonic() < end:
+            time.sleep(0.05)
         print(n["drop"], n["block"], flush=True)
         s.close()
     """)
