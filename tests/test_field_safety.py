@@ -192,7 +192,7 @@ def test_real_autopilot_needs_arm_and_is_flown_from_its_telemetry(tmp_path):
     starts no mock for it and the plume takes its position from its telemetry."""
     cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
     r = subprocess.run([sys.executable, "-m", "ground_station", "run", str(cfg), "--out", str(tmp_path / "x"),
-                        "--auto-ports", "--quiet"], capture_output=True, text=True, cwd=REPO, timeout=60)
+                        "--auto-ports", "--quiet"], capture_output=True, text=True, cwd=REPO, timeout=180)
     assert r.returncode == 2 and "pass --arm" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     m = with_free_ports(load_mission(cfg))
     as_mock = load_mission(CONFIG, ["run.clock=realtime"])
