@@ -38,12 +38,13 @@ import logging
 import re
 import selectors
 import socket
-import struct
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+
+from sprayswarm.tlog import TlogWriter
 
 __all__ = ["TlogTap", "FrameStream", "LinkUrl", "split_frames", "parse_link_url", "is_serial", "serial_device",
            "tap_supported"]
@@ -318,7 +319,7 @@ class TlogTap:
         self._inner = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._inner.bind(("127.0.0.1", 0))
-            self._tlog = open(tlog_path, "ab") if tlog_path is not None else None
+            self._tlog = TlogWriter(tlog_path, self._wall) if tlog_path is not None else None
         except OSError:
             self._autopilot.close()
             self._inner.close()
@@ -326,12 +327,15 @@ class TlogTap:
         self._library: tuple[str, int] | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self.frames = 0
-        """Frames written to the tlog."""
         self.unrelayed = 0
         """Frames from the autopilot before the library was heard from (logged, not relayed)."""
         self._thread = threading.Thread(target=self._run, name="tlog-tap", daemon=True)
         self._thread.start()
+
+    @property
+    def frames(self) -> int:
+        """Frames written to the tlog."""
+        return self._tlog.frames if self._tlog is not None else 0
 
     @property
     def library_url(self) -> str:
@@ -339,15 +343,8 @@ class TlogTap:
         return f"udpout://127.0.0.1:{self._inner.getsockname()[1]}"
 
     def _record(self, frames: list[bytes]) -> None:
-        if self._tlog is None:
-            return
-        stamp = struct.pack(">Q", int(self._wall() * 1e6))
-        with self._lock:
-            if self._tlog.closed:
-                return
-            for frame in frames:
-                self._tlog.write(stamp + frame)
-                self.frames += 1
+        if self._tlog is not None:
+            self._tlog.write_many(frames)
 
     def _filter(self, frames: list[bytes], to_autopilot: bool) -> bytes:
         """The bytes to relay: the frames as they came, or signed / verified with a key."""

@@ -34,6 +34,7 @@ from sim_bridge.mock.vehicle import LANDED_ON_GROUND, Truth, VehicleSim  # noqa:
 from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
+from sprayswarm.tlog import TlogWriter  # noqa: E402
 
 log = logging.getLogger("sim_bridge.mock")  # one logger for the whole mock, as before the split
 
@@ -163,8 +164,7 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         self._delayed_in: list[tuple[float, int, bytes]] = []
         self._rx_lock = threading.Lock()
         self._delay_seq = 0
-        self._tlog = open(tlog_path, "wb") if tlog_path else None
-        self._tlog_lock = threading.Lock()
+        self._tlog = TlogWriter(tlog_path, append=False) if tlog_path else None
         self._open_mavlink(signing_key)
         self._t0 = self._now()
         self._handlers = self._handler_table()
@@ -226,10 +226,8 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         if self._sock is not None:
             self._sock.close()
             self._sock = None
-        with self._tlog_lock:
-            if self._tlog is not None:
-                self._tlog.close()
-                self._tlog = None
+        if self._tlog is not None:
+            self._tlog.close()
 
     def __enter__(self) -> "MockAutopilot":
         return self.start()

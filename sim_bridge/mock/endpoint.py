@@ -14,8 +14,6 @@ import heapq
 import logging
 import os
 import socket
-import struct
-import time
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
@@ -100,13 +98,9 @@ class MavlinkEndpoint:
         self._write_tlog(buf)
 
     def _write_tlog(self, buf: bytes) -> None:
-        with self._tlog_lock:
-            if self._tlog is not None:
-                self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
-                now = time.monotonic()
-                if now - getattr(self, "_tlog_flushed", 0.0) > 0.5:  # a reader (or a kill) sees all but 0.5 s
-                    self._tlog.flush()
-                    self._tlog_flushed = now
+        tlog = self._tlog
+        if tlog is not None:
+            tlog.write(buf)  # (a closed writer drops it)
 
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
