@@ -157,7 +157,7 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
     reconnects, sees its vehicle still flying in GUIDED, rebuilds its spray total (journal) and
     ledger (neighbours), and flies in the swarm again to the end. Its tank and the swarm budget
     hold, it never counts less than it sprayed, and its tlog holds both lives."""
-    m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=8.0", "spray.budget=swarm", "spray.k_s=30.0",
+    m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=15.0", "spray.budget=swarm", "spray.k_s=30.0",
                                  "spray.swarm_count=ledger"])
     vehicles = list(m.vehicles)
     vehicles[1] = vehicles[1].model_copy(update={"flavour": "ardupilot", "tank_capacity": 20.0,
@@ -173,7 +173,7 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
     res, rc, log2 = _run_restarting(m, tmp_path, progress, state)
     assert rc == 0, log2[-2000:]
     assert "rejoins the swarm" in log2 and "Traceback" not in log2
-    assert len(res.ticks) == 80
+    assert len(res.ticks) == 150
     kinds = [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
     assert ("vehicle_lost", 2) in kinds and ("rejoined", 2) in kinds and ("vehicle_rejoined", 2) in kinds
     assert res.extra["lost_vehicles"] == []

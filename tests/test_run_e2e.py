@@ -99,8 +99,10 @@ def test_mixed_flavours_and_mavsdk_backend_agree_with_sim(tmp_path):
 
 
 def test_failed_and_noisy_sensors_agree_with_sim(tmp_path):
-    """Failed sensors never publish; every agent still gets exactly the readings sim uses."""
-    m = with_free_ports(load_mission(REPO / "config/examples/sensor_noise.toml", ["run.duration_s=3.0"]))
+    """Failed sensors never publish; every agent still gets exactly the readings sim uses (on
+    per-sensor keys: one Zenoh key a sensor, its subscriptions following the UAV)."""
+    m = with_free_ports(load_mission(REPO / "config/examples/sensor_noise.toml",
+                                     ["run.duration_s=3.0", "sensors.transport=per_sensor"]))
     run_res = run_mission(m, RunOptions(out=tmp_path))
     _assert_agree(simulate(m), run_res)
 
@@ -172,7 +174,7 @@ def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):
         assert (out / f).stat().st_size > 0, f
     traffic = (out / "zenoh_traffic.csv").read_text().splitlines()
     kinds = {line.split(",")[3] for line in traffic[1:]}
-    assert {"SensorReading", "ClockTick", "UavState", "UavCell", "UavStatus", "VehicleTruth"} <= kinds
+    assert {"SensorBatch", "ClockTick", "UavState", "UavCell", "UavStatus", "VehicleTruth"} <= kinds  # (2 x 2 tiles)
     # the ground station's own samples are logged once each: start, 15 ticks, end
     assert sum(line.split(",")[3] == "ClockTick" for line in traffic[1:]) == 17
     mavlogdump = Path(sys.executable).parent / "mavlogdump.py"
