@@ -101,6 +101,32 @@ def test_shared_session_decodes_a_sample_once_for_every_hosted_agent(router_ep):
         assert shared.subscriptions() == 0
 
 
+def test_bus_asks_the_clock_not_started_running_ended_or_nobody(router_ep):
+    """What a restarted agent asks before it flies: the ground station's clock queryable
+    answers with an error before the start (False), then with the newest tick; a malformed
+    reply is dropped and counted (None), and nobody answering is None after the timeout."""
+    newest = [None]
+
+    def serve(query):
+        if newest[0] is None:
+            query.reply_err(b"not started")
+        else:
+            query.reply(keys.clock("m"), newest[0])
+
+    with open_session(client_config([router_ep])) as host, open_session(client_config([router_ep])) as gs:
+        bus = SharedSession(host, shared=False).view()
+        assert bus.ask(keys.clock("m"), wire.ClockTick, 1.0) is None  # no queryable yet
+        gs.queryable(keys.clock("m"), serve)
+        assert wait_until(lambda: bus.ask(keys.clock("m"), wire.ClockTick, 1.0) is False)
+        newest[0] = wire.encode(_tick(7))
+        got = bus.ask(keys.clock("m"), wire.ClockTick, 2.0)
+        assert got.tick == 7 and got.phase == "sense"
+        newest[0] = wire.encode(wire.ClockTick(tick=9, t_s=0.9, period_s=0.1, mode="lockstep", phase="end"))
+        assert bus.ask(keys.clock("m"), wire.ClockTick, 2.0).phase == "end"
+        newest[0] = b"garbage"
+        assert bus.ask(keys.clock("m"), wire.ClockTick, 2.0) is None and bus.drops.total == 1
+
+
 def test_hosted_agents_hear_each_other_through_the_session_and_a_leaver_takes_its_token(router_ep):
     """One agent's state, published on the host's session, reaches its hosted neighbour
     (local delivery) and a remote one (through the router), and each liveliness token goes
