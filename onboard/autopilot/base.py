@@ -160,8 +160,9 @@ def request_telemetry(link: "AutopilotLink", position_hz: float) -> None:
     HEARTBEAT and STATUSTEXT until asked. Streams the agent does not read are switched off
     (interval -1), as a companion computer should, since parsing them costs CPU; an autopilot
     that refuses that is only logged."""
+    # the landed state at 5 Hz: the take-off counts as over only once it says IN_AIR
     link.set_rates({"GPS_RAW_INT": 1, "LOCAL_POSITION_NED": position_hz, "GLOBAL_POSITION_INT": position_hz,
-                    "SYS_STATUS": 2, "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 2,
+                    "SYS_STATUS": 2, "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 5,
                     link.flavour.output_message: 2})
     for name in ("ATTITUDE", "VFR_HUD"):
         try:
