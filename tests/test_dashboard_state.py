@@ -152,6 +152,39 @@ def test_p_estimate_is_sum_of_readings_times_area(mission):
     assert np.allclose(snap["p_history"]["t_s"], [0.0, 0.1, 0.2])
 
 
+def test_tile_batches_give_the_same_readings_and_p_estimate_as_per_sensor_keys(mission):
+    """sensors.transport = "tiles" (the paper configs' default): one SensorBatch per tile, a
+    failed sensor left out. The dashboard folds them in exactly as it does per-sensor keys; a
+    batch on another tile's key is dropped and counted."""
+    from sprayswarm import layout
+
+    m = mission.model_copy(update={"sensors": mission.sensors.model_copy(
+        update={"transport": "tiles", "tiles_x": 2, "tiles_y": 2})})
+    pos = sensor_positions(m)
+    tile_of = layout.sensor_channels(m)
+    per_key, tiled = DashboardState(m), DashboardState(m)
+    vals = np.random.default_rng(2).uniform(0, 5, len(pos))
+    vals[::7] = np.nan  # failed sensors publish nothing
+    for sid, v in enumerate(vals):
+        if np.isfinite(v):
+            per_key.apply_sample(keys.sensor(m.name, sid),
+                                 wire.encode(wire.SensorReading(sid, *map(float, pos[sid]), float(v), 0.0, 0, 0)), 0.0)
+    for tile in np.unique(tile_of):
+        ids = [int(i) for i in np.flatnonzero((tile_of == tile) & np.isfinite(vals))]
+        tiled.apply_sample(keys.sensor_tile(m.name, int(tile)), wire.encode(wire.SensorBatch(
+            tick=0, t_s=0.0, tile=int(tile), sensor_ids=tuple(ids), values=tuple(float(vals[i]) for i in ids))), 0.0)
+    for s in (per_key, tiled):
+        s.apply_message(wire.ClockTick(tick=0, t_s=0.0, period_s=0.1, mode="lockstep", phase="sense"), 0.0)
+    np.testing.assert_array_equal(tiled.sensor_values, per_key.sensor_values)
+    assert np.isfinite(tiled.sensor_values).sum() == np.isfinite(vals).sum()
+    # (the same sum in tile order: equal to round-off)
+    assert tiled.snapshot(0.0)["p_history"]["p"] == pytest.approx(per_key.snapshot(0.0)["p_history"]["p"], rel=1e-12)
+    assert tiled.snapshot(0.0)["p_history"]["p"][0] == pytest.approx(np.nansum(vals) * sensor_area_m2(m), rel=1e-12)
+    tiled.apply_sample(keys.sensor_tile(m.name, 1), wire.encode(wire.SensorBatch(
+        tick=1, t_s=0.1, tile=0, sensor_ids=(0,), values=(1.0,))), 0.0)
+    assert tiled.drops.as_dict().get("IdMismatch") == 1
+
+
 @settings(max_examples=40, deadline=None)
 @given(*[st.floats(-3, 3, allow_subnormal=False).map(lambda x: round(x, 6))] * 3)
 def test_heatmap_reproduces_linear_fields(a, b, c):

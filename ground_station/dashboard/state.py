@@ -53,6 +53,7 @@ P_LABEL_RUN = "P_total (run time series)"
 
 EXPECTED: dict[str, type[wire.WireMessage]] = {
     "sensor": wire.SensorReading,
+    "sensor_tile": wire.SensorBatch,
     "clock": wire.ClockTick,
     "uav_state": wire.UavState,
     "uav_cell": wire.UavCell,
@@ -240,6 +241,9 @@ class DashboardState:
         elif info.kind == "sensor" and ids[1] != info.id:
             self.drops.add("IdMismatch")
             return None
+        elif info.kind == "sensor_tile" and msg.tile != info.id:
+            self.drops.add("IdMismatch")
+            return None
         self.apply_message(msg, now_s)
         return msg
 
@@ -251,6 +255,9 @@ class DashboardState:
             self.t_s = max(self.t_s, float(t))
         if isinstance(msg, wire.SensorReading):
             self._on_sensor(msg)
+        elif isinstance(msg, wire.SensorBatch):  # a tile's readings (sensors.transport = "tiles")
+            for sid, value in zip(msg.sensor_ids, msg.values):
+                self._on_reading(sid, value, msg.tick, msg.t_s)
         elif isinstance(msg, wire.ClockTick):
             self.tick, self.clock_phase = msg.tick, msg.phase
             if msg.phase == "sense":
@@ -298,18 +305,20 @@ class DashboardState:
                                 "kind": f"command_{msg.kind}", "text": msg.reason, "vehicle_id": None})
 
     def _on_sensor(self, msg: wire.SensorReading) -> None:
-        sid = msg.sensor_id
+        self._on_reading(msg.sensor_id, msg.value, msg.tick, msg.t_s)
+
+    def _on_reading(self, sid: int, value: float, tick: int, t_s: float) -> None:
         if sid >= len(self.sensor_values):
             self.drops.add("UnknownSensor")
             return
-        self.sensor_values[sid] = msg.value
-        self.sensor_tick[sid] = msg.tick
-        acc = self._tick_acc.setdefault(msg.tick, [0.0, 0, msg.t_s])
-        acc[0] += msg.value * self.sensor_area_m2
+        self.sensor_values[sid] = value
+        self.sensor_tick[sid] = tick
+        acc = self._tick_acc.setdefault(tick, [0.0, 0, t_s])
+        acc[0] += value * self.sensor_area_m2
         acc[1] += 1
         # a reading of a newer tick closes the older ones (sensor nodes without a clock)
         for k in sorted(self._tick_acc):
-            if k < msg.tick:
+            if k < tick:
                 self._finalize_p(k)
 
     def _finalize_p(self, tick: int) -> None:
