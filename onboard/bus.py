@@ -140,7 +140,7 @@ class AgentBus(Owner):
         answer = None
         for reply in self.shared.scope.session.get(key, timeout=timeout_s):
             if reply.ok is None:
-                answer = False if answer is None else answer
+                answer = False
                 continue
             try:
                 return wire.decode(reply.ok.payload.to_bytes(), expected=cls)

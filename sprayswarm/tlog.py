@@ -47,10 +47,6 @@ class TlogWriter:
                 self._f.flush()
                 self._flushed = time.monotonic()
 
-    @property
-    def closed(self) -> bool:
-        return self._f.closed
-
     def close(self) -> None:
         with self._lock:
             self._f.close()

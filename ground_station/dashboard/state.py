@@ -254,7 +254,7 @@ class DashboardState:
         if t is not None and math.isfinite(t):
             self.t_s = max(self.t_s, float(t))
         if isinstance(msg, wire.SensorReading):
-            self._on_sensor(msg)
+            self._on_reading(msg.sensor_id, msg.value, msg.tick, msg.t_s)
         elif isinstance(msg, wire.SensorBatch):  # a tile's readings (sensors.transport = "tiles")
             for sid, value in zip(msg.sensor_ids, msg.values):
                 self._on_reading(sid, value, msg.tick, msg.t_s)
@@ -303,9 +303,6 @@ class DashboardState:
         elif isinstance(msg, wire.Command):
             self.events.append({"t_s": msg.t_s, "source": "command", "severity": "warning",
                                 "kind": f"command_{msg.kind}", "text": msg.reason, "vehicle_id": None})
-
-    def _on_sensor(self, msg: wire.SensorReading) -> None:
-        self._on_reading(msg.sensor_id, msg.value, msg.tick, msg.t_s)
 
     def _on_reading(self, sid: int, value: float, tick: int, t_s: float) -> None:
         if sid >= len(self.sensor_values):

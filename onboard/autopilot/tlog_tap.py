@@ -325,7 +325,6 @@ class TlogTap:
             self._inner.close()
             raise
         self._library: tuple[str, int] | None = None
-        self._lock = threading.Lock()
         self._stop = threading.Event()
         self.unrelayed = 0
         """Frames from the autopilot before the library was heard from (logged, not relayed)."""
@@ -408,9 +407,8 @@ class TlogTap:
         self._thread.join(timeout=2.0)
         self._autopilot.close()
         self._inner.close()
-        with self._lock:
-            if self._tlog is not None:
-                self._tlog.close()
+        if self._tlog is not None:
+            self._tlog.close()
 
 
 class _Signer:

@@ -98,9 +98,8 @@ class MavlinkEndpoint:
         self._write_tlog(buf)
 
     def _write_tlog(self, buf: bytes) -> None:
-        tlog = self._tlog
-        if tlog is not None:
-            tlog.write(buf)  # (a closed writer drops it)
+        if self._tlog is not None:
+            self._tlog.write(buf)  # (a closed writer drops it)
 
     def _rx_loop(self) -> None:
         while not self._stop.is_set():
