@@ -175,9 +175,14 @@ def fuzz(inputs: int, seed: int, out: Path, log=print) -> dict:
         found = re.findall(r"(dropped at exit: .*|bridge counters at exit: .*)", text)
         if found:
             report[f"{name}_counted"] = found[-1][:600]
-    ok = (not report["dead"] and report.get("run_exit") == 0 and not report["tracebacks"]
-          and report["lost_vehicles"] == [])
-    report["ok"] = ok
+    failed = [name for name, bad in (
+        ("dead", bool(report.get("dead"))),
+        ("run_exit", report.get("run_exit") != 0),
+        ("tracebacks", bool(report["tracebacks"])),
+        ("lost_vehicles", report["lost_vehicles"] != []),
+    ) if bad]
+    report["failed_checks"] = failed
+    report["ok"] = not failed
     return report
 
 
@@ -195,8 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in report.items():
         print(f"{k}: {v}")
     if not report["ok"]:
-        print(f"error: fuzz: processes died or failed: {report['dead'] or report.get('run_error') or report['tracebacks']}",
-              file=sys.stderr)
+        detail = {k: report.get(k) for k in report["failed_checks"]}
+        if report.get("run_error"):
+            detail["run_error"] = report["run_error"]
+        print(f"error: fuzz: failed checks {report['failed_checks']}: {detail}", file=sys.stderr)
         return 1
     return 0
 

@@ -28,7 +28,8 @@ class Faults:
     the pump keeping its last rate (None = accepted). ``delay_fraction``: the fraction of outgoing
     messages ``delay_s`` applies to (1 = all); ``delay_in_s``/``delay_in_fraction``: the same for
     incoming datagrams; ``duplicate_out``/``duplicate_in``: probability of a message sent, or a
-    datagram handled, twice.
+    datagram handled, twice. ``muted``: MAVLink message names this mock never sends (a stream
+    that does not reach the companion, e.g. ``{"EXTENDED_SYS_STATE"}``).
     """
 
     drop_out: float = 0.0
@@ -43,6 +44,7 @@ class Faults:
     delay_in_fraction: float = 1.0
     duplicate_out: float = 0.0
     duplicate_in: float = 0.0
+    muted: frozenset[str] = frozenset()
     seed: int = 0
     _rng: np.random.Generator = field(init=False, repr=False)
     _lock: threading.Lock = field(init=False, repr=False, default_factory=threading.Lock)

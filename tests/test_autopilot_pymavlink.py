@@ -196,6 +196,27 @@ def test_preflight_returns_only_once_the_takeoff_is_over(rig, flavour):
     assert wait_until(lambda: np.allclose(mock.target_xy, (0.9, 0.8), atol=0.02), 2.0), mock.target_xy
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_preflight_ends_by_altitude_when_the_landed_state_never_comes(rig, flavour):
+    """A landed-state stream that stops (here: the mock never sends EXTENDED_SYS_STATE after
+    the first second, so the link keeps the ON_GROUND it saw) must not keep a flying vehicle
+    in pre-flight: after LANDED_STATE_GRACE_S at the altitude it ends, and says why."""
+    from onboard.autopilot.preflight_seq import PreflightSequences
+
+    m, mock, link = rig(flavour, prearm_delay_s=0.0)
+    link.connect(5)
+    request_telemetry(link, 20)
+    link.wait_ready(5)
+    assert wait_until(lambda: link.telemetry().landed_state == "on_ground", 3.0), link.telemetry().landed_state
+    mock.faults.muted = frozenset({"EXTENDED_SYS_STATE"})
+    t0 = time.monotonic()
+    t = link.preflight(ALT, (0.3, 0.4), timeout_s=30)
+    assert t.landed_state == "on_ground" and t.alt_m >= ALT - 0.3
+    assert time.monotonic() - t0 >= PreflightSequences.LANDED_STATE_GRACE_S
+    assert any(e.startswith("airborne by altitude: landed state still on_ground") for e in link.preflight_log), \
+        link.preflight_log
+
+
 def test_ardupilot_mode_refused_until_ekf_origin(rig):
     m, mock, link = rig("ardupilot", prearm_delay_s=2.5)
     link.connect(5)

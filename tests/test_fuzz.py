@@ -12,7 +12,8 @@ from fuzz.__main__ import fuzz
 @pytest.mark.timeout(600)  # a real-time mission and 6,000 inputs: slow on a loaded machine
 def test_every_process_survives_structured_fuzzing_and_counts_its_drops(tmp_path):
     report = fuzz(2000, seed=3, out=tmp_path)
-    assert report["ok"], report
+    detail = {k: report.get(k) for k in report["failed_checks"] + ["run_error"]}
+    assert report["ok"], f"failed checks {report['failed_checks']}: {detail}; report {report}"
     assert sum(report["ground_station_dropped"].values()) > 100
     for v in (1, 2, 3, 4):
         counted = report[f"agent{v}_counted"]

@@ -64,23 +64,42 @@ class PreflightSequences:
             self._tracker.wait_for(lambda t: not self.ready_missing(t),
                                    min(self.READY_REQUEST_EVERY_S, max(0.0, deadline - self._clock())))
 
+    LANDED_STATE_GRACE_S = 3.0
+    """How long the vehicle may be at its take-off altitude while its landed state still says
+    otherwise before pre-flight ends anyway (a stale or missing EXTENDED_SYS_STATE stream must
+    not keep a flying vehicle in pre-flight); the state it saw is logged."""
+
     def _wait_airborne(self, alt_m: float, mode: str | None, timeout_s: float) -> Telemetry:
         tol = max(0.3, 0.05 * alt_m)
+        since: list[float] = []  # when the altitude was first reached (and held)
 
         def up(t: Telemetry) -> bool:
             # near the altitude, and out of the take-off: an autopilot still in its take-off
             # (EXTENDED_SYS_STATE landed state TAKEOFF) may not take a position target yet, so
             # the first one would be lost. One that reports no landed state is judged by altitude
-            return (t.armed and (mode is None or t.mode == mode) and t.alt_m is not None
-                    and t.alt_m >= alt_m - tol and t.landed_state in ("in_air", "undefined"))
+            at_alt = (t.armed and (mode is None or t.mode == mode) and t.alt_m is not None
+                      and t.alt_m >= alt_m - tol)
+            if not at_alt:
+                since.clear()
+                return False
+            if t.landed_state in ("in_air", "undefined"):
+                return True
+            if not since:
+                since.append(self._clock())
+            return self._clock() - since[0] >= self.LANDED_STATE_GRACE_S
 
         t = self._tracker.wait_for(up, timeout_s)
         if t is None:
             s = self._tracker.snapshot()
             raise PreflightFailed(
                 f"vehicle {self.vehicle_id}: not airborne at {alt_m:g} m in {mode or 'any mode'} within "
-                f"{timeout_s:g} s (mode {s.mode}, armed {s.armed}, alt {s.alt_m})"
+                f"{timeout_s:g} s (mode {s.mode}, armed {s.armed}, alt {s.alt_m}, landed state {s.landed_state})"
             )
+        if t.landed_state not in ("in_air", "undefined"):
+            note = (f"airborne by altitude: landed state still {t.landed_state} after "
+                    f"{self.LANDED_STATE_GRACE_S:g} s at {t.alt_m:.2f} m")
+            self.preflight_log.append(note)
+            log.warning("vehicle %s: %s", self.vehicle_id, note)
         return t
 
     REASON_WINDOW = 8

@@ -69,6 +69,8 @@ class MavlinkEndpoint:
 
     def send(self, msg) -> None:
         """Pack (sign) and send one message through faults, delay and tlog."""
+        if self.faults.muted and msg.get_type() in self.faults.muted:
+            return
         with self._tx_lock:
             self.tx.send(msg)
 

@@ -33,6 +33,15 @@ def run_mission(tmp_path, mission, timeout_s=600.0, extra=()):
     return proc, out
 
 
+def run_logs(out, lines=12):
+    """The last lines of every process log of a run: the isolated /tmp is gone after the test,
+    so a failure message carries them."""
+    tails = []
+    for p in sorted((out / "logs").glob("*.log")):
+        tails.append(f"--- {p.name}\n" + "\n".join(p.read_text(errors="replace").splitlines()[-lines:]))
+    return "\n".join(tails)
+
+
 @pytest.fixture
 def copters(tmp_path):
     require_isolated()
@@ -57,7 +66,7 @@ def test_three_arducopters_fly_spray_and_land(tmp_path, copters):
     proc, out = run_mission(tmp_path, mission)
     wall = time.monotonic() - t0
     tails = "\n".join(f"--- {s.name}\n{s.log_tail(8)}" for s in sitls)
-    assert proc.returncode == 0, f"run failed:\n{proc.stderr[-3000:]}\n{tails}"
+    assert proc.returncode == 0, f"run failed:\n{proc.stderr[-3000:]}\n{tails}\n{run_logs(out)}"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["spray_sum"] > 0 and summary["P_final"] < summary["injected"], summary  # sprayed, and it told
     for i in range(3):

@@ -11,7 +11,7 @@ from sprayswarm.config import load_mission
 from tests.sitl.flight_log import output_follows, outside_fence, read_flight
 from tests.sitl.harness import require_isolated, start_px4
 from tests.sitl.missions import home_of, sitl_mission
-from tests.sitl.test_arducopter import run_mission
+from tests.sitl.test_arducopter import run_logs, run_mission
 
 SPEEDUP = 4  # PX4_SIM_SPEED_FACTOR; rcS scales the COM_*_LOSS_T timeouts by it
 PX4_OFFBOARD = 6 << 16
@@ -44,7 +44,7 @@ def test_px4_sih_flies_offboard_sprays_and_lands(tmp_path, px4, backend):
                            speedup=SPEEDUP, duration_s=30.0)
     sitl = px4(mission)
     proc, out = run_mission(tmp_path, mission, extra=("--set", f"spray.px4_pump_output={PUMP_OUTPUT}"))
-    assert proc.returncode == 0, f"run failed:\n{proc.stderr[-3000:]}\n--- px4\n{sitl.log_tail(15)}"
+    assert proc.returncode == 0, f"run failed:\n{proc.stderr[-3000:]}\n--- px4\n{sitl.log_tail(15)}\n{run_logs(out)}"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["spray_sum"] > 0, summary
     log = read_flight(out / "tlogs" / "uav1.tlog", 1)

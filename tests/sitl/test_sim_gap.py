@@ -9,7 +9,7 @@ import sys
 
 from ground_station.vehicle_fit import trajectory_gap
 from tests.sitl.missions import sitl_mission
-from tests.sitl.test_arducopter import run_mission
+from tests.sitl.test_arducopter import run_logs, run_mission
 from tests.sitl.test_px4 import PUMP_OUTPUT, SPEEDUP, px4  # noqa: F401 - the fixture
 
 
@@ -25,7 +25,7 @@ def test_sim_predicts_the_sitl_copter_better_after_fit_vehicle(tmp_path, px4):  
                            speedup=SPEEDUP, duration_s=40.0)
     px4(mission)
     proc, run_dir = run_mission(tmp_path, mission, extra=("--set", f"spray.px4_pump_output={PUMP_OUTPUT}"))
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == 0, f"{proc.stderr[-3000:]}\n{run_logs(run_dir)}"
     sim(mission, tmp_path / "sim_before")
     fit = subprocess.run([sys.executable, "-m", "ground_station", "fit-vehicle", str(run_dir)],
                          capture_output=True, text=True, timeout=300)
