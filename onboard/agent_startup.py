@@ -27,11 +27,15 @@ from sprayswarm.zenoh_conf import client_config, open_session
 from .bus import AgentBus
 from .neighbours import NeighbourLinks
 from .autopilot.base import STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry
-from .preflight import format_checklist, preflight_checks, rejoin_decision
+from .preflight import format_checklist, preflight_checks, rejoin_decision, settled_checks
 
 # the agent's log: one logger name for all of the agent's parts, so log filters and the tests
 # that read an agent's log see one source
 log = logging.getLogger("onboard.agent")
+
+PREFLIGHT_SETTLE_S = 10.0
+"""How long a failed pre-flight check that can pass by waiting (a late heartbeat, a fix or a
+home report still to come) is evaluated again before the launch stops (preflight.settled_checks)."""
 
 
 def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None, scope=None) -> Mission:
@@ -115,7 +119,8 @@ class AgentStartup:
                 gate.__exit__(None, None, None)
                 with deferred_interrupts():
                     return self._rejoin(scope, ap, pub_status, pub_ready, event)
-            checks = preflight_checks(tel, self.m, self.veh, start_xy)
+            checks = settled_checks(lambda: preflight_checks(ap.telemetry(), self.m, self.veh, start_xy),
+                                    PREFLIGHT_SETTLE_S, time.monotonic, time.sleep)
             text = format_checklist(self.vid, checks)
             print(text, flush=True)
             failed = [c for c in checks if not c.ok]

@@ -9,11 +9,13 @@ known to keep spraying through a failsafe RTL).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Check", "preflight_checks", "format_checklist", "Failsafe", "failsafe", "fence", "rejoin_decision"]
+__all__ = ["Check", "preflight_checks", "settled_checks", "format_checklist", "Failsafe", "failsafe", "fence",
+           "rejoin_decision"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,28 @@ def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]
         inside = margin - 1e-6 <= x <= w - margin + 1e-6 and margin - 1e-6 <= y <= h - margin + 1e-6
         checks.append(Check("vehicle inside geofence", inside, f"at ({x:.2f}, {y:.2f}) m"))
     return checks
+
+
+def may_settle(c: Check) -> bool:
+    """Whether a failed check can pass by waiting a little: a heartbeat that came late (a
+    starved link or companion), a GPS fix, home or battery report or a position still to come.
+    A battery below the minimum, or a fence or vehicle outside the domain, does not."""
+    return c.name in ("heartbeat", "gps fix / EKF origin", "home position") or c.detail in (
+        "no battery report", "no position yet")
+
+
+def settled_checks(evaluate: Callable[[], list[Check]], settle_s: float, clock: Callable[[], float],
+                   sleep: Callable[[float], None], poll_s: float = 0.2) -> list[Check]:
+    """``evaluate()`` again (on fresh telemetry) while every failed check :func:`may_settle`,
+    for up to ``settle_s``: one late heartbeat must not stop a launch that would pass a moment
+    later, as a ground station's pre-arm checks also wait. Returns the last checks."""
+    deadline = clock() + settle_s
+    while True:
+        checks = evaluate()
+        failed = [c for c in checks if not c.ok]
+        if not failed or not all(may_settle(c) for c in failed) or clock() >= deadline:
+            return checks
+        sleep(poll_s)
 
 
 def format_checklist(vehicle_id: int, checks: list[Check]) -> str:

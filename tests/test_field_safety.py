@@ -19,7 +19,7 @@ from pymavlink import mavutil  # noqa: E402
 from ground_station.mission_run import RunOptions, run_mission, with_free_ports  # noqa: E402
 from ground_station.simulate import simulate  # noqa: E402
 from onboard.autopilot.base import Telemetry  # noqa: E402
-from onboard.preflight import failsafe, fence, format_checklist, preflight_checks  # noqa: E402
+from onboard.preflight import failsafe, fence, format_checklist, preflight_checks, settled_checks  # noqa: E402
 from sim_bridge.flavours import px4_custom_mode  # noqa: E402
 from sim_bridge.mock import MockAutopilot  # noqa: E402
 from sprayswarm.config import load_mission  # noqa: E402
@@ -50,6 +50,50 @@ def test_preflight_checklist_passes_and_names_each_failure():
         assert failed == [name]
     text = format_checklist(1, preflight_checks(bad["battery"], m, v, np.array([0.3, 0.3])))
     assert "[ ] battery: 30 % (need 50 %)" in text and "[x] heartbeat" in text
+
+
+class _FakeTime:
+    """A clock that a sleep moves on (settled_checks takes both injected)."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def clock(self):
+        return self.now
+
+    def sleep(self, s):
+        self.now += s
+
+
+def test_checks_that_can_pass_by_waiting_are_evaluated_again_and_the_rest_stop_at_once():
+    m = load_mission(CONFIG)
+    v = m.vehicles[0]
+    start = np.array([0.3, 0.3])
+
+    def run(sequence, settle_s=10.0):
+        t, seen = _FakeTime(), []
+
+        def evaluate():
+            tel = sequence[min(len(seen), len(sequence) - 1)]
+            seen.append(tel)
+            return preflight_checks(tel, m, v, start)
+
+        checks = settled_checks(evaluate, settle_s, t.clock, t.sleep)
+        return [c.name for c in checks if not c.ok], len(seen), t.now
+
+    late = replace(GOOD, heartbeat_age_s=4.1)  # a starved link: the heartbeat comes a moment later
+    assert run([late, late, GOOD]) == ([], 3, pytest.approx(0.4))
+    no_fix = replace(GOOD, gps_fix=0, origin_set=False, home_set=False)
+    assert run([no_fix, GOOD]) == ([], 2, pytest.approx(0.2))
+    # still failing at the end of the wait: the last checks, with what failed
+    failed, n, waited = run([late])
+    assert failed == ["heartbeat"] and 10.0 <= waited <= 10.2 + 1e-9 and n in (51, 52)
+    # a battery below the minimum, or a vehicle outside the fence, does not wait
+    low = replace(late, battery_pct=30.0)
+    assert run([low, GOOD]) == (["heartbeat", "battery"], 1, 0.0)
+    assert run([replace(GOOD, position_xy_m=(1.5, 0.3)), GOOD]) == (["vehicle inside geofence"], 1, 0.0)
+    # but a battery or position report still to come does
+    assert run([replace(GOOD, battery_pct=None, position_xy_m=None), GOOD]) == ([], 2, pytest.approx(0.2))
 
 
 def test_failsafe_escalates_link_loss_and_covers_battery_tank_abort():

@@ -91,3 +91,28 @@ def test_an_origin_off_the_globe_is_dropped_and_the_last_good_one_kept(lat, lon,
     s = t.snapshot()
     assert abs(s.origin_lat_e7) <= 900_000_000 and abs(s.origin_lon_e7) <= 1_800_000_000
     assert np.all(np.isfinite(GEO.from_global_int(s.origin_lat_e7, s.origin_lon_e7)))
+
+
+_SOME_VALUES = {
+    "alt_m": st.floats(allow_nan=False), "mode": st.text(max_size=8), "armed": st.booleans(),
+    "landed_state": st.sampled_from(["undefined", "on_ground", "in_air"]), "gps_fix": st.integers(0, 6),
+    "position_xy_m": st.tuples(st.floats(allow_nan=False), st.floats(allow_nan=False)),
+    "heartbeat_age_s": st.floats(allow_nan=False), "status_texts": st.tuples(st.text(max_size=5)),
+}
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.fixed_dictionaries({}, optional=_SOME_VALUES), st.fixed_dictionaries({}, optional=_SOME_VALUES))
+def test_the_fast_snapshot_copy_is_dataclasses_replace(first, second):
+    """The tracker's copy-with-changes (``_with``) gives what ``dataclasses.replace`` gives, and
+    leaves the snapshot it copied alone; a name that is no field is refused like there."""
+    from dataclasses import replace
+
+    from onboard.autopilot.telemetry import Telemetry, _with
+
+    base = replace(Telemetry(), **first)
+    before = replace(base)
+    assert _with(base, second) == replace(base, **second)
+    assert base == before
+    with pytest.raises(TypeError):
+        _with(base, {**second, "no_such_field": 1})

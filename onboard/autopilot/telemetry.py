@@ -10,7 +10,8 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from dataclasses import fields as dataclass_fields
 from typing import Any
 
 from sprayswarm.geo import offset_global_int
@@ -71,6 +72,23 @@ class Telemetry:
     heartbeat_age_s: float = float("inf")
     status_texts: tuple[str, ...] = ()
     """The most recent STATUSTEXT messages, oldest first."""
+
+
+_TELEMETRY_FIELDS = frozenset(f.name for f in dataclass_fields(Telemetry))
+
+
+def _with(t: Telemetry, changes: dict[str, Any]) -> Telemetry:
+    """``dataclasses.replace(t, **changes)`` without its ``__init__`` call: a snapshot is made
+    for every message and every wake of a wait (about 17 µs against 2.5 µs here). ``changes``
+    may only name fields (a typo raises ``TypeError``, as ``replace`` does)."""
+    bad = changes.keys() - _TELEMETRY_FIELDS
+    if bad:
+        raise TypeError(f"Telemetry has no field(s) {sorted(bad)}")
+    new = object.__new__(Telemetry)
+    d = new.__dict__
+    d.update(t.__dict__)
+    d.update(changes)
+    return new
 
 
 @dataclass
@@ -154,13 +172,12 @@ class TelemetryTracker:
         with self._cond:
             changes = handler(fields)
             if changes:
-                self._t = replace(self._t, **changes)
+                self._t = _with(self._t, changes)
             if msg_type in self.POSITION_TYPES:
                 pos = self._decode_position(msg_type, fields, self._t)
                 if pos is not None and msg_type == self.position_msg:
-                    self._t = replace(
-                        self._t, position_xy_m=pos, position_time_boot_ms=int(fields["time_boot_ms"])
-                    )
+                    self._t = _with(self._t, {"position_xy_m": pos,
+                                              "position_time_boot_ms": int(fields["time_boot_ms"])})
             self._cond.notify_all()
 
     def _heartbeat(self, f: dict[str, Any]) -> dict[str, Any]:
@@ -278,7 +295,7 @@ class TelemetryTracker:
     def snapshot(self) -> Telemetry:
         with self._cond:
             age = float("inf") if self._last_hb is None else self._clock() - self._last_hb
-            return replace(self._t, heartbeat_age_s=age)
+            return _with(self._t, {"heartbeat_age_s": age})
 
     def wait_for(self, predicate: Callable[[Telemetry], bool], timeout_s: float) -> Telemetry | None:
         """Block until ``predicate(snapshot)`` holds; ``None`` on timeout."""
