@@ -1,16 +1,20 @@
 """Figures rendered in forked children, so matplotlib's import overlaps the mission.
 
 ``sim`` and ``run`` spend as much time on their four PNG figures as on a 10 s paper case:
-importing matplotlib takes about 0.3 s and drawing about 0.1 s a figure. A
-:class:`FigureWorker` made at the start of a command forks ``n`` children at once; each imports
-:mod:`ground_station.figures` while the parent simulates, then waits for the run's data on a
-pipe and draws its share of the figures, so on two cores the figures cost about a
-figure's drawing after the mission ends.
+importing matplotlib takes about 0.45 s and drawing 0.08-0.15 s a figure. A
+:class:`FigureWorker` made at the start of a command forks one child at once. That child
+imports :mod:`ground_station.figures` and draws a small figure that it throws away (fonts,
+text layout and the PNG writer are then loaded), while the parent simulates; then it forks
+the other renderers, which share its imported matplotlib and pay nothing for it. Every
+renderer waits for the run's data on a pipe and draws its share of the figures, so on two
+cores the figures cost about two figures' drawing after the mission ends, and one
+matplotlib import in all. The parent hands the data over (:meth:`FigureWorker.submit`) before
+it writes its other outputs, and collects the figures after.
 
 Forking is safe only in a process with one thread: where ``os.fork`` is missing, or other
-threads are running (a test runner, an embedding application), or a child died, the
-figures are drawn in this process as before. A child that fails reports its one-line error
-and the parent raises it; a parent that dies closes the pipe and its children exit.
+threads are running (a test runner, an embedding application), or a renderer died, the
+figures are drawn in this process as before. A renderer that fails reports its one-line error
+and the parent raises it; a parent that dies closes the pipes and the renderers exit.
 """
 
 from __future__ import annotations
@@ -50,21 +54,49 @@ def _recv(fd: int):
     return pickle.loads(_read_exact(fd, n))
 
 
-def _child(job_r: int, done_w: int) -> None:
-    """A child's life: import matplotlib, wait for (data, out, names), draw, report."""
+def _serve(job_r: int, done_w: int) -> None:
+    """A renderer's life once matplotlib is imported: say its pid, wait for (data, out,
+    names), draw, report. Returns on a closed pipe (the parent went on without figures)."""
+    from . import figures
+
+    _send(done_w, ("pid", os.getpid()))
+    try:
+        data, out, names = _recv(job_r)
+    except EOFError:  # the parent finished without figures, or died
+        return
+    try:
+        _send(done_w, ("ok", [str(p) for p in figures.write_figures(data, out, names)]))
+    except Exception as e:  # noqa: BLE001 - reported to the parent as one line
+        _send(done_w, ("error", f"{type(e).__name__}: {e}"))
+
+
+def _first_child(ends: list[tuple[int, int]]) -> None:
+    """The first renderer: import and warm matplotlib, fork the others from here (they share
+    the import), serve share 0, wait for the others, exit."""
     code = 0
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
         from . import figures
 
-        try:
-            data, out, names = _recv(job_r)
-        except EOFError:  # the parent finished without figures, or died
-            return
-        try:
-            _send(done_w, ("ok", [str(p) for p in figures.write_figures(data, out, names)]))
-        except Exception as e:  # noqa: BLE001 - reported to the parent as one line
-            _send(done_w, ("error", f"{type(e).__name__}: {e}"))
+        figures.warm_up()
+        kids = []
+        for i in range(1, len(ends)):
+            pid = os.fork()
+            if pid == 0:  # pragma: no cover - a renderer (measured by the end-to-end tests)
+                mine = ends[i]
+                for r, w in ends[i + 1:] + [ends[0]]:
+                    os.close(r)
+                    os.close(w)
+                try:
+                    _serve(*mine)
+                finally:
+                    os._exit(0)
+            kids.append(pid)
+            os.close(ends[i][0])
+            os.close(ends[i][1])
+        _serve(*ends[0])
+        for pid in kids:
+            os.waitpid(pid, 0)
     except BaseException:  # noqa: BLE001 - nothing may escape into the parent's code
         code = 1
     finally:
@@ -72,82 +104,119 @@ def _child(job_r: int, done_w: int) -> None:
 
 
 class FigureWorker:
-    """``n`` forked figure renderers (see the module docstring). Use :meth:`render` once, or
-    :meth:`close` to let them go without figures."""
+    """``n`` forked figure renderers (see the module docstring). Use :meth:`render` (or
+    :meth:`submit` then :meth:`collect`) once, or :meth:`close` to let them go without
+    figures."""
 
     def __init__(self, n: int = 2):
-        self._kids: list[tuple[int, int, int]] = []  # (pid, job_w, done_r)
+        self._kids: list[tuple[int, int]] = []  # (job_w, done_r) per renderer
+        self._first: int | None = None  # the first renderer's pid (the others are its children)
+        self._pids: list[int | None] = []
+        self._sent: list[tuple[int, list[str]]] | None = None
+        self._job: tuple | None = None
         if not hasattr(os, "fork") or threading.active_count() > 1 or n < 1:
             return
-        for _ in range(n):
-            job_r, job_w = os.pipe()
-            done_r, done_w = os.pipe()
-            pid = os.fork()
-            if pid == 0:  # pragma: no cover - the child (measured by the end-to-end tests)
+        pipes = [(os.pipe(), os.pipe()) for _ in range(n)]
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - the child (measured by the end-to-end tests)
+            for (_, job_w), (done_r, _) in pipes:
                 os.close(job_w)
                 os.close(done_r)
-                for _, w, r in self._kids:
-                    os.close(w)
-                    os.close(r)
-                _child(job_r, done_w)
+            _first_child([(job_r, done_w) for (job_r, _), (_, done_w) in pipes])
+        self._first = pid
+        for (job_r, job_w), (done_r, done_w) in pipes:
             os.close(job_r)
             os.close(done_w)
-            self._kids.append((pid, job_w, done_r))
+            self._kids.append((job_w, done_r))
+        self._pids = [None] * n
 
     @property
     def forked(self) -> int:
-        """How many children are rendering (0: figures are drawn in this process)."""
+        """How many renderers there are (0: figures are drawn in this process)."""
         return len(self._kids)
 
-    def render(self, data, out: Path) -> list[Path]:
-        """Draw every figure of ``data`` into ``out``; returns their paths in
-        :data:`ground_station.figures.FIGURES` order."""
-        from .figures import FIGURES, write_figures
+    def pids(self) -> list[int | None]:
+        """The renderers' pids, waiting until each has said it (None: it died first)."""
+        for i, (_, done_r) in enumerate(self._kids):
+            self._own_pid(i, done_r)
+        return list(self._pids)
+
+    def _own_pid(self, i: int, done_r: int) -> None:
+        if self._pids[i] is None:
+            try:
+                kind, pid = _recv(done_r)
+                self._pids[i] = pid if kind == "pid" else None
+            except (EOFError, OSError):
+                self._pids[i] = None
+
+    def submit(self, data, out: Path) -> None:
+        """Hand ``data`` to the renderers; they draw while the caller goes on."""
+        from .figures import FIGURES
 
         out = Path(out)
         names = list(FIGURES)
+        self._job = (data, out, names)
+        if not self._kids:
+            return
+        shares = [names[i::len(self._kids)] for i in range(len(self._kids))]
+        self._lost: list[str] = []
+        self._sent = []
+        for i, ((job_w, done_r), share) in enumerate(zip(self._kids, shares)):
+            try:
+                _send(job_w, (data, out, share))
+                self._sent.append((i, share))
+            except OSError:  # the renderer is gone: its share is drawn here
+                self._lost += share
+            finally:
+                os.close(job_w)
+
+    def collect(self) -> list[Path]:
+        """Wait for the figures of :meth:`submit`; returns their paths in
+        :data:`ground_station.figures.FIGURES` order."""
+        from .figures import write_figures
+
+        data, out, names = self._job
         if not self._kids:
             return write_figures(data, out)
-        shares = [names[i::len(self._kids)] for i in range(len(self._kids))]
-        lost: list[str] = []
         try:
-            sent = []
-            for (_, job_w, done_r), share in zip(self._kids, shares):
+            for i, share in self._sent:
+                done_r = self._kids[i][1]
+                self._own_pid(i, done_r)
                 try:
-                    _send(job_w, (data, out, share))
-                    sent.append((done_r, share))
-                except OSError:  # the child is gone: its share is drawn here
-                    lost += share
-                finally:
-                    os.close(job_w)
-            for done_r, share in sent:
-                try:
-                    status, detail = _recv(done_r)
+                    status, detail = _recv(done_r) if self._pids[i] is not None else ("lost", None)
                 except (EOFError, OSError):
-                    lost += share
-                    continue
-                if status != "ok":
+                    status = "lost"
+                if status == "lost":
+                    self._lost += share
+                elif status != "ok":
                     raise RuntimeError(f"figures {', '.join(share)} in {out}: {detail}")
         finally:
             self._reap()
-        if lost:  # a child died (killed, out of memory): draw its share here
-            write_figures(data, out, lost)
+        if self._lost:  # a renderer died (killed, out of memory): draw its share here
+            write_figures(data, out, self._lost)
         return [out / n for n in names]
 
+    def render(self, data, out: Path) -> list[Path]:
+        """Draw every figure of ``data`` into ``out`` (:meth:`submit` and :meth:`collect`)."""
+        self.submit(data, out)
+        return self.collect()
+
     def close(self) -> None:
-        """Let the children go without figures (they exit on the closed pipe)."""
-        for _, job_w, _ in self._kids:
-            os.close(job_w)
+        """Let the renderers go without figures (they exit on the closed pipes)."""
+        if self._sent is None:
+            for job_w, _ in self._kids:
+                os.close(job_w)
         self._reap()
 
     def _reap(self) -> None:
-        for pid, _, done_r in self._kids:
+        for _, done_r in self._kids:
             try:
                 os.close(done_r)
             except OSError:
                 pass
+        if self._first is not None:
             try:
-                os.waitpid(pid, 0)
+                os.waitpid(self._first, 0)  # it waits for the renderers it forked
             except ChildProcessError:
                 pass
-        self._kids = []
+        self._kids, self._first = [], None

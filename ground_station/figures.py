@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["FIGURES", "write_figures", "overlay_pollutant"]
+__all__ = ["FIGURES", "write_figures", "overlay_pollutant", "warm_up"]
 
 DPI = 110
 _MARGINS = dict(left=0.12, right=0.97, bottom=0.12, top=0.91)
@@ -111,6 +111,22 @@ def write_figures(data, out: Path, names=None) -> list[Path]:
         draw(data, fig)
         paths.append(_save(fig, out / name, margins))
     return paths
+
+
+def warm_up() -> None:
+    """Draw a small throw-away figure: the first figure of a process also loads the font, the
+    text layout caches and the PNG writer (about 25 ms), which a renderer waiting for its data
+    can do before the data comes."""
+    import io
+
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(2, 1.5))
+    ax = fig.add_subplot()
+    ax.plot([0, 1], [0, 1], label="UAV 1")
+    ax.set_title("ρ (m)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.savefig(io.BytesIO(), dpi=DPI, format="png")
 
 
 def overlay_pollutant(runs: list, out: Path) -> Path:

@@ -129,6 +129,8 @@ def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> li
     made when the command started) draws the figures; without one they are drawn here."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if figures and worker is not None:
+        worker.submit(data, out)  # the renderers draw while the files below are written
     written = []
     p = out / SUMMARY
     p.write_text(summary_json(data.summary))
@@ -147,7 +149,7 @@ def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> li
     if data.concentration_map is not None:
         np.save(out / "field.npy", data.concentration_map)
     if figures and worker is not None:
-        written += worker.render(data, out)
+        written += worker.collect()
     elif figures:
         from .figures import write_figures
 

@@ -65,11 +65,17 @@ def test_the_forked_figures_are_the_bytes_drawn_in_process(sim_dir, inline_dir, 
     assert all((sim_dir / name).stat().st_size > 10_000 for name in FIGURES)
 
 
-def test_a_dead_child_has_its_share_drawn_by_the_parent(sim_dir, inline_dir, tmp_path):
-    r = _script("""
+@pytest.mark.parametrize("which", [0, 1])
+def test_a_dead_child_has_its_share_drawn_by_the_parent(sim_dir, inline_dir, tmp_path, which):
+    """Renderer 0 (which imported matplotlib and forked renderer 1) or renderer 1 killed
+    before the data comes: its share is drawn by the parent, the other's by the other."""
+    r = _script(f"""
         w = FigureWorker(2)
         assert w.forked == 2
-        os.kill(w._kids[0][0], signal.SIGKILL)
+        pids = w.pids()
+        ppid = int(open(f"/proc/{{pids[1]}}/stat").read().rsplit(")", 1)[1].split()[1])
+        assert ppid == pids[0], (ppid, pids)  # forked from the first: one matplotlib import
+        os.kill(pids[{which}], signal.SIGKILL)
         paths = w.render(data, out)
         print(" ".join(p.name for p in paths if p.exists()))
     """, sim_dir, tmp_path)
@@ -98,7 +104,8 @@ def test_a_childs_error_reaches_the_parent_as_one_line(sim_dir, tmp_path):
 def test_closing_without_figures_ends_the_children(sim_dir, tmp_path):
     r = _script("""
         w = FigureWorker(2)
-        pids = [k[0] for k in w._kids]
+        pids = w.pids()
+        assert len(pids) == 2 and all(pids), pids
         w.close()
         for pid in pids:
             try:
