@@ -173,12 +173,18 @@ def test_bus_drops_a_state_on_another_vehicles_key_once_and_sees_liveliness_on_i
                                           str(s.key_expr)))
         st = wire.UavState(vehicle_id=1, tick=0, t_s=0.0, east_m=0.5, north_m=0.5, alt_m=10.0,
                            vel_east_mps=0.0, vel_north_mps=0.0)
-        liar = other.publisher(keys.uav_state("m", 3), lossless=True)
-        liar.put(wire.encode(st))
-        assert wait_until(lambda: shared.drops.as_dict().get("IdMismatch", 0) >= 1)
-        assert heard == {"a": [], "b": []} and shared.drops.as_dict()["IdMismatch"] == 1
+        # the genuine state first, sent until it arrives: the subscriptions are routed from
+        # `other` then (a sample put before that is lost by the router, not dropped by the bus)
         honest = other.publisher(keys.uav_state("m", 1), lossless=True)
         assert wait_until(lambda: heard["a"] and heard["b"], every=lambda: honest.put(wire.encode(st)))
+        time.sleep(0.2)  # the last re-sends land
+        before = {k: len(v) for k, v in heard.items()}
+        assert before["a"] == before["b"] and "IdMismatch" not in shared.drops.as_dict()
+        liar = other.publisher(keys.uav_state("m", 3), lossless=True)
+        liar.put(wire.encode(st))  # once: counted once for both hosted agents, reaching neither
+        assert wait_until(lambda: shared.drops.as_dict().get("IdMismatch", 0) >= 1)
+        time.sleep(0.2)
+        assert {k: len(v) for k, v in heard.items()} == before and shared.drops.as_dict()["IdMismatch"] == 1
         token = other.liveliness_token(keys.uav_alive("m", 7))
         time.sleep(0.3)
         other.release(token)
