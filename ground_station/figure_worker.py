@@ -112,7 +112,8 @@ class FigureWorker:
         self._kids: list[tuple[int, int]] = []  # (job_w, done_r) per renderer
         self._first: int | None = None  # the first renderer's pid (the others are its children)
         self._pids: list[int | None] = []
-        self._sent: list[tuple[int, list[str]]] | None = None
+        self._sent: list[tuple[int, list[str]]] | None = None  # (renderer, its share) handed over
+        self._lost: list[str] = []  # figures whose renderer is gone: drawn here
         self._job: tuple | None = None
         if not hasattr(os, "fork") or threading.active_count() > 1 or n < 1:
             return
@@ -137,14 +138,14 @@ class FigureWorker:
 
     def pids(self) -> list[int | None]:
         """The renderers' pids, waiting until each has said it (None: it died first)."""
-        for i, (_, done_r) in enumerate(self._kids):
-            self._own_pid(i, done_r)
+        for i in range(len(self._kids)):
+            self._own_pid(i)
         return list(self._pids)
 
-    def _own_pid(self, i: int, done_r: int) -> None:
+    def _own_pid(self, i: int) -> None:
         if self._pids[i] is None:
             try:
-                kind, pid = _recv(done_r)
+                kind, pid = _recv(self._kids[i][1])
                 self._pids[i] = pid if kind == "pid" else None
             except (EOFError, OSError):
                 self._pids[i] = None
@@ -159,7 +160,6 @@ class FigureWorker:
         if not self._kids:
             return
         shares = [names[i::len(self._kids)] for i in range(len(self._kids))]
-        self._lost: list[str] = []
         self._sent = []
         for i, ((job_w, done_r), share) in enumerate(zip(self._kids, shares)):
             try:
@@ -180,15 +180,15 @@ class FigureWorker:
             return write_figures(data, out)
         try:
             for i, share in self._sent:
-                done_r = self._kids[i][1]
-                self._own_pid(i, done_r)
+                self._own_pid(i)
                 try:
-                    status, detail = _recv(done_r) if self._pids[i] is not None else ("lost", None)
+                    if self._pids[i] is None:  # it died before it started
+                        raise EOFError
+                    status, detail = _recv(self._kids[i][1])
                 except (EOFError, OSError):
-                    status = "lost"
-                if status == "lost":
                     self._lost += share
-                elif status != "ok":
+                    continue
+                if status != "ok":
                     raise RuntimeError(f"figures {', '.join(share)} in {out}: {detail}")
         finally:
             self._reap()

@@ -23,6 +23,10 @@ class Check:
     name: str
     ok: bool
     detail: str
+    can_wait: bool = False
+    """Failed, it may pass by waiting a little: a heartbeat that came late (a starved link or
+    companion), a GPS fix, home, a battery report or a position still to come. A battery below
+    the minimum, or a fence or vehicle outside the domain, may not."""
 
 
 def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]:
@@ -32,21 +36,22 @@ def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]
     checks = [
         Check("heartbeat", tel.heartbeat_age_s < 3.0,
               f"last heartbeat {tel.heartbeat_age_s:.1f} s ago" if math.isfinite(tel.heartbeat_age_s)
-              else "no heartbeat"),
+              else "no heartbeat", can_wait=True),
         Check("gps fix / EKF origin", tel.gps_fix >= 3 or tel.origin_set,
-              f"fix type {tel.gps_fix}, EKF origin {'set' if tel.origin_set else 'not set'}"),
-        Check("home position", bool(tel.home_set), "set" if tel.home_set else "no HOME_POSITION"),
+              f"fix type {tel.gps_fix}, EKF origin {'set' if tel.origin_set else 'not set'}", can_wait=True),
+        Check("home position", bool(tel.home_set), "set" if tel.home_set else "no HOME_POSITION", can_wait=True),
     ]
     pct = tel.battery_pct
     need = mission.run.battery_min_arm_pct
     checks.append(Check("battery", pct is not None and pct >= need,
-                        f"{pct:.0f} % (need {need:.0f} %)" if pct is not None else "no battery report"))
+                        f"{pct:.0f} % (need {need:.0f} %)" if pct is not None else "no battery report",
+                        can_wait=pct is None))
     fence_ok = margin <= w - margin and margin <= h - margin
     checks.append(Check("geofence inside domain", fence_ok,
                         f"fence [{margin}, {w - margin}]×[{margin}, {h - margin}] m in domain {w}×{h} m"))
     pos = tel.position_xy_m
     if pos is None:
-        checks.append(Check("vehicle inside geofence", False, "no position yet"))
+        checks.append(Check("vehicle inside geofence", False, "no position yet", can_wait=True))
     else:
         x, y = pos
         inside = margin - 1e-6 <= x <= w - margin + 1e-6 and margin - 1e-6 <= y <= h - margin + 1e-6
@@ -54,24 +59,16 @@ def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]
     return checks
 
 
-def may_settle(c: Check) -> bool:
-    """Whether a failed check can pass by waiting a little: a heartbeat that came late (a
-    starved link or companion), a GPS fix, home or battery report or a position still to come.
-    A battery below the minimum, or a fence or vehicle outside the domain, does not."""
-    return c.name in ("heartbeat", "gps fix / EKF origin", "home position") or c.detail in (
-        "no battery report", "no position yet")
-
-
 def settled_checks(evaluate: Callable[[], list[Check]], settle_s: float, clock: Callable[[], float],
                    sleep: Callable[[float], None], poll_s: float = 0.2) -> list[Check]:
-    """``evaluate()`` again (on fresh telemetry) while every failed check :func:`may_settle`,
+    """``evaluate()`` again (on fresh telemetry) while every failed check ``can_wait``,
     for up to ``settle_s``: one late heartbeat must not stop a launch that would pass a moment
     later, as a ground station's pre-arm checks also wait. Returns the last checks."""
     deadline = clock() + settle_s
     while True:
         checks = evaluate()
         failed = [c for c in checks if not c.ok]
-        if not failed or not all(may_settle(c) for c in failed) or clock() >= deadline:
+        if not failed or not all(c.can_wait for c in failed) or clock() >= deadline:
             return checks
         sleep(poll_s)
 

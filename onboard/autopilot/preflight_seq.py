@@ -71,22 +71,23 @@ class PreflightSequences:
 
     def _wait_airborne(self, alt_m: float, mode: str | None, timeout_s: float) -> Telemetry:
         tol = max(0.3, 0.05 * alt_m)
-        since: list[float] = []  # when the altitude was first reached (and held)
+        since: float | None = None  # when the altitude was reached (and held since)
 
         def up(t: Telemetry) -> bool:
+            nonlocal since
             # near the altitude, and out of the take-off: an autopilot still in its take-off
             # (EXTENDED_SYS_STATE landed state TAKEOFF) may not take a position target yet, so
             # the first one would be lost. One that reports no landed state is judged by altitude
             at_alt = (t.armed and (mode is None or t.mode == mode) and t.alt_m is not None
                       and t.alt_m >= alt_m - tol)
             if not at_alt:
-                since.clear()
+                since = None
                 return False
             if t.landed_state in ("in_air", "undefined"):
                 return True
-            if not since:
-                since.append(self._clock())
-            return self._clock() - since[0] >= self.LANDED_STATE_GRACE_S
+            if since is None:
+                since = self._clock()
+            return self._clock() - since >= self.LANDED_STATE_GRACE_S
 
         t = self._tracker.wait_for(up, timeout_s)
         if t is None:
