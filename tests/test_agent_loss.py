@@ -23,6 +23,7 @@ from benchmarks.faults import kill_agent, plans_without
 from ground_station.mission_run import RunOptions, run_mission, with_free_ports
 from ground_station.outputs import from_sim_result, load_run, write_run
 from sprayswarm.config import load_mission
+from tests.helpers import wait_until
 
 REPO = Path(__file__).resolve().parent.parent
 CONSENSUS = REPO / "config/paper/consensus.toml"
@@ -229,6 +230,13 @@ def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
 
             state["wall"], argv = kill_agent(m, 2)
             threading.Thread(target=later, args=(argv,), daemon=True).start()
+        elif "proc" in state and not state.get("decided"):
+            # the restarted agent decides before the mission may end: lockstep runs as fast
+            # as the machine lets it, and on a loaded one the 30 s could be over before the
+            # restarted process has started (the vehicle is already down: no tick is needed)
+            log = tmp_path / "agent2-restarted.log"
+            wait_until(lambda: state["proc"].poll() is not None or "stays out of the swarm" in log.read_text(), 60.0)
+            state["decided"] = True
 
     tlog = tmp_path / "tlogs" / "mock" / "vehicle2.tlog"
     res, rc, out = _run_restarting(m, tmp_path, progress, state)

@@ -1,8 +1,8 @@
 """pymavlink backend of :class:`~onboard.autopilot.base.AutopilotLink` (PX4 and ArduPilot).
 
-Threads, each with an explicit stop event: the receive loop (dispatch table, one
-try/except per message), the optional keep-alive setpoint stream and the GCS
-heartbeat. Writes go through one lock (sequence numbers and signing timestamps
+No thread of its own: every link of the process is read by one receiver thread (a
+dispatch table, one try/except per message) and its keep-alive setpoint stream and GCS
+heartbeat run on one timer thread (:mod:`.link_loop`). Writes go through one lock (sequence numbers and signing timestamps
 stay monotonic). Every conversion goes through :mod:`sprayswarm.linkmodel` /
 :class:`sprayswarm.geo.GeoFrame`, as the mock autopilot and ``sim`` do.
 """
@@ -65,7 +65,8 @@ from .base import (  # noqa: E402
     TelemetryTracker,
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour  # noqa: E402
-from .link_io import Periodic, TlogWriter  # noqa: E402
+from .link_io import TlogWriter  # noqa: E402
+from .link_loop import TimerTask, receiver, timer  # noqa: E402
 from .tlog_tap import serial_device  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -145,9 +146,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._tick_ack: tuple[int, int, float] | None = None  # send_tick's command, ack count, sent at
         self._send_lock = threading.Lock()
         self._latest_setpoint = None
-        self._stream: Periodic | None = None
-        self._gcs_hb: Periodic | None = None
-        self._stop = threading.Event()
+        self._stream: TimerTask | None = None
+        self._gcs_hb: TimerTask | None = None
         self._closed = False
         self.preflight_log: list[str] = []
         """Pre-arm refusals and other pre-flight events, in order."""
@@ -167,31 +167,30 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._datagrams = isinstance(self._conn, mavutil.mavudp)
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack}
-        self._rx = threading.Thread(target=self._rx_loop, name=f"mavlink-rx-{self.vehicle_id}", daemon=True)
-        self._rx.start()
+        self._receiver = receiver()
+        self._rx = self._receiver.register(lambda: self._conn.fd, self._on_readable)
 
     # ------------------------------------------------------------------ receive
-    def _rx_loop(self) -> None:
+    def _on_readable(self, budget: int) -> float:
+        """Reads and dispatches up to ``budget`` messages (the receiver thread calls this when
+        the link is readable); returns a pause in seconds after a socket error, else 0."""
         conn = self._conn
-        while not self._stop.is_set():
-            try:
-                if not conn.select(0.05):
-                    continue
-                while not self._stop.is_set():
-                    msg = conn.recv_msg()
-                    if msg is None:
-                        if self._datagrams:
-                            self._drop_partial()
-                        break
-                    self._dispatch(msg)
-            except OSError as e:
-                if self._stop.is_set():
+        try:
+            for _ in range(budget):
+                msg = conn.recv_msg()
+                if msg is None:
+                    if self._datagrams:
+                        self._drop_partial()
                     break
+                self._dispatch(msg)
+        except OSError as e:
+            if not self._closed:
                 log.warning("vehicle %s: receive error: %s", self.vehicle_id, e)
-                self._stop.wait(0.1)
-            except Exception:  # never let one frame kill the loop
-                self._counters.bad_frames += 1
-                log.exception("vehicle %s: receive loop error", self.vehicle_id)
+                return 0.1
+        except Exception:  # never let one frame kill the link
+            self._counters.bad_frames += 1
+            log.exception("vehicle %s: receive loop error", self.vehicle_id)
+        return 0.0
 
     def _drop_partial(self) -> None:
         # UDP: a frame never spans datagrams, so bytes left once a datagram is parsed are a
@@ -383,7 +382,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"start_setpoint_stream: rate_hz must be > 0, got {rate_hz!r}")
         self.stop_setpoint_stream()
-        self._stream = Periodic(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz, self._resend_setpoint)
+        self._stream = timer().every(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz, self._resend_setpoint)
 
     def stop_setpoint_stream(self) -> None:
         s, self._stream = self._stream, None
@@ -459,7 +458,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
 
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
         if self._gcs_hb is None:
-            self._gcs_hb = Periodic(f"gcs-heartbeat-{self.vehicle_id}", 1.0 / rate_hz, self._gcs_heartbeat_once)
+            self._gcs_hb = timer().every(f"gcs-heartbeat-{self.vehicle_id}", 1.0 / rate_hz, self._gcs_heartbeat_once)
 
     def telemetry(self) -> Telemetry:
         return self._tracker.snapshot()
@@ -480,8 +479,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         hb, self._gcs_hb = self._gcs_hb, None
         if hb is not None:
             hb.stop()
-        self._stop.set()
-        self._rx.join(timeout=2.0)
+        self._receiver.unregister(self._rx)
         try:
             self._conn.close()
         except OSError:

@@ -1,0 +1,276 @@
+"""The two threads behind every pymavlink link of a process (onboard.autopilot.link_loop):
+real sockets, real links to real mock autopilots."""
+
+import socket
+import threading
+import time
+
+import pytest
+
+from onboard.autopilot import link_loop, open_autopilot
+from onboard.autopilot.link_loop import BURST, Receiver, Timer
+from sim_bridge import MockAutopilot
+from sim_bridge.mock.group import MockGroup
+from tests.helpers import free_udp_port, wait_until
+from tests.test_autopilot_pymavlink import mission_for
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def _names():
+    return [t.name for t in threading.enumerate()]
+
+
+def _udp_pair():
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.connect(rx.getsockname())
+    return rx, tx
+
+
+class Reader:
+    """A handler that reads at most ``budget`` datagrams, as a link does, and notes them."""
+
+    def __init__(self, sock, name, seen):
+        self.sock, self.name, self.seen = sock, name, seen
+
+    def __call__(self, budget):
+        for _ in range(budget):
+            try:
+                self.seen.append((self.name, self.sock.recv(64)))
+            except BlockingIOError:
+                break
+        return 0.0
+
+
+def test_eight_links_share_one_receiver_and_one_timer_thread_which_end_with_the_last_link():
+    before = _names()
+    assert "mavlink-rx" not in before and "mavlink-timer" not in before
+    ports = [free_udp_port() for _ in range(8)]
+    missions = [mission_for(p, fl) for p, fl in zip(ports, ["px4", "ardupilot"] * 4)]
+    mocks = [MockAutopilot.from_mission(m, 2, clock="realtime") for m in missions]
+    group = MockGroup(mocks, 50.0).start()
+    links = []
+    try:
+        for m in missions:
+            link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5)
+            links.append(link)
+            link.send_gcs_heartbeat(5.0)
+            link.start_setpoint_stream(20.0)
+        for link in links:
+            link.connect(5.0)
+        names = _names()
+        assert names.count("mavlink-rx") == 1 and names.count("mavlink-timer") == 1
+        assert not [n for n in names if n.startswith(("setpoint-stream", "gcs-heartbeat", "mavlink-rx-"))]
+        for link in links:  # every link hears its own autopilot
+            link.set_rates({"GLOBAL_POSITION_INT": 20.0})
+        assert wait_until(lambda: all(link.counters.received > 20 for link in links), 5.0)
+        for mock in mocks:  # and its GCS heartbeat, a timer task, keeps coming
+            assert wait_until(lambda: mock.last_gcs_heartbeat is not None, 5.0), mock.vehicle_id
+            first = mock.last_gcs_heartbeat
+            assert wait_until(lambda: mock.last_gcs_heartbeat > first, 5.0), mock.vehicle_id
+        for link in links[:-1]:
+            link.close()
+        assert "mavlink-rx" in _names()  # one link left: its threads stay
+        received = links[-1].counters.received
+        assert wait_until(lambda: links[-1].counters.received > received + 5, 5.0)
+        links[-1].close()
+        assert wait_until(lambda: "mavlink-rx" not in _names() and "mavlink-timer" not in _names(), 3.0)
+    finally:
+        for link in links:
+            link.close()
+        group.stop()
+
+
+def test_a_flooded_link_does_not_starve_another():
+    recv = Receiver()
+    (a_rx, a_tx), (b_rx, b_tx), (g_rx, g_tx) = _udp_pair(), _udp_pair(), _udp_pair()
+    seen = []
+    go = threading.Event()
+
+    def gate(budget):  # holds the thread until both links are registered and full
+        g_rx.recv(64)
+        go.wait(5.0)
+
+    g_tx.send(b"g")
+    regs = [recv.register(g_rx.fileno, gate)]
+    for _ in range(3 * BURST):  # (a small datagram takes about 1 kB of the socket's buffer)
+        a_tx.send(b"a")
+    b_tx.send(b"b")
+    regs += [recv.register(a_rx.fileno, Reader(a_rx, "a", seen)), recv.register(b_rx.fileno, Reader(b_rx, "b", seen))]
+    go.set()
+    try:
+        assert wait_until(lambda: len(seen) == 3 * BURST + 1, 5.0), len(seen)
+        first_b = [n for n, _ in seen].index("b")
+        assert first_b <= BURST  # read within the first round, not after every "a"
+    finally:
+        for r in regs:
+            recv.unregister(r)
+        for s in (a_rx, a_tx, b_rx, b_tx, g_rx, g_tx):
+            s.close()
+
+
+def test_a_link_whose_descriptor_changes_is_read_on_the_new_one():
+    recv = Receiver()
+    (one_rx, one_tx), (two_rx, two_tx) = _udp_pair(), _udp_pair()
+    current = {"sock": one_rx}
+    seen = []
+
+    def handler(budget):
+        return Reader(current["sock"], current["sock"].getsockname()[1], seen)(budget)
+
+    reg = recv.register(lambda: current["sock"].fileno(), handler)
+    try:
+        one_tx.send(b"1")
+        assert wait_until(lambda: len(seen) == 1, 3.0)
+        current["sock"] = two_rx  # as a tcpin: link's accept or a reconnect does, inside recv
+        two_tx.send(b"2")
+        assert wait_until(lambda: len(seen) == 2, 3.0)  # picked up by the sweep
+        assert seen[1][1] == b"2"
+    finally:
+        recv.unregister(reg)
+        for s in (one_rx, one_tx, two_rx, two_tx):
+            s.close()
+
+
+def test_unregister_waits_for_a_read_under_way_and_no_read_follows():
+    recv = Receiver()
+    rx, tx = _udp_pair()
+    started, release = threading.Event(), threading.Event()
+    calls = []
+
+    def handler(budget):
+        calls.append(1)
+        started.set()
+        release.wait(5.0)
+        rx.recv(64)
+        return 0.0
+
+    reg = recv.register(rx.fileno, handler)
+    tx.send(b"x")
+    assert started.wait(3.0)
+    done = threading.Event()
+    t = threading.Thread(target=lambda: (recv.unregister(reg), done.set()))
+    t.start()
+    try:
+        assert not done.wait(0.3)  # the read is still under way
+        tx.send(b"y")  # readable again: must not be read once unregistered
+        release.set()
+        assert done.wait(3.0)
+        time.sleep(0.1)
+        assert len(calls) == 1
+    finally:
+        release.set()
+        t.join()
+        rx.close()
+        tx.close()
+
+
+def test_a_handler_that_asks_for_a_pause_is_not_read_during_it():
+    recv = Receiver()
+    rx, tx = _udp_pair()
+    calls = []
+
+    def handler(budget):  # leaves the datagram unread: the descriptor stays readable
+        calls.append(time.monotonic())
+        return 0.3
+
+    tx.send(b"x")
+    reg = recv.register(rx.fileno, handler)
+    try:
+        assert wait_until(lambda: len(calls) >= 3, 5.0)
+        gaps = [b - a for a, b in zip(calls, calls[1:])]
+        assert min(gaps) >= 0.25, gaps  # not a busy loop on a readable socket
+    finally:
+        recv.unregister(reg)
+        rx.close()
+        tx.close()
+
+
+def test_a_raising_handler_does_not_stop_the_others():
+    recv = Receiver()
+    (a_rx, a_tx), (b_rx, b_tx) = _udp_pair(), _udp_pair()
+    seen = []
+
+    def broken(budget):
+        a_rx.recv(64)
+        raise RuntimeError("boom")
+
+    regs = [recv.register(a_rx.fileno, broken), recv.register(b_rx.fileno, Reader(b_rx, "b", seen))]
+    try:
+        for i in range(5):
+            a_tx.send(b"a")
+            b_tx.send(b"b")
+            assert wait_until(lambda: len(seen) == i + 1, 3.0)
+    finally:
+        for r in regs:
+            recv.unregister(r)
+        for s in (a_rx, a_tx, b_rx, b_tx):
+            s.close()
+
+
+def test_timer_runs_each_task_at_its_period_and_a_stopped_one_never_again():
+    t = Timer()
+    runs = {"fast": [], "slow": [], "bad": 0}
+
+    def bad():
+        runs["bad"] += 1
+        raise RuntimeError("boom")
+
+    fast = t.every("fast", 0.02, lambda: runs["fast"].append(time.monotonic()))
+    slow = t.every("slow", 0.2, lambda: runs["slow"].append(time.monotonic()))
+    broken = t.every("bad", 0.05, bad)
+    try:
+        time.sleep(1.0)
+        assert 30 <= len(runs["fast"]) <= 55, len(runs["fast"])
+        assert 4 <= len(runs["slow"]) <= 7, len(runs["slow"])
+        assert runs["bad"] >= 10  # raising every time, and still run
+        fast.stop()
+        n = len(runs["fast"])
+        time.sleep(0.2)
+        assert len(runs["fast"]) == n
+        assert len(runs["slow"]) >= 5
+    finally:
+        for task in (fast, slow, broken):
+            task.stop()
+    assert wait_until(lambda: t._thread is None, 3.0)  # the thread ends with the last task
+
+
+def test_timer_stop_waits_for_a_run_under_way():
+    t = Timer()
+    started, release = threading.Event(), threading.Event()
+    runs = []
+
+    def slow():
+        runs.append(1)
+        started.set()
+        release.wait(5.0)
+
+    task = t.every("slow", 0.01, slow)
+    assert started.wait(3.0)
+    done = threading.Event()
+    th = threading.Thread(target=lambda: (task.stop(), done.set()))
+    th.start()
+    try:
+        assert not done.wait(0.3)
+        release.set()
+        assert done.wait(3.0)
+        time.sleep(0.1)
+        assert len(runs) == 1
+    finally:
+        release.set()
+        th.join()
+
+
+def test_a_forked_child_starts_with_fresh_threads():
+    import os
+
+    parent = (id(link_loop.receiver()), id(link_loop.timer()))
+    pid = os.fork()
+    if pid == 0:  # the child: none of the parent's threads came along, so neither may its loop
+        fresh = id(link_loop.receiver()) not in parent and id(link_loop.timer()) not in parent
+        os._exit(0 if fresh else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
