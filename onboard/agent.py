@@ -49,7 +49,7 @@ from .bus import AgentBus, SharedSession
 from .control import ControlParams
 from .control.ledger import ledger_merge, ledger_publish, mission_per_tick_bound, swarm_bound
 from .neighbours import NeighbourLinks
-from .autopilot.base import LOCKSTEP_POSITION_HZ, AutopilotTimeout, set_position_rate
+from .autopilot.base import AutopilotTimeout
 from .preflight import Failsafe, fence
 from .pump_check import PumpCheck
 
@@ -239,7 +239,6 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
                 if ms is not None and ms < 1000 * self.period:
                     break
                 time.sleep(0.005)
-            set_position_rate(ap, LOCKSTEP_POSITION_HZ)
         return self._run_ticks(scope, ap, pub_status, event)
 
     def _run_ticks(self, scope, ap, pub_status, event) -> int:

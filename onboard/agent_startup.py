@@ -26,7 +26,8 @@ from sprayswarm.zenoh_conf import client_config, open_session
 
 from .bus import AgentBus
 from .neighbours import NeighbourLinks
-from .autopilot.base import STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry
+from .autopilot.base import (STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry,
+                             set_waiting_rates)
 from .preflight import format_checklist, preflight_checks, rejoin_decision, settled_checks
 
 # the agent's log: one logger name for all of the agent's parts, so log filters and the tests
@@ -85,21 +86,28 @@ class AgentStartup:
             log.info("event %s: %s", kind, text)  # the agent's own record, which a cut link cannot lose
             pub_event.put(wire.encode(ev))
 
-        ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
-                                              tlog_path=self.opts.tlog_path)
-        self.autopilot = ap
+        # a host's agents start a few at a time, and each opens its link only in its turn: an
+        # open link parses whatever its autopilot streams unasked (a PX4 about 40 messages a
+        # second), which for a waiting agent is CPU taken from those starting
         gate = self.opts.startup_gate or contextlib.nullcontext()
         gate.__enter__()
         gated = True
+        try:
+            ap = self.autopilot or open_autopilot(self.veh, self.m, url=self.opts.mavlink_url,
+                                                  tlog_path=self.opts.tlog_path)
+        except BaseException:
+            gate.__exit__(None, None, None)
+            raise
+        self.autopilot = ap
         marks = [("start", time.monotonic())]  # the start-up, phase by phase (logged once airborne)
         try:
             ap.connect(self.m.run.autopilot_timeout_s)
             marks.append(("heartbeat", time.monotonic()))
             ap.send_gcs_heartbeat(1.0 * self.speedup)  # what the autopilot's FS_GCS counts
             # in real time the position stream is the control input. In lockstep the mock sends
-            # the position right after each step, so once the mission runs the periodic stream
-            # only keeps the link alive (LOCKSTEP_POSITION_HZ); until then the checks, the climb
-            # and the mission's start wait on it, so it runs at STARTUP_POSITION_HZ
+            # the position right after each step, so once airborne the periodic stream only
+            # keeps the link alive (LOCKSTEP_POSITION_HZ); until then the checks and the climb
+            # wait on it, so it runs at STARTUP_POSITION_HZ
             request_telemetry(ap, STARTUP_POSITION_HZ if self.lockstep else 20)
             ap.wait_ready(self.m.run.autopilot_timeout_s)
             marks.append(("ready (fix, home)", time.monotonic()))
@@ -136,6 +144,8 @@ class AgentStartup:
             ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup,
                          timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
             marks.append(("mode, arm, take-off", time.monotonic()))
+            if self.lockstep:  # nothing waits on the streams until the start: the swarm's waiting
+                set_waiting_rates(ap)  # vehicles must leave the CPU to those still starting
             log.info("start-up of vehicle %d: %s", self.vid, ", ".join(
                 f"{name} {b - a:.2f} s" for (_, a), (name, b) in zip(marks, marks[1:])))
             gated = False

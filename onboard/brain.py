@@ -222,9 +222,13 @@ class Brain:
         positions of itself and its neighbours."""
         nbrs = self.neighbours(own_xy, others)
         ids, pos = self._local_rows(own_xy, {v: others[v] for v in nbrs})
-        near = np.hypot(*(self.sensor_xy - np.asarray(own_xy)).T) <= self.params.r_s * (1 + 1e-9) + 1e-12
-        vals = np.where(near, values, np.nan)
-        stats = cell_stats(self.sensor_xy, vals, pos, self.params.r_s, self.area)
+        # only the sensors within r_s of this UAV can count toward its own row, so the cell
+        # statistics run on those alone: the row is the same, bit for bit (each sensor's nearest
+        # agent and the sums over this UAV's sensors, in sensor order, do not change)
+        near = np.flatnonzero(np.hypot(*(self.sensor_xy - np.asarray(own_xy)).T)
+                              <= self.params.r_s * (1 + 1e-9) + 1e-12)
+        area = self.area if np.ndim(self.area) == 0 else np.asarray(self.area)[near]
+        stats = cell_stats(self.sensor_xy[near], np.asarray(values, float)[near], pos, self.params.r_s, area)
         me = ids.index(self.vid)
         return CellResult(stats_row=_row(stats, me), neighbours=nbrs)
 

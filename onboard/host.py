@@ -41,8 +41,6 @@ __all__ = ["parse_ids", "format_ids", "host_groups", "usable_cores", "HostedAgen
 EXIT_USAGE = 2
 EXIT_LINK = 3
 EXIT_INTERRUPTED = 130
-STARTUP_SLOTS = 16
-"""Agents of one host between connecting to their autopilot and being airborne at once."""
 
 
 class RouterUnreachable(ConnectionError):
@@ -257,7 +255,8 @@ def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlin
         from onboard.linkfaults import link_faults
 
         out = []
-        gate = threading.BoundedSemaphore(STARTUP_SLOTS) if len(vids) > STARTUP_SLOTS else None
+        slots = mission.run.host_startup_slots  # agents between opening their link and being airborne
+        gate = threading.BoundedSemaphore(slots) if len(vids) > slots else None
         for vid in vids:
             jpath = str(Path(journal_dir) / f"uav{vid}.journal") if journal_dir is not None else journal
             opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=tlogs[vid], arm_confirmed=arm,

@@ -223,3 +223,45 @@ def test_a_lone_agent_is_its_autopilots_gcs_before_it_joins_the_swarm(tmp_path):
     errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
     assert r.returncode == EXIT_LINK and "Traceback" not in r.stderr, r.stderr
     assert len(errors) == 1 and m.run.router_listen[0].replace("0.0.0.0", "127.0.0.1") in errors[0], r.stderr
+
+
+@pytest.mark.timeout(180)
+def test_a_hosts_agents_start_in_turns_each_link_opened_only_in_its_turn(tmp_path):
+    """One host, four agents, one start-up slot: each agent opens its autopilot link only once
+    the one before it is airborne (its tlog begins after that agent's start-up line), so a
+    waiting agent parses nothing its autopilot streams unasked. Once airborne, each asks for
+    the slower waiting streams (positions at 2 Hz, landed state at 1 Hz), and the run still
+    equals ``sim``."""
+    import re
+    from datetime import datetime
+
+    import numpy as np
+    from pymavlink import mavutil
+
+    from ground_station.mission_run import RunOptions, run_mission, with_free_ports
+    from ground_station.simulate import simulate
+
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml",
+                                     ["run.agent_hosts=1", "run.host_startup_slots=1", "run.duration_s=1.0"]))
+    res = run_mission(m, RunOptions(out=tmp_path, quiet=True))
+    log = (tmp_path / "logs" / "host1.log").read_text()
+    airborne = {}
+    for line in log.splitlines():
+        if (hit := re.search(r"start-up of vehicle (\d+):", line)):
+            airborne[int(hit.group(1))] = datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    assert sorted(airborne) == list(m.vehicle_ids), log[-2000:]
+    first_rx, waiting = {}, {}
+    pos_id = mavutil.mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    for vid in m.vehicle_ids:
+        tl = mavutil.mavlink_connection(str(tmp_path / "tlogs" / f"uav{vid}.tlog"))
+        while (msg := tl.recv_msg()) is not None:
+            first_rx.setdefault(vid, msg._timestamp)
+            if msg.get_type() == "COMMAND_LONG" and msg.command == 511 and int(msg.param1) == pos_id:
+                waiting[vid] = max(waiting.get(vid, 0.0), msg.param2)
+    order = sorted(m.vehicle_ids, key=first_rx.__getitem__)
+    for before, after in zip(order, order[1:]):
+        assert first_rx[after] > airborne[before], (before, after, first_rx, airborne)
+    assert waiting == {vid: 500_000.0 for vid in m.vehicle_ids}  # 2 Hz once airborne (10 Hz before)
+    s = simulate(m)
+    assert np.array_equal(np.array([r.pos for r in res.ticks]), np.array([r.pos for r in s.ticks]))
+    assert np.array_equal(res.spray_total, s.spray_total)

@@ -6,6 +6,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onboard.brain import Brain, Knowledge
 from onboard.control import CONTROLLERS, ControlParams, adjacency_from_range, cell_stats
@@ -77,3 +79,31 @@ def test_knowledge_waits_return_what_is_missing():
     assert list(know.wait_readings(np.array([1, 4, 7]), 5, timeout_s=0.1)) == [7]
     snap = know.sensor_snapshot(5, 0.5, 1.0)
     assert snap[1] == 2.0 and snap[4] == 3.0 and np.isnan(snap[7])
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 9), on_grid=st.booleans(), holes=st.floats(0.0, 0.9))
+def test_brain_cell_on_its_own_sensors_equals_the_whole_grid_bit_for_bit(seed, n, on_grid, holes):
+    """The brain computes its cell on the sensors within r_s of itself only; its row must be
+    the one the whole grid gives (readings outside r_s masked), to the last bit, ties included
+    (UAVs on sensor points and on each other's bisectors)."""
+    rng = np.random.default_rng(seed)
+    m = load_mission(REPO / "config/paper/consensus.toml")
+    sensors = layout.sensor_positions(m)
+    params = ControlParams.from_mission(m)
+    area = layout.sensor_area_m2(m)
+    pos = sensors[rng.choice(len(sensors), n)] if on_grid else rng.uniform(0, 1, (n, 2))
+    values = rng.exponential(1.0, len(sensors))
+    values[rng.random(len(sensors)) < holes] = np.nan
+    ids = list(m.vehicle_ids) + list(range(5, 5 + max(0, n - 4)))
+    for i in range(n):
+        brain = Brain(m.model_copy(update={"vehicles": [m.vehicles[0].model_copy(update={"id": v}) for v in ids[:n]]}),
+                      ids[i], sensors, area, params)
+        others = {ids[j]: pos[j] for j in range(n) if j != i}
+        got = brain.cell(pos[i], others, values).stats_row
+        kept, kpos = brain._local_rows(pos[i], {v: others[v] for v in brain.neighbours(pos[i], others)})
+        near = np.hypot(*(sensors - pos[i]).T) <= params.r_s * (1 + 1e-9) + 1e-12
+        full = cell_stats(sensors, np.where(near, values, np.nan), kpos, params.r_s, area)
+        me = kept.index(ids[i])
+        for f in ("mass", "p_total", "mean_rho", "count", "centroid"):
+            assert np.array_equal(getattr(got, f)[0], getattr(full, f)[me]), f

@@ -36,8 +36,8 @@ __all__ = [
     "NO_TICK_MS",
     "LANDED_STATE_NAMES",
     "request_telemetry",
-    "set_position_rate",
     "STARTUP_POSITION_HZ",
+    "set_waiting_rates",
     "LOCKSTEP_POSITION_HZ",
 ]
 
@@ -171,21 +171,24 @@ def request_telemetry(link: "AutopilotLink", position_hz: float) -> None:
             log.warning("%s (that stream stays on)", e)
 
 
-def set_position_rate(link: "AutopilotLink", position_hz: float) -> None:
-    """Change the rate of the two position streams :func:`request_telemetry` asked for; a
-    refusal is only logged (the streams go on at the rate asked before)."""
+def set_waiting_rates(link: "AutopilotLink") -> None:
+    """A lockstep vehicle airborne and waiting for the mission's start: the position streams
+    at :data:`LOCKSTEP_POSITION_HZ` and the landed state at 1 Hz (5 Hz was for the take-off's
+    end). A refusal is only logged."""
     try:
-        link.set_rates({"LOCAL_POSITION_NED": position_hz, "GLOBAL_POSITION_INT": position_hz})
+        link.set_rates({"LOCAL_POSITION_NED": LOCKSTEP_POSITION_HZ, "GLOBAL_POSITION_INT": LOCKSTEP_POSITION_HZ,
+                        "EXTENDED_SYS_STATE": 1})
     except AutopilotError as e:
-        log.warning("%s (the position streams stay at their rate)", e)
+        log.warning("%s (the streams stay at their rate)", e)
 
 
 STARTUP_POSITION_HZ = 10.0
-"""A lockstep agent's position streams until the mission starts: the pre-flight checks, the
-climb and the mission's start each wait for a position report, at most 0.1 s late."""
+"""A lockstep agent's position streams until it is airborne: the pre-flight checks and the
+climb each wait for a position report, at most 0.1 s late."""
 LOCKSTEP_POSITION_HZ = 2.0
-"""... and once it runs: the mock sends the position right after each step, so the periodic
-stream only keeps the link alive (each report costs every agent a parse)."""
+"""... and once it is airborne (:func:`set_waiting_rates`): until the start nothing waits on
+them but the start itself, once; then the mock sends the position right after each step, so
+the periodic stream only keeps the link alive (each report costs every agent a parse)."""
 
 RESEND_AFTER_S = 0.25
 """``wait_telemetry_after`` sends the latest setpoint again after this long without it (s)."""
