@@ -171,6 +171,8 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self.ids = set(mission.vehicle_ids)
         self._lost_at: dict[int, float] = {}  # neighbour → wall time its liveliness token went
         self._alive_again: set[int] = set()  # lost neighbours whose token came back
+        self._mission_over = False  # the ground station's end tick has come
+        self._tick_gap_s = 0.0  # a running mean of the wall time between clock ticks
         self._journal_resume = None  # (tick, t_s, sprayed, rate) from the last life, until applied
         self.rejoined = False
         self._lost_reported: set[int] = set()
@@ -253,7 +255,9 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
                 # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
                 # steps once per stamp, so a duplicate of one it already used changes nothing.
                 rate, xy, t_ms, sent_at = self._last_sent
-                if self._now() - sent_at > 0.5:
+                # (a swarm whose ticks take seconds is slow, not losing datagrams: re-sending
+                # every 0.5 s would only add to its load)
+                if self._now() - sent_at > max(0.5, 2.0 * self._tick_gap_s):
                     silent_s = self._now() - self.last_clock_rx_s
                     log.log(logging.WARNING if 5.0 < silent_s < 5.6 else logging.DEBUG,
                             "no clock tick for %.1f s after the setpoint stamped %d ms: re-sending it", silent_s, t_ms)

@@ -75,14 +75,22 @@ class AgentReceive:
                 self._lost_at[vid] = time.time()
                 self._alive_again.discard(vid)
                 self.know.forget(vid)
-                log.warning("vehicle %d: its agent is gone (liveliness); planning without it", vid)
+                # after the end every agent leaves: news to nobody (and a swarm of n agents
+                # would log n² warnings, its logging lock the busiest in a large host)
+                log.log(logging.DEBUG if self._mission_over else logging.WARNING,
+                        "vehicle %d: its agent is gone (liveliness); planning without it", vid)
         elif vid in self._lost_at:
             self._alive_again.add(vid)
 
     def _on_clock(self, msg: wire.ClockTick):
         # the link watchdog counts from a tick's arrival, not from when the loop got to it: a
         # CPU-starved loop is late, not cut off, and a backlog must not hide a cut link
-        self.last_clock_rx_s = self._now()
+        now = self._now()
+        if msg.phase == "sense" and self.last_clock_rx_s is not None:
+            self._tick_gap_s += 0.2 * (now - self.last_clock_rx_s - self._tick_gap_s)
+        self.last_clock_rx_s = now
+        if msg.phase == "end":
+            self._mission_over = True
         self.ticks.put(msg)
 
     def _on_command(self, msg: wire.Command):
