@@ -24,6 +24,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sprayswarm.process import PARENT_ENV
+
 log = logging.getLogger(__name__)
 
 __all__ = ["Child", "Supervisor", "ChildFailed"]
@@ -68,6 +70,7 @@ class Supervisor:
         full_env = dict(os.environ)
         full_env.setdefault("MAVLINK20", "1")
         full_env["PYTHONUNBUFFERED"] = "1"
+        full_env[PARENT_ENV] = str(os.getpid())  # the child stops if this process is killed outright
         if env:
             full_env.update(env)
         proc = subprocess.Popen(

@@ -20,7 +20,7 @@ import logging
 import sys
 
 from sprayswarm.config import ConfigError, load_mission
-from sprayswarm.process import install_stop_handlers
+from sprayswarm.process import install_stop_handlers, watch_parent
 
 from .host import EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, close_links, format_ids, parse_ids, run_host
 
@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # SIGTERM → the same clean shutdown as Ctrl-C (deferred to a safe point during the mission)
     install_stop_handlers()
+    watch_parent()  # a child of `run`: stop with it, even if it was killed outright
     scope = None
     try:
         bundle = None

@@ -61,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    from sprayswarm.process import watch_parent
+
+    watch_parent()  # a child of `run`: stop with it, even if it was killed outright
     try:
         for line in bridge.describe():
             print(line, flush=True)

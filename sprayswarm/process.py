@@ -13,11 +13,14 @@ import os
 import signal
 import sys
 import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
+log = logging.getLogger(__name__)
+
 __all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP",
-           "process_age_s", "proc_cpu_s"]
+           "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV"]
 
 
 def proc_cpu_s(pid: int) -> float | None:
@@ -98,6 +101,36 @@ def install_stop_handlers() -> None:
     """Ctrl-C and SIGTERM stop the process cleanly, with a 20 s watchdog behind them."""
     signal.signal(signal.SIGTERM, _handler)
     signal.signal(signal.SIGINT, _handler)
+
+
+PARENT_ENV = "SPRAYSWARM_PARENT_PID"
+"""Set by the ground station's supervisor for each child it starts: the child's parent."""
+
+
+def watch_parent(interval_s: float = 0.5, env: dict | None = None) -> threading.Thread | None:
+    """In a child of ``run`` (:data:`PARENT_ENV` set), stop this process as SIGTERM would once
+    its parent is gone: a ground station killed outright (SIGKILL, the OOM killer) cannot end its
+    children itself, and mock autopilots or agents left behind would run on with nobody to talk
+    to. Without the variable (a process started by hand, an agent on its companion computer)
+    nothing is watched. Returns the watching thread, if any."""
+    raw = (os.environ if env is None else env).get(PARENT_ENV)
+    if not raw:
+        return None
+    try:
+        parent = int(raw)
+    except ValueError:
+        log.warning("%s=%r is not a process id: the parent is not watched", PARENT_ENV, raw)
+        return None
+
+    def run() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval_s)
+        log.warning("parent process %d is gone: stopping", parent)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    t = threading.Thread(target=run, name="parent-watch", daemon=True)
+    t.start()
+    return t
 
 
 @contextmanager

@@ -1,6 +1,7 @@
 """A ``run`` killed at any moment (SIGKILL of the ground-station process: no clean-up runs)
 leaves a run directory that is valid up to the kill: summary.json (partial), timeseries.csv and
-mass.csv with whole rows, a traffic log of whole lines, tlogs that parse; ``report`` reads it."""
+mass.csv with whole rows, a traffic log of whole lines, tlogs that parse; ``report`` reads it.
+Its children (mock autopilots, agents) see it gone and stop by themselves."""
 
 import csv
 import json
@@ -16,6 +17,11 @@ import pytest
 from pymavlink import mavutil
 
 REPO = Path(__file__).resolve().parent.parent
+
+
+def _children_of_run(out: Path) -> list[str]:
+    r = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    return r.stdout.split()
 
 
 @pytest.mark.parametrize("seed", [1, 2])
@@ -37,6 +43,11 @@ def test_run_killed_at_a_random_moment_leaves_a_readable_run_directory(tmp_path,
         time.sleep(random.Random(seed).uniform(0.0, 3.0))
         os.kill(p.pid, signal.SIGKILL)
         p.wait(timeout=10)
+        # its children (mock autopilots, agents) see their parent gone and stop by themselves
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and _children_of_run(out):
+            time.sleep(0.2)
+        assert not _children_of_run(out), "children of the killed run still running"
         summary = json.loads((out / "summary.json").read_text())
         assert summary["partial"] is True and summary["vehicle_ids"] == [1, 2, 3, 4]
         rows = list(csv.reader((out / "timeseries.csv").open()))
@@ -59,5 +70,5 @@ def test_run_killed_at_a_random_moment_leaves_a_readable_run_directory(tmp_path,
     finally:
         if p.poll() is None:
             p.kill()
-        for pid in subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split():
+        for pid in _children_of_run(out):
             os.kill(int(pid), signal.SIGKILL)
