@@ -16,7 +16,9 @@ process with every mock autopilot, and one ``onboard`` agent process per UAV.
   agent layout (``run.agent_hosts``: the default ``auto``, one host per core, or
   ``per_vehicle``), the sensor transport (per-sensor keys; 8 × 8 or 2 × 2 tiles) and, at 64
   UAVs, the communication range (0.25 m: the zoned neighbour exchange). The 4-UAV rows are
-  medians of 3 runs.
+  medians of 3 runs. 256 UAVs: ``config/examples/uavs_256.toml`` (4 × 4 m, 64² sensors, zone
+  keys), target ≥ 0.25×. Every row says whether the run equals ``sim`` bit for bit
+  (positions, spray rates, totals, mass); a row that does not never meets its target.
 * End to end, as a user runs them: ``python -m ground_station run`` and ``sim`` of the paper's
   consensus case, as subprocesses, from ``exec`` to exit (imports, the mission, outputs and
   figures). Targets: ``run`` ≤ 4 s, ``sim`` ≤ 1 s.
@@ -45,6 +47,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from sprayswarm.config import Mission, Vehicle, load_mission
 
 from .common import REPO, failed_row, load_avg, median, percentile, usable_cores
@@ -54,7 +58,7 @@ __all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "end_to_end_ro
 
 log = logging.getLogger(__name__)
 
-SPEED_TARGET_X = {4: 20.0, 64: 1.0}
+SPEED_TARGET_X = {4: 20.0, 64: 1.0, 256: 0.25}
 STARTUP_TARGET_S = {64: 10.0}
 END_TO_END_TARGET_S = {"run": 4.0, "sim": 1.0}
 END_TO_END_TABLE = "end to end, as a user runs it (exec -> exit)"
@@ -97,6 +101,8 @@ def _mission_for(n: int, overrides: list[str]) -> Mission:
         return load_mission(REPO / "config/examples/sixteen_uavs.toml", overrides)
     if n == 64:
         return grid_mission(load_mission(REPO / "config/examples/sixteen_uavs.toml", overrides), 8, 0.08)
+    if n == 256:  # the issue's swarm-scale case: 4 x 4 m, 64² sensors, zone keys
+        return load_mission(REPO / "config/examples/uavs_256.toml", overrides)
     side = math.isqrt(n)
     if side * side != n:
         raise ValueError(f"n_uav: expected 4, 16, 64 or a square number, got {n}")
@@ -104,7 +110,7 @@ def _mission_for(n: int, overrides: list[str]) -> Mission:
 
 
 def _run(m: Mission, start_timeout_s: float):
-    """Run ``m`` on free ports; returns (result, t_call, tick wall stamps, t_return)."""
+    """Run ``m`` on free ports; returns (result, t_call, tick wall stamps, t_return, its :func:`_outcome`)."""
     from ground_station.mission_run import RunOptions, run_mission, with_free_ports
 
     stamps: list[float] = []
@@ -114,7 +120,22 @@ def _run(m: Mission, start_timeout_s: float):
         t_call = time.monotonic()
         res = run_mission(with_free_ports(m), opts)
         t_ret = time.monotonic()
-    return res, t_call, stamps, t_ret
+        outcome = _outcome(res)
+    return res, t_call, stamps, t_ret, outcome
+
+
+def _outcome(res) -> tuple[np.ndarray, ...]:
+    """A run's positions, spray rates, spray totals and mass (read while its directory exists)."""
+    return (np.array([r.pos for r in res.ticks]), np.array([r.spray_rate for r in res.ticks]),
+            np.asarray(res.spray_total), np.asarray(res.mass))
+
+
+def _equals_sim(m: Mission, outcomes) -> bool:
+    """Whether every run's :func:`_outcome` equals ``sim``'s, bit for bit."""
+    from ground_station.simulate import simulate
+
+    ref = _outcome(simulate(m))
+    return all(a.shape == b.shape and np.array_equal(a, b) for got in outcomes for a, b in zip(got, ref))
 
 
 def lockstep_row(case: LockstepCase) -> dict:
@@ -134,8 +155,9 @@ def lockstep_row(case: LockstepCase) -> dict:
         return failed_row(name, e, table=SPEED_TABLE, n_uav=case.n_uav, sim_s=case.duration_s,
                           target=None if target is None else f">= {target:g}x real time")
     period = m.control.period_s
+    same = _equals_sim(m, [r[4] for r in runs])
     speeds, gaps, startups, shutdowns, cpus, status = [], [], [], [], [], None
-    for res, t_call, stamps, t_ret in runs:
+    for res, t_call, stamps, t_ret, _ in runs:
         timing = res.extra["timing_s"]  # what run prints to its user
         speeds.append(timing["x_real_time"])
         gaps += [b - a for a, b in zip(stamps, stamps[1:])]
@@ -158,10 +180,11 @@ def lockstep_row(case: LockstepCase) -> dict:
         "shutdown_s": median(shutdowns),
         "cpu_ms_per_tick": median(cpus),
         "x_cpu_bound": (usable_cores() * period * 1e3 / median(cpus)) if median(cpus) > 0 else math.nan,
+        "equals_sim": same,
         "load_avg": load_avg(),
         "target": None if target is None else f">= {target:g}x real time",
-        "met": None if target is None else bool(speed >= target and (start_target is None
-                                                                      or median(startups) <= start_target)),
+        "met": None if target is None else bool(same and speed >= target and (start_target is None
+                                                                              or median(startups) <= start_target)),
     }
     if start_target is not None:
         row["target"] += f", start-up <= {start_target:g} s"
@@ -178,7 +201,7 @@ def latency_row(n_uav: int, duration_s: float, start_timeout_s: float = 120.0, t
     try:
         m = _mission_for(n_uav, [f"run.duration_s={duration_s}", "run.clock=realtime",
                                  f"sensors.transport={transport}", *extra])
-        res, t_call, stamps, t_ret = _run(m, start_timeout_s)
+        res, t_call, stamps, t_ret, _ = _run(m, start_timeout_s)
     except Exception as e:  # noqa: BLE001
         log.warning("%s failed: %s", name, e)
         return failed_row(name, e, table=LATENCY_TABLE, n_uav=n_uav, sim_s=duration_s, target=target)
@@ -245,8 +268,8 @@ cells go on zone keys and each agent subscribes only to the zones near it."""
 def rows(quick: bool = False) -> list[dict]:
     """The transport floor (:mod:`benchmarks.floor`: the same processes and messages with no
     work) for 4/16/64 UAVs, lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
-    or 2 × 2 tiles; 64 UAVs also with a limited communication range), then real-time latency
-    at 16 (``quick``: 4 UAVs, 1 s)."""
+    or 2 × 2 tiles; 64 UAVs also with a limited communication range; the 256-UAV example), each
+    checked against ``sim``, then real-time latency at 16 (``quick``: 4 UAVs, 1 s)."""
     from .budget import budget_row, work_ms
     from .floor import floor_latency_row, floor_row
     from .multihost import namespaced_row
@@ -285,7 +308,8 @@ def rows(quick: bool = False) -> list[dict]:
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles")),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED)),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=PER_VEHICLE)),
-           namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles"]), "64 UAVs, tiles")]
+           namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles"]), "64 UAVs, tiles"),
+           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles"))]
     out += [floor_latency_row(16, 100), floor_latency_row(16, 100, hosts=usable_cores()),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE),
