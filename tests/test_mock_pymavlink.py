@@ -421,7 +421,14 @@ def test_lockstep_stepping_is_exact(rig):
     s.stop()
     np.testing.assert_array_equal(m.state.pos[0], START)  # horizontal state frozen before the start
     period = 0.1
+    for msg_id in (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+        ack = c.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 5e6)  # 0.2 Hz: as good as none
+        assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+    c.recv(["X"], 0.3)  # what was on the way
     m.begin_lockstep(period)
+    # the position on mission time comes at once, not with the next periodic report
+    first = c.recv(["LOCAL_POSITION_NED"], 1.0, lambda x: x.time_boot_ms == 0)
+    assert first is not None
     rng = np.random.default_rng(3)
     ref = vmodel.VehicleState.at_rest(np.array([START]), np.inf)
     c.c.mav.set_position_target_local_ned_send(999, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, 0.0, 0.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)

@@ -85,6 +85,10 @@ class VehicleSim:
             if self.last_setpoint_t is not None:
                 self.last_setpoint_t = 0.0
             log.info("mock %d: lockstep begins, period %.3f s", self.vehicle_id, period_s)
+        # the position on mission time at once: the agent's first tick waits for a stamp of
+        # this clock, and the periodic stream may be as slow as 2 Hz by now
+        for name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
+            self._request(name)
 
     def param(self, name: str, default: float | None = None) -> float:
         p = self._params.get(name)
