@@ -20,7 +20,7 @@ import logging
 import sys
 
 from sprayswarm.config import ConfigError, load_mission
-from sprayswarm.process import install_stop_handlers, watch_parent
+from sprayswarm.process import any_flying, install_stop_handlers, watch_parent
 
 from .host import EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, close_links, format_ids, parse_ids, run_host
 
@@ -78,7 +78,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # SIGTERM → the same clean shutdown as Ctrl-C (deferred to a safe point during the mission)
     install_stop_handlers()
-    watch_parent()  # a child of `run`: stop with it, even if it was killed outright
+    # a child of `run`: stop with it, even if it was killed outright; in flight only once the
+    # link-loss failsafe has done its part (the agent then leaves by itself)
+    watch_parent(hold=any_flying)
     scope = None
     try:
         bundle = None

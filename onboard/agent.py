@@ -244,6 +244,16 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         return self._run_ticks(scope, ap, pub_status, event)
 
     def _run_ticks(self, scope, ap, pub_status, event) -> int:
+        import contextlib
+
+        from sprayswarm.process import flying
+
+        # in real time a lost ground station is now a lost link, for the failsafe to handle
+        # (sprayswarm.process.watch_parent); a lockstep run without its clock is over
+        with contextlib.nullcontext() if self.lockstep else flying():
+            return self._fly_ticks(scope, ap, pub_status, event)
+
+    def _fly_ticks(self, scope, ap, pub_status, event) -> int:
         self.last_clock_rx_s = self._ticks_from_s = self._now()
         if self.faults is not None:
             self.faults.start()

@@ -22,6 +22,10 @@ def _ids(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+AGENTS_GONE_S = 10.0
+"""With its parent gone, the bridge stops once no mock has heard its agent for this long."""
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim_bridge", description="Mock MAVLink 2 autopilots (PX4/ArduPilot).")
     ap.add_argument("--config", required=True, help="mission TOML file")
@@ -63,7 +67,10 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     from sprayswarm.process import watch_parent
 
-    watch_parent()  # a child of `run`: stop with it, even if it was killed outright
+    # a child of `run`: stop with it, even if it was killed outright. In real time, once no
+    # agent is left (the vehicles fly their link-loss failsafes with their agents first); a
+    # lockstep run without the ground station's clock is over at once
+    watch_parent(hold=None if bridge.clock == "lockstep" else lambda: bridge.agents_heard_within(AGENTS_GONE_S))
     try:
         for line in bridge.describe():
             print(line, flush=True)

@@ -153,6 +153,14 @@ class Bridge:
         if pub is not None:
             pub.put(wire.encode(msg))
 
+    def agents_heard_within(self, seconds: float) -> bool:
+        """Whether some mock had its agent's (GCS) heartbeat in the last ``seconds``."""
+        for m in self.mocks.values():
+            last = m.last_gcs_heartbeat
+            if last is not None and m.uptime_s() - last < seconds:
+                return True
+        return False
+
     # Lifecycle ------------------------------------------------------------------------
     def begin_lockstep(self, period_s: float) -> None:
         """Switch every mock to mission time t=0 (see ``MockAutopilot.begin_lockstep``)."""

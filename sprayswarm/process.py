@@ -14,13 +14,14 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
 log = logging.getLogger(__name__)
 
 __all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP",
-           "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV"]
+           "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV", "flying", "any_flying"]
 
 
 def proc_cpu_s(pid: int) -> float | None:
@@ -107,12 +108,16 @@ PARENT_ENV = "SPRAYSWARM_PARENT_PID"
 """Set by the ground station's supervisor for each child it starts: the child's parent."""
 
 
-def watch_parent(interval_s: float = 0.5, env: dict | None = None) -> threading.Thread | None:
+def watch_parent(hold: Callable[[], bool] | None = None, interval_s: float = 0.5,
+                 env: dict | None = None) -> threading.Thread | None:
     """In a child of ``run`` (:data:`PARENT_ENV` set), stop this process as SIGTERM would once
     its parent is gone: a ground station killed outright (SIGKILL, the OOM killer) cannot end its
     children itself, and mock autopilots or agents left behind would run on with nobody to talk
-    to. Without the variable (a process started by hand, an agent on its companion computer)
-    nothing is watched. Returns the watching thread, if any."""
+    to. ``hold()`` true puts the stop off, checked again every ``interval_s``: a vehicle in
+    flight treats a lost ground station as a lost link, and its failsafe (hold, then return to
+    launch) must run to its end rather than be cut short. Without the variable (a process
+    started by hand, an agent on its companion computer) nothing is watched. Returns the
+    watching thread, if any."""
     raw = (os.environ if env is None else env).get(PARENT_ENV)
     if not raw:
         return None
@@ -125,12 +130,38 @@ def watch_parent(interval_s: float = 0.5, env: dict | None = None) -> threading.
     def run() -> None:
         while os.getppid() == parent:
             time.sleep(interval_s)
+        if hold is not None and hold():
+            log.warning("parent process %d is gone: stopping once the vehicles' failsafes are done", parent)
+            while hold():
+                time.sleep(interval_s)
         log.warning("parent process %d is gone: stopping", parent)
         os.kill(os.getpid(), signal.SIGTERM)
 
     t = threading.Thread(target=run, name="parent-watch", daemon=True)
     t.start()
     return t
+
+
+_flying = 0
+_flying_lock = threading.Lock()
+
+
+@contextmanager
+def flying():
+    """Inside, a vehicle this process controls flies its mission: a lost parent is then a lost
+    link, for the vehicle's failsafe to handle (:func:`watch_parent` waits for it)."""
+    global _flying
+    with _flying_lock:
+        _flying += 1
+    try:
+        yield
+    finally:
+        with _flying_lock:
+            _flying -= 1
+
+
+def any_flying() -> bool:
+    return _flying > 0
 
 
 @contextmanager

@@ -198,7 +198,7 @@ def test_abort_stops_spraying_and_returns_every_vehicle_to_launch(tmp_path):
 
 def test_link_loss_holds_then_returns_to_launch_with_spray_off(tmp_path):
     """The ground station dies (SIGKILL, so it cannot say goodbye): each agent stops spraying,
-    holds after link_timeout_s and returns to launch after twice that."""
+    holds after link_timeout_s and returns to launch after twice that; then its children stop."""
     out = tmp_path / "run"
     # 1.5 s: the hold lasts longer than the mocks' 1 Hz heartbeat, so one reports it
     p = _start_run(out, "--set", "run.duration_s=600", "--set", "run.clock=realtime", "--set", "run.link_timeout_s=1.5")
@@ -215,6 +215,12 @@ def test_link_loss_holds_then_returns_to_launch_with_spray_off(tmp_path):
             time.sleep(0.3)
         else:
             raise AssertionError("agents did not leave on link loss")
+        # the mocks flew the failsafes with their agents; with no agent left the bridge, a
+        # child of the killed run, stops by itself (sim_bridge.__main__.AGENTS_GONE_S later)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and subprocess.run(["pgrep", "-f", str(out)], capture_output=True).stdout:
+            time.sleep(0.3)
+        assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True).stdout, "the bridge did not stop"
     finally:
         for pid in subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split():
             os.kill(int(pid), signal.SIGKILL)

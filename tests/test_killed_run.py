@@ -43,7 +43,8 @@ def test_run_killed_at_a_random_moment_leaves_a_readable_run_directory(tmp_path,
         time.sleep(random.Random(seed).uniform(0.0, 3.0))
         os.kill(p.pid, signal.SIGKILL)
         p.wait(timeout=10)
-        # its children (mock autopilots, agents) see their parent gone and stop by themselves
+        # its children see their parent gone and stop by themselves (lockstep: the run is
+        # over without its clock; in real time the link-loss test shows the failsafe first)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and _children_of_run(out):
             time.sleep(0.2)

@@ -274,3 +274,33 @@ def test_a_forked_child_starts_with_fresh_threads():
         os._exit(0 if fresh else 1)
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+def test_sending_while_new_peers_arrive_on_a_udpin_link_never_raises():
+    """A udpin link sends to every peer it has heard from, and its receive adds each new one to
+    that set: with the receive on the shared thread and the send on the agent's, the two must
+    not overlap (pymavlink iterates the set while sending). Many one-datagram peers (a fuzzer,
+    a scan) arrive while the agent sends setpoints as fast as it can."""
+    port = free_udp_port()
+    m = mission_for(port)
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5)
+    stop = threading.Event()
+
+    def peers():
+        while not stop.is_set():
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.sendto(b"\xfd\x00junk", ("127.0.0.1", port))
+
+    t = threading.Thread(target=peers, daemon=True)
+    t.start()
+    try:
+        deadline = time.monotonic() + 3.0
+        sent = 0
+        while time.monotonic() < deadline:
+            link.send_setpoint((0.5, 0.5), 4.0)
+            sent += 1
+        assert sent > 100 and len(link._conn.clients) > 100, (sent, len(link._conn.clients))
+    finally:
+        stop.set()
+        t.join()
+        link.close()

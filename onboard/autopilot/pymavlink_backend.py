@@ -175,9 +175,13 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         """Reads and dispatches up to ``budget`` messages (the receiver thread calls this when
         the link is readable); returns a pause in seconds after a socket error, else 0."""
         conn = self._conn
+        lock = self._send_lock
         try:
             for _ in range(budget):
-                msg = conn.recv_msg()
+                # a udpin link's recv adds each sender to the set of peers its write iterates
+                # (from another thread: "Set changed size during iteration")
+                with lock:
+                    msg = conn.recv_msg()
                 if msg is None:
                     if self._datagrams:
                         self._drop_partial()
