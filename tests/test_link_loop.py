@@ -299,7 +299,8 @@ def test_sending_while_new_peers_arrive_on_a_udpin_link_never_raises():
         while time.monotonic() < deadline:
             link.send_setpoint((0.5, 0.5), 4.0)
             sent += 1
-        assert sent > 100 and len(link._conn.clients) > 100, (sent, len(link._conn.clients))
+        # (each send goes to every peer heard so far, so sends slow down as they pile up)
+        assert sent >= 10 and len(link._conn.clients) > 100, (sent, len(link._conn.clients))
     finally:
         stop.set()
         t.join()
