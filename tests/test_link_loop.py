@@ -30,6 +30,24 @@ def _udp_pair():
     return rx, tx
 
 
+def _stop_waits_for_the_run_under_way(stop, release, calls, meanwhile=lambda: None):
+    """``stop()``, called from another thread while the one run in ``calls`` is held by
+    ``release``, returns only after that run, and no run follows it."""
+    done = threading.Event()
+    t = threading.Thread(target=lambda: (stop(), done.set()))
+    t.start()
+    try:
+        assert not done.wait(0.3)  # the run is still under way
+        meanwhile()
+        release.set()
+        assert done.wait(3.0)
+        time.sleep(0.1)
+        assert len(calls) == 1
+    finally:
+        release.set()
+        t.join()
+
+
 class Reader:
     """A handler that reads at most ``budget`` datagrams, as a link does, and notes them."""
 
@@ -151,19 +169,9 @@ def test_unregister_waits_for_a_read_under_way_and_no_read_follows():
     reg = recv.register(rx.fileno, handler)
     tx.send(b"x")
     assert started.wait(3.0)
-    done = threading.Event()
-    t = threading.Thread(target=lambda: (recv.unregister(reg), done.set()))
-    t.start()
-    try:
-        assert not done.wait(0.3)  # the read is still under way
-        tx.send(b"y")  # readable again: must not be read once unregistered
-        release.set()
-        assert done.wait(3.0)
-        time.sleep(0.1)
-        assert len(calls) == 1
+    try:  # readable again meanwhile: must not be read once unregistered
+        _stop_waits_for_the_run_under_way(lambda: recv.unregister(reg), release, calls, lambda: tx.send(b"y"))
     finally:
-        release.set()
-        t.join()
         rx.close()
         tx.close()
 
@@ -250,18 +258,7 @@ def test_timer_stop_waits_for_a_run_under_way():
 
     task = t.every("slow", 0.01, slow)
     assert started.wait(3.0)
-    done = threading.Event()
-    th = threading.Thread(target=lambda: (task.stop(), done.set()))
-    th.start()
-    try:
-        assert not done.wait(0.3)
-        release.set()
-        assert done.wait(3.0)
-        time.sleep(0.1)
-        assert len(runs) == 1
-    finally:
-        release.set()
-        th.join()
+    _stop_waits_for_the_run_under_way(task.stop, release, runs)
 
 
 def test_a_forked_child_starts_with_fresh_threads():
