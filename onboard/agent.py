@@ -26,6 +26,7 @@ state made in ``Agent.__init__``; this module holds that state, the mission loop
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -37,7 +38,7 @@ import numpy as np
 from sprayswarm import layout, linkmodel, wire
 from sprayswarm.clock import stack_time
 from sprayswarm.config import Mission
-from sprayswarm.process import check_stop
+from sprayswarm.process import check_stop, flying
 from sprayswarm.zenoh_conf import client_config, open_session
 
 from .agent_journal import AgentJournal
@@ -244,10 +245,6 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         return self._run_ticks(scope, ap, pub_status, event)
 
     def _run_ticks(self, scope, ap, pub_status, event) -> int:
-        import contextlib
-
-        from sprayswarm.process import flying
-
         # in real time a lost ground station is now a lost link, for the failsafe to handle
         # (sprayswarm.process.watch_parent); a lockstep run without its clock is over
         with contextlib.nullcontext() if self.lockstep else flying():

@@ -144,8 +144,10 @@ class AgentStartup:
             ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup,
                          timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
             marks.append(("mode, arm, take-off", time.monotonic()))
-            if self.lockstep:  # nothing waits on the streams until the start: the swarm's waiting
-                set_waiting_rates(ap)  # vehicles must leave the CPU to those still starting
+            if self.lockstep:
+                # nothing waits on the streams until the start, and the swarm's waiting
+                # vehicles must leave the CPU to those still starting
+                set_waiting_rates(ap)
             log.info("start-up of vehicle %d: %s", self.vid, ", ".join(
                 f"{name} {b - a:.2f} s" for (_, a), (name, b) in zip(marks, marks[1:])))
             gated = False

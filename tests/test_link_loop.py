@@ -176,7 +176,10 @@ def test_unregister_waits_for_a_read_under_way_and_no_read_follows():
         tx.close()
 
 
-def test_a_handler_that_asks_for_a_pause_is_not_read_during_it():
+@pytest.mark.parametrize("selectable", [True, False])
+def test_a_handler_that_asks_for_a_pause_is_not_read_during_it(selectable):
+    """Selected or polled (a link with no descriptor, read every 10 ms), a paused link is
+    left alone for its pause."""
     recv = Receiver()
     rx, tx = _udp_pair()
     calls = []
@@ -186,7 +189,7 @@ def test_a_handler_that_asks_for_a_pause_is_not_read_during_it():
         return 0.3
 
     tx.send(b"x")
-    reg = recv.register(rx.fileno, handler)
+    reg = recv.register(rx.fileno if selectable else (lambda: None), handler)
     try:
         assert wait_until(lambda: len(calls) >= 3, 5.0)
         gaps = [b - a for a, b in zip(calls, calls[1:])]

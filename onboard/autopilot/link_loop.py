@@ -66,6 +66,7 @@ class Receiver:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._regs: list[_Reg] = []
+        self._polled: set[_Reg] = set()  # live, unpaused, with nothing to select on
         self._sel: selectors.BaseSelector | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -105,6 +106,7 @@ class Receiver:
 
     # the selector is only changed under the lock; select() itself runs outside it
     def _forget(self, reg: _Reg) -> None:
+        self._polled.discard(reg)
         if reg.fd is not None and self._sel is not None:
             try:
                 self._sel.unregister(reg.fd)
@@ -133,6 +135,8 @@ class Receiver:
                 reg.fd = fd
             except (KeyError, ValueError, OSError):  # a closed or duplicate descriptor: polled
                 reg.fd = None
+        if reg.fd is None and reg.live:
+            self._polled.add(reg)
 
     def _call(self, reg: _Reg) -> float:
         """Reads ``reg``; returns when it is to be read again if its handler paused it, else 0."""
@@ -158,7 +162,7 @@ class Receiver:
                 with self._lock:
                     if self._sel is not sel:
                         return
-                    polled = [r for r in self._regs if r.fd is None and not r.resume_at]
+                    polled = list(self._polled)
                     selecting = bool(sel.get_map())
                 wait_s = _POLL_S if polled else max(0.0, min(SWEEP_S, next_sweep - time.monotonic()))
                 try:
@@ -182,6 +186,9 @@ class Receiver:
                     resume_at = self._call(reg)
                     if resume_at:
                         next_sweep = min(next_sweep, resume_at)
+                        with self._lock:
+                            if self._sel is sel:
+                                self._refresh(reg)  # paused: not polled until it resumes
                 now = time.monotonic()
                 if now >= next_sweep:
                     next_sweep = now + SWEEP_S
@@ -224,8 +231,8 @@ class Timer:
     ``period_s`` (a late one is not made up for by a burst). The thread starts with the
     first task and ends with the last."""
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic):
-        self._clock = clock
+    def __init__(self) -> None:
+        self._clock = time.monotonic  # (its waits are on this clock: not injectable)
         self._cond = threading.Condition()
         self._heap: list[tuple[float, int, TimerTask]] = []
         self._seq = itertools.count()

@@ -2,8 +2,8 @@
 
 No thread of its own: every link of the process is read by one receiver thread (a
 dispatch table, one try/except per message) and its keep-alive setpoint stream and GCS
-heartbeat run on one timer thread (:mod:`.link_loop`). Writes go through one lock (sequence numbers and signing timestamps
-stay monotonic). Every conversion goes through :mod:`sprayswarm.linkmodel` /
+heartbeat run on one timer thread (:mod:`.link_loop`). Writes, and reads (pymavlink's udpin
+peer set), go through one lock (sequence numbers and signing timestamps stay monotonic). Every conversion goes through :mod:`sprayswarm.linkmodel` /
 :class:`sprayswarm.geo.GeoFrame`, as the mock autopilot and ``sim`` do.
 """
 
