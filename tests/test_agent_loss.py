@@ -139,6 +139,16 @@ def _stop(p: subprocess.Popen | None, timeout_s: float = 30.0) -> int | None:
         return None
 
 
+def _until_restarted_agent_decides(state: dict, log: Path, text: str, timeout_s: float = 60.0) -> None:
+    """Hold the lockstep run (from its progress hook) until the restarted agent in
+    ``state["proc"]`` has logged ``text`` or exited, once: lockstep runs as fast as the machine
+    lets it, and on a loaded one the mission could be over before the restarted process has
+    started."""
+    if not state.get("decided"):
+        wait_until(lambda: state["proc"].poll() is not None or text in log.read_text(), timeout_s)
+        state["decided"] = True
+
+
 def _run_restarting(m, tmp_path, progress, state) -> tuple:
     """Run ``m``; the ``progress`` hook kills an agent and starts it again into ``state["proc"]``.
     Returns the result, the restarted agent's exit code and its log."""
@@ -170,6 +180,8 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
         if rec.tick == 15 and not state:
             state["wall"], argv = kill_agent(m, 2)
             state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
+        elif "proc" in state:  # (its vehicle holds in GUIDED meanwhile: it answers without ticks)
+            _until_restarted_agent_decides(state, tmp_path / "agent2-restarted.log", "rejoins the swarm")
 
     res, rc, log2 = _run_restarting(m, tmp_path, progress, state)
     assert rc == 0, log2[-2000:]
@@ -230,13 +242,8 @@ def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
 
             state["wall"], argv = kill_agent(m, 2)
             threading.Thread(target=later, args=(argv,), daemon=True).start()
-        elif "proc" in state and not state.get("decided"):
-            # the restarted agent decides before the mission may end: lockstep runs as fast
-            # as the machine lets it, and on a loaded one the 30 s could be over before the
-            # restarted process has started (the vehicle is already down: no tick is needed)
-            log = tmp_path / "agent2-restarted.log"
-            wait_until(lambda: state["proc"].poll() is not None or "stays out of the swarm" in log.read_text(), 60.0)
-            state["decided"] = True
+        elif "proc" in state:  # (the vehicle is already down: its decision needs no tick)
+            _until_restarted_agent_decides(state, tmp_path / "agent2-restarted.log", "stays out of the swarm")
 
     tlog = tmp_path / "tlogs" / "mock" / "vehicle2.tlog"
     res, rc, out = _run_restarting(m, tmp_path, progress, state)
