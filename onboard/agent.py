@@ -192,6 +192,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             return self._run(bus)
         finally:
             bus.close()  # its subscriptions and liveliness token go; the host's session stays
+            self.close_journal()
 
     def interrupt(self) -> None:
         """Stop at the next safe point, as SIGTERM stops a lone agent (the host calls this)."""

@@ -1,9 +1,13 @@
 """An onboard agent's spray journal: what its pump has spent, kept across a restart.
 
 A mixin of :class:`onboard.agent.Agent` (its state is made in ``Agent.__init__``). Every tick
-the agent rewrites its journal (cumulative spray, the rate the pump was left at), atomically.
-An agent restarted mid-mission reads it back, and at its first tick counts what its pump spent:
-from the journal, or without one from its neighbours' spray ledgers, capped by the tank.
+the agent appends one JSON line to its journal (cumulative spray, the rate the pump was left
+at): one ``write`` on a file kept open, not a new file renamed into place (four system calls
+and an inode a tick, for every agent of a host). A line is written whole or, if the machine
+loses power mid-write, cut short; the reader takes the last whole line. At
+:data:`COMPACT_BYTES` the file is replaced, atomically, by its last line. An agent restarted
+mid-mission reads it back, and at its first tick counts what its pump spent: from the journal,
+or without one from its neighbours' spray ledgers, capped by the tank.
 """
 
 from __future__ import annotations
@@ -18,25 +22,61 @@ import numpy as np
 # that read an agent's log see one source
 log = logging.getLogger("onboard.agent")
 
+COMPACT_BYTES = 1 << 20
+"""A journal this long is replaced by its last record (about 10,000 ticks of one agent)."""
+
+_FIELDS = ("vehicle_id", "mission", "tick", "t_s", "sprayed", "rate")
+
+
+def last_record(path: str) -> dict | None:
+    """The journal's last whole record (a JSON object with every field), or None if it has none."""
+    with open(path, "rb") as f:
+        lines = f.read().splitlines()
+    for line in reversed(lines):
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue  # a line cut short by a crash
+        if isinstance(rec, dict) and all(k in rec for k in _FIELDS):
+            return rec
+    return None
+
 
 class AgentJournal:
     """The spray journal and the spray total after a restart (mixed into :class:`onboard.agent.Agent`)."""
+
+    _journal_fd: int | None = None
+    _journal_bytes = 0
 
     def _write_journal(self, k: int, t: float, rate: float) -> None:
         """The spray journal: this tick's cumulative spray and the rate the pump was left at."""
         path = self.opts.journal_path
         if not path:
             return
-        tmp = f"{path}.tmp"
+        line = (json.dumps({"vehicle_id": self.vid, "mission": self.name, "tick": k, "t_s": t,
+                            "sprayed": self.sprayed, "rate": rate, "period_s": self.period}) + "\n").encode()
         try:
-            with open(tmp, "w") as f:
-                f.write(json.dumps({"vehicle_id": self.vid, "mission": self.name, "tick": k, "t_s": t,
-                                    "sprayed": self.sprayed, "rate": rate, "period_s": self.period}))
-            os.replace(tmp, path)
+            if self._journal_fd is not None and self._journal_bytes + len(line) > COMPACT_BYTES:
+                tmp = f"{path}.tmp"
+                with open(tmp, "wb") as f:
+                    f.write(line)
+                os.replace(tmp, path)  # the whole history gives way to this record at once
+                self.close_journal()
+                line = b""
+            if self._journal_fd is None:
+                self._journal_fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+                self._journal_bytes = os.fstat(self._journal_fd).st_size
+            if line:
+                self._journal_bytes += os.write(self._journal_fd, line)
         except OSError as e:
             self._journal_errors = getattr(self, "_journal_errors", 0) + 1
             if self._journal_errors == 1:
                 log.error("spray journal %s not written: %s", path, e)
+
+    def close_journal(self) -> None:
+        fd, self._journal_fd = self._journal_fd, None
+        if fd is not None:
+            os.close(fd)
 
     def read_journal(self) -> None:
         """The last life's journal, if this mission's: applied at the first tick (mission time
@@ -45,7 +85,9 @@ class AgentJournal:
         if not path or not os.path.exists(path):
             return
         try:
-            j = json.loads(open(path).read())
+            j = last_record(path)
+            if j is None:
+                raise ValueError("no whole record in it")
             if j.get("mission") == self.name and j.get("vehicle_id") == self.vid:
                 self._journal_resume = (int(j["tick"]), float(j["t_s"]), float(j["sprayed"]), float(j["rate"]))
         except (OSError, ValueError, KeyError, TypeError) as e:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.control import CONTROLLERS, CellStats, Plan, adjacency_from_range, cell_stats
+from onboard.control import CONTROLLERS, CellStats, Plan, cell_stats, in_range_of
 from sprayswarm import wire
 from sprayswarm.config import Mission
 
@@ -213,9 +213,8 @@ class Brain:
         ids, pos = self._local_rows(own_xy, others)
         if len(ids) == 1:
             return ()
-        adj = adjacency_from_range(pos, self.params.comm_range_m)
-        me = ids.index(self.vid)
-        return tuple(v for j, v in enumerate(ids) if adj[me, j])
+        row = in_range_of(pos, ids.index(self.vid), self.params.comm_range_m)  # its row of the adjacency
+        return tuple(ids[j] for j in np.flatnonzero(row).tolist())
 
     def cell(self, own_xy, others: dict[int, np.ndarray], values: np.ndarray) -> CellResult:
         """Phase A: this UAV's cell statistics over V_i ∩ C_i from its sensors and the
@@ -247,35 +246,22 @@ class Brain:
         nbrs = [v for v in own.neighbours if v in states and v in cells]
         ids = sorted(set(nbrs) | {self.vid}, key=self.index.__getitem__)
         n = len(ids)
-        pos = np.zeros((n, 2))
-        vel = np.zeros((n, 2))
-        mass = np.zeros(n)
-        p_total = np.zeros(n)
-        mean = np.zeros(n)
-        count = np.zeros(n)
-        centroid = np.zeros((n, 2))
-        sprayed = np.zeros(n)
-        for j, v in enumerate(ids):
-            if v == self.vid:
-                pos[j] = own_xy
-                vel[j] = own_vel
-                s = own.stats_row
-                mass[j], p_total[j], mean[j], count[j] = s.mass[0], s.p_total[0], s.mean_rho[0], s.count[0]
-                centroid[j] = s.centroid[0]
-                sprayed[j] = own_sprayed
-            else:
-                st, c = states[v], cells[v]
-                pos[j] = (st.east_m, st.north_m)
-                vel[j] = (st.vel_east_mps, st.vel_north_mps)
-                p_total[j] = c.p_total
-                mass[j] = c.p_total / self.area if self.area > 0 else 0.0
-                mean[j] = c.mean_concentration
-                count[j] = 1
-                centroid[j] = (c.centroid_east_m, c.centroid_north_m)
-                sprayed[j] = c.sprayed_total
+        me = ids.index(self.vid)
+        # one row per UAV, built in one call (a row at a time cost more than the plan itself):
+        # east, north, vel east, vel north, P_total, mean ρ, centroid east, north, sprayed
+        rows = [(st.east_m, st.north_m, st.vel_east_mps, st.vel_north_mps, c.p_total, c.mean_concentration,
+                 c.centroid_east_m, c.centroid_north_m, c.sprayed_total)
+                for st, c in ((states[v], cells[v]) for v in ids[:me] + ids[me + 1:])]
+        s = own.stats_row
+        rows.insert(me, (*own_xy, *own_vel, s.p_total[0], s.mean_rho[0], *s.centroid[0], own_sprayed))
+        a = np.array(rows, float).reshape(n, 9)
+        pos, vel, p_total, mean = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
+        centroid, sprayed = a[:, 6:8], a[:, 8]
+        mass = p_total / self.area if self.area > 0 else np.zeros(n)
+        count = np.ones(n)
+        mass[me], count[me] = s.mass[0], s.count[0]
         stats = CellStats(mass=mass, p_total=p_total, mean_rho=mean, count=count, centroid=centroid)
         adj = np.zeros((n, n), bool)
-        me = ids.index(self.vid)
         adj[me, :] = True
         adj[me, me] = False
         bound = None if swarm_sprayed is None else np.full(n, float(swarm_sprayed))  # only row `me` is used

@@ -7,7 +7,6 @@ failsafe with the pump stopped. A restarted agent rejoins when its vehicle is st
 healthy and in a mode it may take back, and stays out (saying why) otherwise.
 """
 
-import json
 import os
 import re
 import signal
@@ -20,6 +19,7 @@ import pytest
 from pymavlink import mavutil
 
 from benchmarks.faults import kill_agent, plans_without
+from onboard.agent_journal import last_record
 from ground_station.mission_run import RunOptions, run_mission, with_free_ports
 from ground_station.outputs import from_sim_result, load_run, write_run
 from sprayswarm.config import load_mission
@@ -203,7 +203,7 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
     # budgets: the tank and the swarm's k_s hold; the restarted agent never counts less than it sprayed
     sprayed = np.asarray(res.spray_total)
     assert sprayed[1] <= 20.0 + 1e-9 and sprayed.sum() <= 30.0 * (1 + 1e-9), sprayed
-    journal = json.loads((tmp_path / "tlogs" / "uav2.journal").read_text())
+    journal = last_record(str(tmp_path / "tlogs" / "uav2.journal"))
     # the journal is written as each tick's command goes out; the delivery of the last tick
     # before the end may follow the last write, by at most one tick at the largest rate it sprayed
     last_tick = max(r.spray_rate[1] for r in res.ticks) * m.control.period_s

@@ -116,3 +116,31 @@ def test_the_fast_snapshot_copy_is_dataclasses_replace(first, second):
     assert base == before
     with pytest.raises(TypeError):
         _with(base, {**second, "no_such_field": 1})
+
+
+def test_a_wait_is_woken_only_by_the_message_that_completes_it():
+    """Lockstep: the agent waits for position AND velocity of a step. The global position, a
+    heartbeat or a status message alone must not wake it (each needless wake hands the GIL to
+    the waiting thread); the local position that completes the pair wakes it once."""
+    import threading
+
+    t = TelemetryTracker(lambda b, c: "X", lambda *a: (0.5, 0.25), "GLOBAL_POSITION_INT")
+    wakes = []
+    notify = t._cond.notify_all
+    t._cond.notify_all = lambda: (wakes.append(1), notify())[1]
+    got = []
+    waiter = threading.Thread(target=lambda: got.append(t.wait_after(200, 10.0)))
+    waiter.start()
+    while not t._waiting:  # the wait is under way
+        pass
+    t.update("HEARTBEAT", {"base_mode": 128, "custom_mode": 4})
+    t.update("GLOBAL_POSITION_INT", {"time_boot_ms": 200, "lat": 0, "lon": 0, "relative_alt": 10_000})
+    t.update("SYS_STATUS", {"voltage_battery": 12000, "battery_remaining": 90, "onboard_control_sensors_health": 0,
+                            "onboard_control_sensors_present": 0, "onboard_control_sensors_enabled": 0})
+    t.update("LOCAL_POSITION_NED", {"time_boot_ms": 100, "vx": 0.0, "vy": 0.0})  # an older step
+    assert wakes == [] and waiter.is_alive()
+    t.update("LOCAL_POSITION_NED", {"time_boot_ms": 200, "vx": 1.0, "vy": 2.0})
+    waiter.join(5.0)
+    assert wakes == [1] and got[0].position_xy_m == (0.5, 0.25) and got[0].velocity_xy_mps == (2.0, 1.0)
+    t.update("LOCAL_POSITION_NED", {"time_boot_ms": 300, "vx": 1.0, "vy": 2.0})  # nobody waits: no wake
+    assert wakes == [1] and t._waiting == []

@@ -145,6 +145,8 @@ class TelemetryTracker:
         self._texts: deque[str] = deque(maxlen=max_status_texts)
         self._chunks: dict[int, dict[int, str]] = {}  # STATUSTEXT id -> chunk_seq -> text
         self._cond = threading.Condition()
+        self._waiting: list[Callable[[Telemetry], bool]] = []
+        """The predicates of the waits under way: a message wakes them only when one holds."""
         self._on_status_text = on_status_text
         self._handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
             "HEARTBEAT": self._heartbeat,
@@ -178,7 +180,21 @@ class TelemetryTracker:
                 if pos is not None and msg_type == self.position_msg:
                     self._t = _with(self._t, {"position_xy_m": pos,
                                               "position_time_boot_ms": int(fields["time_boot_ms"])})
-            self._cond.notify_all()
+            if self._waiting and self._any_satisfied():
+                self._cond.notify_all()
+
+    def _any_satisfied(self) -> bool:
+        """Whether a wait under way can return now. A wake-up that finds its predicate false
+        is not free: the woken thread takes the GIL from the receiver, and with many agents in
+        one process these hand-offs were the receiver's largest cost."""
+        t = self.snapshot()
+        for p in self._waiting:
+            try:
+                if p(t):
+                    return True
+            except Exception:  # noqa: BLE001 - the waiter sees it raise itself
+                return True
+        return False
 
     def _heartbeat(self, f: dict[str, Any]) -> dict[str, Any]:
         self._last_hb = self._clock()
@@ -301,14 +317,18 @@ class TelemetryTracker:
         """Block until ``predicate(snapshot)`` holds; ``None`` on timeout."""
         deadline = self._clock() + timeout_s
         with self._cond:
-            while True:
-                t = self.snapshot()
-                if predicate(t):
-                    return t
-                left = deadline - self._clock()
-                if left <= 0:
-                    return None
-                self._cond.wait(min(left, 0.05))
+            self._waiting.append(predicate)
+            try:
+                while True:
+                    t = self.snapshot()
+                    if predicate(t):
+                        return t
+                    left = deadline - self._clock()
+                    if left <= 0:
+                        return None
+                    self._cond.wait(min(left, 0.05))  # (the slice: a predicate on the clock as well)
+            finally:
+                self._waiting.remove(predicate)
 
     def wait_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry | None:
         """Block until position AND velocity stamped ``>= time_boot_ms`` arrived."""

@@ -18,6 +18,7 @@ from .params import ControlParams
 
 __all__ = [
     "adjacency_from_range",
+    "in_range_of",
     "neighbour_sum",
     "consensus_command",
     "in_area",
@@ -44,6 +45,24 @@ def adjacency_from_range(pos: np.ndarray, comm_range_m: float) -> np.ndarray:
     adj = d2 <= r * r
     np.fill_diagonal(adj, False)
     return adj
+
+
+def in_range_of(pos: np.ndarray, i: int, comm_range_m: float) -> np.ndarray:
+    """Row ``i`` of :func:`adjacency_from_range` (the same arithmetic, so the same bits),
+    without the other rows: ``(n,)`` bool, ``False`` at ``i``."""
+    p = np.asarray(pos, dtype=float)
+    r = float(comm_range_m)
+    if math.isinf(r) and r > 0:
+        row = np.ones(p.shape[0], dtype=bool)
+    else:
+        dx = p[i, 0] - p[:, 0]
+        dx *= dx
+        dy = p[i, 1] - p[:, 1]
+        dy *= dy
+        dx += dy
+        row = dx <= r * r
+    row[i] = False
+    return row
 
 
 def _off_diagonal(mask: np.ndarray) -> np.ndarray:
