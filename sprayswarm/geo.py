@@ -30,6 +30,13 @@ class GeoError(ValueError):
     """A geo origin or coordinate is invalid."""
 
 
+def _is_pair(xy) -> bool:
+    """One (east, north) position: a 2-sequence of plain numbers or a (2,) float array."""
+    if isinstance(xy, np.ndarray):
+        return xy.shape == (2,) and xy.dtype.kind in "fi"
+    return isinstance(xy, (tuple, list)) and len(xy) == 2 and all(isinstance(v, (int, float)) for v in xy)
+
+
 def _xy(xy: np.ndarray | tuple[float, float]) -> tuple[np.ndarray, bool]:
     a = np.asarray(xy, dtype=float)
     if a.ndim == 1:
@@ -101,6 +108,14 @@ class GeoFrame:
         ``alt_mm`` is AMSL (``alt0_m + alt_m``) in millimetres. Scalars for a (2,)
         input, ``int64`` arrays for (n,2).
         """
+        if _is_pair(xy) and isinstance(alt_m, (int, float)):
+            # one position (the mock's every step): the same operations on Python floats, the
+            # same bits (round() rounds half to even, as np.rint does), a tenth of the time
+            e, n, alt = float(xy[0]), float(xy[1]), float(alt_m)
+            if math.isfinite(e) and math.isfinite(n) and math.isfinite(alt):
+                lat = self.lat0_deg + n / self.m_per_deg_lat
+                lon = self.lon0_deg + e / self.m_per_deg_lon
+                return round(lat * _E7), round(lon * _E7), round((self.alt0_m + alt) * 1000.0)
         a, single = _xy(xy)
         lat, lon = self.to_latlon(a[:, 0], a[:, 1])
         lat_e7 = np.rint(np.asarray(lat) * _E7).astype(np.int64)
@@ -113,6 +128,11 @@ class GeoFrame:
 
     def from_global_int(self, lat_e7, lon_e7) -> np.ndarray:
         """``(lat_e7, lon_e7)`` MAVLink ints -> mission xy, shape (2,) or (n,2)."""
+        if isinstance(lat_e7, (int, np.integer)) and isinstance(lon_e7, (int, np.integer)):
+            # one report (every position message): Python floats, the same operations and bits
+            lat = float(int(lat_e7)) / _E7
+            lon = float(int(lon_e7)) / _E7
+            return np.array([(lon - self.lon0_deg) * self.m_per_deg_lon, (lat - self.lat0_deg) * self.m_per_deg_lat])
         lat = np.asarray(lat_e7, dtype=np.int64).astype(float) / _E7
         lon = np.asarray(lon_e7, dtype=np.int64).astype(float) / _E7
         east, north = self.from_latlon(lat, lon)

@@ -189,3 +189,21 @@ def test_signing_key_files(tmp_path):
         load_signing_key(tmp_path / "bad.key")
     with pytest.raises(SigningKeyError, match="cannot read"):
         load_signing_key(tmp_path / "missing.key")
+
+
+@settings(deadline=None, max_examples=300)
+@given(lat0=st.floats(-80, 80), lon0=st.floats(-179, 179), alt0=st.floats(-100, 3000),
+       e=st.floats(-5000, 5000), n=st.floats(-5000, 5000), alt=st.floats(-50, 500))
+def test_one_position_takes_the_scalar_path_with_the_array_paths_bits(lat0, lon0, alt0, e, n, alt):
+    """The mock encodes, and the agent decodes, one position a message: that path runs on
+    Python floats. It must give the ints and metres of the (n, 2) array path exactly, or a
+    lockstep run would stop equalling ``sim``."""
+    g = GeoFrame(lat0, lon0, alt0)
+    one = g.to_global_int((e, n), alt)
+    rows = g.to_global_int(np.array([[e, n], [0.0, 0.0]]), alt)
+    assert all(type(v) is int for v in one) and one == tuple(int(r[0]) for r in rows)
+    assert g.to_global_int(np.array([e, n]), np.float64(alt)) == one
+    back = g.from_global_int(one[0], one[1])
+    back_rows = g.from_global_int(np.array([one[0], 0]), np.array([one[1], 0]))
+    assert back.shape == (2,) and back.tobytes() == back_rows[0].tobytes()
+    assert g.from_global_int(np.int64(one[0]), np.int32(one[1])).tobytes() == back.tobytes()
