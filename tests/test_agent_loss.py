@@ -52,8 +52,10 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
     offboard lost → Land; ArduPilot: GCS failsafe → RTL) with the pump off, the plume keeps its
     true position, and summary, time series and figures are written."""
     # ArduPilot's GCS failsafe counts wall seconds from the agent's last 1 Hz heartbeat: 2.5 s
-    # rides out a loaded machine's late heartbeat before the kill, and the 17 s of mission after
-    # it last long enough in wall time (lockstep runs at most ~5x real time) for it to fire
+    # rides out a loaded machine's late heartbeat before the kill. The 17 s of mission after it
+    # may take less wall time than that (a 4-UAV lockstep run goes at 7-8x real time on a quiet
+    # machine), so the run is held 4 s after the kill, as a slow swarm would be: the failsafe
+    # fires whatever the run's speed
     m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=20.0"])
     vehicles = list(m.vehicles)
     params = {"FS_GCS_TIMEOUT": 2.5} if flavour == "ardupilot" else {}
@@ -64,6 +66,8 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
     def progress(rec):
         if rec.tick == 30 and not killed:
             killed["wall"], _ = kill_agent(m, 2)
+        elif rec.tick == 31 and flavour == "ardupilot":
+            time.sleep(4.0)  # (see above: the lockstep run waits, the wall-clock failsafe does not)
 
     res = run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=20))
     assert len(res.ticks) == 200 and res.summary()["mass_balance_error"] < 1e-10

@@ -455,6 +455,38 @@ def test_lockstep_stepping_is_exact(rig):
     assert len(truths) == 30
 
 
+def test_lockstep_streams_run_on_mission_time_and_back_on_wall_time_when_the_steps_stop(rig, monkeypatch):
+    """A lockstep swarm slower than real time: a stream is due once its interval has passed
+    in mission time as well as wall time, so a tick that takes 0.5 s of wall time gets the
+    same reports as one that takes 0.1 s. The heartbeat stays on wall time, and every stream
+    goes back to wall time once the steps stop (the mission's end, the landing)."""
+    import sim_bridge.mock.telemetry as streams
+
+    monkeypatch.setattr(streams, "LOCKSTEP_STREAMS_IDLE_S", 1.0)
+    m, c = rig("px4", clock="lockstep")
+    s, target = px4_airborne(m, c, alt=5.0)
+    s.stop()
+    ack = c.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_SYS_STATUS, 1e5)  # 10 Hz
+    assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+    assert c.count("SYS_STATUS", 1.0) >= 7  # before the start: wall time
+    m.begin_lockstep(0.1)
+    seen = {"SYS_STATUS": 0, "HEARTBEAT": 0}
+    t0 = time.monotonic()
+    for k in range(6):  # one step every 0.5 s of wall time: 0.6 s of mission time in 3 s
+        c.c.mav.set_position_target_local_ned_send(round(k * 100), 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS,
+                                                   0.0, 0.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        end = t0 + 0.5 * (k + 1)
+        while time.monotonic() < end:
+            x = c.c.recv_match(blocking=True, timeout=0.05)
+            if x is not None and x.get_type() in seen:
+                seen[x.get_type()] += 1
+    assert m.tick == 6
+    assert 4 <= seen["SYS_STATUS"] <= 8, seen  # about 10 Hz of mission time, not 30 reports
+    assert seen["HEARTBEAT"] >= 2, seen  # 1 Hz of wall time
+    time.sleep(1.2)  # no step for longer than the idle time: wall time again
+    assert c.count("SYS_STATUS", 1.0) >= 7
+
+
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_garbage_and_bad_crc_are_counted(rig, flavour):
     m, c = rig(flavour)

@@ -145,11 +145,14 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         self._intervals: dict[str, float | None] = dict(flavour.unasked_intervals_s)
         self.stuck_takeoff_since: float | None = None
         self._next_due: dict[str, float] = {}
+        self._next_due_mission: dict[str, float] = {}  # active lockstep: the same, in mission time
 
         # Lockstep
         self.lockstep_active = False
         self.period_s = 0.0
         self.tick = 0
+        self.last_step_wall_s = -math.inf
+        """Wall time of the last lockstep step (the streams' mission-time schedule runs while steps come)."""
 
         # I/O
         self._lock = threading.RLock()

@@ -221,6 +221,7 @@ class CommandHandlers:
         else:
             return mav.MAV_RESULT_DENIED
         self._next_due.pop(name, None)
+        self._next_due_mission.pop(name, None)
         return mav.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, p, msg):

@@ -59,6 +59,10 @@ DEFAULT_INTERVALS_S = {
 }
 
 
+LOCKSTEP_STREAMS_IDLE_S = 5.0
+"""Active lockstep: with no step for this long (wall s), the streams go back to wall time alone."""
+
+
 class TelemetryStreams:
     """Stream producers, their schedule and on-request sending (see module doc)."""
 
@@ -88,11 +92,24 @@ class TelemetryStreams:
             self._request("HOME_POSITION")
 
     def _telemetry(self, now: float) -> None:
+        # In active lockstep the vehicle lives on mission time, and so do its streams: a stream
+        # is due once its interval has passed in mission time as well as in wall time, whichever
+        # is later. A swarm slower than real time (a 256-UAV tick takes seconds) would otherwise
+        # get tens of reports a tick that no tick needs, each parsed by its agent. The heartbeat
+        # stays on wall time (the link's health is wall time), and so does every stream once the
+        # steps stop (the mission's end, the landing, a stalled ground station).
+        mission = (self.lockstep_active and now - self.last_step_wall_s < LOCKSTEP_STREAMS_IDLE_S)
+        mt = self.mission_t
         for name, interval in self._intervals.items():
             if interval is None or name not in self._producers:
                 continue
             due = self._next_due.get(name, now)
             if now >= due:
+                if mission and name != "HEARTBEAT":
+                    m_due = self._next_due_mission.get(name, mt)
+                    if mt < m_due - 1e-9:
+                        continue
+                    self._next_due_mission[name] = max(m_due + interval, mt - interval)
                 self._next_due[name] = max(due + interval, now - interval)  # catch up without bursts
                 try:
                     self._request(name)

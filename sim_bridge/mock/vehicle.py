@@ -217,6 +217,7 @@ class VehicleSim:
         self.state, rate = vmodel.step(self.state, self.target_xy, np.array([cmd]), self.period_s, self.params_vehicle)
         self.spray_rate_actual = float(rate[0])
         self.tick += 1
+        self.last_step_wall_s = self._now()
         self._publish_truth()
         for name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
             self._request(name)
