@@ -75,10 +75,14 @@ class AgentOptions:
     brings its agents up a few at a time, so a burst of start-ups cannot starve the
     autopilots' command acknowledgements); None: no gate."""
     journal_path: str | None = None
-    """Where the agent keeps its cumulative spray (rewritten every tick); read back when the
+    """Where the agent keeps its cumulative spray (a line appended every tick); read back when the
     agent restarts mid-mission, so a rebooted companion computer knows what its pump spent."""
     link_faults: object | None = None
     """Seeded Zenoh receive faults (:class:`onboard.linkfaults.SampleFaults`), for tests and benchmarks."""
+
+
+LOCKSTEP_WAKE_S = 0.25
+"""Lockstep: the longest a mission loop waits for a tick before its watchdogs run (s)."""
 
 
 def _pct_or_nan(pct) -> float:
@@ -257,7 +261,10 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             self.faults.start()
         while not self.stop_evt.is_set():
             self._check_stop()  # Ctrl-C / SIGTERM, at a safe point
-            tick = self._wait_tick(min(0.1, self.spray_lease_s / 4))  # short: the watchdogs run while starved
+            # short: the watchdogs run while starved. Real time: four checks a spray lease. Lockstep
+            # has no lease, and a swarm whose ticks take seconds (256 UAVs) would wake every agent
+            # thirty times a tick for nothing: a quarter second is soon enough for a failsafe there
+            tick = self._wait_tick(LOCKSTEP_WAKE_S if self.lockstep else min(0.1, self.spray_lease_s / 4))
             self._check_lease(ap)
             if tick is None and self.lockstep and self._last_sent is not None:
                 # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
