@@ -80,17 +80,41 @@ class SharedSession:
         self.shared = shared
         self.drops = wire.DropCounter()
         self._fanouts: dict[tuple[str, type], _Fanout] = {}
+        self._declaring: dict[tuple[str, type], threading.Event] = {}  # set once the fanout is in _fanouts
         self._lock = threading.Lock()
 
     def view(self) -> "AgentBus":
         return AgentBus(self)
 
     def _subscribe(self, key: str, cls: type, handler) -> tuple[_Fanout, Callable]:
+        """Add ``handler`` to the fanout of ``(key, cls)``, declaring its Zenoh subscriber if
+        it is the first. The declaration (a round trip to the router, tens of ms in a loaded
+        host of 128 agents) is made outside the session's lock, so agents subscribing to other
+        keys meanwhile do not queue behind it; one asking for the same key waits for it."""
+        k = (key, cls)
+        while True:
+            with self._lock:
+                f = self._fanouts.get(k)
+                if f is not None:
+                    f.handlers = (*f.handlers, handler)
+                    return f, handler
+                pending = self._declaring.get(k)
+                if pending is None:
+                    pending = self._declaring[k] = threading.Event()
+                    break
+            pending.wait()  # another agent is declaring it: then join its fanout
+        try:
+            f = _Fanout(self, key, cls)
+        except BaseException:
+            with self._lock:
+                del self._declaring[k]
+            pending.set()  # the next one tries for itself
+            raise
         with self._lock:
-            f = self._fanouts.get((key, cls))
-            if f is None:
-                f = self._fanouts[(key, cls)] = _Fanout(self, key, cls)
             f.handlers = (*f.handlers, handler)
+            self._fanouts[k] = f
+            del self._declaring[k]
+        pending.set()
         return f, handler
 
     def _unsubscribe(self, fanout: _Fanout, handler) -> None:

@@ -265,3 +265,43 @@ def test_a_hosts_agents_start_in_turns_each_link_opened_only_in_its_turn(tmp_pat
     s = simulate(m)
     assert np.array_equal(np.array([r.pos for r in res.ticks]), np.array([r.pos for r in s.ticks]))
     assert np.array_equal(res.spray_total, s.spray_total)
+
+
+def test_shared_session_declares_outside_its_lock_and_once_per_key(router_ep, monkeypatch):
+    """Many hosted agents subscribing at once: a declaration in progress (held up here until
+    the test lets it go) holds up no agent subscribing to another key, and agents asking for
+    the same key get one subscriber between them."""
+    import threading
+
+    import onboard.bus as bus
+
+    real = bus._Fanout.__init__
+    declared, release = [], threading.Event()
+
+    def held(self, session, key, cls):
+        declared.append(key)
+        if key.endswith("/held"):
+            assert release.wait(10.0)
+        real(self, session, key, cls)
+
+    monkeypatch.setattr(bus._Fanout, "__init__", held)
+    with open_session(client_config([router_ep])) as host:
+        shared = SharedSession(host, shared=True)
+        views = [shared.view() for _ in range(5)]
+        same = [threading.Thread(target=v.subscriber, args=("m/held", wire.ClockTick, lambda m: None))
+                for v in views[:3]]
+        for t in same:
+            t.start()
+        assert wait_until(lambda: declared == ["m/held"])
+        other = threading.Thread(target=views[3].subscriber, args=("m/other", wire.ClockTick, lambda m: None))
+        other.start()
+        other.join(5.0)
+        assert not other.is_alive() and shared.subscriptions() == 1  # done while the first still declares
+        release.set()
+        for t in same:
+            t.join(5.0)
+        assert declared.count("m/held") == 1 and shared.subscriptions() == 2
+        assert len(shared._fanouts[("m/held", wire.ClockTick)].handlers) == 3
+        for v in views:
+            v.close()
+        assert shared.subscriptions() == 0
