@@ -31,7 +31,23 @@ class UsageError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
+class _NoBar:
+    """The progress bar of a quiet run: nothing to draw, so tqdm is not even imported (its
+    import and monitor thread are a twentieth of a quiet `sim`'s wall time)."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def __enter__(self) -> "_NoBar":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
 def _progress(total: int, desc: str, quiet: bool):
+    if quiet:
+        return _NoBar()
     from tqdm import tqdm
 
     bar = tqdm(total=total, desc=desc, unit="tick", disable=quiet, file=sys.stderr, leave=False,
