@@ -244,7 +244,7 @@ class Run(_Model):
         "(one host per usable core). A vehicle whose connection is not mock always gets a process of its own.")
 
     host_startup_slots: int = Field(
-        32, ge=1, le=4096, description="Agents of one agent host that start at once (connect to their autopilot, "
+        64, ge=1, le=4096, description="Agents of one agent host that start at once (connect to their autopilot, "
         "pre-flight, take off); the others wait their turn with their link closed. Bounds the start-up load of a "
         "large software swarm; a lone agent has no such limit.")
 
