@@ -144,3 +144,40 @@ def test_a_wait_is_woken_only_by_the_message_that_completes_it():
     assert wakes == [1] and got[0].position_xy_m == (0.5, 0.25) and got[0].velocity_xy_mps == (2.0, 1.0)
     t.update("LOCAL_POSITION_NED", {"time_boot_ms": 300, "vx": 1.0, "vy": 2.0})  # nobody waits: no wake
     assert wakes == [1] and t._waiting == []
+
+
+def test_a_slow_swarm_is_not_taken_for_a_lossy_link():
+    """Lockstep: a step's telemetry overdue by RESEND_AFTER_S makes the wait re-send the
+    setpoint (a lost datagram). A link whose steps take 0.3 s every time (a 256-UAV swarm) is
+    slow, not lossy: after a few such steps the wait re-sends only after four of its round
+    trips, so a 0.6 s step is not re-sent twice; telemetry already in does not count."""
+    import threading
+    import time as _time
+    from types import SimpleNamespace
+
+    from onboard.autopilot.base import RESEND_AFTER_S, wait_position_resending
+    from onboard.autopilot.telemetry import LinkCounters
+
+    t = TelemetryTracker(lambda b, c: "X", lambda *a: (0.5, 0.25), "GLOBAL_POSITION_INT")
+    link = SimpleNamespace(_clock=_time.monotonic, _tracker=t, _counters=LinkCounters(), vehicle_id=1)
+    resends = []
+
+    def step_after(delay_s, ms):
+        def report():
+            t.update("GLOBAL_POSITION_INT", {"time_boot_ms": ms, "lat": 0, "lon": 0, "relative_alt": 10_000})
+            t.update("LOCAL_POSITION_NED", {"time_boot_ms": ms, "vx": 0.0, "vy": 0.0})
+        threading.Timer(delay_s, report).start()
+
+    step_after(0.6, 100)  # a fresh link: re-sent after RESEND_AFTER_S, twice
+    wait_position_resending(link, 100, 5.0, lambda: resends.append(100))
+    assert resends == [100, 100]
+    for k in range(2, 10):  # eight slow steps
+        step_after(0.3, 100 * k)
+        wait_position_resending(link, 100 * k, 5.0, lambda: resends.append(k))
+    assert resends == [100, 100] and link._step_rtt_s > RESEND_AFTER_S  # none of them re-sent
+    rtt = link._step_rtt_s
+    wait_position_resending(link, 900, 5.0, lambda: resends.append("in"))  # already in: no change
+    assert link._step_rtt_s == rtt
+    step_after(0.6, 1000)
+    wait_position_resending(link, 1000, 5.0, lambda: resends.append(10))
+    assert 10 not in resends

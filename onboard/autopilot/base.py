@@ -191,7 +191,8 @@ them but the start itself, once; then the mock sends the position right after ea
 the periodic stream only keeps the link alive (each report costs every agent a parse)."""
 
 RESEND_AFTER_S = 0.25
-"""``wait_telemetry_after`` sends the latest setpoint again after this long without it (s)."""
+"""``wait_telemetry_after`` sends the latest setpoint again after this long without it (s),
+or after four of the link's running mean step round trips if that is longer."""
 
 
 def wait_position_resending(link, time_boot_ms: int, timeout_s: float, resend: Callable[[], None]) -> Telemetry:
@@ -201,10 +202,19 @@ def wait_position_resending(link, time_boot_ms: int, timeout_s: float, resend: C
     the copy arrives, lost telemetry makes the mock send it again (a repeat of the stamp it
     just stepped on), so a lost datagram costs ``RESEND_AFTER_S``, not the whole timeout of
     every agent waiting on this one. :class:`AutopilotTimeout` after ``timeout_s``."""
-    deadline = link._clock() + timeout_s
+    start = link._clock()
+    deadline = start + timeout_s
+    # a swarm whose steps take a second (256 UAVs) is slow, not losing datagrams: re-send only
+    # after several of this link's usual round trips, never sooner than RESEND_AFTER_S
+    rtt = getattr(link, "_step_rtt_s", 0.0)
+    after = max(RESEND_AFTER_S, 4.0 * rtt)
     while True:
-        t = link._tracker.wait_after(time_boot_ms, max(0.0, min(RESEND_AFTER_S, deadline - link._clock())))
+        t = link._tracker.wait_after(time_boot_ms, max(0.0, min(after, deadline - link._clock())))
         if t is not None:
+            waited = link._clock() - start
+            if waited > 1e-3:  # a real round trip (not telemetry already in; a re-sent one counts too,
+                # or a link slower than RESEND_AFTER_S would re-send every step and never learn)
+                link._step_rtt_s = rtt + 0.2 * (waited - rtt)
             return t
         if link._clock() >= deadline:
             raise AutopilotTimeout(
