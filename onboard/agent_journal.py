@@ -57,17 +57,16 @@ class AgentJournal:
                             "sprayed": self.sprayed, "rate": rate, "period_s": self.period}) + "\n").encode()
         try:
             if self._journal_fd is not None and self._journal_bytes + len(line) > COMPACT_BYTES:
+                self.close_journal()  # the next tick opens the file that holds this record alone
                 tmp = f"{path}.tmp"
                 with open(tmp, "wb") as f:
                     f.write(line)
                 os.replace(tmp, path)  # the whole history gives way to this record at once
-                self.close_journal()
-                line = b""
+                return
             if self._journal_fd is None:
                 self._journal_fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
                 self._journal_bytes = os.fstat(self._journal_fd).st_size
-            if line:
-                self._journal_bytes += os.write(self._journal_fd, line)
+            self._journal_bytes += os.write(self._journal_fd, line)
         except OSError as e:
             self._journal_errors = getattr(self, "_journal_errors", 0) + 1
             if self._journal_errors == 1:

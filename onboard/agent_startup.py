@@ -163,11 +163,11 @@ class AgentStartup:
             if self.faults is not None:
                 self.faults.stop()
                 log.info("link faults: %s", dict(self.faults.counts))
-            link = ap.counters.snapshot()  # what went wrong is a warning; the rest is the link's summary
-            lost = bool(self.drops.as_dict() or scope.drops.as_dict()
-                        or any(link.get(k) for k in ("bad_frames", "bad_signature", "handler_errors")))
+            zenoh, bus, link = self.drops.as_dict(), scope.drops.as_dict(), ap.counters.snapshot()
+            # what went wrong is a warning; the rest is the link's summary
+            lost = bool(zenoh or bus or any(link[k] for k in ("bad_frames", "bad_signature", "handler_errors")))
             log.log(logging.WARNING if lost else logging.INFO, "%s at exit: zenoh %s (bus %s); mavlink %s",
-                    "dropped" if lost else "nothing dropped", self.drops.as_dict(), scope.drops.as_dict(), link)
+                    "dropped" if lost else "nothing dropped", zenoh, bus, link)
             self._sub_queue.put(None)
             if self._sub_thread is not None:
                 self._sub_thread.join(timeout=5)

@@ -86,6 +86,9 @@ class GeoFrame:
     # Float degrees ---------------------------------------------------------
     def to_latlon(self, east_m, north_m):
         """Mission metres -> ``(lat_deg, lon_deg)`` (scalars or arrays, float64)."""
+        if type(east_m) is float and type(north_m) is float:  # one position: the same operations on
+            # Python floats, the same bits, a tenth of the time (the mock's every step)
+            return self.lat0_deg + north_m / self.m_per_deg_lat, self.lon0_deg + east_m / self.m_per_deg_lon
         lat = self.lat0_deg + np.asarray(north_m, dtype=float) / self.m_per_deg_lat
         lon = self.lon0_deg + np.asarray(east_m, dtype=float) / self.m_per_deg_lon
         if lat.ndim == 0:
@@ -94,6 +97,8 @@ class GeoFrame:
 
     def from_latlon(self, lat_deg, lon_deg):
         """``(lat_deg, lon_deg)`` -> ``(east_m, north_m)`` (scalars or arrays)."""
+        if type(lat_deg) is float and type(lon_deg) is float:  # one report (the agent's every one)
+            return (lon_deg - self.lon0_deg) * self.m_per_deg_lon, (lat_deg - self.lat0_deg) * self.m_per_deg_lat
         north = (np.asarray(lat_deg, dtype=float) - self.lat0_deg) * self.m_per_deg_lat
         east = (np.asarray(lon_deg, dtype=float) - self.lon0_deg) * self.m_per_deg_lon
         if north.ndim == 0:
@@ -109,12 +114,10 @@ class GeoFrame:
         input, ``int64`` arrays for (n,2).
         """
         if _is_pair(xy) and isinstance(alt_m, (int, float)):
-            # one position (the mock's every step): the same operations on Python floats, the
-            # same bits (round() rounds half to even, as np.rint does), a tenth of the time
+            # one position: Python floats (round() rounds half to even, as np.rint does)
             e, n, alt = float(xy[0]), float(xy[1]), float(alt_m)
             if math.isfinite(e) and math.isfinite(n) and math.isfinite(alt):
-                lat = self.lat0_deg + n / self.m_per_deg_lat
-                lon = self.lon0_deg + e / self.m_per_deg_lon
+                lat, lon = self.to_latlon(e, n)
                 return round(lat * _E7), round(lon * _E7), round((self.alt0_m + alt) * 1000.0)
         a, single = _xy(xy)
         lat, lon = self.to_latlon(a[:, 0], a[:, 1])
@@ -128,11 +131,8 @@ class GeoFrame:
 
     def from_global_int(self, lat_e7, lon_e7) -> np.ndarray:
         """``(lat_e7, lon_e7)`` MAVLink ints -> mission xy, shape (2,) or (n,2)."""
-        if isinstance(lat_e7, (int, np.integer)) and isinstance(lon_e7, (int, np.integer)):
-            # one report (every position message): Python floats, the same operations and bits
-            lat = float(int(lat_e7)) / _E7
-            lon = float(int(lon_e7)) / _E7
-            return np.array([(lon - self.lon0_deg) * self.m_per_deg_lon, (lat - self.lat0_deg) * self.m_per_deg_lat])
+        if isinstance(lat_e7, (int, np.integer)) and isinstance(lon_e7, (int, np.integer)):  # one report
+            return np.array(self.from_latlon(float(int(lat_e7)) / _E7, float(int(lon_e7)) / _E7))
         lat = np.asarray(lat_e7, dtype=np.int64).astype(float) / _E7
         lon = np.asarray(lon_e7, dtype=np.int64).astype(float) / _E7
         east, north = self.from_latlon(lat, lon)

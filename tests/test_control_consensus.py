@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onboard.control import (
     CONTROLLERS,
@@ -14,6 +16,7 @@ from onboard.control import (
     adjacency_from_range,
     cell_stats,
     consensus_command,
+    in_range_of,
     plan_consensus,
     rendezvous_command,
     strongest_in_reach,
@@ -254,3 +257,13 @@ def test_explicit_topology_second_matrices_and_fallbacks():
     got = plan_consensus(prm, ids[sub], pos[sub], np.zeros((3, 2)), manual_stats(cbar[sub], p_a[sub]),
                          ~np.eye(3, dtype=bool), np.zeros(3))
     assert Mode.EXPLICIT not in got.mode
+
+
+@settings(deadline=None, max_examples=200)
+@given(pts=st.lists(st.tuples(st.integers(-1000, 1000), st.integers(-1000, 1000)), min_size=1, max_size=12),
+       r=st.one_of(st.just(math.inf), st.integers(0, 800).map(lambda c: c / 400)), data=st.data())
+def test_one_uavs_row_is_its_row_of_the_adjacency_bit_for_bit(pts, r, data):
+    """The agent computes only its own row of the range graph: the same bits as the swarm's."""
+    pos = np.array(pts, float) / 400
+    i = data.draw(st.integers(0, len(pts) - 1))
+    assert np.array_equal(in_range_of(pos, i, r), adjacency_from_range(pos, r)[i])

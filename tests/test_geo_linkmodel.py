@@ -207,3 +207,6 @@ def test_one_position_takes_the_scalar_path_with_the_array_paths_bits(lat0, lon0
     back_rows = g.from_global_int(np.array([one[0], 0]), np.array([one[1], 0]))
     assert back.shape == (2,) and back.tobytes() == back_rows[0].tobytes()
     assert g.from_global_int(np.int64(one[0]), np.int32(one[1])).tobytes() == back.tobytes()
+    lat, lon = g.to_latlon(e, n)
+    assert (lat, lon) == tuple(float(v[0]) for v in g.to_latlon(np.array([e]), np.array([n])))
+    assert g.from_latlon(lat, lon) == tuple(float(v[0]) for v in g.from_latlon(np.array([lat]), np.array([lon])))

@@ -31,36 +31,35 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+def _within(dx: np.ndarray, dy: np.ndarray, r: float) -> np.ndarray:
+    """``dx² + dy² <= r²`` (``dx`` and ``dy`` are overwritten): the one distance test of
+    :func:`adjacency_from_range` and :func:`in_range_of`, so both give the same bits."""
+    dx *= dx
+    dy *= dy
+    dx += dy
+    return dx <= r * r
+
+
 def adjacency_from_range(pos: np.ndarray, comm_range_m: float) -> np.ndarray:
     """``(n, n)`` bool: ``|p_i - p_j| <= comm_range_m`` for ``i != j`` (symmetric, no self loops)."""
     p = np.asarray(pos, dtype=float)
     r = float(comm_range_m)
     if math.isinf(r) and r > 0:
         return ~np.eye(p.shape[0], dtype=bool)
-    d2 = np.subtract.outer(p[:, 0], p[:, 0])
-    d2 *= d2
-    dy = np.subtract.outer(p[:, 1], p[:, 1])
-    dy *= dy
-    d2 += dy
-    adj = d2 <= r * r
+    adj = _within(np.subtract.outer(p[:, 0], p[:, 0]), np.subtract.outer(p[:, 1], p[:, 1]), r)
     np.fill_diagonal(adj, False)
     return adj
 
 
 def in_range_of(pos: np.ndarray, i: int, comm_range_m: float) -> np.ndarray:
-    """Row ``i`` of :func:`adjacency_from_range` (the same arithmetic, so the same bits),
-    without the other rows: ``(n,)`` bool, ``False`` at ``i``."""
+    """Row ``i`` of :func:`adjacency_from_range`, without the other rows: ``(n,)`` bool,
+    ``False`` at ``i``."""
     p = np.asarray(pos, dtype=float)
     r = float(comm_range_m)
     if math.isinf(r) and r > 0:
         row = np.ones(p.shape[0], dtype=bool)
     else:
-        dx = p[i, 0] - p[:, 0]
-        dx *= dx
-        dy = p[i, 1] - p[:, 1]
-        dy *= dy
-        dx += dy
-        row = dx <= r * r
+        row = _within(p[i, 0] - p[:, 0], p[i, 1] - p[:, 1], r)
     row[i] = False
     return row
 

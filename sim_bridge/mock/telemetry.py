@@ -98,7 +98,7 @@ class TelemetryStreams:
         # get tens of reports a tick that no tick needs, each parsed by its agent. The heartbeat
         # stays on wall time (the link's health is wall time), and so does every stream once the
         # steps stop (the mission's end, the landing, a stalled ground station).
-        mission = (self.lockstep_active and now - self.last_step_wall_s < LOCKSTEP_STREAMS_IDLE_S)
+        mission = self.lockstep_active and now - self.last_step_wall_s < LOCKSTEP_STREAMS_IDLE_S
         mt = self.mission_t
         for name, interval in self._intervals.items():
             if interval is None or name not in self._producers:
