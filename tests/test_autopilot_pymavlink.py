@@ -246,7 +246,11 @@ def test_setpoints_fly_vehicle_to_mission_target(rig, flavour, frame):
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_spray_commands_reach_mock(rig, flavour):
-    m, mock, link = rig(flavour, prearm_delay_s=0.0)
+    # ArduPilot: the pump guard (tested on its own) puts a disarmed vehicle's pump output at
+    # its off PWM at the mock's next tick, which on a loaded machine can come between the
+    # command's ACK and the read below; this test is about the command path, so it is off
+    off = {"extra": "autopilot_params = { SPRY_ENABLE = 0 }"} if flavour == "ardupilot" else None
+    m, mock, link = rig(flavour, prearm_delay_s=0.0, mission_kw=off)
     link.connect(5)
     request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     pump = m.vehicle_model.pump_max_rate
