@@ -144,8 +144,13 @@ class Spray(_Model):
     max_rate: PosOrInf = Field(
         math.inf, description="Saturation of each spray rate, units/s (the paper's [−2, 0] → 2). inf = none."
     )
-    footprint_radius_m: PosFloat = Field(0.05, description="Spray footprint radius (σ for gaussian), metres.")
-    footprint: Literal["gaussian", "disc"] = Field("gaussian", description="Spray footprint shape.")
+    footprint_radius_m: PosFloat = Field(
+        0.05, description="Spray footprint radius, metres: σ for gaussian, the radius for disc, and for cell the radius "
+        "of the disc C_i that bounds the UAV's cell (set it to control.r_s for the paper's V̄_i = V_i ∩ C_i).")
+    footprint: Literal["gaussian", "disc", "cell"] = Field(
+        "gaussian", description="Spray footprint: gaussian or disc under the UAV, or cell: spread over the UAV's "
+        "Voronoi cell within footprint_radius_m in proportion to the pollutant there (a model of the paper's f_c, "
+        "not a nozzle; README 'Paper fidelity').")
     budget: Literal["none", "per_uav", "swarm"] = Field(
         "none", description="Which budget k_s limits: none, each UAV's tank, or the swarm total."
     )

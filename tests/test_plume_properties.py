@@ -14,7 +14,9 @@ from ground_station.plume import (
     Grid,
     Plume,
     PulseSource,
+    CellSinkOperator,
     apply_sinks,
+    cell_footprints,
     footprint_weights,
 )
 
@@ -52,7 +54,7 @@ def scenarios(draw):
     k = draw(st.floats(0.0, 0.5)) * W * H  # scale with the domain
     srcs = draw(st.lists(sources(W, H), max_size=3))
     n = draw(st.integers(0, 4))
-    kind = draw(st.sampled_from(["gaussian", "disc"]))
+    kind = draw(st.sampled_from(["gaussian", "disc", "cell"]))
     radius = draw(st.floats(0.0, 0.3)) * min(W, H)
     steps = []
     for _ in range(draw(st.integers(1, 5))):
@@ -111,3 +113,86 @@ def test_apply_sinks_invariants(nx, ny, n, kind, radius, seed):
     demand = np.tensordot(amounts, w, axes=1) if n else np.zeros(g.shape)
     # a cell either keeps its surplus or is emptied
     np.testing.assert_allclose(new * g.cell_area_m2, np.maximum(rho * g.cell_area_m2 - demand, 0.0), atol=1e-13)
+
+
+@SETTINGS
+@given(st.integers(1, 14), st.integers(1, 14), st.integers(0, 5), st.floats(0.0, 1.5), st.integers(0, 2**32 - 1))
+def test_cell_footprints_are_the_sensed_cells_weighted_by_rho(nx, ny, n, radius, seed):
+    """Each ``cell`` footprint sums to 1, lies in its own Voronoi cell within ``radius``, is
+    proportional to ρ there (uniform where the cell holds nothing), and no two overlap; a spray
+    no larger than the cell's mass removes the same fraction of each of its cells and wastes nothing."""
+    rng = np.random.default_rng(seed)
+    g = Grid(1.0, 2.0, nx, ny)
+    rho = rng.random(g.shape) * (rng.random(g.shape) < 0.6)
+    xy = rng.uniform(-0.2, 2.2, size=(n, 2))
+    with np.errstate(all="raise", under="ignore"):
+        w = cell_footprints(g, rho, xy, radius).dense()
+    assert w.shape == (n,) + g.shape
+    np.testing.assert_allclose(w.sum(axis=(1, 2)), 1.0, rtol=1e-13)
+    X, Y = g.mesh()
+    d2 = (X[None] - xy[:, 0, None, None]) ** 2 + (Y[None] - xy[:, 1, None, None]) ** 2
+    own = np.zeros(n, bool)  # footprints on their own sensed cell (the others: the cell under the UAV)
+    for k in range(n):
+        support = w[k] > 0
+        in_cell = bool((d2[k][support] <= d2[:, support].min(axis=0)).all() and (d2[k][support] <= radius * radius).all())
+        if support.sum() == 1 and not in_cell:
+            continue  # no centre in its sensed cell: the cell under the UAV
+        own[k] = True
+        assert np.all(d2[k][support] <= radius * radius * (1 + 1e-12))
+        assert np.all(d2[k][support] <= d2[:, support].min(axis=0))  # its own Voronoi cell
+        mine = support if rho[support].sum() == 0 else support & (rho > 0)
+        ratio = w[k][mine] / (rho[mine] if rho[support].sum() > 0 else 1.0)
+        np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)
+    if n:
+        assert (np.count_nonzero(w[own], axis=0) <= 1).all()
+        cell_mass = np.array([g.mass(rho * (w[k] > 0)) for k in range(n)])
+        amounts = cell_mass * rng.uniform(0, 1, n) * own  # (a fallback cell may be another UAV's too)
+        with np.errstate(all="raise", under="ignore"):
+            new, removed, wasted = apply_sinks(g, rho, cell_footprints(g, rho, xy, radius), amounts)
+        np.testing.assert_allclose(wasted, 0.0, atol=1e-12)
+        for k in np.flatnonzero(own):
+            cells = (w[k] > 0) & (rho > 0)
+            if cells.any():
+                np.testing.assert_allclose(new[cells] / rho[cells], 1 - amounts[k] / cell_mass[k], rtol=1e-9, atol=1e-12)
+
+
+def test_cell_footprint_on_a_uniform_field_is_linear_removal():
+    """Analytic: one UAV whose sensed cell is the whole domain sprays a constant rate u on a
+    uniform field with no source: the field stays uniform (uniform removal, zero-flux diffusion),
+    its mass falls as M0 − u·t exactly, nothing is wasted until it is gone, then all of it is."""
+    g = Grid(1.0, 1.0, 20, 20)
+    p = Plume(g, 0.01, 0.01, (), initial=np.full(g.shape, 0.9), footprint_radius_m=2.0, footprint_kind="cell")
+    m0, u = p.mass(), 0.5
+    for step in range(1, 4):
+        rep = p.advance(0.5, [[0.3, 0.6]], [u], substeps=5)
+        assert p.mass() == pytest.approx(m0 - u * 0.5 * step, rel=1e-12)
+        np.testing.assert_allclose(p.rho, p.rho.mean(), rtol=1e-10)
+        assert rep.wasted[0] == pytest.approx(0.0, abs=1e-12)
+    rep = p.advance(0.5, [[0.3, 0.6]], [u], substeps=5)  # 0.15 left, 0.25 sprayed
+    assert p.mass() == pytest.approx(0.0, abs=1e-12)
+    assert rep.removed[0] == pytest.approx(m0 - u * 1.5, rel=1e-12)
+    assert rep.wasted[0] == pytest.approx(u * 0.5 - (m0 - u * 1.5), rel=1e-12)
+
+
+def test_cell_kind_is_refused_where_weights_cannot_follow_the_field():
+    g = Grid(1.0, 1.0, 4, 4)
+    with pytest.raises(ValueError, match="cell_footprints"):
+        footprint_weights(g, [[0.5, 0.5]], 0.2, "cell")
+
+
+@SETTINGS
+@given(st.integers(1, 14), st.integers(1, 14), st.integers(0, 5), st.floats(0.0, 1.5), st.integers(0, 2**32 - 1))
+def test_cell_sink_operator_is_the_cell_footprints(nx, ny, n, radius, seed):
+    """The prepared ``cell`` operator (labels once, a fraction per cell) removes what the explicit
+    ρ-weighted footprints remove, for sprays below, at and above each cell's mass."""
+    rng = np.random.default_rng(seed)
+    g = Grid(1.0, 2.0, nx, ny)
+    rho = rng.random(g.shape) * (rng.random(g.shape) < 0.6)
+    rho[rng.random(g.shape) < 0.05] = -1e-17  # roundoff left by a solver step
+    xy = rng.uniform(-0.2, 2.2, size=(n, 2))
+    amounts = rng.exponential(0.3, size=n) * (rng.random(n) < 0.8)
+    with np.errstate(all="raise", under="ignore"):
+        want = apply_sinks(g, rho, cell_footprints(g, rho, xy, radius), amounts)
+        got = apply_sinks(g, rho, CellSinkOperator(g, xy, radius), amounts)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)

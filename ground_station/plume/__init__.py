@@ -9,7 +9,7 @@ import importlib
 from .grid import Grid, PlumeInputError
 from .ledger import Ledger
 from .sensors import Sampler, SensorMesh, sample
-from .sinks import FOOTPRINT_KINDS, Footprints, SinkOperator, apply_sinks, footprint_boxes, footprint_weights
+from .sinks import FOOTPRINT_KINDS, CellSinkOperator, Footprints, SinkOperator, apply_sinks, cell_footprints, footprint_boxes, footprint_weights
 from .sources import ConstantSource, ExpSource, PulseSource, Source, deposit, source_increment, total_mass_between
 
 # The solver and the model import scipy (~1 s); they load on first use, so a process that
@@ -41,8 +41,10 @@ __all__ = [
     "apply_sinks",
     "footprint_weights",
     "footprint_boxes",
+    "cell_footprints",
     "Footprints",
     "SinkOperator",
+    "CellSinkOperator",
     "METHODS",
     "DctSolver",
     "SparseSolver",

@@ -22,7 +22,7 @@ import numpy as np
 
 from .grid import Grid, PlumeInputError
 from .ledger import Ledger
-from .sinks import Footprints, SinkOperator, apply_sinks, footprint_boxes
+from .sinks import CellSinkOperator, Footprints, SinkOperator, _validate_footprint, apply_sinks, footprint_boxes
 from .solver import DctSolver, SparseSolver, make_solver
 from .sources import Source, add_sources
 
@@ -49,13 +49,14 @@ def substep(
     rho: np.ndarray,
     t: float,
     sources: Sequence[Source],
-    weights: SinkOperator | Footprints | np.ndarray,
+    weights: SinkOperator | CellSinkOperator | Footprints | np.ndarray,
     amounts: np.ndarray,
 ) -> SubstepResult:
     """Advance ``rho`` from ``t`` to ``t + solver.dt`` (pure; see the module docstring).
 
-    ``weights`` are the sink footprints (:class:`~.sinks.Footprints` or ``(n, ny, nx)``), ``amounts (n,)`` the neutralizer
-    units released in this sub-step.
+    ``weights`` are the sink footprints (:class:`~.sinks.Footprints` or ``(n, ny, nx)``, or a
+    prepared operator: a :class:`~.sinks.CellSinkOperator`'s footprints follow the field after
+    step 1); ``amounts (n,)`` the neutralizer units released in this sub-step.
     """
     dt = solver.dt
     rho, injected = add_sources(grid, rho, sources, t, t + dt)
@@ -118,8 +119,7 @@ class Plume:
         for s in self.sources:
             if not isinstance(s, Source):
                 raise TypeError(f"sources: expected objects with mass_between(t0, t1) and position(t), got {type(s).__name__}")
-        footprint_boxes(grid, np.zeros((0, 2)), footprint_radius_m, footprint_kind)  # validates
-        self.footprint_radius_m = float(footprint_radius_m)
+        self.footprint_radius_m = _validate_footprint(footprint_radius_m, footprint_kind)
         self.footprint_kind = footprint_kind
         if not math.isfinite(t0_s):
             raise PlumeInputError(f"t0_s: expected a finite time in seconds, got {t0_s!r}")
@@ -171,7 +171,10 @@ class Plume:
         n = xy.shape[0]
         dt = float(duration_s) / int(substeps)
         solver = self.solver_for(dt)
-        weights = SinkOperator(self.grid, footprint_boxes(self.grid, xy, self.footprint_radius_m, self.footprint_kind))
+        if self.footprint_kind == "cell":  # the footprints follow the field, sub-step by sub-step
+            weights = CellSinkOperator(self.grid, xy, self.footprint_radius_m)
+        else:
+            weights = SinkOperator(self.grid, footprint_boxes(self.grid, xy, self.footprint_radius_m, self.footprint_kind))
         amounts = rate * dt
         removed, wasted = np.zeros(n), np.zeros(n)
         injected = clipped = 0.0

@@ -21,11 +21,15 @@ import numpy as np
 
 from .grid import Grid, PlumeInputError
 
-__all__ = ["FOOTPRINT_KINDS", "Footprints", "footprint_boxes", "footprint_weights", "SinkOperator", "apply_sinks"]
+__all__ = ["FOOTPRINT_KINDS", "Footprints", "CellSinkOperator", "cell_footprints", "footprint_boxes", "footprint_weights", "SinkOperator",
+           "apply_sinks"]
 
 log = logging.getLogger(__name__)
 
-FOOTPRINT_KINDS = ("gaussian", "disc")
+FOOTPRINT_KINDS = ("gaussian", "disc", "cell")
+"""``gaussian`` and ``disc`` sit under the UAV; ``cell`` spreads the spray over the UAV's sensed
+cell in proportion to the pollutant there (:func:`cell_footprints`): the paper's f_c as a
+model, not a nozzle."""
 GAUSSIAN_TRUNCATION_SIGMAS = 3.0
 
 
@@ -88,15 +92,116 @@ def _validate_footprint(radius_m, kind) -> float:
     return float(radius_m)
 
 
+def _cell_under(grid: Grid, x: float, y: float) -> tuple[int, int]:
+    """(i, j) of the grid cell containing the position, clamped to the grid."""
+    return (int(np.clip(math.floor(x / grid.dx), 0, grid.nx - 1)), int(np.clip(math.floor(y / grid.dy), 0, grid.ny - 1)))
+
+
+def _sensed_cells(grid: Grid, p: np.ndarray, r: float) -> np.ndarray:
+    """Flat ``(ny·nx,)`` labels: the UAV whose sensed cell holds each grid centre (the nearest
+    UAV, ties to the lower index, if within ``r`` of it), −1 for none."""
+    d2 = (grid.xc[None, None, :] - p[:, 0, None, None]) ** 2 + (grid.yc[None, :, None] - p[:, 1, None, None]) ** 2
+    owner = np.argmin(d2, axis=0)
+    inside = np.take_along_axis(d2, owner[None], axis=0)[0] <= r * r
+    return np.where(inside, owner, -1).ravel()
+
+
+def cell_footprints(grid: Grid, rho: np.ndarray, xy, radius_m: float) -> Footprints:
+    """The ``cell`` footprints: UAV ``i``'s spray spread over ``V̄_i = V_i ∩ C_i`` (the grid
+    centres nearer to it than to any other UAV, ties to the lower index, and within
+    ``radius_m`` of it) in proportion to ``max(ρ, 0)`` there.
+
+    With these weights a spray of ``a ≤ M_i = ∫_{V̄_i} ρ`` removes the same fraction ``a / M_i``
+    of every cell of ``V̄_i``, so nothing is wasted until the spray exceeds what the cell holds:
+    a linear sink on the sensed cell, the reading of the paper's ``f_c(ρ̃, x, y, t)`` that
+    matches its ledger (README, *Paper fidelity*, constraint 2). The weights follow ρ, so they are
+    rebuilt at every sub-step. A ``V̄_i`` with no pollutant is weighted uniformly (its spray is
+    all wasted); one that covers no centre falls back to the cell under the UAV."""
+    r = _validate_footprint(radius_m, "cell")
+    p = _positions(xy, "footprint xy")
+    rho = grid.check_field(rho)
+    n = p.shape[0]
+    if n == 0:
+        return Footprints(grid.shape, (), ())
+    label = _sensed_cells(grid, p, r).reshape(grid.shape)
+    mass = np.maximum(rho, 0.0)
+    boxes, blocks = [], []
+    for k in range(n):
+        mine = label == k
+        rows, cols = np.flatnonzero(mine.any(axis=1)), np.flatnonzero(mine.any(axis=0))
+        if rows.size == 0:
+            i, j = _cell_under(grid, p[k, 0], p[k, 1])
+            boxes.append((j, j + 1, i, i + 1))
+            blocks.append(np.ones((1, 1)))
+            continue
+        j0, j1, i0, i1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        m = mine[j0:j1, i0:i1]
+        w = np.where(m, mass[j0:j1, i0:i1], 0.0)
+        total = w.sum()
+        if not total > 0:
+            w, total = m.astype(float), float(m.sum())
+        boxes.append((j0, j1, i0, i1))
+        blocks.append(w / total)
+    return Footprints(grid.shape, tuple(boxes), tuple(blocks))
+
+
+class CellSinkOperator:
+    """:func:`apply_sinks` with the ``cell`` footprints of UAVs held at ``xy`` over a control
+    period, without building them: the sensed cells are labelled once, and each sub-step removes
+    ``min(1, a_i / M_i)`` of every cell of ``V̄_i`` (what :func:`cell_footprints`' weights do, to
+    roundoff: a test compares the two). Where some UAV's sensed cell covers no centre it falls
+    back to building the footprints at every sub-step."""
+
+    def __init__(self, grid: Grid, xy, radius_m: float) -> None:
+        self.grid, self.r = grid, _validate_footprint(radius_m, "cell")
+        self.xy = _positions(xy, "footprint xy")
+        self.n = self.xy.shape[0]
+        self.label = _sensed_cells(grid, self.xy, self.r) if self.n else np.full(grid.nx * grid.ny, -1)
+        self.cells = np.flatnonzero(self.label >= 0)
+        self.owner = self.label[self.cells]
+        self.general = self.n > 0 and np.bincount(self.owner, minlength=self.n).min() == 0
+
+    def apply(self, rho: np.ndarray, amounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rho = self.grid.check_field(rho)
+        a = _check_amounts(amounts, self.n)
+        if self.n == 0 or not np.any(a):
+            return rho.copy(), np.zeros(self.n), a.copy()
+        if self.general:
+            return SinkOperator(self.grid, cell_footprints(self.grid, rho, self.xy, self.r)).apply(rho, a)
+        area = self.grid.cell_area_m2
+        sub = rho.ravel()[self.cells]
+        avail = np.maximum(sub, 0.0)
+        held = np.bincount(self.owner, weights=avail, minlength=self.n) * area  # M_i
+        removed = np.minimum(a, held)
+        keep = 1.0 - np.divide(removed, held, out=np.zeros(self.n), where=held > 0)
+        new_sub = np.where(sub > 0, sub * keep[self.owner], sub)
+        new_sub[(sub > 0) & (a >= held)[self.owner]] = 0.0
+        new_rho = rho.copy()
+        new_rho.ravel()[self.cells] = new_sub
+        return new_rho, removed, a - removed
+
+
+def _check_amounts(amounts, n: int) -> np.ndarray:
+    a = np.asarray(amounts, dtype=float).reshape(-1)
+    if a.shape != (n,):
+        raise PlumeInputError(f"sink amounts: expected {n} amounts (one per footprint), got {a.shape[0]}")
+    if not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise PlumeInputError(f"sink amounts: expected finite numbers >= 0, got {a.tolist()}")
+    return a
+
+
 def footprint_boxes(grid: Grid, xy, radius_m: float, kind: str = "gaussian") -> Footprints:
     """Spray footprints of ``n`` UAVs at ``xy (n, 2)`` (metres), on bounding boxes.
 
     ``kind="gaussian"``: ``∝ exp(−r²/(2σ²))`` with ``σ = radius_m``, truncated at ``3σ``;
     ``kind="disc"``: uniform over the cell centres within ``radius_m``. Each footprint is
     normalised to sum to 1. A footprint that covers no cell centre (e.g. ``radius_m = 0``)
-    puts all its weight in the cell containing the (clamped) position.
+    puts all its weight in the cell containing the (clamped) position. ``kind="cell"`` depends on
+    the field: :func:`cell_footprints`.
     """
     r = _validate_footprint(radius_m, kind)
+    if kind == "cell":
+        raise PlumeInputError("footprint kind 'cell': its weights follow the field, use cell_footprints(grid, rho, xy, radius_m)")
     p = _positions(xy, "footprint xy")
     cut = GAUSSIAN_TRUNCATION_SIGMAS * r if kind == "gaussian" else r
     cut2 = cut * cut
@@ -122,8 +227,7 @@ def footprint_boxes(grid: Grid, xy, radius_m: float, kind: str = "gaussian") -> 
             else:
                 w = None
         if w is None:  # no centre covered: the (clamped) cell under the UAV
-            i = int(np.clip(math.floor(x / grid.dx), 0, grid.nx - 1))
-            j = int(np.clip(math.floor(y / grid.dy), 0, grid.ny - 1))
+            i, j = _cell_under(grid, x, y)
             i0, i1, j0, j1 = i, i + 1, j, j + 1
             w = np.ones((1, 1))
         boxes.append((j0, j1, i0, i1))
@@ -178,11 +282,7 @@ class SinkOperator:
 
     def apply(self, rho: np.ndarray, amounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rho = self.grid.check_field(rho)
-        a = np.asarray(amounts, dtype=float).reshape(-1)
-        if a.shape != (self.n,):
-            raise PlumeInputError(f"sink amounts: expected {self.n} amounts (one per footprint), got {a.shape[0]}")
-        if not np.all(np.isfinite(a)) or np.any(a < 0):
-            raise PlumeInputError(f"sink amounts: expected finite numbers >= 0, got {a.tolist()}")
+        a = _check_amounts(amounts, self.n)
         if self.n == 0 or not np.any(a):
             return rho.copy(), np.zeros(self.n), a.copy()
         area = self.grid.cell_area_m2
@@ -207,13 +307,14 @@ class SinkOperator:
 
 def apply_sinks(grid: Grid, rho: np.ndarray, weights, amounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Remove neutralizer ``amounts (n,)`` (units, ≥ 0) delivered with footprints ``weights``
-    (:class:`Footprints`, an ``(n, ny, nx)`` array or a prepared :class:`SinkOperator`)
+    (:class:`Footprints`, an ``(n, ny, nx)`` array, or a prepared :class:`SinkOperator` or
+    :class:`CellSinkOperator`)
     from the field ``rho``.
 
     Returns ``(new_rho, removed (n,), wasted (n,))``; ``removed[i] + wasted[i] == amounts[i]``
     to roundoff. Cells with negative ρ (roundoff) offer no pollutant and are left as they are.
     """
-    op = weights if isinstance(weights, SinkOperator) else SinkOperator(grid, weights)
+    op = weights if isinstance(weights, (SinkOperator, CellSinkOperator)) else SinkOperator(grid, weights)
     if op.grid.shape != grid.shape:
         raise PlumeInputError(f"sink operator: expected a {grid.shape} grid, got {op.grid.shape}")
     return op.apply(rho, amounts)
