@@ -50,6 +50,16 @@ def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
                 else:
                     cells.append("–")
             L.append(f"| {k} ({role}) | {f} | {tgt[f]:.4g} | " + " | ".join(cells) + " |")
+    L += ["", "## Spray per unit of pollutant before the peak", "",
+          "The constant ratio c (1/s) of a swarm spraying c·P from the start that would peak at the row's t_max, "
+          "and the one that would peak at its P_max (README 'Paper fidelity', constraint 12). The two agree "
+          "when the swarm sprayed in proportion to the pollutant up to its peak.", "",
+          "| row | paper | config/paper | config/paper_calibrated |", "|---|---|---|---|"]
+    for k, r in rows.items():
+        cells = [f"{pt.ratio_from_t_max(r.t_max):.2f} / {pt.ratio_from_P_max(r.P_max):.2f}"]
+        cells += [f"{pt.ratio_from_t_max(src[k]['t_max']):.2f} / {pt.ratio_from_P_max(src[k]['P_max']):.2f}"
+                  if k in src else "–" for src in (a, b)]
+        L.append(f"| {k} | " + " | ".join(cells) + " |")
     for title, src in (("config/paper", a), ("config/paper_calibrated", b)):
         L += ["", f"## The paper's claims under {title}", "", "| claim | holds? | evidence |", "|---|---|---|"]
         for cl in pt.claims(src):

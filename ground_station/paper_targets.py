@@ -23,6 +23,7 @@ from .compare import PAPER_TABLE1, PAPER_TABLE2
 __all__ = [
     "SOURCE_TOTAL", "SOURCE_DECAY", "S_ROUNDING", "PaperRow", "paper_rows", "row_key",
     "final_time_bounds", "implied_final_time", "neutralized_by_peak", "spray_rate_at_peak",
+    "ratio_peak", "ratio_from_t_max", "ratio_from_P_max",
     "FIT_FIELDS", "expand_fields", "target_values", "model_values", "load_targets",
     "constraints_markdown", "claims", "CLAIMS",
 ]
@@ -106,6 +107,40 @@ def spray_rate_at_peak(row: PaperRow) -> float:
     return SOURCE_DECAY * released_after(row.t_max)
 
 
+def ratio_peak(c: float) -> tuple[float, float]:
+    """``(t_max, P_max)`` of a swarm that removes ``c·P`` per second from the start.
+
+    ``dP/dt = 20λe^{−λt} − cP`` gives ``P = 20λ (e^{−λt} − e^{−ct}) / (c − λ)``, which peaks where
+    ``c·P = 20λe^{−λt}`` (the release rate, constraint 4): at ``t* = ln(c/λ) / (c − λ)`` (``1/λ`` at
+    ``c = λ``), with ``P_max = 20λ e^{−λt*} / c``."""
+    if not (c > 0 and math.isfinite(c)):
+        raise ValueError(f"spray ratio: expected a finite c > 0 (1/s), got {c!r}")
+    lam = SOURCE_DECAY
+    t = 1.0 / lam if abs(c - lam) <= 1e-12 * lam else math.log(c / lam) / (c - lam)
+    return t, SOURCE_TOTAL * lam * math.exp(-lam * t) / c
+
+
+def _solve_ratio(f, target: float) -> float:
+    """The c in [1e-6, 1e3] /s with ``f(c) = target`` (``f`` decreasing in c); NaN outside its range."""
+    from scipy.optimize import brentq
+
+    lo, hi = 1e-6, 1e3
+    if not (f(hi) < target < f(lo)):
+        return math.nan
+    return math.exp(brentq(lambda u: f(math.exp(u)) - target, math.log(lo), math.log(hi), xtol=1e-12))
+
+
+def ratio_from_t_max(t_max: float) -> float:
+    """The constant spray ratio c (1/s) whose peak comes at ``t_max`` (:func:`ratio_peak`)."""
+    return _solve_ratio(lambda c: ratio_peak(c)[0], t_max)
+
+
+def ratio_from_P_max(P_max: float) -> float:
+    """The constant spray ratio c (1/s) whose peak is ``P_max`` (:func:`ratio_peak`). A swarm that
+    sprayed in proportion to the pollutant throughout gives the same c from both numbers."""
+    return _solve_ratio(lambda c: ratio_peak(c)[1], P_max)
+
+
 # -- fit targets --------------------------------------------------------------------------
 FIT_FIELDS = ("P_final", "P_max", "t_max", "S")
 
@@ -169,11 +204,12 @@ def constraints_markdown(rows: dict[str, PaperRow] | None = None) -> str:
     rows = rows or paper_rows()
     ft = implied_final_time(rows)
     lines = ["| row | ΣS | 20 − ΣS − P_final | T (no waste) | N(t_max) removed before the peak | "
-             "swarm spray rate at the peak |", "|---|---|---|---|---|---|"]
+             "swarm spray rate at the peak | constant spray ratio c from t_max / from P_max |", "|---|---|---|---|---|---|---|"]
     for k, r in rows.items():
         t, lo, hi = ft["per_row"][k]
         lines.append(f"| {k} | {r.S_sum:.2f} | {r.residual:.4f} | {t:.2f} s ({lo:.2f}–{hi:.2f}) | "
-                     f"{neutralized_by_peak(r):.2f} | {spray_rate_at_peak(r):.2f} /s |")
+                     f"{neutralized_by_peak(r):.2f} | {spray_rate_at_peak(r):.2f} /s | "
+                     f"{ratio_from_t_max(r.t_max):.3f} / {ratio_from_P_max(r.P_max):.3f} /s |")
     lines += ["", f"Every row allows T in [{ft['lo']:.2f}, {ft['hi']:.2f}] s; the calibration uses "
               f"T = {ft['T_s']:.1f} s (a whole number of 0.1 s periods)."]
     return "\n".join(lines) + "\n"

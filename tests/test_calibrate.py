@@ -7,6 +7,7 @@ import csv
 import json
 import math
 
+import numpy as np
 import pytest
 
 from ground_station import paper_targets as pt
@@ -89,6 +90,27 @@ def test_final_time_from_the_ledger():
     cvt = pt.paper_rows()["paper-cvt"]
     assert pt.neutralized_by_peak(cvt) == pytest.approx(20 * (1 - math.exp(-1.798)) - 12.9186)
     assert pt.spray_rate_at_peak(cvt) == pytest.approx(20 * math.exp(-1.798))
+
+
+def test_constant_spray_ratio_recovers_c_from_an_integrated_peak():
+    """Analytic peak of dP/dt = 20e^{−t} − cP against a numerical integration, and c recovered
+    from either t_max or P_max of that run; the paper's unlimited rows give c ≈ 0.23–0.29 /s."""
+    from scipy.integrate import solve_ivp
+
+    for c in (0.3, 1.0, 2.5):
+        t = np.linspace(0, 8, 80001)
+        sol = solve_ivp(lambda t, p: 20 * np.exp(-t) - c * p, (0, 8), [0.0], t_eval=t, rtol=1e-11, atol=1e-12)
+        i = int(np.argmax(sol.y[0]))
+        t_max, P_max = pt.ratio_peak(c)
+        assert t_max == pytest.approx(t[i], abs=2e-4) and P_max == pytest.approx(sol.y[0, i], rel=1e-8)
+        assert pt.ratio_from_t_max(t[i]) == pytest.approx(c, rel=1e-3)
+        assert pt.ratio_from_P_max(sol.y[0, i]) == pytest.approx(c, rel=1e-6)
+    assert math.isnan(pt.ratio_from_P_max(25.0))  # more than the source ever releases
+    for k in ("paper-cvt", "paper-consensus"):
+        r = pt.paper_rows()[k]
+        assert 0.22 < pt.ratio_from_P_max(r.P_max) < pt.ratio_from_t_max(r.t_max) < 0.3
+    with pytest.raises(ValueError, match="c > 0"):
+        pt.ratio_peak(0.0)
 
 
 def test_claims_verdicts():
