@@ -30,6 +30,28 @@ WAIT_SLICE_S = 0.05
 most this much instead of the whole timeout."""
 
 
+_last_batch: tuple = (None, 0, None, None)
+"""(message, sensor count, ids, values) of the last tile converted: a host hands one decoded
+tile to each of its agents in turn, so each converts it once, not once an agent."""
+
+
+def _batch_arrays(b: wire.SensorBatch, n_sensors: int) -> tuple[np.ndarray, np.ndarray]:
+    """A tile's ids (those of this mission's sensors) and values as read-only arrays."""
+    global _last_batch
+    last = _last_batch  # one read: another receive thread may replace it meanwhile
+    if last[0] is b and last[1] == n_sensors:
+        return last[2], last[3]
+    ids = np.asarray(b.sensor_ids, dtype=np.int64)
+    vals = np.asarray(b.values, dtype=float)
+    ok = (ids >= 0) & (ids < n_sensors)
+    if not ok.all():
+        ids, vals = ids[ok], vals[ok]
+    ids.setflags(write=False)
+    vals.setflags(write=False)
+    _last_batch = (b, n_sensors, ids, vals)
+    return ids, vals
+
+
 class Knowledge:
     """Thread-safe store of the latest messages one agent has received.
 
@@ -64,11 +86,9 @@ class Knowledge:
 
     def batch(self, b: wire.SensorBatch, rx_s: float) -> None:
         """A tile's readings (sensors.transport = "tiles")."""
-        ids = np.asarray(b.sensor_ids, dtype=np.int64)
-        ok = (ids >= 0) & (ids < len(self.values))
-        ids = ids[ok]
+        ids, vals = _batch_arrays(b, len(self.values))
         with self._cond:
-            self.values[ids] = np.asarray(b.values, float)[ok]
+            self.values[ids] = vals
             self.reading_t[ids] = b.t_s
             self.reading_tick[ids] = b.tick
             self.last_rx_s = rx_s

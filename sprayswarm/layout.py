@@ -159,6 +159,14 @@ def vehicle_origins(m: Mission) -> np.ndarray:
     return np.array([vehicle_origin_xy(geo, p) for p in start_positions(m)], dtype=float).reshape(-1, 2)
 
 
+def vehicle_origin(m: Mission, vehicle_id: int, geo=None) -> np.ndarray:
+    """One vehicle's row of :func:`vehicle_origins`, the same bits (an agent needs only its own:
+    all of them cost a host of 128 agents 128 × 256 geodesic round trips at start-up)."""
+    v = m.vehicle(vehicle_id)
+    return np.asarray(vehicle_origin_xy(geo or geo_frame(m), np.array([v.start_east_m, v.start_north_m], dtype=float)),
+                      dtype=float)
+
+
 def tank_capacities(m: Mission) -> np.ndarray:
     return np.array([v.tank_capacity for v in m.vehicles], dtype=float)
 

@@ -81,6 +81,20 @@ def test_knowledge_waits_return_what_is_missing():
     assert snap[1] == 2.0 and snap[4] == 3.0 and np.isnan(snap[7])
 
 
+def test_one_tile_handed_to_knowledges_of_different_sizes():
+    """A host hands one decoded tile to each agent in turn (converted once): each keeps only the
+    ids of its own mission's sensors, and a new tile replaces the cached one."""
+    small, big, again = Knowledge(5), Knowledge(10), Knowledge(10)
+    b = wire.SensorBatch(3, 0.3, 0, (1, 7, 4), (1.5, 7.5, 4.5))
+    for k in (big, small, again):
+        k.batch(b, 0.0)
+    assert small.sensor_snapshot(3, 0.3, 1.0)[[1, 4]].tolist() == [1.5, 4.5]
+    for k in (big, again):
+        assert k.sensor_snapshot(3, 0.3, 1.0)[[1, 4, 7]].tolist() == [1.5, 4.5, 7.5]
+    again.batch(wire.SensorBatch(4, 0.4, 0, (7,), (9.0,)), 0.0)
+    assert again.sensor_snapshot(4, 0.4, 1.0)[7] == 9.0 and big.sensor_snapshot(4, 0.4, 1.0)[7] != 9.0
+
+
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 9), on_grid=st.booleans(), holes=st.floats(0.0, 0.9))
 def test_brain_cell_on_its_own_sensors_equals_the_whole_grid_bit_for_bit(seed, n, on_grid, holes):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -210,3 +211,14 @@ def test_one_position_takes_the_scalar_path_with_the_array_paths_bits(lat0, lon0
     lat, lon = g.to_latlon(e, n)
     assert (lat, lon) == tuple(float(v[0]) for v in g.to_latlon(np.array([e]), np.array([n])))
     assert g.from_latlon(lat, lon) == tuple(float(v[0]) for v in g.from_latlon(np.array([lat]), np.array([lon])))
+
+
+def test_one_vehicle_origin_is_its_row_of_all():
+    """An agent computes only its own origin: the same bits as its row of the swarm's."""
+    from sprayswarm import layout
+    from sprayswarm.config import load_mission
+
+    m = load_mission(Path(__file__).resolve().parents[1] / "config" / "examples" / "uavs_256.toml")
+    every = layout.vehicle_origins(m)
+    for i in (0, 17, 255):
+        np.testing.assert_array_equal(layout.vehicle_origin(m, m.vehicle_ids[i]), every[i])
