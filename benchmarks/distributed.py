@@ -13,7 +13,7 @@ process with every mock autopilot, and one ``onboard`` agent process per UAV.
   start-up = ``run_mission`` called → the first tick starts (spawning, imports, Zenoh, MAVLink
   connect, pre-flight, take-off, the lockstep switch); end = last tick → every agent process
   exited. Targets: 4 UAVs ≥ 20× real time, 64 UAVs ≥ 1× with start-up ≤ 10 s. Rows vary the
-  agent layout (``run.agent_hosts``: the default ``auto``, one host per core, or
+  agent layout (``run.agent_hosts``: the default ``auto``, one host per core with at least 8 agents each, or
   ``per_vehicle``), the sensor transport (per-sensor keys; 8 × 8 or 2 × 2 tiles) and, at 64
   UAVs, the communication range (0.25 m: the zoned neighbour exchange). The 4-UAV rows are
   medians of 3 runs. 256 UAVs: ``config/examples/uavs_256.toml`` (4 × 4 m, 64² sensors, zone
@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from onboard.host import auto_host_count
 from sprayswarm.config import Mission, Vehicle, load_mission
 
 from .common import REPO, failed_row, load_avg, median, percentile, usable_cores
@@ -295,7 +296,7 @@ def rows(quick: bool = False) -> list[dict]:
     works = {n: work(n, 5.0) for n in (4, 16, 64)}
     sizes = ((4, 300), (16, 100), (64, 40))
     floors = {n: floor_row(n, ticks) for n, ticks in sizes}
-    hosted = {n: floor_row(n, ticks, hosts=usable_cores()) for n, ticks in sizes}  # the layout of "auto"
+    hosted = {n: floor_row(n, ticks, hosts=auto_host_count(n)) for n, ticks in sizes}  # the layout of "auto"
     out = [*floors.values(), *hosted.values(), *(budget(n, f, works[n]) for n, f in floors.items()),
            *(budget(n, f, works[n]) for n, f in hosted.items()),
            end_to_end_row("sim"), end_to_end_row("run"),
@@ -310,7 +311,7 @@ def rows(quick: bool = False) -> list[dict]:
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=PER_VEHICLE)),
            namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles"]), "64 UAVs, tiles"),
            lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles"))]
-    out += [floor_latency_row(16, 100), floor_latency_row(16, 100, hosts=usable_cores()),
+    out += [floor_latency_row(16, 100), floor_latency_row(16, 100, hosts=auto_host_count(16)),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE),
             latency_row(16, 10.0, transport="tiles")]

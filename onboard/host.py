@@ -35,7 +35,7 @@ from sprayswarm.vehicle_ids import format_ids, parse_ids
 
 log = logging.getLogger(__name__)
 
-__all__ = ["parse_ids", "format_ids", "host_groups", "usable_cores", "HostedAgent", "run_host",
+__all__ = ["parse_ids", "format_ids", "host_groups", "auto_host_count", "usable_cores", "HostedAgent", "run_host",
            "EXIT_USAGE", "EXIT_LINK", "RouterUnreachable", "hear_autopilot"]
 
 EXIT_USAGE = 2
@@ -54,12 +54,26 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+AUTO_MIN_AGENTS_PER_HOST = 8
+"""``"auto"`` gives a host at least this many agents: a small swarm gets one host, not one per core.
+Measured (README *Benchmarks*): 4 UAVs in one host start about a second sooner than in two (two
+hosts' interpreters and imports compete with the ground station's and the bridge's on 2 cores)
+and fly as fast; 16 UAVs fly faster in two, with lower real-time latency."""
+
+
+def auto_host_count(n_mock: int, cores: int | None = None) -> int:
+    """The hosts ``"auto"`` gives ``n_mock`` mock vehicles: one per usable core, but at least
+    :data:`AUTO_MIN_AGENTS_PER_HOST` agents a host (0 without mock vehicles)."""
+    return min(cores or usable_cores(), -(-n_mock // AUTO_MIN_AGENTS_PER_HOST))
+
+
 def host_groups(mission: Mission, cores: int | None = None, exclude=()) -> list[tuple[int, ...]]:
     """The vehicle ids of each agent process ``run`` starts, in vehicle order.
 
     Mock vehicles are cut into ``run.agent_hosts`` contiguous groups of near-equal size
-    (``"auto"``: one per usable core; ``"per_vehicle"``: one each); every other vehicle
-    gets a group of its own. Vehicles in ``exclude`` (run elsewhere) are in none."""
+    (``"auto"``: one per usable core, but at least :data:`AUTO_MIN_AGENTS_PER_HOST` agents a
+    host; ``"per_vehicle"``: one each); every other vehicle gets a group of its own. Vehicles in
+    ``exclude`` (run elsewhere) are in none."""
     ours = [v for v in mission.vehicles if v.id not in set(exclude)]
     mock = [v.id for v in ours if v.connection == "mock"]
     real = [(v.id,) for v in ours if v.connection != "mock"]
@@ -67,7 +81,7 @@ def host_groups(mission: Mission, cores: int | None = None, exclude=()) -> list[
     if setting == "per_vehicle":
         n = len(mock)
     elif setting == "auto":
-        n = min(len(mock), cores or usable_cores())
+        n = auto_host_count(len(mock), cores)
     else:
         n = min(len(mock), int(setting))
     groups: list[tuple[int, ...]] = []

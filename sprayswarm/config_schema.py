@@ -246,7 +246,8 @@ class Run(_Model):
     agent_hosts: Literal["auto", "per_vehicle"] | Annotated[int, Field(ge=1)] = Field(
         "auto", description="How `run` lays out the agents of mock vehicles: \"per_vehicle\" (one process each, "
         "as on companion computers), N (that many agent hosts, each several agents in one process) or \"auto\" "
-        "(one host per usable core). A vehicle whose connection is not mock always gets a process of its own.")
+        "(one host per usable core, with at least 8 agents a host). A vehicle whose connection is not mock always gets a "
+        "process of its own.")
 
     host_startup_slots: int = Field(
         64, ge=1, le=4096, description="Agents of one agent host that start at once (connect to their autopilot, "

@@ -47,6 +47,9 @@ def _sixteen(hosts, real=()):
 
 def test_host_groups_cut_mock_vehicles_into_contiguous_near_equal_hosts():
     assert host_groups(_sixteen("auto"), cores=2) == [tuple(range(1, 9)), tuple(range(9, 17))]
+    assert host_groups(_sixteen("auto"), cores=8) == [tuple(range(1, 9)), tuple(range(9, 17))]  # 8 agents a host at least
+    paper = load_mission(REPO / "config/paper/cvt.toml")
+    assert host_groups(paper, cores=2) == [(1, 2, 3, 4)]  # a small swarm: one host
     assert host_groups(_sixteen(3)) == [tuple(range(1, 7)), tuple(range(7, 12)), tuple(range(12, 17))]
     assert host_groups(_sixteen("per_vehicle")) == [(v,) for v in range(1, 17)]
     assert host_groups(_sixteen(40)) == [(v,) for v in range(1, 17)]  # never more hosts than agents
