@@ -41,7 +41,10 @@ REPO = Path(__file__).resolve().parent.parent
 CALIBRATED_DIR = REPO / "config/paper_calibrated"
 CALIBRATED_CONFIGS = [CALIBRATED_DIR / f"{s}.toml" for s in ("cvt", "consensus", "cvt_spray_limit", "consensus_spray_limit")]
 DEFAULT_PARAMS = ["control.k_p=0.2:5", "spray.k_pr=log:0.01:1", "control.r_s=0.1:0.8",
-                  "spray.footprint_radius_m=0.02:0.15", "control.max_speed_mps=0.1:1"]
+                  "spray.footprint_radius_m=0.02:0.15", "control.max_speed_mps=0.1:1",
+                  "control.max_accel_mps2=log:0.02:10"]
+"""The open parameters fitted by default and their bounds. The acceleration bound is (2.3)'s
+|p̈_i| < k_a: the paper states it and gives no value (README 'Paper fidelity')."""
 PAPER_TIES = ["control.k_c=control.k_p"]  # the printed L1/L2 carry one gain (README)
 COARSE = ["plume.grid_nx=50", "plume.grid_ny=50", "plume.substeps=5"]
 FAILED_COST = 1e3  # a mission that failed, or a NaN number: finite, so the search can go on
