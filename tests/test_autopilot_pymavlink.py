@@ -466,3 +466,32 @@ def test_the_link_loads_only_the_mavlink2_dialect_and_leaves_the_other_importabl
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAVLINK")}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_connect_asks_a_streaming_autopilot_for_its_heartbeat(flavour):
+    """A PX4 streams from boot, so the link hears it before its next heartbeat and asks for one
+    (REQUEST_MESSAGE): connected long before the 10 s heartbeat comes. An ArduPilot sends nothing
+    but heartbeats on a new link, so the link has nowhere to ask and waits for the stream."""
+    port = free_udp_port()
+    m = mission_for(port, flavour)
+    mock = MockAutopilot.from_mission(m, 2, clock="realtime")
+    mock._intervals["HEARTBEAT"] = 10.0  # its first heartbeat 10 s from now, not at once
+    mock._next_due["HEARTBEAT"] = mock._now() + 10.0
+    mock.start()
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5)
+    try:
+        time.sleep(0.3)
+        assert not math.isfinite(link.telemetry().heartbeat_age_s)
+        t0 = time.monotonic()
+        if flavour == "px4":
+            link.connect(3.0)
+            assert time.monotonic() - t0 < 1.5
+            assert math.isfinite(link.telemetry().heartbeat_age_s)
+        else:
+            with pytest.raises(AutopilotTimeout):
+                link.connect(1.0)
+            assert link.counters.received == 0  # it said nothing, so it was not asked
+    finally:
+        link.close()
+        mock.stop()

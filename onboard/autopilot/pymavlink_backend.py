@@ -330,8 +330,28 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self.command_long(MAV_CMD["COMPONENT_ARM_DISARM"], (1.0,), "COMPONENT_ARM_DISARM arm")
 
     # ------------------------------------------------------------------ interface
+    HEARTBEAT_ASK_AFTER_S = 0.1
+    """How often :meth:`connect` looks whether the autopilot is heard, to ask for a heartbeat."""
+
     def connect(self, timeout_s: float) -> None:
-        t = self._tracker.wait_for(lambda t: math.isfinite(t.heartbeat_age_s), timeout_s)
+        """Wait for the autopilot's heartbeat. An autopilot that streams from boot (PX4) is
+        heard before its next 1 Hz heartbeat, which may be a second away: once a message of its
+        own has come, the link asks for a heartbeat at once (MAV_CMD_REQUEST_MESSAGE, not waited
+        for). An autopilot that sends nothing but heartbeats on a new link (ArduPilot) is never
+        asked: until its first one comes, the link has nowhere to send."""
+        beat = lambda t: math.isfinite(t.heartbeat_age_s)  # noqa: E731
+        deadline = self._clock() + timeout_s
+        asked = False
+        while True:
+            left = max(0.0, deadline - self._clock())
+            t = self._tracker.wait_for(beat, left if asked else min(left, self.HEARTBEAT_ASK_AFTER_S))
+            if t is not None or left <= 0:
+                break
+            if not asked and self._counters.received:
+                self._send(self._conn.mav.command_long_encode(self.sysid, self.compid, self.REQUEST_MESSAGE, 0,
+                                                              0.0, 0, 0, 0, 0, 0, 0))  # param1 0: HEARTBEAT
+                asked = True
+                log.debug("vehicle %s: heard, no heartbeat yet: asked for one", self.vehicle_id)
         if t is None:
             raise AutopilotTimeout(
                 f"vehicle {self.vehicle_id}: no heartbeat from sysid {self.sysid} component {self.compid} "
