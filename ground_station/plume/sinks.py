@@ -21,8 +21,8 @@ import numpy as np
 
 from .grid import Grid, PlumeInputError
 
-__all__ = ["FOOTPRINT_KINDS", "Footprints", "CellSinkOperator", "cell_footprints", "footprint_boxes", "footprint_weights", "SinkOperator",
-           "apply_sinks"]
+__all__ = ["FOOTPRINT_KINDS", "Footprints", "CellSinkOperator", "cell_footprints", "footprint_boxes",
+           "footprint_weights", "SinkOperator", "apply_sinks"]
 
 log = logging.getLogger(__name__)
 
