@@ -197,6 +197,18 @@ def test_realtime_run_completes(tmp_path):
     assert np.linalg.norm(res.final_pos[2] - [0.8, 0.2]) < np.linalg.norm(np.array([0.66, 0.33]) - [0.8, 0.2])
 
 
+@pytest.mark.parametrize("overrides", [[], ['spray.footprint="cell"', "spray.footprint_radius_m=0.3"]],
+                         ids=["calibrated", "cell-footprint"])
+def test_calibrated_consensus_run_equals_sim(tmp_path, overrides):
+    """The calibrated parameters (an acceleration bound that binds, the final time the tables
+    imply) and the ``cell`` spray footprint fly through the whole stack as in ``sim``, bit for bit."""
+    m = with_free_ports(load_mission(REPO / "config/paper_calibrated/consensus.toml", overrides))
+    assert m.control.max_accel_mps2 < 1.0
+    run_res = run_mission(m, RunOptions(out=tmp_path / "run"))
+    _assert_identical(run_res, simulate(m))
+    _no_children_left(tmp_path)
+
+
 @pytest.mark.parametrize("hosts, pattern, vids, who", [("per_vehicle", "--vehicle 2", [2], r"agent2"),
                                                        (2, "--vehicles 1-2", [1, 2], r"host1 \(vehicles 1-2\)")])
 def test_crashed_agent_process_loses_its_vehicles_and_the_mission_flies_on(tmp_path, hosts, pattern, vids, who):
