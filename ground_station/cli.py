@@ -50,7 +50,7 @@ def _progress(total: int, desc: str, quiet: bool):
         return _NoBar()
     from tqdm import tqdm
 
-    bar = tqdm(total=total, desc=desc, unit="tick", disable=quiet, file=sys.stderr, leave=False,
+    bar = tqdm(total=total, desc=desc, unit="tick", file=sys.stderr, leave=False,
                mininterval=0.2, dynamic_ncols=True)
     return bar
 

@@ -153,18 +153,20 @@ def start_positions(m: Mission) -> np.ndarray:
     return np.array([[v.start_east_m, v.start_north_m] for v in m.vehicles], dtype=float)
 
 
+def _origin_of(geo: GeoFrame, v) -> np.ndarray:
+    return np.asarray(vehicle_origin_xy(geo, np.array([v.start_east_m, v.start_north_m], dtype=float)), dtype=float)
+
+
 def vehicle_origins(m: Mission) -> np.ndarray:
     """Each vehicle's local-NED origin in the mission frame (its quantized home)."""
     geo = geo_frame(m)
-    return np.array([vehicle_origin_xy(geo, p) for p in start_positions(m)], dtype=float).reshape(-1, 2)
+    return np.array([_origin_of(geo, v) for v in m.vehicles], dtype=float).reshape(-1, 2)
 
 
-def vehicle_origin(m: Mission, vehicle_id: int, geo=None) -> np.ndarray:
-    """One vehicle's row of :func:`vehicle_origins`, the same bits (an agent needs only its own:
-    all of them cost a host of 128 agents 128 × 256 geodesic round trips at start-up)."""
-    v = m.vehicle(vehicle_id)
-    return np.asarray(vehicle_origin_xy(geo or geo_frame(m), np.array([v.start_east_m, v.start_north_m], dtype=float)),
-                      dtype=float)
+def vehicle_origin(m: Mission, vehicle_id: int, geo: GeoFrame | None = None) -> np.ndarray:
+    """One vehicle's row of :func:`vehicle_origins` (an agent needs only its own: all of them
+    cost a host of 128 agents 128 × 256 geodesic round trips at start-up)."""
+    return _origin_of(geo or geo_frame(m), m.vehicle(vehicle_id))
 
 
 def tank_capacities(m: Mission) -> np.ndarray:

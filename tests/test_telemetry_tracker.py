@@ -159,7 +159,7 @@ def test_a_slow_swarm_is_not_taken_for_a_lossy_link():
     from onboard.autopilot.telemetry import LinkCounters
 
     t = TelemetryTracker(lambda b, c: "X", lambda *a: (0.5, 0.25), "GLOBAL_POSITION_INT")
-    link = SimpleNamespace(_clock=_time.monotonic, _tracker=t, _counters=LinkCounters(), vehicle_id=1)
+    link = SimpleNamespace(_clock=_time.monotonic, _tracker=t, _counters=LinkCounters(), vehicle_id=1, _step_rtt_s=0.0)
     resends = []
 
     def step_after(delay_s, ms):

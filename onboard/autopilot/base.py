@@ -58,6 +58,10 @@ class AutopilotLink(abc.ABC):
     raises :class:`CommandFailed` / :class:`CommandTimeout`.
     """
 
+    _step_rtt_s: float = 0.0
+    """Lockstep: the running mean of a step's round trip, setpoint to position
+    (:func:`wait_position_resending` keeps it)."""
+
     @abc.abstractmethod
     def connect(self, timeout_s: float) -> None:
         """Wait for a HEARTBEAT from the configured sysid/compid, else :class:`AutopilotTimeout`."""
@@ -206,7 +210,7 @@ def wait_position_resending(link, time_boot_ms: int, timeout_s: float, resend: C
     deadline = start + timeout_s
     # a swarm whose steps take a second (256 UAVs) is slow, not losing datagrams: re-send only
     # after several of this link's usual round trips, never sooner than RESEND_AFTER_S
-    rtt = getattr(link, "_step_rtt_s", 0.0)
+    rtt = link._step_rtt_s
     after = max(RESEND_AFTER_S, 4.0 * rtt)
     while True:
         t = link._tracker.wait_after(time_boot_ms, max(0.0, min(after, deadline - link._clock())))
