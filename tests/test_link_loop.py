@@ -106,14 +106,18 @@ def test_a_flooded_link_does_not_starve_another():
     recv = Receiver()
     (a_rx, a_tx), (b_rx, b_tx), (g_rx, g_tx) = _udp_pair(), _udp_pair(), _udp_pair()
     seen = []
-    go = threading.Event()
+    held, go = threading.Event(), threading.Event()
 
     def gate(budget):  # holds the thread until both links are registered and full
         g_rx.recv(64)
+        held.set()
         go.wait(5.0)
 
     g_tx.send(b"g")
     regs = [recv.register(g_rx.fileno, gate)]
+    # both links are registered while the thread is held, so no poll between the two sees only
+    # the first (which would read a whole round of "a" before it ever polls "b")
+    assert held.wait(5.0)
     for _ in range(3 * BURST):  # (a small datagram takes about 1 kB of the socket's buffer)
         a_tx.send(b"a")
     b_tx.send(b"b")
