@@ -459,13 +459,12 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         if inbox.aborted:
             break
         if lockstep:
-            ok = inbox.wait(lambda: inbox.aborted is not None
-                            or all(v in inbox.truth and inbox.truth[v].t_s >= t_next - 1e-9 for v in ids),
-                            opts.tick_timeout_s, check=check)
+            ok = inbox.wait_truths(ids, t_next, opts.tick_timeout_s, check=check)
             if inbox.aborted:
                 break
             if not ok:
-                missing = [v for v in ids if v not in inbox.truth or inbox.truth[v].t_s < t_next - 1e-9]
+                with inbox.cond:
+                    missing = inbox.truths_behind(ids, t_next)
                 raise RunFailed(f"tick {k}: no vehicle truth from {missing} within {opts.tick_timeout_s:.0f} s")
         else:
             check()

@@ -18,9 +18,17 @@ from .records import LogHistogram
 
 log = logging.getLogger("ground_station.mission_run")
 
+TRUTH_TOL_S = 1e-9
+"""A truth stamped this close below a tick's time is that tick's (the stamps are sums of periods)."""
+
 
 class _Inbox:
-    """Messages the ground station receives, folded under one condition variable."""
+    """Messages the ground station receives, folded under one condition variable.
+
+    While the lockstep loop waits for the vehicles' truths (:meth:`wait_truths`), a truth
+    wakes it only once the last one it waits for is in, and a status not at all: with 64
+    UAVs, waking on every sample cost the loop 64 wake-ups a tick, each checking every
+    vehicle, and the receive thread a GIL hand-off for each."""
 
     def __init__(self):
         self.cond = threading.Condition()
@@ -36,13 +44,36 @@ class _Inbox:
         self.latency_s = LogHistogram()  # sensor-to-setpoint: readings out → agent's UavStatus in
         self.drops = wire.DropCounter()
         self.lost: LostVehicles | None = None
+        self._behind: set[int] | None = None  # a truth wait under way: the vehicles not there yet
+        self._behind_t_s = 0.0
 
     def put_truth(self, m: wire.VehicleTruth):
         with self.cond:
             old = self.truth.get(m.vehicle_id)
             if old is None or m.t_s >= old.t_s:
                 self.truth[m.vehicle_id] = m
-            self.cond.notify_all()
+            behind = self._behind
+            if behind is None:
+                self.cond.notify_all()
+            elif m.t_s >= self._behind_t_s - TRUTH_TOL_S:
+                behind.discard(m.vehicle_id)
+                if not behind:
+                    self.cond.notify_all()
+
+    def truths_behind(self, ids, t_s: float) -> list[int]:
+        """The vehicles of ``ids`` whose newest truth is older than ``t_s`` (call holding ``cond``)."""
+        return [v for v in ids if v not in self.truth or self.truth[v].t_s < t_s - TRUTH_TOL_S]
+
+    def wait_truths(self, ids, t_s: float, timeout_s: float, check=None) -> bool:
+        """Wait until every vehicle of ``ids`` has sent its truth of ``t_s`` or later, or the
+        mission was aborted; False after ``timeout_s``. ``check`` runs every 0.2 s meanwhile."""
+        with self.cond:
+            self._behind, self._behind_t_s = set(self.truths_behind(ids, t_s)), t_s
+        try:
+            return self.wait(lambda: self.aborted is not None or not self._behind, timeout_s, check=check)
+        finally:
+            with self.cond:
+                self._behind = None
 
     def put_command(self, m: wire.Command):
         with self.cond:
@@ -62,7 +93,8 @@ class _Inbox:
             sent = self.sense_wall.get(m.tick)
             if sent is not None:
                 self.latency_s.append(now - sent)
-            self.cond.notify_all()
+            if self._behind is None:  # (no truth wait wants it)
+                self.cond.notify_all()
 
     def put_cell(self, m: wire.UavCell):
         with self.cond:
