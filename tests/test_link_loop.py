@@ -309,3 +309,49 @@ def test_sending_while_new_peers_arrive_on_a_udpin_link_never_raises():
         stop.set()
         t.join()
         link.close()
+
+
+def _rmem_max() -> int:
+    try:
+        with open("/proc/sys/net/core/rmem_max") as f:
+            return int(f.read())
+    except OSError:
+        return 0
+
+
+@pytest.mark.skipif(_rmem_max() < (1 << 20), reason="net.core.rmem_max is below 1 MiB: the kernel caps the buffer")
+def test_a_udp_link_keeps_a_burst_that_arrives_while_its_receiver_is_busy():
+    """The 256-UAV start-up: a host's receiver, starved, fell behind its links, and the kernel
+    dropped what came meanwhile (COMMAND_ACKs too) from the default 208 kB socket buffer. A
+    link's socket now holds about 2,000 small datagrams, not about 270."""
+    from pymavlink import mavutil
+
+    port = free_udp_port()
+    m = mission_for(port)
+    link = open_autopilot(m.vehicles[0], m)
+    g_rx, g_tx = _udp_pair()
+    held, go = threading.Event(), threading.Event()
+
+    def gate(budget):  # the shared receiver, busy elsewhere
+        g_rx.recv(64)
+        held.set()
+        go.wait(10.0)
+
+    reg = link_loop.receiver().register(g_rx.fileno, gate)
+    ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
+    n = 1500
+    try:
+        g_tx.send(b"g")
+        assert held.wait(5.0)
+        for _ in range(n):
+            ap.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+        go.set()
+        assert wait_until(lambda: link.counters.received >= n, 10.0), f"{link.counters.received} of {n} arrived"
+        assert link.counters.received == n
+    finally:
+        go.set()
+        link_loop.receiver().unregister(reg)
+        ap.close()
+        link.close()
+        g_rx.close()
+        g_tx.close()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
 import sys
 import threading
 import time
@@ -20,6 +21,24 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # must precede the first pymavlink import
+
+
+UDP_RCVBUF_BYTES = 1 << 20
+"""Receive buffer asked for on a UDP link's socket (the kernel caps it at ``net.core.rmem_max``).
+The default (about 208 kB) overflowed in the agent hosts of a 256-UAV software run while their
+receiver was starved at start-up: the kernel dropped telemetry and COMMAND_ACKs alike, and
+agents gave up on SET_MESSAGE_INTERVAL after every retry. A companion computer's link has the
+same bursts on a busy CPU."""
+
+
+def _widen_receive_buffer(sock, vehicle_id) -> None:
+    try:
+        if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < UDP_RCVBUF_BYTES:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+        log.debug("vehicle %s: UDP receive buffer %d bytes", vehicle_id,
+                  sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError as e:  # best effort: the link works with the default
+        log.debug("vehicle %s: could not widen the UDP receive buffer: %s", vehicle_id, e)
 
 
 def _import_mavutil():
@@ -165,6 +184,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if signing_key is not None:
             self._conn.setup_signing(bytes(signing_key), sign_outgoing=True, allow_unsigned_callback=None)
         self._datagrams = isinstance(self._conn, mavutil.mavudp)
+        if self._datagrams:
+            _widen_receive_buffer(self._conn.port, self.vehicle_id)
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack}
         self._receiver = receiver()
