@@ -277,12 +277,23 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             marks["spawned"] = time.monotonic()
             # the plume (solver set-up, sensor mesh) is made while the vehicles start up
             tracker = PlumeTracker(m, np.random.default_rng(m.run.seed), history=False)  # ∫ρ to mass.csv
+            ours = set(ids) - set(opts.external)
+
+            def startup_check():  # a child gone, or an agent of ours that gave up (in a host, which lives on)
+                check_stop()
+                sup.check()
+                with inbox.cond:
+                    failed = [e.text for e in inbox.events if e.kind == "startup_failed" and e.vehicle_id in ours]
+                if failed:
+                    more = f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""
+                    raise RunFailed(f"{failed[0]}{more}; see {out / 'logs'}")
+
             ok = inbox.wait(lambda: all("connected" in inbox.ready.get(v, ()) for v in ids),
-                            opts.start_timeout_s, check=lambda: (check_stop(), sup.check()))
+                            opts.start_timeout_s, check=startup_check)
             marks["connected"] = time.monotonic()
             left_s = opts.start_timeout_s - (marks["connected"] - marks["spawned"])
             ok = ok and inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
-                                   left_s, check=lambda: (check_stop(), sup.check()))
+                                   left_s, check=startup_check)
             if not ok:
                 missing = [v for v in ids if "airborne" not in inbox.ready.get(v, ())]
                 raise RunFailed(f"vehicles {missing} not airborne within {opts.start_timeout_s:.0f} s "

@@ -156,6 +156,12 @@ class AgentStartup:
             event("info", "airborne", f"vehicle {self.vid} airborne at {self.alt_m:.1f} m")
             with deferred_interrupts():
                 return self._mission_loop(scope, ap, pub_status, pub_ready, event)
+        except Exception as e:
+            if gated:  # it never took off: say why, for a ground station waiting on it (in a host
+                # the process lives on, so its exit tells nobody)
+                text = str(e) if str(e).startswith(f"vehicle {self.vid}") else f"vehicle {self.vid}: {e}"
+                event("error", "startup_failed", text.splitlines()[0] if text else type(e).__name__)
+            raise
         finally:
             if gated:
                 gate.__exit__(None, None, None)

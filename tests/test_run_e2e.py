@@ -241,6 +241,22 @@ def test_crashed_agent_process_loses_its_vehicles_and_the_mission_flies_on(tmp_p
     _no_children_left(tmp_path)
 
 
+@pytest.mark.parametrize("hosts", [1, "per_vehicle"])
+def test_an_agent_that_fails_its_start_up_ends_the_run_at_once_in_either_layout(tmp_path, hosts):
+    """Vehicle 2 starts outside the geofence, so its pre-flight fails. A lone agent's process
+    exits; a hosted one's host lives on with the others, and the run used to wait out its
+    start timeout. Either way the run now fails within seconds with the vehicle's reason."""
+    m = load_mission(REPO / "config/paper/consensus.toml", ["control.geofence_margin_m=0.05",
+                                                            f"run.agent_hosts={hosts}"])
+    v2 = m.vehicles[1].model_copy(update={"start_east_m": 0.02})
+    m = with_free_ports(m.model_copy(update={"vehicles": [m.vehicles[0], v2, *m.vehicles[2:]]}))
+    t0 = time.monotonic()
+    with pytest.raises(RunFailed, match=r"vehicle 2: pre-flight check failed: vehicle inside geofence"):
+        run_mission(m, RunOptions(out=tmp_path, start_timeout_s=120.0))
+    assert time.monotonic() - t0 < 40.0
+    _no_children_left(tmp_path)
+
+
 def test_crashed_mock_bridge_is_reported_and_the_run_ends_cleanly(tmp_path):
     """A crashed child that flies no vehicle of its own (the mock bridge) still ends the run with
     one line; a crashed agent process does not (above, and tests/test_agent_loss.py)."""
