@@ -355,3 +355,58 @@ def test_a_udp_link_keeps_a_burst_that_arrives_while_its_receiver_is_busy():
         link.close()
         g_rx.close()
         g_tx.close()
+
+
+def test_an_acknowledgement_that_arrived_unread_is_not_a_silent_autopilot():
+    """A starved receiver: the COMMAND_ACK is in the link's socket, unread, when the command's
+    timeout passes. The link waits for what has arrived to be read, then takes the ack; an
+    autopilot that never answers still times out, after its one attempt."""
+    from pymavlink import mavutil
+
+    from onboard.autopilot import CommandTimeout
+
+    port = free_udp_port()
+    m = mission_for(port)
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.3, command_retries=0)
+    g_rx, g_tx = _udp_pair()
+    held, go = threading.Event(), threading.Event()
+
+    def gate(budget):
+        g_rx.recv(64)
+        held.set()
+        go.wait(10.0)
+
+    reg = link_loop.receiver().register(g_rx.fileno, gate)
+    ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
+    cmd = mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    out = {}
+
+    def ask():
+        try:
+            link.command_long(cmd, (33.0, 1e5), "SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT")
+            out["ok"] = True
+        except CommandTimeout as e:
+            out["ok"] = e
+
+    try:
+        g_tx.send(b"g")
+        assert held.wait(5.0)
+        th = threading.Thread(target=ask)
+        th.start()
+        time.sleep(0.05)
+        ap.mav.command_ack_send(cmd, mavutil.mavlink.MAV_RESULT_ACCEPTED)  # in time, but unread
+        time.sleep(1.0)  # the receiver stays busy well past the 0.3 s timeout
+        go.set()
+        th.join(5.0)
+        assert out["ok"] is True, out["ok"]
+        t0 = time.monotonic()  # nothing arrives now: silence is still silence
+        with pytest.raises(CommandTimeout):
+            link.command_long(cmd, (33.0, 1e5), "SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT")
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        go.set()
+        link_loop.receiver().unregister(reg)
+        ap.close()
+        link.close()
+        g_rx.close()
+        g_tx.close()

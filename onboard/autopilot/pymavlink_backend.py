@@ -12,8 +12,10 @@ from __future__ import annotations
 import logging
 import math
 import os
+import fcntl
 import socket
 import sys
+import termios
 import threading
 import time
 from collections.abc import Callable
@@ -29,6 +31,12 @@ The default (about 208 kB) overflowed in the agent hosts of a 256-UAV software r
 receiver was starved at start-up: the kernel dropped telemetry and COMMAND_ACKs alike, and
 agents gave up on SET_MESSAGE_INTERVAL after every retry. A companion computer's link has the
 same bursts on a busy CPU."""
+
+
+UNREAD_GRACE_S = 10.0
+"""How long past a command's timeout its acknowledgement is still waited for while the link's
+socket holds datagrams not yet read: a receiver starved of the CPU (a 256-UAV software
+start-up on two cores) is late, and its autopilot is not silent for that."""
 
 
 def _widen_receive_buffer(sock, vehicle_id) -> None:
@@ -217,6 +225,16 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             log.exception("vehicle %s: receive loop error", self.vehicle_id)
         return 0.0
 
+    def _unread_bytes(self) -> int:
+        """Bytes waiting in a UDP link's socket, not yet read (0 for other links, or unknown)."""
+        if not self._datagrams:
+            return 0
+        try:
+            buf = fcntl.ioctl(self._conn.port.fileno(), termios.FIONREAD, b"\0\0\0\0")
+            return int.from_bytes(buf, sys.byteorder)
+        except (OSError, ValueError, AttributeError):
+            return 0
+
     def _drop_partial(self) -> None:
         # UDP: a frame never spans datagrams, so bytes left once a datagram is parsed are a
         # truncated frame; drop them, or their header would swallow the next datagram's frame.
@@ -320,6 +338,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 self._conn.mav.command_long_encode(self.sysid, self.compid, command, min(attempt, 255), *p[:7])
             )
             deadline = self._clock() + self.command_timeout_s
+            unread_until = deadline + UNREAD_GRACE_S
             with self._ack_cond:
                 while True:
                     got = self._acks.get(command)
@@ -328,12 +347,18 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                         if result == _ACK_IN_PROGRESS:
                             seen = got[0]
                             deadline = self._clock() + self.command_timeout_s
+                            unread_until = deadline + UNREAD_GRACE_S
                             continue
                         if result == 0:
                             return
                         raise self._rejected(name, result)
                     left = deadline - self._clock()
                     if left <= 0:
+                        # what has arrived but is not read yet (a starved receiver) may hold the
+                        # acknowledgement: the autopilot is silent only once that is read
+                        if self._clock() < unread_until and self._unread_bytes() > 0:
+                            self._ack_cond.wait(0.05)
+                            continue
                         break
                     self._ack_cond.wait(min(left, 0.05))
             log.debug("vehicle %s: no ack for %s (attempt %d/%d)", self.vehicle_id, name, attempt + 1, attempts)
