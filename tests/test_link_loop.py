@@ -1,6 +1,7 @@
 """The two threads behind every pymavlink link of a process (onboard.autopilot.link_loop):
 real sockets, real links to real mock autopilots."""
 
+import contextlib
 import socket
 import threading
 import time
@@ -319,55 +320,15 @@ def _rmem_max() -> int:
         return 0
 
 
-@pytest.mark.skipif(_rmem_max() < (1 << 20), reason="net.core.rmem_max is below 1 MiB: the kernel caps the buffer")
-def test_a_udp_link_keeps_a_burst_that_arrives_while_its_receiver_is_busy():
-    """The 256-UAV start-up: a host's receiver, starved, fell behind its links, and the kernel
-    dropped what came meanwhile (COMMAND_ACKs too) from the default 208 kB socket buffer. A
-    link's socket now holds about 2,000 small datagrams, not about 270."""
+@contextlib.contextmanager
+def _busy_receiver(**link_kw):
+    """A link on a fresh port, a pymavlink "autopilot" sending to it, and the process's shared
+    receiver held busy by another descriptor's handler until ``go`` is set: a starved receiver."""
     from pymavlink import mavutil
 
     port = free_udp_port()
     m = mission_for(port)
-    link = open_autopilot(m.vehicles[0], m)
-    g_rx, g_tx = _udp_pair()
-    held, go = threading.Event(), threading.Event()
-
-    def gate(budget):  # the shared receiver, busy elsewhere
-        g_rx.recv(64)
-        held.set()
-        go.wait(10.0)
-
-    reg = link_loop.receiver().register(g_rx.fileno, gate)
-    ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
-    n = 1500
-    try:
-        g_tx.send(b"g")
-        assert held.wait(5.0)
-        for _ in range(n):
-            ap.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
-        go.set()
-        assert wait_until(lambda: link.counters.received >= n, 10.0), f"{link.counters.received} of {n} arrived"
-        assert link.counters.received == n
-    finally:
-        go.set()
-        link_loop.receiver().unregister(reg)
-        ap.close()
-        link.close()
-        g_rx.close()
-        g_tx.close()
-
-
-def test_an_acknowledgement_that_arrived_unread_is_not_a_silent_autopilot():
-    """A starved receiver: the COMMAND_ACK is in the link's socket, unread, when the command's
-    timeout passes. The link waits for what has arrived to be read, then takes the ack; an
-    autopilot that never answers still times out, after its one attempt."""
-    from pymavlink import mavutil
-
-    from onboard.autopilot import CommandTimeout
-
-    port = free_udp_port()
-    m = mission_for(port)
-    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.3, command_retries=0)
+    link = open_autopilot(m.vehicles[0], m, **link_kw)
     g_rx, g_tx = _udp_pair()
     held, go = threading.Event(), threading.Event()
 
@@ -378,19 +339,53 @@ def test_an_acknowledgement_that_arrived_unread_is_not_a_silent_autopilot():
 
     reg = link_loop.receiver().register(g_rx.fileno, gate)
     ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
-    cmd = mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
-    out = {}
-
-    def ask():
-        try:
-            link.command_long(cmd, (33.0, 1e5), "SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT")
-            out["ok"] = True
-        except CommandTimeout as e:
-            out["ok"] = e
-
     try:
         g_tx.send(b"g")
         assert held.wait(5.0)
+        yield link, ap, go
+    finally:
+        go.set()
+        link_loop.receiver().unregister(reg)
+        ap.close()
+        link.close()
+        g_rx.close()
+        g_tx.close()
+
+
+@pytest.mark.skipif(_rmem_max() < (1 << 20), reason="net.core.rmem_max is below 1 MiB: the kernel caps the buffer")
+def test_a_udp_link_keeps_a_burst_that_arrives_while_its_receiver_is_busy():
+    """The 256-UAV start-up: a host's receiver, starved, fell behind its links, and the kernel
+    dropped what came meanwhile (COMMAND_ACKs too) from the default 208 kB socket buffer. A
+    link's socket now holds about 2,000 small datagrams, not about 270."""
+    from pymavlink import mavutil
+
+    n = 1500
+    with _busy_receiver() as (link, ap, go):
+        for _ in range(n):
+            ap.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+        go.set()
+        assert wait_until(lambda: link.counters.received >= n, 10.0), f"{link.counters.received} of {n} arrived"
+        assert link.counters.received == n
+
+
+def test_an_acknowledgement_that_arrived_unread_is_not_a_silent_autopilot():
+    """A starved receiver: the COMMAND_ACK is in the link's socket, unread, when the command's
+    timeout passes. The link waits for what has arrived to be read, then takes the ack; an
+    autopilot that never answers still times out, after its one attempt."""
+    from pymavlink import mavutil
+
+    from onboard.autopilot import CommandTimeout
+
+    cmd = mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    out = {}
+    with _busy_receiver(command_timeout_s=0.3, command_retries=0) as (link, ap, go):
+        def ask():
+            try:
+                link.command_long(cmd, (33.0, 1e5), "SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT")
+                out["ok"] = True
+            except CommandTimeout as e:
+                out["ok"] = e
+
         th = threading.Thread(target=ask)
         th.start()
         time.sleep(0.05)
@@ -403,10 +398,3 @@ def test_an_acknowledgement_that_arrived_unread_is_not_a_silent_autopilot():
         with pytest.raises(CommandTimeout):
             link.command_long(cmd, (33.0, 1e5), "SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT")
         assert time.monotonic() - t0 < 2.0
-    finally:
-        go.set()
-        link_loop.receiver().unregister(reg)
-        ap.close()
-        link.close()
-        g_rx.close()
-        g_tx.close()
