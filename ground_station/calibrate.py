@@ -254,7 +254,9 @@ def pct(v: float) -> str:
 
 
 def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[dict], claim_rows: list[dict],
-                    timings: dict) -> str:
+                    timings: dict, constraints: str | None = None) -> str:
+    """The calibration report. ``constraints``: what the target's own numbers pin down (the
+    paper's: :func:`paper_targets.constraints_markdown`), shown before the residuals."""
     L = ["# Calibration", "", f"Fitted to: {', '.join(c.row.name for c in prob.fit_cases)}; "
          f"held out: {', '.join(c.row.name for c in prob.cases if c.role == 'held-out') or 'none'}.",
          f"Fields fitted: {', '.join(prob.fields)}. Fixed: {', '.join(prob.fixed) or 'none'}. "
@@ -271,6 +273,8 @@ def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[d
           f"{rf['wall_s']:.0f} s. Report and sensitivity: {timings['report_s']:.0f} s. Total {timings['total_s']:.0f} s "
           f"wall and {timings['cpu_s']:.0f} s CPU ({timings['missions']} missions) on {timings['executor']} "
           f"(load average at the start {timings['load_start']}, at the end {timings['load_end']}).",
+          *(["", "## What the target's own numbers pin down (README 'Paper fidelity')", "", constraints.rstrip("\n")]
+            if constraints else []),
           "", "## Residuals (full grid)", "",
           "| row | role | P_max | t_max | P_final | S1 | S2 | S3 | S4 |", "|---|---|---|---|---|---|---|---|---|"]
     for c in prob.cases:
@@ -407,7 +411,8 @@ def cmd_calibrate(a) -> int:
     _write_csv(resid, out / "residuals.csv")
     _write_csv(sens, out / "sensitivity.csv")
     _write_csv(res["history"], out / "history.csv")
-    md = report_markdown(prob, res, resid, sens, claim_rows, timings)
+    md = report_markdown(prob, res, resid, sens, claim_rows, timings,
+                         constraints=pt.constraints_markdown() if a.target == "paper" else None)
     (out / "calibration.md").write_text(md)
     cmdline = _command_line(a)
     meta = {"command": cmdline, "fit": [c.config for c in prob.fit_cases],

@@ -199,7 +199,7 @@ def load_targets(target: str) -> dict[str, PaperRow]:
     return rows
 
 
-# -- the derived constraints, for the README and calibrate's report -------------------------
+# -- the derived constraints, for calibrate's report (calibration.md) -----------------------
 def constraints_markdown(rows: dict[str, PaperRow] | None = None) -> str:
     rows = rows or paper_rows()
     ft = implied_final_time(rows)

@@ -141,3 +141,16 @@ def test_committed_calibrated_configs_reproduce_their_calibration():
     s = from_sim_result(simulate(load_mission(CALIBRATED_CONFIGS[0]))).summary
     ref = meta["summaries"]["paper-cvt"]
     assert s["P_final"] == ref["P_final"] and s["spray_total"] == [ref[f"S{i}"] for i in range(1, 5)]
+
+
+def test_the_paper_constraints_table_has_every_row_and_the_final_time_range():
+    """calibrate's report against the paper opens with what the tables pin down (README
+    'Paper fidelity'): each row's ledger residual and the final time it implies."""
+    md = pt.constraints_markdown()
+    rows = pt.paper_rows()
+    ft = pt.implied_final_time(rows)
+    body = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| row")]
+    assert len(body) == len(rows) == 4
+    for (name, r), line in zip(rows.items(), body):
+        assert line.startswith(f"| {name} | {r.S_sum:.2f} | {r.residual:.4f} |")
+    assert f"T = {ft['T_s']:.1f} s" in md and 5.2 < ft["T_s"] < 5.6
