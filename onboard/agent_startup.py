@@ -160,7 +160,10 @@ class AgentStartup:
             if gated:  # it never took off: say why, for a ground station waiting on it (in a host
                 # the process lives on, so its exit tells nobody)
                 text = str(e) if str(e).startswith(f"vehicle {self.vid}") else f"vehicle {self.vid}: {e}"
-                event("error", "startup_failed", text.splitlines()[0] if text else type(e).__name__)
+                try:  # (never in place of the failure itself)
+                    event("error", "startup_failed", text.splitlines()[0][:wire.MAX_TEXT_CHARS])
+                except Exception:  # noqa: BLE001 - a session already gone, say
+                    log.debug("could not publish the start-up failure", exc_info=True)
             raise
         finally:
             if gated:
