@@ -9,10 +9,10 @@ peer set), go through one lock (sequence numbers and signing timestamps stay mon
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import math
 import os
-import fcntl
 import socket
 import sys
 import termios
@@ -23,30 +23,6 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # must precede the first pymavlink import
-
-
-UDP_RCVBUF_BYTES = 1 << 20
-"""Receive buffer asked for on a UDP link's socket (the kernel caps it at ``net.core.rmem_max``).
-The default (about 208 kB) overflowed in the agent hosts of a 256-UAV software run while their
-receiver was starved at start-up: the kernel dropped telemetry and COMMAND_ACKs alike, and
-agents gave up on SET_MESSAGE_INTERVAL after every retry. A companion computer's link has the
-same bursts on a busy CPU."""
-
-
-UNREAD_GRACE_S = 10.0
-"""How long past a command's timeout its acknowledgement is still waited for while the link's
-socket holds datagrams not yet read: a receiver starved of the CPU (a 256-UAV software
-start-up on two cores) is late, and its autopilot is not silent for that."""
-
-
-def _widen_receive_buffer(sock, vehicle_id) -> None:
-    try:
-        if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < UDP_RCVBUF_BYTES:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
-        log.debug("vehicle %s: UDP receive buffer %d bytes", vehicle_id,
-                  sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
-    except OSError as e:  # best effort: the link works with the default
-        log.debug("vehicle %s: could not widen the UDP receive buffer: %s", vehicle_id, e)
 
 
 def _import_mavutil():
@@ -109,6 +85,29 @@ MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_MISSIONPLANNER = 190
 _ACK_IN_PROGRESS = 5
 _POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
+
+UDP_RCVBUF_BYTES = 1 << 20
+"""Receive buffer asked for on a UDP link's socket (the kernel caps it at ``net.core.rmem_max``).
+The default (about 208 kB) overflowed in the agent hosts of a 256-UAV software run while their
+receiver was starved at start-up: the kernel dropped telemetry and COMMAND_ACKs alike, and
+agents gave up on SET_MESSAGE_INTERVAL after every retry. A companion computer's link has the
+same bursts on a busy CPU."""
+
+
+UNREAD_GRACE_S = 10.0
+"""How long past a command's timeout its acknowledgement is still waited for while the link's
+socket holds datagrams not yet read: a receiver starved of the CPU (a 256-UAV software
+start-up on two cores) is late, and its autopilot is not silent for that."""
+
+
+def _widen_receive_buffer(sock, vehicle_id) -> None:
+    try:
+        if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < UDP_RCVBUF_BYTES:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+        log.debug("vehicle %s: UDP receive buffer %d bytes", vehicle_id,
+                  sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError as e:  # best effort: the link works with the default
+        log.debug("vehicle %s: could not widen the UDP receive buffer: %s", vehicle_id, e)
 
 
 class PymavlinkLink(PreflightSequences, AutopilotLink):
