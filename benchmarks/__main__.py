@@ -52,8 +52,9 @@ def _plume_rows(quick: bool) -> list[dict]:
     from . import plume
 
     if quick:
-        # tiny: one small grid only (the full run includes 1001^2 and an splu factorisation)
-        raw = plume._grid_rows(51)
+        # tiny: one small grid only (the full run includes 1001^2 and an splu factorisation),
+        # py-pde on its numpy backend (its numba compilation alone takes about 20 s)
+        raw = plume._grid_rows(51, pypde_backend="numpy")
     else:
         raw = plume.rows()
     return [_plume_targets(r) for r in raw]

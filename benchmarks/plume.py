@@ -100,7 +100,7 @@ class _Ours:
 
 
 class _PyPde:
-    def __init__(self, n: int, dt: float) -> None:
+    def __init__(self, n: int, dt: float, backend: str = "numba") -> None:
         import pde  # optional: the "bench" extra
 
         self.grid = pde.CartesianGrid([[0.0, 1.0], [0.0, 1.0]], [n, n])
@@ -108,7 +108,7 @@ class _PyPde:
         solver_cls = getattr(pde, "EulerSolver", None) or pde.ExplicitSolver
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.solver = solver_cls(eq, backend="numba", adaptive=False)
+            self.solver = solver_cls(eq, backend=backend, adaptive=False)
         self.dt = dt
         self.pde = pde
         self._stepper = None
@@ -157,7 +157,10 @@ def _row(name, grid, ours_dt, ours_err, ours_s, ref, ref_dt, ref_err, ref_s, not
     }
 
 
-def _grid_rows(n: int) -> list[dict]:
+def _grid_rows(n: int, pypde_backend: str = "numba") -> list[dict]:
+    """The rows of one ``n × n`` grid. ``pypde_backend="numpy"`` (the quick run) spares
+    py-pde's numba compilation, about 20 s on 2 cores, and its timings are then not the ones
+    to compare with: its rows say so."""
     g = Grid(1.0, 1.0, n, n)
     rho0, ref = _initial_and_reference(g)
     big = n >= 1000
@@ -168,7 +171,7 @@ def _grid_rows(n: int) -> list[dict]:
     ours_s = ours.step_time(rho0, 5 if big else 50) / PAPER_DT
 
     try:
-        pp = _PyPde(n, _pypde_dt(n))
+        pp = _PyPde(n, _pypde_dt(n), pypde_backend)
     except ImportError:
         out.append(_row("diffusion, target=ours@paper-dt", n, PAPER_DT, ours_err, ours_s, "py-pde", None, None, None, "py-pde not installed"))
         return out
@@ -180,10 +183,11 @@ def _grid_rows(n: int) -> list[dict]:
         return out
     pp_err = _err(pp.run(rho0, round(T / pp.dt)), ref)
     while pp_err > ours_err and pp.dt > 1e-6:  # never the case in practice; keep the rule honest
-        pp = _PyPde(n, pp.dt / 2)
+        pp = _PyPde(n, pp.dt / 2, pypde_backend)
         pp_err = _err(pp.run(rho0, round(T / pp.dt)), ref)
     pp_s = pp.step_time(rho0, max(20, min(2000, round(0.05 / pp.dt)))) / pp.dt
-    out.append(_row("diffusion, target=ours@paper-dt", n, PAPER_DT, ours_err, ours_s, "py-pde euler", pp.dt, pp_err, pp_s))
+    ref_name = "py-pde euler" if pypde_backend == "numba" else f"py-pde euler ({pypde_backend} backend, not its fast one)"
+    out.append(_row("diffusion, target=ours@paper-dt", n, PAPER_DT, ours_err, ours_s, ref_name, pp.dt, pp_err, pp_s))
 
     # ours at the accuracy of py-pde's stable step
     note = ""
@@ -196,8 +200,8 @@ def _grid_rows(n: int) -> list[dict]:
     else:
         note = f"ours never within 10% of py-pde's error down to dt={dt:g} s"
     s = o.step_time(rho0, 50) / dt
-    out.append(_row("diffusion, target=py-pde", n, dt, e, s, "py-pde euler", pp.dt, pp_err, pp_s, note))
-    out.extend(_exact_rows(g, rho0, ref, "py-pde euler", pp.dt, pp_err, pp_s))
+    out.append(_row("diffusion, target=py-pde", n, dt, e, s, ref_name, pp.dt, pp_err, pp_s, note))
+    out.extend(_exact_rows(g, rho0, ref, ref_name, pp.dt, pp_err, pp_s))
     return out
 
 

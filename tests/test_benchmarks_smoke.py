@@ -49,6 +49,14 @@ def test_quick_run_prints_every_part():
     (paper,) = _table_rows(out, "3. one whole paper case")
     assert paper[0:3] == ["paper", "case", "consensus"], paper
     assert float(paper[6]) > 0 and paper[-1] in ("yes", "NO")
+    # the plume rows: py-pde (numpy backend in the quick run) ran and its error was measured, and
+    # the exact DCT step is at least as accurate as py-pde on the same grid
+    rows = _table_rows(out, "1. plume")
+    euler = next(row for row in rows if row[1] == "target=ours@paper-dt")  # (its note is empty)
+    ours_err, ref_err = float(euler[4]), float(euler[-3])
+    assert "(numpy" in euler and 0 < ours_err < 0.05 and 0 < ref_err < 0.05, euler
+    for exact in (row for row in rows if row[1] == "dct-exact"):
+        assert float(exact[5]) <= ref_err, (exact, euler)
     # controller rows for the quick sizes, with median ≤ p90
     ctrl = _table_rows(out, "2. controller")
     assert [row[1] for row in ctrl] == ["4", "16"]
