@@ -398,3 +398,26 @@ def test_an_acknowledgement_that_arrived_unread_is_not_a_silent_autopilot():
         with pytest.raises(CommandTimeout):
             link.command_long(cmd, (33.0, 1e5), "SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT")
         assert time.monotonic() - t0 < 2.0
+
+
+def test_a_tick_whose_spray_ack_arrived_unread_is_not_reported_missing():
+    """The per-tick spray command's ack, like ``command_long``'s: past its timeout but in the
+    socket, unread, it is not counted or logged as missing; once read it is taken. An ack that
+    never comes is still counted at the next tick after its timeout."""
+    from pymavlink import mavutil
+
+    with _busy_receiver(command_timeout_s=0.3, command_retries=0) as (link, ap, go):
+        link.send_tick(0.0, (0.5, 0.5), 10.0, 100)
+        cmd = link._tick_ack[0]
+        ap.mav.command_ack_send(cmd, mavutil.mavlink.MAV_RESULT_ACCEPTED)  # in time, but unread
+        time.sleep(0.6)  # past the timeout, the receiver still busy
+        link._check_tick_ack()
+        assert link.counters.command_retries == 0 and link._tick_ack is not None
+        go.set()
+        assert wait_until(lambda: link.counters.received >= 1, 5.0)
+        link._check_tick_ack()
+        assert link._tick_ack is None and link.counters.command_retries == 0
+        link.send_tick(0.0, (0.5, 0.5), 10.0, 200)  # never acknowledged: silence is still silence
+        time.sleep(0.5)
+        link._check_tick_ack()
+        assert link.counters.command_retries == 1 and link._tick_ack is None

@@ -503,8 +503,11 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 if not block or left <= 0:
                     break
                 self._ack_cond.wait(min(left, 0.05))
-        if self._clock() < deadline:
-            self._tick_ack = pending  # not yet due: check again next time
+        now = self._clock()
+        if now < deadline or (now < deadline + UNREAD_GRACE_S and self._unread_bytes() > 0):
+            # not yet due, or its ack may be among what has arrived and is not read yet (a
+            # starved receiver, as in command_long): check again next time
+            self._tick_ack = pending
             return
         self._counters.command_retries += 1
         log.warning("vehicle %s: no COMMAND_ACK for %s within %.1f s (sent again with the next tick)",
