@@ -421,3 +421,19 @@ def test_a_tick_whose_spray_ack_arrived_unread_is_not_reported_missing():
         time.sleep(0.5)
         link._check_tick_ack()
         assert link.counters.command_retries == 1 and link._tick_ack is None
+
+
+@pytest.mark.skipif(_rmem_max() < (1 << 20), reason="net.core.rmem_max is below 1 MiB: the kernel caps the buffer")
+def test_the_mavsdk_tap_asks_its_autopilot_socket_for_the_same_wide_buffer(tmp_path):
+    """The MAVSDK backend's tap reads the autopilot on a UDP socket of its own: it asks for the
+    pymavlink link's buffer too (the kernel reports twice what was asked)."""
+    import socket
+
+    from onboard.autopilot.link_io import UDP_RCVBUF_BYTES
+    from onboard.autopilot.tlog_tap import TlogTap
+
+    tap = TlogTap(f"udpin:127.0.0.1:{free_udp_port()}", tmp_path / "t.tlog")
+    try:
+        assert tap._autopilot._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= UDP_RCVBUF_BYTES
+    finally:
+        tap.close()

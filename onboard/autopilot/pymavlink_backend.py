@@ -13,7 +13,6 @@ import fcntl
 import logging
 import math
 import os
-import socket
 import sys
 import termios
 import threading
@@ -68,7 +67,7 @@ from .base import (  # noqa: E402
     TelemetryTracker,
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour  # noqa: E402
-from .link_io import TlogWriter  # noqa: E402
+from .link_io import TlogWriter, widen_receive_buffer  # noqa: E402
 from .link_loop import TimerTask, receiver, timer  # noqa: E402
 from .tlog_tap import serial_device  # noqa: E402
 
@@ -86,28 +85,10 @@ MAV_COMP_ID_MISSIONPLANNER = 190
 _ACK_IN_PROGRESS = 5
 _POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
 
-UDP_RCVBUF_BYTES = 1 << 20
-"""Receive buffer asked for on a UDP link's socket (the kernel caps it at ``net.core.rmem_max``).
-The default (about 208 kB) overflowed in the agent hosts of a 256-UAV software run while their
-receiver was starved at start-up: the kernel dropped telemetry and COMMAND_ACKs alike, and
-agents gave up on SET_MESSAGE_INTERVAL after every retry. A companion computer's link has the
-same bursts on a busy CPU."""
-
-
 UNREAD_GRACE_S = 10.0
 """How long past a command's timeout its acknowledgement is still waited for while the link's
 socket holds datagrams not yet read: a receiver starved of the CPU (a 256-UAV software
 start-up on two cores) is late, and its autopilot is not silent for that."""
-
-
-def _widen_receive_buffer(sock, vehicle_id) -> None:
-    try:
-        if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < UDP_RCVBUF_BYTES:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
-        log.debug("vehicle %s: UDP receive buffer %d bytes", vehicle_id,
-                  sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
-    except OSError as e:  # best effort: the link works with the default
-        log.debug("vehicle %s: could not widen the UDP receive buffer: %s", vehicle_id, e)
 
 
 class PymavlinkLink(PreflightSequences, AutopilotLink):
@@ -192,7 +173,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             self._conn.setup_signing(bytes(signing_key), sign_outgoing=True, allow_unsigned_callback=None)
         self._datagrams = isinstance(self._conn, mavutil.mavudp)
         if self._datagrams:
-            _widen_receive_buffer(self._conn.port, self.vehicle_id)
+            widen_receive_buffer(self._conn.port, f"vehicle {self.vehicle_id}")
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack}
         self._receiver = receiver()

@@ -46,6 +46,8 @@ from pathlib import Path
 
 from sprayswarm.tlog import TlogWriter
 
+from .link_io import widen_receive_buffer
+
 __all__ = ["TlogTap", "FrameStream", "LinkUrl", "split_frames", "parse_link_url", "is_serial", "serial_device",
            "tap_supported"]
 
@@ -173,6 +175,7 @@ class _Autopilot:
         self._next_connect = 0.0
         if link.kind in ("udpin", "udpout"):
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            widen_receive_buffer(self._sock, f"tap {link.kind}:{link.host}:{link.port}")
             try:
                 if link.kind == "udpin":
                     self._sock.bind((link.host, link.port))
