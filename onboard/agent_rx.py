@@ -11,7 +11,6 @@ in lockstep every sensor the next ticks can need declared in time (:meth:`_ensur
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 
@@ -159,11 +158,10 @@ class AgentReceive:
                         self._declared_tick[sid] = self._tick_no
 
     def _subscription_worker(self, scope) -> None:
-        while not self.stop_evt.is_set():
-            try:
-                want = self._sub_queue.get(timeout=0.2)
-            except queue.Empty:
-                continue
+        # blocks until there is work: the agent's exit always puts None (agent_startup), and a
+        # worker that polled woke five times a second for nothing, 64 of them in a host of 64
+        while True:
+            want = self._sub_queue.get()
             while not self._sub_queue.empty():  # only the latest target matters
                 want = self._sub_queue.get_nowait()
             if want is None:
