@@ -153,6 +153,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self._declare_lock = threading.Lock()
         self._declared_tick: dict[int, int] = {}
         self._must_have: set[int] = set()
+        self._ensured: tuple[np.ndarray, set[int]] | None = None  # (where, channels) last ensured
         self._tick_no = -10  # subscriptions made before the mission count as long established
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
@@ -370,8 +371,9 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         latest, rx_s = self.know.neighbour_snapshot("state")
         states = {v: s for v, s in latest.items() if (s.tick == k if self.lockstep else now - rx_s[v] <= max_age)}
         other_xy = {v: np.array([s.east_m, s.north_m]) for v, s in states.items()}
+        near = None
         if self.lockstep:
-            near = np.flatnonzero(np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s * (1 + 1e-9) + 1e-12)
+            near = self.brain.near_sensors(xy)  # (and the cell's, below)
             with self._sub_lock:
                 ready = {ch for ch, tk in self._declared_tick.items() if tk <= k - 2}
             established = {int(i) for i in near if int(self.channel_of[i]) in ready}
@@ -387,7 +389,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             near = np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s
             log.debug("tick %d: %d of %d sensors in range have a reading (subscribed %d)", k,
                       int(np.isfinite(values[near]).sum()), int(near.sum()), len(self.subscribed()))
-        cellres = self.brain.cell(xy, other_xy, values)
+        cellres = self.brain.cell(xy, other_xy, values, near=near)
         row = cellres.stats_row
         led = {}
         if self.ledger is not None:  # what goes out: the ledger with this UAV's own entry current

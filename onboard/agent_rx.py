@@ -142,20 +142,29 @@ class AgentReceive:
     def _ensure_subscribed(self, scope, xy: np.ndarray) -> None:
         """Lockstep exactness: every sensor this UAV could need within the next ticks (r_s plus
         three ticks of travel) is subscribed now, synchronously if the worker lags, so it was
-        declared at least two ticks before its reading is needed."""
+        declared at least two ticks before its reading is needed.
+
+        The set is worked out for one more tick of travel and kept until the UAV has moved that
+        far, so most ticks cost nothing here: it still holds every sensor within the radius of
+        where the UAV is (the triangle inequality). It is made the worker's must-keep set under
+        the declaration lock and its subscriptions checked then, so no release of the worker's
+        can slip in between; the worker never releases a must-keep sensor after that."""
         speed = min(self.m.vehicle_model.max_speed_mps, self.params.max_speed_mps)
+        step = speed * self.period
+        if self._ensured is not None and np.hypot(*(xy - self._ensured[0])) <= step:
+            return
         d = np.hypot(*(self.sensor_xy - xy).T)
-        need = self._channels_within(d, self.params.r_s + 3.0 * speed * self.period)
-        self._must_have = need
-        if need - self.subscribed():
-            with self._declare_lock:
+        need = self._channels_within(d, self.params.r_s + 3.0 * step + step)
+        with self._declare_lock:
+            self._must_have = need
+            with self._sub_lock:
+                missing = sorted(need - set(self._sensor_subs))
+            for sid in missing:
+                sub = scope.subscriber(layout.channel_key(self.m, sid), self._channel_cls, self._on_channel)
                 with self._sub_lock:
-                    missing = sorted(need - set(self._sensor_subs))
-                for sid in missing:
-                    sub = scope.subscriber(layout.channel_key(self.m, sid), self._channel_cls, self._on_channel)
-                    with self._sub_lock:
-                        self._sensor_subs[sid] = sub
-                        self._declared_tick[sid] = self._tick_no
+                    self._sensor_subs[sid] = sub
+                    self._declared_tick[sid] = self._tick_no
+        self._ensured = (np.array(xy, float), need)
 
     def _subscription_worker(self, scope) -> None:
         # blocks until there is work: the agent's exit always puts None (agent_startup), and a

@@ -236,16 +236,24 @@ class Brain:
         row = in_range_of(pos, ids.index(self.vid), self.params.comm_range_m)  # its row of the adjacency
         return tuple(ids[j] for j in np.flatnonzero(row).tolist())
 
-    def cell(self, own_xy, others: dict[int, np.ndarray], values: np.ndarray) -> CellResult:
+    def near_sensors(self, own_xy) -> np.ndarray:
+        """The indices, ascending, of the sensors within r_s of ``own_xy`` (with a hair of
+        slack against round-off): the only ones that can count toward this UAV's cell."""
+        return np.flatnonzero(np.hypot(*(self.sensor_xy - np.asarray(own_xy)).T)
+                              <= self.params.r_s * (1 + 1e-9) + 1e-12)
+
+    def cell(self, own_xy, others: dict[int, np.ndarray], values: np.ndarray,
+             near: np.ndarray | None = None) -> CellResult:
         """Phase A: this UAV's cell statistics over V_i ∩ C_i from its sensors and the
-        positions of itself and its neighbours."""
+        positions of itself and its neighbours. ``near``: :meth:`near_sensors` of ``own_xy``
+        when the caller has it already."""
         nbrs = self.neighbours(own_xy, others)
         ids, pos = self._local_rows(own_xy, {v: others[v] for v in nbrs})
         # only the sensors within r_s of this UAV can count toward its own row, so the cell
         # statistics run on those alone: the row is the same, bit for bit (each sensor's nearest
         # agent and the sums over this UAV's sensors, in sensor order, do not change)
-        near = np.flatnonzero(np.hypot(*(self.sensor_xy - np.asarray(own_xy)).T)
-                              <= self.params.r_s * (1 + 1e-9) + 1e-12)
+        if near is None:
+            near = self.near_sensors(own_xy)
         area = self.area if np.ndim(self.area) == 0 else np.asarray(self.area)[near]
         stats = cell_stats(self.sensor_xy[near], np.asarray(values, float)[near], pos, self.params.r_s, area)
         me = ids.index(self.vid)

@@ -5,6 +5,7 @@ only the newest target, ends on the exit's ``None``, and sleeps while there is n
 import queue
 import threading
 import time
+from pathlib import Path
 
 from onboard.agent_rx import AgentReceive
 
@@ -53,3 +54,47 @@ def test_the_subscription_worker_applies_the_newest_target_sleeps_idle_and_ends_
     w._sub_queue.put(None)
     th.join(2.0)
     assert not th.is_alive()
+
+
+class _Scope:
+    """Stands in for the agent's bus (the Zenoh declarations are not what is tested here)."""
+
+    def __init__(self):
+        self.declared = []
+
+    def subscriber(self, key, cls, handler):
+        self.declared.append(key)
+        return key
+
+    def release(self, sub):
+        pass
+
+
+def test_ensure_subscribed_keeps_every_sensor_the_next_ticks_need_on_any_walk():
+    """Along a random walk at up to top speed, every channel within r_s plus three ticks of
+    travel is subscribed after each call, though most calls do no work (the set is kept until
+    the UAV has moved a tick's travel), and the worker, which releases what its newest target
+    does not want, never drops one of them."""
+    import numpy as np
+
+    from onboard.agent import Agent, AgentOptions
+    from sprayswarm.config import load_mission
+
+    m = load_mission(Path(__file__).resolve().parent.parent / "config/paper/consensus.toml", ["sensors.transport=per_sensor"])
+    a = Agent(m, 1, AgentOptions(router=["tcp/127.0.0.1:9"]))
+    scope = _Scope()
+    rng = np.random.default_rng(7)
+    speed = min(m.vehicle_model.max_speed_mps, a.params.max_speed_mps)
+    step = speed * a.period
+    xy = np.array([0.5, 0.5])
+    recomputed = 0
+    for _ in range(300):
+        xy = np.clip(xy + rng.uniform(-1, 1, 2) * step / np.sqrt(2), 0.0, 1.0)
+        before = a._ensured
+        a._ensure_subscribed(scope, xy)
+        recomputed += a._ensured is not before
+        a._apply_subscriptions(scope, set())  # the worker, wanting nothing: only must-keeps stay
+        d = np.hypot(*(a.sensor_xy - xy).T)
+        need = a._channels_within(d, a.params.r_s + 3.0 * step)
+        assert need <= a.subscribed(), sorted(need - a.subscribed())
+    assert 0 < recomputed < 300
