@@ -153,7 +153,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self._declare_lock = threading.Lock()
         self._declared_tick: dict[int, int] = {}
         self._must_have: set[int] = set()
-        self._ensured: tuple[np.ndarray, set[int]] | None = None  # (where, channels) last ensured
+        self._ensured_at: np.ndarray | None = None  # where the must-keep set was last worked out
         self._tick_no = -10  # subscriptions made before the mission count as long established
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
@@ -386,9 +386,9 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
                 log.warning("tick %d: no reading from sensors %s; continuing without them", k, missing.tolist())
         values = self.know.sensor_snapshot(k if self.lockstep else None, t, max_age)
         if log.isEnabledFor(logging.DEBUG):
-            near = np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s
+            in_range = np.hypot(*(self.sensor_xy - xy).T) <= self.params.r_s
             log.debug("tick %d: %d of %d sensors in range have a reading (subscribed %d)", k,
-                      int(np.isfinite(values[near]).sum()), int(near.sum()), len(self.subscribed()))
+                      int(np.isfinite(values[in_range]).sum()), int(in_range.sum()), len(self.subscribed()))
         cellres = self.brain.cell(xy, other_xy, values, near=near)
         row = cellres.stats_row
         led = {}

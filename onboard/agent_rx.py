@@ -151,7 +151,7 @@ class AgentReceive:
         can slip in between; the worker never releases a must-keep sensor after that."""
         speed = min(self.m.vehicle_model.max_speed_mps, self.params.max_speed_mps)
         step = speed * self.period
-        if self._ensured is not None and np.hypot(*(xy - self._ensured[0])) <= step:
+        if self._ensured_at is not None and np.hypot(*(xy - self._ensured_at)) <= step:
             return
         d = np.hypot(*(self.sensor_xy - xy).T)
         need = self._channels_within(d, self.params.r_s + 3.0 * step + step)
@@ -164,7 +164,7 @@ class AgentReceive:
                 with self._sub_lock:
                     self._sensor_subs[sid] = sub
                     self._declared_tick[sid] = self._tick_no
-        self._ensured = (np.array(xy, float), need)
+        self._ensured_at = np.array(xy, float)
 
     def _subscription_worker(self, scope) -> None:
         # blocks until there is work: the agent's exit always puts None (agent_startup), and a

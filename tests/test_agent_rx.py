@@ -90,9 +90,9 @@ def test_ensure_subscribed_keeps_every_sensor_the_next_ticks_need_on_any_walk():
     recomputed = 0
     for _ in range(300):
         xy = np.clip(xy + rng.uniform(-1, 1, 2) * step / np.sqrt(2), 0.0, 1.0)
-        before = a._ensured
+        before = a._ensured_at
         a._ensure_subscribed(scope, xy)
-        recomputed += a._ensured is not before
+        recomputed += a._ensured_at is not before
         a._apply_subscriptions(scope, set())  # the worker, wanting nothing: only must-keeps stay
         d = np.hypot(*(a.sensor_xy - xy).T)
         need = a._channels_within(d, a.params.r_s + 3.0 * step)

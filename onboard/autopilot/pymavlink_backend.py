@@ -215,6 +215,12 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         except (OSError, ValueError, AttributeError):
             return 0
 
+    def _ack_may_be_unread(self, deadline: float) -> bool:
+        """Past an ack's ``deadline``: whether it may still be among what has arrived and is not
+        read yet (a starved receiver), so that the autopilot is not yet silent. True while the
+        socket holds unread datagrams, for up to :data:`UNREAD_GRACE_S` past the deadline."""
+        return self._clock() < deadline + UNREAD_GRACE_S and self._unread_bytes() > 0
+
     def _drop_partial(self) -> None:
         # UDP: a frame never spans datagrams, so bytes left once a datagram is parsed are a
         # truncated frame; drop them, or their header would swallow the next datagram's frame.
@@ -318,7 +324,6 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 self._conn.mav.command_long_encode(self.sysid, self.compid, command, min(attempt, 255), *p[:7])
             )
             deadline = self._clock() + self.command_timeout_s
-            unread_until = deadline + UNREAD_GRACE_S
             with self._ack_cond:
                 while True:
                     got = self._acks.get(command)
@@ -327,16 +332,13 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                         if result == _ACK_IN_PROGRESS:
                             seen = got[0]
                             deadline = self._clock() + self.command_timeout_s
-                            unread_until = deadline + UNREAD_GRACE_S
                             continue
                         if result == 0:
                             return
                         raise self._rejected(name, result)
                     left = deadline - self._clock()
                     if left <= 0:
-                        # what has arrived but is not read yet (a starved receiver) may hold the
-                        # acknowledgement: the autopilot is silent only once that is read
-                        if self._clock() < unread_until and self._unread_bytes() > 0:
+                        if self._ack_may_be_unread(deadline):
                             self._ack_cond.wait(0.05)
                             continue
                         break
@@ -484,11 +486,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 if not block or left <= 0:
                     break
                 self._ack_cond.wait(min(left, 0.05))
-        now = self._clock()
-        if now < deadline or (now < deadline + UNREAD_GRACE_S and self._unread_bytes() > 0):
-            # not yet due, or its ack may be among what has arrived and is not read yet (a
-            # starved receiver, as in command_long): check again next time
-            self._tick_ack = pending
+        if self._clock() < deadline or self._ack_may_be_unread(deadline):
+            self._tick_ack = pending  # not yet due, or maybe not read yet: check again next time
             return
         self._counters.command_retries += 1
         log.warning("vehicle %s: no COMMAND_ACK for %s within %.1f s (sent again with the next tick)",
