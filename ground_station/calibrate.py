@@ -391,7 +391,7 @@ def cmd_calibrate(a) -> int:
         if base is not None:  # the scales-chosen values start the search (clipped into the bounds)
             dump = base.model_dump()
             x0 = {s.name: min(max(_get(dump, s.name), s.lo), s.hi) for s in prob.specs}
-        with open_executor(a.scheduler, a.workers) as ex:
+        with open_executor(a.scheduler, a.workers, a.connect_timeout_s) as ex:
             res = calibrate(prob, ex, seed=a.seed, popsize=a.popsize, maxiter=a.maxiter, local_maxfev=a.local_maxfev,
                             search_budget_s=a.search_budget_s, quiet=a.quiet, x0=x0)
             t2 = time.perf_counter()

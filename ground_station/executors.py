@@ -16,6 +16,7 @@ back in task order whatever order they finished in. A progress bar (tqdm) counts
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 import uuid
@@ -166,8 +167,14 @@ class DaskExecutor:
 
 
 @contextmanager
-def open_executor(scheduler: str | None = None, workers: int | None = None):
-    ex = DaskExecutor(scheduler) if scheduler else LocalExecutor(workers)
+def open_executor(scheduler: str | None = None, workers: int | None = None, connect_timeout_s: float = 10.0):
+    """A :class:`DaskExecutor` on ``scheduler`` (tried for ``connect_timeout_s``), else a
+    :class:`LocalExecutor` of ``workers`` processes."""
+    from .sweep import SweepError
+
+    if scheduler and not (math.isfinite(connect_timeout_s) and connect_timeout_s > 0):
+        raise SweepError(f"--connect-timeout-s: expected seconds > 0, got {connect_timeout_s:g}")
+    ex = DaskExecutor(scheduler, timeout_s=connect_timeout_s) if scheduler else LocalExecutor(workers)
     try:
         yield ex
     finally:

@@ -434,7 +434,7 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     seq = 0
     start_clock()
     wall0 = marks["first_tick"] = time.monotonic()
-    wall_per_s = 1.0 / m.run.speedup  # wall seconds per mission second (run.speedup, real time)
+    wall_per_s = 1.0 / m.speedup  # wall seconds per mission second (run.speedup, real time)
     marks["cpu_first_tick"] = _cpu_s(sup)
     debug = log.isEnabledFor(logging.DEBUG)
     for k in range(n_ticks):

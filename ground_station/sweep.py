@@ -313,14 +313,14 @@ def write_plots(rows: list[dict], specs: list[ParamSpec], out: Path) -> list[Pat
 def run_sweep(config: str | Path, specs: list[ParamSpec], seeds: list[int], out: Path, *, method: str = "grid",
               n: int | None = None, sample_seed: int = 0, overrides: list[str] | None = None,
               scheduler: str | None = None, workers: int | None = None, quiet: bool = False,
-              figures: bool = True, on_row=None) -> list[dict]:
+              figures: bool = True, on_row=None, connect_timeout_s: float = 10.0) -> list[dict]:
     """Run the sweep and write its table, design and plots into ``out``; return the rows."""
     from .executors import open_executor
 
     points = design(specs, method, n, sample_seed)
     tasks = mission_tasks(config, points, seeds, overrides)
     t0 = time.perf_counter()
-    with open_executor(scheduler, workers) as ex:
+    with open_executor(scheduler, workers, connect_timeout_s) as ex:
         rows = ex.map(run_task, tasks, desc=f"sweep {Path(config).stem}", quiet=quiet, on_result=on_row)
         where, retried = ex.describe(), ex.retried
     wall = time.perf_counter() - t0
@@ -342,6 +342,8 @@ def add_executor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="run each mission as a task on this Dask scheduler (default: a local process pool)")
     p.add_argument("--workers", type=int, help="local pool size (default: the usable cores)")
+    p.add_argument("--connect-timeout-s", type=float, default=10.0, metavar="S",
+                   help="--scheduler: how long to keep trying to reach the scheduler (default: 10)")
 
 
 def add_parser(sub) -> None:
@@ -369,7 +371,7 @@ def cmd_sweep(a) -> int:
             raise SweepError(f"--seeds: expected a count >= 1, got {a.seeds}")
         rows = run_sweep(a.config, specs, list(range(a.seeds)), a.out, method=a.sample, n=a.n,
                          sample_seed=a.sample_seed, overrides=a.set, scheduler=a.scheduler, workers=a.workers,
-                         quiet=a.quiet, figures=not a.no_plots)
+                         quiet=a.quiet, figures=not a.no_plots, connect_timeout_s=a.connect_timeout_s)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -93,9 +93,10 @@ def _pct_or_nan(pct) -> float:
 class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
     def __init__(self, mission: Mission, vehicle_id: int, opts: AgentOptions, autopilot=None):
         self.m = mission
-        self.speedup = mission.run.speedup
+        self.speedup = mission.speedup
         self._now = stack_time(self.speedup)
-        """The stack's seconds: wall seconds × ``run.speedup`` (SITL at N× real time)."""
+        """The stack's seconds: wall seconds × ``run.speedup`` (SITL at N× real time; in lockstep,
+        the mock autopilots' seconds around the mission)."""
         self.vid = vehicle_id
         self.veh = mission.vehicle(vehicle_id)
         self.opts = opts

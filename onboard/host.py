@@ -230,7 +230,7 @@ def hear_autopilot(mission: Mission, vid: int, *, url: str | None = None, tlog_p
     ap = open_autopilot(mission.vehicle(vid), mission, url=url, tlog_path=tlog_path)
     try:
         ap.connect(mission.run.autopilot_timeout_s)
-        ap.send_gcs_heartbeat(1.0 * mission.run.speedup)
+        ap.send_gcs_heartbeat(1.0 * mission.speedup)
     except BaseException:
         ap.close()
         raise

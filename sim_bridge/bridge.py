@@ -180,7 +180,7 @@ class Bridge:
             for vid in self.ids:
                 # SITL-style speed-up: the mock's seconds (physics, failsafe timers, streams) run
                 # speedup times faster than the wall clock, as the autopilot's do in SITL
-                kw = dict(clock=self.clock, physics_rate_hz=rate, now=stack_time(self.mission.run.speedup))
+                kw = dict(clock=self.clock, physics_rate_hz=rate, now=stack_time(self.mission.speedup))
                 if self.tlog_dir is not None:
                     kw["tlog_path"] = self.tlog_dir / f"vehicle{vid}.tlog"
                 if self._session is not None:

@@ -33,6 +33,14 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, ser_json_inf_nan="constants")
 
 
+AUTO_LOCKSTEP_SPEEDUP = 5.0
+AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES = 64
+"""``run.speedup = "auto"`` in lockstep: the real-time clock around the mission (the mock
+autopilots' seconds, the take-off and the landing) runs 5 times faster for a swarm of up to 64
+vehicles (README *Benchmarks*: the paper case's take-off 3.4 s → 0.7 s). A larger swarm's start-up
+is bound by the CPU, not the clock, and the mocks' streams, 5 times as many a wall second, would
+slow it (256 UAVs at 5×: a mode command went unanswered)."""
+
 MAX_VEHICLE_ID = 50000
 """Vehicle ids are 1..50000 (the wire allows 1..65535); a mock's default UDP port is 14540 + id."""
 
@@ -238,11 +246,16 @@ class Run(_Model):
     autopilot_timeout_s: PosFloat = Field(15.0, description="Agent exits if its autopilot never answers, s.")
     battery_low_pct: float = Field(20.0, ge=0, le=100, description="Agent failsafe: battery below this → stop spraying, RTL, %.")
     battery_min_arm_pct: float = Field(50.0, ge=0, le=100, description="Pre-flight check: battery needed to arm, %.")
-    speedup: float = Field(
-        1.0, ge=1.0, le=100.0,
-        description="Real-time runs: the stack's clock runs this many times faster than the wall clock, to fly "
+    speedup: Annotated[float, Field(ge=1.0, le=100.0)] | Literal["auto"] = Field(
+        "auto",
+        description="The stack's real-time clock runs this many times faster than the wall clock. Real time: to fly "
                     "SITL started with --speedup N (ArduPilot) or PX4_SIM_SPEED_FACTOR=N: control periods, the "
-                    "rates the stack sends at (setpoints, heartbeats) and its timeouts scale by N.")
+                    "rates the stack sends at (setpoints, heartbeats) and its timeouts scale by N. Lockstep (mock "
+                    "autopilots only): the mission's ticks follow the ground station's clock whatever N is; N "
+                    "speeds up what runs on the real-time clock around them (the mocks' own seconds, the take-off "
+                    "and the landing). \"auto\": 1 in real time; in lockstep "
+                    f"{AUTO_LOCKSTEP_SPEEDUP:g} for up to {AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES} vehicles, 1 above (a "
+                    "larger swarm's start-up is bound by the CPU, and N times the mocks' traffic would slow it).")
     agent_hosts: Literal["auto", "per_vehicle"] | Annotated[int, Field(ge=1)] = Field(
         "auto", description="How `run` lays out the agents of mock vehicles: \"per_vehicle\" (one process each, "
         "as on companion computers), N (that many agent hosts, each several agents in one process) or \"auto\" "
@@ -349,15 +362,21 @@ class Mission(_Model):
             real = [v.id for v in self.vehicles if v.connection != "mock"]
             raise _FieldError("run.clock", f"vehicles {real} are real autopilots: they cannot run in lockstep; "
                               "use clock = 'realtime'")
-        if self.run.clock == "lockstep" and self.run.speedup != 1.0:
-            raise _FieldError("run.speedup", "lockstep runs as fast as the CPU allows: speedup applies to "
-                              "clock = 'realtime'")
         if self.plume.solver.startswith("dct") and (self.plume.wind_east_mps or self.plume.wind_north_mps):
             raise _FieldError("plume.solver", f"the '{self.plume.solver}' fast path cannot model wind; "
                               "use 'sparse' or 'auto'")
         return self
 
     # Convenience -----------------------------------------------------------
+    @property
+    def speedup(self) -> float:
+        """``run.speedup`` resolved: how many of the stack's real-time seconds pass in one wall second."""
+        if self.run.speedup != "auto":
+            return float(self.run.speedup)
+        if self.run.clock == "lockstep" and len(self.vehicles) <= AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES:
+            return AUTO_LOCKSTEP_SPEEDUP
+        return 1.0
+
     @property
     def vehicle_ids(self) -> list[int]:
         return [v.id for v in self.vehicles]

@@ -61,15 +61,37 @@ def _no_children_left(out: Path):
     assert str(out) not in ps, f"processes of {out} still running:\n{ps}"
 
 
+def _premission_clock_slope(tlog: Path) -> float:
+    """How fast a lockstep mock's own seconds ran against its tlog's wall clock before the
+    mission (its time_boot_ms restarts at mission time 0 when the lockstep clock starts)."""
+    log = mavutil.mavlink_connection(str(tlog))
+    stamps = []
+    while (msg := log.recv_match(type="GLOBAL_POSITION_INT")) is not None:
+        if stamps and msg.time_boot_ms < stamps[-1][1] * 1000.0:
+            break
+        stamps.append((msg._timestamp, msg.time_boot_ms / 1000.0))
+    wall, boot = np.array(stamps).T
+    assert len(wall) >= 5 and wall[-1] - wall[0] > 0.2, stamps
+    return float(np.polyfit(wall - wall[0], boot - boot[0], 1)[0])
+
+
 @pytest.mark.parametrize("name", PAPER)
 def test_lockstep_run_with_agent_hosts_equals_per_vehicle_run_and_sim(tmp_path, name):
     """The layout changes nothing: two agent hosts of two agents, one process per agent
-    and the one-process sim give the same mission bit for bit."""
+    and the one-process sim give the same mission bit for bit. Nor does the speed-up of the
+    real-time clock around the mission: the hosted run takes off with ``run.speedup = "auto"``
+    (its mocks' seconds run 5 times the wall clock, checked in the tlog), and in two cases the
+    per-vehicle run takes off at 1×."""
     m = with_free_ports(load_mission(REPO / "config/paper" / f"{name}.toml"))
+    assert m.run.speedup == "auto" and m.speedup == 5.0
     hosted = run_mission(_with_hosts(m, 2), RunOptions(out=tmp_path / "hosts"))
     assert sorted(p.name for p in (tmp_path / "hosts" / "logs").iterdir()) == ["host1.log", "host2.log",
                                                                                 "sim_bridge.log"]
-    alone = run_mission(_with_hosts(m, "per_vehicle"), RunOptions(out=tmp_path / "alone"))
+    assert _premission_clock_slope(tmp_path / "hosts" / "tlogs" / "mock" / "vehicle1.tlog") == pytest.approx(5.0, rel=0.05)
+    alone_m = _with_hosts(m, "per_vehicle")
+    if name in ("consensus", "cvt_spray_limit"):
+        alone_m = alone_m.model_copy(update={"run": alone_m.run.model_copy(update={"speedup": 1.0})})
+    alone = run_mission(alone_m, RunOptions(out=tmp_path / "alone"))
     assert (tmp_path / "alone" / "logs" / "agent4.log").exists()
     sim_res = simulate(m)
     _assert_agree(sim_res, hosted)

@@ -114,7 +114,10 @@ def test_sweep_command(tmp_path):
 @pytest.mark.parametrize("args,msg", [
     (["--param", "control.k_p=-1:1:3"], "control.k_p"),  # fails the config schema, before any run
     (["--param", "control.k_p=1:2"], "lo:hi:N"),
-    (["--param", "control.k_p=1:2:2", "--scheduler", "tcp://127.0.0.1:9"], "cannot connect"),
+    (["--param", "control.k_p=1:2:2", "--scheduler", "tcp://127.0.0.1:9", "--connect-timeout-s", "1"],
+     "cannot connect"),
+    (["--param", "control.k_p=1:2:2", "--scheduler", "tcp://127.0.0.1:9", "--connect-timeout-s", "0"],
+     "--connect-timeout-s"),
 ])
 def test_sweep_bad_input_is_one_line(tmp_path, capsys, args, msg):
     cfg = tiny_config(tmp_path, duration_s=0.5)

@@ -13,6 +13,11 @@ from .telemetry import NO_TICK_MS, Telemetry
 
 log = logging.getLogger(__name__)
 
+PX4_OFFBOARD_STREAM_S = 1.2
+"""PX4 takes OFFBOARD only after setpoints have streamed for about 1 s of its own time
+(``../shared/docs/AUTOPILOTS.md``); the stream runs this long, in the autopilot's seconds."""
+
+
 class PreflightSequences:
     """The flavours' pre-flight sequences, shared by every backend.
 
@@ -147,6 +152,7 @@ class PreflightSequences:
         stream_rate_hz: float = 10.0,
         timeout_s: float = 30.0,
         retry_s: float = 0.5,
+        speedup: float = 1.0,
     ) -> Telemetry:
         """Run the flavour's pre-flight (see :meth:`AutopilotLink.preflight`).
 
@@ -166,7 +172,7 @@ class PreflightSequences:
         if self.flavour.preflight_kind == "offboard":
             self.send_setpoint(hold_xy, takeoff_alt_m, NO_TICK_MS)
             self.start_setpoint_stream(max(stream_rate_hz, 5.0))
-            t_end = self._clock() + 1.2
+            t_end = self._clock() + PX4_OFFBOARD_STREAM_S / speedup
             while self._clock() < t_end:
                 time.sleep(0.05)
             self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)

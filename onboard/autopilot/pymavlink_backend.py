@@ -457,7 +457,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         (:class:`CommandFailed` if it was rejected; a missing one is counted, logged and made
         good by this tick's command). One datagram keeps the pair atomic: the vehicle never
         flies a setpoint without the spray command that goes with it."""
-        self._check_tick_ack(block=False)
+        self._check_tick_ack()
         cmd, params = self._spray_command(rate)
         p = list(params) + [0.0] * (7 - len(params))
         with self._ack_cond:
@@ -468,24 +468,19 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._send(spray, sp)
         self._tick_ack = (cmd, seen, self._clock())
 
-    def _check_tick_ack(self, block: bool = False) -> None:
-        """The verdict on the last :meth:`send_tick` spray command (``block``: wait for it)."""
+    def _check_tick_ack(self) -> None:
+        """The verdict on the last :meth:`send_tick` spray command, without waiting for it."""
         pending, self._tick_ack = self._tick_ack, None
         if pending is None:
             return
         cmd, seen, sent_at = pending
         deadline = sent_at + self.command_timeout_s
         with self._ack_cond:
-            while True:
-                got = self._acks.get(cmd)
-                if got is not None and got[0] > seen and got[1] != _ACK_IN_PROGRESS:
-                    if got[1] != 0:
-                        raise self._rejected(self._name(cmd), got[1])
-                    return
-                left = deadline - self._clock()
-                if not block or left <= 0:
-                    break
-                self._ack_cond.wait(min(left, 0.05))
+            got = self._acks.get(cmd)
+        if got is not None and got[0] > seen and got[1] != _ACK_IN_PROGRESS:
+            if got[1] != 0:
+                raise self._rejected(self._name(cmd), got[1])
+            return
         if self._clock() < deadline or self._ack_may_be_unread(deadline):
             self._tick_ack = pending  # not yet due, or maybe not read yet: check again next time
             return

@@ -23,11 +23,11 @@ def main(path: str, vid: str, rate: str) -> int:
     v = m.vehicle(int(vid))
     ap = open_autopilot(v, m)
     ap.connect(60)
-    ap.send_gcs_heartbeat(1.0 * m.run.speedup)
+    ap.send_gcs_heartbeat(1.0 * m.speedup)
     request_telemetry(ap, 10)
     ap.wait_ready(120)
     hold = tuple(np.asarray(ap.wait_telemetry_after(0, 30).position_xy_m))
-    ap.preflight(m.geo.flight_alt_m, hold, stream_setpoint=True, stream_rate_hz=10.0 * m.run.speedup, timeout_s=120)
+    ap.preflight(m.geo.flight_alt_m, hold, stream_setpoint=True, stream_rate_hz=10.0 * m.speedup, timeout_s=120)
     ap.set_spray(float(rate))
     print("airborne", flush=True)
     while True:
