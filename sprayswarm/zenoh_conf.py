@@ -168,6 +168,10 @@ def _build(
     }
     if gossip is not None:
         conf["scouting"]["gossip"] = {"enabled": bool(gossip)}
+    if mode != "client" and not connect and not multicast:
+        # a router or peer's open waits scouting/delay (500 ms by default) for the peers it
+        # scouts for or connects to; with neither, there is nothing to wait for
+        conf["scouting"]["delay"] = 0
     # Always set listen: the router/peer defaults bind every interface.
     conf["listen"] = {"endpoints": listen}
     if connect:

@@ -72,6 +72,19 @@ def test_configs_are_loopback_only_and_explicit() -> None:
     assert router_config([ep], multicast=True).get_json("scouting/multicast/enabled") == "true"
 
 
+def test_open_waits_for_peers_only_where_there_are_some() -> None:
+    """``open`` of a router or peer waits ``scouting/delay`` for the peers it scouts for or
+    connects to (500 ms by zenoh's default): a router with neither (the mission's own) does
+    not wait; one chained upstream, or scouting by multicast, keeps zenoh's default."""
+    ep, up = "tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448"
+    assert router_config([ep]).get_json("scouting/delay") == "0"
+    assert peer_config(["tcp/127.0.0.1:0"]).get_json("scouting/delay") == "0"
+    for chained in (router_config([ep], connect=[up]), router_config([ep], multicast=True),
+                    peer_config(["tcp/127.0.0.1:0"], [up])):
+        assert chained.get_json("scouting/delay") == "null"
+    assert client_config([ep]).get_json("scouting/delay") == "null"  # a client's open connects to its router
+
+
 @pytest.mark.parametrize(
     "bad, text",
     [
