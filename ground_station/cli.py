@@ -176,10 +176,16 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
     if auto_ports:
         mission = with_free_ports(mission)
     n_ticks = layout.tick_count(mission)
+
+    def draw_figures(res) -> None:  # from the ticks alone, while the vehicles land
+        Path(out).mkdir(parents=True, exist_ok=True)
+        worker.submit(from_sim_result(res), Path(out))
+
+    early = draw_figures if figures and worker is not None else None
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
         res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
                                               security_dir=security, dashboard_port=dashboard_port, arm=arm,
-                                              external=tuple(external), insecure=insecure))
+                                              external=tuple(external), insecure=insecure, on_ticks_done=early))
     data = from_sim_result(res)
     data.summary["config"] = str(config)
     data.summary["mode"] = f"run/{mission.run.clock}"

@@ -150,6 +150,11 @@ class FigureWorker:
             except (EOFError, OSError):
                 self._pids[i] = None
 
+    @property
+    def submitted(self) -> bool:
+        """Whether :meth:`submit` has handed the renderers their data."""
+        return self._job is not None
+
     def submit(self, data, out: Path) -> None:
         """Hand ``data`` to the renderers; they draw while the caller goes on."""
         from .figures import FIGURES

@@ -73,6 +73,10 @@ class RunOptions:
     external: tuple[int, ...] = ()
     """Vehicles whose agents and mock autopilots run elsewhere (agent hosts on other
     machines, started by the operator): ``run`` starts nothing for them and waits for them."""
+    on_ticks_done: object = None
+    """Called with the run's :class:`SimResult` as soon as its last tick has run and the end
+    has gone out, before the vehicles land and the agents exit (its ``extra`` comes later):
+    ``run`` hands the figures their data here, so they are drawn during the landing."""
 
 
 def with_free_ports(m: Mission) -> Mission:
@@ -322,6 +326,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             pub_end = traffic.publisher(scope, keys.clock(m.name), lossless=True)
             last_clock[0] = end_tick
             pub_end(end_tick)
+            if opts.on_ticks_done is not None:
+                opts.on_ticks_done(result)
             elsewhere = [v for v in opts.external if v in ids and not lost.ever_lost([v])]
 
             def ended() -> bool:

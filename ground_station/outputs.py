@@ -126,10 +126,11 @@ def summary_json(summary: dict) -> str:
 
 def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> list[Path]:
     """Write a run directory. ``worker`` (a :class:`~ground_station.figure_worker.FigureWorker`
-    made when the command started) draws the figures; without one they are drawn here."""
+    made when the command started) draws the figures, from ``data`` unless it was handed its
+    data already (``run``, at the last tick); without one they are drawn here."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if figures and worker is not None:
+    if figures and worker is not None and not worker.submitted:
         worker.submit(data, out)  # the renderers draw while the files below are written
     written = []
     p = out / SUMMARY

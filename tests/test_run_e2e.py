@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
+from ground_station.figures import FIGURES
 from ground_station.mission_run import RunFailed, RunOptions, run_mission, with_free_ports
 from ground_station.outputs import load_run
 from ground_station.simulate import simulate
@@ -194,6 +195,14 @@ def test_run_cli_writes_outputs_tlogs_and_traffic_log(tmp_path):
     for f in ("summary.json", "timeseries.csv", "trajectories.png", "pollutant.png", "spray_rates.png",
               "source_distance.png", "zenoh_traffic.csv", "mission.toml"):
         assert (out / f).stat().st_size > 0, f
+    # the forked renderers got the run's data at its last tick, before the landing: their
+    # figures are the very bytes `sim` draws for the same mission once it has ended
+    r = subprocess.run([sys.executable, "-m", "ground_station", "sim", str(REPO / "config/paper/consensus.toml"),
+                        "--out", str(tmp_path / "sim"), "--quiet", "--set", "run.duration_s=1.5"],
+                       capture_output=True, text=True, cwd=REPO, timeout=180)
+    assert r.returncode == 0, r.stderr
+    for name in FIGURES:
+        assert (out / name).read_bytes() == (tmp_path / "sim" / name).read_bytes(), name
     traffic = (out / "zenoh_traffic.csv").read_text().splitlines()
     kinds = {line.split(",")[3] for line in traffic[1:]}
     assert {"SensorBatch", "ClockTick", "UavState", "UavCell", "UavStatus", "VehicleTruth"} <= kinds  # (2 x 2 tiles)
@@ -226,7 +235,10 @@ def test_calibrated_consensus_run_equals_sim(tmp_path, overrides):
     imply) and the ``cell`` spray footprint fly through the whole stack as in ``sim``, bit for bit."""
     m = with_free_ports(load_mission(REPO / "config/paper_calibrated/consensus.toml", overrides))
     assert m.control.max_accel_mps2 < 1.0
-    run_res = run_mission(m, RunOptions(out=tmp_path / "run"))
+    seen = []  # the hook `run` draws its figures from: every tick, before the end is timed
+    run_res = run_mission(m, RunOptions(out=tmp_path / "run", on_ticks_done=lambda res: seen.append(
+        (len(res.ticks), "timing_s" in res.extra))))
+    assert seen == [(len(run_res.ticks), False)] and len(run_res.ticks) == 54
     _assert_identical(run_res, simulate(m))
     _no_children_left(tmp_path)
 
