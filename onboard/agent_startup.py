@@ -141,8 +141,8 @@ class AgentStartup:
                                       "pass --arm to confirm arming")
             hold_xy = start_xy if self.veh.connection == "mock" else np.asarray(ap.telemetry().position_xy_m)
             marks.append(("pre-flight checks", time.monotonic()))
-            ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup, speedup=self.speedup,
-                         timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
+            ap.preflight(self.alt_m, tuple(hold_xy), stream_setpoint=True, stream_rate_hz=10.0 * self.speedup,
+                         speedup=self.speedup, timeout_s=max(30.0, self.m.run.autopilot_timeout_s))
             marks.append(("mode, arm, take-off", time.monotonic()))
             if self.lockstep:
                 # nothing waits on the streams until the start, and the swarm's waiting

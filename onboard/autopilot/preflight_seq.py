@@ -163,6 +163,8 @@ class PreflightSequences:
         longitude, and AUTO.TAKEOFF would need OFFBOARD again afterwards.
         ArduPilot ("guided"): GUIDED and arm, each retried while refused (EKF origin, pre-arm
         checks), NAV_TAKEOFF with a relative param7, then the hold setpoint.
+        ``speedup``: the autopilot's seconds in a wall second (SITL's ``--speedup``, a lockstep
+        run's mocks); PX4's stream before OFFBOARD lasts :data:`PX4_OFFBOARD_STREAM_S` of them.
         """
         if not (math.isfinite(takeoff_alt_m) and takeoff_alt_m > 0):
             raise ValueError(f"preflight: takeoff_alt_m must be > 0 m, got {takeoff_alt_m!r}")
