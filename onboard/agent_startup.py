@@ -27,7 +27,7 @@ from sprayswarm.zenoh_conf import client_config, open_session
 from .bus import AgentBus
 from .neighbours import NeighbourLinks
 from .autopilot.base import (STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry,
-                             set_waiting_rates)
+                             set_flying_rates, set_waiting_rates)
 from .preflight import format_checklist, preflight_checks, rejoin_decision, settled_checks
 from .autopilot.preflight_seq import PX4_OFFBOARD_STREAM_S
 
@@ -149,6 +149,8 @@ class AgentStartup:
                 # nothing waits on the streams until the start, and the swarm's waiting
                 # vehicles must leave the CPU to those still starting
                 set_waiting_rates(ap)
+            else:
+                set_flying_rates(ap)
             log.info("start-up of vehicle %d: %s", self.vid, ", ".join(
                 f"{name} {b - a:.2f} s" for (_, a), (name, b) in zip(marks, marks[1:])))
             gated = False

@@ -495,3 +495,24 @@ def test_connect_asks_a_streaming_autopilot_for_its_heartbeat(flavour):
     finally:
         link.close()
         mock.stop()
+
+
+@pytest.mark.parametrize("frame", ["local_ned", "global_int"])
+def test_flying_rates_slow_only_the_altitude_stream_with_local_setpoints(rig, frame):
+    """Airborne in real time with local NED setpoints, GLOBAL_POSITION_INT carries only the
+    altitude (position and velocity come in LOCAL_POSITION_NED): the agent asks for it at 2 Hz,
+    and the autopilot streams it so while the position stays at 20 Hz. With global setpoints the
+    position is in it, and nothing changes."""
+    from onboard.autopilot.base import FLYING_ALTITUDE_HZ, set_flying_rates
+
+    m, mock, link = rig("ardupilot", frame)
+    link.connect(5)
+    request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
+    link.wait_ready(5)
+    set_flying_rates(link)
+    slow = frame == "local_ned"
+    assert mock._intervals["GLOBAL_POSITION_INT"] == pytest.approx(1 / FLYING_ALTITUDE_HZ if slow else 1 / 20)
+    assert mock._intervals["LOCAL_POSITION_NED"] == pytest.approx(1 / 20)
+    t0 = link.telemetry()
+    assert wait_until(lambda: link.telemetry().position_time_boot_ms != t0.position_time_boot_ms, 1.0)
+    assert link.telemetry().alt_m is not None

@@ -186,6 +186,25 @@ def set_waiting_rates(link: "AutopilotLink") -> None:
         log.warning("%s (the streams stay at their rate)", e)
 
 
+FLYING_ALTITUDE_HZ = 2.0
+"""Real time, airborne, local NED setpoints: GLOBAL_POSITION_INT only gives the altitude, which
+the mission holds, so it streams this slowly (:func:`set_flying_rates`)."""
+
+
+def set_flying_rates(link: "AutopilotLink") -> None:
+    """A real-time vehicle airborne: with local NED setpoints its position and velocity come
+    from LOCAL_POSITION_NED, and GLOBAL_POSITION_INT (only the altitude then) goes down to
+    :data:`FLYING_ALTITUDE_HZ`: each report costs the agent a parse, and in an agent host those
+    parses queue behind one another. With global setpoints the position is in that message, so
+    nothing changes. A refusal is only logged."""
+    if link.setpoint_frame != "local_ned":
+        return
+    try:
+        link.set_rates({"GLOBAL_POSITION_INT": FLYING_ALTITUDE_HZ})
+    except AutopilotError as e:
+        log.warning("%s (the stream stays at its rate)", e)
+
+
 STARTUP_POSITION_HZ = 10.0
 """A lockstep agent's position streams until it is airborne: the pre-flight checks and the
 climb each wait for a position report, at most 0.1 s late."""
