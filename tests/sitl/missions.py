@@ -12,7 +12,7 @@ STARTS = [(8.0, 8.0), (16.0, 6.0), (6.0, 16.0)]
 
 
 def sitl_mission(path: Path, vehicles: list[dict], *, speedup: float, duration_s: float = 40.0,
-                 end_action: str = "land", extra: str = "") -> Path:
+                 end_action: str = "land", extra: str = "", frame: str = "global_int") -> Path:
     """Write a real-time mission for SITL vehicles. Each entry of ``vehicles`` has ``connection``,
     ``flavour`` and optionally ``backend``; they start at :data:`STARTS` (their SITL home)."""
     vs = []
@@ -79,7 +79,7 @@ pump_max_rate = 1.0
 clock = "realtime"
 speedup = {speedup:g}
 duration_s = {duration_s:g}
-setpoint_frame = "global_int"
+setpoint_frame = "{frame}"
 end_action = "{end_action}"
 link_timeout_s = {2.0 * speedup:g}   # stack seconds: 2 s of wall time on a loaded machine
 autopilot_timeout_s = 120.0

@@ -4,6 +4,7 @@ backends: OFFBOARD take-off on the streamed setpoint, DO_SET_ACTUATOR, the pump 
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 
@@ -57,3 +58,32 @@ def test_px4_sih_flies_offboard_sprays_and_lands(tmp_path, px4, backend):
     seen = sorted({raw[PUMP_OUTPUT - 1] for _, raw in log.outputs})
     assert n > 10 and ok >= 0.9 * n, f"output {PUMP_OUTPUT} followed DO_SET_ACTUATOR in {ok} of {n} reports: {seen}"
     assert log.modes[-1][1] in (PX4_LAND, PX4_RTL), log.modes[-1]
+
+
+def test_px4_sih_flies_local_ned_setpoints_with_the_altitude_stream_slowed(tmp_path, px4):
+    """The paper configs' frame: local NED setpoints from the EKF origin PX4 reports (or home).
+    Once airborne, GLOBAL_POSITION_INT, which then carries only the altitude, is asked down to
+    2 Hz (``set_flying_rates``), while LOCAL_POSITION_NED keeps streaming at 20 Hz."""
+    from pymavlink import mavutil
+
+    mission = sitl_mission(tmp_path / "mission.toml",
+                           [{"flavour": "px4", "connection": "udpin:127.0.0.1:14540"}],
+                           speedup=SPEEDUP, duration_s=30.0, frame="local_ned")
+    sitl = px4(mission)
+    proc, out = run_mission(tmp_path, mission, extra=("--set", f"spray.px4_pump_output={PUMP_OUTPUT}"))
+    assert proc.returncode == 0, f"run failed:\n{proc.stderr[-3000:]}\n--- px4\n{sitl.log_tail(15)}\n{run_logs(out)}"
+    assert json.loads((out / "summary.json").read_text())["spray_sum"] > 0
+    log = read_flight(out / "tlogs" / "uav1.tlog", 1)
+    assert any(mode == PX4_OFFBOARD and armed for _, mode, armed in log.modes), "never armed in OFFBOARD"
+    assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
+    # the rates over the mission: from a few seconds after the first armed OFFBOARD heartbeat
+    # to the landing (or return)
+    t_up = min(t for t, mode, armed in log.modes if mode == PX4_OFFBOARD and armed) + 3.0
+    t_down = min([t for t, mode, _ in log.modes if mode in (PX4_LAND, PX4_RTL) and t > t_up], default=math.inf)
+    conn = mavutil.mavlink_connection(str(out / "tlogs" / "uav1.tlog"), robust_parsing=True)
+    n = {"GLOBAL_POSITION_INT": 0, "LOCAL_POSITION_NED": 0, "SET_POSITION_TARGET_LOCAL_NED": 0}
+    while (m := conn.recv_match(type=list(n))) is not None:
+        if t_up < m._timestamp < t_down:
+            n[m.get_type()] += 1
+    assert n["SET_POSITION_TARGET_LOCAL_NED"] > 20, n
+    assert n["LOCAL_POSITION_NED"] > 20 and n["GLOBAL_POSITION_INT"] <= 0.2 * n["LOCAL_POSITION_NED"], n
