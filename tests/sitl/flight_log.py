@@ -91,3 +91,18 @@ def outside_fence(log: FlightLog, mission) -> tuple[int, float]:
     hi = (mission.domain.width_m - mg, mission.domain.height_m - mg)
     bad = (xy[:, 0] < mg - 0.01) | (xy[:, 1] < mg - 0.01) | (xy[:, 0] > hi[0] + 0.01) | (xy[:, 1] > hi[1] + 0.01)
     return int(bad.sum()), float(xy.max())
+
+
+def assert_local_flight_with_slow_altitude(tlog: Path, log: FlightLog, guided_mode: int, end_modes) -> None:
+    """A flight on local NED setpoints (many sent) whose GLOBAL_POSITION_INT, once airborne,
+    came at most a fifth as often as LOCAL_POSITION_NED: counted from 3 s after the first armed
+    heartbeat in ``guided_mode`` until the first of ``end_modes`` after it."""
+    t_up = min(t for t, mode, armed in log.modes if mode == guided_mode and armed) + 3.0
+    t_down = min([t for t, mode, _ in log.modes if mode in end_modes and t > t_up], default=float("inf"))
+    conn = mavutil.mavlink_connection(str(tlog), robust_parsing=True)
+    n = {"GLOBAL_POSITION_INT": 0, "LOCAL_POSITION_NED": 0, "SET_POSITION_TARGET_LOCAL_NED": 0}
+    while (m := conn.recv_match(type=list(n))) is not None:
+        if t_up < m._timestamp < t_down:
+            n[m.get_type()] += 1
+    assert n["SET_POSITION_TARGET_LOCAL_NED"] > 20, n
+    assert n["LOCAL_POSITION_NED"] > 20 and n["GLOBAL_POSITION_INT"] <= 0.2 * n["LOCAL_POSITION_NED"], n

@@ -10,7 +10,8 @@ import time
 import pytest
 
 from sprayswarm.config import load_mission
-from tests.sitl.flight_log import output_follows, outside_fence, read_flight
+from tests.sitl.flight_log import (assert_local_flight_with_slow_altitude, output_follows, outside_fence,
+                                   read_flight)
 from tests.sitl.harness import require_isolated, start_arducopter
 from tests.sitl.missions import home_of, sitl_mission
 
@@ -88,8 +89,6 @@ def test_an_arducopter_flies_local_ned_setpoints_with_the_altitude_stream_slowed
     """Local NED setpoints (the paper configs' frame) against ArduCopter, with the EKF origin it
     reports. Once airborne, GLOBAL_POSITION_INT, which then carries only the altitude, is asked
     down to 2 Hz (``set_flying_rates``), while LOCAL_POSITION_NED keeps streaming at 20 Hz."""
-    from pymavlink import mavutil
-
     mission = sitl_mission(tmp_path / "mission.toml", [{"flavour": "ardupilot", "connection": "tcp:127.0.0.1:5760"}],
                            speedup=SPEEDUP, duration_s=30.0, frame="local_ned")
     sitls = copters(1, mission)
@@ -100,12 +99,4 @@ def test_an_arducopter_flies_local_ned_setpoints_with_the_altitude_stream_slowed
     assert any(mode == COPTER_GUIDED and armed for _, mode, armed in log.modes), "never armed in GUIDED"
     assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
     assert log.modes[-1][1] in (COPTER_LAND, COPTER_RTL), log.modes[-1]
-    t_up = min(t for t, mode, armed in log.modes if mode == COPTER_GUIDED and armed) + 3.0
-    t_down = min([t for t, mode, _ in log.modes if mode in (COPTER_LAND, COPTER_RTL) and t > t_up], default=1e300)
-    conn = mavutil.mavlink_connection(str(out / "tlogs" / "uav1.tlog"), robust_parsing=True)
-    n = {"GLOBAL_POSITION_INT": 0, "LOCAL_POSITION_NED": 0, "SET_POSITION_TARGET_LOCAL_NED": 0}
-    while (m := conn.recv_match(type=list(n))) is not None:
-        if t_up < m._timestamp < t_down:
-            n[m.get_type()] += 1
-    assert n["SET_POSITION_TARGET_LOCAL_NED"] > 20, n
-    assert n["LOCAL_POSITION_NED"] > 20 and n["GLOBAL_POSITION_INT"] <= 0.2 * n["LOCAL_POSITION_NED"], n
+    assert_local_flight_with_slow_altitude(out / "tlogs" / "uav1.tlog", log, COPTER_GUIDED, (COPTER_LAND, COPTER_RTL))

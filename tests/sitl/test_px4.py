@@ -4,12 +4,12 @@ backends: OFFBOARD take-off on the streamed setpoint, DO_SET_ACTUATOR, the pump 
 from __future__ import annotations
 
 import json
-import math
 
 import pytest
 
 from sprayswarm.config import load_mission
-from tests.sitl.flight_log import output_follows, outside_fence, read_flight
+from tests.sitl.flight_log import (assert_local_flight_with_slow_altitude, output_follows, outside_fence,
+                                   read_flight)
 from tests.sitl.harness import require_isolated, start_px4
 from tests.sitl.missions import home_of, sitl_mission
 from tests.sitl.test_arducopter import run_logs, run_mission
@@ -64,8 +64,6 @@ def test_px4_sih_flies_local_ned_setpoints_with_the_altitude_stream_slowed(tmp_p
     """The paper configs' frame: local NED setpoints from the EKF origin PX4 reports (or home).
     Once airborne, GLOBAL_POSITION_INT, which then carries only the altitude, is asked down to
     2 Hz (``set_flying_rates``), while LOCAL_POSITION_NED keeps streaming at 20 Hz."""
-    from pymavlink import mavutil
-
     mission = sitl_mission(tmp_path / "mission.toml",
                            [{"flavour": "px4", "connection": "udpin:127.0.0.1:14540"}],
                            speedup=SPEEDUP, duration_s=30.0, frame="local_ned")
@@ -76,14 +74,4 @@ def test_px4_sih_flies_local_ned_setpoints_with_the_altitude_stream_slowed(tmp_p
     log = read_flight(out / "tlogs" / "uav1.tlog", 1)
     assert any(mode == PX4_OFFBOARD and armed for _, mode, armed in log.modes), "never armed in OFFBOARD"
     assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
-    # the rates over the mission: from a few seconds after the first armed OFFBOARD heartbeat
-    # to the landing (or return)
-    t_up = min(t for t, mode, armed in log.modes if mode == PX4_OFFBOARD and armed) + 3.0
-    t_down = min([t for t, mode, _ in log.modes if mode in (PX4_LAND, PX4_RTL) and t > t_up], default=math.inf)
-    conn = mavutil.mavlink_connection(str(out / "tlogs" / "uav1.tlog"), robust_parsing=True)
-    n = {"GLOBAL_POSITION_INT": 0, "LOCAL_POSITION_NED": 0, "SET_POSITION_TARGET_LOCAL_NED": 0}
-    while (m := conn.recv_match(type=list(n))) is not None:
-        if t_up < m._timestamp < t_down:
-            n[m.get_type()] += 1
-    assert n["SET_POSITION_TARGET_LOCAL_NED"] > 20, n
-    assert n["LOCAL_POSITION_NED"] > 20 and n["GLOBAL_POSITION_INT"] <= 0.2 * n["LOCAL_POSITION_NED"], n
+    assert_local_flight_with_slow_altitude(out / "tlogs" / "uav1.tlog", log, PX4_OFFBOARD, (PX4_LAND, PX4_RTL))
