@@ -177,8 +177,7 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
         mission = with_free_ports(mission)
     n_ticks = layout.tick_count(mission)
 
-    def draw_figures(res) -> None:  # from the ticks alone, while the vehicles land
-        Path(out).mkdir(parents=True, exist_ok=True)
+    def draw_figures(res) -> None:  # from the ticks alone, while the vehicles land (out/ is run's)
         worker.submit(from_sim_result(res), Path(out))
 
     early = draw_figures if figures and worker is not None else None

@@ -29,7 +29,6 @@ from .neighbours import NeighbourLinks
 from .autopilot.base import (STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry,
                              set_flying_rates, set_waiting_rates)
 from .preflight import format_checklist, preflight_checks, rejoin_decision, settled_checks
-from .autopilot.preflight_seq import PX4_OFFBOARD_STREAM_S
 
 # the agent's log: one logger name for all of the agent's parts, so log filters and the tests
 # that read an agent's log see one source
@@ -260,7 +259,7 @@ class AgentStartup:
         ap.start_setpoint_stream(10.0 * self.speedup)  # PX4: proof of life before OFFBOARD
         if tel.mode != ap.flavour.control_mode:
             if ap.flavour.preflight_kind == "offboard":
-                time.sleep(PX4_OFFBOARD_STREAM_S / self.speedup)  # (in the autopilot's seconds)
+                ap.wait_offboard_stream(self.speedup)
             ap.set_mode(ap.flavour.control_mode)
         self.rejoined = True
         text = f"vehicle {self.vid}: restarted mid-mission; rejoins the swarm ({why})"

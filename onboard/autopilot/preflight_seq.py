@@ -137,6 +137,14 @@ class PreflightSequences:
                         + "; ".join(reasons[-4:])) from None
                 time.sleep(retry_s)
 
+    def wait_offboard_stream(self, speedup: float = 1.0) -> None:
+        """With the setpoint stream running, wait the :data:`PX4_OFFBOARD_STREAM_S` of the
+        autopilot's seconds PX4 needs before it takes OFFBOARD (``speedup``: the autopilot's
+        seconds in a wall second)."""
+        t_end = self._clock() + PX4_OFFBOARD_STREAM_S / speedup
+        while self._clock() < t_end:
+            time.sleep(0.05)
+
     def _takeoff(self, alt_m: float) -> None:
         home = self._tracker.snapshot().home_alt_amsl_m
         p7 = self.flavour.takeoff_param7(alt_m, home)
@@ -174,9 +182,7 @@ class PreflightSequences:
         if self.flavour.preflight_kind == "offboard":
             self.send_setpoint(hold_xy, takeoff_alt_m, NO_TICK_MS)
             self.start_setpoint_stream(max(stream_rate_hz, 5.0))
-            t_end = self._clock() + PX4_OFFBOARD_STREAM_S / speedup
-            while self._clock() < t_end:
-                time.sleep(0.05)
+            self.wait_offboard_stream(speedup)
             self._retry_refused("mode", lambda: self.set_mode(mode), deadline, retry_s)
             self.preflight_log.append(f"mode {mode}")
             self._retry_refused("arm", self.arm, deadline, retry_s)
