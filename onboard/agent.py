@@ -94,15 +94,19 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
     def __init__(self, mission: Mission, vehicle_id: int, opts: AgentOptions, autopilot=None):
         self.m = mission
         self.speedup = mission.speedup
-        self._now = stack_time(self.speedup)
-        """The stack's seconds: wall seconds × ``run.speedup`` (SITL at N× real time; in lockstep,
-        the mock autopilots' seconds around the mission)."""
+        self.lockstep = mission.run.clock == "lockstep"
+        self._now = stack_time(1.0 if self.lockstep else self.speedup)
+        """The agent's own timers (link watchdog, re-sends, deadlines). Real time: the stack's
+        seconds, wall seconds × ``run.speedup`` (SITL at N× real time). Lockstep: wall seconds.
+        There ``run.speedup`` speeds up only the autopilots' seconds around the mission (the
+        take-off's streams and waits take it as an argument); the mission's clock is the ground
+        station's, which waits for the slowest process in wall time, so a stall of a few wall
+        seconds must not count as five times as long a lost link."""
         self.vid = vehicle_id
         self.veh = mission.vehicle(vehicle_id)
         self.opts = opts
         self.name = mission.name
         self.period = mission.control.period_s
-        self.lockstep = mission.run.clock == "lockstep"
         self.sensor_xy = layout.sensor_positions(mission)
         self.params = ControlParams.from_mission(mission)
         # real time: a spray command stays in force until the next tick's, which may be late. The

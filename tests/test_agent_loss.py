@@ -166,7 +166,8 @@ def _run_restarting(m, tmp_path, progress, state) -> tuple:
 
 def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
     """A rebooted companion computer, in lockstep (a wall-clock stall on this shared machine
-    must not fire the link failsafes): agent 2 (ArduPilot, GCS failsafe after 60 s of wall time)
+    must not fire the link failsafes): agent 2 (ArduPilot, GCS failsafe after 300 s of its
+    seconds, which run 5× the wall clock at the default speed-up: 60 s of wall time)
     is SIGKILLed at t = 1.5 s and started again at once
     with its own command line; meanwhile its mock steps on the ground station's clock. It fetches the config,
     reconnects, sees its vehicle still flying in GUIDED, rebuilds its spray total (journal) and
@@ -176,7 +177,7 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
                                  "spray.swarm_count=ledger"])
     vehicles = list(m.vehicles)
     vehicles[1] = vehicles[1].model_copy(update={"flavour": "ardupilot", "tank_capacity": 20.0,
-                                                 "autopilot_params": {"FS_GCS_TIMEOUT": 60.0}})
+                                                 "autopilot_params": {"FS_GCS_TIMEOUT": 300.0}})
     m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
     state = {}
 

@@ -101,6 +101,24 @@ def test_lockstep_run_with_agent_hosts_equals_per_vehicle_run_and_sim(tmp_path, 
     _no_children_left(tmp_path)
 
 
+def test_lockstep_run_at_speedup_rides_out_a_wall_clock_stall(tmp_path):
+    """``run.speedup = "auto"`` (5×) speeds up the mocks' seconds around a lockstep mission,
+    not the agents' link watchdog: the ground station stalls 9 s of wall time mid-mission (more
+    than a fifth of the lockstep link timeout, 40 s) and no agent holds, none is lost, and the
+    run still equals ``sim`` bit for bit."""
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=2.0"]))
+    assert m.speedup == 5.0
+
+    def progress(rec):
+        if rec.tick == 5:
+            time.sleep(9.0)
+
+    res = run_mission(_with_hosts(m, 2), RunOptions(out=tmp_path, progress=progress))
+    kinds = [e["kind"] for e in res.extra["events"]]
+    assert "failsafe" not in kinds and res.extra["lost_vehicles"] == [], res.extra["events"]
+    _assert_identical(res, simulate(m))
+
+
 def test_mixed_flavours_and_mavsdk_backend_agree_with_sim(tmp_path):
     """ArduPilot (PWM spray on a servo, GUIDED) and PX4 through the MAVSDK 4 backend, in the
     global-int frame: the sim models the same quantization, so agreement stays this tight."""
