@@ -51,14 +51,16 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
     vehicle 2's mock steps on the ground station's clock under its autopilot's failsafe (PX4:
     offboard lost → Land; ArduPilot: GCS failsafe → RTL) with the pump off, the plume keeps its
     true position, and summary, time series and figures are written."""
-    # ArduPilot's GCS failsafe counts wall seconds from the agent's last 1 Hz heartbeat: 2.5 s
-    # rides out a loaded machine's late heartbeat before the kill. The 17 s of mission after it
+    # ArduPilot's GCS failsafe counts its own seconds (5 a wall second at the default speed-up)
+    # from the agent's last heartbeat: 12.5 s, 2.5 s of wall time, rides out a loaded machine's
+    # late heartbeat before the kill. The 17 s of mission after it
     # may take less wall time than that (a 4-UAV lockstep run goes at 7-8x real time on a quiet
     # machine), so the run is held 4 s after the kill, as a slow swarm would be: the failsafe
     # fires whatever the run's speed
     m = load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=20.0"])
     vehicles = list(m.vehicles)
-    params = {"FS_GCS_TIMEOUT": 2.5} if flavour == "ardupilot" else {}
+    assert m.speedup == 5.0
+    params = {"FS_GCS_TIMEOUT": 12.5} if flavour == "ardupilot" else {}
     vehicles[1] = vehicles[1].model_copy(update={"flavour": flavour, "autopilot_params": params})
     m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
     killed = {}
