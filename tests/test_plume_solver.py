@@ -225,3 +225,24 @@ def test_exact_dct_step_is_the_matrix_exponential_conservative_and_positive():
     # two half steps equal one full step (no time-stepping error at all)
     half = make_solver(g, k, dt / 2, method="dct-exact")
     np.testing.assert_allclose(half.step(half.step(rho)), out, rtol=1e-12, atol=1e-14)
+
+
+def test_scipy_fft_is_imported_with_the_dct_solver_not_with_the_run_modules(tmp_path):
+    """`run` imports its modules before it starts its children and makes the plume after:
+    scipy.fft (about a quarter of a second) must come with the solver, so that it overlaps the
+    children's start-up. In a fresh interpreter, the run's modules leave it unloaded, and
+    making a DCT solver loads it and steps."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import ground_station.mission_run, ground_station.outputs, ground_station.cli\n"
+            "before = 'scipy.fft' in sys.modules\n"
+            "import numpy as np\n"
+            "from ground_station.plume import Grid, DctSolver\n"
+            "g = Grid(nx=8, ny=8, width_m=1.0, height_m=1.0)\n"
+            "rho = DctSolver(g, 0.01, 0.1).step(np.ones((8, 8)))\n"
+            "print(before, 'scipy.fft' in sys.modules, round(float(rho.sum()), 9))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "True", "64.0"], r.stdout

@@ -29,10 +29,12 @@ import math
 import os
 
 import numpy as np
-import scipy.fft
 
-# scipy.sparse (and its linalg) is imported where the sparse solver needs it: a windless
-# mission never does, and the import is about a tenth of a `sim`
+# scipy.fft and scipy.sparse (with its linalg) are imported by the solver that needs them, not
+# with this module. scipy.fft costs about a quarter of a second (it pulls in scipy.special and
+# scipy's array-API layer); made with the plume, after `run` has started its children, that
+# quarter second overlaps their start-up instead of coming before it. A windless mission never
+# needs scipy.sparse, whose import is about a tenth of a `sim`
 
 from .grid import Grid, PlumeInputError
 
@@ -157,13 +159,16 @@ class DctSolver:
         if workers is None:
             workers = min(2, os.cpu_count() or 1) if grid.nx * grid.ny >= _PARALLEL_MIN_CELLS else 1
         self.workers = int(workers)
+        import scipy.fft  # (see the imports at the top)
+
+        self._dctn, self._idctn = scipy.fft.dctn, scipy.fft.idctn
 
     def step(self, rho: np.ndarray) -> np.ndarray:
         """One backward-Euler step of ``dt`` seconds; returns a new ``(ny, nx)`` array."""
         rho = self.grid.check_field(rho)
-        c = scipy.fft.dctn(rho, type=2, norm="ortho", workers=self.workers)
+        c = self._dctn(rho, type=2, norm="ortho", workers=self.workers)
         c /= self._denom
-        return scipy.fft.idctn(c, type=2, norm="ortho", workers=self.workers, overwrite_x=True)
+        return self._idctn(c, type=2, norm="ortho", workers=self.workers, overwrite_x=True)
 
 
 class SparseSolver:
