@@ -7,7 +7,7 @@ JOBS ?= auto
 SITL_JOBS ?= 1
 OUT ?= out
 
-.PHONY: demo test bench venv clean mavproxy-test sitl-test fuzz soak
+.PHONY: demo test bench venv bytecode clean mavproxy-test sitl-test fuzz soak
 
 venv: $(STAMP)
 
@@ -17,34 +17,41 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[ground,test,bench,sweep]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+# Bytecode for the project's own modules, before any run: an editable install compiles none
+# (pip compiles only what it copies), and with PYTHONDONTWRITEBYTECODE set (this machine and its
+# CI) every process would compile each module it imports again: about 0.1 s of CPU per
+# process. Only what changed is compiled again.
+bytecode: $(STAMP)
+	@$(BIN)/python -m compileall -q -j 0 sprayswarm onboard ground_station sim_bridge benchmarks fuzz >/dev/null
+
+demo: bytecode
 	$(BIN)/python -m ground_station demo --out $(OUT)/demo
 
-test: $(STAMP)
+test: bytecode
 	$(BIN)/python -m pytest -n $(JOBS) tests
 
 # MAVProxy pulls in opencv, vtk and more (hundreds of MB), so its real-peer test has its own target.
-mavproxy-test: $(STAMP)
+mavproxy-test: bytecode
 	$(BIN)/python -m pip install --quiet -e '.[mavproxy]'
 	$(BIN)/python -m pytest tests/test_mock_tools.py -k mavproxy -rs
 
 # Real ArduCopter and PX4 (SIH) SITL, built from source into ~/.cache/sprayswarm/sitl
 # (tools/sitl/README.md), flown by the stack. The whole session runs in a network namespace with
 # only loopback (SITL listens on every address). A test whose binary is missing is skipped.
-sitl-test: $(STAMP)
+sitl-test: bytecode
 	SPRAYSWARM_SITL=1 tools/sitl/isolated $(BIN)/python -m pytest -p no:cacheprovider -n $(SITL_JOBS) tests/sitl -rs
 
-bench: $(STAMP)
+bench: bytecode
 	$(BIN)/python -m benchmarks
 
 # structured fuzzing of a live mission: FUZZ_INPUTS per process type (a short run is in `make test`)
 FUZZ_INPUTS ?= 100000
-fuzz: $(STAMP)
+fuzz: bytecode
 	$(BIN)/python -m fuzz --inputs $(FUZZ_INPUTS)
 
 # a 16-UAV real-time mission for SOAK_S seconds, recording every process's RSS, CPU and message rates
 SOAK_S ?= 3600
-soak: $(STAMP)
+soak: bytecode
 	$(BIN)/python -m benchmarks.soak --duration-s $(SOAK_S) --out $(OUT)/soak
 
 clean:
