@@ -162,10 +162,14 @@ def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_p
 def _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm, external,
                      insecure, worker) -> dict:
     from sprayswarm import layout
-    from .mission_run import RunOptions, run_mission, with_free_ports
+    from .mission_run import RunFailed, RunOptions, check_external, run_mission, with_free_ports
     from .outputs import from_sim_result, write_run
 
     mission = load_mission(config, overrides)
+    try:
+        check_external(mission, external)
+    except RunFailed as e:
+        raise UsageError(f"{config}: {e}") from None
     real = [f"{v.id} ({v.connection})" for v in mission.vehicles if v.connection != "mock"]
     if real and not arm:
         raise UsageError(f"{config}: vehicles {', '.join(real)} are real autopilots: pass --arm to confirm arming")

@@ -116,10 +116,20 @@ from .run_inbox import TrafficLog, _Inbox  # noqa: E402
 from .run_timing import _cpu_s, run_timing, timing_line  # noqa: E402,F401
 
 
+def check_external(m: Mission, external) -> None:
+    """Raise :class:`RunFailed` unless every ``--external`` vehicle is one of ``m``'s."""
+    unknown = sorted(set(external) - {v.id for v in m.vehicles})
+    if unknown:  # (it would be ignored, and the run would wait for nothing or start what runs elsewhere)
+        which = f"vehicles {format_ids(unknown)} are" if len(unknown) > 1 else f"vehicle {unknown[0]} is"
+        raise RunFailed(f"--external: {which} not in mission {m.name!r} "
+                        f"(its vehicles: {format_ids([v.id for v in m.vehicles])})")
+
+
 def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     """Fly ``m`` with the distributed stack. ``result.extra["timing_s"]`` holds where the
     wall time went (:func:`timing_line` prints it as ``run`` shows a user)."""
     marks = {"call": time.monotonic()}
+    check_external(m, opts.external)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "tlogs").mkdir(exist_ok=True)

@@ -267,6 +267,13 @@ class Run(_Model):
         "pre-flight, take off); the others wait their turn with their link closed. Bounds the start-up load of a "
         "large software swarm; a lone agent has no such limit.")
 
+    @field_validator("speedup", mode="before")
+    @classmethod
+    def _speedup(cls, v):
+        if v == "auto" or (isinstance(v, (int, float)) and not isinstance(v, bool) and 1.0 <= v <= 100.0):
+            return v
+        raise ValueError("expected \"auto\" or a factor from 1 to 100")
+
     @field_validator("agent_hosts", mode="before")
     @classmethod
     def _hosts(cls, v):

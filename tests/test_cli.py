@@ -95,3 +95,15 @@ def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):
             p.send_signal(signal.SIGTERM)
             rc = p.wait(timeout=20)
     assert rc == 0
+
+
+def test_run_refuses_an_external_vehicle_the_mission_does_not_have(tmp_path):
+    """`run --external 2,9` on a four-vehicle mission: exit 2 and one line naming the flag, the
+    vehicle and the mission's vehicles, before anything starts (no output directory)."""
+    out = tmp_path / "out"
+    r = run("ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--external", "2,9",
+            "--out", str(out), "--quiet", timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "--external: vehicle 9 is not in mission 'paper-consensus' (its vehicles: 1-4)" in lines[0]
+    assert not out.exists()

@@ -34,6 +34,9 @@ def test_defaults_and_vehicle_port():
         ("[spray]\nbudget = 'swarm'\n" + MIN, "spray.k_s", "finite k_s"),
         ("[plume]\nsolver = 'dct'\nwind_east_mps = 1.0\n" + MIN, "plume.solver", "cannot model wind"),
         (MIN + MIN, "vehicles", "unique"),
+        # a union field names the field, not pydantic's union member ("run.speedup.constrained-float")
+        ("[run]\nspeedup = 0\n" + MIN, "run.speedup", 'expected "auto" or a factor from 1 to 100, got 0'),
+        ("[run]\nspeedup = 'fast'\n" + MIN, "run.speedup", "from 1 to 100, got 'fast'"),
     ],
 )
 def test_bad_fields_name_file_field_and_problem(text, field, problem):
