@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -59,6 +60,7 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
             figures: bool = True) -> dict:
     from .figure_worker import FigureWorker
 
+    Path(out).mkdir(parents=True, exist_ok=True)  # before the mission: a bad --out fails first, not after it
     worker = FigureWorker() if figures else None  # first, so matplotlib's import overlaps the mission
     try:
         from sprayswarm import layout
@@ -355,6 +357,18 @@ def _command_of(argv: list[str]) -> str | None:
     return next((x for x in argv if not x.startswith("-")), None)
 
 
+def _os_error_line(e: OSError, out) -> str:
+    """One line for an OSError on a path, naming ``--out`` when the path is it or on its way."""
+    path = str(e.filename)
+    flag = ""
+    if out is not None:
+        o = os.path.abspath(str(out))
+        p = os.path.abspath(path)
+        if o == p or o.startswith(p.rstrip(os.sep) + os.sep) or p.startswith(o.rstrip(os.sep) + os.sep):
+            flag = f"--out {out}: "
+    return f"{flag}{path}: {e.strerror or e}"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(core_only=_command_of(argv) in CORE_COMMANDS)
@@ -367,6 +381,11 @@ def main(argv: list[str] | None = None) -> int:
         return a.func(a)
     except (ConfigError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as e:  # a path that cannot be made, read or written (--out under a file, a full disk)
+        if e.filename is None:
+            raise
+        print(f"error: {_os_error_line(e, getattr(a, 'out', None))}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

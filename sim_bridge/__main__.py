@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    from sim_bridge.bridge import Bridge, BridgeError
+    from sim_bridge.bridge import Bridge, BridgeError, BridgeUnreachable
     from sprayswarm.config import ConfigError, load_mission
     from sprayswarm.signing import SigningKeyError
 
@@ -59,7 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, BridgeError, SigningKeyError, ValueError) as e:
         print(f"sim_bridge: error: {e}", file=sys.stderr)
         return 2
-    except Exception as e:  # noqa: BLE001 - e.g. Zenoh router unreachable
+    except BridgeUnreachable as e:
+        print(f"sim_bridge: error: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:  # noqa: BLE001 - anything else, in one line
         print(f"sim_bridge: error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     stop = threading.Event()

@@ -17,7 +17,11 @@ from sprayswarm.clock import stack_time
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Bridge", "BridgeError"]
+__all__ = ["Bridge", "BridgeError", "BridgeUnreachable"]
+
+
+class BridgeUnreachable(ConnectionError):
+    """The bridge's Zenoh router did not answer (``python -m sim_bridge`` exits 1)."""
 
 
 class BridgeError(ValueError):
@@ -73,9 +77,12 @@ class Bridge:
         import zenoh
 
         from sprayswarm import keys
-        from sprayswarm.zenoh_conf import LOSSLESS, client_config
+        from sprayswarm.zenoh_conf import LOSSLESS, client_config, zerror_text
 
-        self._session = zenoh.open(client_config([self.zenoh_endpoint], tls=self.tls))
+        try:
+            self._session = zenoh.open(client_config([self.zenoh_endpoint], tls=self.tls))
+        except zenoh.ZError as err:  # no router answers: one line, without zenoh's Rust source location
+            raise BridgeUnreachable(f"zenoh router {self.zenoh_endpoint}: {zerror_text(err)}") from None
         kw = LOSSLESS if self.clock == "lockstep" else {}  # the ground station waits for every truth
         for vid in self.ids:
             self._pubs[vid] = self._session.declare_publisher(keys.uav_truth(self.mission.name, vid), **kw)

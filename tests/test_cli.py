@@ -107,3 +107,18 @@ def test_run_refuses_an_external_vehicle_the_mission_does_not_have(tmp_path):
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert "--external: vehicle 9 is not in mission 'paper-consensus' (its vehicles: 1-4)" in lines[0]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["sim", "run", "sweep"])
+def test_an_output_directory_that_cannot_be_made_is_one_line_before_any_work(tmp_path, command):
+    """`--out` under a regular file: exit 2 and one line naming --out and the path, before the
+    mission runs (no traceback, and a long run is not lost at its end)."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    extra = {"run": ["--auto-ports"], "sweep": ["--param", "control.k_p=1:2:2"]}.get(command, [])
+    r = run("ground_station", command, str(REPO / "config/paper/consensus.toml"), *extra,
+            "--out", str(blocker / "out"), "--quiet", timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"error: --out {blocker / 'out'}: {blocker}") and "Not a directory" in lines[0]
+    assert "tick" not in r.stdout + r.stderr

@@ -141,6 +141,19 @@ def test_cli_config_error_exit_2(tmp_path, body, needle):
     assert needle in err and len(err.splitlines()) == 1, err
 
 
+def test_cli_unreachable_router_is_one_line_exit_1(tmp_path):
+    """No router on the given endpoint (a free loopback port): exit 1 and one line naming it,
+    without zenoh's Rust source location."""
+    from sprayswarm.zenoh_conf import free_tcp_port
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    out = subprocess.run([sys.executable, "-m", "sim_bridge", "--config", str(Path(__file__).resolve().parent.parent / "config/paper/cvt.toml"),
+                          "--zenoh", ep, "--vehicles", "1"], capture_output=True, text=True, timeout=60)
+    err = out.stderr.strip()
+    assert out.returncode == 1 and len(err.splitlines()) == 1, err
+    assert err.startswith(f"sim_bridge: error: zenoh router {ep}: ") and ".rs:" not in err, err
+
+
 def test_bridge_zenoh_lockstep_start_and_truth():
     zenoh = pytest.importorskip("zenoh")
     from sim_bridge.bridge import Bridge
