@@ -162,29 +162,49 @@ def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> li
 
 def read_timeseries(path: Path) -> dict[str, np.ndarray]:
     """Read ``timeseries.csv`` back into columns (used by compare, report, replay)."""
+    rows = []
     with Path(path).open() as f:
         r = csv.reader(f)
-        head = next(r)
-        rows = [[float(x) for x in row] for row in r]
-    arr = np.array(rows).reshape(-1, len(head))
+        head = next(r, None)
+        if not head:
+            raise ValueError(f"{path}: empty, expected a header line")
+        for row in r:
+            try:
+                if len(row) != len(head):
+                    raise ValueError(f"{len(row)} values for {len(head)} columns")
+                rows.append([float(x) for x in row])
+            except ValueError as e:
+                raise ValueError(f"{path}: line {r.line_num}: {e}") from None
+    arr = np.array(rows, dtype=float).reshape(-1, len(head))
     return {h: arr[:, i] for i, h in enumerate(head)}
 
 
 def load_run(out: Path) -> RunData:
     """Read a run directory written by :func:`write_run` (sim or run)."""
     out = Path(out)
-    summary = json.loads((out / SUMMARY).read_text())
+    try:
+        summary = json.loads((out / SUMMARY).read_text())
+        ids = [int(v) for v in summary["vehicle_ids"]]
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{out / SUMMARY}: invalid JSON: {e}") from None
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{out / SUMMARY}: expected 'vehicle_ids', a list of vehicle ids ({type(e).__name__}: {e})") from None
     cols = read_timeseries(out / TIMESERIES)
-    ids = [int(v) for v in summary["vehicle_ids"]]
+
+    def col(name):
+        if name not in cols:
+            raise ValueError(f"{out / TIMESERIES}: header lacks column {name!r}")
+        return cols[name]
+
     def stack(suffix):
-        return np.column_stack([cols[f"uav{vid}_{suffix}"] for vid in ids])
+        return np.column_stack([col(f"uav{vid}_{suffix}") for vid in ids])
     mass = np.loadtxt(out / MASS_SERIES, delimiter=",", skiprows=1).reshape(-1, 2)
     field_path = out / "field.npy"
     return RunData(
         summary=summary,
         vehicle_ids=ids,
-        t=cols["t_s"],
-        P=cols["P_total"],
+        t=col("t_s"),
+        P=col("P_total"),
         east_m=stack("east_m"),
         north_m=stack("north_m"),
         spray_rate=stack("spray_rate"),

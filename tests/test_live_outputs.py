@@ -120,3 +120,28 @@ def test_log_histogram_quantile_is_within_half_a_bin(values, q):
     half_bin = 10 ** (0.5 / h.per_decade) * (1 + 1e-12)  # (a value on a bin's edge: rounding)
     assert h.n == len(values)
     assert lo / half_bin <= h.quantile(q) <= hi * half_bin
+
+
+def test_a_damaged_run_directory_is_one_line_naming_the_file_and_line(tmp_path):
+    """`load_run` (replay, compare, report) on a damaged run: a ValueError naming the file, the
+    line or column, and what was expected; never a bare KeyError or numpy's reshape error."""
+    m = load_mission(REPO / "config/paper/cvt.toml", ["run.duration_s=0.3"])
+    write_run(from_sim_result(simulate(m)), tmp_path, figures=False)
+    ts = tmp_path / "timeseries.csv"
+    good = ts.read_text().splitlines()
+    head = good[0].split(",")
+    cases = [
+        ("\n".join([good[0], good[1], "x" + good[2][good[2].index(","):]]), "line 3: could not convert string to float"),
+        ("\n".join([good[0], good[1].rsplit(",", 1)[0]]), f"line 2: {len(head) - 1} values for {len(head)} columns"),
+        ("\n".join([",".join(h for h in head if h != "uav2_east_m")]), "header lacks column 'uav2_east_m'"),
+        ("", "empty, expected a header line"),
+    ]
+    for text, want in cases:
+        ts.write_text(text + "\n" if text else "")
+        with pytest.raises(ValueError) as e:
+            load_run(tmp_path)
+        assert str(e.value).startswith(f"{ts}: ") and want in str(e.value), str(e.value)
+    ts.write_text("\n".join(good) + "\n")
+    (tmp_path / "summary.json").write_text("{bad")
+    with pytest.raises(ValueError, match=r"summary\.json: invalid JSON"):
+        load_run(tmp_path)
