@@ -172,6 +172,10 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
         check_external(mission, external)
     except RunFailed as e:
         raise UsageError(f"{config}: {e}") from None
+    if security is not None:  # a bad bundle is one line before anything starts (run_mission loads it again)
+        from sprayswarm.security import load_bundle
+
+        load_bundle(security)
     real = [f"{v.id} ({v.connection})" for v in mission.vehicles if v.connection != "mock"]
     if real and not arm:
         raise UsageError(f"{config}: vehicles {', '.join(real)} are real autopilots: pass --arm to confirm arming")
@@ -390,3 +394,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except ValueError as e:  # a bad security bundle (--security): its module loads only where one is used
+        from sprayswarm.security import SecurityError
+
+        if not isinstance(e, SecurityError):
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE

@@ -122,3 +122,13 @@ def test_an_output_directory_that_cannot_be_made_is_one_line_before_any_work(tmp
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert lines[0].startswith(f"error: --out {blocker / 'out'}: {blocker}") and "Not a directory" in lines[0]
     assert "tick" not in r.stdout + r.stderr
+
+
+def test_run_with_a_missing_security_bundle_is_one_line(tmp_path):
+    """`run --security DIR` where DIR holds no bundle: exit 2, one line naming the manifest."""
+    r = run("ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--security", str(tmp_path / "none"),
+            "--out", str(tmp_path / "out"), timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert lines[0] == f"error: {tmp_path / 'none' / 'security.toml'}: no security manifest (generate one with " \
+                       "`python -m ground_station keys`)"

@@ -154,6 +154,17 @@ def test_cli_unreachable_router_is_one_line_exit_1(tmp_path):
     assert err.startswith(f"sim_bridge: error: zenoh router {ep}: ") and ".rs:" not in err, err
 
 
+def test_cli_tlog_dir_that_cannot_be_made_is_one_line_exit_2(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    out = subprocess.run([sys.executable, "-m", "sim_bridge", "--config",
+                          str(Path(__file__).resolve().parent.parent / "config/paper/cvt.toml"), "--vehicles", "1",
+                          "--tlog-dir", str(blocker / "tl")], capture_output=True, text=True, timeout=60)
+    err = out.stderr.strip()
+    assert out.returncode == 2 and len(err.splitlines()) == 1, err
+    assert err.startswith(f"sim_bridge: error: {blocker}") and "Not a directory" in err, err
+
+
 def test_bridge_zenoh_lockstep_start_and_truth():
     zenoh = pytest.importorskip("zenoh")
     from sim_bridge.bridge import Bridge
