@@ -132,3 +132,28 @@ def test_run_with_a_missing_security_bundle_is_one_line(tmp_path):
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert lines[0] == f"error: {tmp_path / 'none' / 'security.toml'}: no security manifest (generate one with " \
                        "`python -m ground_station keys`)"
+
+
+def test_a_dashboard_port_in_use_is_one_line_naming_it(tmp_path):
+    """`run --dashboard-port P` and `replay --http-port P` with P taken on 127.0.0.1: one line
+    naming the dashboard's address, no traceback; run starts no child."""
+    import socket
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+    try:
+        sim_dir = tmp_path / "sim"
+        assert run("ground_station", "sim", str(REPO / "config/paper/cvt.toml"), "--set", "run.duration_s=0.3",
+                   "--out", str(sim_dir), "--quiet").returncode == 0
+        for argv in (["run", str(REPO / "config/paper/consensus.toml"), "--dashboard-port", str(port),
+                      "--auto-ports", "--quiet", "--out", str(tmp_path / "run")],
+                     ["replay", str(sim_dir), "--config", str(REPO / "config/paper/cvt.toml"), "--http-port", str(port)]):
+            r = run("ground_station", *argv, timeout=60)
+            lines = r.stderr.strip().splitlines()
+            assert r.returncode != 0 and len(lines) == 1, r.stderr
+            assert lines[0] == f"error: dashboard http://127.0.0.1:{port}: Address already in use", lines
+        assert not (tmp_path / "run" / "logs").exists() or not any((tmp_path / "run" / "logs").iterdir())
+    finally:
+        taken.close()

@@ -138,9 +138,9 @@ class DashboardServer:
         handler = type("DashboardHandler", (_Handler,), {"dashboard": self})
         try:
             self._httpd = ThreadingHTTPServer((self.http_host, self.http_port), handler)
-        except OSError:
+        except OSError as e:  # a port in use, an address not of this host: named, in one line
             self._close_zenoh()
-            raise
+            raise OSError(e.errno, e.strerror, f"dashboard http://{self.http_host}:{self.http_port}") from None
         self._httpd.daemon_threads = True
         self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.1},
                                         name="dashboard-http", daemon=True)
@@ -268,7 +268,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         print(f"error: cannot reach the mission router {router}: {zerror_text(err)}", file=sys.stderr)
         return 1
     except OSError as err:
-        print(f"error: cannot serve http on port {getattr(args, 'http_port', 8080)}: {err}", file=sys.stderr)
+        print(f"error: {err.filename or 'dashboard'}: {err.strerror or err}", file=sys.stderr)
         return 1
     return _serve_until_signal(server)
 
@@ -289,7 +289,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except OSError as err:
-        print(f"error: cannot serve http on port {getattr(args, 'http_port', 8080)}: {err}", file=sys.stderr)
+        print(f"error: {err.filename or 'dashboard'}: {err.strerror or err}", file=sys.stderr)
         return 1
     src.start()
     try:
