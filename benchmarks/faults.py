@@ -92,7 +92,7 @@ def loss_run(rate: float, seed: int, duration_s: float, extra=()) -> dict:
                   f"link_faults.zenoh_drop={rate}", f"link_faults.mavlink_drop={rate}", *extra])
     with tempfile.TemporaryDirectory(prefix="bench-lossy-") as d:
         res = run_mission(m, RunOptions(out=Path(d), quiet=True))
-    s = res.summary()
+        s = res.summary()  # (its ticks are read from the run directory: while it exists)
     return {"P_final": s["P_final"], "spray_sum": s["spray_sum"], "spray": s["spray_total"]}
 
 

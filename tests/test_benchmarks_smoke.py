@@ -167,3 +167,14 @@ def test_format_table_aligns_and_groups():
     assert lines[2].split() == ["benchmark", "v", "target", "met"]  # target and met last
     assert lines[4].split() == ["x", "1.23", "t", "yes"] and lines[5].split() == ["z", "nan", "-", "-"]
     assert len({len(ln.rstrip()) for ln in lines[1:4:2]}) == 1
+
+
+def test_the_lossy_link_run_reads_its_result_while_its_directory_exists():
+    """Part 6's lossy-link run (`benchmarks.faults.loss_run`) summarises a run whose ticks are
+    streamed to its temporary directory: it must read them before that is removed (it did not,
+    and `make bench` failed at its last part). A short lossless run, real processes."""
+    from benchmarks.faults import loss_run
+
+    r = loss_run(0.0, 0, 1.0)
+    assert set(r) == {"P_final", "spray_sum", "spray"} and np.isfinite(r["P_final"]) and r["P_final"] > 0
+    assert len(r["spray"]) == 4 and r["spray_sum"] == pytest.approx(sum(r["spray"]))
