@@ -18,6 +18,7 @@ Lockstep tick ``k`` (deterministic; mirrors ``simulate``):
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import sys
@@ -33,7 +34,7 @@ from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.vehicle_ids import format_ids
 from sprayswarm.process import check_stop, deferred_interrupts
-from sprayswarm.zenoh_conf import open_session, router_config
+from sprayswarm.zenoh_conf import SessionScope, router_config, zerror_text
 
 from .live import LiveOutputs
 from .lost import LostVehicles
@@ -116,6 +117,16 @@ from .run_inbox import TrafficLog, _Inbox  # noqa: E402
 from .run_timing import _cpu_s, run_timing, timing_line  # noqa: E402,F401
 
 
+def _mission_router(listen, tls, acl):
+    """The ground station's router session (a context manager that closes it). Raises
+    :class:`RunFailed` in one line when it cannot listen, say on a port another run holds."""
+    try:
+        return contextlib.closing(SessionScope(zenoh.open(router_config(listen, tls=tls, acl=acl))))
+    except zenoh.ZError as err:
+        raise RunFailed(f"cannot open the mission router on {', '.join(listen)}: {zerror_text(err)} (another "
+                        "run on these ports? `run --auto-ports` picks free ones)") from None
+
+
 def check_external(m: Mission, external) -> None:
     """Raise :class:`RunFailed` unless every ``--external`` vehicle is one of ``m``'s."""
     unknown = sorted(set(external) - {v.id for v in m.vehicles})
@@ -183,7 +194,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     sup = Supervisor(out / "logs")  # its on_lost hook is set with the lost vehicles' record
     lost = None
     try:
-        with deferred_interrupts(), open_session(router_config(listen, tls=router_tls, acl=acl)) as scope:
+        with deferred_interrupts(), _mission_router(listen, router_tls, acl) as scope:
             cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
 
             def serve_config(query):

@@ -157,3 +157,25 @@ def test_a_dashboard_port_in_use_is_one_line_naming_it(tmp_path):
         assert not (tmp_path / "run" / "logs").exists() or not any((tmp_path / "run" / "logs").iterdir())
     finally:
         taken.close()
+
+
+def test_run_whose_router_port_is_taken_is_one_line(tmp_path):
+    """Two runs on the same ports (no --auto-ports): the second's router cannot listen. One
+    line naming the endpoint and the hint, exit 1, no traceback, and no child left behind."""
+    import socket
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+    try:
+        r = run("ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--quiet",
+                "--set", f"run.router_listen=[\"tcp/127.0.0.1:{port}\"]", "--out", str(tmp_path / "run"), timeout=60)
+    finally:
+        taken.close()
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"error: run failed: cannot open the mission router on tcp/127.0.0.1:{port}: ")
+    assert "Address already in use" in lines[0] and ".rs:" not in lines[0] and "--auto-ports" in lines[0]
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert str(tmp_path) not in ps
