@@ -321,8 +321,10 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                    left_s, check=startup_check)
             if not ok:
                 missing = [v for v in ids if "airborne" not in inbox.ready.get(v, ())]
+                dumped = sup.dump_stacks(missing)  # what each of them waits on, into its log
+                stacks = f"; their thread stacks are in {', '.join(f'{n}.log' for n in dumped)}" if dumped else ""
                 raise RunFailed(f"vehicles {missing} not airborne within {opts.start_timeout_s:.0f} s "
-                                f"(see {out / 'logs'})")
+                                f"(see {out / 'logs'}{stacks})")
 
             def start_clock():  # once the plume loop is set up: its first tick follows at once
                 pub_clock(wire.encode(wire.ClockTick(tick=0, t_s=0.0, period_s=m.control.period_s,

@@ -88,6 +88,23 @@ class Supervisor:
         log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
         return child
 
+    def dump_stacks(self, vehicles, settle_s: float = 0.5) -> list[str]:
+        """Ask the live children holding any of ``vehicles`` to write their threads' stacks to
+        their logs (``SIGUSR1``: ``onboard`` registers :mod:`faulthandler` on it and goes on);
+        returns their names. For a start-up that timed out: what each agent was waiting on."""
+        want = set(vehicles)
+        names = []
+        for c in self.children:
+            if want & set(c.vehicles) and c.proc.poll() is None:
+                try:
+                    os.kill(c.proc.pid, signal.SIGUSR1)
+                    names.append(c.name)
+                except OSError:  # gone meanwhile
+                    pass
+        if names:
+            time.sleep(settle_s)  # (faulthandler writes at once; the log file is the child's stderr)
+        return names
+
     def check(self) -> None:
         """Report every child that exited and was not expected to: the loss of its vehicles
         (``on_lost``), or :class:`ChildFailed` for one without vehicles."""

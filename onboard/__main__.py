@@ -16,7 +16,9 @@ the first failing agent's code).
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
+import signal
 import sys
 
 from sprayswarm.config import ConfigError, load_mission
@@ -52,6 +54,10 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+STACK_DUMP_SIGNAL = getattr(signal, "SIGUSR1", None)  # (POSIX; none on Windows)
+"""The signal on which an agent (or agent host) writes its threads' stacks to stderr."""
+
+
 def main(argv: list[str] | None = None) -> int:
     p = _parser()
     a = p.parse_args(argv)
@@ -67,6 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     who = f"agent{vids[0]}" if len(vids) == 1 else f"host[{format_ids(vids)}] %(threadName)s"
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
                         format=f"%(asctime)s {who} %(levelname)s %(name)s: %(message)s")
+    # `kill -USR1 PID` writes every thread's stack to stderr (the agent's log under `run`),
+    # and the agent goes on: what a start-up that hangs is waiting on, without stopping it
+    if STACK_DUMP_SIGNAL is not None:
+        faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
     import time
 
     from sprayswarm.process import process_age_s
