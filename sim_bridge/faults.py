@@ -29,7 +29,9 @@ class Faults:
     messages ``delay_s`` applies to (1 = all); ``delay_in_s``/``delay_in_fraction``: the same for
     incoming datagrams; ``duplicate_out``/``duplicate_in``: probability of a message sent, or a
     datagram handled, twice. ``muted``: MAVLink message names this mock never sends (a stream
-    that does not reach the companion, e.g. ``{"EXTENDED_SYS_STATE"}``).
+    that does not reach the companion, e.g. ``{"EXTENDED_SYS_STATE"}``). ``ceiling_m``: the
+    vehicle climbs no higher than this, relative to home (a climb that stops short of its
+    target, as PX4 SIH was seen to do).
     """
 
     drop_out: float = 0.0
@@ -45,6 +47,7 @@ class Faults:
     duplicate_out: float = 0.0
     duplicate_in: float = 0.0
     muted: frozenset[str] = frozenset()
+    ceiling_m: float = float("inf")
     seed: int = 0
     _rng: np.random.Generator = field(init=False, repr=False)
     _lock: threading.Lock = field(init=False, repr=False, default_factory=threading.Lock)
@@ -58,6 +61,8 @@ class Faults:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise FaultError(f"{name}: expected a fraction in [0, 1], got {v!r}")
+        if not self.ceiling_m >= 0.0:
+            raise FaultError(f"ceiling_m: expected >= 0 m, got {self.ceiling_m!r}")
         for name in ("delay_s", "delay_in_s"):
             if not getattr(self, name) >= 0.0:
                 raise FaultError(f"{name}: expected >= 0 seconds, got {getattr(self, name)!r}")

@@ -516,3 +516,24 @@ def test_flying_rates_slow_only_the_altitude_stream_with_local_setpoints(rig, fr
     t0 = link.telemetry()
     assert wait_until(lambda: link.telemetry().position_time_boot_ms != t0.position_time_boot_ms, 1.0)
     assert link.telemetry().alt_m is not None
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_preflight_fails_at_once_when_the_climb_stops_short(rig, flavour, monkeypatch):
+    """The vehicle stops climbing at 3 m of its take-off altitude (the mock's ``ceiling_m``
+    fault; PX4 SIH was seen holding short of it): pre-flight fails after CLIMB_STALL_S of the
+    autopilot's clock, naming both altitudes, not at the end of its 30 s timeout."""
+    from onboard.autopilot.errors import PreflightFailed
+    from onboard.autopilot.preflight_seq import PreflightSequences
+
+    monkeypatch.setattr(PreflightSequences, "CLIMB_STALL_S", 2.0)
+    m, mock, link = rig(flavour, prearm_delay_s=0.0)
+    mock.faults.ceiling_m = 3.0
+    link.connect(5)
+    request_telemetry(link, 20)
+    link.wait_ready(5)
+    t0 = time.monotonic()
+    with pytest.raises(PreflightFailed, match=rf"the climb stopped at 3\.0 m, short of the take-off altitude {ALT:g} m"):
+        link.preflight(ALT, (0.3, 0.4), timeout_s=30)
+    assert 2.0 <= time.monotonic() - t0 < 10.0
+    assert mock.alt_m == pytest.approx(3.0)

@@ -74,17 +74,34 @@ class PreflightSequences:
     otherwise before pre-flight ends anyway (a stale or missing EXTENDED_SYS_STATE stream must
     not keep a flying vehicle in pre-flight); the state it saw is logged."""
 
+    CLIMB_STALL_S = 10.0
+    """A climb that gains less than :data:`CLIMB_PROGRESS_M` in this many of the autopilot's
+    seconds (its position reports' ``time_boot_ms``, so a sped-up SITL or a starved link counts
+    right), off the ground and short of the take-off altitude, has stopped: pre-flight fails at
+    once with both altitudes, instead of waiting out its whole timeout."""
+    CLIMB_PROGRESS_M = 0.2
+
     def _wait_airborne(self, alt_m: float, mode: str | None, timeout_s: float) -> Telemetry:
         tol = max(0.3, 0.05 * alt_m)
         since: float | None = None  # when the altitude was reached (and held since)
+        best: list[float] = []  # [highest altitude so far, the report stamp (ms) that last raised it]
+        stalled: list[Telemetry] = []
 
         def up(t: Telemetry) -> bool:
             nonlocal since
             # near the altitude, and out of the take-off: an autopilot still in its take-off
             # (EXTENDED_SYS_STATE landed state TAKEOFF) may not take a position target yet, so
             # the first one would be lost. One that reports no landed state is judged by altitude
-            at_alt = (t.armed and (mode is None or t.mode == mode) and t.alt_m is not None
-                      and t.alt_m >= alt_m - tol)
+            climbing = t.armed and (mode is None or t.mode == mode) and t.alt_m is not None
+            at_alt = climbing and t.alt_m >= alt_m - tol
+            stamp = t.position_time_boot_ms
+            if climbing and not at_alt and t.alt_m > tol and stamp is not None:  # off the ground, not there yet
+                # (a stamp that goes back: the autopilot's clock restarted, so the climb is timed anew)
+                if not best or stamp < best[1] or t.alt_m >= best[0] + self.CLIMB_PROGRESS_M:
+                    best[:] = [t.alt_m, stamp]
+                elif stamp - best[1] >= 1000.0 * self.CLIMB_STALL_S:
+                    stalled[:] = [t]
+                    return True
             if not at_alt:
                 since = None
                 return False
@@ -101,6 +118,12 @@ class PreflightSequences:
                 f"vehicle {self.vehicle_id}: not airborne at {alt_m:g} m in {mode or 'any mode'} within "
                 f"{timeout_s:g} s (mode {s.mode}, armed {s.armed}, alt {s.alt_m}, landed state {s.landed_state})"
             )
+        if stalled:
+            s = stalled[0]
+            raise PreflightFailed(
+                f"vehicle {self.vehicle_id}: the climb stopped at {s.alt_m:.1f} m, short of the take-off altitude "
+                f"{alt_m:g} m (less than {self.CLIMB_PROGRESS_M:g} m gained in {self.CLIMB_STALL_S:g} s of the "
+                f"autopilot's clock; mode {s.mode}, landed state {s.landed_state})")
         if t.landed_state not in ("in_air", "undefined"):
             note = (f"airborne by altitude: landed state still {t.landed_state} after "
                     f"{self.LANDED_STATE_GRACE_S:g} s at {t.alt_m:.2f} m")

@@ -160,8 +160,9 @@ class VehicleSim:
         self.battery_pct = max(0.0, self.battery_pct - (self.battery_drain * dt if self.armed else 0.0))
         climb = self.climb_rate_mps * dt
         role = self.role()
+        ceiling = self.faults.ceiling_m
         if self.landed_state == LANDED_TAKEOFF:
-            self.alt_m = min(self.alt_m + climb, self.target_alt)
+            self.alt_m = min(self.alt_m + climb, self.target_alt, ceiling)
             if self.alt_m >= self.target_alt - 1e-9:
                 self.landed_state = LANDED_IN_AIR
                 self.set_mode(self.flavour.after_takeoff_mode(self), announce=False)
@@ -170,7 +171,7 @@ class VehicleSim:
             if self.alt_m <= 0.0:
                 self._touchdown()
         elif self.landed_state == LANDED_IN_AIR:
-            d = self.target_alt - self.alt_m
+            d = min(self.target_alt, ceiling) - self.alt_m
             self.alt_m += max(-climb, min(climb, d))
         if self.on_ground():
             self.spray_rate_actual = 0.0
