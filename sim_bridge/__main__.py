@@ -62,13 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     except BridgeUnreachable as e:
         print(f"sim_bridge: error: {e}", file=sys.stderr)
         return 1
-    except OSError as e:  # --tlog-dir that cannot be made or written
-        if e.filename is None:
-            print(f"sim_bridge: error: {type(e).__name__}: {e}", file=sys.stderr)
-            return 1
-        print(f"sim_bridge: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
-        return 2
     except Exception as e:  # noqa: BLE001 - anything else, in one line
+        if isinstance(e, OSError) and e.filename is not None:  # a --tlog-dir that cannot be made or written
+            print(f"sim_bridge: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
+            return 2
         print(f"sim_bridge: error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     stop = threading.Event()

@@ -84,11 +84,11 @@ class PreflightSequences:
     def _wait_airborne(self, alt_m: float, mode: str | None, timeout_s: float) -> Telemetry:
         tol = max(0.3, 0.05 * alt_m)
         since: float | None = None  # when the altitude was reached (and held since)
-        best: list[float] = []  # [highest altitude so far, the report stamp (ms) that last raised it]
-        stalled: list[Telemetry] = []
+        best_alt = best_ms = None  # the highest altitude so far, and the report stamp that last raised it
+        stalled: Telemetry | None = None
 
         def up(t: Telemetry) -> bool:
-            nonlocal since
+            nonlocal since, best_alt, best_ms, stalled
             # near the altitude, and out of the take-off: an autopilot still in its take-off
             # (EXTENDED_SYS_STATE landed state TAKEOFF) may not take a position target yet, so
             # the first one would be lost. One that reports no landed state is judged by altitude
@@ -97,10 +97,10 @@ class PreflightSequences:
             stamp = t.position_time_boot_ms
             if climbing and not at_alt and t.alt_m > tol and stamp is not None:  # off the ground, not there yet
                 # (a stamp that goes back: the autopilot's clock restarted, so the climb is timed anew)
-                if not best or stamp < best[1] or t.alt_m >= best[0] + self.CLIMB_PROGRESS_M:
-                    best[:] = [t.alt_m, stamp]
-                elif stamp - best[1] >= 1000.0 * self.CLIMB_STALL_S:
-                    stalled[:] = [t]
+                if best_ms is None or stamp < best_ms or t.alt_m >= best_alt + self.CLIMB_PROGRESS_M:
+                    best_alt, best_ms = t.alt_m, stamp
+                elif stamp - best_ms >= 1000.0 * self.CLIMB_STALL_S:
+                    stalled = t
                     return True
             if not at_alt:
                 since = None
@@ -118,12 +118,11 @@ class PreflightSequences:
                 f"vehicle {self.vehicle_id}: not airborne at {alt_m:g} m in {mode or 'any mode'} within "
                 f"{timeout_s:g} s (mode {s.mode}, armed {s.armed}, alt {s.alt_m}, landed state {s.landed_state})"
             )
-        if stalled:
-            s = stalled[0]
+        if stalled is not None:
             raise PreflightFailed(
-                f"vehicle {self.vehicle_id}: the climb stopped at {s.alt_m:.1f} m, short of the take-off altitude "
-                f"{alt_m:g} m (less than {self.CLIMB_PROGRESS_M:g} m gained in {self.CLIMB_STALL_S:g} s of the "
-                f"autopilot's clock; mode {s.mode}, landed state {s.landed_state})")
+                f"vehicle {self.vehicle_id}: the climb stopped at {stalled.alt_m:.1f} m, short of the take-off "
+                f"altitude {alt_m:g} m (less than {self.CLIMB_PROGRESS_M:g} m gained in {self.CLIMB_STALL_S:g} s of "
+                f"the autopilot's clock; mode {stalled.mode}, landed state {stalled.landed_state})")
         if t.landed_state not in ("in_air", "undefined"):
             note = (f"airborne by altitude: landed state still {t.landed_state} after "
                     f"{self.LANDED_STATE_GRACE_S:g} s at {t.alt_m:.2f} m")
