@@ -40,8 +40,9 @@ class Track:
     sp_xy: np.ndarray  # (k, 2) setpoints, mission frame
 
 
-def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_rel_alt_m: float) -> Track:
-    """The airborne part of a flight from an agent tlog: reports above ``min_rel_alt_m`` and the
+def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_alt_m: float) -> Track:
+    """The airborne part of a flight from an agent tlog: reports above ``min_alt_m`` over the
+    mission origin (AMSL less ``geo.alt0_m``, as the agent reads it: PX4 moves its home) and the
     setpoints sent meanwhile (global, or local NED from the EKF origin the tlog shows). Setpoint times (the tlog's wall clock) are put on the vehicle's
     clock by the straight line through the reports' (wall, time_boot_ms) pairs, whose slope is
     the SITL speed-up."""
@@ -53,7 +54,7 @@ def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_rel_alt_m: float) -> T
     while (m := conn.recv_match()) is not None:
         kind, ours = m.get_type(), m.get_srcSystem() == sysid
         if kind == "GLOBAL_POSITION_INT" and ours:
-            rep.append((m._timestamp, m.time_boot_ms / 1000.0, m.lat, m.lon, m.relative_alt / 1000.0))
+            rep.append((m._timestamp, m.time_boot_ms / 1000.0, m.lat, m.lon, m.alt / 1000.0 - geo.alt0_m))
         elif kind == "GPS_GLOBAL_ORIGIN" and ours:
             origin = geo.from_global_int(m.latitude, m.longitude)
         elif kind == "HOME_POSITION" and ours and origin is None:
@@ -68,9 +69,9 @@ def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_rel_alt_m: float) -> T
     keep = np.diff(r[:, 1], prepend=-np.inf) > 0  # one report per vehicle instant
     r = r[keep]
     slope, icpt = np.polyfit(r[:, 0] - r[0, 0], r[:, 1], 1)
-    up = r[:, 4] >= min_rel_alt_m
+    up = r[:, 4] >= min_alt_m
     if up.sum() < 10:
-        raise ValueError(f"{tlog}: fewer than 10 reports above {min_rel_alt_m:g} m")
+        raise ValueError(f"{tlog}: fewer than 10 reports above {min_alt_m:g} m")
     lo, hi = np.flatnonzero(up)[[0, -1]]
     r = r[lo:hi + 1]
     s = np.array(sps, dtype=float)

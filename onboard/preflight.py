@@ -39,7 +39,7 @@ def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]
               else "no heartbeat", can_wait=True),
         Check("gps fix / EKF origin", tel.gps_fix >= 3 or tel.origin_set,
               f"fix type {tel.gps_fix}, EKF origin {'set' if tel.origin_set else 'not set'}", can_wait=True),
-        Check("home position", bool(tel.home_set), "set" if tel.home_set else "no HOME_POSITION", can_wait=True),
+        _home_check(tel, mission.geo),
     ]
     pct = tel.battery_pct
     need = mission.run.battery_min_arm_pct
@@ -57,6 +57,31 @@ def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]
         inside = margin - 1e-6 <= x <= w - margin + 1e-6 and margin - 1e-6 <= y <= h - margin + 1e-6
         checks.append(Check("vehicle inside geofence", inside, f"at ({x:.2f}, {y:.2f}) m"))
     return checks
+
+
+MIN_HEIGHT_ABOVE_HOME_M = 1.0
+"""The flight altitude must put the vehicle at least this high above its own home."""
+
+
+def _home_check(tel, geo) -> Check:
+    """Home is set, and at the mission origin's altitude within ``geo.home_alt_tolerance_m``:
+    every altitude the agent sends or reads is above ``geo.origin_alt_m`` (AMSL), so an origin
+    altitude that is wrong for the site would fly the vehicle that far too high, or into the
+    ground. A home that is missing may still come; one at the wrong altitude will not."""
+    if not tel.home_set:
+        return Check("home position", False, "no HOME_POSITION", can_wait=True)
+    home = tel.home_alt_amsl_m
+    if home is None or not math.isfinite(home):
+        return Check("home position", False, "HOME_POSITION without an altitude", can_wait=True)
+    off = home - geo.origin_alt_m
+    above = geo.origin_alt_m + geo.flight_alt_m - home
+    ok = abs(off) <= geo.home_alt_tolerance_m and above >= MIN_HEIGHT_ABOVE_HOME_M
+    detail = (f"set, {home:.2f} m AMSL: {off:+.2f} m from geo.origin_alt_m {geo.origin_alt_m:g} m "
+              f"(tolerance {geo.home_alt_tolerance_m:g} m), flight altitude {above:.2f} m above home")
+    if not ok:
+        detail += (" (is geo.origin_alt_m the site's AMSL altitude?)" if abs(off) > geo.home_alt_tolerance_m else
+                   f" (need at least {MIN_HEIGHT_ABOVE_HOME_M:g} m)")
+    return Check("home position", ok, detail)
 
 
 def settled_checks(evaluate: Callable[[], list[Check]], settle_s: float, clock: Callable[[], float],

@@ -4,6 +4,7 @@ every message); randomness comes from a seeded ``numpy.random.Generator``."""
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 
@@ -31,7 +32,10 @@ class Faults:
     datagram handled, twice. ``muted``: MAVLink message names this mock never sends (a stream
     that does not reach the companion, e.g. ``{"EXTENDED_SYS_STATE"}``). ``ceiling_m``: the
     vehicle climbs no higher than this, relative to home (a climb that stops short of its
-    target, as PX4 SIH was seen to do).
+    target, as PX4 SIH was seen to do). ``home_offset_m``: HOME_POSITION (and so
+    GLOBAL_POSITION_INT's ``relative_alt``) puts home this far above the mission origin, where
+    the EKF origin stays, as PX4 SIH's home was seen to move in the climb; relative-altitude
+    setpoints and ArduPilot's take-off are converted through it, PX4's with PX4's formula.
     """
 
     drop_out: float = 0.0
@@ -48,6 +52,7 @@ class Faults:
     duplicate_in: float = 0.0
     muted: frozenset[str] = frozenset()
     ceiling_m: float = float("inf")
+    home_offset_m: float = 0.0
     seed: int = 0
     _rng: np.random.Generator = field(init=False, repr=False)
     _lock: threading.Lock = field(init=False, repr=False, default_factory=threading.Lock)
@@ -63,6 +68,8 @@ class Faults:
                 raise FaultError(f"{name}: expected a fraction in [0, 1], got {v!r}")
         if not self.ceiling_m >= 0.0:
             raise FaultError(f"ceiling_m: expected >= 0 m, got {self.ceiling_m!r}")
+        if not math.isfinite(self.home_offset_m):
+            raise FaultError(f"home_offset_m: expected a finite offset in metres, got {self.home_offset_m!r}")
         for name in ("delay_s", "delay_in_s"):
             if not getattr(self, name) >= 0.0:
                 raise FaultError(f"{name}: expected >= 0 seconds, got {getattr(self, name)!r}")

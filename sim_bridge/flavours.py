@@ -124,6 +124,11 @@ class Flavour:
         """MAV_CMD_NAV_TAKEOFF with its seven params."""
         return R.MAV_RESULT_UNSUPPORTED
 
+    def relative_target_alt(self, m: "MockAutopilot", alt_rel_m: float) -> float:
+        """A MAV_FRAME_GLOBAL_RELATIVE_ALT setpoint's altitude above the mission origin: home
+        sits :attr:`~sim_bridge.faults.Faults.home_offset_m` above it (ArduPilot's conversion)."""
+        return alt_rel_m + m.faults.home_offset_m
+
     def accepts_target(self, type_mask: int) -> bool:
         """Whether a SET_POSITION_TARGET_* with this type_mask sets a position target."""
         return not (type_mask & 0b011)
@@ -268,6 +273,11 @@ class PX4(Flavour):
     def after_takeoff_mode(self, m):
         return "LOITER" if m.mode == "TAKEOFF" else m.mode
 
+    def relative_target_alt(self, m, alt_rel_m):
+        # PX4's mavlink_receiver: local z = home − alt − ref, where ref is the EKF origin (the
+        # mission origin here). Right only while home is at the origin's altitude.
+        return alt_rel_m - m.faults.home_offset_m
+
     def set_actuator(self, m, values):
         idx = m.spray_cfg.actuator_index - 1
         v = values[idx]
@@ -376,7 +386,7 @@ class ArduPilot(Flavour):
             return R.MAV_RESULT_FAILED
         if math.isnan(param7) or param7 <= 0:
             return R.MAV_RESULT_FAILED
-        m.begin_takeoff(float(param7))  # ArduCopter: param7 is relative to home
+        m.begin_takeoff(float(param7) + m.faults.home_offset_m)  # ArduCopter: param7 is relative to home
         return R.MAV_RESULT_ACCEPTED
 
     def accepts_target(self, type_mask):

@@ -65,6 +65,11 @@ class Geo(_Model):
     )
     origin_alt_m: Finite = Field(488.0, description="AMSL altitude of the mission origin, metres.")
     flight_alt_m: PosFloat = Field(10.0, description="Flight altitude above the origin, metres.")
+    home_alt_tolerance_m: PosFloat = Field(
+        5.0,
+        description="Pre-flight check: how far a vehicle's home (AMSL) may be from origin_alt_m, metres. "
+        "Every setpoint and altitude reading is above origin_alt_m, so a wrong one moves every vehicle.",
+    )
 
 
 class Source(_Model):

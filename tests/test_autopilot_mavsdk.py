@@ -22,6 +22,7 @@ from pymavlink import mavutil  # noqa: E402
 from onboard.autopilot import AutopilotError, AutopilotTimeout, UnsupportedAutopilot, open_autopilot  # noqa: E402
 from onboard.autopilot.tlog_tap import split_frames  # noqa: E402
 from sim_bridge import MockAutopilot  # noqa: E402
+from sim_bridge.faults import Faults  # noqa: E402
 from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm.config import load_mission_text  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
@@ -155,14 +156,17 @@ def test_signed_link_through_the_tap_flies_a_signing_mock_and_a_wrong_key_is_ref
 
 
 def test_px4_preflight_and_setpoints_both_frames(rig):
+    """Both frames fly the altitude above the mission origin, with PX4's home 1.5 m off it (as
+    PX4 SIH moved its home in the climb): the global frame's setpoints carry AMSL altitudes."""
     for frame in ("global_int", "local_ned"):
-        m, mock, link = rig(frame)
+        m, mock, link = rig(frame, faults=Faults(home_offset_m=1.5))
         link.set_rates({"GLOBAL_POSITION_INT": 20})
         assert mock._intervals["GLOBAL_POSITION_INT"] == pytest.approx(0.05)
         link.wait_ready(5)
         t = link.preflight(ALT, (0.3, 0.4))
         assert t.mode == "OFFBOARD" and t.armed and mock.mode == "OFFBOARD"
         assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m  # settles at the target
+        assert wait_until(lambda: abs(link.telemetry().alt_m - ALT) <= 0.05, 2.0), link.telemetry().alt_m
         target = (1.2, 1.0)
         link.send_setpoint(target, ALT)
         geo = GeoFrame.from_mission(m.geo)

@@ -16,6 +16,7 @@ from onboard.autopilot import AutopilotError, AutopilotTimeout, CommandFailed, o
 from onboard.autopilot.base import request_telemetry
 from onboard.autopilot.flavours import AUTOPILOTS
 from sim_bridge import MockAutopilot
+from sim_bridge.faults import Faults
 from sprayswarm import linkmodel
 from sprayswarm.config import load_mission_text
 from sprayswarm.geo import GeoFrame
@@ -537,3 +538,34 @@ def test_preflight_fails_at_once_when_the_climb_stops_short(rig, flavour, monkey
         link.preflight(ALT, (0.3, 0.4), timeout_s=30)
     assert 2.0 <= time.monotonic() - t0 < 10.0
     assert mock.alt_m == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_global_setpoints_fly_above_the_origin_when_home_is_off_it(rig, flavour):
+    """PX4 SIH moved its home 1–2 m up in the climb, and PX4 converts a relative-altitude
+    setpoint as ``home − alt − ref`` (the mock's ``home_offset_m`` fault plays both). The agent
+    sends AMSL altitudes (MAV_FRAME_GLOBAL_INT) and reads its altitude from the AMSL one, so
+    the vehicle climbs to the altitude above the mission origin and pre-flight ends there. With
+    relative-altitude setpoints PX4 held ``offset`` short and read ``2·offset`` short: the climb
+    stalled (SITL: at 7.4 m of 10)."""
+    off = 1.5
+    m, mock, link = rig(flavour, prearm_delay_s=0.0, faults=Faults(home_offset_m=off))
+    link.connect(5)
+    request_telemetry(link, 20)
+    link.wait_ready(5)
+    assert link.telemetry().home_alt_amsl_m == pytest.approx(m.geo.origin_alt_m + off)
+    link.preflight(ALT, (0.3, 0.4), timeout_s=30)
+    assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 3.0), mock.alt_m
+    assert wait_until(lambda: abs(link.telemetry().alt_m - ALT) <= 0.05, 2.0), link.telemetry().alt_m
+    if flavour == "ardupilot":
+        assert f"takeoff param7 {ALT - off:g}" in link.preflight_log  # relative to its home
+    link.send_setpoint((0.5, 0.5), ALT)
+    assert wait_until(lambda: mock.last_setpoint is not None and np.allclose(mock.last_setpoint[0], (0.5, 0.5), atol=0.01), 2.0)
+    assert mock.last_setpoint[1] == pytest.approx(ALT, abs=1e-4) and mock.target_alt == pytest.approx(ALT, abs=1e-4)
+    # what a relative-altitude setpoint would have done: PX4 short by the offset, ArduPilot right
+    link.stop_setpoint_stream()
+    lat, lon = linkmodel.encode_setpoint_global(GeoFrame.from_mission(m.geo), (0.5, 0.5))
+    link._send(link._conn.mav.set_position_target_global_int_encode(
+        0, link.sysid, link.compid, 6, 3576, int(lat), int(lon), ALT, 0, 0, 0, 0, 0, 0, 0, 0))
+    want = ALT - off if flavour == "px4" else ALT + off
+    assert wait_until(lambda: mock.target_alt == pytest.approx(want, abs=1e-4), 2.0), mock.target_alt

@@ -29,7 +29,7 @@ CONFIG = REPO / "config/paper/consensus.toml"
 PX4_RTL = px4_custom_mode(4, 5)
 PX4_LOITER = px4_custom_mode(4, 3)
 
-GOOD = Telemetry(position_xy_m=(0.3, 0.3), heartbeat_age_s=0.2, gps_fix=3, origin_set=True, home_set=True,
+GOOD = Telemetry(position_xy_m=(0.3, 0.3), heartbeat_age_s=0.2, gps_fix=3, origin_set=True, home_set=True, home_alt_amsl_m=488.3,
                  battery_pct=95.0)
 
 
@@ -50,6 +50,32 @@ def test_preflight_checklist_passes_and_names_each_failure():
         assert failed == [name]
     text = format_checklist(1, preflight_checks(bad["battery"], m, v, np.array([0.3, 0.3])))
     assert "[ ] battery: 30 % (need 50 %)" in text and "[x] heartbeat" in text
+
+
+def test_preflight_fails_a_home_off_the_mission_origin_altitude():
+    """Every altitude is above geo.origin_alt_m: a home 40 m below it (an origin altitude
+    copied from another site) would fly the vehicle 50 m up; one too close under the flight
+    altitude would fly it into the ground. Within the tolerance, the check passes and says by
+    how much it is off."""
+    m = load_mission(CONFIG)
+    v = m.vehicles[0]
+    alt0, tol = m.geo.origin_alt_m, m.geo.home_alt_tolerance_m
+
+    def home_check(home_amsl, geo=m.geo):
+        mm = m.model_copy(update={"geo": geo})
+        tel = replace(GOOD, home_alt_amsl_m=home_amsl)
+        return next(c for c in preflight_checks(tel, mm, v, np.array([0.3, 0.3])) if c.name == "home position")
+
+    ok = home_check(alt0 + 0.3)
+    assert ok.ok and "+0.30 m from geo.origin_alt_m" in ok.detail
+    assert home_check(alt0 - tol + 0.01).ok and home_check(alt0 + tol - 0.01).ok
+    far = home_check(alt0 - 40.0)
+    assert not far.ok and not far.can_wait and "is geo.origin_alt_m the site's AMSL altitude?" in far.detail
+    assert not home_check(alt0 + tol + 0.01).ok
+    low = home_check(alt0 + 2.0, m.geo.model_copy(update={"flight_alt_m": 2.5, "home_alt_tolerance_m": 5.0}))
+    assert not low.ok and "0.50 m above home (need at least 1 m)" in low.detail
+    missing = home_check(None)
+    assert not missing.ok and missing.can_wait
 
 
 class _FakeTime:

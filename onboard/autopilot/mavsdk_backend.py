@@ -53,7 +53,7 @@ __all__ = ["MavsdkLink", "mavsdk_url"]
 
 TYPE_MASK_POSITION = 3576
 FRAME_LOCAL_NED = 1
-FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+FRAME_GLOBAL_INT = 5
 _POSITION_MSG = {"global_int": "GLOBAL_POSITION_INT", "local_ned": "LOCAL_POSITION_NED"}
 _MSG_IDS = {
     "HEARTBEAT": 0, "SYS_STATUS": 1, "GPS_RAW_INT": 24, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32,
@@ -140,6 +140,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         self._tracker = TelemetryTracker(
             flavour.mode_name, self._decode_position, _POSITION_MSG[setpoint_frame], clock=clock,
             on_status_text=on_status_text,
+            mission_alt0_m=geo.alt0_m,
         )
         self._latest_setpoint: Any = None
         self._stream_task: asyncio.Task | None = None
@@ -325,7 +326,8 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
                   "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": 0.0, "yaw_rate": 0.0}
         if self.setpoint_frame == "global_int":
             lat, lon = linkmodel.encode_setpoint_global(self.geo, xy)
-            f = dict(common, coordinate_frame=FRAME_GLOBAL_RELATIVE_ALT_INT, lat_int=int(lat), lon_int=int(lon), alt=float(alt_m))
+            f = dict(common, coordinate_frame=FRAME_GLOBAL_INT, lat_int=int(lat), lon_int=int(lon),
+                     alt=linkmodel.setpoint_alt_amsl(self.geo, alt_m))
             return self._message("SET_POSITION_TARGET_GLOBAL_INT", f)
         t = self._tracker.snapshot()
         if not t.origin_set:

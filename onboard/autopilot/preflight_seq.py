@@ -168,8 +168,12 @@ class PreflightSequences:
             time.sleep(0.05)
 
     def _takeoff(self, alt_m: float) -> None:
+        """NAV_TAKEOFF to ``alt_m`` above the mission origin: param7 is relative to home on
+        ArduPilot, so the difference between home and the origin is taken out here."""
         home = self._tracker.snapshot().home_alt_amsl_m
-        p7 = self.flavour.takeoff_param7(alt_m, home)
+        if home is None or not math.isfinite(home):
+            raise PreflightFailed(f"vehicle {self.vehicle_id}: NAV_TAKEOFF needs the home altitude (HOME_POSITION), none received")
+        p7 = self.flavour.takeoff_param7(self.geo.alt0_m + alt_m - home, home)
         self.command_long(self.NAV_TAKEOFF, (0.0, 0.0, 0.0, float("nan"), 0.0, 0.0, p7), "NAV_TAKEOFF")
         self.preflight_log.append(f"takeoff param7 {p7:g}")
 

@@ -73,11 +73,11 @@ from .tlog_tap import serial_device  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PymavlinkLink", "TYPE_MASK_POSITION", "FRAME_GLOBAL_RELATIVE_ALT_INT", "FRAME_LOCAL_NED"]
+__all__ = ["PymavlinkLink", "TYPE_MASK_POSITION", "FRAME_GLOBAL_INT", "FRAME_LOCAL_NED"]
 
 TYPE_MASK_POSITION = 3576  # 0x0DF8: position only, z always sent
 FRAME_LOCAL_NED = 1
-FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+FRAME_GLOBAL_INT = 5
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
@@ -146,6 +146,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             _POSITION_MSG[setpoint_frame],
             clock=clock,
             on_status_text=on_status_text,
+            mission_alt0_m=geo.alt0_m,
         )
         self._acks: dict[int, tuple[int, int]] = {}  # command -> (count, result)
         self._ack_count = 0
@@ -405,8 +406,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if self.setpoint_frame == "global_int":
             lat, lon = linkmodel.encode_setpoint_global(self.geo, xy)
             return mav.set_position_target_global_int_encode(
-                tb, self.sysid, self.compid, FRAME_GLOBAL_RELATIVE_ALT_INT, TYPE_MASK_POSITION,
-                int(lat), int(lon), float(alt_m), 0, 0, 0, 0, 0, 0, 0, 0,
+                tb, self.sysid, self.compid, FRAME_GLOBAL_INT, TYPE_MASK_POSITION,
+                int(lat), int(lon), linkmodel.setpoint_alt_amsl(self.geo, alt_m), 0, 0, 0, 0, 0, 0, 0, 0,
             )
         t = self._tracker.snapshot()
         if not t.origin_set:

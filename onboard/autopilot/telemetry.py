@@ -42,7 +42,9 @@ class Telemetry:
     velocity_xy_mps: tuple[float, float] | None = None
     velocity_time_boot_ms: int | None = None
     alt_m: float | None = None
-    """Altitude above the mission origin / home, metres (relative_alt or −z)."""
+    """Altitude above the mission origin (``geo.origin_alt_m``), metres: GLOBAL_POSITION_INT's AMSL
+    ``alt`` less that origin. Without an origin (a bare tracker), ``relative_alt``: above home,
+    which PX4 moves in flight."""
     mode: str = "UNKNOWN"
     custom_mode: int | None = None
     armed: bool = False
@@ -122,7 +124,8 @@ class TelemetryTracker:
     ``decode_mode(base_mode, custom_mode) -> name`` comes from the flavour;
     ``decode_position(msg_type, fields, telem)`` returns the mission-frame position
     if ``msg_type`` is the frame's position message (else ``None``). ``clock`` is a
-    monotonic seconds source (injected).
+    monotonic seconds source (injected). ``mission_alt0_m`` is the mission origin's AMSL
+    altitude (``geo.origin_alt_m``), which :attr:`Telemetry.alt_m` is measured from.
     """
 
     POSITION_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
@@ -135,8 +138,10 @@ class TelemetryTracker:
         clock: Callable[[], float] = time.monotonic,
         max_status_texts: int = 32,
         on_status_text: Callable[[int, str], None] | None = None,
+        mission_alt0_m: float | None = None,
     ):
         self._decode_mode = decode_mode
+        self._mission_alt0_mm = None if mission_alt0_m is None else 1000.0 * float(mission_alt0_m)
         self._decode_position = decode_position
         self.position_msg = position_msg
         self._clock = clock
@@ -206,9 +211,12 @@ class TelemetryTracker:
             "armed": bool(base_mode & 128),  # MAV_MODE_FLAG_SAFETY_ARMED
         }
 
-    @staticmethod
-    def _global_position(f: dict[str, Any]) -> dict[str, Any]:
-        return {"alt_m": int(f["relative_alt"]) / 1000.0}
+    def _global_position(self, f: dict[str, Any]) -> dict[str, Any]:
+        # above the mission origin, from the AMSL altitude: relative_alt is above home, and PX4
+        # moves its home in flight (it was seen to wander by 2 m while the vehicle held)
+        if self._mission_alt0_mm is None:
+            return {"alt_m": int(f["relative_alt"]) / 1000.0}
+        return {"alt_m": (int(f["alt"]) - self._mission_alt0_mm) / 1000.0}
 
     @staticmethod
     def _local_position(f: dict[str, Any]) -> dict[str, Any]:

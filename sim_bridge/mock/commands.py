@@ -300,7 +300,8 @@ class CommandHandlers:
         xy = linkmodel.decode_setpoint_global(self.geo, msg.lat_int, msg.lon_int)
         alt = None
         if not msg.type_mask & Z_MASK:
-            alt = float(np.float32(msg.alt)) - (self.geo.alt0_m if frame in GLOBAL_FRAMES_AMSL else 0.0)
+            alt = float(np.float32(msg.alt))
+            alt = alt - self.geo.alt0_m if frame in GLOBAL_FRAMES_AMSL else self.flavour.relative_target_alt(self, alt)
         self._apply_setpoint(xy, alt, msg.time_boot_ms)
 
     def _note_setpoint(self) -> None:

@@ -190,7 +190,7 @@ class TelemetryStreams:
         v = self.state.vel[0]
         hdg = int(math.degrees(math.atan2(v[0], v[1])) % 360 * 100) if v.any() else 65535
         return self.tx.global_position_int_encode(
-            self.time_boot_ms(), lat, lon, alt, int(round(self.alt_m * 1000)),
+            self.time_boot_ms(), lat, lon, alt, int(round((self.alt_m - self.faults.home_offset_m) * 1000)),
             int(round(v[1] * 100)), int(round(v[0] * 100)), int(round(self._vz_down() * 100)), hdg,
         )
 
@@ -208,8 +208,9 @@ class TelemetryStreams:
     def _msg_home(self):
         if not self.flavour.origin_ready(self):
             return None
-        lat, lon, alt = self.geo.to_global_int(self.origin_xy, 0.0)
-        return self.tx.home_position_encode(lat, lon, alt, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec())
+        off = self.faults.home_offset_m
+        lat, lon, alt = self.geo.to_global_int(self.origin_xy, off)
+        return self.tx.home_position_encode(lat, lon, alt, 0.0, 0.0, -off, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec())
 
     def _msg_origin(self):
         if not self.flavour.origin_ready(self):

@@ -11,12 +11,16 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from tests.sitl.missions import ORIGIN  # noqa: E402
+
 
 @dataclass
 class FlightLog:
     modes: list[tuple[float, int, bool]] = field(default_factory=list)
     """(t, custom_mode, armed) of every vehicle HEARTBEAT."""
-    max_rel_alt_m: float = 0.0
+    max_alt_m: float = float("-inf")
+    """The highest GLOBAL_POSITION_INT altitude above the mission origin (AMSL less
+    ``ORIGIN``'s): its ``relative_alt`` is above home, which PX4 SIH moves in the climb."""
     setpoints: int = 0
     setpoint_ll_e7: list[tuple[int, int]] = field(default_factory=list)
     """(lat_int, lon_int) of every SET_POSITION_TARGET_GLOBAL_INT the agent sent."""
@@ -41,7 +45,7 @@ def read_flight(tlog: Path, vehicle_sysid: int) -> FlightLog:
             if kind == "HEARTBEAT" and m.type != mavutil.mavlink.MAV_TYPE_GCS:
                 log.modes.append((t, m.custom_mode, bool(m.base_mode & 128)))
             elif kind == "GLOBAL_POSITION_INT":
-                log.max_rel_alt_m = max(log.max_rel_alt_m, m.relative_alt / 1000.0)
+                log.max_alt_m = max(log.max_alt_m, m.alt / 1000.0 - ORIGIN[2])
             elif kind == "COMMAND_ACK":
                 log.acks.setdefault(m.command, []).append(m.result)
             elif kind == "SERVO_OUTPUT_RAW" and m.port == 0:

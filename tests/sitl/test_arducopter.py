@@ -73,7 +73,7 @@ def test_three_arducopters_fly_spray_and_land(tmp_path, copters):
     for i in range(3):
         log = read_flight(out / "tlogs" / f"uav{i + 1}.tlog", i + 1)
         assert any(mode == COPTER_GUIDED and armed for _, mode, armed in log.modes), f"uav{i + 1} never armed in GUIDED"
-        assert log.max_rel_alt_m > 9.0, f"uav{i + 1} climbed to {log.max_rel_alt_m} m only"
+        assert log.max_alt_m > 9.0, f"uav{i + 1} climbed to {log.max_alt_m} m only"
         assert log.setpoints >= 0.8 * 60.0 / 0.5, log.setpoints
         bad, top = outside_fence(log, load_mission(mission))
         assert bad == 0, f"uav{i + 1}: {bad} setpoints outside the geofence (largest coordinate {top:.2f} m)"
@@ -97,6 +97,6 @@ def test_an_arducopter_flies_local_ned_setpoints_with_the_altitude_stream_slowed
     assert json.loads((out / "summary.json").read_text())["spray_sum"] > 0
     log = read_flight(out / "tlogs" / "uav1.tlog", 1)
     assert any(mode == COPTER_GUIDED and armed for _, mode, armed in log.modes), "never armed in GUIDED"
-    assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
+    assert log.max_alt_m > 9.0, log.max_alt_m
     assert log.modes[-1][1] in (COPTER_LAND, COPTER_RTL), log.modes[-1]
     assert_local_flight_with_slow_altitude(out / "tlogs" / "uav1.tlog", log, COPTER_GUIDED, (COPTER_LAND, COPTER_RTL))

@@ -50,7 +50,7 @@ def test_px4_sih_flies_offboard_sprays_and_lands(tmp_path, px4, backend):
     assert summary["spray_sum"] > 0, summary
     log = read_flight(out / "tlogs" / "uav1.tlog", 1)
     assert any(mode == PX4_OFFBOARD and armed for _, mode, armed in log.modes), "never armed in OFFBOARD"
-    assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
+    assert log.max_alt_m > 9.0, log.max_alt_m
     bad, top = outside_fence(log, load_mission(mission))
     assert bad == 0, f"{bad} setpoints outside the geofence (largest coordinate {top:.2f} m)"
     assert log.spray_commands and set(log.acks.get(187, [])) == {0}, log.acks
@@ -73,5 +73,5 @@ def test_px4_sih_flies_local_ned_setpoints_with_the_altitude_stream_slowed(tmp_p
     assert json.loads((out / "summary.json").read_text())["spray_sum"] > 0
     log = read_flight(out / "tlogs" / "uav1.tlog", 1)
     assert any(mode == PX4_OFFBOARD and armed for _, mode, armed in log.modes), "never armed in OFFBOARD"
-    assert log.max_rel_alt_m > 9.0, log.max_rel_alt_m
+    assert log.max_alt_m > 9.0, log.max_alt_m
     assert_local_flight_with_slow_altitude(out / "tlogs" / "uav1.tlog", log, PX4_OFFBOARD, (PX4_LAND, PX4_RTL))
