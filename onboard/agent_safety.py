@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from .autopilot.base import CommandFailed
+from .autopilot.base import CommandFailed, CommandTimeout
 from .preflight import Failsafe, failsafe
 
 # the agent's log: one logger name for all of the agent's parts, so log filters and the tests
@@ -104,6 +104,9 @@ class AgentSafety:
             self._pump_off(ap)
         except CommandFailed as e:
             self._on_spray_refused(e)
+            return
+        except CommandTimeout as e:  # the pump may still run: the next check tries again
+            log.warning("no tick for %.2f s: the spray stop went unanswered (%s); trying again", age_s, e)
             return
         self.lease_stops += 1
         log.log(logging.WARNING if self.lease_stops == 1 else logging.DEBUG,
@@ -191,12 +194,18 @@ class AgentSafety:
         return max(self.veh.tank_capacity - self.sprayed, 0.0)
 
     def _end(self, ap, event, why: str) -> int:
+        """Stop the pump, then land or return to launch. A pump-off that is refused or goes
+        unanswered does not keep the vehicle up: it is logged, said in ``mission_end``, and
+        the vehicle still lands or returns."""
         spray = "spray stopped"
         try:
             self._pump_off(ap)
         except CommandFailed as e:  # still land or return to launch
             self._on_spray_refused(e)
             spray = "spray stop REFUSED"
+        except CommandTimeout as e:
+            log.error("vehicle %s: the spray stop went unanswered (%s); landing or returning all the same", self.vid, e)
+            spray = "spray stop UNANSWERED"
         if self.failsafe_active and self.failsafe_active[1] == "rtl":
             want = ap.flavour.rtl_mode  # already returning to launch
         elif self.m.run.end_action == "rtl" or why != "end":
@@ -215,6 +224,6 @@ class AgentSafety:
         pump = (f"pump output confirmed in {p.confirmed} reports, off the command in {p.mismatched}"
                 + (f" (worst {p.worst_error_us:.0f} µs)" if p.mismatched else "")
                 if p.confirmed or p.mismatched else "pump output never reported")
-        event("info" if why == "end" and not self.spray_refused else "warning", "mission_end",
+        event("info" if why == "end" and not self.spray_refused and spray == "spray stopped" else "warning", "mission_end",
               f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; {spray}; {pump}")
         return 0

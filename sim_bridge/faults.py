@@ -26,7 +26,8 @@ class Faults:
     a STATUSTEXT reason with which arming is refused (None = allowed); ``link_lost``:
     send and receive nothing; ``battery_low``: battery reports ≤10 % and MAV_STATE_CRITICAL;
     ``spray_refusal``: a STATUSTEXT reason with which every spray command is refused (DENIED),
-    the pump keeping its last rate (None = accepted). ``delay_fraction``: the fraction of outgoing
+    the pump keeping its last rate (None = accepted); ``spray_unanswered``: every spray command
+    goes unanswered (no COMMAND_ACK) and the pump keeps its last rate. ``delay_fraction``: the fraction of outgoing
     messages ``delay_s`` applies to (1 = all); ``delay_in_s``/``delay_in_fraction``: the same for
     incoming datagrams; ``duplicate_out``/``duplicate_in``: probability of a message sent, or a
     datagram handled, twice. ``muted``: MAVLink message names this mock never sends (a stream
@@ -45,6 +46,7 @@ class Faults:
     link_lost: bool = False
     battery_low: bool = False
     spray_refusal: str | None = None
+    spray_unanswered: bool = False
     delay_fraction: float = 1.0
     delay_in_s: float = 0.0
     delay_in_fraction: float = 1.0

@@ -23,6 +23,7 @@ from onboard.preflight import failsafe, fence, format_checklist, preflight_check
 from sim_bridge.flavours import px4_custom_mode  # noqa: E402
 from sim_bridge.mock import MockAutopilot  # noqa: E402
 from sprayswarm.config import load_mission  # noqa: E402
+from tests.helpers import wait_until  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config/paper/consensus.toml"
@@ -302,6 +303,26 @@ def test_refused_spray_command_mid_mission_stops_and_returns_to_launch(tmp_path)
     assert not [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] != 2]
     log2 = (tmp_path / "run" / "logs" / "agent2.log").read_text()
     assert "DENIED" in log2 and "Traceback" not in log2
+
+
+def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
+    """The autopilot of vehicle 2 stops answering spray commands near the end (the mock's
+    ``spray_unanswered``). The per-tick commands' missing ACKs are only counted; the pump-off at
+    the end times out, and the agent still lands the vehicle and says so in ``mission_end``,
+    where it used to die of the CommandTimeout with the vehicle in the air."""
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        def mute_from_tick_25(rec):
+            if rec.tick == 25:
+                sitl.faults.spray_unanswered = True
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=mute_from_tick_25))
+        assert wait_until(lambda: sitl.mode == sitl.flavour.roles["land"], 10.0), sitl.mode
+    ends = [e for e in res.extra["events"] if e["kind"] == "mission_end" and e["vehicle_id"] == 2]
+    assert ends and "spray stop UNANSWERED" in ends[0]["text"] and ends[0]["severity"] == "warning", ends
+    log2 = (tmp_path / "run" / "logs" / "agent2.log").read_text()
+    assert "the spray stop went unanswered" in log2 and "Traceback" not in log2
 
 
 def test_run_with_security_bundle_agrees_with_sim(tmp_path):

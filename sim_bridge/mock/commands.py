@@ -125,6 +125,8 @@ class CommandHandlers:
                 self.counters["handler_error"] += 1
                 result = mav.MAV_RESULT_FAILED
         self.counters[f"cmd_{command}"] += 1
+        if result is None:  # a handler that does not answer (faults.spray_unanswered)
+            return
         after = None
         if isinstance(result, tuple):
             result, after = result
@@ -153,8 +155,11 @@ class CommandHandlers:
 
     def _refusable_spray(self, apply: Callable[[list[float]], int]) -> Callable[[list[float], object], int]:
         """A spray command handler that honours ``faults.spray_refusal``: refused (DENIED, the
-        reason as a STATUSTEXT) and the pump left as it was."""
-        def handler(p, msg) -> int:
+        reason as a STATUSTEXT) and the pump left as it was; and ``faults.spray_unanswered``:
+        no ACK at all, and the pump left as it was."""
+        def handler(p, msg) -> int | None:
+            if self.faults.spray_unanswered:
+                return None
             reason = self.faults.spray_refusal
             if reason is not None:
                 self.statustext(reason, mav.MAV_SEVERITY_CRITICAL)
