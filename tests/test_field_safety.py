@@ -325,6 +325,27 @@ def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
     assert "the spray stop went unanswered" in log2 and "Traceback" not in log2
 
 
+def test_run_refuses_a_vehicle_whose_home_is_far_from_the_origin_altitude(tmp_path):
+    """Vehicle 2's autopilot reports its home 30 m above geo.origin_alt_m (the mock's
+    ``home_offset_m``: an origin altitude from another site). Its agent fails the pre-flight
+    checklist before arming, and `run` fails in one line that says why."""
+    from ground_station.mission_run import RunFailed
+    from sim_bridge.faults import Faults
+
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime",
+                                    faults=Faults(home_offset_m=30.0)).start() as sitl:
+        with pytest.raises(RunFailed) as err:
+            run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True))
+        assert not sitl.armed
+    text = str(err.value)
+    assert "vehicle 2: pre-flight check failed: home position" in text, text
+    assert "+30.00 m from geo.origin_alt_m" in text and "is geo.origin_alt_m the site's AMSL altitude?" in text
+    assert "\n" not in text
+
+
 def test_run_with_security_bundle_agrees_with_sim(tmp_path):
     """mTLS + ACL on the router and signed MAVLink to every mock: transparent to the mission."""
     keys = tmp_path / "keys"
