@@ -283,21 +283,30 @@ def test_real_autopilot_needs_arm_and_is_flown_from_its_telemetry(tmp_path):
     assert np.linalg.norm(pos[-1] - truth) < 0.2
 
 
+def _fly_vehicle_2_faulted(tmp_path: Path, duration_s: float, tick: int, settled=None, **faults):
+    """A real-time run whose vehicle 2 is a mock the test owns; from ``tick`` on, its faults
+    take the ``faults`` values. ``settled(mock)``, if given, is waited for (10 s at most) before
+    the mock stops. Returns ``(result, mock, settled in time)``."""
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=duration_s)
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        def inject(rec):
+            if rec.tick == tick:
+                for name, value in faults.items():
+                    setattr(sitl.faults, name, value)
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=inject))
+        ok = settled is None or wait_until(lambda: settled(sitl), 10.0)
+    return res, sitl, ok
+
+
 def test_refused_spray_command_mid_mission_stops_and_returns_to_launch(tmp_path):
     """The autopilot of vehicle 2 (a mock the test owns) starts refusing every spray command
     mid-mission. Its agent does not crash: it goes to the spray_refused failsafe (tries to
     stop the pump, says it could not, returns to launch) and the swarm flies on to the end."""
-    cfg, port = _vehicle_2_external(tmp_path, duration_s=4.0)
-    m = with_free_ports(load_mission(cfg))
-    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
-    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
-        def refuse_from_tick_10(rec):
-            if rec.tick == 10:
-                sitl.faults.spray_refusal = "Sprayer: pump fault"
-        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=refuse_from_tick_10))
-        final_mode = sitl.mode
+    res, sitl, _ = _fly_vehicle_2_faulted(tmp_path, 4.0, 10, spray_refusal="Sprayer: pump fault")
     assert len(res.ticks) == 40  # the run went on to the end
-    assert final_mode == sitl.flavour.roles["rtl"]
+    assert sitl.mode == sitl.flavour.roles["rtl"]
     fs = [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] == 2]
     assert fs and "spray_refused" in fs[0]["text"] and "spray stop REFUSED" in fs[0]["text"], fs
     assert not [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] != 2]
@@ -310,15 +319,9 @@ def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
     ``spray_unanswered``). The per-tick commands' missing ACKs are only counted; the pump-off at
     the end times out, and the agent still lands the vehicle and says so in ``mission_end``,
     where it used to die of the CommandTimeout with the vehicle in the air."""
-    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
-    m = with_free_ports(load_mission(cfg))
-    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
-    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
-        def mute_from_tick_25(rec):
-            if rec.tick == 25:
-                sitl.faults.spray_unanswered = True
-        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=mute_from_tick_25))
-        assert wait_until(lambda: sitl.mode == sitl.flavour.roles["land"], 10.0), sitl.mode
+    res, sitl, landed = _fly_vehicle_2_faulted(tmp_path, 3.0, 25, settled=lambda mock: mock.mode == mock.flavour.roles["land"],
+                                               spray_unanswered=True)
+    assert landed, sitl.mode
     ends = [e for e in res.extra["events"] if e["kind"] == "mission_end" and e["vehicle_id"] == 2]
     assert ends and "spray stop UNANSWERED" in ends[0]["text"] and ends[0]["severity"] == "warning", ends
     log2 = (tmp_path / "run" / "logs" / "agent2.log").read_text()
