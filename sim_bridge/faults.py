@@ -25,7 +25,10 @@ class Faults:
     message; ``delay_s``: extra latency of every outgoing message, s; ``arm_refusal``:
     a STATUSTEXT reason with which arming is refused (None = allowed); ``link_lost``:
     send and receive nothing; ``battery_low``: battery reports ≤10 % and MAV_STATE_CRITICAL;
-    ``spray_refusal``: a STATUSTEXT reason with which every spray command is refused (DENIED),
+    ``health_failure``: a failed health check, in PX4's manner: its text goes out once, as a
+    critical STATUSTEXT, when the mock first sees the fault, and each arm request is then
+    refused with the flavour's own words (PX4: "Arming denied: Resolve system health failures
+    first"; ArduPilot names it again: "PreArm: <text>"); ``spray_refusal``: a STATUSTEXT reason with which every spray command is refused (DENIED),
     the pump keeping its last rate (None = accepted); ``spray_unanswered``: every spray command
     goes unanswered (no COMMAND_ACK) and the pump keeps its last rate. ``delay_fraction``: the fraction of outgoing
     messages ``delay_s`` applies to (1 = all); ``delay_in_s``/``delay_in_fraction``: the same for
@@ -43,6 +46,7 @@ class Faults:
     drop_in: float = 0.0
     delay_s: float = 0.0
     arm_refusal: str | None = None
+    health_failure: str | None = None
     link_lost: bool = False
     battery_low: bool = False
     spray_refusal: str | None = None

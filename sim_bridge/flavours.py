@@ -124,6 +124,10 @@ class Flavour:
         """MAV_CMD_NAV_TAKEOFF with its seven params."""
         return R.MAV_RESULT_UNSUPPORTED
 
+    def health_refusal(self, text: str) -> str:
+        """The arm refusal's text while a health check fails (ArduPilot names the check)."""
+        return f"PreArm: {text}"
+
     def relative_target_alt(self, m: "MockAutopilot", alt_rel_m: float) -> float:
         """A MAV_FRAME_GLOBAL_RELATIVE_ALT setpoint's altitude above the mission origin: home
         sits :attr:`~sim_bridge.faults.Faults.home_offset_m` above it (ArduPilot's conversion)."""
@@ -272,6 +276,9 @@ class PX4(Flavour):
 
     def after_takeoff_mode(self, m):
         return "LOITER" if m.mode == "TAKEOFF" else m.mode
+
+    def health_refusal(self, text):
+        return "Arming denied: Resolve system health failures first"  # the check was named once, earlier
 
     def relative_target_alt(self, m, alt_rel_m):
         # PX4's mavlink_receiver: local z = home − alt − ref, where ref is the EKF origin (the

@@ -1,6 +1,7 @@
 """pymavlink backend against the real mock autopilot (sim_bridge.MockAutopilot) over UDP."""
 
 import math
+import re
 import os
 import socket
 import threading
@@ -569,3 +570,31 @@ def test_global_setpoints_fly_above_the_origin_when_home_is_off_it(rig, flavour)
         0, link.sysid, link.compid, 6, 3576, int(lat), int(lon), ALT, 0, 0, 0, 0, 0, 0, 0, 0))
     want = ALT - off if flavour == "px4" else ALT + off
     assert wait_until(lambda: mock.target_alt == pytest.approx(want, abs=1e-4), 2.0), mock.target_alt
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_arm_refusal_names_the_check_the_autopilot_named_earlier(rig, flavour):
+    """PX4 names a failed health check once, when it starts failing ("Low battery", a critical
+    STATUSTEXT), and then refuses every arm request with "Resolve system health failures
+    first" alone (seen on SIH with COM_ARM_BAT_MIN above the battery). The refusal's error
+    carries the earlier warning with its age, after the refusals' own texts have pushed it out
+    of their window; ArduPilot names the check at each refusal, and it is not said twice."""
+    from onboard.autopilot.errors import PreflightFailed
+
+    m, mock, link = rig(flavour, prearm_delay_s=0.0)
+    link.connect(5)
+    request_telemetry(link, 20)
+    link.wait_ready(5)
+    mock.faults.health_failure = "Low battery"
+    assert wait_until(lambda: any(t == "Low battery" for t, _ in link.telemetry().problem_texts), 3.0)
+    with pytest.raises(PreflightFailed) as err:
+        link.preflight(ALT, (0.3, 0.4), timeout_s=5.0, retry_s=0.1)  # a dozen refusals: more than its window
+    text = str(err.value)
+    assert "arm refused until timeout" in text, text
+    if flavour == "px4":
+        assert "the autopilot said: Arming denied: Resolve system health failures first" in text, text
+        assert re.search(r"; earlier warnings: Low battery \(\d+ s before\)$", text), text
+    else:
+        assert "the autopilot said: " in text and "PreArm: Low battery" in text, text
+        assert "earlier warnings" not in text, text  # "Low battery" is already in what it said
+    assert not mock.armed

@@ -134,10 +134,27 @@ class PreflightSequences:
     """STATUSTEXTs before a refusal that may carry its reason (PX4 reports its failed checks
     when they fail, and answers an arm request only "Resolve system health failures first")."""
 
+    EARLIER_PROBLEMS_S = 120.0
+    """How far back (s) the autopilot's earlier warnings go into a refusal's error."""
+
+    def _earlier_problems(self, reasons: list[str]) -> str:
+        """The autopilot's warnings (severity WARNING or worse) of the last
+        :data:`EARLIER_PROBLEMS_S` that the refusal's own texts do not already say, with their
+        age: PX4 names a failed check once, when it starts failing (its "Low battery" came
+        before the arm request, which it then refused with "Resolve system health failures
+        first" alone)."""
+        now = self._clock()
+        said = " ".join(reasons)
+        earlier = [f"{text} ({now - seen:.0f} s before)"
+                   for text, seen in self._tracker.snapshot().problem_texts
+                   if now - seen <= self.EARLIER_PROBLEMS_S and text not in said]
+        return "; earlier warnings: " + "; ".join(earlier[-4:]) if earlier else ""
+
     def _retry_refused(self, step: str, fn: Callable[[], None], deadline: float, retry_s: float) -> None:
         """Run ``fn`` until accepted; each refusal's STATUSTEXT reasons are logged and kept. A
         command that goes unanswered is sent again the same way, until ``deadline``; the error
-        then carries the autopilot's own words, not only the result code."""
+        then carries the autopilot's own words, not only the result code, and its earlier
+        warnings (:meth:`_earlier_problems`)."""
         reasons: list[str] = []
         while True:
             texts = self._tracker.snapshot().status_texts
@@ -156,7 +173,7 @@ class PreflightSequences:
                 if self._clock() + retry_s > deadline:
                     raise PreflightFailed(
                         f"vehicle {self.vehicle_id}: {step} refused until timeout; the autopilot said: "
-                        + "; ".join(reasons[-4:])) from None
+                        + "; ".join(reasons[-4:]) + self._earlier_problems(reasons[-4:])) from None
                 time.sleep(retry_s)
 
     def wait_offboard_stream(self, speedup: float = 1.0) -> None:

@@ -19,6 +19,8 @@ from sprayswarm.geo import offset_global_int
 
 log = logging.getLogger(__name__)
 
+MAV_SEVERITY_WARNING = 4
+
 NO_TICK_MS = 0xFFFFFFFF
 """time_boot_ms of setpoints that are not a lockstep tick (pre-flight, hold): a lockstep mock
 advances only on a setpoint stamped with its current mission ms, which this never is."""
@@ -74,6 +76,10 @@ class Telemetry:
     heartbeat_age_s: float = float("inf")
     status_texts: tuple[str, ...] = ()
     """The most recent STATUSTEXT messages, oldest first."""
+    problem_texts: tuple[tuple[str, float], ...] = ()
+    """The distinct STATUSTEXTs of severity WARNING or worse, with the clock time each was last
+    seen, oldest first: PX4 names a failed health check once, when it starts failing, and then
+    refuses to arm with only "Resolve system health failures first"."""
 
 
 _TELEMETRY_FIELDS = frozenset(f.name for f in dataclass_fields(Telemetry))
@@ -129,6 +135,7 @@ class TelemetryTracker:
     """
 
     POSITION_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
+    MAX_PROBLEM_TEXTS = 16
 
     def __init__(
         self,
@@ -148,6 +155,7 @@ class TelemetryTracker:
         self._t = Telemetry()
         self._last_hb: float | None = None
         self._texts: deque[str] = deque(maxlen=max_status_texts)
+        self._problems: dict[str, float] = {}  # text -> last seen (clock), oldest first
         self._chunks: dict[int, dict[int, str]] = {}  # STATUSTEXT id -> chunk_seq -> text
         self._cond = threading.Condition()
         self._waiting: list[Callable[[Telemetry], bool]] = []
@@ -307,13 +315,20 @@ class TelemetryTracker:
         text = text.rstrip()  # PX4 ends texts that are also events with a tab
         severity = int(f.get("severity", 6))
         self._texts.append(text)
+        changes: dict[str, Any] = {"status_texts": tuple(self._texts)}
+        if severity <= MAV_SEVERITY_WARNING and text:
+            self._problems.pop(text, None)
+            self._problems[text] = self._clock()
+            while len(self._problems) > self.MAX_PROBLEM_TEXTS:
+                self._problems.pop(next(iter(self._problems)))
+            changes["problem_texts"] = tuple(self._problems.items())
         log.info("autopilot: %s", text, extra={"severity": severity})
         if self._on_status_text is not None:
             try:
                 self._on_status_text(severity, text)
             except Exception:  # a user callback must not kill the receive thread
                 log.exception("status-text callback failed")
-        return {"status_texts": tuple(self._texts)}
+        return changes
 
     # -- reading -------------------------------------------------------------
     def snapshot(self) -> Telemetry:

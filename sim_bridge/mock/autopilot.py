@@ -140,6 +140,7 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         self.orphaned = False
         """Lockstep: its agent is gone and the bridge steps it on the ground-station clock."""
         self._origin_announced = False
+        self._health_announced: str | None = None  # the faults.health_failure already named
         self._params: dict[str, list] = {k: [float(v), t] for k, (v, t) in flavour.default_params(spray_cfg, tank_capacity).items()}
         # what a new link gets unasked; SET_MESSAGE_INTERVAL with interval 0 gives DEFAULT_INTERVALS_S
         self._intervals: dict[str, float | None] = dict(flavour.unasked_intervals_s)

@@ -180,7 +180,9 @@ class CommandHandlers:
         if p[0] == 1.0:
             if self.armed:
                 return mav.MAV_RESULT_ACCEPTED
-            reason = self.faults.arm_refusal or self.flavour.arm_refusal(self)
+            health = self.faults.health_failure
+            reason = (self.faults.arm_refusal or (self.flavour.health_refusal(health) if health else None)
+                      or self.flavour.arm_refusal(self))
             if reason is not None:
                 self.statustext(reason, mav.MAV_SEVERITY_CRITICAL)
                 return mav.MAV_RESULT_FAILED

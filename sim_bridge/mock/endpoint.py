@@ -45,6 +45,7 @@ class MavlinkEndpoint:
         self.rx = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
         self.rx.robust_parsing = True
         self.signing_key = signing_key
+        self._text_id = 0  # the id of the last chunked STATUSTEXT
         if signing_key is not None:
             enable_signing(signing_key, self.tx, self.rx)
 
@@ -60,7 +61,18 @@ class MavlinkEndpoint:
         return self._sock.getsockname()
 
     def statustext(self, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
-        self.send(self.tx.statustext_encode(severity, text.encode()[:50]))
+        """One STATUSTEXT; a text longer than its 50 bytes goes in chunks, as PX4 sends them
+        (MAVLink 2 ``id`` and ``chunk_seq``; a shorter chunk, empty if need be, ends it)."""
+        raw = text.encode()
+        if len(raw) <= 50:
+            self.send(self.tx.statustext_encode(severity, raw))
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [raw[i:i + 50] for i in range(0, len(raw), 50)]
+        if len(raw) % 50 == 0:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            self.send(self.tx.statustext_encode(severity, chunk, self._text_id, seq))
 
     def _warn_once(self, key: str, msg: str, *args) -> None:
         if key not in self._warned:

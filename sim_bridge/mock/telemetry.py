@@ -85,6 +85,11 @@ class TelemetryStreams:
         }
 
     def _announce(self) -> None:
+        health = self.faults.health_failure
+        if health != self._health_announced:
+            self._health_announced = health
+            if health:  # named once, when it starts failing (PX4)
+                self.statustext(health, mav.MAV_SEVERITY_CRITICAL)
         if not self._origin_announced and self.flavour.origin_ready(self):
             self._origin_announced = True
             self.statustext("EKF3 IMU0 origin set", mav.MAV_SEVERITY_INFO)
@@ -145,7 +150,7 @@ class TelemetryStreams:
         health = SENSORS
         if not self.flavour.origin_ready(self):
             health &= ~mav.MAV_SYS_STATUS_SENSOR_GPS
-        if self.faults.arm_refusal or self.flavour.arm_refusal(self) is not None and not self.armed:
+        if self.faults.arm_refusal or self.faults.health_failure or self.flavour.arm_refusal(self) is not None and not self.armed:
             health &= ~mav.MAV_SYS_STATUS_PREARM_CHECK
         pct = self._battery_pct()
         return self.tx.sys_status_encode(

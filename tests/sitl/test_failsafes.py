@@ -101,8 +101,9 @@ def test_arducopter_gcs_failsafe_returns_with_the_pump_off(tmp_path, sitls):
 
 def test_prearm_refusal_is_reported_with_the_autopilots_own_text(tmp_path, sitls):
     """PX4 refuses to arm below COM_ARM_BAT_MIN: `run` fails in one line carrying PX4's words.
-    (PX4 names the failed check in an EVENT, which needs PX4's event metadata to decode; its
-    STATUSTEXT, chunked over two messages and joined here, is what the line carries.)"""
+    Its refusal names no check ("Resolve system health failures first", chunked over two
+    STATUSTEXTs and joined here); the check ("Low battery") was named once, before the arm
+    request, and the line carries it as an earlier warning."""
     mission = sitl_mission(tmp_path / "m.toml", [{"flavour": "px4", "connection": "udpin:127.0.0.1:14540"}],
                            speedup=px.SPEEDUP)
     sitls.append(start_px4(tmp_path / "px4", 0, home_of(mission, 0), px.SPEEDUP,
@@ -112,6 +113,8 @@ def test_prearm_refusal_is_reported_with_the_autopilots_own_text(tmp_path, sitls
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("error: ") and "arm refused until timeout; the autopilot said: " in last, last
     assert "Arming denied: Resolve system health failures first" in last, last  # both chunks, joined
+    # the failed check itself, which PX4 named once (a critical STATUSTEXT) before the arm request
+    assert "Low battery" in last, last
 
 
 def test_arducopter_prearm_failure_is_reported_with_its_own_text(tmp_path, sitls):
