@@ -116,6 +116,7 @@ class AgentStartup:
                 tel = ap.wait_telemetry_after(0, self.m.run.autopilot_timeout_s)
             except AutopilotTimeout:
                 tel = ap.telemetry()
+            ap.latch_alt_reference(self.m.geo.alt_reference)  # on the ground, or (a restart) in the air
             phase = self._mission_phase(scope, tel)
             if phase == "ended":  # started again after the end: nothing to fly, and no take-off
                 text = f"vehicle {self.vid}: the mission has ended; nothing to do"

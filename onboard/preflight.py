@@ -64,15 +64,19 @@ MIN_HEIGHT_ABOVE_HOME_M = 1.0
 
 
 def _home_check(tel, geo) -> Check:
-    """Home is set, and at the mission origin's altitude within ``geo.home_alt_tolerance_m``:
-    every altitude the agent sends or reads is above ``geo.origin_alt_m`` (AMSL), so an origin
-    altitude that is wrong for the site would fly the vehicle that far too high, or into the
-    ground. A home that is missing may still come; one at the wrong altitude will not."""
+    """Home is set; with ``geo.alt_reference = "origin"``, also at the mission origin's altitude
+    within ``geo.home_alt_tolerance_m``: every altitude the agent sends or reads is then above
+    ``geo.origin_alt_m`` (AMSL), so an origin altitude that is wrong for the site would fly the
+    vehicle that far too high, or into the ground. A home that is missing may still come; one at
+    the wrong altitude will not. (With ``"takeoff"`` the vehicle's own altitude on the ground is
+    the reference, and the origin's altitude does not enter the flight.)"""
     if not tel.home_set:
         return Check("home position", False, "no HOME_POSITION", can_wait=True)
     home = tel.home_alt_amsl_m
     if home is None or not math.isfinite(home):
         return Check("home position", False, "HOME_POSITION without an altitude", can_wait=True)
+    if geo.alt_reference != "origin":
+        return Check("home position", True, f"set, {home:.2f} m AMSL")
     off = home - geo.origin_alt_m
     above = geo.origin_alt_m + geo.flight_alt_m - home
     ok = abs(off) <= geo.home_alt_tolerance_m and above >= MIN_HEIGHT_ABOVE_HOME_M

@@ -64,11 +64,18 @@ class Geo(_Model):
         8.545594, ge=-180, le=180, description="Longitude of the domain's south-west corner (WGS84 degrees)."
     )
     origin_alt_m: Finite = Field(488.0, description="AMSL altitude of the mission origin, metres.")
-    flight_alt_m: PosFloat = Field(10.0, description="Flight altitude above the origin, metres.")
+    flight_alt_m: PosFloat = Field(10.0, description="Flight altitude above alt_reference, metres.")
+    alt_reference: Literal["takeoff", "origin"] = Field(
+        "takeoff",
+        description="What flight_alt_m is above. 'takeoff': each vehicle's own altitude (its EKF's) on "
+        "the ground at pre-flight, so a GNSS altitude error or a wrong origin_alt_m moves neither its "
+        "climb nor its height over the ground. 'origin': origin_alt_m (AMSL), one plane for the swarm; "
+        "pre-flight then checks each home against it (home_alt_tolerance_m).",
+    )
     home_alt_tolerance_m: PosFloat = Field(
         5.0,
-        description="Pre-flight check: how far a vehicle's home (AMSL) may be from origin_alt_m, metres. "
-        "Every setpoint and altitude reading is above origin_alt_m, so a wrong one moves every vehicle.",
+        description="Pre-flight check with alt_reference 'origin': how far a vehicle's home (AMSL) may be "
+        "from origin_alt_m, metres. A wrong origin_alt_m would move every vehicle by as much.",
     )
 
 

@@ -92,14 +92,15 @@ def encode_setpoint_global(geo: GeoFrame, xy):
     return lat, lon
 
 
-def setpoint_alt_amsl(geo: GeoFrame, alt_m: float) -> float:
-    """A global setpoint's altitude: ``alt_m`` above the mission origin, as the AMSL metres of
+def setpoint_alt_amsl(ref_amsl_m: float, alt_m: float) -> float:
+    """A global setpoint's altitude: ``alt_m`` above the reference ``ref_amsl_m`` (AMSL: the
+    take-off point or the mission origin, ``geo.alt_reference``), as the AMSL metres of
     MAV_FRAME_GLOBAL_INT (float32 on the wire). Not MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: that
     is above home, which PX4 moves in flight, and PX4 converts it to its local z as
     ``home − alt − ref`` where it should be ``ref − home − alt`` (mavlink_receiver.cpp). The
     two agree only while home and the EKF origin are at the same altitude; PX4 SIH held 2.6 m
     short of a 10 m take-off."""
-    return float(np.float32(geo.alt0_m + float(alt_m)))
+    return float(np.float32(float(ref_amsl_m) + float(alt_m)))
 
 
 def decode_setpoint_global(geo: GeoFrame, lat_e7, lon_e7) -> np.ndarray:

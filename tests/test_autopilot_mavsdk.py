@@ -163,6 +163,9 @@ def test_px4_preflight_and_setpoints_both_frames(rig):
         link.set_rates({"GLOBAL_POSITION_INT": 20})
         assert mock._intervals["GLOBAL_POSITION_INT"] == pytest.approx(0.05)
         link.wait_ready(5)
+        assert wait_until(lambda: link.telemetry().alt_amsl_m is not None, 2.0)
+        # above its take-off point, the mock's ground at the origin (its home 1.5 m off it)
+        assert link.latch_alt_reference("takeoff") == pytest.approx(m.geo.origin_alt_m, abs=1e-3)
         t = link.preflight(ALT, (0.3, 0.4))
         assert t.mode == "OFFBOARD" and t.armed and mock.mode == "OFFBOARD"
         assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m  # settles at the target

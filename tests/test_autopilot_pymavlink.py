@@ -598,3 +598,36 @@ def test_arm_refusal_names_the_check_the_autopilot_named_earlier(rig, flavour):
         assert "the autopilot said: " in text and "PreArm: Low battery" in text, text
         assert "earlier warnings" not in text, text  # "Low battery" is already in what it said
     assert not mock.armed
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_takeoff_reference_flies_above_the_ground_whatever_the_origin_altitude_says(flavour):
+    """The vehicle stands 7 m higher than the mission's geo.origin_alt_m says (the mock's world
+    has its ground at 495 m, the mission 488 m). With geo.alt_reference = "takeoff" (the default)
+    the link takes the vehicle's own altitude on the ground as its reference: it climbs to ALT
+    over its ground, reads ALT, and its setpoints carry 495 + ALT m AMSL. ArduPilot's NAV_TAKEOFF
+    is relative to home, here the same point."""
+    port = free_udp_port()
+    m = mission_for(port, flavour)
+    world = m.model_copy(update={"geo": m.geo.model_copy(update={"origin_alt_m": m.geo.origin_alt_m + 7.0})})
+    mock = MockAutopilot.from_mission(world, 2, clock="realtime", prearm_delay_s=0.0)
+    mock.start()
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5)
+    try:
+        link.connect(5)
+        request_telemetry(link, 20)
+        link.wait_ready(5)
+        assert wait_until(lambda: link.telemetry().alt_amsl_m is not None, 2.0)
+        ref = link.latch_alt_reference(m.geo.alt_reference)
+        assert m.geo.alt_reference == "takeoff" and ref == pytest.approx(m.geo.origin_alt_m + 7.0, abs=1e-3)
+        assert "altitude reference 495.00 m AMSL (the vehicle's altitude on the ground)" in link.preflight_log
+        link.preflight(ALT, (0.3, 0.4), timeout_s=30)
+        assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 3.0), mock.alt_m
+        assert wait_until(lambda: abs(link.telemetry().alt_m - ALT) <= 0.05, 2.0), link.telemetry().alt_m
+        link.send_setpoint((0.5, 0.5), ALT)
+        assert wait_until(lambda: mock.last_setpoint is not None and mock.last_setpoint[1] == pytest.approx(ALT, abs=1e-4), 2.0)
+        if flavour == "ardupilot":
+            assert f"takeoff param7 {ALT:g}" in link.preflight_log
+    finally:
+        link.close()
+        mock.stop()

@@ -54,11 +54,11 @@ def test_preflight_checklist_passes_and_names_each_failure():
 
 
 def test_preflight_fails_a_home_off_the_mission_origin_altitude():
-    """Every altitude is above geo.origin_alt_m: a home 40 m below it (an origin altitude
-    copied from another site) would fly the vehicle 50 m up; one too close under the flight
+    """With geo.alt_reference = "origin" every altitude is above geo.origin_alt_m: a home 40 m
+    below it (an origin altitude copied from another site) would fly the vehicle 50 m up; one too close under the flight
     altitude would fly it into the ground. Within the tolerance, the check passes and says by
     how much it is off."""
-    m = load_mission(CONFIG)
+    m = load_mission(CONFIG, ["geo.alt_reference=origin"])
     v = m.vehicles[0]
     alt0, tol = m.geo.origin_alt_m, m.geo.home_alt_tolerance_m
 
@@ -77,6 +77,9 @@ def test_preflight_fails_a_home_off_the_mission_origin_altitude():
     assert not low.ok and "0.50 m above home (need at least 1 m)" in low.detail
     missing = home_check(None)
     assert not missing.ok and missing.can_wait
+    # above the take-off point (the default), the origin's altitude does not enter the flight
+    takeoff = m.geo.model_copy(update={"alt_reference": "takeoff"})
+    assert home_check(alt0 - 40.0, takeoff).ok and not home_check(None, takeoff).ok
 
 
 class _FakeTime:
@@ -330,13 +333,14 @@ def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
 
 def test_run_refuses_a_vehicle_whose_home_is_far_from_the_origin_altitude(tmp_path):
     """Vehicle 2's autopilot reports its home 30 m above geo.origin_alt_m (the mock's
-    ``home_offset_m``: an origin altitude from another site). Its agent fails the pre-flight
+    ``home_offset_m``: an origin altitude from another site), and the mission flies above the
+    origin (geo.alt_reference = "origin"). Its agent fails the pre-flight
     checklist before arming, and `run` fails in one line that says why."""
     from ground_station.mission_run import RunFailed
     from sim_bridge.faults import Faults
 
     cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
-    m = with_free_ports(load_mission(cfg))
+    m = with_free_ports(load_mission(cfg, ["geo.alt_reference=origin"]))
     as_mock = load_mission(CONFIG, ["run.clock=realtime"])
     with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime",
                                     faults=Faults(home_offset_m=30.0)).start() as sitl:

@@ -130,6 +130,8 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         self.gcs_sysid, self.gcs_compid = int(gcs_sysid), int(gcs_compid)
         self.flavour = flavour
         self.geo = geo
+        self.alt_ref_amsl_m = float(geo.alt0_m)
+        """What every altitude sent or read is above (AMSL m): :meth:`latch_alt_reference`."""
         self.spray_cfg = spray_cfg
         self.pump_max_rate = float(pump_max_rate)
         self.setpoint_frame = setpoint_frame
@@ -327,13 +329,13 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         if self.setpoint_frame == "global_int":
             lat, lon = linkmodel.encode_setpoint_global(self.geo, xy)
             f = dict(common, coordinate_frame=FRAME_GLOBAL_INT, lat_int=int(lat), lon_int=int(lon),
-                     alt=linkmodel.setpoint_alt_amsl(self.geo, alt_m))
+                     alt=linkmodel.setpoint_alt_amsl(self.alt_ref_amsl_m, alt_m))
             return self._message("SET_POSITION_TARGET_GLOBAL_INT", f)
         t = self._tracker.snapshot()
         if not t.origin_set:
             raise AutopilotError(f"vehicle {self.vehicle_id}: local_ned setpoint needs GPS_GLOBAL_ORIGIN, none received yet")
         north, east = linkmodel.encode_setpoint_local(xy, self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7))
-        down = -(self.geo.alt0_m + float(alt_m) - t.origin_alt_mm / 1000.0)
+        down = -(self.alt_ref_amsl_m + float(alt_m) - t.origin_alt_mm / 1000.0)
         f = dict(common, coordinate_frame=FRAME_LOCAL_NED, x=float(north), y=float(east), z=float(down))
         return self._message("SET_POSITION_TARGET_LOCAL_NED", f)
 

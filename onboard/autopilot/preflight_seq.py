@@ -23,7 +23,7 @@ class PreflightSequences:
 
     Needs from the backend: ``set_mode(name)``, ``arm()``, ``command_long(cmd, params, name)``,
     ``send_setpoint``, ``start_setpoint_stream``, ``stop_setpoint_stream``, ``_tracker``,
-    ``_clock``, ``flavour``, ``vehicle_id`` and a ``preflight_log`` list.
+    ``_clock``, ``flavour``, ``vehicle_id``, ``geo``, ``alt_ref_amsl_m`` and a ``preflight_log`` list.
     """
 
     NAV_TAKEOFF = 22
@@ -184,13 +184,39 @@ class PreflightSequences:
         while self._clock() < t_end:
             time.sleep(0.05)
 
+    def latch_alt_reference(self, kind: str) -> float:
+        """Fix what every altitude this link sends or reads is above (``geo.alt_reference``),
+        and return it (AMSL m). ``"origin"``: the mission origin's ``geo.origin_alt_m``.
+        ``"takeoff"``: the vehicle's own AMSL altitude (GLOBAL_POSITION_INT, its EKF's) while
+        it is on the ground, disarmed: a GNSS altitude error or an origin altitude that is wrong
+        for the site then moves neither the climb nor the height over the ground. An agent that
+        starts with its vehicle in the air (a restart) takes its home, the take-off point."""
+        t = self._tracker.snapshot()
+        if kind == "origin":
+            ref, source = float(self.geo.alt0_m), "geo.origin_alt_m"
+        elif kind != "takeoff":
+            raise ValueError(f"geo.alt_reference: expected 'takeoff' or 'origin', got {kind!r}")
+        elif not t.armed and t.alt_amsl_m is not None and t.landed_state in ("on_ground", "undefined"):
+            ref, source = float(t.alt_amsl_m), "the vehicle's altitude on the ground"
+        elif t.home_alt_amsl_m is not None:
+            ref, source = float(t.home_alt_amsl_m), "home (the vehicle was not on the ground)"
+        else:
+            raise PreflightFailed(f"vehicle {self.vehicle_id}: no altitude to take off from: neither a "
+                                  "GLOBAL_POSITION_INT on the ground nor a HOME_POSITION")
+        self.alt_ref_amsl_m = ref
+        self._tracker.set_alt_reference(ref)
+        note = f"altitude reference {ref:.2f} m AMSL ({source})"
+        self.preflight_log.append(note)
+        log.info("vehicle %s: %s", self.vehicle_id, note)
+        return ref
+
     def _takeoff(self, alt_m: float) -> None:
-        """NAV_TAKEOFF to ``alt_m`` above the mission origin: param7 is relative to home on
-        ArduPilot, so the difference between home and the origin is taken out here."""
+        """NAV_TAKEOFF to ``alt_m`` above the altitude reference: param7 is relative to home on
+        ArduPilot, so the difference between home and the reference is taken out here."""
         home = self._tracker.snapshot().home_alt_amsl_m
         if home is None or not math.isfinite(home):
             raise PreflightFailed(f"vehicle {self.vehicle_id}: NAV_TAKEOFF needs the home altitude (HOME_POSITION), none received")
-        p7 = self.flavour.takeoff_param7(self.geo.alt0_m + alt_m - home, home)
+        p7 = self.flavour.takeoff_param7(self.alt_ref_amsl_m + alt_m - home, home)
         self.command_long(self.NAV_TAKEOFF, (0.0, 0.0, 0.0, float("nan"), 0.0, 0.0, p7), "NAV_TAKEOFF")
         self.preflight_log.append(f"takeoff param7 {p7:g}")
 

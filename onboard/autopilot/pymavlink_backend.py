@@ -132,6 +132,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self.vehicle_id = vehicle_id if vehicle_id is not None else self.sysid
         self.flavour = flavour
         self.geo = geo
+        self.alt_ref_amsl_m = float(geo.alt0_m)
+        """What every altitude sent or read is above (AMSL m): :meth:`latch_alt_reference`."""
         self.spray_cfg = spray_cfg
         self.pump_max_rate = float(pump_max_rate)
         self.setpoint_frame = setpoint_frame
@@ -407,7 +409,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             lat, lon = linkmodel.encode_setpoint_global(self.geo, xy)
             return mav.set_position_target_global_int_encode(
                 tb, self.sysid, self.compid, FRAME_GLOBAL_INT, TYPE_MASK_POSITION,
-                int(lat), int(lon), linkmodel.setpoint_alt_amsl(self.geo, alt_m), 0, 0, 0, 0, 0, 0, 0, 0,
+                int(lat), int(lon), linkmodel.setpoint_alt_amsl(self.alt_ref_amsl_m, alt_m), 0, 0, 0, 0, 0, 0, 0, 0,
             )
         t = self._tracker.snapshot()
         if not t.origin_set:
@@ -415,7 +417,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 f"vehicle {self.vehicle_id}: local_ned setpoint needs GPS_GLOBAL_ORIGIN, none received yet"
             )
         north, east = linkmodel.encode_setpoint_local(xy, self._origin_xy(t))
-        down = -(self.geo.alt0_m + float(alt_m) - t.origin_alt_mm / 1000.0)
+        down = -(self.alt_ref_amsl_m + float(alt_m) - t.origin_alt_mm / 1000.0)
         return mav.set_position_target_local_ned_encode(
             tb, self.sysid, self.compid, FRAME_LOCAL_NED, TYPE_MASK_POSITION,
             float(north), float(east), float(down), 0, 0, 0, 0, 0, 0, 0, 0,

@@ -44,9 +44,12 @@ class Telemetry:
     velocity_xy_mps: tuple[float, float] | None = None
     velocity_time_boot_ms: int | None = None
     alt_m: float | None = None
-    """Altitude above the mission origin (``geo.origin_alt_m``), metres: GLOBAL_POSITION_INT's AMSL
-    ``alt`` less that origin. Without an origin (a bare tracker), ``relative_alt``: above home,
-    which PX4 moves in flight."""
+    """Altitude above the link's altitude reference, metres: GLOBAL_POSITION_INT's AMSL ``alt``
+    less the reference (:meth:`TelemetryTracker.set_alt_reference`; the mission origin's
+    altitude until one is set). Without a reference (a bare tracker), ``relative_alt``: above
+    home, which PX4 moves in flight."""
+    alt_amsl_m: float | None = None
+    """GLOBAL_POSITION_INT's AMSL altitude, metres."""
     mode: str = "UNKNOWN"
     custom_mode: int | None = None
     armed: bool = False
@@ -131,7 +134,8 @@ class TelemetryTracker:
     ``decode_position(msg_type, fields, telem)`` returns the mission-frame position
     if ``msg_type`` is the frame's position message (else ``None``). ``clock`` is a
     monotonic seconds source (injected). ``mission_alt0_m`` is the mission origin's AMSL
-    altitude (``geo.origin_alt_m``), which :attr:`Telemetry.alt_m` is measured from.
+    altitude (``geo.origin_alt_m``), which :attr:`Telemetry.alt_m` is measured from until
+    :meth:`set_alt_reference` sets another.
     """
 
     POSITION_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
@@ -148,7 +152,7 @@ class TelemetryTracker:
         mission_alt0_m: float | None = None,
     ):
         self._decode_mode = decode_mode
-        self._mission_alt0_mm = None if mission_alt0_m is None else 1000.0 * float(mission_alt0_m)
+        self._alt_ref_mm = None if mission_alt0_m is None else 1000.0 * float(mission_alt0_m)
         self._decode_position = decode_position
         self.position_msg = position_msg
         self._clock = clock
@@ -222,9 +226,21 @@ class TelemetryTracker:
     def _global_position(self, f: dict[str, Any]) -> dict[str, Any]:
         # above the mission origin, from the AMSL altitude: relative_alt is above home, and PX4
         # moves its home in flight (it was seen to wander by 2 m while the vehicle held)
-        if self._mission_alt0_mm is None:
-            return {"alt_m": int(f["relative_alt"]) / 1000.0}
-        return {"alt_m": (int(f["alt"]) - self._mission_alt0_mm) / 1000.0}
+        if self._alt_ref_mm is None:
+            out = {"alt_m": int(f["relative_alt"]) / 1000.0}
+            if "alt" in f:
+                out["alt_amsl_m"] = int(f["alt"]) / 1000.0
+            return out
+        alt_mm = int(f["alt"])
+        return {"alt_m": (alt_mm - self._alt_ref_mm) / 1000.0, "alt_amsl_m": alt_mm / 1000.0}
+
+    def set_alt_reference(self, amsl_m: float) -> None:
+        """Measure :attr:`Telemetry.alt_m` from ``amsl_m`` (AMSL metres) from now on; the
+        snapshot's altitude is converted at once."""
+        with self._cond:
+            self._alt_ref_mm = 1000.0 * float(amsl_m)
+            if self._t.alt_amsl_m is not None:
+                self._t = _with(self._t, {"alt_m": (round(self._t.alt_amsl_m * 1000.0) - self._alt_ref_mm) / 1000.0})
 
     @staticmethod
     def _local_position(f: dict[str, Any]) -> dict[str, Any]:
