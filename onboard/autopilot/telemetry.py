@@ -224,7 +224,7 @@ class TelemetryTracker:
         }
 
     def _global_position(self, f: dict[str, Any]) -> dict[str, Any]:
-        # above the mission origin, from the AMSL altitude: relative_alt is above home, and PX4
+        # above the reference, from the AMSL altitude: relative_alt is above home, and PX4
         # moves its home in flight (it was seen to wander by 2 m while the vehicle held)
         if self._alt_ref_mm is None:
             out = {"alt_m": int(f["relative_alt"]) / 1000.0}
