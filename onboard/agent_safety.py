@@ -206,14 +206,11 @@ class AgentSafety:
         except CommandTimeout as e:
             log.error("vehicle %s: the spray stop went unanswered (%s); landing or returning all the same", self.vid, e)
             spray = "spray stop UNANSWERED"
+        fallback = ""
         if self.failsafe_active and self.failsafe_active[1] == "rtl":
             want = ap.flavour.rtl_mode  # already returning to launch
-        elif self.m.run.end_action == "rtl" or why != "end":
-            ap.rtl()
-            want = ap.flavour.rtl_mode
         else:
-            ap.land()
-            want = ap.flavour.land_mode
+            want, fallback = self._land_or_return(ap, "rtl" if self.m.run.end_action == "rtl" or why != "end" else "land")
         deadline = self._now() + 3.0  # see the autopilot's heartbeat confirm the mode
         while ap.telemetry().mode != want and self._now() < deadline:
             time.sleep(0.05)
@@ -224,6 +221,24 @@ class AgentSafety:
         pump = (f"pump output confirmed in {p.confirmed} reports, off the command in {p.mismatched}"
                 + (f" (worst {p.worst_error_us:.0f} µs)" if p.mismatched else "")
                 if p.confirmed or p.mismatched else "pump output never reported")
-        event("info" if why == "end" and not self.spray_refused and spray == "spray stopped" else "warning", "mission_end",
-              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; {spray}; {pump}")
+        calm = why == "end" and not self.spray_refused and spray == "spray stopped" and not fallback
+        event("info" if calm else "warning", "mission_end",
+              f"vehicle {self.vid}: {why}{': ' + self.abort_reason if self.abort_reason else ''}; {spray}; "
+              f"{fallback + '; ' if fallback else ''}{pump}")
         return 0
+
+    def _land_or_return(self, ap, first: str) -> tuple[str, str]:
+        """Switch to LAND or RTL (``first``), and to the other if the autopilot refuses it or
+        does not answer: a vehicle must not be left holding its last setpoint. Returns the mode
+        asked for and what happened ("" when ``first`` was taken); if the autopilot takes
+        neither, the error goes up (the agent ends, and the autopilot's own failsafe is left)."""
+        steps = {"land": (ap.land, ap.flavour.land_mode), "rtl": (ap.rtl, ap.flavour.rtl_mode)}
+        other = "rtl" if first == "land" else "land"
+        try:
+            steps[first][0]()
+            return steps[first][1], ""
+        except (CommandFailed, CommandTimeout) as e:
+            note = f"{steps[first][1]} not taken ({e}): {steps[other][1]} instead"
+            log.error("vehicle %s: %s", self.vid, note)
+        steps[other][0]()
+        return steps[other][1], note

@@ -331,6 +331,23 @@ def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
     assert "the spray stop went unanswered" in log2 and "Traceback" not in log2
 
 
+def test_refused_land_at_the_end_returns_to_launch_instead(tmp_path):
+    """Vehicle 2's autopilot refuses LAND from near the end (the mock's ``refused_modes``). At
+    the end its agent asks for LAND, is refused, and returns to launch instead, saying so in
+    ``mission_end``; before, the refusal ended the agent with the vehicle holding its last
+    setpoint until the autopilot's own failsafe."""
+    res, sitl, returned = _fly_vehicle_2_faulted(
+        tmp_path, 3.0, 25, settled=lambda mock: mock.mode == mock.flavour.roles["rtl"],
+        refused_modes=frozenset({"LAND"}))
+    assert returned, sitl.mode
+    ends = [e for e in res.extra["events"] if e["kind"] == "mission_end" and e["vehicle_id"] == 2]
+    assert ends and "LAND not taken" in ends[0]["text"] and "RTL instead" in ends[0]["text"], ends
+    assert ends[0]["severity"] == "warning"
+    others = [e for e in res.extra["events"] if e["kind"] == "mission_end" and e["vehicle_id"] != 2]
+    assert others and all("instead" not in e["text"] for e in others)
+    assert "Traceback" not in (tmp_path / "run" / "logs" / "agent2.log").read_text()
+
+
 def test_run_refuses_a_vehicle_whose_home_is_far_from_the_origin_altitude(tmp_path):
     """Vehicle 2's autopilot reports its home 30 m above geo.origin_alt_m (the mock's
     ``home_offset_m``: an origin altitude from another site), and the mission flies above the

@@ -145,6 +145,9 @@ class CommandHandlers:
     def _enter_mode(self, mode: str | None) -> int:
         if mode is None:
             return mav.MAV_RESULT_DENIED
+        if mode in self.faults.refused_modes:
+            self.statustext("Flight mode change failed", mav.MAV_SEVERITY_WARNING)
+            return mav.MAV_RESULT_DENIED
         refusal = self.flavour.mode_refusal(self, mode)
         if refusal is not None:
             result, text = refusal
