@@ -1,14 +1,30 @@
 """Small helpers shared by the real-peer tests."""
 
+import random
 import socket
 import time
 
 
+FREE_UDP_PORTS = range(10000, 14500)
+"""Where :func:`free_udp_port` looks: below the mocks' default ports (14540 + id), below
+``run --auto-ports``' 20000-32000, and below the kernel's ephemeral range (32768 and up here).
+A port handed out by binding port 0 went back to that range, so the next socket bound to port 0
+(a mock's own) could be given it: a mock then heard another mock's telemetry, and the link
+meant for that port found it taken."""
+_port_rng = random.Random()
+
+
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port on 127.0.0.1 that is free right now, from :data:`FREE_UDP_PORTS`."""
+    for _ in range(500):
+        port = _port_rng.choice(FREE_UDP_PORTS)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free UDP port on 127.0.0.1 in {FREE_UDP_PORTS.start}-{FREE_UDP_PORTS.stop - 1}")
 
 
 def wait_until(pred, timeout_s: float = 5.0, every=None) -> bool:
