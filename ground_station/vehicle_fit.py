@@ -42,7 +42,7 @@ class Track:
 
 def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_alt_m: float) -> Track:
     """The airborne part of a flight from an agent tlog: reports above ``min_alt_m`` over the
-    mission origin (AMSL less ``geo.alt0_m``, as the agent reads it: PX4 moves its home) and the
+    mission origin (AMSL less ``geo.alt0_m``; not ``relative_alt``: PX4 moves its home) and the
     setpoints sent meanwhile (global, or local NED from the EKF origin the tlog shows). Setpoint times (the tlog's wall clock) are put on the vehicle's
     clock by the straight line through the reports' (wall, time_boot_ms) pairs, whose slope is
     the SITL speed-up."""

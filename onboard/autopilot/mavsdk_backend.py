@@ -130,8 +130,6 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         self.gcs_sysid, self.gcs_compid = int(gcs_sysid), int(gcs_compid)
         self.flavour = flavour
         self.geo = geo
-        self.alt_ref_amsl_m = float(geo.alt0_m)
-        """What every altitude sent or read is above (AMSL m): :meth:`latch_alt_reference`."""
         self.spray_cfg = spray_cfg
         self.pump_max_rate = float(pump_max_rate)
         self.setpoint_frame = setpoint_frame

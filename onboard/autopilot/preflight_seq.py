@@ -23,7 +23,8 @@ class PreflightSequences:
 
     Needs from the backend: ``set_mode(name)``, ``arm()``, ``command_long(cmd, params, name)``,
     ``send_setpoint``, ``start_setpoint_stream``, ``stop_setpoint_stream``, ``_tracker``,
-    ``_clock``, ``flavour``, ``vehicle_id``, ``geo``, ``alt_ref_amsl_m`` and a ``preflight_log`` list.
+    ``_clock``, ``flavour``, ``vehicle_id``, ``geo`` and a ``preflight_log`` list; the tracker
+    is made with ``mission_alt0_m=geo.alt0_m``.
     """
 
     NAV_TAKEOFF = 22
@@ -184,6 +185,12 @@ class PreflightSequences:
         while self._clock() < t_end:
             time.sleep(0.05)
 
+    @property
+    def alt_ref_amsl_m(self) -> float:
+        """What every altitude this link sends or reads is above (AMSL m): the mission origin's
+        until :meth:`latch_alt_reference`; kept by the tracker, which reads altitudes from it."""
+        return self._tracker.alt_reference_m
+
     def latch_alt_reference(self, kind: str) -> float:
         """Fix what every altitude this link sends or reads is above (``geo.alt_reference``),
         and return it (AMSL m). ``"origin"``: the mission origin's ``geo.origin_alt_m``.
@@ -203,7 +210,6 @@ class PreflightSequences:
         else:
             raise PreflightFailed(f"vehicle {self.vehicle_id}: no altitude to take off from: neither a "
                                   "GLOBAL_POSITION_INT on the ground nor a HOME_POSITION")
-        self.alt_ref_amsl_m = ref
         self._tracker.set_alt_reference(ref)
         note = f"altitude reference {ref:.2f} m AMSL ({source})"
         self.preflight_log.append(note)

@@ -132,8 +132,6 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self.vehicle_id = vehicle_id if vehicle_id is not None else self.sysid
         self.flavour = flavour
         self.geo = geo
-        self.alt_ref_amsl_m = float(geo.alt0_m)
-        """What every altitude sent or read is above (AMSL m): :meth:`latch_alt_reference`."""
         self.spray_cfg = spray_cfg
         self.pump_max_rate = float(pump_max_rate)
         self.setpoint_frame = setpoint_frame

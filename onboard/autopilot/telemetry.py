@@ -152,7 +152,7 @@ class TelemetryTracker:
         mission_alt0_m: float | None = None,
     ):
         self._decode_mode = decode_mode
-        self._alt_ref_mm = None if mission_alt0_m is None else 1000.0 * float(mission_alt0_m)
+        self._alt_ref_m = None if mission_alt0_m is None else float(mission_alt0_m)
         self._decode_position = decode_position
         self.position_msg = position_msg
         self._clock = clock
@@ -226,21 +226,29 @@ class TelemetryTracker:
     def _global_position(self, f: dict[str, Any]) -> dict[str, Any]:
         # above the reference, from the AMSL altitude: relative_alt is above home, and PX4
         # moves its home in flight (it was seen to wander by 2 m while the vehicle held)
-        if self._alt_ref_mm is None:
+        if self._alt_ref_m is None:  # a bare tracker: no reference, the autopilot's own
             out = {"alt_m": int(f["relative_alt"]) / 1000.0}
             if "alt" in f:
                 out["alt_amsl_m"] = int(f["alt"]) / 1000.0
             return out
         alt_mm = int(f["alt"])
-        return {"alt_m": (alt_mm - self._alt_ref_mm) / 1000.0, "alt_amsl_m": alt_mm / 1000.0}
+        return {"alt_m": self._above_ref(alt_mm), "alt_amsl_m": alt_mm / 1000.0}
+
+    def _above_ref(self, alt_mm: float) -> float:
+        return (alt_mm - 1000.0 * self._alt_ref_m) / 1000.0
+
+    @property
+    def alt_reference_m(self) -> float | None:
+        """What :attr:`Telemetry.alt_m` is measured from (AMSL m), None for a bare tracker."""
+        return self._alt_ref_m
 
     def set_alt_reference(self, amsl_m: float) -> None:
         """Measure :attr:`Telemetry.alt_m` from ``amsl_m`` (AMSL metres) from now on; the
         snapshot's altitude is converted at once."""
         with self._cond:
-            self._alt_ref_mm = 1000.0 * float(amsl_m)
+            self._alt_ref_m = float(amsl_m)
             if self._t.alt_amsl_m is not None:
-                self._t = _with(self._t, {"alt_m": (round(self._t.alt_amsl_m * 1000.0) - self._alt_ref_mm) / 1000.0})
+                self._t = _with(self._t, {"alt_m": self._above_ref(round(self._t.alt_amsl_m * 1000.0))})
 
     @staticmethod
     def _local_position(f: dict[str, Any]) -> dict[str, Any]:
