@@ -90,8 +90,9 @@ class _Ours:
         self.build_s = time.perf_counter() - t0
 
     def run(self, rho: np.ndarray, steps: int) -> np.ndarray:
-        for _ in range(steps):
-            rho = self.solver.step(rho)
+        with self.solver.single_threaded():  # as the plume steps it
+            for _ in range(steps):
+                rho = self.solver.step(rho)
         return rho
 
     def step_time(self, rho: np.ndarray, steps: int) -> float:

@@ -18,6 +18,8 @@ from ground_station.plume import (
     laplacian_eigenvalues,
     make_solver,
 )
+from ground_station.plume.grid import PlumeInputError
+from ground_station.plume.solver import MATRIX_MAX_SIDE
 
 
 @pytest.fixture(autouse=True)
@@ -227,22 +229,66 @@ def test_exact_dct_step_is_the_matrix_exponential_conservative_and_positive():
     np.testing.assert_allclose(half.step(half.step(rho)), out, rtol=1e-12, atol=1e-14)
 
 
-def test_scipy_fft_is_imported_with_the_dct_solver_not_with_the_run_modules(tmp_path):
-    """`run` imports its modules before it starts its children and makes the plume after:
-    scipy.fft (about a quarter of a second) must come with the solver, so that it overlaps the
-    children's start-up. In a fresh interpreter, the run's modules leave it unloaded, and
-    making a DCT solver loads it and steps."""
+def test_scipy_fft_is_imported_only_by_a_dct_solver_on_a_large_grid(tmp_path):
+    """scipy.fft costs about a quarter of a second to import. In a fresh interpreter the run's
+    modules leave it unloaded; a DCT solver on the paper's 100² grid steps without it (dense DCT
+    matrices), and one above MATRIX_MAX_SIDE cells a side loads it when it is made, after `run`
+    has started its children."""
     import subprocess
     import sys
 
     code = ("import sys\n"
             "import ground_station.mission_run, ground_station.outputs, ground_station.cli\n"
-            "before = 'scipy.fft' in sys.modules\n"
+            "print('scipy.fft' in sys.modules)\n"
             "import numpy as np\n"
             "from ground_station.plume import Grid, DctSolver\n"
-            "g = Grid(nx=8, ny=8, width_m=1.0, height_m=1.0)\n"
-            "rho = DctSolver(g, 0.01, 0.1).step(np.ones((8, 8)))\n"
-            "print(before, 'scipy.fft' in sys.modules, round(float(rho.sum()), 9))\n")
+            "from ground_station.plume.solver import MATRIX_MAX_SIDE\n"
+            "for n in (100, MATRIX_MAX_SIDE + 1):\n"
+            "    for exact in (False, True):\n"
+            "        s = DctSolver(Grid(nx=n, ny=n, width_m=1.0, height_m=1.0), 0.01, 0.1, exact=exact)\n"
+            "        with s.single_threaded():\n"
+            "            rho = s.step(np.ones((n, n)))\n"
+            "        print(n, s.transform, 'scipy.fft' in sys.modules, round(float(rho.sum()), 6))\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["False", "True", "64.0"], r.stdout
+    big = MATRIX_MAX_SIDE + 1
+    assert r.stdout.splitlines() == ["False", "100 matrix False 10000.0", "100 matrix False 10000.0",
+                                     f"{big} fft True {float(big * big)}", f"{big} fft True {float(big * big)}"], r.stdout
+
+
+@pytest.mark.parametrize("shape", [(100, 100), (23, 37), (8, 8), (64, 128)])
+@pytest.mark.parametrize("exact", [False, True])
+def test_matrix_and_fft_transforms_agree_to_roundoff(shape, exact):
+    """The dense DCT matrices and scipy.fft make the same step: 200 steps of a rough field on
+    square and oblong grids agree to 1e-12 of its peak, and both keep the mass."""
+    ny, nx = shape
+    g = Grid(1.5, 0.7, nx, ny)
+    rho0 = np.random.default_rng(11).random(g.shape) ** 6
+    a = DctSolver(g, 0.02, 0.05, exact=exact, transform="matrix")
+    b = DctSolver(g, 0.02, 0.05, exact=exact, transform="fft")
+    assert (a.transform, b.transform) == ("matrix", "fft")
+    ra = rb = rho0
+    with a.single_threaded():
+        for _ in range(200):
+            ra, rb = a.step(ra), b.step(rb)
+    assert np.max(np.abs(ra - rb)) <= 1e-12 * np.max(rho0)
+    assert abs(g.mass(ra) - g.mass(rho0)) <= 1e-12 * g.mass(rho0)
+    assert not np.allclose(ra, rho0)  # the steps did something
+    with pytest.raises(PlumeInputError, match="transform"):
+        DctSolver(g, 0.02, 0.05, transform="fftw")
+
+
+def test_the_matrix_transform_steps_on_one_blas_thread_and_restores_the_setting():
+    """Within single_threaded() BLAS runs on one thread; after it, on what it ran on before."""
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+
+    before = blas_threads()
+    s = DctSolver(Grid(1.0, 1.0, 16, 16), 0.01, 0.1)
+    assert s.transform == "matrix"
+    with s.single_threaded():
+        inside = blas_threads()
+        s.step(np.ones((16, 16)))
+    assert inside == [1] and blas_threads() == before

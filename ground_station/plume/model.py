@@ -180,18 +180,19 @@ class Plume:
         injected = clipped = 0.0
         samples = np.empty((int(substeps), 2))
         t0, rho = self.t, self.rho
-        for m in range(int(substeps)):
-            t = t0 + m * dt
-            r = substep(self.grid, solver, rho, t, self.sources, weights, amounts)
-            rho = r.rho
-            removed += r.removed
-            wasted += r.wasted
-            injected += r.injected
-            clipped += r.clipped
-            self.ledger.record_injection(r.injected)
-            self.ledger.record_sinks(r.removed, r.wasted)
-            self.ledger.record_clip(r.clipped)
-            samples[m] = (t0 + (m + 1) * dt, self.grid.mass(rho))
+        with solver.single_threaded():
+            for m in range(int(substeps)):
+                t = t0 + m * dt
+                r = substep(self.grid, solver, rho, t, self.sources, weights, amounts)
+                rho = r.rho
+                removed += r.removed
+                wasted += r.wasted
+                injected += r.injected
+                clipped += r.clipped
+                self.ledger.record_injection(r.injected)
+                self.ledger.record_sinks(r.removed, r.wasted)
+                self.ledger.record_clip(r.clipped)
+                samples[m] = (t0 + (m + 1) * dt, self.grid.mass(rho))
         self.t = t0 + float(duration_s)
         self._set_rho(rho)
         i = int(np.argmax(samples[:, 1]))

@@ -15,7 +15,9 @@ Two solvers share the ``.step(rho) -> rho`` interface:
 * :class:`DctSolver` (``method="dct"``, no wind): the orthonormal DCT-II diagonalises the
   Neumann Laplacian exactly, with eigenvalues
   ``λ_pq = −(4/dx²) sin²(πp/(2nx)) − (4/dy²) sin²(πq/(2ny))``; a step is a forward DCT, a
-  division by ``1 − dt·k·λ_pq`` and an inverse DCT. O(N log N).
+  division by ``1 − dt·k·λ_pq`` and an inverse DCT. O(N log N) with ``scipy.fft``; on grids of
+  up to :data:`MATRIX_MAX_SIDE` cells a side the transforms are products with the dense DCT
+  matrices instead (BLAS), as fast there and without ``scipy.fft``'s import.
 * :class:`SparseSolver` (``method="sparse"``, any wind): ``I − dt·A`` is factorised once with
   SuperLU (:func:`scipy.sparse.linalg.splu`); a step is one triangular solve pair.
 
@@ -24,6 +26,7 @@ Two solvers share the ``.step(rho) -> rho`` interface:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -32,13 +35,15 @@ import numpy as np
 
 # scipy.fft and scipy.sparse (with its linalg) are imported by the solver that needs them, not
 # with this module. scipy.fft costs about a quarter of a second (it pulls in scipy.special and
-# scipy's array-API layer); made with the plume, after `run` has started its children, that
-# quarter second overlaps their start-up instead of coming before it. A windless mission never
-# needs scipy.sparse, whose import is about a tenth of a `sim`
+# scipy's array-API layer): grids of up to MATRIX_MAX_SIDE a side never import it, and on larger
+# ones it is made with the plume, after `run` has started its children, so that the quarter
+# second overlaps their start-up instead of coming before it. A windless mission never needs
+# scipy.sparse, whose import is about a tenth of a `sim`
 
 from .grid import Grid, PlumeInputError
 
 __all__ = [
+    "MATRIX_MAX_SIDE",
     "DctSolver",
     "SparseSolver",
     "make_solver",
@@ -53,6 +58,48 @@ METHODS = ("auto", "dct", "dct-exact", "sparse")
 
 _PARALLEL_MIN_CELLS = 300 * 300
 """Below this many cells the threaded FFT is slower than the single-threaded one."""
+
+
+MATRIX_MAX_SIDE = 128
+"""Up to this many cells on each side, :class:`DctSolver` transforms with dense DCT matrices.
+
+Measured on the 2-core machine of the README (*Benchmarks*, the plume rows), the forward and
+inverse transform with a division between cost, against ``scipy.fft.dctn``/``idctn``: 39 against
+59 µs at 50², 170 against 149 µs at 100², 254 against 232 µs at 128², and 1,250 against 500 µs
+at 200² (the matrix products grow as n³). Up to 128² the two are within 15 %, and the matrices
+spare ``scipy.fft``'s import (a quarter of a second: it pulls in scipy.special), which is a
+sixth of a paper case's ``sim`` end to end. The exact propagator is separable, so there it is
+two products in all (``M_y ρ M_xᵀ``)."""
+
+
+_blas = None  # the ThreadpoolController, made on first use (it lists the loaded BLAS libraries: ~5 ms)
+
+
+def one_blas_thread():
+    """A context in which BLAS runs on one thread (``threadpoolctl``), restoring its setting after.
+
+    Our processes run in parallel with each other (a `sim` beside its figure renderers, `run`'s
+    ground station beside the agents and autopilots, one sweep mission per worker), and OpenBLAS
+    threads that spin while another process holds the core are slower than one thread: `sim` of a
+    paper case took 1.5-2.3 s end to end with OpenBLAS's two threads against 1.0-1.3 s with one
+    (interleaved, README *Benchmarks*). Entering it costs about 40 µs, so it wraps a whole
+    :meth:`~ground_station.plume.model.Plume.advance`, not each step."""
+    global _blas
+    if _blas is None:
+        from threadpoolctl import ThreadpoolController
+
+        _blas = ThreadpoolController()
+    return _blas.limit(limits=1, user_api="blas")
+
+
+def dct_matrix(n: int) -> np.ndarray:
+    """The orthonormal DCT-II matrix ``C`` (``n × n``): ``C @ x`` is
+    ``scipy.fft.dct(x, type=2, norm="ortho")``, and ``C.T`` is its inverse."""
+    p = np.arange(n)[:, None]
+    i = np.arange(n)[None, :]
+    c = np.sqrt(2.0 / n) * np.cos(np.pi * p * (2 * i + 1) / (2 * n))
+    c[0] /= math.sqrt(2.0)
+    return c
 
 
 def _finite_number(name: str, value: object) -> float:
@@ -140,11 +187,16 @@ class DctSolver:
     ``exact=True``: the exact propagator of the semi-discrete equation, each mode multiplied
     by ``exp(dt·k·λ)`` — no time-stepping error at all, for the same cost. It is conservative
     (the (0, 0) mode is multiplied by exactly 1) and positivity preserving (the exponential of
-    the finite-volume Laplacian, a Metzler matrix, is entrywise non-negative)."""
+    the finite-volume Laplacian, a Metzler matrix, is entrywise non-negative).
+
+    ``transform``: ``"matrix"`` (dense DCT matrices, BLAS), ``"fft"`` (``scipy.fft``) or
+    ``"auto"`` (matrices up to :data:`MATRIX_MAX_SIDE` cells a side). The two agree to
+    roundoff (about 1e-14 of the field's largest value)."""
 
     method = "dct"
 
-    def __init__(self, grid: Grid, k: float, dt: float, workers: int | None = None, exact: bool = False) -> None:
+    def __init__(self, grid: Grid, k: float, dt: float, workers: int | None = None, exact: bool = False,
+                 transform: str = "auto") -> None:
         k, dt, _ = _validate(grid, k, dt, (0.0, 0.0))
         self.grid, self.k, self.dt, self.wind_mps = grid, k, dt, (0.0, 0.0)
         self.exact = bool(exact)
@@ -156,16 +208,43 @@ class DctSolver:
         # exact decay to double precision, so the overflow is expected, not an error
         with np.errstate(over="ignore"):
             self._denom = np.exp(-dt * k * lam) if self.exact else 1.0 - dt * k * lam
+        if transform not in ("auto", "matrix", "fft"):
+            raise PlumeInputError(f"transform: expected 'auto', 'matrix' or 'fft', got {transform!r}")
+        if transform == "auto":
+            transform = "matrix" if max(grid.nx, grid.ny) <= MATRIX_MAX_SIDE else "fft"
+        self.transform = transform
         if workers is None:
             workers = min(2, os.cpu_count() or 1) if grid.nx * grid.ny >= _PARALLEL_MIN_CELLS else 1
         self.workers = int(workers)
-        import scipy.fft  # (see the imports at the top)
+        if transform == "matrix":
+            cy, cx = dct_matrix(grid.ny), dct_matrix(grid.nx)
+            if self.exact:  # exp(dt k (λ_y + λ_x)) = exp(dt k λ_y) exp(dt k λ_x): one matrix a side
+                with np.errstate(over="ignore"):
+                    ey = 1.0 / np.exp(-dt * k * laplacian_eigenvalues(grid.ny, grid.dy))
+                    ex = 1.0 / np.exp(-dt * k * laplacian_eigenvalues(grid.nx, grid.dx))
+                self._my = np.ascontiguousarray(cy.T @ (ey[:, None] * cy))
+                self._mxt = np.ascontiguousarray((cx.T @ (ex[:, None] * cx)).T)
+            else:
+                self._cy, self._cyt = cy, np.ascontiguousarray(cy.T)
+                self._cx, self._cxt = cx, np.ascontiguousarray(cx.T)
+        else:
+            import scipy.fft  # (see the imports at the top)
 
-        self._dctn, self._idctn = scipy.fft.dctn, scipy.fft.idctn
+            self._dctn, self._idctn = scipy.fft.dctn, scipy.fft.idctn
+
+    def single_threaded(self):
+        """The context to step in (:func:`one_blas_thread` for the matrix transform)."""
+        return one_blas_thread() if self.transform == "matrix" else contextlib.nullcontext()
 
     def step(self, rho: np.ndarray) -> np.ndarray:
-        """One backward-Euler step of ``dt`` seconds; returns a new ``(ny, nx)`` array."""
+        """One step of ``dt`` seconds; returns a new ``(ny, nx)`` array."""
         rho = self.grid.check_field(rho)
+        if self.transform == "matrix":
+            if self.exact:
+                return self._my @ rho @ self._mxt
+            c = self._cy @ rho @ self._cxt
+            c /= self._denom
+            return self._cyt @ c @ self._cx
         c = self._dctn(rho, type=2, norm="ortho", workers=self.workers)
         c /= self._denom
         return self._idctn(c, type=2, norm="ortho", workers=self.workers, overwrite_x=True)
@@ -188,6 +267,10 @@ class SparseSolver:
         M = (sp.identity(n, format="csc") - dt * self.operator).tocsc()
         self._lu = spla.splu(M)
         log.debug("factorised %d x %d implicit operator (nnz L+U = %d)", n, n, self._lu.L.nnz + self._lu.U.nnz)
+
+    def single_threaded(self):
+        """The context to step in (none: SuperLU's triangular solves do not use BLAS threads)."""
+        return contextlib.nullcontext()
 
     def step(self, rho: np.ndarray) -> np.ndarray:
         """One backward-Euler step of ``dt`` seconds; returns a new ``(ny, nx)`` array."""
