@@ -91,21 +91,18 @@ def work_onboard(config: str) -> str:
 
 
 def work_sim_bridge(config: str) -> str:
-    import socket
-
     from pymavlink import mavutil
 
     from sim_bridge.bridge import Bridge
     from sprayswarm.config import load_mission
 
     m = load_mission(config)
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    # the link binds a port of the kernel's choosing and keeps it (no port released and taken
+    # again, which another test's socket could take in between)
+    link = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255)
+    port = link.port.getsockname()[1]
     v = m.vehicles[0].model_copy(update={"mavlink_port": port})
     m = m.model_copy(update={"vehicles": [v]})
-    link = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
     try:
         with Bridge(m, clock="realtime"):
             hb = link.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
