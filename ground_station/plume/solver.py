@@ -63,7 +63,7 @@ _PARALLEL_MIN_CELLS = 300 * 300
 MATRIX_MAX_SIDE = 128
 """Up to this many cells on each side, :class:`DctSolver` transforms with dense DCT matrices.
 
-Measured on the 2-core machine of the README (*Benchmarks*, the plume rows), the forward and
+Measured on the 2-core machine of the README (*The plume solver*), the forward and
 inverse transform with a division between cost, against ``scipy.fft.dctn``/``idctn``: 39 against
 59 µs at 50², 170 against 149 µs at 100², 254 against 232 µs at 128², and 1,250 against 500 µs
 at 200² (the matrix products grow as n³). Up to 128² the two are within 15 %, and the matrices
