@@ -292,3 +292,24 @@ def test_the_matrix_transform_steps_on_one_blas_thread_and_restores_the_setting(
         inside = blas_threads()
         s.step(np.ones((16, 16)))
     assert inside == [1] and blas_threads() == before
+
+
+def test_without_threadpoolctl_the_plume_steps_on_blas_default_threads(tmp_path):
+    """A base install has no threadpoolctl: the matrix transform still steps (same results),
+    with one warning that says what to install."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "sys.modules['threadpoolctl'] = None  # import threadpoolctl now raises ImportError\n"
+            "import numpy as np\n"
+            "from ground_station.plume import Grid, DctSolver\n"
+            "s = DctSolver(Grid(nx=16, ny=16, width_m=1.0, height_m=1.0), 0.01, 0.1)\n"
+            "for _ in range(2):\n"
+            "    with s.single_threaded():\n"
+            "        rho = s.step(np.ones((16, 16)))\n"
+            "print(s.transform, round(float(rho.sum()), 9))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["matrix", "256.0"], r.stdout
+    assert r.stderr.count("threadpoolctl is not installed") == 1, r.stderr

@@ -86,10 +86,15 @@ def one_blas_thread():
     :meth:`~ground_station.plume.model.Plume.advance`, not each step."""
     global _blas
     if _blas is None:
-        from threadpoolctl import ThreadpoolController
-
-        _blas = ThreadpoolController()
-    return _blas.limit(limits=1, user_api="blas")
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # a base install (no [ground]): the same results, only slower beside other work
+            log.warning("threadpoolctl is not installed: the plume's BLAS runs on its default threads "
+                        "(pip install 'sprayswarm[ground]')")
+            _blas = False
+        else:
+            _blas = ThreadpoolController()
+    return _blas.limit(limits=1, user_api="blas") if _blas else contextlib.nullcontext()
 
 
 def dct_matrix(n: int) -> np.ndarray:
