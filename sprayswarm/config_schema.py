@@ -160,7 +160,12 @@ class Control(_Model):
 
 
 class Spray(_Model):
-    k_pr: NonNegFloat = Field(0.05, description="k_pr: spray gain of (3.5), (units/s) per concentration unit.")
+    k_pr: NonNegFloat = Field(0.05, description="k_pr: spray gain of (3.5), (units/s) per concentration unit "
+                              "(law 'mass': per pollutant unit, 1/s).")
+    law: Literal["mean", "mass"] = Field(
+        "mean", description="What (3.5) multiplies by k_pr: 'mean', the mean concentration over V̄_i as the paper "
+        "prints it; or 'mass', the pollutant P_total_i = ∫ρ over V̄_i, which sprays a fixed fraction of what the "
+        "UAV senses however small its cell (README 'Paper fidelity', constraint 12).")
     max_rate: PosOrInf = Field(
         math.inf, description="Saturation of each spray rate, units/s (the paper's [−2, 0] → 2). inf = none."
     )

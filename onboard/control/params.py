@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 ALGORITHMS = ("cvt", "consensus")
 DYNAMICS_NAMES = ("first_order", "second_order")
 BUDGET_MODES = ("none", "per_uav", "swarm")
+SPRAY_LAWS = ("mean", "mass")
 
 
 class ControlError(ValueError):
@@ -142,7 +143,11 @@ class ControlParams:
     geofence_margin_m: float = 0.0
     """Setpoints stay in ``[margin, W - margin] x [margin, H - margin]``."""
     k_pr: float = 1.0
-    """Spray gain ``k_pr`` of (3.5): rate = ``k_pr`` x mean concentration (units/s per units/m²)."""
+    """Spray gain ``k_pr`` of (3.5): rate = ``k_pr`` x mean concentration (units/s per units/m²),
+    or with ``spray_law = "mass"`` ``k_pr`` x ``P_total_i`` (1/s)."""
+    spray_law: str = "mean"
+    """What (3.5) multiplies by ``k_pr``: ``"mean"`` (the mean ρ over ``V̄_i``, as printed) or
+    ``"mass"`` (``P_total_i``, the pollutant over ``V̄_i``)."""
     max_spray_rate: float = math.inf
     """Spray-rate saturation (units/s); inf = none. The paper's spray-limited case uses 2."""
     budget_mode: str = "none"
@@ -170,6 +175,8 @@ class ControlParams:
             raise _bad("dynamics", f"one of {DYNAMICS_NAMES}", self.dynamics)
         if self.budget_mode not in BUDGET_MODES:
             raise _bad("budget_mode", f"one of {BUDGET_MODES}", self.budget_mode)
+        if self.spray_law not in SPRAY_LAWS:
+            raise _bad("spray_law", f"one of {SPRAY_LAWS}", self.spray_law)
         put("dt_s", _number("dt_s", self.dt_s, lo=0.0, lo_open=True))
         if self.spray_hold_s is not None:
             put("spray_hold_s", _number("spray_hold_s", self.spray_hold_s, lo=0.0, lo_open=True))
@@ -249,6 +256,7 @@ class ControlParams:
             domain=(m.domain.width_m, m.domain.height_m),
             geofence_margin_m=c.geofence_margin_m,
             k_pr=s.k_pr,
+            spray_law=s.law,
             max_spray_rate=s.max_rate,
             budget_mode=s.budget,
             k_s=s.k_s,

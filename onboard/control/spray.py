@@ -2,7 +2,8 @@
 
 Rates are **positive** neutralizer units per second (the paper writes them negative).
 
-1. Proportional law (3.5): ``rate_i = k_pr · mean ρ over V̄_i``, clipped to ``[0, max_spray_rate]``.
+1. Proportional law (3.5): ``rate_i = k_pr · mean ρ over V̄_i``, clipped to ``[0, max_spray_rate]``
+   (with ``ControlParams.spray_law = "mass"``, ``k_pr · P_total_i``: the caller passes that instead).
 2. Budget (``ControlParams.budget_mode``, the paper's ``k_s``), looked up in :data:`BUDGETS`:
 
    - ``"none"``: no cap.
