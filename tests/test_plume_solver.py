@@ -229,14 +229,21 @@ def test_exact_dct_step_is_the_matrix_exponential_conservative_and_positive():
     np.testing.assert_allclose(half.step(half.step(rho)), out, rtol=1e-12, atol=1e-14)
 
 
+def _fresh_python(code: str, cwd):
+    """Run ``code`` in a fresh interpreter (nothing imported yet); it must exit 0."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
 def test_scipy_fft_is_imported_only_by_a_dct_solver_on_a_large_grid(tmp_path):
     """scipy.fft costs about a quarter of a second to import. In a fresh interpreter the run's
     modules leave it unloaded; a DCT solver on the paper's 100² grid steps without it (dense DCT
     matrices), and one above MATRIX_MAX_SIDE cells a side loads it when it is made, after `run`
     has started its children."""
-    import subprocess
-    import sys
-
     code = ("import sys\n"
             "import ground_station.mission_run, ground_station.outputs, ground_station.cli\n"
             "print('scipy.fft' in sys.modules)\n"
@@ -249,8 +256,7 @@ def test_scipy_fft_is_imported_only_by_a_dct_solver_on_a_large_grid(tmp_path):
             "        with s.single_threaded():\n"
             "            rho = s.step(np.ones((n, n)))\n"
             "        print(n, s.transform, 'scipy.fft' in sys.modules, round(float(rho.sum()), 6))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
+    r = _fresh_python(code, tmp_path)
     big = MATRIX_MAX_SIDE + 1
     assert r.stdout.splitlines() == ["False", "100 matrix False 10000.0", "100 matrix False 10000.0",
                                      f"{big} fft True {float(big * big)}", f"{big} fft True {float(big * big)}"], r.stdout
@@ -297,9 +303,6 @@ def test_the_matrix_transform_steps_on_one_blas_thread_and_restores_the_setting(
 def test_without_threadpoolctl_the_plume_steps_on_blas_default_threads(tmp_path):
     """A base install has no threadpoolctl: the matrix transform still steps (same results),
     with one warning that says what to install."""
-    import subprocess
-    import sys
-
     code = ("import sys\n"
             "sys.modules['threadpoolctl'] = None  # import threadpoolctl now raises ImportError\n"
             "import numpy as np\n"
@@ -309,7 +312,6 @@ def test_without_threadpoolctl_the_plume_steps_on_blas_default_threads(tmp_path)
             "    with s.single_threaded():\n"
             "        rho = s.step(np.ones((16, 16)))\n"
             "print(s.transform, round(float(rho.sum()), 9))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
+    r = _fresh_python(code, tmp_path)
     assert r.stdout.split() == ["matrix", "256.0"], r.stdout
     assert r.stderr.count("threadpoolctl is not installed") == 1, r.stderr
