@@ -31,6 +31,7 @@ __all__ = [
     "vehicle_origin_xy",
     "encode_setpoint_local",
     "setpoint_alt_amsl",
+    "setpoint_down_m",
     "decode_setpoint_local",
     "encode_setpoint_global",
     "decode_setpoint_global",
@@ -101,6 +102,13 @@ def setpoint_alt_amsl(ref_amsl_m: float, alt_m: float) -> float:
     two agree only while home and the EKF origin are at the same altitude; PX4 SIH held 2.6 m
     short of a 10 m take-off."""
     return float(np.float32(float(ref_amsl_m) + float(alt_m)))
+
+
+def setpoint_down_m(ref_amsl_m: float, alt_m: float, origin_alt_mm: int) -> float:
+    """A local NED setpoint's z: ``alt_m`` above the reference ``ref_amsl_m`` (AMSL, as
+    :func:`setpoint_alt_amsl`), down from the EKF origin at ``origin_alt_mm`` (GPS_GLOBAL_ORIGIN's
+    AMSL millimetres)."""
+    return -(float(ref_amsl_m) + float(alt_m) - origin_alt_mm / 1000.0)
 
 
 def decode_setpoint_global(geo: GeoFrame, lat_e7, lon_e7) -> np.ndarray:

@@ -333,7 +333,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         if not t.origin_set:
             raise AutopilotError(f"vehicle {self.vehicle_id}: local_ned setpoint needs GPS_GLOBAL_ORIGIN, none received yet")
         north, east = linkmodel.encode_setpoint_local(xy, self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7))
-        down = -(self.alt_ref_amsl_m + float(alt_m) - t.origin_alt_mm / 1000.0)
+        down = linkmodel.setpoint_down_m(self.alt_ref_amsl_m, alt_m, t.origin_alt_mm)
         f = dict(common, coordinate_frame=FRAME_LOCAL_NED, x=float(north), y=float(east), z=float(down))
         return self._message("SET_POSITION_TARGET_LOCAL_NED", f)
 

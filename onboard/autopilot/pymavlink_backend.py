@@ -415,7 +415,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 f"vehicle {self.vehicle_id}: local_ned setpoint needs GPS_GLOBAL_ORIGIN, none received yet"
             )
         north, east = linkmodel.encode_setpoint_local(xy, self._origin_xy(t))
-        down = -(self.alt_ref_amsl_m + float(alt_m) - t.origin_alt_mm / 1000.0)
+        down = linkmodel.setpoint_down_m(self.alt_ref_amsl_m, alt_m, t.origin_alt_mm)
         return mav.set_position_target_local_ned_encode(
             tb, self.sysid, self.compid, FRAME_LOCAL_NED, TYPE_MASK_POSITION,
             float(north), float(east), float(down), 0, 0, 0, 0, 0, 0, 0, 0,

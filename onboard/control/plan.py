@@ -134,8 +134,7 @@ def _finish(
         swarm_sprayed = np.asarray(swarm_sprayed, dtype=float)
         if swarm_sprayed.shape != np.shape(sprayed):
             raise ControlInputError(f"swarm_sprayed: expected shape {np.shape(sprayed)}, got {swarm_sprayed.shape}")
-    sensed = stats.p_total if params.spray_law == "mass" else stats.mean_rho  # what (3.5) multiplies by k_pr
-    rate = spray_rates(params, sensed, sprayed, adjacency, swarm_sprayed)
+    rate = spray_rates(params, stats, sprayed, adjacency, swarm_sprayed)
     return Plan(setpoint=setpoint, velocity=velocity, spray_rate=rate, in_area=inside, mode=mode)
 
 

@@ -3,7 +3,7 @@
 Rates are **positive** neutralizer units per second (the paper writes them negative).
 
 1. Proportional law (3.5): ``rate_i = k_pr · mean ρ over V̄_i``, clipped to ``[0, max_spray_rate]``
-   (with ``ControlParams.spray_law = "mass"``, ``k_pr · P_total_i``: the caller passes that instead).
+   (with ``ControlParams.spray_law = "mass"``, ``k_pr · P_total_i``).
 2. Budget (``ControlParams.budget_mode``, the paper's ``k_s``), looked up in :data:`BUDGETS`:
 
    - ``"none"``: no cap.
@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .cells import CellStats
 from .consensus import neighbour_sum
 from .params import ControlParams
 
@@ -78,9 +79,11 @@ BUDGETS: dict[str, Callable[[ControlParams, np.ndarray, np.ndarray], np.ndarray]
 
 
 def spray_rates(
-    params: ControlParams, mean_rho: np.ndarray, sprayed: np.ndarray, adjacency: np.ndarray,
+    params: ControlParams, stats: CellStats, sprayed: np.ndarray, adjacency: np.ndarray,
     swarm_sprayed: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Spray command of each UAV (units/s): (3.5), saturated, then within the budget."""
-    rate = proportional_rate(mean_rho, params.k_pr, params.max_spray_rate)
+    """Spray command of each UAV (units/s): (3.5) on what it senses over V̄_i (``stats``: the mean
+    ρ, or ``P_total_i`` with ``params.spray_law = "mass"``), saturated, then within the budget."""
+    sensed = stats.p_total if params.spray_law == "mass" else stats.mean_rho
+    rate = proportional_rate(sensed, params.k_pr, params.max_spray_rate)
     return np.minimum(rate, BUDGETS[params.budget_mode](params, sprayed, adjacency, swarm_sprayed))
