@@ -81,7 +81,7 @@ def one_blas_thread():
     Our processes run in parallel with each other (a `sim` beside its figure renderers, `run`'s
     ground station beside the agents and autopilots, one sweep mission per worker), and OpenBLAS
     threads that spin while another process holds the core are slower than one thread: `sim` of a
-    paper case took 1.5-2.3 s end to end with OpenBLAS's two threads against 1.0-1.3 s with one
+    paper case took 1.5-2.3 s end to end with OpenBLAS's two threads against 1.0-1.7 s with one
     (interleaved, README *Benchmarks*). Entering it costs about 40 µs, so it wraps a whole
     :meth:`~ground_station.plume.model.Plume.advance`, not each step."""
     global _blas
@@ -196,7 +196,7 @@ class DctSolver:
 
     ``transform``: ``"matrix"`` (dense DCT matrices, BLAS), ``"fft"`` (``scipy.fft``) or
     ``"auto"`` (matrices up to :data:`MATRIX_MAX_SIDE` cells a side). The two agree to
-    roundoff (about 1e-14 of the field's largest value)."""
+    roundoff (about 1e-13 of the field's largest value after 100 steps)."""
 
     method = "dct"
 
