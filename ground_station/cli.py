@@ -151,8 +151,9 @@ def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_p
                     security=None, dashboard_port=None, arm=False, external=(), insecure=False) -> dict:
     from .figure_worker import FigureWorker
 
-    # forked before any thread starts (Zenoh, the supervisor): matplotlib loads during start-up
-    worker = FigureWorker() if figures else None
+    # forked before any thread starts (Zenoh, the supervisor); matplotlib loads once the agents
+    # have connected (the take-off), not beside the children's own imports
+    worker = FigureWorker(hold=True) if figures else None
     try:
         return _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm,
                                 external, insecure, worker)
@@ -194,7 +195,9 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
         res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
                                               security_dir=security, dashboard_port=dashboard_port, arm=arm,
-                                              external=tuple(external), insecure=insecure, on_ticks_done=early))
+                                              external=tuple(external), insecure=insecure,
+                                              on_connected=worker.release if worker is not None else None,
+                                              on_ticks_done=early))
     data = from_sim_result(res)
     data.summary["config"] = str(config)
     data.summary["mode"] = f"run/{mission.run.clock}"

@@ -11,6 +11,12 @@ cores the figures cost about two figures' drawing after the mission ends, and on
 matplotlib import in all. The parent hands the data over (:meth:`FigureWorker.submit`) before
 it writes its other outputs, and collects the figures after.
 
+``run`` makes its worker with ``hold=True``: the first renderer forks at once (before any
+thread starts) but waits for :meth:`FigureWorker.release` to import matplotlib. ``run`` releases
+it once every agent has connected, so the import (about 0.5 s of CPU) fills the take-off, when
+the processes mostly wait on the vehicles' clock, instead of competing on two cores with the
+agent hosts' and the mock autopilots' own imports (their start-up is ``run``'s critical path).
+
 Forking is safe only in a process with one thread: where ``os.fork`` is missing, or other
 threads are running (a test runner, an embedding application), or a renderer died, the
 figures are drawn in this process as before. A renderer that fails reports its one-line error
@@ -70,12 +76,18 @@ def _serve(job_r: int, done_w: int) -> None:
         _send(done_w, ("error", f"{type(e).__name__}: {e}"))
 
 
-def _first_child(ends: list[tuple[int, int]]) -> None:
-    """The first renderer: import and warm matplotlib, fork the others from here (they share
-    the import), serve share 0, wait for the others, exit."""
+def _first_child(ends: list[tuple[int, int]], go_r: int | None = None) -> None:
+    """The first renderer: (with ``go_r``: once a byte arrives on it; its end of file: exit) import
+    and warm matplotlib, fork the others from here (they share the import), serve share 0,
+    wait for the others, exit."""
     code = 0
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+        if go_r is not None:
+            go = os.read(go_r, 1)
+            os.close(go_r)
+            if not go:  # closed unreleased: the parent went on without figures, or died
+                return
         from . import figures
 
         figures.warm_up()
@@ -108,7 +120,10 @@ class FigureWorker:
     :meth:`submit` then :meth:`collect`) once, or :meth:`close` to let them go without
     figures."""
 
-    def __init__(self, n: int = 2):
+    def __init__(self, n: int = 2, hold: bool = False):
+        """``hold``: the renderers import matplotlib only after :meth:`release` (or
+        :meth:`submit`, or :meth:`close`)."""
+        self._go: int | None = None  # the write end of the first renderer's go pipe (hold)
         self._kids: list[tuple[int, int]] = []  # (job_w, done_r) per renderer
         self._first: int | None = None  # the first renderer's pid (the others are its children)
         self._pids: list[int | None] = []
@@ -118,18 +133,38 @@ class FigureWorker:
         if not hasattr(os, "fork") or threading.active_count() > 1 or n < 1:
             return
         pipes = [(os.pipe(), os.pipe()) for _ in range(n)]
+        go_r, go_w = os.pipe() if hold else (None, None)
         pid = os.fork()
         if pid == 0:  # pragma: no cover - the child (measured by the end-to-end tests)
             for (_, job_w), (done_r, _) in pipes:
                 os.close(job_w)
                 os.close(done_r)
-            _first_child([(job_r, done_w) for (job_r, _), (_, done_w) in pipes])
+            if go_w is not None:
+                os.close(go_w)
+            _first_child([(job_r, done_w) for (job_r, _), (_, done_w) in pipes], go_r)
         self._first = pid
+        if go_r is not None:
+            os.close(go_r)
+            self._go = go_w
         for (job_r, job_w), (done_r, done_w) in pipes:
             os.close(job_r)
             os.close(done_w)
             self._kids.append((job_w, done_r))
         self._pids = [None] * n
+
+    def release(self) -> None:
+        """Let a held worker's renderers import matplotlib now (once; a no-op otherwise)."""
+        if self._go is not None:
+            try:
+                os.write(self._go, b"g")
+            except OSError:  # the renderer is gone: collect draws its figures here
+                pass
+            self._drop_go()
+
+    def _drop_go(self) -> None:
+        if self._go is not None:
+            os.close(self._go)
+            self._go = None
 
     @property
     def forked(self) -> int:
@@ -159,6 +194,7 @@ class FigureWorker:
         """Hand ``data`` to the renderers; they draw while the caller goes on."""
         from .figures import FIGURES
 
+        self.release()
         out = Path(out)
         names = list(FIGURES)
         self._job = (data, out, names)
@@ -207,7 +243,9 @@ class FigureWorker:
         return self.collect()
 
     def close(self) -> None:
-        """Let the renderers go without figures (they exit on the closed pipes)."""
+        """Let the renderers go without figures (they exit on the closed pipes; held ones
+        without importing matplotlib)."""
+        self._drop_go()
         if self._sent is None:
             for job_w, _ in self._kids:
                 os.close(job_w)

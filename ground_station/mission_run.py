@@ -74,6 +74,9 @@ class RunOptions:
     external: tuple[int, ...] = ()
     """Vehicles whose agents and mock autopilots run elsewhere (agent hosts on other
     machines, started by the operator): ``run`` starts nothing for them and waits for them."""
+    on_connected: object = None
+    """Called once every agent has connected to its autopilot, before the take-off: ``run``
+    lets its figure renderers import matplotlib then (:class:`~.figure_worker.FigureWorker`)."""
     on_ticks_done: object = None
     """Called with the run's :class:`SimResult` as soon as its last tick has run and the end
     has gone out, before the vehicles land and the agents exit (its ``extra`` comes later):
@@ -316,6 +319,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             ok = inbox.wait(lambda: all("connected" in inbox.ready.get(v, ()) for v in ids),
                             opts.start_timeout_s, check=startup_check)
             marks["connected"] = time.monotonic()
+            if ok and opts.on_connected is not None:
+                opts.on_connected()
             left_s = opts.start_timeout_s - (marks["connected"] - marks["spawned"])
             ok = ok and inbox.wait(lambda: all("airborne" in inbox.ready.get(v, ()) for v in ids),
                                    left_s, check=startup_check)

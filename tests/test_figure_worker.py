@@ -132,3 +132,36 @@ def test_with_other_threads_running_it_draws_in_process(sim_dir, inline_dir, tmp
     assert [p.name for p in paths] == list(FIGURES)
     for name in FIGURES:
         assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
+
+
+def test_a_held_worker_imports_matplotlib_only_once_released(sim_dir, inline_dir, tmp_path):
+    """``hold=True`` (``run``): the first renderer is forked at once but loads matplotlib (its
+    shared objects appear in the child's memory map) only after ``release``; then it draws the
+    same bytes. Closed unreleased, it exits without loading it."""
+    r = _script("""
+        import select, time
+        def maps(pid):
+            return open(f"/proc/{pid}/maps").read()
+        w = FigureWorker(2, hold=True)
+        first = w._first
+        time.sleep(0.5)
+        assert "matplotlib" not in maps(first)
+        assert select.select([w._kids[0][1]], [], [], 0.2)[0] == []  # no renderer has said its pid
+        w.release()
+        pids = w.pids()
+        assert pids[0] == first and all(pids), pids
+        assert "matplotlib" in maps(first)
+        print(" ".join(p.name for p in w.render(data, out)))
+        held = FigureWorker(2, hold=True)
+        child = held._first
+        held.close()  # unreleased: it exits at once, and close reaps it
+        try:
+            os.kill(child, 0)
+            print("alive", child)
+        except ProcessLookupError:
+            pass
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == list(FIGURES)
+    for name in FIGURES:
+        assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
