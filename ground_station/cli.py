@@ -150,20 +150,24 @@ def cmd_demo(a) -> int:
 def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True,
                     security=None, dashboard_port=None, arm=False, external=(), insecure=False) -> dict:
     from .figure_worker import FigureWorker
+    from .warm import WarmPool
 
     # forked before any thread starts (Zenoh, the supervisor); matplotlib loads once the agents
     # have connected (the take-off), not beside the children's own imports
     worker = FigureWorker(hold=True) if figures else None
+    # an agent host and a bridge import while this process does (a paper case needs one each)
+    warm = WarmPool({"onboard": 1, "sim_bridge": 1}, label=("for", str(Path(out).absolute())))
     try:
         return _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm,
-                                external, insecure, worker)
+                                external, insecure, worker, warm)
     finally:
+        warm.close()
         if worker is not None:
             worker.close()
 
 
 def _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm, external,
-                     insecure, worker) -> dict:
+                     insecure, worker, warm) -> dict:
     from sprayswarm import layout
     from .mission_run import RunFailed, RunOptions, check_external, run_mission, with_free_ports
     from .outputs import from_sim_result, write_run
@@ -195,7 +199,7 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
         res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
                                               security_dir=security, dashboard_port=dashboard_port, arm=arm,
-                                              external=tuple(external), insecure=insecure,
+                                              external=tuple(external), insecure=insecure, warm=warm,
                                               on_connected=worker.release if worker is not None else None,
                                               on_ticks_done=early))
     data = from_sim_result(res)

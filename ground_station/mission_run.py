@@ -74,6 +74,9 @@ class RunOptions:
     external: tuple[int, ...] = ()
     """Vehicles whose agents and mock autopilots run elsewhere (agent hosts on other
     machines, started by the operator): ``run`` starts nothing for them and waits for them."""
+    warm: object = None
+    """A :class:`~ground_station.warm.WarmPool` of children started before this run knew their
+    arguments (``run`` makes one first of all); None: every child starts cold."""
     on_connected: object = None
     """Called once every agent has connected to its autopilot, before the take-off: ``run``
     lets its figure renderers import matplotlib then (:class:`~.figure_worker.FigureWorker`)."""
@@ -194,7 +197,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         if ev.severity in ("error", "critical"):
             log.warning("event from %s: %s", ev.source, ev.text)
 
-    sup = Supervisor(out / "logs")  # its on_lost hook is set with the lost vehicles' record
+    sup = Supervisor(out / "logs", warm=opts.warm)  # its on_lost hook is set with the lost vehicles' record
     lost = None
     try:
         with deferred_interrupts(), _mission_router(listen, router_tls, acl) as scope:

@@ -24,7 +24,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sprayswarm.process import PARENT_ENV
+from .warm import child_env
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +55,11 @@ class Child:
 
 
 class Supervisor:
-    def __init__(self, log_dir: Path, on_lost=None):
+    def __init__(self, log_dir: Path, on_lost=None, warm=None):
         self.log_dir = Path(log_dir)
+        self.warm = warm
+        """A :class:`~ground_station.warm.WarmPool` whose processes :meth:`start` hands out
+        first (None: every child starts cold)."""
         self.on_lost = on_lost
         """``on_lost(child, vehicles, reason)``: the vehicles of ``child`` were lost (it exited);
         None: such an exit fails the run like any other. It may raise :class:`ChildFailed`."""
@@ -66,26 +69,25 @@ class Supervisor:
 
     def start(self, name: str, argv: list[str], env: dict | None = None, vehicles: tuple[int, ...] = ()) -> Child:
         log_path = self.log_dir / f"{name}.log"
-        f = log_path.open("wb")
-        full_env = dict(os.environ)
-        full_env.setdefault("MAVLINK20", "1")
-        full_env["PYTHONUNBUFFERED"] = "1"
-        full_env[PARENT_ENV] = str(os.getpid())  # the child stops if this process is killed outright
-        if env:
-            full_env.update(env)
-        proc = subprocess.Popen(
-            [sys.executable, *argv],
-            stdout=f,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=full_env,
-            start_new_session=True,  # Ctrl-C reaches us; we end the children ourselves
-        )
-        f.close()
+        full_env = child_env(env)
+        log_path.open("wb").close()  # (a warm child opens it itself once handed over)
+        proc = self.warm.take(argv, full_env, log_path) if self.warm is not None else None
+        how = "handed to a warm process"
+        if proc is None:
+            how = "started"
+            with log_path.open("wb") as f:
+                proc = subprocess.Popen(
+                    [sys.executable, *argv],
+                    stdout=f,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    env=full_env,
+                    start_new_session=True,  # Ctrl-C reaches us; we end the children ourselves
+                )
         child = Child(name, proc, log_path, vehicles=tuple(vehicles))
         with self._lock:
             self.children.append(child)
-        log.info("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
+        log.info("%s %s (pid %d): %s", how, name, proc.pid, " ".join(argv))
         return child
 
     def dump_stacks(self, vehicles, settle_s: float = 0.5) -> list[str]:

@@ -22,7 +22,7 @@ import signal
 import sys
 
 from sprayswarm.config import ConfigError, load_mission
-from sprayswarm.process import any_flying, install_stop_handlers, watch_parent
+from sprayswarm.process import any_flying, install_stop_handlers, warm_argv, watch_parent
 
 from .host import EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, close_links, format_ids, parse_ids, run_host
 
@@ -58,7 +58,18 @@ STACK_DUMP_SIGNAL = getattr(signal, "SIGUSR1", None)  # (POSIX; none on Windows)
 """The signal on which an agent (or agent host) writes its threads' stacks to stderr."""
 
 
+def _preload() -> None:
+    """What a host imports before its first agent runs (a warm process does it first)."""
+    import numpy  # noqa: F401
+    import zenoh  # noqa: F401
+
+    import onboard.agent  # noqa: F401
+    import onboard.autopilot.pymavlink_backend  # noqa: F401
+    import sprayswarm.zenoh_conf  # noqa: F401
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = warm_argv(sys.argv[1:] if argv is None else argv, _preload)
     p = _parser()
     a = p.parse_args(argv)
     try:
@@ -79,11 +90,11 @@ def main(argv: list[str] | None = None) -> int:
         faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
     import time
 
-    from sprayswarm.process import process_age_s
+    from sprayswarm.process import startup_age_s
 
     from onboard.autopilot.base import AutopilotError
 
-    up_s = process_age_s()
+    up_s, warm = startup_age_s()
     t0 = time.monotonic()
 
     # SIGTERM → the same clean shutdown as Ctrl-C (deferred to a safe point during the mission)
@@ -136,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
                         if v.id in vids else v for v in mission.vehicles]
             mission = mission.model_copy(update={"vehicles": vehicles})
         log = logging.getLogger("onboard")
-        log.info("start-up of the process: interpreter and imports %s s, mission config %.2f s",
+        log.info("start-up of the process: %s %s s, mission config %.2f s",
+                 "hand-over (a warm process: imported before it)" if warm else "interpreter and imports",
                  "?" if up_s is None else f"{up_s:.2f}", time.monotonic() - t0)
         agents = build_agents(mission, vids, router, mavlink=a.mavlink, tlog=a.tlog, tlog_dir=a.tlog_dir,
                               journal=a.journal, journal_dir=a.journal_dir, arm=a.arm, tls_of=tls_of,

@@ -26,7 +26,16 @@ AGENTS_GONE_S = 10.0
 """With its parent gone, the bridge stops once no mock has heard its agent for this long."""
 
 
+def _preload() -> None:
+    """What the bridge imports before its mocks start (a warm process does it first)."""
+    import sim_bridge.bridge  # noqa: F401
+    import sprayswarm.config  # noqa: F401
+
+
 def main(argv: list[str] | None = None) -> int:
+    from sprayswarm.process import warm_argv
+
+    argv = warm_argv(sys.argv[1:] if argv is None else argv, _preload)
     ap = argparse.ArgumentParser(prog="python -m sim_bridge", description="Mock MAVLink 2 autopilots (PX4/ArduPilot).")
     ap.add_argument("--config", required=True, help="mission TOML file")
     ap.add_argument("--clock", choices=["lockstep", "realtime"], help="override run.clock")

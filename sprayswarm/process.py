@@ -21,7 +21,8 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 __all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP",
-           "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV", "flying", "any_flying"]
+           "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV", "flying", "any_flying",
+           "WARM_FLAG", "warm_argv", "startup_age_s"]
 
 
 def proc_cpu_s(pid: int) -> float | None:
@@ -45,6 +46,54 @@ def process_age_s() -> float | None:
         return max(0.0, uptime_s - start_ticks / os.sysconf("SC_CLK_TCK"))
     except (OSError, ValueError, IndexError):
         return None
+
+
+WARM_FLAG = "--warm"
+"""``python -m onboard --warm`` (or ``sim_bridge``): a *warm* process, which ``run`` starts before
+it knows what the process is to do (see :func:`warm_argv`)."""
+
+_handed_over_at: float | None = None  # monotonic time of a warm process's hand-over
+
+
+def warm_argv(argv: list[str], preload: Callable[[], None]) -> list[str]:
+    """A command's arguments, warm or not. ``argv`` that does not start with ``WARM_FLAG`` is
+    returned as it is; what follows the flag only labels the process (``run`` names its output
+    directory, so ``ps`` and ``pgrep -f DIR`` find it). A warm process runs ``preload`` (its imports: the part of its start-up that needs no
+    arguments) and then waits on stdin for one JSON line ``{"argv": [...], "env": {...},
+    "log": PATH}``: the real arguments, the environment to run with (``os.environ`` becomes it)
+    and the file that its stdout and stderr go to from then on; stdin then reads
+    ``/dev/null``. Returns those arguments. At the end of stdin with no line (its starter
+    did not need it, or died) the process exits with code 0."""
+    global _handed_over_at
+    if list(argv[:1]) != [WARM_FLAG]:
+        return list(argv)
+    import json
+
+    preload()
+    line = sys.stdin.buffer.readline()
+    if not line.strip():
+        os._exit(0)
+    job = json.loads(line)
+    fd = os.open(job["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    os.close(null)
+    sys.stdin = open(0, closefd=False)  # (the old reader may hold bytes read past the line)
+    os.environ.clear()
+    os.environ.update(job["env"])
+    _handed_over_at = time.monotonic()
+    return [str(a) for a in job["argv"]]
+
+
+def startup_age_s() -> tuple[float | None, bool]:
+    """(seconds since this process started, or since its hand-over if it was warm; whether it
+    was warm): what the start-up log lines count."""
+    if _handed_over_at is not None:
+        return time.monotonic() - _handed_over_at, True
+    return process_age_s(), False
 
 
 def hard_exit(code: int) -> None:

@@ -1,0 +1,95 @@
+"""Warm child processes: ``run``'s agent host and mock-autopilot bridge, started before ``run``
+knows their arguments, so that their imports overlap its own.
+
+A lockstep paper case spends about a second of its start-up on the imports of three
+interpreters: the ground station's (the config schema, Zenoh, the plume), then, once it has
+read the config and started its router, the agent host's and the bridge's (pydantic, numpy,
+Zenoh and pymavlink, about 0.5 s of CPU each). :class:`WarmPool` starts ``python -m onboard
+--warm`` and ``python -m sim_bridge --warm`` first of all: each imports what it will need and
+waits on its stdin (:func:`sprayswarm.process.warm_argv`). The supervisor hands a warm process
+its arguments, environment and log file when it would have started a cold one
+(:meth:`ground_station.supervisor.Supervisor.start`), and starts a cold one where none is left.
+A warm process that nobody needed reads the end of its stdin and exits.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Mapping
+
+from sprayswarm.process import PARENT_ENV, WARM_FLAG
+
+__all__ = ["WarmPool", "child_env"]
+
+
+def child_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The environment ``run`` starts every child with: this one's, MAVLink 2, unbuffered
+    output, and this process's pid (the child stops if it is killed outright)."""
+    env = dict(os.environ)
+    env.setdefault("MAVLINK20", "1")  # (pymavlink reads it when it is imported)
+    env["PYTHONUNBUFFERED"] = "1"
+    env[PARENT_ENV] = str(os.getpid())
+    if extra:
+        env.update(extra)
+    return env
+
+
+class WarmPool:
+    """``counts[module]`` warm ``python -m module --warm *label`` processes (``onboard``,
+    ``sim_bridge``); ``label``: what ``ps`` shows after the flag (``run``: ``for OUT_DIR``)."""
+
+    def __init__(self, counts: Mapping[str, int], label: tuple[str, ...] = ()):
+        self._idle: dict[str, list[subprocess.Popen]] = {}
+        env = child_env()
+        for module, n in counts.items():
+            for _ in range(n):
+                proc = subprocess.Popen([sys.executable, "-m", module, WARM_FLAG, *label], stdin=subprocess.PIPE,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                                        start_new_session=True)
+                self._idle.setdefault(module, []).append(proc)
+
+    def take(self, argv: list[str], env: Mapping[str, str], log_path) -> subprocess.Popen | None:
+        """A warm process running ``python *argv`` (``argv`` starts ``-m MODULE``) with ``env``,
+        its output to ``log_path``; None if none of that module is left alive (start a cold one)."""
+        if len(argv) < 2 or argv[0] != "-m":
+            return None
+        idle = self._idle.get(argv[1], [])
+        while idle:
+            proc = idle.pop(0)
+            if proc.poll() is not None:  # it died while it waited: its imports failed, or it was killed
+                continue
+            job = json.dumps({"argv": list(argv[2:]), "env": dict(env), "log": str(log_path)})
+            try:
+                proc.stdin.write(job.encode() + b"\n")
+                proc.stdin.close()
+            except OSError:
+                proc.wait()
+                continue
+            return proc
+        return None
+
+    def close(self) -> None:
+        """Let the warm processes nobody took go (they read the end of stdin and exit)."""
+        for procs in self._idle.values():
+            for proc in procs:
+                try:
+                    proc.stdin.close()
+                except OSError:
+                    pass
+        for procs in self._idle.values():
+            for proc in procs:
+                try:
+                    proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        self._idle = {}
+
+    def __enter__(self) -> "WarmPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
