@@ -62,13 +62,18 @@ def warm_argv(argv: list[str], preload: Callable[[], None]) -> list[str]:
     arguments) and then waits on stdin for one JSON line ``{"argv": [...], "env": {...},
     "log": PATH}``: the real arguments, the environment to run with (``os.environ`` becomes it)
     and the file that its stdout and stderr go to from then on; stdin then reads
-    ``/dev/null``. Returns those arguments. At the end of stdin with no line (its starter
+    ``/dev/null``, and (with ``setproctitle``) its command line shows the real arguments, as a
+    cold start's would. Returns those arguments. At the end of stdin with no line (its starter
     did not need it, or died) the process exits with code 0."""
     global _handed_over_at
     if list(argv[:1]) != [WARM_FLAG]:
         return list(argv)
     import json
 
+    try:
+        from setproctitle import setproctitle
+    except ImportError:  # a base install: the process keeps its warm command line
+        setproctitle = None
     preload()
     line = sys.stdin.buffer.readline()
     if not line.strip():
@@ -82,10 +87,15 @@ def warm_argv(argv: list[str], preload: Callable[[], None]) -> list[str]:
     os.dup2(null, 0)
     os.close(null)
     sys.stdin = open(0, closefd=False)  # (the old reader may hold bytes read past the line)
+    argv = [str(a) for a in job["argv"]]
+    if setproctitle is not None:  # `ps`, `pgrep -f` and tools that find a process by its arguments
+        cmd = list(getattr(sys, "orig_argv", []))
+        cmd = cmd[:cmd.index(WARM_FLAG)] if WARM_FLAG in cmd else [sys.executable]
+        setproctitle(" ".join(cmd + argv))  # (before the environment changes: it relocates it)
     os.environ.clear()
     os.environ.update(job["env"])
     _handed_over_at = time.monotonic()
-    return [str(a) for a in job["argv"]]
+    return argv
 
 
 def startup_age_s() -> tuple[float | None, bool]:

@@ -36,6 +36,7 @@ def test_warm_argv_runs_with_the_handed_arguments_environment_and_log(tmp_path):
         age, warm = startup_age_s()
         print("argv", argv, "env", os.environ.get("SW_MARK"), "HOME" in os.environ, "warm", warm, age < 5)
         print("stdin", repr(sys.stdin.buffer.read()))
+        print("cmdline", open("/proc/self/cmdline").read().replace("\\0", " ").strip())
         print("to stderr", file=sys.stderr)
     """)
     log = tmp_path / "child.log"
@@ -48,6 +49,7 @@ def test_warm_argv_runs_with_the_handed_arguments_environment_and_log(tmp_path):
     assert log.read_text().splitlines() == [
         "argv ['--config', 'x.toml', '--vehicle', '3'] env marked False warm True True",
         "stdin b''",
+        f"cmdline {sys.executable} --config x.toml --vehicle 3",  # (setproctitle: what ps shows)
         "to stderr",
     ]
     # not warm: the arguments as they are, and no preload
