@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
 import signal
 import subprocess
 import tempfile
@@ -43,9 +44,11 @@ def kill_agent(m, vid: int) -> tuple[float, list[str]]:
     """SIGKILL agent ``vid`` of the running mission ``m``; returns the wall time and its
     command line (to start it again, as a service manager would)."""
     pid = agent_pid(m, vid)
-    argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[:-1]
+    argv = [a.decode() for a in Path(f"/proc/{pid}/cmdline").read_bytes().rstrip(b"\0").split(b"\0")]
+    if len(argv) == 1:  # a warm child of `run` (its title, set by setproctitle, is one string)
+        argv = shlex.split(argv[0])
     os.kill(pid, signal.SIGKILL)
-    return time.time(), [a.decode() for a in argv]
+    return time.time(), argv
 
 
 def plans_without(log_dir: Path, lost: int, vids) -> dict[int, float]:
