@@ -166,6 +166,25 @@ def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_p
             worker.close()
 
 
+WARM_MAX = 8
+"""The most warm children ``run`` starts ahead (agent hosts and bridges together); the others
+of a large swarm start cold, as their turn comes."""
+
+
+def _top_up_warm(warm, mission, external) -> None:
+    """Now that the config is read: as many warm agent processes and bridges as ``run`` will
+    start (up to :data:`WARM_MAX` in all), beside the one of each it guessed."""
+    from onboard.host import host_groups
+
+    from .mission_run import MOCKS_PER_BRIDGE
+
+    agents = len(host_groups(mission, exclude=external))
+    mocks = sum(1 for v in mission.vehicles if v.connection == "mock" and v.id not in set(external))
+    bridges = -(-mocks // MOCKS_PER_BRIDGE)
+    warm.top_up("sim_bridge", min(bridges, WARM_MAX // 2))
+    warm.top_up("onboard", min(agents, WARM_MAX - min(bridges, WARM_MAX // 2)))
+
+
 def _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm, external,
                      insecure, worker, warm) -> dict:
     from sprayswarm import layout
@@ -190,6 +209,7 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
                          "command the mission; pass --insecure to fly without one")
     if auto_ports:
         mission = with_free_ports(mission)
+    _top_up_warm(warm, mission, external)
     n_ticks = layout.tick_count(mission)
 
     def draw_figures(res) -> None:  # from the ticks alone, while the vehicles land (out/ is run's)

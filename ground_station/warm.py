@@ -43,13 +43,21 @@ class WarmPool:
 
     def __init__(self, counts: Mapping[str, int], label: tuple[str, ...] = ()):
         self._idle: dict[str, list[subprocess.Popen]] = {}
-        env = child_env()
+        self._label = tuple(label)
+        self._started: dict[str, int] = {}
         for module, n in counts.items():
-            for _ in range(n):
-                proc = subprocess.Popen([sys.executable, "-m", module, WARM_FLAG, *label], stdin=subprocess.PIPE,
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
-                                        start_new_session=True)
-                self._idle.setdefault(module, []).append(proc)
+            self.top_up(module, n)
+
+    def top_up(self, module: str, n: int) -> None:
+        """Start warm ``module`` processes until ``n`` have been started in all (a run that has
+        read its config and needs more agent hosts than it guessed)."""
+        env = child_env()
+        while self._started.get(module, 0) < n:
+            proc = subprocess.Popen([sys.executable, "-m", module, WARM_FLAG, *self._label], stdin=subprocess.PIPE,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                                    start_new_session=True)
+            self._idle.setdefault(module, []).append(proc)
+            self._started[module] = self._started.get(module, 0) + 1
 
     def take(self, argv: list[str], env: Mapping[str, str], log_path) -> subprocess.Popen | None:
         """A warm process running ``python *argv`` (``argv`` starts ``-m MODULE``) with ``env``,

@@ -103,6 +103,28 @@ def test_an_unneeded_warm_process_exits_and_a_dead_one_is_passed_over(tmp_path):
     assert f"--warm for {tmp_path}" not in _ps()
 
 
+def test_top_up_starts_only_the_missing_ones(tmp_path):
+    pool = WarmPool({"sim_bridge": 1}, label=("for", str(tmp_path)))
+    try:
+        pool.top_up("sim_bridge", 2)
+        pool.top_up("sim_bridge", 1)  # two started already: nothing more
+        assert len(pool._idle["sim_bridge"]) == 2
+    finally:
+        pool.close()
+
+
+def test_a_sixteen_uav_run_hands_both_agent_hosts_warm_processes(tmp_path):
+    """The config asks for two hosts of eight: the second warm one is started once it is read."""
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "ground_station", "run", "config/examples/sixteen_uavs.toml", "--out",
+                        str(out), "--auto-ports", "--quiet", "--set", "run.duration_s=0.3"],
+                       capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert r.returncode == 0, r.stderr
+    for host in ("host1", "host2"):
+        assert "hand-over (a warm process" in (out / "logs" / f"{host}.log").read_text(), host
+    assert str(out) not in _ps()
+
+
 def test_run_hands_its_agent_host_a_warm_process(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "ground_station", "run", "config/paper/consensus.toml", "--out",
