@@ -437,3 +437,27 @@ def test_the_mavsdk_tap_asks_its_autopilot_socket_for_the_same_wide_buffer(tmp_p
         assert tap._autopilot._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= UDP_RCVBUF_BYTES
     finally:
         tap.close()
+
+
+def test_the_last_unregister_ends_the_receiver_at_once_not_at_its_select_timeout(monkeypatch):
+    """The receiver's select waits up to a sweep between reads of a quiet link; the last
+    unregister wakes it through its pipe. With the sweep an hour long, the thread is gone when
+    ``unregister`` returns (without the wake it would still be in select when the 2 s join gave
+    up), and the pipe is closed."""
+    import os
+
+    monkeypatch.setattr(link_loop, "SWEEP_S", 3600.0)
+    recv = Receiver()
+    rx, tx = _udp_pair()
+    try:
+        reg = recv.register(rx.fileno, Reader(rx, "a", []))
+        thread, wake_w = recv._thread, recv._wake_w
+        tx.send(b"a")  # one read, then the select waits its sweep
+        time.sleep(0.2)
+        recv.unregister(reg)
+        assert not thread.is_alive()
+        with pytest.raises(OSError):
+            os.fstat(wake_w)
+    finally:
+        rx.close()
+        tx.close()

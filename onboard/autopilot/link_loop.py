@@ -70,6 +70,7 @@ class Receiver:
         self._sel: selectors.BaseSelector | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._wake_w: int | None = None  # written to end the thread's select at once
 
     def register(self, fd_of: Callable[[], Any], on_ready: Callable[[int], None]) -> _Reg:
         reg = _Reg(fd_of, on_ready)
@@ -77,7 +78,10 @@ class Receiver:
             if self._thread is None:
                 self._sel = selectors.DefaultSelector()
                 self._stop = threading.Event()
-                self._thread = threading.Thread(target=self._run, args=(self._sel, self._stop),
+                wake_r, self._wake_w = os.pipe()
+                os.set_blocking(wake_r, False)
+                self._sel.register(wake_r, selectors.EVENT_READ, None)  # (data None: the wake pipe)
+                self._thread = threading.Thread(target=self._run, args=(self._sel, self._stop, wake_r),
                                                 name="mavlink-rx", daemon=True)
                 self._thread.start()
             self._regs.append(reg)
@@ -98,11 +102,20 @@ class Receiver:
         with self._lock:
             self._regs.remove(reg)
             self._forget(reg)
+            wake_w = None
             if not self._regs and self._thread is not None:
                 thread, self._thread, self._sel = self._thread, None, None
+                wake_w, self._wake_w = self._wake_w, None
                 self._stop.set()
+        if wake_w is not None:
+            try:  # the last link has gone: end the select now, not at its timeout (a quarter
+                os.write(wake_w, b"x")  # second of every agent's exit)
+            except OSError:  # the thread has already gone (and closed its end)
+                pass
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=2.0)
+        if wake_w is not None:
+            os.close(wake_w)
 
     # the selector is only changed under the lock; select() itself runs outside it
     def _forget(self, reg: _Reg) -> None:
@@ -153,7 +166,7 @@ class Receiver:
                 return reg.resume_at
             return 0.0
 
-    def _run(self, sel: selectors.BaseSelector, stop: threading.Event) -> None:
+    def _run(self, sel: selectors.BaseSelector, stop: threading.Event, wake_r: int) -> None:
         # ``sel`` is this thread's own: once the last link has gone, a new first link gets a
         # new thread and selector, and this one must touch neither
         next_sweep = time.monotonic() + SWEEP_S
@@ -163,7 +176,7 @@ class Receiver:
                     if self._sel is not sel:
                         return
                     polled = list(self._polled)
-                    selecting = bool(sel.get_map())
+                    selecting = len(sel.get_map()) > 1  # (beside the wake pipe)
                 wait_s = _POLL_S if polled else max(0.0, min(SWEEP_S, next_sweep - time.monotonic()))
                 try:
                     if selecting:
@@ -176,6 +189,8 @@ class Receiver:
                     next_sweep = 0.0
                 for key, _ in ready:
                     reg = key.data
+                    if reg is None:  # woken: stop is set
+                        continue
                     resume_at = self._call(reg)
                     if resume_at:
                         next_sweep = min(next_sweep, resume_at)
@@ -200,6 +215,7 @@ class Receiver:
                                     next_sweep = min(next_sweep, reg.resume_at)
         finally:
             sel.close()
+            os.close(wake_r)
 
 
 class TimerTask:
