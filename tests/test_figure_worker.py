@@ -45,6 +45,13 @@ def _script(body: str, sim_dir: Path, out: Path) -> subprocess.CompletedProcess:
         from ground_station.figure_worker import FigureWorker
         from ground_station.outputs import load_run
         assert threading.active_count() == 1
+        def report_alive(*pids):  # print the pids of those still running
+            for pid in pids:
+                try:
+                    os.kill(pid, 0)
+                    print("alive", pid)
+                except ProcessLookupError:
+                    pass
         data = load_run(Path({str(sim_dir)!r}))
         out = Path({str(out)!r})
     """) + textwrap.dedent(body)
@@ -107,12 +114,7 @@ def test_closing_without_figures_ends_the_children(sim_dir, tmp_path):
         pids = w.pids()
         assert len(pids) == 2 and all(pids), pids
         w.close()
-        for pid in pids:
-            try:
-                os.kill(pid, 0)
-                print("alive", pid)
-            except ProcessLookupError:
-                pass
+        report_alive(*pids)
     """, sim_dir, tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout == "" and not list(tmp_path.glob("*.png"))
@@ -155,11 +157,7 @@ def test_a_held_worker_imports_matplotlib_only_once_released(sim_dir, inline_dir
         held = FigureWorker(2, hold=True)
         child = held._first
         held.close()  # unreleased: it exits at once, and close reaps it
-        try:
-            os.kill(child, 0)
-            print("alive", child)
-        except ProcessLookupError:
-            pass
+        report_alive(child)
     """, sim_dir, tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == list(FIGURES)

@@ -113,24 +113,26 @@ def test_top_up_starts_only_the_missing_ones(tmp_path):
         pool.close()
 
 
-def test_a_sixteen_uav_run_hands_both_agent_hosts_warm_processes(tmp_path):
-    """The config asks for two hosts of eight: the second warm one is started once it is read."""
+def _run(tmp_path: Path, config: str, duration_s: float) -> Path:
+    """``python -m ground_station run CONFIG`` for ``duration_s`` of mission; its directory."""
     out = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "ground_station", "run", "config/examples/sixteen_uavs.toml", "--out",
-                        str(out), "--auto-ports", "--quiet", "--set", "run.duration_s=0.3"],
+    r = subprocess.run([sys.executable, "-m", "ground_station", "run", config, "--out", str(out), "--auto-ports",
+                        "--quiet", "--set", f"run.duration_s={duration_s}"],
                        capture_output=True, text=True, cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_a_sixteen_uav_run_hands_both_agent_hosts_warm_processes(tmp_path):
+    """The config asks for two hosts of eight: the second warm one is started once it is read."""
+    out = _run(tmp_path, "config/examples/sixteen_uavs.toml", 0.3)
     for host in ("host1", "host2"):
         assert "hand-over (a warm process" in (out / "logs" / f"{host}.log").read_text(), host
     assert str(out) not in _ps()
 
 
 def test_run_hands_its_agent_host_a_warm_process(tmp_path):
-    out = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "ground_station", "run", "config/paper/consensus.toml", "--out",
-                        str(out), "--auto-ports", "--quiet", "--set", "run.duration_s=0.5"],
-                       capture_output=True, text=True, cwd=REPO, timeout=180)
-    assert r.returncode == 0, r.stderr
+    out = _run(tmp_path, "config/paper/consensus.toml", 0.5)
     host = (out / "logs" / "host1.log").read_text()
     assert "start-up of the process: hand-over (a warm process" in host
     assert "udpin://127.0.0.1:" in (out / "logs" / "sim_bridge.log").read_text()  # the warm bridge's own lines
