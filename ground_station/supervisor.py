@@ -71,7 +71,9 @@ class Supervisor:
         log_path = self.log_dir / f"{name}.log"
         full_env = child_env(env)
         log_path.open("wb").close()  # (a warm child opens it itself once handed over)
-        proc = self.warm.take(argv, full_env, log_path) if self.warm is not None else None
+        # (a warm child imported with this process's environment: one asked for with its own
+        # variables starts cold, as they may be read at import time)
+        proc = self.warm.take(argv, full_env, log_path) if self.warm is not None and not env else None
         how = "handed to a warm process"
         if proc is None:
             how = "started"

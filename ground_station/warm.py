@@ -80,21 +80,24 @@ class WarmPool:
         return None
 
     def close(self) -> None:
-        """Let the warm processes nobody took go (they read the end of stdin and exit)."""
-        for procs in self._idle.values():
-            for proc in procs:
-                try:
-                    proc.stdin.close()
-                except OSError:
-                    pass
-        for procs in self._idle.values():
-            for proc in procs:
-                try:
-                    proc.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+        """End the warm processes nobody took: one still importing is stopped (SIGTERM: it holds
+        nothing yet, and a run that failed early need not wait for it), one waiting reads the
+        end of its stdin and exits."""
+        procs = [p for idle in self._idle.values() for p in idle]
         self._idle = {}
+        for proc in procs:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
     def __enter__(self) -> "WarmPool":
         return self

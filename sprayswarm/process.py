@@ -58,13 +58,16 @@ _handed_over_at: float | None = None  # monotonic time of a warm process's hand-
 def warm_argv(argv: list[str], preload: Callable[[], None]) -> list[str]:
     """A command's arguments, warm or not. ``argv`` that does not start with ``WARM_FLAG`` is
     returned as it is; what follows the flag only labels the process (``run`` names its output
-    directory, so ``ps`` and ``pgrep -f DIR`` find it). A warm process runs ``preload`` (its imports: the part of its start-up that needs no
+    directory, so ``ps`` and ``pgrep -f DIR`` find it).
+
+    A warm process runs ``preload`` (its imports: the part of its start-up that needs no
     arguments) and then waits on stdin for one JSON line ``{"argv": [...], "env": {...},
-    "log": PATH}``: the real arguments, the environment to run with (``os.environ`` becomes it)
-    and the file that its stdout and stderr go to from then on; stdin then reads
-    ``/dev/null``, and (with ``setproctitle``) its command line shows the real arguments, as a
-    cold start's would. Returns those arguments. At the end of stdin with no line (its starter
-    did not need it, or died) the process exits with code 0."""
+    "log": PATH}``: the real arguments, the environment to run with (``os.environ`` becomes it;
+    a variable read at import time keeps the value it had when the process started) and the
+    file that its stdout and stderr go to from then on. stdin then reads ``/dev/null``, and
+    (with ``setproctitle``) its command line shows the real arguments, as a cold start's would.
+    Returns those arguments. At the end of stdin with no line (its starter did not need it,
+    or died) the process exits with code 0."""
     global _handed_over_at
     if list(argv[:1]) != [WARM_FLAG]:
         return list(argv)

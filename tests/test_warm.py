@@ -52,6 +52,9 @@ def test_warm_argv_runs_with_the_handed_arguments_environment_and_log(tmp_path):
         f"cmdline {sys.executable} --config x.toml --vehicle 3",  # (setproctitle: what ps shows)
         "to stderr",
     ]
+    # the end of stdin with no line (the starter did not need it, or died): exit 0, nothing run
+    r = subprocess.run([sys.executable, "-c", code], input="", capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert (r.returncode, r.stdout, r.stderr) == (0, "", "preloaded\n")
     # not warm: the arguments as they are, and no preload
     r = subprocess.run([sys.executable, "-c", "from sprayswarm.process import warm_argv\n"
                         "print(warm_argv(['--config', 'a'], lambda: print('preloaded')))"],
@@ -95,10 +98,8 @@ def test_an_unneeded_warm_process_exits_and_a_dead_one_is_passed_over(tmp_path):
     assert proc.wait(timeout=60) == 2
     pool2 = WarmPool({"onboard": 1}, label=("for", str(tmp_path)))
     idle = pool2._idle["onboard"][0]
-    time.sleep(0.5)
-    t0 = time.monotonic()
-    pool2.close()  # end of its stdin: it exits, code 0, without running anything
-    assert idle.returncode == 0 and time.monotonic() - t0 < 5
+    pool2.close()  # still importing, or waiting: it ends, without running anything
+    assert idle.returncode in (0, -signal.SIGTERM)
     pool.close()
     assert f"--warm for {tmp_path}" not in _ps()
 
