@@ -253,3 +253,29 @@ def test_sink_operator_triplets_are_exactly_the_dense_footprints(xy, radius, kin
     np.add.at(dense, (op.rows, op.cells[op.col]), op.vals)
     np.testing.assert_array_equal(dense.reshape(len(xy), g.ny, g.nx), footprint_weights(g, xy, radius, kind))
     np.testing.assert_array_equal(op.cells, np.unique(op.cells[op.col]))
+
+
+@given(st.lists(st.lists(st.floats(0.0, 0.02), min_size=3, max_size=3), min_size=2, max_size=6))
+@settings(max_examples=40, deadline=None)
+def test_a_prepared_sink_operator_reused_gives_what_a_fresh_one_gives(sequence):
+    """A :class:`SinkOperator` keeps the amounts it last checked (the same ones come at every
+    sub-step): applied to a sequence of amounts in one array changed in place between calls
+    (zeros included), each result is the one a fresh operator gives, bit for bit, and a bad
+    amount is still refused after a good one."""
+    from ground_station.plume.sinks import SinkOperator, footprint_boxes
+
+    g = Grid(1.0, 1.0, 30, 24)
+    xy = np.array([[0.3, 0.3], [0.35, 0.32], [0.8, 0.6]])
+    rho = deposit(g, [0.32, 0.31], 1.0) + deposit(g, [0.8, 0.6], 0.01)
+    fp = footprint_boxes(g, xy, 0.05)
+    op = SinkOperator(g, fp)
+    amounts = np.zeros(3)
+    for row in sequence + sequence[:1]:
+        amounts[:] = row  # the same array, new values
+        got = op.apply(rho, amounts)
+        want = SinkOperator(g, fp).apply(rho, np.array(row))
+        for x, y in zip(got, want):
+            np.testing.assert_array_equal(x, y)
+    amounts[1] = -1.0
+    with pytest.raises(ValueError, match="sink amounts"):
+        op.apply(rho, amounts)

@@ -278,19 +278,29 @@ class SinkOperator:
         self.rows = np.concatenate(rows) if rows else np.zeros(0, np.intp)
         self.vals = np.concatenate(vals) if vals else np.zeros(0)
         self.wsum = np.bincount(self.rows, weights=self.vals, minlength=self.n)
-        self._demand: tuple[np.ndarray, np.ndarray] | None = None  # (amounts, demand per cell) last used
+        # the amounts last applied, checked: (their bytes, the array, demand per cell or None
+        # when they are all zero). The same amounts come at every sub-step of a period, and
+        # checking them again cost a tenth of the sub-step
+        self._last: tuple[bytes, np.ndarray, np.ndarray | None] | None = None
+
+    def _amounts(self, amounts) -> tuple[np.ndarray, np.ndarray | None]:
+        """(the checked amounts, the demand they put on each touched cell, None if all zero)."""
+        if (self._last is not None and isinstance(amounts, np.ndarray) and amounts.dtype == np.float64
+                and amounts.shape == (self.n,) and amounts.tobytes() == self._last[0]):
+            return self._last[1], self._last[2]
+        a = _check_amounts(amounts, self.n).copy()
+        demand = None
+        if self.n and np.any(a):
+            demand = np.bincount(self.col, weights=self.vals * a[self.rows], minlength=self.cells.size)
+        self._last = (a.tobytes(), a, demand)
+        return a, demand
 
     def apply(self, rho: np.ndarray, amounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rho = self.grid.check_field(rho)
-        a = _check_amounts(amounts, self.n)
-        if self.n == 0 or not np.any(a):
+        a, demand = self._amounts(amounts)
+        if demand is None:
             return rho.copy(), np.zeros(self.n), a.copy()
         area = self.grid.cell_area_m2
-        if self._demand is not None and np.array_equal(a, self._demand[0]):
-            demand = self._demand[1]  # the same amounts at every sub-step of a period
-        else:
-            demand = np.bincount(self.col, weights=self.vals * a[self.rows], minlength=self.cells.size)
-            self._demand = (a.copy(), demand)
         sub = rho.ravel()[self.cells]
         avail = np.maximum(sub, 0.0) * area
         removed_c = np.minimum(avail, demand)
