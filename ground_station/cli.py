@@ -174,15 +174,12 @@ of a large swarm start cold, as their turn comes."""
 def _top_up_warm(warm, mission, external) -> None:
     """Now that the config is read: as many warm agent processes and bridges as ``run`` will
     start (up to :data:`WARM_MAX` in all), beside the one of each it guessed."""
-    from onboard.host import host_groups
+    from .mission_run import planned_children
 
-    from .mission_run import MOCKS_PER_BRIDGE
-
-    agents = len(host_groups(mission, exclude=external))
-    mocks = sum(1 for v in mission.vehicles if v.connection == "mock" and v.id not in set(external))
-    bridges = -(-mocks // MOCKS_PER_BRIDGE)
-    warm.top_up("sim_bridge", min(bridges, WARM_MAX // 2))
-    warm.top_up("onboard", min(agents, WARM_MAX - min(bridges, WARM_MAX // 2)))
+    planned = planned_children(mission, external)
+    bridges = min(planned["sim_bridge"], WARM_MAX // 2)
+    warm.top_up("sim_bridge", bridges)
+    warm.top_up("onboard", min(planned["onboard"], WARM_MAX - bridges))
 
 
 def _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm, external,

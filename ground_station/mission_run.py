@@ -291,10 +291,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                     opts.on_dashboard(dash.url)
 
             # children: the mock autopilots, then the agents (alone or in hosts)
-            local_mocks = [v for v in mock_ids if v not in opts.external]
-            # one bridge per MOCKS_PER_BRIDGE mock vehicles: a large swarm's autopilots spread
-            # over processes (cores), as they would over vehicles
-            n_bridges = -(-len(local_mocks) // MOCKS_PER_BRIDGE)
+            local_mocks = _local_mocks(m, opts.external)
+            n_bridges = bridge_count(len(local_mocks))
             for i in range(n_bridges):
                 part = local_mocks[i * len(local_mocks) // n_bridges:(i + 1) * len(local_mocks) // n_bridges]
                 sup.start("sim_bridge" if n_bridges == 1 else f"sim_bridge{i + 1}",
@@ -393,6 +391,24 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     finally:
         sup.close()
         traffic.close()
+
+
+def _local_mocks(m: Mission, external=()) -> list[int]:
+    """The mock vehicles whose autopilots this run's bridges serve (not the external ones)."""
+    return [v.id for v in m.vehicles if v.connection == "mock" and v.id not in set(external)]
+
+
+def bridge_count(n_mocks: int) -> int:
+    """One bridge per :data:`MOCKS_PER_BRIDGE` mock vehicles: a large swarm's autopilots spread
+    over processes (cores), as they would over vehicles."""
+    return -(-n_mocks // MOCKS_PER_BRIDGE)
+
+
+def planned_children(m: Mission, external=()) -> dict[str, int]:
+    """How many processes of each module ``run`` will start for ``m``: ``sim_bridge`` (the
+    mocks' bridges) and ``onboard`` (agents, alone or in hosts: :func:`start_agents`)."""
+    return {"sim_bridge": bridge_count(len(_local_mocks(m, external))),
+            "onboard": len(host_groups(m, exclude=external))}
 
 
 def vehicles_lost(lost: LostVehicles, child, vehicles: tuple[int, ...], reason: str) -> list[int]:

@@ -24,11 +24,23 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .warm import child_env
+from sprayswarm.process import PARENT_ENV
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Child", "Supervisor", "ChildFailed"]
+__all__ = ["Child", "Supervisor", "ChildFailed", "child_env"]
+
+
+def child_env(extra: dict | None = None) -> dict[str, str]:
+    """The environment ``run`` starts every child with: this one's, MAVLink 2, unbuffered
+    output, and this process's pid (the child stops if it is killed outright), then ``extra``."""
+    env = dict(os.environ)
+    env.setdefault("MAVLINK20", "1")  # (pymavlink reads it when it is imported)
+    env["PYTHONUNBUFFERED"] = "1"
+    env[PARENT_ENV] = str(os.getpid())
+    if extra:
+        env.update(extra)
+    return env
 
 
 class ChildFailed(RuntimeError):
@@ -70,11 +82,13 @@ class Supervisor:
     def start(self, name: str, argv: list[str], env: dict | None = None, vehicles: tuple[int, ...] = ()) -> Child:
         log_path = self.log_dir / f"{name}.log"
         full_env = child_env(env)
-        log_path.open("wb").close()  # (a warm child opens it itself once handed over)
+        proc = None
+        how = "handed to a warm process"
         # (a warm child imported with this process's environment: one asked for with its own
         # variables starts cold, as they may be read at import time)
-        proc = self.warm.take(argv, full_env, log_path) if self.warm is not None and not env else None
-        how = "handed to a warm process"
+        if self.warm is not None and not env:
+            log_path.open("wb").close()  # there from the start (the warm child opens it itself)
+            proc = self.warm.take(argv, full_env, log_path)
         if proc is None:
             how = "started"
             with log_path.open("wb") as f:

@@ -15,26 +15,15 @@ A warm process that nobody needed reads the end of its stdin and exits.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from collections.abc import Mapping
 
-from sprayswarm.process import PARENT_ENV, WARM_FLAG
+from sprayswarm.process import WARM_FLAG
 
-__all__ = ["WarmPool", "child_env"]
+from .supervisor import child_env
 
-
-def child_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The environment ``run`` starts every child with: this one's, MAVLink 2, unbuffered
-    output, and this process's pid (the child stops if it is killed outright)."""
-    env = dict(os.environ)
-    env.setdefault("MAVLINK20", "1")  # (pymavlink reads it when it is imported)
-    env["PYTHONUNBUFFERED"] = "1"
-    env[PARENT_ENV] = str(os.getpid())
-    if extra:
-        env.update(extra)
-    return env
+__all__ = ["WarmPool"]
 
 
 class WarmPool:

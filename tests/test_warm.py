@@ -14,7 +14,8 @@ import textwrap
 import time
 from pathlib import Path
 
-from ground_station.warm import WarmPool, child_env
+from ground_station.supervisor import child_env
+from ground_station.warm import WarmPool
 
 REPO = Path(__file__).resolve().parent.parent
 
