@@ -196,3 +196,54 @@ def test_cell_sink_operator_is_the_cell_footprints(nx, ny, n, radius, seed):
         got = apply_sinks(g, rho, CellSinkOperator(g, xy, radius), amounts)
     for a, b in zip(got, want):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+
+
+def _reference_advance(p: Plume, duration, xy, rate, sub):
+    """Plume.advance spelled out with the pure substep() on fresh arrays (its definition)."""
+    from ground_station.plume import SinkOperator, footprint_boxes, substep
+
+    dt = duration / sub
+    solver = p.solver_for(dt)
+    if p.footprint_kind == "cell":
+        weights = CellSinkOperator(p.grid, xy, p.footprint_radius_m)
+    else:
+        weights = SinkOperator(p.grid, footprint_boxes(p.grid, xy, p.footprint_radius_m, p.footprint_kind))
+    rho, out = p.rho, []
+    for m in range(sub):
+        r = substep(p.grid, solver, rho, p.t + m * dt, p.sources, weights, rate * dt)
+        rho = r.rho
+        out.append((r.removed, r.wasted, r.injected, r.clipped, p.grid.mass(rho)))
+    return rho, out
+
+
+@SETTINGS
+@given(scenarios(), st.integers(0, 2**32 - 1))
+def test_advance_is_substep_after_substep_to_the_last_bit(scn, seed):
+    """Plume.advance works on one field in place (sources and prepared sinks): every number it
+    gives, and the ledger it keeps, are those of substep() on fresh arrays, bit for bit."""
+    g, k, wind, srcs, kind, radius, steps, initial = scn
+    rng = np.random.default_rng(seed)
+    init = rng.random(g.shape) ** 3 * rng.uniform(0, 5) if initial == "random" else None
+    p = Plume(g, k, 0.1, srcs, wind_mps=wind, initial=init, footprint_radius_m=radius, footprint_kind=kind)
+    ledger = dict(injected=p.ledger.injected, neutralized=0.0, wasted=0.0, clipped=0.0)
+    per_uav = [np.zeros(len(steps[0][2])), np.zeros(len(steps[0][2]))]  # the ledger's per-UAV sums
+    for duration, xy, rate, sub in steps:
+        rho, parts = _reference_advance(p, duration, xy, rate, sub)
+        rep = p.advance(duration, xy, rate, substeps=sub)
+        assert np.array_equal(p.rho, rho)
+        removed, wasted = np.zeros(len(rate)), np.zeros(len(rate))
+        for m, (rem, was, inj, clip, mass) in enumerate(parts):
+            removed += rem
+            wasted += was
+            ledger["injected"] += inj
+            ledger["neutralized"] += float(rem.sum())
+            ledger["wasted"] += float(was.sum())
+            ledger["clipped"] += clip
+            per_uav = [per_uav[0] + rem, per_uav[1] + was] if len(rem) else per_uav
+            assert rep.mass_samples[m, 1] == mass
+        assert np.array_equal(rep.removed, removed) and np.array_equal(rep.wasted, wasted)
+        assert rep.injected == sum(x[2] for x in parts) and rep.clipped == sum(x[3] for x in parts)
+        got = p.ledger.as_dict()
+        assert {key: got[key] for key in ledger} == ledger
+        if len(rate):
+            assert got["neutralized_per_uav"] == per_uav[0].tolist() and got["wasted_per_uav"] == per_uav[1].tolist()

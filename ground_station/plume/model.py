@@ -24,7 +24,7 @@ from .grid import Grid, PlumeInputError
 from .ledger import Ledger
 from .sinks import CellSinkOperator, Footprints, SinkOperator, _validate_footprint, apply_sinks, footprint_boxes
 from .solver import DctSolver, SparseSolver, make_solver
-from .sources import Source, add_sources
+from .sources import Source, add_sources, add_sources_in_place
 
 __all__ = ["StepReport", "SubstepResult", "substep", "Plume"]
 
@@ -62,12 +62,18 @@ def substep(
     rho, injected = add_sources(grid, rho, sources, t, t + dt)
     rho, removed, wasted = apply_sinks(grid, rho, weights, amounts)
     rho = solver.step(rho)
-    neg = rho < 0.0
-    clipped = 0.0
-    if np.any(neg):
-        clipped = float(-rho[neg].sum() * grid.cell_area_m2)
-        rho[neg] = 0.0
+    clipped = _clip_negative(grid, rho)
     return SubstepResult(rho, removed, wasted, injected, clipped)
+
+
+def _clip_negative(grid: Grid, rho: np.ndarray) -> float:
+    """Set the negative roundoff of ``rho`` (in place) to zero; returns the mass that added."""
+    if not rho.min() < 0.0:  # one reduction: negatives are rare (never with the DCT on these fields)
+        return 0.0
+    neg = rho < 0.0
+    clipped = float(-rho[neg].sum() * grid.cell_area_m2)
+    rho[neg] = 0.0
+    return clipped
 
 
 @dataclass(frozen=True)
@@ -179,20 +185,31 @@ class Plume:
         removed, wasted = np.zeros(n), np.zeros(n)
         injected = clipped = 0.0
         samples = np.empty((int(substeps), 2))
-        t0, rho = self.t, self.rho
+        t0, sdt, grid, ledger = self.t, solver.dt, self.grid, self.ledger
+        # what substep() does, sub-step after sub-step, on a field this loop owns: the sources
+        # and a prepared SinkOperator work on it in place (the same arithmetic, so the same
+        # bits as substep(): a test checks it), which spares two copies and the checks of a
+        # field that is known good. A CellSinkOperator's footprints follow the field: it applies as in substep()
+        in_place = isinstance(weights, SinkOperator)
+        rho = self.rho.copy()
         with solver.single_threaded():
             for m in range(int(substeps)):
                 t = t0 + m * dt
-                r = substep(self.grid, solver, rho, t, self.sources, weights, amounts)
-                rho = r.rho
-                removed += r.removed
-                wasted += r.wasted
-                injected += r.injected
-                clipped += r.clipped
-                self.ledger.record_injection(r.injected)
-                self.ledger.record_sinks(r.removed, r.wasted)
-                self.ledger.record_clip(r.clipped)
-                samples[m] = (t0 + (m + 1) * dt, self.grid.mass(rho))
+                inj = add_sources_in_place(grid, rho, self.sources, t, t + sdt)
+                if in_place:
+                    rem, was = weights.apply_in_place(rho, amounts)
+                else:
+                    rho, rem, was = apply_sinks(grid, rho, weights, amounts)
+                rho = solver.step(rho)
+                clip = _clip_negative(grid, rho)
+                removed += rem
+                wasted += was
+                injected += inj
+                clipped += clip
+                ledger.record_injection(inj)
+                ledger.record_sinks(rem, was)
+                ledger.record_clip(clip)
+                samples[m] = (t0 + (m + 1) * dt, grid.mass(rho))
         self.t = t0 + float(duration_s)
         self._set_rho(rho)
         i = int(np.argmax(samples[:, 1]))

@@ -297,11 +297,23 @@ class SinkOperator:
 
     def apply(self, rho: np.ndarray, amounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rho = self.grid.check_field(rho)
+        new_rho = rho.copy()
+        removed, wasted = self.apply_in_place(new_rho, amounts)
+        return new_rho, removed, wasted
+
+    def apply_in_place(self, rho: np.ndarray, amounts) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`apply` on ``rho`` itself (a C-contiguous float ``(ny, nx)`` field the caller
+        owns and may see changed); returns ``(removed, wasted)``. The same arithmetic as
+        :meth:`apply`, which calls it on a copy."""
+        if rho.shape != self.grid.shape or rho.dtype != np.float64 or not rho.flags.c_contiguous or not rho.flags.writeable:
+            raise PlumeInputError(f"sink field: expected a writable C-contiguous float64 {self.grid.shape} array, "
+                                  f"got {rho.dtype} {rho.shape}")
         a, demand = self._amounts(amounts)
         if demand is None:
-            return rho.copy(), np.zeros(self.n), a.copy()
+            return np.zeros(self.n), a.copy()
         area = self.grid.cell_area_m2
-        sub = rho.ravel()[self.cells]
+        flat = rho.reshape(-1)
+        sub = flat[self.cells]
         avail = np.maximum(sub, 0.0) * area
         removed_c = np.minimum(avail, demand)
         frac = np.divide(removed_c, demand, out=np.zeros_like(demand), where=demand > 0)
@@ -310,9 +322,8 @@ class SinkOperator:
         wasted = a * (self.wsum - got)
         new_sub = sub - removed_c / area
         new_sub[(demand >= avail) & (avail > 0)] = 0.0
-        new_rho = rho.copy()
-        new_rho.ravel()[self.cells] = new_sub
-        return new_rho, removed, wasted
+        flat[self.cells] = new_sub
+        return removed, wasted
 
 
 def apply_sinks(grid: Grid, rho: np.ndarray, weights, amounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -37,6 +37,7 @@ __all__ = [
     "deposit",
     "source_increment",
     "add_sources",
+    "add_sources_in_place",
     "total_mass_between",
 ]
 
@@ -235,14 +236,29 @@ def add_sources(grid: Grid, rho: np.ndarray, sources: Sequence[Source], t0: floa
     masses = [s.mass_between(t0, t1) for s in sources]
     if not any(masses):
         return rho, 0.0
-    tm = 0.5 * (t0 + t1)
     out = np.array(rho, dtype=float)
+    return out, _deposit_released(grid, out, sources, masses, t0, t1)
+
+
+def add_sources_in_place(grid: Grid, rho: np.ndarray, sources: Sequence[Source], t0: float, t1: float) -> float:
+    """:func:`add_sources` into ``rho`` itself (a writable float field the caller owns); returns
+    the mass released. The same arithmetic, so the same field to the last bit."""
+    if not sources:
+        return 0.0
+    masses = [s.mass_between(t0, t1) for s in sources]
+    if not any(masses):
+        return 0.0
+    return _deposit_released(grid, rho, sources, masses, t0, t1)
+
+
+def _deposit_released(grid: Grid, out: np.ndarray, sources: Sequence[Source], masses: list, t0: float, t1: float) -> float:
+    tm = 0.5 * (t0 + t1)
     for s, mass in zip(sources, masses):
         if not mass:
             continue
         x, y = s.position(tm)
         _deposit_point(grid, out, float(x), float(y), float(mass))
-    return out, float(sum(masses))
+    return float(sum(masses))
 
 
 def source_increment(grid: Grid, sources: Sequence[Source], t0: float, t1: float) -> tuple[np.ndarray | None, float]:
