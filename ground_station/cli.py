@@ -58,16 +58,18 @@ def _progress(total: int, desc: str, quiet: bool):
 
 def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: bool = False,
             figures: bool = True) -> dict:
-    from .figure_worker import FigureWorker
+    from .figure_worker import take
 
     Path(out).mkdir(parents=True, exist_ok=True)  # before the mission: a bad --out fails first, not after it
-    worker = FigureWorker() if figures else None  # first, so matplotlib's import overlaps the mission
+    worker = take() if figures else None  # first, so matplotlib's import overlaps the mission
     try:
         from sprayswarm import layout
-        from .outputs import from_sim_result, write_run
+        from .outputs import figure_frame, from_sim_result, write_run
         from .simulate import simulate
 
         mission = load_mission(config, overrides)
+        if worker is not None:
+            worker.prepare(figure_frame(mission))  # the renderers build the figures while it flies
         n_ticks = layout.tick_count(mission)
         with _progress(n_ticks, mission.name, quiet) as bar:
             res = simulate(mission, observers=[lambda rec: bar.update(1)])
@@ -186,7 +188,7 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
                      insecure, worker, warm) -> dict:
     from sprayswarm import layout
     from .mission_run import RunFailed, RunOptions, check_external, run_mission, with_free_ports
-    from .outputs import from_sim_result, write_run
+    from .outputs import figure_frame, from_sim_result, write_run
 
     mission = load_mission(config, overrides)
     try:
@@ -207,6 +209,8 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
     if auto_ports:
         mission = with_free_ports(mission)
     _top_up_warm(warm, mission, external)
+    if figures and worker is not None:
+        worker.prepare(figure_frame(mission))  # built once the renderers are released, during the take-off
     n_ticks = layout.tick_count(mission)
 
     def draw_figures(res) -> None:  # from the ticks alone, while the vehicles land (out/ is run's)

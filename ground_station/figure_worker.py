@@ -32,7 +32,7 @@ import struct
 import threading
 from pathlib import Path
 
-__all__ = ["FigureWorker"]
+__all__ = ["FigureWorker", "discard_early", "fork_early", "take"]
 
 _LEN = struct.Struct("!Q")
 
@@ -60,18 +60,51 @@ def _recv(fd: int):
     return pickle.loads(_read_exact(fd, n))
 
 
+_PIPE_BYTES = 1 << 20
+"""The job pipes' capacity asked for (Linux's limit for an unprivileged process): a paper case's
+data (about 120 kB) then goes in at once, and the parent writes its files while a renderer
+finishes the figure it was drawing ahead, instead of waiting for it to read."""
+
+
+def _widen(fd: int) -> None:
+    import fcntl
+
+    try:
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), _PIPE_BYTES)
+    except OSError:  # not Linux, or a lower limit: the parent's write waits for the reader, as before
+        pass
+
+
+def _pending(fd: int) -> bool:
+    """Whether ``fd`` has bytes to read now."""
+    import select
+
+    return bool(select.select([fd], [], [], 0)[0])
+
+
 def _serve(job_r: int, done_w: int) -> None:
-    """A renderer's life once matplotlib is imported: say its pid, wait for (data, out,
-    names), draw, report. Returns on a closed pipe (the parent went on without figures)."""
+    """A renderer's life once matplotlib is imported: say its pid, build its figures from the
+    run's frame if one comes first (and draw them once, data-less, unless the data is already
+    waiting), wait for ("job", data, out, names), draw, report. Returns on a closed pipe (the
+    parent went on without figures)."""
     from . import figures
 
     _send(done_w, ("pid", os.getpid()))
+    prepared, ahead = None, 0
     try:
-        data, out, names = _recv(job_r)
+        msg = _recv(job_r)
+        if msg[0] == "frame":
+            _, frame, share = msg
+            prepared = figures.Prepared(frame, share)
+            ahead = prepared.draw(until=lambda: _pending(job_r))  # only while the data is not there yet
+            msg = _recv(job_r)
+        _, data, out, names = msg
     except EOFError:  # the parent finished without figures, or died
         return
     try:
-        _send(done_w, ("ok", [str(p) for p in figures.write_figures(data, out, names)]))
+        if prepared is None or prepared.names != list(names) or prepared.frame != figures.Frame.of(data):
+            prepared, ahead = figures.Prepared(figures.Frame.of(data), names), 0
+        _send(done_w, ("ok", ([str(p) for p in prepared.write(data, out)], ahead)))
     except Exception as e:  # noqa: BLE001 - reported to the parent as one line
         _send(done_w, ("error", f"{type(e).__name__}: {e}"))
 
@@ -115,6 +148,46 @@ def _first_child(ends: list[tuple[int, int]], go_r: int | None = None) -> None:
         os._exit(code)
 
 
+_early: "FigureWorker | None" = None  # the renderers fork_early made, until take() hands them out
+
+
+def fork_early(argv: list[str]) -> None:
+    """Fork the renderers now, before anything else is imported, if ``argv`` is a ``sim``
+    command (``python -m ground_station``'s first step). Its matplotlib import (half a second
+    of CPU) then starts at once, on the core the parent's own imports leave free, and ends
+    before the mission does, so the first renderer has time to build and draw its figures ahead
+    (:meth:`FigureWorker.prepare`). Forked a quarter of a second later, after the parent's imports,
+    it finished its import only as the paper case's mission ended. Anything but ``sim`` (the
+    other commands, ``--help``) forks nothing; :func:`take` hands the renderers out."""
+    global _early
+    if argv[:1] == ["sim"] and not any(a in ("-h", "--help") for a in argv):
+        _early = FigureWorker()
+
+
+def take(hold: bool = False) -> "FigureWorker":
+    """The renderers :func:`fork_early` made (once), else a new :class:`FigureWorker`."""
+    global _early
+    w, _early = _early, None
+    if w is not None and not hold:
+        return w
+    if w is not None:
+        w.close()
+    return FigureWorker(hold=hold)
+
+
+def discard_early() -> None:
+    """Stop the renderers :func:`fork_early` made if nothing took them (a usage error): the first
+    is still importing or waiting, holds nothing, and is not left behind for half a second."""
+    global _early
+    w, _early = _early, None
+    if w is not None and w._first is not None:
+        try:
+            os.kill(w._first, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        w.close()
+
+
 class FigureWorker:
     """``n`` forked figure renderers (see the module docstring). Use :meth:`render` (or
     :meth:`submit` then :meth:`collect`) once, or :meth:`close` to let them go without
@@ -130,9 +203,13 @@ class FigureWorker:
         self._sent: list[tuple[int, list[str]]] | None = None  # (renderer, its share) handed over
         self._lost: list[str] = []  # figures whose renderer is gone: drawn here
         self._job: tuple | None = None
+        self.drawn_ahead = 0
+        """How many figures the renderers had drawn ahead of the data (:meth:`prepare`), once collected."""
         if not hasattr(os, "fork") or threading.active_count() > 1 or n < 1:
             return
         pipes = [(os.pipe(), os.pipe()) for _ in range(n)]
+        for (_, job_w), _ in pipes:
+            _widen(job_w)
         go_r, go_w = os.pipe() if hold else (None, None)
         pid = os.fork()
         if pid == 0:  # pragma: no cover - the child (measured by the end-to-end tests)
@@ -190,6 +267,26 @@ class FigureWorker:
         """Whether :meth:`submit` has handed the renderers their data."""
         return self._job is not None
 
+    def _shares(self) -> list[list[str]]:
+        from .figures import FIGURES
+
+        names = list(FIGURES)
+        return [names[i::len(self._kids)] for i in range(len(self._kids))]
+
+    def prepare(self, frame) -> None:
+        """Hand the first renderer the run's :class:`~ground_station.figures.Frame` (what is
+        known before it flies): once it has matplotlib (a held worker: after :meth:`release`) it
+        builds its figures and draws them once while the mission runs, so that after the mission
+        they cost only their last draw. Its share holds the trajectory map, the costliest
+        figure. Only the first: the core the mission leaves free is one, and the others'
+        shares are drawn after it from scratch. Optional; once, before :meth:`submit`."""
+        if self._job is not None or not self._kids:
+            return
+        try:  # to the first renderer only: the others would compete for the cores with the mission
+            _send(self._kids[0][0], ("frame", frame, self._shares()[0]))
+        except OSError:  # the renderer is gone: submit finds out, and collect draws its share
+            pass
+
     def submit(self, data, out: Path) -> None:
         """Hand ``data`` to the renderers; they draw while the caller goes on."""
         from .figures import FIGURES
@@ -200,11 +297,10 @@ class FigureWorker:
         self._job = (data, out, names)
         if not self._kids:
             return
-        shares = [names[i::len(self._kids)] for i in range(len(self._kids))]
         self._sent = []
-        for i, ((job_w, done_r), share) in enumerate(zip(self._kids, shares)):
+        for i, ((job_w, done_r), share) in enumerate(zip(self._kids, self._shares())):
             try:
-                _send(job_w, (data, out, share))
+                _send(job_w, ("job", data, out, share))
                 self._sent.append((i, share))
             except OSError:  # the renderer is gone: its share is drawn here
                 self._lost += share
@@ -231,6 +327,7 @@ class FigureWorker:
                     continue
                 if status != "ok":
                     raise RuntimeError(f"figures {', '.join(share)} in {out}: {detail}")
+                self.drawn_ahead += detail[1]
         finally:
             self._reap()
         if self._lost:  # a renderer died (killed, out of memory): draw its share here

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RunData", "write_run", "read_timeseries", "from_sim_result", "TIMESERIES", "SUMMARY", "MASS_SERIES",
+__all__ = ["RunData", "write_run", "read_timeseries", "from_sim_result", "figure_frame", "TIMESERIES", "SUMMARY", "MASS_SERIES",
            "timeseries_header", "timeseries_row", "summary_json"]
 
 TIMESERIES = "timeseries.csv"
@@ -46,14 +46,29 @@ class RunData:
     extra_series: dict = field(default_factory=dict)
 
 
+def _sources_at_start(sources) -> np.ndarray:
+    """(m, 2) positions of the sources at t = 0 (what the maps mark)."""
+    return np.array([s.position(0.0) for s in sources]).reshape(-1, 2)
+
+
+def figure_frame(m):
+    """The :class:`~ground_station.figures.Frame` of a mission not yet flown, the very frame
+    :func:`from_sim_result`'s data will have: its figure renderers can build before the run ends."""
+    from .figures import Frame
+    from .scenario import build_sources
+
+    src0 = _sources_at_start(build_sources(m))
+    return Frame(m.name, tuple(v.id for v in m.vehicles), (float(m.domain.width_m), float(m.domain.height_m)),
+                 tuple((float(x), float(y)) for x, y in src0), True)
+
+
 def from_sim_result(res) -> RunData:
     from .simulate import tick_columns
 
     m = res.mission
     cols = tick_columns(res.ticks, len(m.vehicles))
     t, pos = cols["t_s"], cols["pos"]
-    sources = res.source_track.sources
-    src0 = np.array([s.position(0.0) for s in sources]).reshape(-1, 2)
+    src0 = _sources_at_start(res.source_track.sources)
     dist = np.array([res.source_track.nearest_distance(tk, p) for tk, p in zip(t, pos)]).reshape(len(t), len(m.vehicles))
     summary = res.summary()
     summary["domain"] = [m.domain.width_m, m.domain.height_m]
@@ -80,8 +95,13 @@ def from_sim_result(res) -> RunData:
         sources_xy=src0,
         source_distance=dist,
         concentration_map=res.peak_rho,
-        field_label=f"ρ at the peak of ∫ρ (t = {summary['t_max']:.2f} s)",
+        field_label=_peak_label(summary),
     )
+
+
+def _peak_label(summary: dict) -> str:
+    """The trajectory map's second title line: which field it shows."""
+    return f"ρ at the peak of ∫ρ (t = {summary['t_max']:.2f} s)"
 
 
 def _json_default(o):
@@ -216,4 +236,5 @@ def load_run(out: Path) -> RunData:
         sources_xy=np.asarray(summary.get("sources_xy", []), float).reshape(-1, 2),
         source_distance=stack("source_dist_m"),
         concentration_map=np.load(field_path) if field_path.exists() else None,
+        field_label=_peak_label(summary) if field_path.exists() and "t_max" in summary else "",
     )

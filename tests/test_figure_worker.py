@@ -68,8 +68,10 @@ def test_the_forked_figures_are_the_bytes_drawn_in_process(sim_dir, inline_dir, 
     assert r.stdout.split() == list(FIGURES)
     for name in FIGURES:
         assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
-    # and `sim` itself drew its figures the same way (its own data, not read back)
-    assert all((sim_dir / name).stat().st_size > 10_000 for name in FIGURES)
+    # and `sim` itself (its renderers forked before its imports, the first given the frame)
+    # drew the same bytes from its own data, not read back
+    for name in FIGURES:
+        assert (sim_dir / name).read_bytes() == (inline_dir / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("which", [0, 1])
@@ -163,3 +165,61 @@ def test_a_held_worker_imports_matplotlib_only_once_released(sim_dir, inline_dir
     assert r.stdout.split() == list(FIGURES)
     for name in FIGURES:
         assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
+
+
+def test_prepared_figures_are_the_bytes_of_fresh_ones(sim_dir, inline_dir, tmp_path):
+    """A Prepared figure built from the run's frame before its data, drawn once data-less or not,
+    writes the bytes a figure made from the data writes; one built for another run's frame
+    (another mission) writes this run's figures all the same."""
+    from dataclasses import replace
+
+    from ground_station.figures import Frame, Prepared
+
+    data = load_run(sim_dir)
+    frame = Frame.of(data)
+    for case, prepared, ahead in (("drawn", Prepared(frame), True), ("built", Prepared(frame), False),
+                                  ("other", Prepared(replace(frame, mission="another", vehicle_ids=(7,))), True)):
+        if ahead:
+            assert prepared.draw() == len(FIGURES)
+        out = tmp_path / case
+        out.mkdir()
+        assert [p.name for p in prepared.write(data, out)] == list(FIGURES)
+        for name in FIGURES:
+            assert (out / name).read_bytes() == (inline_dir / name).read_bytes(), (case, name)
+    stop_now = Prepared(frame, ["pollutant.png"])
+    assert stop_now.draw(until=lambda: True) == 0
+
+
+def test_the_first_renderer_given_the_frame_draws_its_share_ahead(sim_dir, inline_dir, tmp_path):
+    """prepare(frame) goes to the first renderer: once it has matplotlib it builds its share
+    (the trajectory map and one other) and draws it before the data comes; then the same bytes."""
+    r = _script("""
+        import time
+        from ground_station.figures import Frame
+        w = FigureWorker(2)
+        w.prepare(Frame.of(data))
+        w.pids()  # both have imported matplotlib
+        time.sleep(2.0)  # a tenth of that draws two figures
+        print(" ".join(p.name for p in w.render(data, out)))
+        print(w.drawn_ahead)
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    names, ahead = r.stdout.splitlines()
+    assert names.split() == list(FIGURES) and int(ahead) == 2
+    for name in FIGURES:
+        assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
+
+
+def test_sim_forks_its_renderers_first_and_stops_them_after_a_usage_error(tmp_path):
+    """`python -m ground_station sim` forks its renderers before its own imports; when it then
+    stops on a usage error, it stops them too, with the one-line error and nothing left behind."""
+    import uuid
+
+    marker = f"--no-such-option-{uuid.uuid4().hex}"
+    err = tmp_path / "stderr"
+    with err.open("w") as f:  # a file, not a pipe: run() returns when sim exits, not when the last holder does
+        r = subprocess.run([PY, "-m", "ground_station", "sim", "config/paper/consensus.toml", "--out", "x", marker],
+                           stdout=subprocess.DEVNULL, stderr=f, cwd=REPO, timeout=60)
+    assert r.returncode == 2 and marker in err.read_text().splitlines()[-1]
+    left = subprocess.run(["pgrep", "-f", "--", marker], capture_output=True, text=True)
+    assert left.stdout == "", left.stdout
