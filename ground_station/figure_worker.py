@@ -11,6 +11,13 @@ cores the figures cost about two figures' drawing after the mission ends, and on
 matplotlib import in all. The parent hands the data over (:meth:`FigureWorker.submit`) before
 it writes its other outputs, and collects the figures after.
 
+The figures can be built ahead of the data: :meth:`FigureWorker.prepare` hands the first
+renderer the run's :class:`~ground_station.figures.Frame` as soon as the mission is loaded, and
+once it has matplotlib it builds its share and draws it once, data-less, while the mission runs
+(stopping as soon as the data waits), so that after the mission only the last draw is left.
+``python -m ground_station sim`` forks its renderers before it imports anything else
+(:func:`fork_early`, :func:`take`), so that their import ends before the mission does.
+
 ``run`` makes its worker with ``hold=True``: the first renderer forks at once (before any
 thread starts) but waits for :meth:`FigureWorker.release` to import matplotlib. ``run`` releases
 it once every agent has connected, so the import (about 0.5 s of CPU) fills the take-off, when
