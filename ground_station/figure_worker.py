@@ -171,15 +171,11 @@ def fork_early(argv: list[str]) -> None:
         _early = FigureWorker()
 
 
-def take(hold: bool = False) -> "FigureWorker":
+def take() -> "FigureWorker":
     """The renderers :func:`fork_early` made (once), else a new :class:`FigureWorker`."""
     global _early
     w, _early = _early, None
-    if w is not None and not hold:
-        return w
-    if w is not None:
-        w.close()
-    return FigureWorker(hold=hold)
+    return w if w is not None else FigureWorker()
 
 
 def discard_early() -> None:
