@@ -2,14 +2,24 @@ import sys
 
 from sprayswarm.process import hard_exit
 
-from .figure_worker import discard_early, fork_early
+from . import figure_worker
 
-fork_early(sys.argv[1:])  # `sim`'s figure renderers start importing matplotlib before this process imports the rest
+# before this process imports the rest: `sim`'s and `run`'s figure renderers, then `run`'s warm
+# agent host and bridge (in that order: a renderer forked after them would hold their pipes)
+args = sys.argv[1:]
+figure_worker.fork_early(args)
+warm = None
+if args[:1] == ["run"]:
+    from . import warm
 
-from .cli import main  # noqa: E402 - after the fork, on purpose
+    warm.start_early(args)
+
+from .cli import main  # noqa: E402 - after them, on purpose
 
 try:
     code = main()
-finally:
-    discard_early()  # the renderers forked for a `sim` that never ran (a usage error)
+finally:  # what was started for a `sim` or `run` that never ran (a usage error)
+    figure_worker.discard_early()
+    if warm is not None:
+        warm.discard_early()
 hard_exit(code)

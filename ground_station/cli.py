@@ -151,14 +151,15 @@ def cmd_demo(a) -> int:
 
 def run_distributed(config: Path, out: Path, overrides=None, quiet=False, auto_ports=False, figures=True,
                     security=None, dashboard_port=None, arm=False, external=(), insecure=False) -> dict:
-    from .figure_worker import FigureWorker
-    from .warm import WarmPool
+    from .figure_worker import take
+    from .warm import RUN_WARM, WarmPool, run_label, take_early
 
     # forked before any thread starts (Zenoh, the supervisor); matplotlib loads once the agents
-    # have connected (the take-off), not beside the children's own imports
-    worker = FigureWorker(hold=True) if figures else None
+    # have connected (the take-off), not beside the children's own imports. `python -m
+    # ground_station run` made both before its own imports (figure_worker.fork_early, warm.start_early)
+    worker = take(hold=True) if figures else None
     # an agent host and a bridge import while this process does (a paper case needs one each)
-    warm = WarmPool({"onboard": 1, "sim_bridge": 1}, label=("for", str(Path(out).absolute())))
+    warm = take_early(run_label(out)) or WarmPool(RUN_WARM, label=run_label(out))
     try:
         return _run_distributed(config, out, overrides, quiet, auto_ports, figures, security, dashboard_port, arm,
                                 external, insecure, worker, warm)
@@ -234,8 +235,6 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
 def cmd_run(a) -> int:
     from sprayswarm.vehicle_ids import parse_ids
 
-    from .mission_run import RunFailed
-
     try:
         external = parse_ids(a.external) if a.external else []
     except ValueError as e:
@@ -243,7 +242,13 @@ def cmd_run(a) -> int:
     try:
         s = run_distributed(a.config, a.out, a.set, a.quiet, a.auto_ports, security=a.security,
                             dashboard_port=a.dashboard_port, arm=a.arm, external=external, insecure=a.insecure)
-    except RunFailed as e:
+    except Exception as e:
+        # mission_run (numpy, Zenoh, the plume) is imported by run_distributed once its warm
+        # children and renderer are started, not here before them: they start 0.2 s sooner
+        from .mission_run import RunFailed
+
+        if not isinstance(e, RunFailed):
+            raise
         print(f"error: run failed: {e}", file=sys.stderr)
         return 1
     print(f"{s['mission']} (distributed, {s['mode']}): P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, "

@@ -164,18 +164,26 @@ def fork_early(argv: list[str]) -> None:
     of CPU) then starts at once, on the core the parent's own imports leave free, and ends
     before the mission does, so the first renderer has time to build and draw its figures ahead
     (:meth:`FigureWorker.prepare`). Forked a quarter of a second later, after the parent's imports,
-    it finished its import only as the paper case's mission ended. Anything but ``sim`` (the
-    other commands, ``--help``) forks nothing; :func:`take` hands the renderers out."""
+    it finished its import only as the paper case's mission ended. ``run``'s are forked held
+    (they import once its agents connect), and first, so that the warm children started right
+    after them (:func:`ground_station.warm.start_early`) do not leave their pipes in a renderer.
+    Anything else (the other commands, ``--help``) forks nothing; :func:`take` hands the
+    renderers out."""
     global _early
-    if argv[:1] == ["sim"] and not any(a in ("-h", "--help") for a in argv):
-        _early = FigureWorker()
+    if argv[:1] in (["sim"], ["run"]) and not any(a in ("-h", "--help") for a in argv):
+        _early = FigureWorker(hold=argv[0] == "run")  # run's, held until its agents connect (see run)
 
 
-def take() -> "FigureWorker":
-    """The renderers :func:`fork_early` made (once), else a new :class:`FigureWorker`."""
+def take(hold: bool = False) -> "FigureWorker":
+    """The renderers :func:`fork_early` made (once) if they are ``hold``-ing as asked, else a new
+    :class:`FigureWorker`."""
     global _early
     w, _early = _early, None
-    return w if w is not None else FigureWorker()
+    if w is not None and w.held == hold:
+        return w
+    if w is not None:
+        w.close()
+    return FigureWorker(hold=hold)
 
 
 def discard_early() -> None:
@@ -206,6 +214,8 @@ class FigureWorker:
         self._sent: list[tuple[int, list[str]]] | None = None  # (renderer, its share) handed over
         self._lost: list[str] = []  # figures whose renderer is gone: drawn here
         self._job: tuple | None = None
+        self.held = bool(hold)
+        """Made with ``hold``."""
         self.drawn_ahead = 0
         """How many figures the renderers had drawn ahead of the data (:meth:`prepare`), once collected."""
         if not hasattr(os, "fork") or threading.active_count() > 1 or n < 1:

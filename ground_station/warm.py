@@ -23,7 +23,62 @@ from sprayswarm.process import WARM_FLAG
 
 from .supervisor import child_env
 
-__all__ = ["WarmPool"]
+__all__ = ["WarmPool", "RUN_WARM", "start_early", "take_early", "discard_early"]
+
+RUN_WARM = {"onboard": 1, "sim_bridge": 1}
+"""What ``run`` starts warm before it reads its config: a paper case needs one agent host and one
+bridge (once it has read the config it tops up: ``cli._top_up_warm``)."""
+
+_early: "WarmPool | None" = None  # the pool start_early made, until take_early hands it out
+
+
+def run_label(out) -> tuple[str, str]:
+    """What ``ps`` shows after a warm process's flag in a ``run`` into ``out``."""
+    from pathlib import Path
+
+    return ("for", str(Path(out).absolute()))
+
+
+def _out_of(argv: list[str]) -> str | None:
+    """``--out``'s value in ``argv`` (``--out X`` or ``--out=X``), or None."""
+    for i, a in enumerate(argv):
+        if a == "--out" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--out="):
+            return a[len("--out="):]
+    return None
+
+
+def start_early(argv: list[str]) -> None:
+    """Start ``run``'s warm children now, if ``argv`` is a ``run`` command with an ``--out``
+    (``python -m ground_station``'s first steps, after :func:`~.figure_worker.fork_early`):
+    before this process imports the schema, Zenoh and numpy, which took a fifth of a second
+    first. :func:`take_early` hands the pool to ``run``; one a spelling here missed (an
+    abbreviated ``--ou``) is simply not started early."""
+    global _early
+    if argv[:1] != ["run"] or any(a in ("-h", "--help") for a in argv):
+        return
+    out = _out_of(argv)
+    if out is not None:
+        _early = WarmPool(RUN_WARM, label=run_label(out))
+
+
+def take_early(label: tuple[str, ...]) -> "WarmPool | None":
+    """The pool :func:`start_early` made, if its label is ``label`` (once); else None."""
+    global _early
+    w, _early = _early, None
+    if w is not None and w._label != tuple(label):
+        w.close()
+        return None
+    return w
+
+
+def discard_early() -> None:
+    """End the pool :func:`start_early` made if nothing took it (a usage error)."""
+    global _early
+    w, _early = _early, None
+    if w is not None:
+        w.close()
 
 
 class WarmPool:

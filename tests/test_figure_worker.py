@@ -210,16 +210,43 @@ def test_the_first_renderer_given_the_frame_draws_its_share_ahead(sim_dir, inlin
         assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
 
 
-def test_sim_forks_its_renderers_first_and_stops_them_after_a_usage_error(tmp_path):
-    """`python -m ground_station sim` forks its renderers before its own imports; when it then
-    stops on a usage error, it stops them too, with the one-line error and nothing left behind."""
+@pytest.mark.parametrize("command", ["sim", "run"])
+def test_the_early_helpers_are_stopped_after_a_usage_error(tmp_path, command):
+    """`python -m ground_station sim` forks its renderers, and `run` its held renderer and its
+    warm agent host and bridge (`python -m onboard --warm for OUT`), before their own imports;
+    when the command then stops on a usage error it stops them too: the one-line error, and
+    nothing left behind."""
     import uuid
 
-    marker = f"--no-such-option-{uuid.uuid4().hex}"
+    tag = uuid.uuid4().hex
+    out = tmp_path / f"out-{tag}"  # in the warm children's command line, and in the renderers' (forks)
     err = tmp_path / "stderr"
-    with err.open("w") as f:  # a file, not a pipe: run() returns when sim exits, not when the last holder does
-        r = subprocess.run([PY, "-m", "ground_station", "sim", "config/paper/consensus.toml", "--out", "x", marker],
-                           stdout=subprocess.DEVNULL, stderr=f, cwd=REPO, timeout=60)
-    assert r.returncode == 2 and marker in err.read_text().splitlines()[-1]
-    left = subprocess.run(["pgrep", "-f", "--", marker], capture_output=True, text=True)
+    argv = [PY, "-m", "ground_station", command, "config/paper/consensus.toml", "--out", str(out), f"--bad-{tag}"]
+    with err.open("w") as f:  # a file, not a pipe: run() returns when the command exits, not its last holder
+        r = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=f, cwd=REPO, timeout=60)
+    assert r.returncode == 2 and f"--bad-{tag}" in err.read_text().splitlines()[-1]
+    left = subprocess.run(["pgrep", "-f", "--", tag], capture_output=True, text=True)
     assert left.stdout == "", left.stdout
+
+
+def test_run_starts_its_warm_children_from_its_arguments(tmp_path):
+    """warm.start_early reads `run`'s --out (either spelling) and starts one warm agent host and
+    one bridge labelled for it, which run's take_early then hands out (once, and only for that
+    label); anything but `run` with an --out starts nothing; discard_early ends them."""
+    from ground_station import warm
+
+    for argv in (["sim", "c.toml", "--out", str(tmp_path)], ["run", "c.toml"], ["run", "--help", "--out", "x"]):
+        warm.start_early(argv)
+        assert warm._early is None, argv
+    warm.start_early(["run", "c.toml", f"--out={tmp_path}"])
+    assert warm.take_early(warm.run_label(tmp_path / "elsewhere")) is None  # another run's label: ended
+    warm.start_early(["run", "c.toml", "--out", str(tmp_path)])
+    pool = warm._early
+    procs = [p for idle in pool._idle.values() for p in idle]
+    assert sorted(pool._started.items()) == [("onboard", 1), ("sim_bridge", 1)]
+    for p in procs:
+        assert p.args[-2:] == list(warm.run_label(tmp_path))
+    assert warm.take_early(warm.run_label(tmp_path)) is pool and warm.take_early(warm.run_label(tmp_path)) is None
+    warm._early = pool
+    warm.discard_early()
+    assert all(p.poll() is not None for p in procs) and warm._early is None
