@@ -38,8 +38,13 @@ mavproxy-test: bytecode
 # Real ArduCopter and PX4 (SIH) SITL, built from source into ~/.cache/sprayswarm/sitl
 # (tools/sitl/README.md), flown by the stack. The whole session runs in a network namespace with
 # only loopback (SITL listens on every address). A test whose binary is missing is skipped.
+# The last run's test directories (missions, run outputs, tlogs, agent and SITL logs) are kept
+# in SITL_RUNS: the private /tmp of tools/sitl/isolated is gone when it exits. pytest empties
+# the directory at the start of each run.
+SITL_RUNS ?= $(HOME)/.cache/sprayswarm/sitl/last-run
 sitl-test: bytecode
-	SPRAYSWARM_SITL=1 tools/sitl/isolated $(BIN)/python -m pytest -p no:cacheprovider -n $(SITL_JOBS) tests/sitl -rs
+	SPRAYSWARM_SITL=1 tools/sitl/isolated $(BIN)/python -m pytest -p no:cacheprovider -n $(SITL_JOBS) \
+		--basetemp=$(SITL_RUNS) tests/sitl -rs
 
 bench: bytecode
 	$(BIN)/python -m benchmarks
