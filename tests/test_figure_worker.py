@@ -84,6 +84,8 @@ def test_a_dead_child_has_its_share_drawn_by_the_parent(sim_dir, inline_dir, tmp
         pids = w.pids()
         ppid = int(open(f"/proc/{{pids[1]}}/stat").read().rsplit(")", 1)[1].split()[1])
         assert ppid == pids[0], (ppid, pids)  # forked from the first: one matplotlib import
+        from ground_station.figures import Frame
+        w.prepare(Frame.of(data))  # the first renderer builds ahead (or is the one killed)
         os.kill(pids[{which}], signal.SIGKILL)
         paths = w.render(data, out)
         print(" ".join(p.name for p in paths if p.exists()))
