@@ -97,21 +97,22 @@ def _serve(job_r: int, done_w: int) -> None:
     from . import figures
 
     _send(done_w, ("pid", os.getpid()))
-    prepared, ahead = None, 0
+    prepared = None
     try:
         msg = _recv(job_r)
         if msg[0] == "frame":
             _, frame, share = msg
             prepared = figures.Prepared(frame, share)
             ahead = prepared.draw(until=lambda: _pending(job_r))  # only while the data is not there yet
+            _send(done_w, ("ahead", ahead))
             msg = _recv(job_r)
         _, data, out, names = msg
     except EOFError:  # the parent finished without figures, or died
         return
     try:
         if prepared is None or prepared.names != list(names) or prepared.frame != figures.Frame.of(data):
-            prepared, ahead = figures.Prepared(figures.Frame.of(data), names), 0
-        _send(done_w, ("ok", ([str(p) for p in prepared.write(data, out)], ahead)))
+            prepared = figures.Prepared(figures.Frame.of(data), names)
+        _send(done_w, ("ok", [str(p) for p in prepared.write(data, out)]))
     except Exception as e:  # noqa: BLE001 - reported to the parent as one line
         _send(done_w, ("error", f"{type(e).__name__}: {e}"))
 
@@ -214,10 +215,12 @@ class FigureWorker:
         self._sent: list[tuple[int, list[str]]] | None = None  # (renderer, its share) handed over
         self._lost: list[str] = []  # figures whose renderer is gone: drawn here
         self._job: tuple | None = None
+        self._framed = False  # prepare handed the first renderer a frame
         self.held = bool(hold)
         """Made with ``hold``."""
-        self.drawn_ahead = 0
-        """How many figures the renderers had drawn ahead of the data (:meth:`prepare`), once collected."""
+        self.drawn_ahead: int | None = None
+        """How many figures the first renderer drew ahead of the data (:meth:`prepare`), once it
+        has said so (:meth:`wait_ahead`, :meth:`collect`); None before."""
         if not hasattr(os, "fork") or threading.active_count() > 1 or n < 1:
             return
         pipes = [(os.pipe(), os.pipe()) for _ in range(n)]
@@ -297,6 +300,7 @@ class FigureWorker:
             return
         try:  # to the first renderer only: the others would compete for the cores with the mission
             _send(self._kids[0][0], ("frame", frame, self._shares()[0]))
+            self._framed = True
         except OSError:  # the renderer is gone: submit finds out, and collect draws its share
             pass
 
@@ -320,6 +324,29 @@ class FigureWorker:
             finally:
                 os.close(job_w)
 
+    def _next_status(self, i: int):
+        """Renderer ``i``'s next message other than how many figures it drew ahead (noted)."""
+        while True:
+            kind, detail = _recv(self._kids[i][1])
+            if kind != "ahead":
+                return kind, detail
+            self.drawn_ahead = detail
+
+    def wait_ahead(self) -> int | None:
+        """Wait until the first renderer, handed a frame (:meth:`prepare`), has drawn ahead what
+        it could before the data came; returns how many figures (:attr:`drawn_ahead`), None
+        without renderers or without a frame. Diagnostics and tests: a run never needs it."""
+        if self.drawn_ahead is None and self._kids and self._framed and self._job is None:
+            self._own_pid(0)
+            if self._pids[0] is not None:
+                try:
+                    kind, detail = _recv(self._kids[0][1])
+                except (EOFError, OSError):
+                    return None
+                if kind == "ahead":
+                    self.drawn_ahead = detail
+        return self.drawn_ahead
+
     def collect(self) -> list[Path]:
         """Wait for the figures of :meth:`submit`; returns their paths in
         :data:`ground_station.figures.FIGURES` order."""
@@ -334,13 +361,12 @@ class FigureWorker:
                 try:
                     if self._pids[i] is None:  # it died before it started
                         raise EOFError
-                    status, detail = _recv(self._kids[i][1])
+                    status, detail = self._next_status(i)
                 except (EOFError, OSError):
                     self._lost += share
                     continue
                 if status != "ok":
                     raise RuntimeError(f"figures {', '.join(share)} in {out}: {detail}")
-                self.drawn_ahead += detail[1]
         finally:
             self._reap()
         if self._lost:  # a renderer died (killed, out of memory): draw its share here

@@ -196,12 +196,10 @@ def test_the_first_renderer_given_the_frame_draws_its_share_ahead(sim_dir, inlin
     """prepare(frame) goes to the first renderer: once it has matplotlib it builds its share
     (the trajectory map and one other) and draws it before the data comes; then the same bytes."""
     r = _script("""
-        import time
         from ground_station.figures import Frame
         w = FigureWorker(2)
         w.prepare(Frame.of(data))
-        w.pids()  # both have imported matplotlib
-        time.sleep(2.0)  # a tenth of that draws two figures
+        assert w.wait_ahead() == 2  # before the data comes, it has drawn its two
         print(" ".join(p.name for p in w.render(data, out)))
         print(w.drawn_ahead)
     """, sim_dir, tmp_path)
