@@ -117,13 +117,29 @@ def _serve(job_r: int, done_w: int) -> None:
         _send(done_w, ("error", f"{type(e).__name__}: {e}"))
 
 
+STOPPED = 143
+"""The first renderer's exit code when :meth:`FigureWorker.close` stopped it (128 + SIGTERM)."""
+
+
 def _first_child(ends: list[tuple[int, int]], go_r: int | None = None) -> None:
     """The first renderer: (with ``go_r``: once a byte arrives on it; its end of file: exit) import
     and warm matplotlib, fork the others from here (they share the import), serve share 0,
     wait for the others, exit."""
     code = 0
+    kids: list[int] = []
+
+    def stop(signum, frame) -> None:  # close() without a job: no figures, and no waiting for an import
+        for pid in kids:
+            try:
+                os.kill(pid, signal.SIGKILL)  # idle renderers: they hold nothing
+                os.waitpid(pid, 0)
+            except (ProcessLookupError, ChildProcessError):
+                pass
+        os._exit(STOPPED)
+
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+        signal.signal(signal.SIGTERM, stop)
         if go_r is not None:
             go = os.read(go_r, 1)
             os.close(go_r)
@@ -132,10 +148,13 @@ def _first_child(ends: list[tuple[int, int]], go_r: int | None = None) -> None:
         from . import figures
 
         figures.warm_up()
-        kids = []
         for i in range(1, len(ends)):
+            # SIGTERM waits until the new renderer is in `kids`, so that stop() ends it too
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
             pid = os.fork()
             if pid == 0:  # pragma: no cover - a renderer (measured by the end-to-end tests)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
                 mine = ends[i]
                 for r, w in ends[i + 1:] + [ends[0]]:
                     os.close(r)
@@ -145,6 +164,7 @@ def _first_child(ends: list[tuple[int, int]], go_r: int | None = None) -> None:
                 finally:
                     os._exit(0)
             kids.append(pid)
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             os.close(ends[i][0])
             os.close(ends[i][1])
         _serve(*ends[0])
@@ -192,12 +212,8 @@ def discard_early() -> None:
     is still importing or waiting, holds nothing, and is not left behind for half a second."""
     global _early
     w, _early = _early, None
-    if w is not None and w._first is not None:
-        try:
-            os.kill(w._first, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-        w.close()
+    if w is not None:
+        w.close()  # (never submitted: it stops them at once)
 
 
 class FigureWorker:
@@ -216,6 +232,8 @@ class FigureWorker:
         self._lost: list[str] = []  # figures whose renderer is gone: drawn here
         self._job: tuple | None = None
         self._framed = False  # prepare handed the first renderer a frame
+        self.first_exit: int | None = None
+        """The first renderer's exit code once reaped (:data:`STOPPED`: :meth:`close` stopped it)."""
         self.held = bool(hold)
         """Made with ``hold``."""
         self.drawn_ahead: int | None = None
@@ -379,10 +397,17 @@ class FigureWorker:
         return self.collect()
 
     def close(self) -> None:
-        """Let the renderers go without figures (they exit on the closed pipes; held ones
-        without importing matplotlib)."""
+        """Let the renderers go without figures. Before :meth:`submit` they are stopped at once
+        (SIGTERM: the first ends the others it forked, then itself), so that a command that
+        fails early (a bad config) need not wait for a renderer still importing matplotlib,
+        about a third of a second; after it, they exit on the closed pipes."""
         self._drop_go()
         if self._sent is None:
+            if self._first is not None:
+                try:
+                    os.kill(self._first, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
             for job_w, _ in self._kids:
                 os.close(job_w)
         self._reap()
@@ -395,7 +420,8 @@ class FigureWorker:
                 pass
         if self._first is not None:
             try:
-                os.waitpid(self._first, 0)  # it waits for the renderers it forked
+                _, status = os.waitpid(self._first, 0)  # it waits for the renderers it forked
+                self.first_exit = os.waitstatus_to_exitcode(status)
             except ChildProcessError:
                 pass
         self._kids, self._first = [], None

@@ -113,15 +113,24 @@ def test_a_childs_error_reaches_the_parent_as_one_line(sim_dir, tmp_path):
 
 
 def test_closing_without_figures_ends_the_children(sim_dir, tmp_path):
+    """close() before any data stops the renderers (the first ends the one it forked): idle
+    ones, and one still importing matplotlib, which a failed command need not wait for."""
     r = _script("""
+        from ground_station.figure_worker import STOPPED
         w = FigureWorker(2)
         pids = w.pids()
         assert len(pids) == 2 and all(pids), pids
         w.close()
         report_alive(*pids)
+        print(w.first_exit == STOPPED)
+        early = FigureWorker(2)  # closed at once: the first is importing, or not yet in its code
+        first = early._first
+        early.close()
+        report_alive(first)
+        print(early.first_exit in (STOPPED, -15))
     """, sim_dir, tmp_path)
     assert r.returncode == 0, r.stderr
-    assert r.stdout == "" and not list(tmp_path.glob("*.png"))
+    assert r.stdout.split() == ["True", "True"] and not list(tmp_path.glob("*.png"))
 
 
 def test_with_other_threads_running_it_draws_in_process(sim_dir, inline_dir, tmp_path):
