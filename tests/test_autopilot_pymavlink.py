@@ -631,3 +631,24 @@ def test_takeoff_reference_flies_above_the_ground_whatever_the_origin_altitude_s
     finally:
         link.close()
         mock.stop()
+
+
+def test_a_moved_ekf_origin_rebuilds_the_streamed_local_setpoint(rig):
+    """A local NED setpoint is made against the EKF origin the autopilot reported. PX4 sends
+    GPS_GLOBAL_ORIGIN when that origin moves (and the first origin may have come from
+    HOME_POSITION before the real one): the setpoint the stream keeps resending is then built
+    again against the new origin, from the same mission position and altitude, not resent as
+    it was (PX4 SIH stopped short of its take-off altitude on a setpoint made against an origin
+    0.56 m off). The origin's move is a report arriving on the link; the mock, whose own origin
+    stays, sees its target move by as much."""
+    m, mock, link = rig("px4", "local_ned", prearm_delay_s=0.0)
+    link.connect(5)
+    request_telemetry(link, 20)
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))  # PX4: the hold setpoint, streamed
+    assert wait_until(lambda: mock.target_alt is not None and abs(mock.target_alt - ALT) < 1e-3, 2.0)
+    t = link.telemetry()
+    link._tracker.update("GPS_GLOBAL_ORIGIN", {"latitude": t.origin_lat_e7, "longitude": t.origin_lon_e7,
+                                               "altitude": t.origin_alt_mm + 1000, "time_usec": 0})
+    # down = -(reference + ALT - origin): 1 m less deep against an origin 1 m higher
+    assert wait_until(lambda: abs(mock.target_alt - (ALT - 1.0)) < 1e-3, 2.0), mock.target_alt

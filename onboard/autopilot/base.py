@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import threading
 from collections.abc import Callable
 
 log = logging.getLogger(__name__)
@@ -216,6 +217,50 @@ the periodic stream only keeps the link alive (each report costs every agent a p
 RESEND_AFTER_S = 0.25
 """``wait_telemetry_after`` sends the latest setpoint again after this long without it (s),
 or after four of the link's running mean step round trips if that is longer."""
+
+
+class LatestSetpoint:
+    """The setpoint a backend last sent, which its stream resends: the message and what it was
+    built from. A local NED setpoint is made against the EKF origin the autopilot reported;
+    when that origin moves (PX4 sends GPS_GLOBAL_ORIGIN when its origin changes, or the origin
+    was first derived from HOME_POSITION and the real one came after), resending the old bytes
+    would fly the vehicle to another altitude and place. :meth:`message` then builds it again,
+    from the same mission position and altitude, against the new origin (PX4 SIH, 2026-12-24:
+    a climb streamed against an origin 0.56 m off stopped short of its altitude)."""
+
+    def __init__(self, build: Callable, tracker: TelemetryTracker, frame: str, vehicle_id) -> None:
+        self._build, self._tracker, self._frame, self._vid = build, tracker, frame, vehicle_id
+        self._lock = threading.Lock()  # the agent's thread sets it, the stream's resends it
+        self._args: tuple | None = None
+        self._origin: tuple | None = None
+        self._msg = None
+
+    def _origin_now(self) -> tuple | None:
+        if self._frame != "local_ned":
+            return None
+        t = self._tracker.snapshot()
+        return (t.origin_lat_e7, t.origin_lon_e7, t.origin_alt_mm)
+
+    def set(self, xy_mission, alt_m: float, time_boot_ms: int):
+        """Build the setpoint (the backend's ``build(xy, alt_m, time_boot_ms)``), keep it, return it."""
+        with self._lock:
+            return self._set(xy_mission, alt_m, time_boot_ms)
+
+    def _set(self, xy_mission, alt_m: float, time_boot_ms: int):
+        origin = self._origin_now()
+        msg = self._build(xy_mission, alt_m, time_boot_ms)
+        self._args, self._origin, self._msg = (xy_mission, alt_m, time_boot_ms), origin, msg
+        return msg
+
+    def message(self):
+        """The setpoint to resend: the last one, built again if the EKF origin moved since."""
+        with self._lock:
+            if self._msg is not None and self._origin_now() != self._origin:
+                old = self._origin
+                self._set(*self._args)
+                log.info("vehicle %s: EKF origin moved (%s -> %s, lat/lon 1e-7 deg, alt mm): the streamed "
+                         "setpoint is built again against it", self._vid, old, self._origin)
+            return self._msg
 
 
 def wait_position_resending(link, time_boot_ms: int, timeout_s: float, resend: Callable[[], None]) -> Telemetry:

@@ -30,6 +30,7 @@ from sprayswarm import linkmodel
 from sprayswarm.geo import GeoFrame
 
 from .base import (
+    LatestSetpoint,
     MAV_RESULT_NAMES,
     NO_TICK_MS,
     AutopilotError,
@@ -142,7 +143,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
             on_status_text=on_status_text,
             mission_alt0_m=geo.alt0_m,
         )
-        self._latest_setpoint: Any = None
+        self._latest_setpoint = LatestSetpoint(self._setpoint_message, self._tracker, setpoint_frame, self.vehicle_id)
         self._stream_task: asyncio.Task | None = None
         self._tasks: list[asyncio.Task] = []
         self._system = None
@@ -339,14 +340,13 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
 
     def send_setpoint(self, xy_mission, alt_m: float, time_boot_ms: int = NO_TICK_MS) -> None:
         self._require_system()
-        msg = self._setpoint_message(xy_mission, alt_m, time_boot_ms)
-        self._latest_setpoint = msg
+        msg = self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms)
         self._call(self._direct.send_message(msg), 5.0)
         self._counters.sent += 1
 
     async def _stream(self, period_s: float) -> None:
         while True:
-            msg = self._latest_setpoint
+            msg = self._latest_setpoint.message()  # (built again if the EKF origin moved)
             if msg is not None:
                 try:
                     await self._direct.send_message(msg)
@@ -400,7 +400,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
 
     def wait_telemetry_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry:
         def resend():
-            msg = self._latest_setpoint
+            msg = self._latest_setpoint.message()
             if msg is not None:
                 self._call(self._direct.send_message(msg), 5.0)
                 self._counters.sent += 1

@@ -53,6 +53,7 @@ from sprayswarm import linkmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
 
 from .base import (  # noqa: E402
+    LatestSetpoint,
     MAV_RESULT_NAMES,
     NO_TICK_MS,
     AutopilotError,
@@ -153,7 +154,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._ack_cond = threading.Condition()
         self._tick_ack: tuple[int, int, float] | None = None  # send_tick's command, ack count, sent at
         self._send_lock = threading.Lock()
-        self._latest_setpoint = None
+        self._latest_setpoint = LatestSetpoint(self._build_setpoint, self._tracker, setpoint_frame, self.vehicle_id)
         self._stream: TimerTask | None = None
         self._gcs_hb: TimerTask | None = None
         self._closed = False
@@ -422,12 +423,10 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         )
 
     def send_setpoint(self, xy_mission, alt_m: float, time_boot_ms: int = NO_TICK_MS) -> None:
-        msg = self._build_setpoint(xy_mission, alt_m, time_boot_ms)
-        self._latest_setpoint = msg
-        self._send(msg)
+        self._send(self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms))
 
     def _resend_setpoint(self) -> None:
-        msg = self._latest_setpoint
+        msg = self._latest_setpoint.message()  # (built again if the EKF origin moved)
         if msg is not None:
             self._send(msg)
 
@@ -464,8 +463,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         with self._ack_cond:
             seen = max(self._acks.get(cmd, (self._ack_count, None))[0], self._ack_count)
         spray = self._conn.mav.command_long_encode(self.sysid, self.compid, cmd, 0, *p[:7])
-        sp = self._build_setpoint(xy_mission, alt_m, time_boot_ms)
-        self._latest_setpoint = sp
+        sp = self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms)
         self._send(spray, sp)
         self._tick_ack = (cmd, seen, self._clock())
 
