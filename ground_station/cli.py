@@ -235,6 +235,10 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
 def cmd_run(a) -> int:
     from sprayswarm.vehicle_ids import parse_ids
 
+    # (not mission_run's: that imports Zenoh, numpy and the plume before run_distributed has
+    # started its warm children and renderer)
+    from .supervisor import RunFailed
+
     try:
         external = parse_ids(a.external) if a.external else []
     except ValueError as e:
@@ -242,13 +246,7 @@ def cmd_run(a) -> int:
     try:
         s = run_distributed(a.config, a.out, a.set, a.quiet, a.auto_ports, security=a.security,
                             dashboard_port=a.dashboard_port, arm=a.arm, external=external, insecure=a.insecure)
-    except Exception as e:
-        # mission_run (numpy, Zenoh, the plume) is imported by run_distributed once its warm
-        # children and renderer are started, not here before them: they start 0.2 s sooner
-        from .mission_run import RunFailed
-
-        if not isinstance(e, RunFailed):
-            raise
+    except RunFailed as e:
         print(f"error: run failed: {e}", file=sys.stderr)
         return 1
     print(f"{s['mission']} (distributed, {s['mode']}): P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, "

@@ -110,7 +110,7 @@ def _serve(job_r: int, done_w: int) -> None:
     except EOFError:  # the parent finished without figures, or died
         return
     try:
-        if prepared is None or prepared.names != list(names) or prepared.frame != figures.Frame.of(data):
+        if prepared is None or prepared.names != list(names):  # (another frame: write builds anew)
             prepared = figures.Prepared(figures.Frame.of(data), names)
         _send(done_w, ("ok", [str(p) for p in prepared.write(data, out)]))
     except Exception as e:  # noqa: BLE001 - reported to the parent as one line

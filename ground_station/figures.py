@@ -86,7 +86,8 @@ class _Trajectories:
         ax.set_ylim(0, h)
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
-        self.title = ax.set_title(f"{frame.mission}: trajectories (o start, □ end)\n", fontsize=9)
+        self._title = f"{frame.mission}: trajectories (o start, □ end)\n"  # and the field's label, filled
+        self.title = ax.set_title(self._title, fontsize=9)
         ax.legend(fontsize=7, loc="upper left")
 
     def fill(self, data) -> None:
@@ -97,7 +98,7 @@ class _Trajectories:
             track.set_data(data.east_m[:, j], data.north_m[:, j])
             start.set_data(data.east_m[:1, j], data.north_m[:1, j])
             end.set_data(data.east_m[-1:, j], data.north_m[-1:, j])
-        self.title.set_text(self.title.get_text() + data.field_label)
+        self.title.set_text(self._title + data.field_label)
 
 
 def _autoscale(ax) -> None:

@@ -39,7 +39,7 @@ from sprayswarm.zenoh_conf import SessionScope, router_config, zerror_text
 from .live import LiveOutputs
 from .lost import LostVehicles
 from .simulate import PlumeTracker, SimResult, TickRecord
-from .supervisor import ChildFailed, Supervisor
+from .supervisor import ChildFailed, RunFailed, Supervisor
 
 log = logging.getLogger(__name__)
 
@@ -48,10 +48,6 @@ __all__ = ["RunOptions", "run_mission", "RunFailed", "with_free_ports"]
 
 MOCKS_PER_BRIDGE = 64
 """Mock autopilots per ``sim_bridge`` process (up to 64 vehicles: one bridge, as before)."""
-
-
-class RunFailed(RuntimeError):
-    """The distributed run could not complete (a child failed, a timeout). One line."""
 
 
 @dataclass

@@ -28,7 +28,7 @@ from sprayswarm.process import PARENT_ENV
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Child", "Supervisor", "ChildFailed", "child_env"]
+__all__ = ["Child", "Supervisor", "ChildFailed", "RunFailed", "child_env"]
 
 
 def child_env(extra: dict | None = None) -> dict[str, str]:
@@ -45,6 +45,12 @@ def child_env(extra: dict | None = None) -> dict[str, str]:
 
 class ChildFailed(RuntimeError):
     """A supervised child exited unexpectedly."""
+
+
+class RunFailed(RuntimeError):
+    """The distributed run could not complete (a child failed, a timeout). One line. (Here, with
+    the children, rather than in ``mission_run``: the CLI catches it without importing Zenoh,
+    numpy and the plume before ``run``'s warm children start.)"""
 
 
 @dataclass
