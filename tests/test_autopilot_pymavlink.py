@@ -633,6 +633,51 @@ def test_takeoff_reference_flies_above_the_ground_whatever_the_origin_altitude_s
         mock.stop()
 
 
+@pytest.mark.parametrize("late_s", [0.6, None])
+def test_the_takeoff_reference_waits_for_the_ground_altitude_before_it_takes_home(late_s):
+    """PX4 sends HOME_POSITION and its fix before its first GLOBAL_POSITION_INT (SIH: 0.4 s
+    later), and its home is not the ground's altitude. Here the mock's home is 0.5 m above the
+    ground it stands on (495 m) and GLOBAL_POSITION_INT is muted until ``late_s``: the link,
+    disarmed on the ground, waits for it and takes the ground (495.00 m), not home (495.50 m).
+    If it never comes (``None``), home after the wait, and the log says why."""
+    port = free_udp_port()
+    m = mission_for(port, "px4")
+    world = m.model_copy(update={"geo": m.geo.model_copy(update={"origin_alt_m": m.geo.origin_alt_m + 7.0})})
+    mock = MockAutopilot.from_mission(world, 2, clock="realtime", prearm_delay_s=0.0,
+                                      faults=Faults(home_offset_m=0.5, muted=frozenset({"GLOBAL_POSITION_INT"})))
+    mock.start()
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5)
+    unmute = None
+    try:
+        link.connect(5)
+        request_telemetry(link, 20)
+        link.wait_ready(5)
+        assert link.telemetry().alt_amsl_m is None and link.telemetry().home_alt_amsl_m == pytest.approx(495.5, abs=1e-3)
+        if late_s is not None:
+            unmute = threading.Timer(late_s, lambda: setattr(mock.faults, "muted", frozenset()))
+            unmute.start()
+        t0 = time.monotonic()
+        ref = link.latch_alt_reference("takeoff", ground_wait_s=1.5)
+        waited = time.monotonic() - t0
+        note = link.preflight_log[-1]
+        if late_s is not None:
+            assert ref == pytest.approx(m.geo.origin_alt_m + 7.0, abs=1e-3), note
+            assert late_s - 0.1 <= waited < 1.5, waited
+            assert re.fullmatch(r"altitude reference 495\.00 m AMSL \(the vehicle's altitude on the ground, "
+                                r"after \d\.\d\d s for its first GLOBAL_POSITION_INT\)", note), note
+        else:
+            assert ref == pytest.approx(m.geo.origin_alt_m + 7.5, abs=1e-3), note
+            assert waited >= 1.5, waited
+            assert note == ("altitude reference 495.50 m AMSL (home (the vehicle was not on the ground; "
+                            "no GLOBAL_POSITION_INT on the ground within 1.5 s))"), note
+        assert link.alt_ref_amsl_m == ref
+    finally:
+        if unmute is not None:
+            unmute.cancel()
+        link.close()
+        mock.stop()
+
+
 def test_a_moved_ekf_origin_rebuilds_the_streamed_local_setpoint(rig):
     """A local NED setpoint is made against the EKF origin the autopilot reported. PX4 sends
     GPS_GLOBAL_ORIGIN when that origin moves (and the first origin may have come from

@@ -31,6 +31,9 @@ class PreflightSequences:
     REQUEST_MESSAGE = 512
     MSG_ID = {"HOME_POSITION": 242, "GPS_GLOBAL_ORIGIN": 49}
     READY_REQUEST_EVERY_S = 2.0
+    GROUND_ALTITUDE_WAIT_S = 3.0
+    """How long :meth:`latch_alt_reference` waits on the ground for a first GLOBAL_POSITION_INT
+    (autopilot seconds) before it takes home: several periods of the slowest default stream."""
 
     def ready_missing(self, t: Telemetry) -> list[str]:
         """What :meth:`wait_ready` still waits for. The EKF origin matters only to local NED
@@ -191,22 +194,37 @@ class PreflightSequences:
         until :meth:`latch_alt_reference`; kept by the tracker, which reads altitudes from it."""
         return self._tracker.alt_reference_m
 
-    def latch_alt_reference(self, kind: str) -> float:
+    def latch_alt_reference(self, kind: str, ground_wait_s: float | None = None) -> float:
         """Fix what every altitude this link sends or reads is above (``geo.alt_reference``),
         and return it (AMSL m). ``"origin"``: the mission origin's ``geo.origin_alt_m``.
         ``"takeoff"``: the vehicle's own AMSL altitude (GLOBAL_POSITION_INT, its EKF's) while
         it is on the ground, disarmed: a GNSS altitude error or an origin altitude that is wrong
         for the site then moves neither the climb nor the height over the ground. An agent that
-        starts with its vehicle in the air (a restart) takes its home, the take-off point."""
+        starts with its vehicle in the air (a restart) takes its home, the take-off point.
+
+        A vehicle on the ground whose first GLOBAL_POSITION_INT has not come yet is waited for,
+        up to ``ground_wait_s`` of the autopilot's seconds (:data:`GROUND_ALTITUDE_WAIT_S`):
+        PX4 sends HOME_POSITION and its fix before it streams GLOBAL_POSITION_INT at the rate
+        asked (SIH: 0.4 s later), and its home is not the ground's altitude (SIH's wandered
+        0.4 m). Only if none comes in that time is home taken, and the log says so."""
         t = self._tracker.snapshot()
+        on_ground = lambda s: not s.armed and s.landed_state in ("on_ground", "undefined")  # noqa: E731
+        waited = ""
+        if kind == "takeoff" and on_ground(t) and t.alt_amsl_m is None:
+            wait_s = self.GROUND_ALTITUDE_WAIT_S if ground_wait_s is None else float(ground_wait_s)
+            t0 = self._clock()
+            got = self._tracker.wait_for(lambda s: s.alt_amsl_m is not None or not on_ground(s), wait_s)
+            t = got if got is not None else self._tracker.snapshot()
+            waited = (f", after {self._clock() - t0:.2f} s for its first GLOBAL_POSITION_INT" if got is not None
+                      else f"; no GLOBAL_POSITION_INT on the ground within {wait_s:g} s")
         if kind == "origin":
             ref, source = float(self.geo.alt0_m), "geo.origin_alt_m"
         elif kind != "takeoff":
             raise ValueError(f"geo.alt_reference: expected 'takeoff' or 'origin', got {kind!r}")
-        elif not t.armed and t.alt_amsl_m is not None and t.landed_state in ("on_ground", "undefined"):
-            ref, source = float(t.alt_amsl_m), "the vehicle's altitude on the ground"
+        elif on_ground(t) and t.alt_amsl_m is not None:
+            ref, source = float(t.alt_amsl_m), f"the vehicle's altitude on the ground{waited}"
         elif t.home_alt_amsl_m is not None:
-            ref, source = float(t.home_alt_amsl_m), "home (the vehicle was not on the ground)"
+            ref, source = float(t.home_alt_amsl_m), f"home (the vehicle was not on the ground{waited})"
         else:
             raise PreflightFailed(f"vehicle {self.vehicle_id}: no altitude to take off from: neither a "
                                   "GLOBAL_POSITION_INT on the ground nor a HOME_POSITION")
