@@ -57,11 +57,17 @@ def _progress(total: int, desc: str, quiet: bool):
 
 
 def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: bool = False,
-            figures: bool = True) -> dict:
+            figures: bool = True, worker=None) -> dict:
+    """One mission with ``sim``, its outputs in ``out``. ``worker``: a reusable
+    :class:`~.figure_worker.FigureWorker` the caller owns (``compare``): the figures are handed
+    to it and left drawing while the caller goes on (its next :meth:`~.figure_worker.FigureWorker.submit`,
+    ``overlay`` or ``close`` waits for them)."""
     from .figure_worker import take
 
     Path(out).mkdir(parents=True, exist_ok=True)  # before the mission: a bad --out fails first, not after it
-    worker = take() if figures else None  # first, so matplotlib's import overlaps the mission
+    shared = worker is not None and figures
+    if not shared:
+        worker = take() if figures else None  # first, so matplotlib's import overlaps the mission
     try:
         from sprayswarm import layout
         from .outputs import figure_frame, from_sim_result, write_run
@@ -75,10 +81,12 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
             res = simulate(mission, observers=[lambda rec: bar.update(1)])
         data = from_sim_result(res)
         data.summary["config"] = str(config)
-        write_run(data, out, figures=figures, worker=worker)
+        if shared:  # (after the run before it: submit collects that first)
+            worker.submit(data, out)
+        write_run(data, out, figures=figures, worker=worker, collect=not shared)
         return data.summary
     finally:
-        if worker is not None:
+        if worker is not None and not shared:
             worker.close()
 
 
@@ -91,9 +99,12 @@ def cmd_sim(a) -> int:
     return 0
 
 
-def cmd_compare(a) -> int:
+def cmd_compare(a, worker=None) -> int:
+    """``compare``: every mission with ``sim``, then the tables and the overlay. One reusable
+    figure worker (``worker``, or this command's own) draws each mission's figures while the
+    next one flies, and the overlay last."""
     from .compare import comparison_markdown
-    from .figures import overlay_pollutant
+    from .figure_worker import take
     from .outputs import load_run
 
     out = Path(a.out)
@@ -101,13 +112,20 @@ def cmd_compare(a) -> int:
     # validate every config first, so a bad one fails before any run
     missions = [load_mission(c, a.set) for c in a.configs]
     names = [m.name for m in missions]
-    dirs = []
-    for cfg, name in zip(a.configs, names):
-        d = out / name if names.count(name) == 1 else out / Path(cfg).stem
-        run_sim(cfg, d, a.set, a.quiet)
-        dirs.append(d)
-    runs = [load_run(d) for d in dirs]
-    overlay = overlay_pollutant(runs, out / "pollutant_overlay.png")
+    own = worker is None
+    if own:
+        worker = take(reusable=True)
+    try:
+        dirs = []
+        for cfg, name in zip(a.configs, names):
+            d = out / name if names.count(name) == 1 else out / Path(cfg).stem
+            run_sim(cfg, d, a.set, a.quiet, worker=worker)
+            dirs.append(d)
+        runs = [load_run(d) for d in dirs]
+        overlay = worker.overlay(runs, out / "pollutant_overlay.png")  # (after the last run's figures)
+    finally:
+        if own:
+            worker.close()
     md = comparison_markdown([r.summary for r in runs], overlay)
     (out / "comparison.md").write_text(md)
     print(md)
@@ -120,15 +138,22 @@ def cmd_demo(a) -> int:
     stack (router, mock autopilots over MAVLink, one agent process per UAV) in lockstep."""
     from .mission_run import RunFailed
 
+    from .figure_worker import take
+
     out = Path(a.out)
-    ns = argparse.Namespace(configs=[str(p) for p in PAPER_CONFIGS], out=out / "paper", set=None, quiet=a.quiet)
-    cmd_compare(ns)
-    from .calibrate import CALIBRATED_CONFIGS
+    worker = take(reusable=True)  # one pair of renderers for the eight missions of both comparisons
+    try:
+        ns = argparse.Namespace(configs=[str(p) for p in PAPER_CONFIGS], out=out / "paper", set=None, quiet=a.quiet)
+        cmd_compare(ns, worker)
+        from .calibrate import CALIBRATED_CONFIGS
+
+        ns = argparse.Namespace(configs=[str(p) for p in CALIBRATED_CONFIGS], out=out / "paper_calibrated", set=None,
+                                quiet=a.quiet)
+        cmd_compare(ns, worker)  # the committed calibrated configs (README "Paper fidelity"); no recalibration here
+    finally:
+        worker.close()
     from .fidelity import write_fidelity
 
-    ns = argparse.Namespace(configs=[str(p) for p in CALIBRATED_CONFIGS], out=out / "paper_calibrated", set=None,
-                            quiet=a.quiet)
-    cmd_compare(ns)  # the committed calibrated configs (README "Paper fidelity"); no recalibration here
     fidelity = write_fidelity(out, out / "paper", out / "paper_calibrated")
     print(fidelity.read_text())
     dist = out / "distributed"

@@ -90,31 +90,43 @@ def _pending(fd: int) -> bool:
 
 
 def _serve(job_r: int, done_w: int) -> None:
-    """A renderer's life once matplotlib is imported: say its pid, build its figures from the
-    run's frame if one comes first (and draw them once, data-less, unless the data is already
-    waiting), wait for ("job", data, out, names), draw, report. Returns on a closed pipe (the
-    parent went on without figures)."""
+    """A renderer's life once matplotlib is imported: say its pid, then serve messages until the
+    pipe closes (the parent is done, went on without figures, or died). ("frame", frame,
+    share): build that share of the next run's figures and draw them once, data-less, unless
+    the data is already waiting. ("job", data, out, names): draw, report. ("overlay", runs,
+    path): the compare command's overlay, report. A worker made ``reusable`` sends several runs
+    down the same pipe; the others send one."""
     from . import figures
 
     _send(done_w, ("pid", os.getpid()))
     prepared = None
-    try:
-        msg = _recv(job_r)
-        if msg[0] == "frame":
-            _, frame, share = msg
-            prepared = figures.Prepared(frame, share)
-            ahead = prepared.draw(until=lambda: _pending(job_r))  # only while the data is not there yet
-            _send(done_w, ("ahead", ahead))
+    while True:
+        try:
             msg = _recv(job_r)
-        _, data, out, names = msg
-    except EOFError:  # the parent finished without figures, or died
-        return
-    try:
-        if prepared is None or prepared.names != list(names):  # (another frame: write builds anew)
-            prepared = figures.Prepared(figures.Frame.of(data), names)
-        _send(done_w, ("ok", [str(p) for p in prepared.write(data, out)]))
-    except Exception as e:  # noqa: BLE001 - reported to the parent as one line
-        _send(done_w, ("error", f"{type(e).__name__}: {e}"))
+        except EOFError:  # the parent finished (or without figures), or died
+            return
+        try:
+            if msg[0] == "frame":
+                _, frame, share = msg
+                prepared = figures.Prepared(frame, share)
+                ahead = prepared.draw(until=lambda: _pending(job_r))  # only while the data is not there yet
+                _send(done_w, ("ahead", ahead))
+                continue
+            if msg[0] == "overlay":
+                _, runs, path = msg
+                _send(done_w, ("ok", [str(figures.overlay_pollutant(runs, path))]))
+                continue
+            _, data, out, names = msg
+            if prepared is None or prepared.names != list(names):  # (another frame: write builds anew)
+                prepared = figures.Prepared(figures.Frame.of(data), names)
+            paths = prepared.write(data, out)
+            prepared = None
+            _send(done_w, ("ok", [str(p) for p in paths]))
+        except OSError:  # the parent's end is gone
+            return
+        except Exception as e:  # noqa: BLE001 - reported to the parent as one line
+            prepared = None
+            _send(done_w, ("error", f"{type(e).__name__}: {e}"))
 
 
 STOPPED = 143
@@ -188,23 +200,25 @@ def fork_early(argv: list[str]) -> None:
     it finished its import only as the paper case's mission ended. ``run``'s are forked held
     (they import once its agents connect), and first, so that the warm children started right
     after them (:func:`ground_station.warm.start_early`) do not leave their pipes in a renderer.
-    Anything else (the other commands, ``--help``) forks nothing; :func:`take` hands the
-    renderers out."""
+    ``compare`` and ``demo`` fork one reusable worker, which draws every mission's figures
+    while the next mission flies. Anything else (the other commands, ``--help``) forks
+    nothing; :func:`take` hands the renderers out."""
     global _early
-    if argv[:1] in (["sim"], ["run"]) and not any(a in ("-h", "--help") for a in argv):
-        _early = FigureWorker(hold=argv[0] == "run")  # run's, held until its agents connect (see run)
+    if argv[:1] in (["sim"], ["run"], ["compare"], ["demo"]) and not any(a in ("-h", "--help") for a in argv):
+        # run's are held until its agents connect (see run)
+        _early = FigureWorker(hold=argv[0] == "run", reusable=argv[0] in ("compare", "demo"))
 
 
-def take(hold: bool = False) -> "FigureWorker":
-    """The renderers :func:`fork_early` made (once) if they are ``hold``-ing as asked, else a new
-    :class:`FigureWorker`."""
+def take(hold: bool = False, reusable: bool = False) -> "FigureWorker":
+    """The renderers :func:`fork_early` made (once) if they are ``hold``-ing and ``reusable`` as
+    asked, else a new :class:`FigureWorker`."""
     global _early
     w, _early = _early, None
-    if w is not None and w.held == hold:
+    if w is not None and w.held == hold and w.reusable == reusable:
         return w
     if w is not None:
         w.close()
-    return FigureWorker(hold=hold)
+    return FigureWorker(hold=hold, reusable=reusable)
 
 
 def discard_early() -> None:
@@ -219,9 +233,11 @@ def discard_early() -> None:
 class FigureWorker:
     """``n`` forked figure renderers (see the module docstring). Use :meth:`render` (or
     :meth:`submit` then :meth:`collect`) once, or :meth:`close` to let them go without
-    figures."""
+    figures. A ``reusable`` worker draws one run after another (``compare``, ``demo``) and
+    is closed at the end: :meth:`submit` first collects the run before it, if nobody did, so
+    the caller may fly the next mission while the renderers draw the last one."""
 
-    def __init__(self, n: int = 2, hold: bool = False):
+    def __init__(self, n: int = 2, hold: bool = False, reusable: bool = False):
         """``hold``: the renderers import matplotlib only after :meth:`release` (or
         :meth:`submit`, or :meth:`close`)."""
         self._go: int | None = None  # the write end of the first renderer's go pipe (hold)
@@ -230,8 +246,12 @@ class FigureWorker:
         self._pids: list[int | None] = []
         self._sent: list[tuple[int, list[str]]] | None = None  # (renderer, its share) handed over
         self._lost: list[str] = []  # figures whose renderer is gone: drawn here
-        self._job: tuple | None = None
-        self._framed = False  # prepare handed the first renderer a frame
+        self._job: tuple | None = None  # the run submitted and not yet collected
+        self._framed = False  # prepare handed the first renderer a frame for the next run
+        self._dead: set[int] = set()  # renderers found gone: a reusable worker draws their shares here
+        self.reusable = bool(reusable)
+        self.runs = 0
+        """Runs submitted so far."""
         self.first_exit: int | None = None
         """The first renderer's exit code once reaped (:data:`STOPPED`: :meth:`close` stopped it)."""
         self.held = bool(hold)
@@ -313,12 +333,14 @@ class FigureWorker:
         builds its figures and draws them once while the mission runs, so that after the mission
         they cost only their last draw. Its share holds the trajectory map, the costliest
         figure. Only the first: the core the mission leaves free is one, and the others'
-        shares are drawn after it from scratch. Optional; once, before :meth:`submit`."""
-        if self._job is not None or not self._kids:
+        shares are drawn after it from scratch. Optional; once a run, before its :meth:`submit`
+        (a reusable worker's renderer takes it after the run it may still be drawing)."""
+        if self._framed or not self._kids or 0 in self._dead or (self._job is not None and not self.reusable):
             return
         try:  # to the first renderer only: the others would compete for the cores with the mission
             _send(self._kids[0][0], ("frame", frame, self._shares()[0]))
             self._framed = True
+            self.drawn_ahead = None  # (this run's: the renderer says it once it has drawn)
         except OSError:  # the renderer is gone: submit finds out, and collect draws its share
             pass
 
@@ -326,21 +348,33 @@ class FigureWorker:
         """Hand ``data`` to the renderers; they draw while the caller goes on."""
         from .figures import FIGURES
 
+        if self._job is not None:
+            if not self.reusable:
+                raise RuntimeError("FigureWorker.submit: a worker that is not reusable draws one run")
+            self.collect()  # the run before, not collected by the caller
         self.release()
         out = Path(out)
         names = list(FIGURES)
         self._job = (data, out, names)
+        self._framed = False
+        self.runs += 1
+        self._lost = []
         if not self._kids:
             return
         self._sent = []
         for i, ((job_w, done_r), share) in enumerate(zip(self._kids, self._shares())):
+            if i in self._dead:
+                self._lost += share
+                continue
             try:
                 _send(job_w, ("job", data, out, share))
                 self._sent.append((i, share))
             except OSError:  # the renderer is gone: its share is drawn here
+                self._dead.add(i)
                 self._lost += share
             finally:
-                os.close(job_w)
+                if not self.reusable:
+                    os.close(job_w)
 
     def _next_status(self, i: int):
         """Renderer ``i``'s next message other than how many figures it drew ahead (noted)."""
@@ -367,29 +401,59 @@ class FigureWorker:
 
     def collect(self) -> list[Path]:
         """Wait for the figures of :meth:`submit`; returns their paths in
-        :data:`ground_station.figures.FIGURES` order."""
+        :data:`ground_station.figures.FIGURES` order. A worker that is not reusable is done
+        after it (its renderers are reaped); a reusable one waits for the next run."""
         from .figures import write_figures
 
+        if self._job is None:
+            raise RuntimeError("FigureWorker.collect: nothing submitted")
         data, out, names = self._job
+        self._job = None
         if not self._kids:
             return write_figures(data, out)
         try:
             for i, share in self._sent:
-                self._own_pid(i)
                 try:
+                    self._own_pid(i)
                     if self._pids[i] is None:  # it died before it started
                         raise EOFError
                     status, detail = self._next_status(i)
                 except (EOFError, OSError):
+                    self._dead.add(i)
                     self._lost += share
                     continue
                 if status != "ok":
                     raise RuntimeError(f"figures {', '.join(share)} in {out}: {detail}")
         finally:
-            self._reap()
+            if not self.reusable:
+                self._reap()
         if self._lost:  # a renderer died (killed, out of memory): draw its share here
             write_figures(data, out, self._lost)
         return [out / n for n in names]
+
+    def overlay(self, runs: list, path: Path) -> Path:
+        """``compare``'s overlay of the ``runs``' P(t) (:func:`~ground_station.figures.overlay_pollutant`),
+        drawn by the first renderer of a reusable worker (after the run it may be drawing), or
+        here without one, so that this process need not import matplotlib."""
+        from .figures import overlay_pollutant
+
+        path = Path(path)
+        if self._job is not None:
+            self.collect()
+        if not (self.reusable and self._kids) or 0 in self._dead:
+            return overlay_pollutant(runs, path)
+        try:
+            self._own_pid(0)
+            if self._pids[0] is None:
+                raise EOFError
+            _send(self._kids[0][0], ("overlay", runs, path))
+            status, detail = self._next_status(0)
+        except (EOFError, OSError):
+            self._dead.add(0)
+            return overlay_pollutant(runs, path)
+        if status != "ok":
+            raise RuntimeError(f"figure {path}: {detail}")
+        return path
 
     def render(self, data, out: Path) -> list[Path]:
         """Draw every figure of ``data`` into ``out`` (:meth:`submit` and :meth:`collect`)."""
@@ -402,6 +466,8 @@ class FigureWorker:
         fails early (a bad config) need not wait for a renderer still importing matplotlib,
         about a third of a second; after it, they exit on the closed pipes."""
         self._drop_go()
+        if self.reusable and self._job is not None:
+            self.collect()  # a run submitted and not collected: its figures are drawn before the end
         if self._sent is None:
             if self._first is not None:
                 try:
@@ -410,6 +476,9 @@ class FigureWorker:
                     pass
             for job_w, _ in self._kids:
                 os.close(job_w)
+        elif self.reusable:
+            for job_w, _ in self._kids:
+                os.close(job_w)  # their end of file: they exit
         self._reap()
 
     def _reap(self) -> None:

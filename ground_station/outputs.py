@@ -144,10 +144,11 @@ def summary_json(summary: dict) -> str:
     return json.dumps(_clean(summary), indent=2, default=_json_default) + "\n"
 
 
-def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> list[Path]:
+def write_run(data: RunData, out: Path, figures: bool = True, worker=None, collect: bool = True) -> list[Path]:
     """Write a run directory. ``worker`` (a :class:`~ground_station.figure_worker.FigureWorker`
     made when the command started) draws the figures, from ``data`` unless it was handed its
-    data already (``run``, at the last tick); without one they are drawn here."""
+    data already (``run``, at the last tick); without one they are drawn here. ``collect=False``
+    (a reusable worker's caller): the figures are left drawing, and not in the list returned."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if figures and worker is not None and not worker.submitted:
@@ -170,7 +171,8 @@ def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> li
     if data.concentration_map is not None:
         np.save(out / "field.npy", data.concentration_map)
     if figures and worker is not None:
-        written += worker.collect()
+        if collect:
+            written += worker.collect()
     elif figures:
         from .figures import write_figures
 

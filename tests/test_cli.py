@@ -47,7 +47,21 @@ def test_compare_writes_tables_and_overlay(tmp_path):
         s = json.loads((tmp_path / cvt_or_consensus / "summary.json").read_text())
         assert f"| {cvt_or_consensus} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} |" in md
     assert "12.9186" in md and "4.25 / 0.53 / 9.01 / 4.18" in md  # the paper's numbers beside ours
-    assert (tmp_path / "pollutant_overlay.png").stat().st_size > 10_000
+    # every mission's figures (drawn by one reusable worker while the next mission flew) and
+    # the overlay are the bytes drawn in-process from the outputs
+    from ground_station.figures import FIGURES, overlay_pollutant, write_figures
+    from ground_station.outputs import load_run
+
+    runs = []
+    for name in ("paper-cvt", "paper-consensus"):
+        runs.append(load_run(tmp_path / name))
+        ref = tmp_path / "inline" / name
+        ref.mkdir(parents=True)
+        write_figures(runs[-1], ref)
+        for png in FIGURES:
+            assert (tmp_path / name / png).read_bytes() == (ref / png).read_bytes(), (name, png)
+    overlay_pollutant(runs, tmp_path / "inline" / "overlay.png")
+    assert (tmp_path / "pollutant_overlay.png").read_bytes() == (tmp_path / "inline" / "overlay.png").read_bytes()
 
 
 def test_schema_command_matches_the_shipped_schema():

@@ -38,6 +38,18 @@ def inline_dir(sim_dir, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def cvt_dirs(tmp_path_factory):
+    """A second, different run (plain CVT), and it drawn in this process."""
+    out = tmp_path_factory.mktemp("sim_cvt")
+    r = subprocess.run([PY, "-m", "ground_station", "sim", "config/paper/cvt.toml", "--out", str(out), "--quiet",
+                        "--set", "run.duration_s=1.5"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert r.returncode == 0, r.stderr
+    inline = tmp_path_factory.mktemp("inline_cvt")
+    write_figures(load_run(out), inline)
+    return out, inline
+
+
 def _script(body: str, sim_dir: Path, out: Path) -> subprocess.CompletedProcess:
     code = textwrap.dedent(f"""
         import os, signal, sys, threading
@@ -259,3 +271,73 @@ def test_run_starts_its_warm_children_from_its_arguments(tmp_path):
     warm._early = pool
     warm.discard_early()
     assert all(p.poll() is not None for p in procs) and warm._early is None
+
+
+def test_a_reusable_worker_draws_run_after_run_while_the_next_one_flies(sim_dir, inline_dir, cvt_dirs, tmp_path):
+    """compare/demo: one reusable worker for every mission. Each run is prepared (its frame),
+    submitted and left drawing; the next submit, the overlay and close collect what is left.
+    Three runs of two missions, then the overlay: every file is the bytes drawn in-process,
+    with one matplotlib import (the same two renderers), and the renderers exit cleanly."""
+    from ground_station.figures import overlay_pollutant
+
+    cvt_dir, cvt_inline = cvt_dirs
+    r = _script(f"""
+        from ground_station.figures import Frame
+        cvt = load_run(Path({str(cvt_dir)!r}))
+        w = FigureWorker(2, reusable=True)
+        pids = w.pids()
+        for k, d in enumerate([data, cvt, data]):
+            (out / str(k)).mkdir()
+            w.prepare(Frame.of(d))
+            w.submit(d, out / str(k))  # (the run before is collected here first)
+        print(w.overlay([data, cvt], out / "overlay.png").name)
+        print(w.pids() == pids, w.runs)
+        w.close()
+        report_alive(*pids)
+        print("exit", w.first_exit)
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["overlay.png", "True", "3", "exit", "0"]
+    for k, ref in enumerate([inline_dir, cvt_inline, inline_dir]):
+        for name in FIGURES:
+            assert (tmp_path / str(k) / name).read_bytes() == (ref / name).read_bytes(), (k, name)
+    overlay_pollutant([load_run(sim_dir), load_run(cvt_dir)], tmp_path / "inline_overlay.png")
+    assert (tmp_path / "overlay.png").read_bytes() == (tmp_path / "inline_overlay.png").read_bytes()
+
+
+@pytest.mark.parametrize("which", [0, 1])
+def test_a_reusable_worker_that_loses_a_renderer_draws_its_share_here_from_then_on(
+        sim_dir, inline_dir, cvt_dirs, tmp_path, which):
+    """A renderer killed between two runs: the second run and the overlay are complete, the
+    dead one's share drawn in this process, the living one's by it."""
+    cvt_dir, cvt_inline = cvt_dirs
+    r = _script(f"""
+        cvt = load_run(Path({str(cvt_dir)!r}))
+        w = FigureWorker(2, reusable=True)
+        pids = w.pids()
+        (out / "0").mkdir(); (out / "1").mkdir()
+        w.render(data, out / "0")
+        os.kill(pids[{which}], signal.SIGKILL)
+        print(" ".join(p.name for p in w.render(cvt, out / "1") if p.exists()))
+        print(w.overlay([data], out / "overlay.png").exists())
+        w.close()
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [*FIGURES, "True"]
+    for k, ref in enumerate([inline_dir, cvt_inline]):
+        for name in FIGURES:
+            assert (tmp_path / str(k) / name).read_bytes() == (ref / name).read_bytes(), (k, name)
+
+
+def test_a_worker_that_is_not_reusable_refuses_a_second_run(sim_dir, tmp_path):
+    r = _script("""
+        w = FigureWorker(2)
+        w.submit(data, out)
+        try:
+            w.submit(data, out)
+        except RuntimeError as e:
+            print(e)
+        w.collect()
+    """, sim_dir, tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "FigureWorker.submit: a worker that is not reusable draws one run"
