@@ -48,15 +48,23 @@ class LostVehicles:
         except Exception:  # noqa: BLE001 - the record is what matters; the router may be going
             log.debug("vehicle event not published", exc_info=True)
 
-    def lose(self, ids, reason: str) -> list[int]:
+    def lose(self, ids, reason: str, dead_since_wall: float | None = None) -> list[int]:
         """The hook: vehicles ``ids`` have no agent any more. Returns the newly lost ones.
-        Raises :class:`ChildFailed` before the mission has started (a failed start-up)."""
+        Raises :class:`ChildFailed` before the mission has started (a failed start-up).
+
+        ``dead_since_wall``: the agent died after this wall time (``time.time()``; the
+        supervisor's last sight of its process). A vehicle already lost since then (its
+        liveliness token, which often goes first) has had this death counted, even if a
+        restarted agent has rejoined since: the supervisor's late news of the old process
+        does not lose it again."""
         with self._lock:
             if self.state == "starting":
                 raise ChildFailed(reason)
             if self.state == "over":
                 return []
-            new = [int(v) for v in ids if int(v) in self.ids and int(v) not in self.lost]
+            counted = set() if dead_since_wall is None else {
+                r["vehicle_id"] for r in self.history if r["event"] == "lost" and r["wall_s"] >= dead_since_wall}
+            new = [int(v) for v in ids if int(v) in self.ids and int(v) not in self.lost and int(v) not in counted]
             t = float(self._mission_t())
             for v in new:
                 rec = {"vehicle_id": v, "t_s": t, "wall_s": time.time(), "reason": reason, "event": "lost"}

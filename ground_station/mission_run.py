@@ -414,7 +414,7 @@ def vehicles_lost(lost: LostVehicles, child, vehicles: tuple[int, ...], reason: 
     starts it fails the start-up (:class:`ChildFailed`, one line naming the process and its
     vehicles). Returns the newly lost vehicles."""
     who = child.name if len(vehicles) == 1 else f"{child.name} (vehicles {format_ids(vehicles)})"
-    return lost.lose(vehicles, f"{who} {reason}")
+    return lost.lose(vehicles, f"{who} {reason}", dead_since_wall=getattr(child, "alive_wall", None))
 
 
 def start_agents(sup: Supervisor, m: Mission, endpoint: str, tlog_dir: Path, extra: list[str],
@@ -486,59 +486,12 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
     wall_per_s = 1.0 / m.speedup  # wall seconds per mission second (run.speedup, real time)
     marks["cpu_first_tick"] = _cpu_s(sup)
     debug = log.isEnabledFor(logging.DEBUG)
-    for k in range(n_ticks):
-        t = k * dt
-        inbox.t_s = t
-        check_stop()
-        perf = [time.perf_counter()]
-        if not lockstep:
-            while time.monotonic() < wall0 + t * wall_per_s:
-                time.sleep(min(0.005, max(0.0, wall0 + t * wall_per_s - time.monotonic())))
-        values = tracker.read_sensors()
-        if tiles:  # one batch per tile, as a mesh gateway forwards its nodes' readings
-            for c, idx in members.items():
-                ok = idx[~np.isnan(values[idx])]
-                pubs[c](wire.encode(wire.SensorBatch(tick=k, t_s=t, tile=c, sensor_ids=tuple(ok.tolist()),
-                                                         values=tuple(values[ok].tolist()))))
-        else:
-            for sid, val in enumerate(values):
-                if np.isnan(val):
-                    continue  # a failed sensor does not publish
-                x, y = mesh.positions[sid]
-                pubs[sid](wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
-                                                             value=float(val), t_s=t, tick=k, seq=seq)))
-                seq += 1
-        with inbox.cond:
-            inbox.sense_wall[k] = time.monotonic()
-            inbox.sense_wall.pop(k - 100, None)  # a status 10 s late is not a latency sample any more
-        perf.append(time.perf_counter())
-        silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
-        pub_clock(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
-                                                 silent=silent)))
-        t_next = (k + 1) * dt
-        if inbox.aborted:
-            break
-        if lockstep:
-            ok = inbox.wait_truths(ids, t_next, opts.tick_timeout_s, check=check)
-            if inbox.aborted:
-                break
-            if not ok:
-                with inbox.cond:
-                    missing = inbox.truths_behind(ids, t_next)
-                raise RunFailed(f"tick {k}: no vehicle truth from {missing} within {opts.tick_timeout_s:.0f} s")
-        else:
-            check()
-            while time.monotonic() < wall0 + t_next * wall_per_s:
-                time.sleep(min(0.005, max(0.0, wall0 + t_next * wall_per_s - time.monotonic())))
-        perf.append(time.perf_counter())
-        with inbox.cond:
-            truths = [inbox.truth.get(v) if v in mock_set else _from_telemetry(inbox, v, sprayed[j], dt)
-                      for j, v in enumerate(ids)]
-        new_pos = np.array([[tr.east_m, tr.north_m] if tr else pos[j] for j, tr in enumerate(truths)])
-        rate = np.array([tr.spray_rate if tr else 0.0 for tr in truths])
-        cum = np.array([tr.sprayed_total if tr else sprayed[j] for j, tr in enumerate(truths)])
-        mass_start, rep, err = tracker.advance(new_pos, rate)
-        perf.append(time.perf_counter())
+    pending = None  # the last tick's outcome, recorded once the next tick's readings are out
+
+    def record(k, t, new_pos, rate, cum, mass_start, rep, err) -> float:
+        """Record tick ``k`` (its cells, the run directory, the progress); returns its ms."""
+        nonlocal pos, sprayed
+        t0 = time.perf_counter()
         with inbox.cond:
             cells = [inbox.cells.pop((v, k), None) for v in ids]
             for key in [key for key in inbox.cells if key[1] <= k]:  # late ones (real time) never get used
@@ -553,10 +506,74 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
         live.tick(rec, pos, sprayed)  # to the run directory: valid if this process is killed, and memory stays flat
         if opts.progress is not None:
             opts.progress(rec)
-        if debug:
+        return (time.perf_counter() - t0) * 1e3
+
+    try:
+        for k in range(n_ticks):
+            t = k * dt
+            inbox.t_s = t
+            check_stop()
+            perf = [time.perf_counter()]
+            if not lockstep:
+                while time.monotonic() < wall0 + t * wall_per_s:
+                    time.sleep(min(0.005, max(0.0, wall0 + t * wall_per_s - time.monotonic())))
+            values = tracker.read_sensors()
+            if tiles:  # one batch per tile, as a mesh gateway forwards its nodes' readings
+                for c, idx in members.items():
+                    ok = idx[~np.isnan(values[idx])]
+                    pubs[c](wire.encode(wire.SensorBatch(tick=k, t_s=t, tile=c, sensor_ids=tuple(ok.tolist()),
+                                                             values=tuple(values[ok].tolist()))))
+            else:
+                for sid, val in enumerate(values):
+                    if np.isnan(val):
+                        continue  # a failed sensor does not publish
+                    x, y = mesh.positions[sid]
+                    pubs[sid](wire.encode(wire.SensorReading(sensor_id=sid, east_m=float(x), north_m=float(y),
+                                                                 value=float(val), t_s=t, tick=k, seq=seq)))
+                    seq += 1
+            with inbox.cond:
+                inbox.sense_wall[k] = time.monotonic()
+                inbox.sense_wall.pop(k - 100, None)  # a status 10 s late is not a latency sample any more
             perf.append(time.perf_counter())
-            log.debug("tick %d phases ms (read+publish, wait truths, plume, record): %s",
-                      k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])))
+            silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
+            pub_clock(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
+                                                     silent=silent)))
+            # the tick before is recorded now, while the swarm works on this one: its files and
+            # progress are off the lockstep tick's critical path (nothing here reads what it writes)
+            rec_ms = record(*pending) if pending is not None else 0.0
+            pending = None
+            perf.append(time.perf_counter())
+            t_next = (k + 1) * dt
+            if inbox.aborted:
+                break
+            if lockstep:
+                ok = inbox.wait_truths(ids, t_next, opts.tick_timeout_s, check=check)
+                if inbox.aborted:
+                    break
+                if not ok:
+                    with inbox.cond:
+                        missing = inbox.truths_behind(ids, t_next)
+                    raise RunFailed(f"tick {k}: no vehicle truth from {missing} within {opts.tick_timeout_s:.0f} s")
+            else:
+                check()
+                while time.monotonic() < wall0 + t_next * wall_per_s:
+                    time.sleep(min(0.005, max(0.0, wall0 + t_next * wall_per_s - time.monotonic())))
+            perf.append(time.perf_counter())
+            with inbox.cond:
+                truths = [inbox.truth.get(v) if v in mock_set else _from_telemetry(inbox, v, sprayed[j], dt)
+                          for j, v in enumerate(ids)]
+            new_pos = np.array([[tr.east_m, tr.north_m] if tr else pos[j] for j, tr in enumerate(truths)])
+            rate = np.array([tr.spray_rate if tr else 0.0 for tr in truths])
+            cum = np.array([tr.sprayed_total if tr else sprayed[j] for j, tr in enumerate(truths)])
+            mass_start, rep, err = tracker.advance(new_pos, rate)
+            perf.append(time.perf_counter())
+            pending = (k, t, new_pos, rate, cum, mass_start, rep, err)
+            if debug:
+                log.debug("tick %d phases ms (read+publish, record tick before, wait truths, plume): %s (record %.2f)",
+                          k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])), rec_ms)
+    finally:  # (an interrupted or failed run keeps its last tick, as before)
+        if pending is not None:
+            record(*pending)
     marks["last_tick"] = time.monotonic()
     marks["cpu_last_tick"] = _cpu_s(sup)
     return live.result(pos, sprayed)  # read back from the run directory

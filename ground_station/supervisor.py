@@ -63,6 +63,8 @@ class Child:
     vehicles: tuple[int, ...] = ()
     """The vehicles whose agents this process holds (empty: it holds none)."""
     reported: bool = False
+    alive_wall: float = field(default_factory=time.time)
+    """The wall time (``time.time()``) :meth:`Supervisor.check` last saw it running: it died after."""
 
     def stderr_tail(self) -> str:
         try:
@@ -132,9 +134,12 @@ class Supervisor:
     def check(self) -> None:
         """Report every child that exited and was not expected to: the loss of its vehicles
         (``on_lost``), or :class:`ChildFailed` for one without vehicles."""
+        now = time.time()
         for c in self.children:
             rc = c.proc.poll()
-            if rc is not None and not (c.expected_exit and rc == 0) and not c.reported:
+            if rc is None:
+                c.alive_wall = now
+            elif not (c.expected_exit and rc == 0) and not c.reported:
                 self.lost(c)
 
     def lost(self, c: Child) -> None:
