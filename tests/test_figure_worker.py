@@ -21,13 +21,16 @@ REPO = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
 
-@pytest.fixture(scope="module")
-def sim_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim")
-    r = subprocess.run([PY, "-m", "ground_station", "sim", "config/paper/consensus.toml", "--out", str(out), "--quiet",
-                        "--set", "run.duration_s=2.0"], capture_output=True, text=True, cwd=REPO, timeout=300)
+def _sim(config: str, duration_s: float, out: Path) -> Path:
+    r = subprocess.run([PY, "-m", "ground_station", "sim", config, "--out", str(out), "--quiet",
+                        "--set", f"run.duration_s={duration_s}"], capture_output=True, text=True, cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
     return out
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    return _sim("config/paper/consensus.toml", 2.0, tmp_path_factory.mktemp("sim"))
 
 
 @pytest.fixture(scope="module")
@@ -41,10 +44,7 @@ def inline_dir(sim_dir, tmp_path_factory):
 @pytest.fixture(scope="module")
 def cvt_dirs(tmp_path_factory):
     """A second, different run (plain CVT), and it drawn in this process."""
-    out = tmp_path_factory.mktemp("sim_cvt")
-    r = subprocess.run([PY, "-m", "ground_station", "sim", "config/paper/cvt.toml", "--out", str(out), "--quiet",
-                        "--set", "run.duration_s=1.5"], capture_output=True, text=True, cwd=REPO, timeout=300)
-    assert r.returncode == 0, r.stderr
+    out = _sim("config/paper/cvt.toml", 1.5, tmp_path_factory.mktemp("sim_cvt"))
     inline = tmp_path_factory.mktemp("inline_cvt")
     write_figures(load_run(out), inline)
     return out, inline
