@@ -231,12 +231,12 @@ def test_the_first_renderer_given_the_frame_draws_its_share_ahead(sim_dir, inlin
         assert (tmp_path / name).read_bytes() == (inline_dir / name).read_bytes(), name
 
 
-@pytest.mark.parametrize("command", ["sim", "run"])
+@pytest.mark.parametrize("command", ["sim", "run", "compare", "demo"])
 def test_the_early_helpers_are_stopped_after_a_usage_error(tmp_path, command):
-    """`python -m ground_station sim` forks its renderers, and `run` its held renderer and its
-    warm agent host and bridge (`python -m onboard --warm for OUT`), before their own imports;
-    when the command then stops on a usage error it stops them too: the one-line error, and
-    nothing left behind."""
+    """`python -m ground_station sim` forks its renderers (`compare` and `demo` their reusable
+    pair), and `run` its held renderer and its warm agent host and bridge (`python -m onboard
+    --warm for OUT`), before their own imports; when the command then stops on a usage error it
+    stops them too: the one-line error, and nothing left behind."""
     import uuid
 
     tag = uuid.uuid4().hex
