@@ -286,7 +286,9 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 if opts.on_dashboard:
                     opts.on_dashboard(dash.url)
 
-            # children: the mock autopilots, then the agents (alone or in hosts)
+            # children: the mock autopilots, then the agents (alone or in hosts); `-v` (this
+            # process at DEBUG) makes their logs (logs/*.log) debug logs too
+            verbose = log.isEnabledFor(logging.DEBUG)
             local_mocks = _local_mocks(m, opts.external)
             n_bridges = bridge_count(len(local_mocks))
             for i in range(n_bridges):
@@ -294,10 +296,12 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 sup.start("sim_bridge" if n_bridges == 1 else f"sim_bridge{i + 1}",
                           ["-m", "sim_bridge", "--config", str(out / "mission.toml"),
                            "--clock", m.run.clock, "--zenoh", endpoint,
-                           "--tlog-dir", str(out / "tlogs" / "mock"), *sec, "--vehicles", format_ids(part)])
+                           "--tlog-dir", str(out / "tlogs" / "mock"), *sec, "--vehicles", format_ids(part),
+                           *(["--log-level", "DEBUG"] if verbose else [])])
             # an airborne agent waits for the start as long as this run waits for every vehicle
             wait = ["--start-timeout", f"{max(300.0, 2 * opts.start_timeout_s):g}"]
-            agents = start_agents(sup, m, endpoint, out / "tlogs", [*sec, *wait, *opts.extra_agent_args],
+            agents = start_agents(sup, m, endpoint, out / "tlogs",
+                                  [*sec, *wait, *(["-v"] if verbose else []), *opts.extra_agent_args],
                                   opts.external, insecure=bundle is None)
             marks["spawned"] = time.monotonic()
             # the plume (solver set-up, sensor mesh) is made while the vehicles start up

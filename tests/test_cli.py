@@ -193,3 +193,21 @@ def test_run_whose_router_port_is_taken_is_one_line(tmp_path):
     assert "Address already in use" in lines[0] and ".rs:" not in lines[0] and "--auto-ports" in lines[0]
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert str(tmp_path) not in ps
+
+
+def test_verbose_run_gives_its_children_debug_logs_too(tmp_path):
+    """`python -m ground_station -v run`: the agents (here one host of four) and the mock
+    autopilots log at DEBUG into logs/ as well, not only the ground station; without -v they
+    log at their usual levels (agents INFO, the bridge WARNING)."""
+    logs = {}
+    for verbose in (True, False):
+        out = tmp_path / ("verbose" if verbose else "plain")
+        r = run("ground_station", *(["-v"] if verbose else []), "run", "config/paper/consensus.toml", "--out", str(out),
+                "--auto-ports", "--quiet", "--set", "run.duration_s=0.5", "--set", "run.clock=lockstep")
+        assert r.returncode == 0, r.stderr[-2000:]
+        logs[verbose] = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
+    hosts = [name for name in logs[True] if name.startswith(("host", "agent"))]
+    assert hosts and all(" DEBUG onboard.agent: tick 0 phases ms" in logs[True][h] for h in hosts), hosts
+    assert " INFO sim_bridge" in logs[True]["sim_bridge"]
+    assert not any(" DEBUG " in text for text in logs[False].values())
+    assert " INFO sim_bridge" not in logs[False]["sim_bridge"]
