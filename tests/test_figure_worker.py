@@ -341,3 +341,32 @@ def test_a_worker_that_is_not_reusable_refuses_a_second_run(sim_dir, tmp_path):
     """, sim_dir, tmp_path)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "FigureWorker.submit: a worker that is not reusable draws one run"
+
+
+def test_a_reusable_worker_in_a_process_with_threads_draws_every_run_here(sim_dir, inline_dir, cvt_dirs, tmp_path):
+    """No fork where other threads run (this pytest worker has some): a reusable worker then
+    draws each run, and the overlay, in this process, the same bytes."""
+    from ground_station.figures import Frame, overlay_pollutant
+
+    cvt_dir, cvt_inline = cvt_dirs
+    runs = [load_run(sim_dir), load_run(cvt_dir)]
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        w = FigureWorker(2, reusable=True)
+        assert w.forked == 0
+        for k, d in enumerate(runs):
+            (tmp_path / str(k)).mkdir()
+            w.prepare(Frame.of(d))
+            w.submit(d, tmp_path / str(k))
+        w.overlay(runs, tmp_path / "overlay.png")
+        w.close()
+    finally:
+        stop.set()
+        t.join()
+    for k, ref in enumerate([inline_dir, cvt_inline]):
+        for name in FIGURES:
+            assert (tmp_path / str(k) / name).read_bytes() == (ref / name).read_bytes(), (k, name)
+    overlay_pollutant(runs, tmp_path / "inline_overlay.png")
+    assert (tmp_path / "overlay.png").read_bytes() == (tmp_path / "inline_overlay.png").read_bytes()
