@@ -542,10 +542,12 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             silent = tuple(int(i) for i in np.flatnonzero(np.isnan(values)))
             pub_clock(wire.encode(wire.ClockTick(tick=k, t_s=t, period_s=dt, mode=m.run.clock, phase="sense",
                                                      silent=silent)))
-            # the tick before is recorded now, while the swarm works on this one: its files and
-            # progress are off the lockstep tick's critical path (nothing here reads what it writes)
-            rec_ms = record(*pending) if pending is not None else 0.0
-            pending = None
+            # lockstep: the tick before is recorded now, while the swarm works on this one, off
+            # the tick's critical path (nothing here reads what it writes). Real time: once the
+            # period is over, not beside the agents' burst on these readings
+            rec_ms = 0.0
+            if lockstep and pending is not None:
+                rec_ms, pending = record(*pending), None
             perf.append(time.perf_counter())
             t_next = (k + 1) * dt
             if inbox.aborted:
@@ -562,6 +564,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                 check()
                 while time.monotonic() < wall0 + t_next * wall_per_s:
                     time.sleep(min(0.005, max(0.0, wall0 + t_next * wall_per_s - time.monotonic())))
+                if pending is not None:
+                    rec_ms, pending = record(*pending), None
             perf.append(time.perf_counter())
             with inbox.cond:
                 truths = [inbox.truth.get(v) if v in mock_set else _from_telemetry(inbox, v, sprayed[j], dt)
@@ -573,7 +577,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             perf.append(time.perf_counter())
             pending = (k, t, new_pos, rate, cum, mass_start, rep, err)
             if debug:
-                log.debug("tick %d phases ms (read+publish, record tick before, wait truths, plume): %s (record %.2f)",
+                log.debug("tick %d phases ms (read+publish, record the tick before (lockstep), wait truths "
+                          "or the period, plume): %s (record %.2f)",
                           k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])), rec_ms)
     finally:  # (an interrupted or failed run keeps its last tick, as before)
         if pending is not None:
