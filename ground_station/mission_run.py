@@ -547,7 +547,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
             # period is over, not beside the agents' burst on these readings
             rec_ms = 0.0
             if lockstep and pending is not None:
-                rec_ms, pending = record(*pending), None
+                done, pending = pending, None  # (taken first: a record that fails is not tried again)
+                rec_ms = record(*done)
             perf.append(time.perf_counter())
             t_next = (k + 1) * dt
             if inbox.aborted:
@@ -565,7 +566,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                 while time.monotonic() < wall0 + t_next * wall_per_s:
                     time.sleep(min(0.005, max(0.0, wall0 + t_next * wall_per_s - time.monotonic())))
                 if pending is not None:
-                    rec_ms, pending = record(*pending), None
+                    done, pending = pending, None
+                    rec_ms = record(*done)
             perf.append(time.perf_counter())
             with inbox.cond:
                 truths = [inbox.truth.get(v) if v in mock_set else _from_telemetry(inbox, v, sprayed[j], dt)
@@ -582,7 +584,8 @@ def _plume_loop(m: Mission, scope, inbox: _Inbox, sup: Supervisor, opts: RunOpti
                           k, " ".join(f"{(b - a) * 1e3:.2f}" for a, b in zip(perf, perf[1:])), rec_ms)
     finally:  # (an interrupted or failed run keeps its last tick, as before)
         if pending is not None:
-            record(*pending)
+            done, pending = pending, None
+            record(*done)
     marks["last_tick"] = time.monotonic()
     marks["cpu_last_tick"] = _cpu_s(sup)
     return live.result(pos, sprayed)  # read back from the run directory
