@@ -81,9 +81,11 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
             res = simulate(mission, observers=[lambda rec: bar.update(1)])
         data = from_sim_result(res)
         data.summary["config"] = str(config)
-        if shared:  # (after the run before it: submit collects that first)
+        if shared:  # left drawing (after the run before it: submit collects that first)
             worker.submit(data, out)
-        write_run(data, out, figures=figures, worker=worker, collect=not shared)
+            write_run(data, out, figures=False)
+        else:
+            write_run(data, out, figures=figures, worker=worker)
         return data.summary
     finally:
         if worker is not None and not shared:

@@ -418,7 +418,7 @@ def vehicles_lost(lost: LostVehicles, child, vehicles: tuple[int, ...], reason: 
     starts it fails the start-up (:class:`ChildFailed`, one line naming the process and its
     vehicles). Returns the newly lost vehicles."""
     who = child.name if len(vehicles) == 1 else f"{child.name} (vehicles {format_ids(vehicles)})"
-    return lost.lose(vehicles, f"{who} {reason}", dead_since_wall=getattr(child, "alive_wall", None))
+    return lost.lose(vehicles, f"{who} {reason}", dead_since_wall=child.alive_wall)
 
 
 def start_agents(sup: Supervisor, m: Mission, endpoint: str, tlog_dir: Path, extra: list[str],

@@ -144,11 +144,10 @@ def summary_json(summary: dict) -> str:
     return json.dumps(_clean(summary), indent=2, default=_json_default) + "\n"
 
 
-def write_run(data: RunData, out: Path, figures: bool = True, worker=None, collect: bool = True) -> list[Path]:
+def write_run(data: RunData, out: Path, figures: bool = True, worker=None) -> list[Path]:
     """Write a run directory. ``worker`` (a :class:`~ground_station.figure_worker.FigureWorker`
     made when the command started) draws the figures, from ``data`` unless it was handed its
-    data already (``run``, at the last tick); without one they are drawn here. ``collect=False``
-    (a reusable worker's caller): the figures are left drawing, and not in the list returned."""
+    data already (``run``, at the last tick); without one they are drawn here."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if figures and worker is not None and not worker.submitted:
@@ -171,8 +170,7 @@ def write_run(data: RunData, out: Path, figures: bool = True, worker=None, colle
     if data.concentration_map is not None:
         np.save(out / "field.npy", data.concentration_map)
     if figures and worker is not None:
-        if collect:
-            written += worker.collect()
+        written += worker.collect()
     elif figures:
         from .figures import write_figures
 
