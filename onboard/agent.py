@@ -45,7 +45,7 @@ from .agent_journal import AgentJournal
 from .agent_rx import AgentReceive
 from .agent_safety import AgentSafety
 from .agent_startup import AgentStartup, fetch_mission
-from .brain import Brain, Knowledge
+from .brain import Brain, Knowledge, NeighbourWait, ReadingsWait
 from .bus import AgentBus, SharedSession
 from .control import ControlParams
 from .control.ledger import ledger_merge, ledger_publish, mission_per_tick_bound, swarm_bound
@@ -53,6 +53,7 @@ from .neighbours import NeighbourLinks
 from .autopilot.base import AutopilotTimeout
 from .preflight import Failsafe, fence
 from .pump_check import PumpCheck
+from .steps import Call, HostLoop, Inbox, TickWait, run_blocking
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +134,9 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             n = len(mission.vehicles)
             self.ledger = (np.zeros(n, np.int64), np.zeros(n))
             self.ledger_per_tick = mission_per_tick_bound(mission)
-        self.ticks: "queue.Queue[wire.ClockTick]" = queue.Queue()
+        self.ticks: "Inbox[wire.ClockTick]" = Inbox()
+        self.host_loop: HostLoop | None = None
+        """The agent host's loop that runs this agent's mission ticks (None: its own thread does)."""
         self.stop_evt = threading.Event()
         self._interrupted = False
         self.abort_reason: str | None = None
@@ -259,9 +262,13 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         # in real time a lost ground station is now a lost link, for the failsafe to handle
         # (sprayswarm.process.watch_parent); a lockstep run without its clock is over
         with contextlib.nullcontext() if self.lockstep else flying():
-            return self._fly_ticks(scope, ap, pub_status, event)
+            steps = self._fly_ticks(scope, ap, pub_status, event)
+            why = (self.host_loop.run(steps, f"agent{self.vid}") if self.host_loop is not None
+                   else run_blocking(steps))
+            return self._end(ap, event, why)
 
-    def _fly_ticks(self, scope, ap, pub_status, event) -> int:
+    def _fly_ticks(self, scope, ap, pub_status, event):
+        """The mission loop, as steps (:mod:`onboard.steps`): what it returns is why it ended."""
         self.last_clock_rx_s = self._ticks_from_s = self._now()
         if self.faults is not None:
             self.faults.start()
@@ -270,8 +277,9 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             # short: the watchdogs run while starved. Real time: four checks a spray lease. Lockstep
             # has no lease, and a swarm whose ticks take seconds (256 UAVs) would wake every agent
             # thirty times a tick for nothing: a quarter second is soon enough for a failsafe there
-            tick = self._wait_tick(LOCKSTEP_WAKE_S if self.lockstep else min(0.1, self.spray_lease_s / 4))
-            self._check_lease(ap)
+            tick = yield TickWait(self.ticks, LOCKSTEP_WAKE_S if self.lockstep else min(0.1, self.spray_lease_s / 4))
+            if self._lease_over():
+                yield Call(lambda: self._check_lease(ap))
             if tick is None and self.lockstep and self._last_sent is not None:
                 # a UDP datagram can be lost under load: re-send the stamped setpoint. The mock
                 # steps once per stamp, so a duplicate of one it already used changes nothing.
@@ -300,25 +308,26 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
                         tick = newer
             fs = self._check_failsafe(ap)
             if fs.kind:
-                self._enter_failsafe(ap, fs, event)
+                if (fs.kind, fs.action) != self.failsafe_active:  # (a mode change: on the agent's own thread)
+                    yield Call(lambda: self._enter_failsafe(ap, fs, event))
                 if fs.action == "rtl" and fs.kind in ("abort", "link_lost"):
-                    return self._end(ap, event, fs.kind)
+                    return fs.kind
             elif self.failsafe_active == ("link_lost", "hold"):
-                self._resume(ap, event)
+                yield Call(lambda: self._resume(ap, event))
             if tick is not None and tick.phase == "sense":
                 self._silent = set(tick.silent)
-                self._tick(scope, ap, tick.tick, tick.t_s, pub_status)
+                yield from self._tick(scope, ap, tick.tick, tick.t_s, pub_status)
         self._check_stop()
         if self.stop_evt.is_set() and self.abort_reason:
-            self._enter_failsafe(ap, Failsafe("abort", "rtl", self.abort_reason), event)
-            return self._end(ap, event, "abort")
-        return self._end(ap, event, "end")
+            yield Call(lambda: self._enter_failsafe(ap, Failsafe("abort", "rtl", self.abort_reason), event))
+            return "abort"
+        return "end"
 
     def _publish_state(self, ap, k: int, t: float, timeout_s: float | None = None, later=None):
         """Own position at tick ``k`` from telemetry, published as ``UavState`` (appended to
-        ``later`` instead when given). Returns the telemetry, or None without a position yet."""
+        ``later`` instead when given), as steps. Returns the telemetry, or None without a position yet."""
         if self.lockstep:
-            tel = ap.wait_telemetry_after(int(round(t * 1000)), timeout_s or self.opts.wait_timeout_s)
+            tel = yield from ap.telemetry_after_steps(int(round(t * 1000)), timeout_s or self.opts.wait_timeout_s)
         else:
             tel = ap.telemetry()
         if tel.position_xy_m is None:
@@ -340,6 +349,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         return tel
 
     def _tick(self, scope, ap, k, t, pub_status):
+        """One mission tick, as steps (:mod:`onboard.steps`)."""
         self.mission_t = t
         self._tick_no = k
         if self._journal_resume is not None:
@@ -359,7 +369,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         if self._state_sent is not None and self._state_sent[0] == k:
             tel = self._state_sent[1]  # published as soon as the step ended (lockstep)
         else:
-            tel = self._publish_state(ap, k, t, later=later)
+            tel = yield from self._publish_state(ap, k, t, later=later)
         if tel is None:
             return
         xy = np.array(tel.position_xy_m, float)
@@ -367,7 +377,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         perf.append(time.perf_counter())
         if self.lockstep:
             others = self.links.candidates(self._prev_xy, self.know.neighbour_snapshot("state")[0], k, self.start_xy)
-            missing = self.know.wait_for("state", others, k, self.opts.wait_timeout_s)
+            missing = yield NeighbourWait(self.know, "state", others, k, self.opts.wait_timeout_s)
             if missing:
                 log.warning("tick %d: no state from %s; continuing without them", k, sorted(missing))
         perf.append(time.perf_counter())
@@ -386,7 +396,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             if late:
                 log.warning("tick %d: sensors %s in range were not subscribed in time", k, late)
             expect = np.array([i for i in near if i not in self._silent and i in established], dtype=np.int64)
-            missing = self.know.wait_readings(expect, k, self.opts.wait_timeout_s)
+            missing = yield ReadingsWait(self.know, expect, k, self.opts.wait_timeout_s)
             if missing.size:
                 log.warning("tick %d: no reading from sensors %s; continuing without them", k, missing.tolist())
         values = self.know.sensor_snapshot(k if self.lockstep else None, t, max_age)
@@ -410,7 +420,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             later.append(self.links.encode_for("cell", xy, cell_msg))
         perf.append(time.perf_counter())
         if self.lockstep and cellres.neighbours:
-            missing = self.know.wait_for("cell", set(cellres.neighbours), k, self.opts.wait_timeout_s)
+            missing = yield NeighbourWait(self.know, "cell", set(cellres.neighbours), k, self.opts.wait_timeout_s)
             if missing:
                 log.warning("tick %d: no cell from %s; continuing without them", k, sorted(missing))
         latest, rx_s = self.know.neighbour_snapshot("cell")
@@ -452,7 +462,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             # position arrives, so the state exchange overlaps the ground station's plume step
             try:
                 # (bounded: a lost datagram is re-sent by the mission loop, and this waits again)
-                self._publish_state(ap, k + 1, t + self.period, timeout_s=min(0.5, self.opts.wait_timeout_s))
+                yield from self._publish_state(ap, k + 1, t + self.period, timeout_s=min(0.5, self.opts.wait_timeout_s))
             except AutopilotTimeout:
                 log.debug("tick %d: no position for the next tick yet; its state goes out with it", k)
         self._write_journal(k, t, spray)  # after the next state: off the lockstep tick's critical path

@@ -94,10 +94,14 @@ class AgentSafety:
         self._rt_rate = float(spray)
         self._rt_cmd_at = self._now()
 
+    def _lease_over(self) -> bool:
+        """Real time: the pump runs on a command older than the spray lease."""
+        return not self.lockstep and self._rt_rate > 0.0 and self._now() - self._rt_cmd_at > self.spray_lease_s
+
     def _check_lease(self, ap) -> None:
         """Real time: stop the pump when its command is older than the spray lease (the next
         tick is late: a loaded ground station or a link that is about to fail)."""
-        if self.lockstep or self._rt_rate <= 0.0 or self._now() - self._rt_cmd_at <= self.spray_lease_s:
+        if not self._lease_over():
             return
         age_s = self._now() - self._rt_cmd_at
         try:

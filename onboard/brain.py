@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,7 @@ from onboard.control import CONTROLLERS, CellStats, Plan, cell_stats, in_range_o
 from sprayswarm import wire
 from sprayswarm.config import Mission
 
-__all__ = ["Knowledge", "Brain", "CellResult", "PlanResult"]
+__all__ = ["Knowledge", "Brain", "CellResult", "PlanResult", "NeighbourWait", "ReadingsWait"]
 
 
 WAIT_SLICE_S = 0.05
@@ -72,6 +73,7 @@ class Knowledge:
         self._cond = threading.Condition(self._lock)
         self._want_readings: tuple[np.ndarray, int] | None = None  # (ids, tick) a tick waits for
         self._want: dict[str, tuple[set[int], int]] = {}  # kind -> (ids still missing, tick)
+        self._wake_fn: dict[str, Callable[[], None]] = {}  # kind ('readings' too) -> a watcher's wake-up
         self.gone: set[int] = set()
         """Vehicles whose agent is gone (liveliness): never waited for, never planned with."""
 
@@ -99,6 +101,48 @@ class Knowledge:
         if w is not None and bool(np.all(self.reading_tick[w[0]] >= w[1])):
             self._want_readings = None
             self._cond.notify_all()
+            fn = self._wake_fn.pop("readings", None)
+            if fn is not None:
+                fn()
+
+    def watch_readings(self, ids: np.ndarray, tick: int, wake: Callable[[], None] | None) -> np.ndarray:
+        """The sensors of ``ids`` without their reading of ``tick`` yet; when there are some
+        and ``wake`` is given, ``wake()`` is called once they all have it (the non-blocking
+        :meth:`wait_readings`, for :class:`onboard.steps.HostLoop`)."""
+        with self._cond:
+            missing = ids[self.reading_tick[ids] < tick]
+            if missing.size and wake is not None:
+                self._want_readings = (missing, tick)
+                self._wake_fn["readings"] = wake
+            else:
+                self._unwatch("readings")
+            return missing
+
+    def watch_for(self, kind: str, ids: set[int], tick: int, wake: Callable[[], None] | None) -> set[int]:
+        """The vehicles of ``ids`` without a ``kind`` message of ``tick`` or later yet; when
+        there are some and ``wake`` is given, ``wake()`` is called once they have all come or
+        gone (the non-blocking :meth:`wait_for`)."""
+        store = self.states if kind == "state" else self.cells
+        with self._cond:
+            missing = {v for v in ids if v not in self.gone and (v not in store or store[v].tick < tick)}
+            if missing and wake is not None:
+                self._want[kind] = (set(missing), tick)
+                self._wake_fn[kind] = wake
+            else:
+                self._unwatch(kind)
+            return missing
+
+    def unwatch(self, kind: str) -> None:
+        """Undo :meth:`watch_for` / :meth:`watch_readings` (``kind`` "readings")."""
+        with self._cond:
+            self._unwatch(kind)
+
+    def _unwatch(self, kind: str) -> None:
+        if self._wake_fn.pop(kind, None) is not None:
+            if kind == "readings":
+                self._want_readings = None
+            else:
+                self._want.pop(kind, None)
 
     def wait_readings(self, ids: np.ndarray, tick: int, timeout_s: float) -> np.ndarray:
         """Block until every sensor in ``ids`` has its reading of ``tick``; returns the ids
@@ -144,6 +188,9 @@ class Knowledge:
             if not w[0]:
                 del self._want[kind]
                 self._cond.notify_all()
+                fn = self._wake_fn.pop(kind, None)
+                if fn is not None:
+                    fn()
 
     def forget(self, vid: int) -> None:
         """Vehicle ``vid``'s agent is gone: drop what it sent, and stop waiting for it."""
@@ -155,6 +202,9 @@ class Knowledge:
                 missing.discard(vid)
                 if not missing:
                     del self._want[kind]
+                    fn = self._wake_fn.pop(kind, None)
+                    if fn is not None:
+                        fn()
             self._cond.notify_all()
 
     def unforget(self, vid: int) -> None:
@@ -194,6 +244,50 @@ class Knowledge:
             else:
                 ok = (now_s - self.reading_t) <= max_age_s
             return np.where(ok, self.values, np.nan)
+
+
+class NeighbourWait:
+    """A tick's wait for its neighbours' ``kind`` messages (a step of :mod:`onboard.steps`);
+    its value: the vehicles still missing (empty: all came)."""
+
+    __slots__ = ("know", "kind", "ids", "tick", "timeout_s", "deadline")
+
+    def __init__(self, know: Knowledge, kind: str, ids: set[int], tick: int, timeout_s: float):
+        self.know, self.kind, self.ids, self.tick, self.timeout_s = know, kind, ids, tick, timeout_s
+        self.deadline = time.monotonic() + timeout_s
+
+    def attempt(self, wake):
+        late = time.monotonic() >= self.deadline
+        missing = self.know.watch_for(self.kind, self.ids, self.tick, None if late else wake)
+        return (not missing or late), (missing if (not missing or late) else None)
+
+    def cancel(self) -> None:
+        self.know.unwatch(self.kind)
+
+    def block(self) -> set[int]:
+        return self.know.wait_for(self.kind, self.ids, self.tick, self.timeout_s)
+
+
+class ReadingsWait:
+    """A tick's wait for its sensors' readings (a step of :mod:`onboard.steps`); its value:
+    the sensors still missing."""
+
+    __slots__ = ("know", "ids", "tick", "timeout_s", "deadline")
+
+    def __init__(self, know: Knowledge, ids: np.ndarray, tick: int, timeout_s: float):
+        self.know, self.ids, self.tick, self.timeout_s = know, np.asarray(ids, dtype=np.int64), tick, timeout_s
+        self.deadline = time.monotonic() + timeout_s
+
+    def attempt(self, wake):
+        late = time.monotonic() >= self.deadline
+        missing = self.know.watch_readings(self.ids, self.tick, None if late else wake)
+        return (not missing.size or late), (missing if (not missing.size or late) else None)
+
+    def cancel(self) -> None:
+        self.know.unwatch("readings")
+
+    def block(self) -> np.ndarray:
+        return self.know.wait_readings(self.ids, self.tick, self.timeout_s)
 
 
 @dataclass(frozen=True)

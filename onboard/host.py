@@ -5,7 +5,12 @@ few cores cannot afford a Python process per UAV (README, *Benchmarks*), so ``ru
 several agents in one process. The host is only a shell around unchanged agents:
 
 * each hosted agent is an :class:`onboard.agent.Agent` with its own ``Brain``, its own
-  MAVLink link to its own autopilot, its own thread, and what it knows only from Zenoh;
+  MAVLink link to its own autopilot, its own thread, and what it knows only from Zenoh. Its
+  thread starts it up and lands it; its mission ticks are steps that one loop thread runs for
+  every agent of the host (:class:`onboard.steps.HostLoop`, ``run.host_loop = "shared"``), each
+  waiting for its messages without a thread of its own, while a blocking action (a failsafe's
+  mode change) goes back to the agent's thread. ``"threads"`` runs each agent's ticks on its
+  own thread, as a lone agent does;
 * the agents share one Zenoh session (:class:`onboard.bus.SharedSession`), on which a
   sample several of them subscribe to is decoded once, plus one quiet session for the
   swarm's liveliness tokens (a dead agent is news that must not wait behind readings). With
@@ -189,6 +194,13 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
             h = agents[0]
             _run_one(h, buses[h.vid], prefix)
             return h.code
+        if mission.run.host_loop == "shared":  # one thread runs every agent's mission ticks
+            from .steps import HostLoop
+
+            loop = HostLoop("host-loop")
+            for h in agents:
+                h.agent.host_loop = loop
+            log.info("host loop: %d agents' mission ticks on one thread", len(agents))
         threads = [threading.Thread(target=_run_one, args=(h, buses[h.vid], prefix.format(vid=h.vid)),
                                     name=f"agent{h.vid}", daemon=True) for h in agents]
         interrupted = False

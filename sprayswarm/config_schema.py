@@ -279,6 +279,12 @@ class Run(_Model):
         "(one host per usable core, with at least 8 agents a host). A vehicle whose connection is not mock always gets a "
         "process of its own.")
 
+    host_loop: Literal["shared", "threads"] = Field(
+        "shared", description="How an agent host runs its agents' mission ticks: \"shared\" (one thread steps every "
+        "hosted agent, each waiting for its messages without a thread of its own; a blocking action such as a "
+        "failsafe's mode change runs on the agent's own thread) or \"threads\" (each agent's ticks on its own "
+        "thread, as a lone agent on its companion computer runs them). The agents' code and results are the same.")
+
     host_startup_slots: int = Field(
         64, ge=1, le=4096, description="Agents of one agent host that start at once (connect to their autopilot, "
         "pre-flight, take off); the others wait their turn with their link closed. Bounds the start-up load of a "

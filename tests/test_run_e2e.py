@@ -177,9 +177,16 @@ def test_limited_comm_range_zoned_exchange_agrees_with_sim(tmp_path):
     subscribed = int(log1.split("agent1 INFO onboard.agent: neighbour exchange:")[1]
                      .split("zones subscribed: ")[1].split()[0])
     assert 0 < subscribed < grid.nx * grid.ny  # the far corner's zones are not
-    # three agent hosts of three, and one process per agent: the same mission, bit for bit
+    assert "host loop: 3 agents' mission ticks on one thread" in log1
+    # three agent hosts of three (their ticks on one loop thread each, or on a thread an agent),
+    # and one process per agent: the same mission, bit for bit
     alone = run_mission(_with_hosts(m, "per_vehicle"), RunOptions(out=tmp_path / "alone"))
+    threaded_m = _with_hosts(m, 3)
+    threaded_m = threaded_m.model_copy(update={"run": threaded_m.run.model_copy(update={"host_loop": "threads"})})
+    threaded = run_mission(threaded_m, RunOptions(out=tmp_path / "threads"))
+    assert "host loop" not in (tmp_path / "threads" / "logs" / "host1.log").read_text()
     _assert_identical(run_res, alone)
+    _assert_identical(run_res, threaded)
     _assert_identical(run_res, sim_res)
 
 

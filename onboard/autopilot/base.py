@@ -143,6 +143,13 @@ class AutopilotLink(abc.ABC):
     def wait_telemetry_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry:
         """Block until position and velocity stamped ``>= time_boot_ms`` arrived."""
 
+    def telemetry_after_steps(self, time_boot_ms: int, timeout_s: float):
+        """:meth:`wait_telemetry_after` as steps (:mod:`onboard.steps`). This default blocks the
+        agent's own thread in it; a backend whose wait can be watched overrides it."""
+        from onboard.steps import Call
+
+        return (yield Call(lambda: self.wait_telemetry_after(time_boot_ms, timeout_s)))
+
     @property
     @abc.abstractmethod
     def counters(self) -> LinkCounters:
@@ -264,12 +271,22 @@ class LatestSetpoint:
 
 
 def wait_position_resending(link, time_boot_ms: int, timeout_s: float, resend: Callable[[], None]) -> Telemetry:
-    """The lockstep wait of both backends: position and velocity stamped ``>= time_boot_ms``;
-    every :data:`RESEND_AFTER_S` without them, ``resend()`` the latest (stamped) setpoint.
-    Over UDP either half of a step can be lost: a lost setpoint makes the autopilot step when
-    the copy arrives, lost telemetry makes the mock send it again (a repeat of the stamp it
-    just stepped on), so a lost datagram costs ``RESEND_AFTER_S``, not the whole timeout of
-    every agent waiting on this one. :class:`AutopilotTimeout` after ``timeout_s``."""
+    """The lockstep wait of both backends (:func:`position_steps`, blocking this thread)."""
+    from onboard.steps import run_blocking
+
+    return run_blocking(position_steps(link, time_boot_ms, timeout_s, resend))
+
+
+def position_steps(link, time_boot_ms: int, timeout_s: float, resend: Callable[[], None]):
+    """The lockstep wait of both backends, as steps (:mod:`onboard.steps`): position and
+    velocity stamped ``>= time_boot_ms``; every :data:`RESEND_AFTER_S` without them,
+    ``resend()`` the latest (stamped) setpoint. Over UDP either half of a step can be lost: a
+    lost setpoint makes the autopilot step when the copy arrives, lost telemetry makes the mock
+    send it again (a repeat of the stamp it just stepped on), so a lost datagram costs
+    ``RESEND_AFTER_S``, not the whole timeout of every agent waiting on this one.
+    :class:`AutopilotTimeout` after ``timeout_s``."""
+    from .telemetry import PositionWait
+
     start = link._clock()
     deadline = start + timeout_s
     # a swarm whose steps take a second (256 UAVs) is slow, not losing datagrams: re-send only
@@ -277,7 +294,8 @@ def wait_position_resending(link, time_boot_ms: int, timeout_s: float, resend: C
     rtt = link._step_rtt_s
     after = max(RESEND_AFTER_S, 4.0 * rtt)
     while True:
-        t = link._tracker.wait_after(time_boot_ms, max(0.0, min(after, deadline - link._clock())))
+        t = yield PositionWait(link._tracker, time_boot_ms, max(0.0, min(after, deadline - link._clock())),
+                               link._clock)
         if t is not None:
             waited = link._clock() - start
             if waited > 1e-3:  # a real round trip (not telemetry already in; a re-sent one counts too,

@@ -60,6 +60,7 @@ from .base import (  # noqa: E402
     AutopilotLink,
     AutopilotTimeout,
     CommandFailed,
+    position_steps,
     wait_position_resending,
     CommandTimeout,
     LinkCounters,
@@ -511,6 +512,10 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
 
     def wait_telemetry_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry:
         return wait_position_resending(self, time_boot_ms, timeout_s, self._resend_setpoint)
+
+    def telemetry_after_steps(self, time_boot_ms: int, timeout_s: float):
+        # the re-send is one non-blocking sendto: the host loop's thread may make it
+        return position_steps(self, time_boot_ms, timeout_s, self._resend_setpoint)
 
     @property
     def counters(self) -> LinkCounters:

@@ -164,6 +164,8 @@ class TelemetryTracker:
         self._cond = threading.Condition()
         self._waiting: list[Callable[[Telemetry], bool]] = []
         """The predicates of the waits under way: a message wakes them only when one holds."""
+        self._watchers: list[tuple[Callable[[Telemetry], bool], Callable[[], None]]] = []
+        """(predicate, wake) of the non-blocking waits under way (:meth:`watch`)."""
         self._on_status_text = on_status_text
         self._handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
             "HEARTBEAT": self._heartbeat,
@@ -199,6 +201,39 @@ class TelemetryTracker:
                                               "position_time_boot_ms": int(fields["time_boot_ms"])})
             if self._waiting and self._any_satisfied():
                 self._cond.notify_all()
+            if self._watchers:
+                self._wake_watchers()
+
+    def _wake_watchers(self) -> None:
+        t = self.snapshot()
+        keep = []
+        for pred, wake in self._watchers:
+            try:
+                hit = pred(t)
+            except Exception:  # noqa: BLE001 - the watcher sees it raise itself
+                hit = True
+            if hit:
+                wake()
+            else:
+                keep.append((pred, wake))
+        self._watchers = keep
+
+    def watch(self, predicate: Callable[[Telemetry], bool], wake: Callable[[], None] | None) -> Telemetry | None:
+        """The snapshot if ``predicate`` holds now; else None, and (with ``wake``) ``wake()``
+        is called once a message makes it hold (the non-blocking :meth:`wait_for`, for
+        :class:`onboard.steps.HostLoop`). A predicate watched again replaces its old watch."""
+        with self._cond:
+            self._watchers = [w for w in self._watchers if w[0] is not predicate]
+            t = self.snapshot()
+            if predicate(t):
+                return t
+            if wake is not None:
+                self._watchers.append((predicate, wake))
+            return None
+
+    def unwatch(self, predicate: Callable[[Telemetry], bool]) -> None:
+        with self._cond:
+            self._watchers = [w for w in self._watchers if w[0] is not predicate]
 
     def _any_satisfied(self) -> bool:
         """Whether a wait under way can return now. A wake-up that finds its predicate false
@@ -379,13 +414,42 @@ class TelemetryTracker:
 
     def wait_after(self, time_boot_ms: int, timeout_s: float) -> Telemetry | None:
         """Block until position AND velocity stamped ``>= time_boot_ms`` arrived."""
+        return self.wait_for(_fresh_after(time_boot_ms), timeout_s)
 
-        def fresh(t: Telemetry) -> bool:
-            return (
-                t.position_time_boot_ms is not None
-                and t.position_time_boot_ms >= time_boot_ms
-                and t.velocity_time_boot_ms is not None
-                and t.velocity_time_boot_ms >= time_boot_ms
-            )
 
-        return self.wait_for(fresh, timeout_s)
+def _fresh_after(time_boot_ms: int) -> Callable[[Telemetry], bool]:
+    def fresh(t: Telemetry) -> bool:
+        return (
+            t.position_time_boot_ms is not None
+            and t.position_time_boot_ms >= time_boot_ms
+            and t.velocity_time_boot_ms is not None
+            and t.velocity_time_boot_ms >= time_boot_ms
+        )
+
+    return fresh
+
+
+class PositionWait:
+    """A wait for position and velocity stamped ``>= time_boot_ms`` (a step of
+    :mod:`onboard.steps`); its value: the telemetry, or None after ``timeout_s`` of ``clock``
+    (the tracker's, monotonic seconds)."""
+
+    __slots__ = ("tracker", "time_boot_ms", "timeout_s", "clock", "deadline", "_fresh", "_end")
+
+    def __init__(self, tracker: TelemetryTracker, time_boot_ms: int, timeout_s: float,
+                 clock: Callable[[], float] = time.monotonic):
+        self.tracker, self.time_boot_ms, self.timeout_s, self.clock = tracker, time_boot_ms, timeout_s, clock
+        self._end = clock() + timeout_s
+        self.deadline = time.monotonic() + timeout_s
+        self._fresh = _fresh_after(time_boot_ms)
+
+    def attempt(self, wake):
+        late = self.clock() >= self._end
+        t = self.tracker.watch(self._fresh, None if late else wake)
+        return (t is not None or late), t
+
+    def cancel(self) -> None:
+        self.tracker.unwatch(self._fresh)
+
+    def block(self) -> Telemetry | None:
+        return self.tracker.wait_for(self._fresh, self.timeout_s)
