@@ -55,7 +55,7 @@ from sprayswarm.config import Mission, Vehicle, load_mission
 from .common import REPO, failed_row, load_avg, median, percentile, usable_cores
 
 __all__ = ["rows", "grid_mission", "lockstep_row", "latency_row", "end_to_end_row", "LockstepCase", "TILES_2X2",
-           "ZONED", "PER_VEHICLE"]
+           "ZONED", "PER_VEHICLE", "THREADS"]
 
 log = logging.getLogger(__name__)
 
@@ -258,6 +258,9 @@ def end_to_end_row(command: str, repeats: int = 3) -> dict:
 
 
 PER_VEHICLE = ("run.agent_hosts=per_vehicle",)
+THREADS = ("run.host_loop=threads",)
+"""Agent hosts whose agents each run their mission ticks on a thread of their own (the layout
+before the host loop), for comparison."""
 """One agent process per UAV, as on companion computers (the layout before agent hosts)."""
 TILES_2X2 = ("sensors.tiles_x=2", "sensors.tiles_y=2")
 """Four mesh gateways of ~210 readings each instead of 64 of ~13: fewer, larger messages."""
@@ -308,11 +311,14 @@ def rows(quick: bool = False) -> list[dict]:
            lockstep_row(LockstepCase(16, 5.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE)),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles")),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED)),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=THREADS)),
            lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=PER_VEHICLE)),
            namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles"]), "64 UAVs, tiles"),
-           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles"))]
+           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles")),
+           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles", extra=THREADS))]
     out += [floor_latency_row(16, 100), floor_latency_row(16, 100, hosts=auto_host_count(16)),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
+            latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + THREADS),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE),
             latency_row(16, 10.0, transport="tiles")]
     return out

@@ -183,6 +183,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self.start_xy = {v.id: np.array([v.start_east_m, v.start_north_m]) for v in mission.vehicles}
         self._prev_xy = self.start_xy[vehicle_id]  # own position at the last tick run
         self.ids = set(mission.vehicle_ids)
+        self._others = frozenset(self.ids - {vehicle_id})
         self._lost_at: dict[int, float] = {}  # neighbour → wall time its liveliness token went
         self._alive_again: set[int] = set()  # lost neighbours whose token came back
         self._mission_over = False  # the ground station's end tick has come

@@ -50,12 +50,14 @@ class AgentReceive:
             log.warning("vehicle %d is back in the swarm", msg.vehicle_id)
         return msg
 
+    # (every hosted agent runs these for every neighbour's message: a known neighbour that was
+    # never lost takes the short way)
     def _on_state(self, msg: wire.UavState):
-        if self._neighbour_msg(msg) is not None:
+        if (msg.vehicle_id in self._others and not self._alive_again) or self._neighbour_msg(msg) is not None:
             self.know.state(msg, self._now())
 
     def _on_cell(self, msg: wire.UavCell):
-        if self._neighbour_msg(msg) is not None:
+        if (msg.vehicle_id in self._others and not self._alive_again) or self._neighbour_msg(msg) is not None:
             self.know.cell(msg, self._now())
 
     def _on_alive(self, sample):

@@ -163,34 +163,36 @@ class Knowledge:
                 self._want_readings = None
 
     def state(self, s: wire.UavState, rx_s: float) -> None:
-        self._latest("state", s, rx_s)
+        self._latest("state", self.states, self.state_rx_s, s, rx_s)
 
     def cell(self, c: wire.UavCell, rx_s: float) -> None:
-        self._latest("cell", c, rx_s)
+        self._latest("cell", self.cells, self.cell_rx_s, c, rx_s)
 
-    def _latest(self, kind: str, msg, rx_s: float) -> None:
-        """Keep ``msg`` if it is the newest of its vehicle, then wake a complete wait."""
-        store, rx = (self.states, self.state_rx_s) if kind == "state" else (self.cells, self.cell_rx_s)
-        with self._cond:
-            if msg.vehicle_id in self.gone:
+    def _latest(self, kind: str, store: dict, rx: dict, msg, rx_s: float) -> None:
+        """Keep ``msg`` if it is the newest of its vehicle, then wake a complete wait. (Every
+        hosted agent runs this for every neighbour's message: it takes the plain lock, not the
+        condition's Python-level wrapper.)"""
+        vid, tick = msg.vehicle_id, msg.tick
+        with self._lock:
+            if vid in self.gone:
                 return
-            old = store.get(msg.vehicle_id)
-            if old is None or msg.tick >= old.tick:
-                store[msg.vehicle_id] = msg
-                rx[msg.vehicle_id] = rx_s
+            old = store.get(vid)
+            if old is None or tick >= old.tick:
+                store[vid] = msg
+                rx[vid] = rx_s
             self.last_rx_s = rx_s
-            self._wake(kind, msg.vehicle_id, msg.tick)
+            w = self._want.get(kind)
+            if w is not None and tick >= w[1]:
+                self._wake(kind, w, vid)
 
-    def _wake(self, kind: str, vid: int, tick: int) -> None:
-        w = self._want.get(kind)
-        if w is not None and tick >= w[1]:
-            w[0].discard(vid)
-            if not w[0]:
-                del self._want[kind]
-                self._cond.notify_all()
-                fn = self._wake_fn.pop(kind, None)
-                if fn is not None:
-                    fn()
+    def _wake(self, kind: str, w: tuple[set[int], int], vid: int) -> None:
+        w[0].discard(vid)
+        if not w[0]:
+            del self._want[kind]
+            self._cond.notify_all()
+            fn = self._wake_fn.pop(kind, None)
+            if fn is not None:
+                fn()
 
     def forget(self, vid: int) -> None:
         """Vehicle ``vid``'s agent is gone: drop what it sent, and stop waiting for it."""
