@@ -300,7 +300,8 @@ def rows(quick: bool = False) -> list[dict]:
     sizes = ((4, 300), (16, 100), (64, 40))
     floors = {n: floor_row(n, ticks) for n, ticks in sizes}
     hosted = {n: floor_row(n, ticks, hosts=auto_host_count(n)) for n, ticks in sizes}  # the layout of "auto"
-    out = [*floors.values(), *hosted.values(), *(budget(n, f, works[n]) for n, f in floors.items()),
+    threaded = floor_row(64, 40, hosts=auto_host_count(64), threads=True)  # run.host_loop = "threads"
+    out = [*floors.values(), *hosted.values(), threaded, *(budget(n, f, works[n]) for n, f in floors.items()),
            *(budget(n, f, works[n]) for n, f in hosted.items()),
            end_to_end_row("sim"), end_to_end_row("run"),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),
@@ -317,6 +318,7 @@ def rows(quick: bool = False) -> list[dict]:
            lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles")),
            lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles", extra=THREADS))]
     out += [floor_latency_row(16, 100), floor_latency_row(16, 100, hosts=auto_host_count(16)),
+            floor_latency_row(16, 100, hosts=auto_host_count(16), threads=True),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + THREADS),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE),

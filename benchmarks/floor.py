@@ -12,8 +12,10 @@ pymavlink and the mock's physics cost nothing? The topology and every message of
   with three (COMMAND_ACK, GLOBAL_POSITION_INT, LOCAL_POSITION_NED sized) and a
   ``VehicleTruth`` on Zenoh;
 * one "agent" process per UAV (or, with ``hosts``, that many agent processes of several
-  agents each on one shared session, :class:`onboard.bus.SharedSession`, as ``run``'s agent
-  hosts), a Zenoh client: on the tick's clock it waits for the tiles
+  agents each on one shared session, :class:`onboard.bus.SharedSession`, their ticks stepped
+  by one :class:`onboard.steps.HostLoop` and their UDP replies read by one receiver thread,
+  as ``run``'s agent hosts; ``threads``: a thread an agent, as ``run.host_loop =
+  "threads"``), a Zenoh client: on the tick's clock it waits for the tiles
   and its neighbours' states, publishes its ``UavCell``, waits for theirs, sends one
   datagram (COMMAND_LONG + SET_POSITION_TARGET_LOCAL_NED sized), waits for the replies and
   publishes the next tick's ``UavState``.
@@ -57,12 +59,28 @@ class _Waiter:
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.seen: dict[tuple[str, int], int] = {}
+        self._watch: tuple[str, int, int, object] | None = None  # (kind, tick, count, wake) of a host loop's wait
 
     def add(self, kind: str, tick: int) -> None:
         with self.cond:
             n = self.seen.get((kind, tick), 0) + 1
             self.seen[(kind, tick)] = n
             self.cond.notify_all()
+            w = self._watch
+            if w is not None and w[0] == kind and w[1] == tick and n >= w[2]:
+                self._watch = None
+                w[3]()
+
+    def watch(self, kind: str, tick: int, count: int, wake) -> bool:
+        """Whether ``count`` messages of ``(kind, tick)`` came (then they are taken, as by
+        :meth:`wait`); if not, ``wake()`` is called once they have (``wake`` None: not)."""
+        with self.cond:
+            if self.seen.get((kind, tick), 0) >= count:
+                self.seen.pop((kind, tick), None)
+                self._watch = None
+                return True
+            self._watch = None if wake is None else (kind, tick, count, wake)
+            return False
 
     def wait(self, kind: str, tick: int, count: int, timeout_s: float = 30.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -73,6 +91,28 @@ class _Waiter:
                     raise TimeoutError(f"floor: {kind} of tick {tick}: {self.seen.get((kind, tick), 0)} of {count}")
                 self.cond.wait(left)
             self.seen.pop((kind, tick), None)
+
+
+class _Count:
+    """:meth:`_Waiter.wait` as a step of :mod:`onboard.steps` (its value: whether they came)."""
+
+    def __init__(self, w: _Waiter, kind: str, tick: int, count: int, timeout_s: float = 30.0):
+        self.w, self.kind, self.tick, self.count, self.timeout_s = w, kind, tick, count, timeout_s
+        self.deadline = time.monotonic() + timeout_s
+
+    def attempt(self, wake):
+        late = time.monotonic() >= self.deadline
+        got = self.w.watch(self.kind, self.tick, self.count, None if late else wake)
+        return got or late, got
+
+    def block(self) -> bool:
+        self.w.wait(self.kind, self.tick, self.count, self.timeout_s)
+        return True
+
+
+def _need(w: _Waiter, kind: str, tick: int, count: int, timeout_s: float = 30.0):
+    if not (yield _Count(w, kind, tick, count, timeout_s)):
+        raise TimeoutError(f"floor: {kind} of tick {tick}: fewer than {count}")
 
 
 def _subscriber(scope, key: str, cls, w: _Waiter, kind: str, skip_vid: int | None = None) -> None:
@@ -102,10 +142,15 @@ def _host(args) -> int:
     codes: dict[int, int] = {}
     with open_session(client_config([args.router])) as scope:
         shared = SharedSession(scope, shared=len(vids) > 1)
+        loop = rx = None
+        if args.loop and len(vids) > 1:  # run's agent hosts: one loop thread, one UDP receiver thread
+            from onboard.steps import HostLoop
+
+            loop, rx = HostLoop("floor-loop"), _Replies(args.realtime)
 
         def one(vid, port):
             try:
-                codes[vid] = _agent(args, vid, port, shared.view())
+                codes[vid] = _agent(args, vid, port, shared.view(), loop, rx)
             except Exception as e:  # noqa: BLE001 - the parent sees the exit code
                 print(f"floor agent {vid}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
                 codes[vid] = 1
@@ -114,10 +159,49 @@ def _host(args) -> int:
             t.start()
         for t in threads:
             t.join()
+        if rx is not None:
+            rx.stop()
     return max(codes.values(), default=1)
 
 
-def _agent(args, vid: int, udp_port: int, bus) -> int:
+class _Replies:
+    """The host loop's floor: one thread reads every agent's UDP socket (as the MAVLink
+    receiver reads every link of a host) and counts the replies into its waiter (real time:
+    drops them, the telemetry stream)."""
+
+    def __init__(self, realtime: bool):
+        self.realtime = realtime
+        self.sel = selectors.DefaultSelector()
+        self.running = True
+        self.thread = threading.Thread(target=self._run, name="floor-rx", daemon=True)
+        self.thread.start()
+
+    def add(self, udp, w: _Waiter) -> None:
+        udp.setblocking(False)
+        self.sel.register(udp, selectors.EVENT_READ, w)  # (epoll takes it while the thread selects)
+
+    def remove(self, udp) -> None:
+        self.sel.unregister(udp)
+
+    def stop(self) -> None:
+        self.running = False
+        self.thread.join(2.0)
+
+    def _run(self) -> None:
+        while self.running:
+            if not self.sel.get_map():
+                time.sleep(0.05)
+                continue
+            for key, _ in self.sel.select(0.05):
+                try:
+                    key.fileobj.recv(512)
+                except OSError:  # (unregistered and closed meanwhile)
+                    continue
+                if not self.realtime:
+                    key.data.add("reply", 0)
+
+
+def _agent(args, vid: int, udp_port: int, bus, loop=None, rx: "_Replies | None" = None) -> int:
     n = args.n
     w = _Waiter()
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -137,6 +221,14 @@ def _agent(args, vid: int, udp_port: int, bus) -> int:
         udp.recv(64)
         time.sleep(1.0)  # every declaration reaches the router
         pub_ready.put(b"1")
+        if loop is not None:
+            rx.add(udp, w)
+            try:
+                steps = (_realtime_steps(args, vid, w, udp, bridge, pub_state, pub_cell, bus) if args.realtime
+                         else _lockstep_steps(args, vid, w, udp, bridge, pub_state, pub_cell))
+                return loop.run(steps, f"floor{vid}")
+            finally:
+                rx.remove(udp)
         if args.realtime:
             return _agent_realtime(args, vid, w, udp, bridge, pub_state, pub_cell, bus)
         for k in range(args.ticks):
@@ -156,6 +248,46 @@ def _agent(args, vid: int, udp_port: int, bus) -> int:
     finally:
         bus.close()
         udp.close()
+    return 0
+
+
+def _cell(vid: int, k: int) -> bytes:
+    return wire.encode(wire.UavCell(vehicle_id=vid, tick=k, t_s=k * PERIOD_S, p_total=0.5, centroid_east_m=0.5,
+                                    centroid_north_m=0.5, mean_concentration=0.1, in_area=True, sprayed_total=0.0))
+
+
+def _state(vid: int, k: int) -> bytes:
+    return wire.encode(wire.UavState(vehicle_id=vid, tick=k, t_s=k * PERIOD_S, east_m=0.5, north_m=0.5, alt_m=2.0,
+                                     vel_east_mps=0.0, vel_north_mps=0.0))
+
+
+def _lockstep_steps(args, vid: int, w: _Waiter, udp, bridge, pub_state, pub_cell):
+    """The lockstep agent of :func:`_agent` as steps, for the host loop (its replies counted
+    by the host's :class:`_Replies`)."""
+    out = bytes(DATAGRAM_OUT)
+    for k in range(args.ticks):
+        yield from _need(w, "clock", k, 1)
+        yield from _need(w, "tile", k, TILES)
+        if k:
+            yield from _need(w, "state", k, args.n - 1)
+        pub_cell.put(_cell(vid, k))
+        yield from _need(w, "cell", k, args.n - 1)
+        udp.sendto(out, bridge)
+        yield from _need(w, "reply", 0, len(REPLIES))
+        pub_state.put(_state(vid, k + 1))
+    return 0
+
+
+def _realtime_steps(args, vid: int, w: _Waiter, udp, bridge, pub_state, pub_cell, bus):
+    """The real-time agent of :func:`_agent_realtime` as steps (the host drains the stream)."""
+    pub_status = bus.publisher(f"{NS}/uav/{vid}/status")
+    out = bytes(DATAGRAM_OUT)
+    for k in range(args.ticks):
+        yield from _need(w, "clock", k, 1)
+        udp.sendto(out, bridge)
+        pub_status.put(_status(vid, k))
+        pub_state.put(_state(vid, k))
+        pub_cell.put(_cell(vid, k))
     return 0
 
 
@@ -250,7 +382,7 @@ def _cpu_now(procs: list[subprocess.Popen]) -> float | None:
     return None if None in parts else time.process_time() + sum(parts)
 
 
-def _run_floor(n_uav: int, ticks: int, realtime: bool, hosts: int | None = None
+def _run_floor(n_uav: int, ticks: int, realtime: bool, hosts: int | None = None, threads: bool = False
                ) -> tuple[list[float], list[float], float | None]:
     """One floor run: (tick completion stamps, lockstep) or (sensor-to-status latencies in
     ms, real time), and the CPU seconds every floor process used between the first and the
@@ -289,7 +421,7 @@ def _run_floor(n_uav: int, ticks: int, realtime: bool, hosts: int | None = None
                 lo, hi = h * n_uav // n_proc, (h + 1) * n_uav // n_proc
                 procs.append(subprocess.Popen([sys.executable, "-m", "benchmarks.floor", "agent",
                                                "--vids", f"{lo + 1}-{hi}", "--udp-ports", ",".join(ports[lo:hi]),
-                                               *common], cwd=REPO))
+                                               *common, *(["--threads"] if threads else [])], cwd=REPO))
             ready.wait("ready", 0, n_uav, timeout_s=60.0)
             pubs = {c: scope.publisher(f"{NS}/tile/{c}", remote_only=True) for c in range(TILES)}
             clock = scope.publisher(f"{NS}/clock", remote_only=True)
@@ -327,15 +459,20 @@ def _run_floor(n_uav: int, ticks: int, realtime: bool, hosts: int | None = None
     return stamps, lat_ms, used
 
 
-def floor_row(n_uav: int = 4, ticks: int = 200, hosts: int | None = None) -> dict:
+def _layout(hosts: int | None, threads: bool) -> str:
+    return "per_vehicle" if hosts is None else f"{hosts} agent hosts" + (", a thread an agent" if threads else "")
+
+
+def floor_row(n_uav: int = 4, ticks: int = 200, hosts: int | None = None, threads: bool = False) -> dict:
     """The transport-floor lockstep speed for ``n_uav`` agents over ``ticks`` ticks, one
-    process per agent or in ``hosts`` agent hosts."""
-    layout = "per_vehicle" if hosts is None else f"{hosts} agent hosts"
+    process per agent or in ``hosts`` agent hosts (their agents on one host loop, as ``run``'s;
+    ``threads``: on a thread each)."""
+    layout = _layout(hosts, threads)
     name = f"transport floor (no work), {n_uav} UAVs, tiles 2x2, {layout}"
     base = {"table": "lockstep speed (simulated s per wall s, ticks only)", "benchmark": name, "n_uav": n_uav,
             "sim_s": ticks * PERIOD_S}
     try:
-        stamps, _, cpu_s = _run_floor(n_uav, ticks, realtime=False, hosts=hosts)
+        stamps, _, cpu_s = _run_floor(n_uav, ticks, realtime=False, hosts=hosts, threads=threads)
     except Exception as e:  # noqa: BLE001 - reported as a failed row
         return failed_row(name, e, **{k: v for k, v in base.items() if k != "benchmark"})
     gaps = [b - a for a, b in zip(stamps, stamps[1:])]
@@ -347,15 +484,15 @@ def floor_row(n_uav: int = 4, ticks: int = 200, hosts: int | None = None) -> dic
             "target": "(the ceiling: no work)", "met": None}
 
 
-def floor_latency_row(n_uav: int = 16, ticks: int = 100, hosts: int | None = None) -> dict:
+def floor_latency_row(n_uav: int = 16, ticks: int = 100, hosts: int | None = None, threads: bool = False) -> dict:
     """The transport-floor sensor-to-status latency in real time (the burst of every agent
     answering one tick's readings at once, with a 20 Hz telemetry stream per vehicle)."""
-    layout = "per_vehicle" if hosts is None else f"{hosts} agent hosts"
+    layout = _layout(hosts, threads)
     name = f"transport floor (no work), realtime, {n_uav} UAVs, tiles 2x2, {layout}"
     base = {"table": "real-time sensor-to-setpoint latency", "benchmark": name, "n_uav": n_uav,
             "sim_s": ticks * PERIOD_S}
     try:
-        _, lat, _ = _run_floor(n_uav, ticks, realtime=True, hosts=hosts)
+        _, lat, _ = _run_floor(n_uav, ticks, realtime=True, hosts=hosts, threads=threads)
         if not lat:
             raise RuntimeError("no status matched a published tick")
     except Exception as e:  # noqa: BLE001 - reported as a failed row
@@ -375,6 +512,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vids", default="1", help="agent: the vehicle ids this agent process hosts, e.g. 1-8")
     ap.add_argument("--hosts", type=int, default=None, help="run: agent hosts (default: one process per agent)")
     ap.add_argument("--realtime", action="store_true", help="the real-time pattern (run: the latency row)")
+    ap.add_argument("--threads", dest="loop", action="store_false",
+                    help="agent: each hosted agent on a thread of its own (default: one host loop, as run's hosts)")
     args = ap.parse_args(argv)
     if args.role == "run":
         print((floor_latency_row if args.realtime else floor_row)(args.n, args.ticks, args.hosts))

@@ -98,6 +98,20 @@ def test_transport_floor_runs_every_tick_over_real_processes():
     assert r["samples"] == 30 and 0 < r["latency_median_ms"] <= r["latency_p99_ms"]
 
 
+@pytest.mark.parametrize("threads", [False, True])
+def test_transport_floor_in_agent_hosts_runs_every_tick_on_the_host_loop_or_a_thread_an_agent(threads):
+    """Two floor hosts of three agents: on each host's loop (as run's hosts) or a thread an
+    agent, every lockstep tick completes, and in real time every agent answers every tick."""
+    from benchmarks.floor import floor_latency_row, floor_row
+
+    r = floor_row(6, 20, hosts=2, threads=threads)
+    assert "status" not in r and r["ticks"] == 20 and r["x_real_time"] > 0, r
+    assert r["benchmark"].endswith("2 agent hosts" + (", a thread an agent" if threads else ""))
+    r = floor_latency_row(6, 10, hosts=2, threads=threads)
+    assert "status" not in r, r
+    assert r["samples"] == 60 and 0 < r["latency_median_ms"] <= r["latency_p99_ms"]
+
+
 def test_budget_plume_replay_is_the_runs_own_plume():
     """The budget times the plume step by replaying a run's sinks; the replay is that run's
     computation: it ends on the same field, bit for bit."""
