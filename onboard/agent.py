@@ -55,7 +55,7 @@ from .neighbours import NeighbourLinks
 from .autopilot.base import AutopilotTimeout
 from .preflight import Failsafe, fence
 from .pump_check import PumpCheck
-from .steps import Call, HostLoop, Inbox, TickWait, run_blocking
+from .steps import YIELD, Call, HostLoop, Inbox, TickWait, run_blocking
 
 log = logging.getLogger(__name__)
 
@@ -475,6 +475,8 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
                                 setpoint_east_m=float(setpoint[0]), setpoint_north_m=float(setpoint[1]),
                                 controller_mode=plan.mode, link_age_s=self.link_age_s(), failsafe=self.failsafe_kind)
         pub_status.put(wire.encode(status))
+        if later:  # real time: the host's other agents send their setpoints before this one goes on
+            yield YIELD
         for pub, payload in later or ():
             pub.put(payload)
         self._prev_xy = xy

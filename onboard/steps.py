@@ -37,7 +37,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Call", "Inbox", "TickWait", "HostLoop", "run_blocking", "Steps"]
+__all__ = ["Call", "Inbox", "TickWait", "HostLoop", "run_blocking", "Steps", "YIELD"]
 
 Steps = Generator[Any, Any, Any]
 """A generator of waits and :class:`Call` s; what it returns is the result of the steps."""
@@ -54,6 +54,27 @@ class Call:
 
     def block(self):
         return self.fn()
+
+
+class Yield:
+    """A step that waits for nothing but lets the host loop's other ready agents go first (a
+    lone agent goes straight on): a real-time tick yields once its setpoint is out, so every
+    agent of a host sends its setpoint before any of them does the rest of its tick."""
+
+    __slots__ = ()
+    deadline = 0.0
+
+    def attempt(self, wake):
+        return True, None
+
+    def cancel(self) -> None:
+        pass
+
+    def block(self):
+        return None
+
+
+YIELD = Yield()
 
 
 class Inbox(queue.Queue):
@@ -221,7 +242,7 @@ class HostLoop:
             with self._lock:
                 ready, self._ready = self._ready, []
             self.passes += 1
-            for task in sorted(ready, key=lambda t: t.seq):  # (in the order the agents came)
+            for task in ready:  # in the order they were woken (a yielded one after the others)
                 try:
                     self._step(task, timers)
                 except BaseException as e:  # noqa: BLE001 - a wait that failed ends its agent, not the loop
@@ -275,6 +296,12 @@ class HostLoop:
             if isinstance(item, Call):
                 task.wait, task.value = item, _PENDING
                 task.handoff.put(("call", item.fn))
+                return
+            if item is YIELD:  # to the back: the next pass, after every agent ready now
+                task.wait = None
+                with self._lock:
+                    self._ready.append(task)
+                self._evt.set()
                 return
             over, value = item.attempt(task.wake)
             if not over:

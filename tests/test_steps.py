@@ -208,3 +208,50 @@ def test_a_position_wait_ends_on_the_stamped_report(shared):
     t.join(5)
     assert out["a"] == "ok"
     assert got[0] is not None and got[0].position_time_boot_ms == 300 and got[1] is None
+
+
+def test_a_yield_lets_every_ready_agent_go_first_on_the_host_loop():
+    """Three agents woken by the same tick each send their 'setpoint', yield, then do the
+    rest: on the host loop every setpoint goes before any rest (a real-time tick's order);
+    run alone, the yield changes nothing."""
+    from onboard.steps import YIELD
+
+    loop = HostLoop("test-loop")
+    order = []
+    inboxes = [Inbox() for _ in range(4)]
+
+    def tick(i):
+        yield TickWait(inboxes[i], 5.0)
+        order.append(("setpoint", i))
+        yield YIELD
+        order.append(("rest", i))
+        return i
+
+    def busy():  # holds the loop's thread while the three ticks come, so one pass wakes all three
+        yield TickWait(inboxes[3], 5.0)
+        time.sleep(0.3)
+        return "busy"
+
+    out = {}
+    threads = [threading.Thread(target=_drive, args=(loop, tick(i), out, i)) for i in range(3)]
+    threads.append(threading.Thread(target=_drive, args=(loop, busy(), out, 3)))
+    for t in threads:
+        t.start()
+    time.sleep(0.2)  # every agent waits for its tick
+    inboxes[3].put(1)
+    time.sleep(0.1)
+    for q in inboxes[:3]:
+        q.put(1)
+    for t in threads:
+        t.join(5)
+    assert out == {0: 0, 1: 1, 2: 2, 3: "busy"}
+    assert [kind for kind, _ in order] == ["setpoint"] * 3 + ["rest"] * 3, order
+    alone = []
+
+    def lone():
+        alone.append(1)
+        yield YIELD
+        alone.append(2)
+        return "done"
+
+    assert run_blocking(lone()) == "done" and alone == [1, 2]
