@@ -11,11 +11,12 @@ Per tick (both clock modes):
   2. compute own cell (V_i ∩ C_i), ``UavCell``;
   3. plan; send the spray command and the setpoint (one datagram); publish ``UavStatus``.
 In lockstep each step waits (bounded) for the messages of the same tick, and the next
-tick's ``UavState`` goes out as soon as the autopilot reports the step's end. The mission loop
-and the tick are generators of :mod:`onboard.steps` (they yield what they wait for): a lone
-agent's thread runs them blocking, an agent host's loop runs every hosted agent's on one thread. In real time
+tick's ``UavState`` goes out as soon as the autopilot reports the step's end. In real time
 it uses whatever is fresh enough and publishes state and cell after the setpoint. Which
-neighbours it hears is :class:`onboard.neighbours.NeighbourLinks`' business.
+neighbours it hears is :class:`onboard.neighbours.NeighbourLinks`' business. The mission
+loop and the tick are generators of :mod:`onboard.steps` (they yield what they wait for): a
+lone agent's thread runs them blocking, an agent host's loop runs every hosted agent's on
+one thread.
 
 The :class:`Agent` is one object built from mixins, one module a concern, all sharing the
 state made in ``Agent.__init__``; this module holds that state, the mission loop and the tick:
