@@ -668,7 +668,7 @@ def test_the_takeoff_reference_waits_for_the_ground_altitude_before_it_takes_hom
         else:
             assert ref == pytest.approx(m.geo.origin_alt_m + 7.5, abs=1e-3), note
             assert waited >= 1.5, waited
-            assert note == ("altitude reference 495.50 m AMSL (home (the vehicle was not on the ground; "
+            assert note == ("altitude reference 495.50 m AMSL (home (it reported no altitude on the ground; "
                             "no GLOBAL_POSITION_INT on the ground within 1.5 s))"), note
         assert link.alt_ref_amsl_m == ref
     finally:

@@ -224,7 +224,9 @@ class PreflightSequences:
         elif on_ground(t) and t.alt_amsl_m is not None:
             ref, source = float(t.alt_amsl_m), f"the vehicle's altitude on the ground{waited}"
         elif t.home_alt_amsl_m is not None:
-            ref, source = float(t.home_alt_amsl_m), f"home (the vehicle was not on the ground{waited})"
+            why = ("it reported no altitude on the ground" + waited if on_ground(t)
+                   else "the vehicle was not on the ground")
+            ref, source = float(t.home_alt_amsl_m), f"home ({why})"
         else:
             raise PreflightFailed(f"vehicle {self.vehicle_id}: no altitude to take off from: neither a "
                                   "GLOBAL_POSITION_INT on the ground nor a HOME_POSITION")
