@@ -194,6 +194,7 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
             h = agents[0]
             _run_one(h, buses[h.vid], prefix)
             return h.code
+        loop = None
         if mission.run.host_loop == "shared":  # one thread runs every agent's mission ticks
             from .steps import HostLoop
 
@@ -217,6 +218,9 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
                             h.agent.interrupt()
         except KeyboardInterrupt:
             interrupted = True
+        if loop is not None:
+            log.info("host loop: %d passes, %d agent steps, %.2f s of CPU stepping agents",
+                     loop.passes, loop.steps, loop.busy_s)
         failed = [h for h in agents if h.code not in (0, None)]
         if interrupted:
             return EXIT_INTERRUPTED

@@ -185,6 +185,10 @@ class HostLoop:
         self._seq = itertools.count()
         self.passes = 0
         """How many times the loop woke and stepped its ready agents (a measure of its wake-ups)."""
+        self.busy_s = 0.0
+        """Thread CPU seconds the loop spent stepping agents (its share of the host's GIL)."""
+        self.steps = 0
+        """Agent steps run (each a generator's run from one wait to the next)."""
 
     # -- the agents' side ------------------------------------------------------------------
     def run(self, steps: Steps, name: str = "agent"):
@@ -242,11 +246,14 @@ class HostLoop:
             with self._lock:
                 ready, self._ready = self._ready, []
             self.passes += 1
+            self.steps += len(ready)
+            t0 = time.thread_time()
             for task in ready:  # in the order they were woken (a yielded one after the others)
                 try:
                     self._step(task, timers)
                 except BaseException as e:  # noqa: BLE001 - a wait that failed ends its agent, not the loop
                     self._finish(task, "raise", e)
+            self.busy_s += time.thread_time() - t0
             if len(timers) > 64 + 8 * len(self._live):  # drop the timers of waits that are over
                 timers[:] = [e for e in timers if not e[2].done and e[2].wait is e[3]]
                 heapq.heapify(timers)

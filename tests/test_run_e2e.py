@@ -178,6 +178,8 @@ def test_limited_comm_range_zoned_exchange_agrees_with_sim(tmp_path):
                      .split("zones subscribed: ")[1].split()[0])
     assert 0 < subscribed < grid.nx * grid.ny  # the far corner's zones are not
     assert "host loop: 3 agents' mission ticks on one thread" in log1
+    steps = re.search(r"host loop: (\d+) passes, (\d+) agent steps, [\d.]+ s of CPU stepping agents", log1)
+    assert steps and int(steps[2]) >= 3 * 30, steps  # three agents, 30 ticks: each woken for every tick at least
     # three agent hosts of three (their ticks on one loop thread each, or on a thread an agent),
     # and one process per agent: the same mission, bit for bit
     alone = run_mission(_with_hosts(m, "per_vehicle"), RunOptions(out=tmp_path / "alone"))
