@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from onboard.autopilot.telemetry import PositionWait, TelemetryTracker
 from onboard.brain import Knowledge, NeighbourWait, ReadingsWait
@@ -255,3 +257,52 @@ def test_a_yield_lets_every_ready_agent_go_first_on_the_host_loop():
         return "done"
 
     assert run_blocking(lone()) == "done" and alone == [1, 2]
+
+
+def _script_steps(inbox: Inbox, script: list[str], log: list):
+    """Steps that follow ``script``: "tick" waits for the next item, "call" runs a blocking
+    call, "yield" yields; every value is logged, so two drivers can be compared."""
+    for op in script:
+        if op == "tick":
+            log.append(("tick", (yield TickWait(inbox, 5.0))))
+        elif op == "call":
+            log.append(("call", (yield Call(lambda: len(log)))))
+        else:
+            from onboard.steps import YIELD
+
+            yield YIELD
+            log.append(("yield", None))
+    return len(log)
+
+
+@settings(max_examples=25, deadline=None)
+@given(scripts=st.lists(st.lists(st.sampled_from(["tick", "tick", "call", "yield"]), max_size=8),
+                        min_size=1, max_size=5),
+       seed=st.integers(0, 2**16))
+def test_any_script_runs_the_same_under_both_drivers(scripts, seed):
+    """Whatever the agents wait for, call or yield, and in whatever order their messages come,
+    each agent sees the same values in the same order under the host loop as on a thread of
+    its own: the driver changes nothing but where the steps run."""
+    logs = {}
+    for shared in (False, True):
+        loop = HostLoop("test-loop") if shared else None
+        inboxes = [Inbox() for _ in scripts]
+        per_agent = [[] for _ in scripts]
+        out = {}
+        threads = [threading.Thread(target=_drive, args=(loop, _script_steps(inboxes[i], s, per_agent[i]), out, i))
+                   for i, s in enumerate(scripts)]
+        for t in threads:
+            t.start()
+        # each agent's items in its own order; which agent's comes next, at random
+        order = [i for i, s in enumerate(scripts) for _ in range(s.count("tick"))]
+        sent = [0] * len(scripts)
+        for i in np.random.default_rng(seed).permutation(order):
+            inboxes[i].put((int(i), sent[i]))
+            sent[i] += 1
+        for t in threads:
+            t.join(10)
+        assert not any(t.is_alive() for t in threads)
+        logs[shared] = (out, per_agent)
+    assert logs[False] == logs[True]
+    for i, s in enumerate(scripts):  # and what each got is its own items, in order
+        assert [v for kind, v in logs[True][1][i] if kind == "tick"] == [(i, j) for j in range(s.count("tick"))]
