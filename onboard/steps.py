@@ -154,7 +154,7 @@ def run_blocking(steps: Steps):
 
 
 class _Task:
-    __slots__ = ("steps", "name", "wait", "value", "error", "handoff", "wake", "seq", "done")
+    __slots__ = ("steps", "name", "wait", "value", "error", "handoff", "wake", "seq", "done", "queued")
 
     def __init__(self, steps: Steps, name: str, seq: int):
         self.steps = steps
@@ -166,6 +166,7 @@ class _Task:
         self.wake: Callable[[], None] = lambda: None
         self.seq = seq
         self.done = False
+        self.queued = False  # in the loop's ready list (under its lock)
 
 
 class HostLoop:
@@ -197,6 +198,7 @@ class HostLoop:
         with self._lock:
             self._live.add(task)
             self._ready.append(task)
+            task.queued = True
             if self._thread is None:
                 self._thread = threading.Thread(target=self._main, name=self.name, daemon=True)
                 self._thread.start()
@@ -218,9 +220,10 @@ class HostLoop:
 
     def _wake(self, task: _Task) -> None:
         with self._lock:
-            if task.done or task in self._ready:
+            if task.done or task.queued:
                 return
             self._ready.append(task)
+            task.queued = True
         self._evt.set()
 
     # -- the loop's thread -----------------------------------------------------------------
@@ -245,6 +248,8 @@ class HostLoop:
         while True:
             with self._lock:
                 ready, self._ready = self._ready, []
+                for task in ready:
+                    task.queued = False
             self.passes += 1
             self.steps += len(ready)
             t0 = time.thread_time()
@@ -306,9 +311,7 @@ class HostLoop:
                 return
             if item is YIELD:  # to the back: the next pass, after every agent ready now
                 task.wait = None
-                with self._lock:
-                    self._ready.append(task)
-                self._evt.set()
+                self._wake(task)
                 return
             over, value = item.attempt(task.wake)
             if not over:
