@@ -56,7 +56,7 @@ from .neighbours import NeighbourLinks
 from .autopilot.base import AutopilotTimeout
 from .preflight import Failsafe, fence
 from .pump_check import PumpCheck
-from .steps import YIELD, Call, HostLoop, Inbox, TickWait, run_blocking
+from .steps import YIELD, Call, HostLoop, Inbox, Sleep, TickWait, run_blocking
 
 log = logging.getLogger(__name__)
 
@@ -222,25 +222,29 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         if self._interrupted:
             raise KeyboardInterrupt
 
-    def _wait_tick(self, timeout_s: float):
-        try:
-            return self.ticks.get(timeout=timeout_s)
-        except queue.Empty:
-            return None
+    def _drive(self, steps):
+        """Run ``steps`` (:mod:`onboard.steps`) on the host's loop, or blocking on this thread."""
+        return self.host_loop.run(steps, f"agent{self.vid}") if self.host_loop is not None else run_blocking(steps)
 
     def _mission_loop(self, scope, ap, pub_status, pub_ready, event, started: bool = False) -> int:
         if started:  # rejoined: the mission is running (the clock's start went by long ago)
             if self.lockstep:
                 ap.stop_setpoint_stream()
             return self._run_ticks(scope, ap, pub_status, event)
-        # wait for the ground station to start the mission
+        if not self._drive(self._wait_start(ap)):
+            return self._end(ap, event, "abort")
+        return self._run_ticks(scope, ap, pub_status, event)
+
+    def _wait_start(self, ap):
+        """Wait for the ground station to start the mission, as steps: True once it has (and,
+        in lockstep, the autopilot's stamps have restarted), False if the agent was stopped."""
         deadline = self._now() + self.opts.start_timeout_s
         while True:
             self._check_stop()
-            tick = self._wait_tick(min(0.5, max(0.1, deadline - self._now())))
+            tick = yield TickWait(self.ticks, min(0.5, max(0.1, deadline - self._now())))
             if self.stop_evt.is_set():
                 self._check_stop()
-                return self._end(ap, event, "abort")
+                return False
             if tick is None:
                 if self._now() < deadline:
                     continue
@@ -251,7 +255,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             # every tick sends its stamped setpoint; in real time the keep-alive stream goes on,
             # so a ground-station stall shorter than the link failsafe does not drop PX4 out
             # of OFFBOARD (nothing would switch it back)
-            ap.stop_setpoint_stream()
+            yield Call(ap.stop_setpoint_stream)  # (it waits for a send under way)
             # the mock's stamps restart at mission time 0: wait until telemetry shows it, so a
             # stale wall-clock stamp can never satisfy a later tick's wait
             t_end = self._now() + self.opts.wait_timeout_s
@@ -259,17 +263,14 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
                 ms = ap.telemetry().position_time_boot_ms
                 if ms is not None and ms < 1000 * self.period:
                     break
-                time.sleep(0.005)
-        return self._run_ticks(scope, ap, pub_status, event)
+                yield Sleep(0.005)
+        return True
 
     def _run_ticks(self, scope, ap, pub_status, event) -> int:
         # in real time a lost ground station is now a lost link, for the failsafe to handle
         # (sprayswarm.process.watch_parent); a lockstep run without its clock is over
         with contextlib.nullcontext() if self.lockstep else flying():
-            steps = self._fly_ticks(scope, ap, pub_status, event)
-            why = (self.host_loop.run(steps, f"agent{self.vid}") if self.host_loop is not None
-                   else run_blocking(steps))
-            return self._end(ap, event, why)
+            return self._end(ap, event, self._drive(self._fly_ticks(scope, ap, pub_status, event)))
 
     def _fly_ticks(self, scope, ap, pub_status, event):
         """The mission loop, as steps (:mod:`onboard.steps`): what it returns is why it ended."""

@@ -37,7 +37,7 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Call", "Inbox", "TickWait", "HostLoop", "run_blocking", "Steps", "YIELD"]
+__all__ = ["Call", "Inbox", "TickWait", "Sleep", "HostLoop", "run_blocking", "Steps", "YIELD"]
 
 Steps = Generator[Any, Any, Any]
 """A generator of waits and :class:`Call` s; what it returns is the result of the steps."""
@@ -135,6 +135,24 @@ class TickWait:
             return self.inbox.get(timeout=self.timeout_s)
         except queue.Empty:
             return None
+
+
+class Sleep:
+    """A wait for ``seconds`` to pass (a poll's pause)."""
+
+    __slots__ = ("deadline",)
+
+    def __init__(self, seconds: float):
+        self.deadline = time.monotonic() + seconds
+
+    def attempt(self, wake):
+        return time.monotonic() >= self.deadline, None
+
+    def cancel(self) -> None:
+        pass
+
+    def block(self):
+        time.sleep(max(0.0, self.deadline - time.monotonic()))
 
 
 def run_blocking(steps: Steps):

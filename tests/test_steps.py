@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from onboard.autopilot.telemetry import PositionWait, TelemetryTracker
 from onboard.brain import Knowledge, NeighbourWait, ReadingsWait
-from onboard.steps import Call, HostLoop, Inbox, TickWait, run_blocking
+from onboard.steps import Call, HostLoop, Inbox, Sleep, TickWait, run_blocking
 from sprayswarm import wire
 
 
@@ -89,6 +89,9 @@ def test_a_wait_times_out_with_its_value_and_a_call_runs_on_the_agents_own_threa
             yield Call(lambda: 1 / 0)
         except ZeroDivisionError:
             log.append(("caught",))
+        t1 = time.monotonic()
+        yield Sleep(0.05)
+        log.append(("slept", time.monotonic() - t1))
         return "end"
 
     out = {}
@@ -98,6 +101,7 @@ def test_a_wait_times_out_with_its_value_and_a_call_runs_on_the_agents_own_threa
     assert out["a"] == "end"
     assert log[0][:2] == ("tick", None) and 0.14 <= log[0][2] < 1.0
     assert log[1] == ("call", "agent-a") and log[2] == ("caught",)
+    assert log[3][0] == "slept" and 0.05 <= log[3][1] < 1.0
 
 
 def test_one_agents_blocking_call_does_not_hold_up_the_others():
