@@ -7,10 +7,9 @@ several agents in one process. The host is only a shell around unchanged agents:
 * each hosted agent is an :class:`onboard.agent.Agent` with its own ``Brain``, its own
   MAVLink link to its own autopilot, its own thread, and what it knows only from Zenoh. Its
   thread starts it up and lands it; its wait for the start and its mission ticks are steps
-  that one loop thread runs for
-  every agent of the host (:class:`onboard.steps.HostLoop`, ``run.host_loop = "shared"``), each
-  waiting for its messages without a thread of its own, while a blocking action (a failsafe's
-  mode change) goes back to the agent's thread. ``"threads"`` runs each agent's ticks on its
+  that one loop thread runs for every agent of the host (:class:`onboard.steps.HostLoop`,
+  ``run.host_loop = "shared"``), each waiting for its messages without a thread of its own,
+  while a blocking action (a failsafe's mode change) goes back to the agent's thread. ``"threads"`` runs each agent's ticks on its
   own thread, as a lone agent does;
 * the agents share one Zenoh session (:class:`onboard.bus.SharedSession`), on which a
   sample several of them subscribe to is decoded once, plus one quiet session for the
