@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from sprayswarm.config import apply_overrides, load_mission
+from sprayswarm.numerics import numeric_platform, numerics_line
 
 from . import paper_targets as pt
 from .sweep import ParamSpec, SweepError, add_executor_args, columns, mission_tasks, parse_param, run_task
@@ -254,9 +255,11 @@ def pct(v: float) -> str:
 
 
 def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[dict], claim_rows: list[dict],
-                    timings: dict, constraints: str | None = None) -> str:
+                    timings: dict, constraints: str | None = None, numerics: dict | None = None) -> str:
     """The calibration report. ``constraints``: what the target's own numbers pin down (the
-    paper's: :func:`paper_targets.constraints_markdown`), shown before the residuals."""
+    paper's: :func:`paper_targets.constraints_markdown`), shown before the residuals;
+    ``numerics``: :func:`sprayswarm.numerics.numeric_platform` of the run, which the report's
+    numbers need to be reproduced bit for bit."""
     L = ["# Calibration", "", f"Fitted to: {', '.join(c.row.name for c in prob.fit_cases)}; "
          f"held out: {', '.join(c.row.name for c in prob.cases if c.role == 'held-out') or 'none'}.",
          f"Fields fitted: {', '.join(prob.fields)}. Fixed: {', '.join(prob.fixed) or 'none'}. "
@@ -273,6 +276,7 @@ def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[d
           f"{rf['wall_s']:.0f} s. Report and sensitivity: {timings['report_s']:.0f} s. Total {timings['total_s']:.0f} s "
           f"wall and {timings['cpu_s']:.0f} s CPU ({timings['missions']} missions) on {timings['executor']} "
           f"(load average at the start {timings['load_start']}, at the end {timings['load_end']}).",
+          *(["", numerics_line(numerics)] if numerics else []),
           *(["", "## What the target's own numbers pin down (README 'Paper fidelity')", "", constraints.rstrip("\n")]
             if constraints else []),
           "", "## Residuals (full grid)", "",
@@ -412,7 +416,8 @@ def cmd_calibrate(a) -> int:
     _write_csv(sens, out / "sensitivity.csv")
     _write_csv(res["history"], out / "history.csv")
     md = report_markdown(prob, res, resid, sens, claim_rows, timings,
-                         constraints=pt.constraints_markdown() if a.target == "paper" else None)
+                         constraints=pt.constraints_markdown() if a.target == "paper" else None,
+                         numerics=numeric_platform())
     (out / "calibration.md").write_text(md)
     cmdline = _command_line(a)
     meta = {"command": cmdline, "fit": [c.config for c in prob.fit_cases],
@@ -421,7 +426,7 @@ def cmd_calibrate(a) -> int:
             "params": [{"name": s.name, "lo": s.lo, "hi": s.hi, "log": s.log} for s in prob.specs],
             **{k: v for k, v in res.items() if k != "history"}, "timings": timings,
             "rms_fit": _rms(resid, "fit"), "rms_held_out": _rms(resid, "held-out"), "claims": claim_rows,
-            "summaries": {c.row.name: r for c, r in zip(prob.cases, final)}}
+            "summaries": {c.row.name: r for c, r in zip(prob.cases, final)}, "numerics": numeric_platform()}
     (out / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
     header = calibrated_header(cmdline, prob, res)
     configs = write_configs(prob, res["point"], Path(a.configs_out) if a.configs_out else out / "configs", header)

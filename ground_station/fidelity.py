@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from sprayswarm.config import load_mission
+from sprayswarm.numerics import mismatch, numeric_platform, numerics_line, reproduce_env
 
 from . import paper_targets as pt
 from .calibrate import CALIBRATED_DIR, REPO, pct
@@ -19,7 +20,7 @@ def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
     with the held-out rows marked, and the four claims under each parameter set."""
     rows = pt.paper_rows()
     meta_p = CALIBRATED_DIR / "calibration.json"
-    held = set()
+    held, meta = set(), {}
     if meta_p.exists():
         meta = json.loads(meta_p.read_text())
         held = {pt.row_key(load_mission(REPO / c).name) for c in meta.get("held_out", [])}  # paths from the repo
@@ -60,6 +61,8 @@ def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
         cells += [f"{pt.ratio_from_t_max(src[k]['t_max']):.2f} / {pt.ratio_from_P_max(src[k]['P_max']):.2f}"
                   if k in src else "–" for src in (a, b)]
         L.append(f"| {k} | " + " | ".join(cells) + " |")
+    if meta.get("numerics"):
+        L += ["", "## Numerics", "", _numerics_note(meta["numerics"])]
     for title, src in (("config/paper", a), ("config/paper_calibrated", b)):
         L += ["", f"## The paper's claims under {title}", "", "| claim | holds? | evidence |", "|---|---|---|"]
         for cl in pt.claims(src):
@@ -69,3 +72,16 @@ def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
     p.write_text("\n".join(L) + "\n")
     return p
 
+
+
+def _numerics_note(record: dict) -> str:
+    """Whether these runs took the calibration's numpy and BLAS code paths, and if not, how to."""
+    here = numeric_platform()
+    env, why = reproduce_env(record, here), mismatch(record, here)
+    if not env and not why:
+        return f"These runs took the calibration's numerics, so they repeat its report bit for bit. {numerics_line(here)}"
+    how = (f"A process started with {' '.join(f'{k}={v!r}' for k, v in env.items())} takes its code paths "
+           "and repeats its numbers bit for bit." if not why else f"This machine cannot take its code paths: {why}.")
+    return (f"These runs did not take the calibration's numerics: the plain-CVT rows amplify last-bit differences "
+            f"(README 'Paper fidelity', *Numerics*), so their numbers may differ from calibration.md by a few per cent. "
+            f"Here: {numerics_line(here)} The calibration: {numerics_line(record)} {how}")

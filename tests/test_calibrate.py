@@ -6,6 +6,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -128,8 +131,11 @@ def test_claims_verdicts():
 def test_committed_calibrated_configs_reproduce_their_calibration():
     """config/paper_calibrated/ is what a real calibration wrote: each config loads, extends its
     config/paper original, runs to the final time the tables imply, and reproduces the numbers
-    recorded in calibration.json bit for bit (the demo shows these without recalibrating)."""
+    recorded in calibration.json bit for bit (the demo shows these without recalibrating), in a
+    new process that takes the numpy SIMD targets and BLAS kernels the calibration ran on
+    (``sprayswarm.numerics``: an AVX-512 machine must switch AVX-512 off to get an AVX2 run's bits)."""
     from ground_station.calibrate import CALIBRATED_CONFIGS, CALIBRATED_DIR
+    from sprayswarm.numerics import mismatch, reproduce_env
 
     meta = json.loads((CALIBRATED_DIR / "calibration.json").read_text())
     assert sorted(meta["fit"]) == ["config/paper/cvt.toml", "config/paper/cvt_spray_limit.toml"]
@@ -138,9 +144,27 @@ def test_committed_calibrated_configs_reproduce_their_calibration():
         assert m.run.duration_s == pytest.approx(pt.implied_final_time()["T_s"])
         assert m.control.k_c == m.control.k_p
         assert p.read_text().splitlines()[0].startswith("# Calibrated by: python -m ground_station calibrate")
-    s = from_sim_result(simulate(load_mission(CALIBRATED_CONFIGS[0]))).summary
-    ref = meta["summaries"]["paper-cvt"]
-    assert s["P_final"] == ref["P_final"] and s["spray_total"] == [ref[f"S{i}"] for i in range(1, 5)]
+    why = mismatch(meta["numerics"])
+    if why:
+        pytest.skip(f"the calibration's numbers are bit for bit only on its numerics: {why}")
+    code = ("import json, sys\n"
+            "from ground_station.outputs import from_sim_result\n"
+            "from ground_station.simulate import simulate\n"
+            "from sprayswarm.config import load_mission\n"
+            "from sprayswarm.numerics import numeric_platform\n"
+            "out = {p: from_sim_result(simulate(load_mission(p))).summary for p in sys.argv[1:]}\n"
+            "print(json.dumps({'numerics': numeric_platform(), 'summaries': out}))\n")
+    env = {**os.environ, **reproduce_env(meta["numerics"])}
+    r = subprocess.run([sys.executable, "-c", code, *map(str, CALIBRATED_CONFIGS)], env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["numerics"]["numpy_simd"] == meta["numerics"]["numpy_simd"]
+    for p in CALIBRATED_CONFIGS:
+        s = got["summaries"][str(p)]
+        ref = meta["summaries"][pt.row_key(s["mission"])]
+        assert (s["P_final"], s["P_max"], s["t_max"]) == (ref["P_final"], ref["P_max"], ref["t_max"]), p.name
+        assert s["spray_total"] == [ref[f"S{i}"] for i in range(1, 5)], p.name
 
 
 def test_the_paper_constraints_table_has_every_row_and_the_final_time_range():

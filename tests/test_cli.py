@@ -83,6 +83,18 @@ def test_demo_runs_the_paper_comparison_and_a_distributed_run(tmp_path):
     assert "config/paper_calibrated" in fid and "held out" in fid and fid.count("| paper-cvt (fit) |") == 7
     cal = json.loads((tmp_path / "paper_calibrated" / "paper-cvt-calibrated" / "summary.json").read_text())
     assert cal["t_final"] == pytest.approx(5.4)
+    # it says whether these runs took the calibration's numerics, and how to, if they did not
+    from ground_station.calibrate import CALIBRATED_DIR
+    from sprayswarm.numerics import mismatch, reproduce_env
+
+    rec = json.loads((CALIBRATED_DIR / "calibration.json").read_text())["numerics"]
+    env, why = reproduce_env(rec), mismatch(rec)
+    assert "## Numerics" in fid
+    if not env and not why:
+        assert "took the calibration's numerics" in fid
+        assert cal["P_final"] == json.loads((CALIBRATED_DIR / "calibration.json").read_text())["summaries"]["paper-cvt"]["P_final"]
+    else:
+        assert "did not take the calibration's numerics" in fid and all(v in fid for v in env.values())
 
 
 def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):
