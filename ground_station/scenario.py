@@ -45,7 +45,8 @@ def build_sensor_mesh(m: Mission, rng: np.random.Generator) -> SensorMesh:
     if m.sensors.failed_fraction > 0:
         n_fail = int(round(m.sensors.failed_fraction * len(pos)))
         failed[rng.choice(len(pos), size=n_fail, replace=False)] = True
-    return SensorMesh(pos, noise_std=m.sensors.noise_std, failed=failed)
+    return SensorMesh(pos, noise_std=m.sensors.noise_std, failed=failed, detection_limit=m.sensors.detection_limit,
+                      roundoff_floor=m.sensors.roundoff_floor)
 
 
 @dataclass(frozen=True)

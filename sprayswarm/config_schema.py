@@ -117,6 +117,13 @@ class Sensors(_Model):
         None, description="Explicit sensor positions [east_m, north_m]; overrides nx/ny."
     )
     noise_std: NonNegFloat = Field(0.0, description="Std. dev. of additive Gaussian sensor noise, concentration units.")
+    detection_limit: NonNegFloat = Field(
+        0.0, description="Limit of detection: a reading below it reads 0, concentration units. The paper's sensors have none.")
+    roundoff_floor: NonNegFloat = Field(
+        1e-14, le=1e-3,
+        description="A reading below this fraction of the field's largest value reads 0: far from the plume the "
+                    "solver's field is its roundoff (about 1e-17 of the peak), and steering by it makes runs depend "
+                    "on the CPU's last bits (README, Paper fidelity, Numerics). 0 reads roundoff as signal.")
     failed: list[int] = Field(default_factory=list, description="Ids (0-based, row-major) of failed sensors.")
     failed_fraction: float = Field(0.0, ge=0, lt=1, description="Fraction of sensors failed at random (seeded).")
     rate_hz: PosFloat = Field(10.0, description="Sensor publication rate, Hz (distributed runs).")

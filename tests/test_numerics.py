@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from sprayswarm.numerics import mismatch, numeric_platform, numerics_line, reproduce_env
@@ -61,3 +62,32 @@ def test_what_cannot_be_reproduced_is_named():
     assert "FUTURE_SIMD" in why and "not available here" in why
     env = reproduce_env(dict(here, blas_core="Sandybridge"), here)
     assert env.get("OPENBLAS_CORETYPE") == ("Sandybridge" if here.get("blas") == "openblas" else None)
+
+
+def test_the_roundoff_floor_makes_plain_cvt_independent_of_the_transform():
+    """The calibrated plain-CVT case, whose far UAVs sense only the solver's roundoff at first:
+    with the default roundoff floor its results under the two exact-to-roundoff transforms
+    (dense DCT matrices, scipy.fft) agree to 1e-9; reading roundoff as signal
+    (roundoff_floor = 0) they differ by more than 1e-3, as between CPUs (README, *Numerics*)."""
+    import ground_station.plume.solver as solver
+    from ground_station.calibrate import CALIBRATED_DIR
+    from ground_station.outputs import from_sim_result
+    from ground_station.simulate import simulate
+    from sprayswarm.config import load_mission
+
+    def totals(floor: float | None, fft: bool) -> np.ndarray:
+        mp = pytest.MonkeyPatch()
+        if fft:
+            mp.setattr(solver, "MATRIX_MAX_SIDE", 0)
+        try:
+            m = load_mission(CALIBRATED_DIR / "cvt.toml",
+                             overrides=None if floor is None else [f"sensors.roundoff_floor={floor}"])
+            s = from_sim_result(simulate(m)).summary
+        finally:
+            mp.undo()
+        return np.array([s["P_final"], *s["spray_total"]])
+
+    a, b = totals(None, False), totals(None, True)
+    assert np.max(np.abs(a - b) / np.abs(a)) < 1e-9
+    c, d = totals(0.0, False), totals(0.0, True)
+    assert np.max(np.abs(c - d) / np.abs(c)) > 1e-3

@@ -112,3 +112,26 @@ def test_random_failures_helper_and_bad_input():
         SensorMesh(pos, failed=np.zeros(4, bool))
     with pytest.raises(ValueError, match=r"shape \(S, 2\)"):
         SensorMesh(np.zeros((3, 3)))
+
+
+def test_readings_below_the_detection_limit_or_the_roundoff_floor_read_zero():
+    """Every reading is the bare one, or 0 where it is below max(detection_limit,
+    roundoff_floor · max ρ); failed sensors stay NaN."""
+    g = Grid(1.0, 1.0, 25, 25)
+    pos = grid_positions(1.0, 1.0)
+    X, Y = g.mesh()
+    rho = 50.0 * np.exp(-((X - 0.8) ** 2 + (Y - 0.2) ** 2) / 0.002)  # peak ~50, tail far below 1e-20
+    bare = SensorMesh(pos, failed=[3]).read(g, rho)
+    for limit, floor in [(0.0, 1e-14), (1e-6, 0.0), (1e-6, 1e-3), (0.0, 0.0)]:
+        v = SensorMesh(pos, failed=[3], detection_limit=limit, roundoff_floor=floor).read(g, rho)
+        cut = max(limit, floor * rho.max())
+        zero = bare < cut
+        assert np.isnan(v[3]) and np.isnan(bare[3])
+        ok = ~np.isnan(bare)
+        assert np.all(v[ok & zero] == 0.0) and np.array_equal(v[ok & ~zero], bare[ok & ~zero])
+        if cut > 0:
+            assert (ok & zero & (bare > 0)).any()  # the floor had something to cut
+    for name in ("detection_limit", "roundoff_floor"):
+        for bad in (-1.0, float("nan"), True):
+            with pytest.raises(ValueError, match=name):
+                SensorMesh(pos, **{name: bad})

@@ -52,14 +52,25 @@ def sample(grid: Grid, rho: np.ndarray, points_xy) -> np.ndarray:
 
 class SensorMesh:
     """Sensors at fixed ``positions (S, 2)`` with Gaussian noise ``noise_std`` (density units)
-    and a failure mask ``failed`` (bool mask of length S, or a list of indices)."""
+    and a failure mask ``failed`` (bool mask of length S, or a list of indices).
 
-    def __init__(self, positions, noise_std: float = 0.0, failed=None) -> None:
+    A reading below ``detection_limit`` (density units, a sensor's limit of detection) or below
+    ``roundoff_floor`` times the field's largest value reads 0. The second is not physics: far
+    from the plume the solver's field is its roundoff (about 1e-17 of the peak) until the real
+    tail outgrows it, and a controller that steers by readings of that size steers by the last
+    bits of the arithmetic, which differ between CPUs and libraries (README, *Paper fidelity*,
+    *Numerics*). Zero for both reads everything as it is."""
+
+    def __init__(self, positions, noise_std: float = 0.0, failed=None, detection_limit: float = 0.0,
+                 roundoff_floor: float = 0.0) -> None:
         pos = np.asarray(positions, dtype=float)
         if pos.ndim != 2 or pos.shape[1] != 2 or not np.all(np.isfinite(pos)):
             raise PlumeInputError(f"sensor positions: expected finite array of shape (S, 2), got shape {pos.shape}")
         if isinstance(noise_std, bool) or not isinstance(noise_std, (int, float, np.integer, np.floating)) or not math.isfinite(noise_std) or noise_std < 0:
             raise PlumeInputError(f"sensor noise_std: expected a finite number >= 0, got {noise_std!r}")
+        for name, v in (("detection_limit", detection_limit), ("roundoff_floor", roundoff_floor)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) or v < 0:
+                raise PlumeInputError(f"sensor {name}: expected a finite number >= 0, got {v!r}")
         S = pos.shape[0]
         mask = np.zeros(S, dtype=bool)
         if failed is not None:
@@ -75,6 +86,8 @@ class SensorMesh:
                 mask[idx] = True
         self.positions = pos
         self.noise_std = float(noise_std)
+        self.detection_limit = float(detection_limit)
+        self.roundoff_floor = float(roundoff_floor)
         self.failed = mask
         self._samplers: dict[Grid, Sampler] = {}
 
@@ -99,12 +112,18 @@ class SensorMesh:
 
     def read(self, grid: Grid, rho: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Readings ``(S,)``: bilinear value plus ``N(0, noise_std²)`` noise drawn from ``rng``,
-        clipped at 0; NaN for failed sensors. ``rng`` may be None only when ``noise_std == 0``."""
+        clipped at 0, and 0 below the detection limit or the roundoff floor; NaN for failed
+        sensors. ``rng`` may be None only when ``noise_std == 0``."""
         v = self.true_values(grid, rho)
         if self.noise_std > 0:
             if rng is None:
                 raise PlumeInputError("SensorMesh.read: noise_std > 0 needs a seeded numpy Generator rng")
             v = np.maximum(v + rng.normal(0.0, self.noise_std, size=v.shape), 0.0)
         v = v.copy()
+        floor = self.detection_limit
+        if self.roundoff_floor > 0:
+            floor = max(floor, self.roundoff_floor * float(np.max(rho)))
+        if floor > 0:
+            v[v < floor] = 0.0
         v[self.failed] = np.nan
         return v
