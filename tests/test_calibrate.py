@@ -133,7 +133,8 @@ def test_committed_calibrated_configs_reproduce_their_calibration():
     config/paper original, runs to the final time the tables imply, and reproduces the numbers
     recorded in calibration.json bit for bit (the demo shows these without recalibrating), in a
     new process that takes the numpy SIMD targets and BLAS kernels the calibration ran on
-    (``sprayswarm.numerics``: an AVX-512 machine must switch AVX-512 off to get an AVX2 run's bits)."""
+    (``sprayswarm.numerics``: an AVX-512 machine must switch AVX-512 off to get an AVX2 run's
+    bits); where this machine cannot take them, to 1e-9."""
     from ground_station.calibrate import CALIBRATED_CONFIGS, CALIBRATED_DIR
     from sprayswarm.numerics import mismatch, reproduce_env
 
@@ -144,9 +145,7 @@ def test_committed_calibrated_configs_reproduce_their_calibration():
         assert m.run.duration_s == pytest.approx(pt.implied_final_time()["T_s"])
         assert m.control.k_c == m.control.k_p
         assert p.read_text().splitlines()[0].startswith("# Calibrated by: python -m ground_station calibrate")
-    why = mismatch(meta["numerics"])
-    if why:
-        pytest.skip(f"the calibration's numbers are bit for bit only on its numerics: {why}")
+    why = mismatch(meta["numerics"])  # None: this machine can take the calibration's code paths
     code = ("import json, sys\n"
             "from ground_station.outputs import from_sim_result\n"
             "from ground_station.simulate import simulate\n"
@@ -154,17 +153,21 @@ def test_committed_calibrated_configs_reproduce_their_calibration():
             "from sprayswarm.numerics import numeric_platform\n"
             "out = {p: from_sim_result(simulate(load_mission(p))).summary for p in sys.argv[1:]}\n"
             "print(json.dumps({'numerics': numeric_platform(), 'summaries': out}))\n")
-    env = {**os.environ, **reproduce_env(meta["numerics"])}
+    env = {**os.environ, **({} if why else reproduce_env(meta["numerics"]))}
     r = subprocess.run([sys.executable, "-c", code, *map(str, CALIBRATED_CONFIGS)], env=env,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     got = json.loads(r.stdout)
-    assert got["numerics"]["numpy_simd"] == meta["numerics"]["numpy_simd"]
     for p in CALIBRATED_CONFIGS:
         s = got["summaries"][str(p)]
         ref = meta["summaries"][pt.row_key(s["mission"])]
-        assert (s["P_final"], s["P_max"], s["t_max"]) == (ref["P_final"], ref["P_max"], ref["t_max"]), p.name
-        assert s["spray_total"] == [ref[f"S{i}"] for i in range(1, 5)], p.name
+        mine = [s["P_final"], s["P_max"], s["t_max"], *s["spray_total"]]
+        theirs = [ref["P_final"], ref["P_max"], ref["t_max"], *(ref[f"S{i}"] for i in range(1, 5))]
+        if why:  # other numerics: the same numbers to roundoff (the sensors' roundoff floor, README)
+            assert mine == pytest.approx(theirs, rel=1e-9), (p.name, why)
+        else:
+            assert got["numerics"]["numpy_simd"] == meta["numerics"]["numpy_simd"]
+            assert mine == theirs, p.name
 
 
 def test_the_paper_constraints_table_has_every_row_and_the_final_time_range():
