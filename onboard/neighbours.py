@@ -106,7 +106,13 @@ class NeighbourLinks:
     def candidates(self, own_xy, states: dict[int, wire.UavState], tick: int, start_xy: dict[int, np.ndarray]) -> set[int]:
         """Lockstep: the UAVs whose tick-``tick`` state this one must wait for, i.e. every
         one that can be within range at ``tick``: within range + 2 steps of ``own_xy`` at
-        the previous tick (their start position before the first)."""
+        the previous tick (their start position at tick 0).
+
+        A UAV not heard at the previous tick is not waited for, whether it was heard before or
+        never: had it been within the zones this one subscribes to (range + 6 steps, declared
+        two ticks ahead), its state would have come. Waiting for a never-heard UAV by its start
+        position, as before, stalled a 256-UAV run at 20 s a tick once an agent flew near where
+        another had started and left."""
         others = set(start_xy) - {self.vid}
         if self.grid is None:
             return others
@@ -117,10 +123,10 @@ class NeighbourLinks:
             s = states.get(v)
             if s is not None and s.tick == tick - 1:
                 p = (s.east_m, s.north_m)
-            elif tick == 0 or s is None:
+            elif tick == 0:
                 p = start_xy[v]
             else:
-                continue  # silent last tick as well: not waited for again
+                continue  # silent last tick (or never heard): not waited for again
             if math.hypot(p[0] - own[0], p[1] - own[1]) <= reach:
                 out.add(v)
         return out

@@ -56,6 +56,10 @@ def test_lockstep_waits_for_every_uav_that_can_be_in_range():
     start = {1: np.array([0.1, 0.1]), 2: np.array([0.35, 0.1]), 3: np.array([0.9, 0.9]), 4: np.array([0.1, 0.49])}
     # tick 0: from the start positions; 4 is 0.39 m away = range + 1.8 steps: it can close in
     assert links.candidates(start[1], {}, 0, start) == {2, 4}
+    # later, one never heard is not waited for even where it started: it left (heard or not,
+    # a UAV within the subscribed zones would have been heard at the tick before). Before,
+    # an agent that flew to where a never-heard one had started waited 20 s a tick for it
+    assert links.candidates(start[3] + 0.01, {}, 5, start) == set()
     # later: from the previous tick's states; 2 drifted out to range + 3 steps: it cannot be
     # within range this tick, so it is not waited for; 3 was never heard (far away)
     states = {2: _state(2, 4, 0.1 + 0.3 + 3 * step, 0.1), 4: _state(4, 4, 0.1, 0.1 + 0.3 + 1.5 * step)}
