@@ -70,3 +70,49 @@ def test_lockstep_waits_for_every_uav_that_can_be_in_range():
     assert links.candidates((0.1, 0.1), states, 5, start) == set()
     # losing every neighbour last heard within range is a lost link; far ones do not count
     assert links.expected((0.1, 0.1), {2: _state(2, 5, 0.9, 0.9), 4: _state(4, 5, 0.1, 0.3)}) == {4}
+
+
+class _Subscriptions:
+    """The scope NeighbourLinks declares through, reduced to what it subscribed (the zoning
+    logic is under test here; the real Zenoh exchange is in tests/test_run_e2e.py)."""
+
+    def subscriber(self, key, cls, handler):
+        return key
+
+    def release(self, sub):
+        pass
+
+
+def test_every_uav_a_lockstep_tick_waits_for_publishes_where_it_listens():
+    """Replayed on the 256-UAV example's own trajectories (8 s, `sim`), for every UAV as the
+    listener: at every tick, every UAV within range of it is among the ones it waits for, and
+    every one it waits for publishes its state in a zone it declared two ticks before (so the
+    state comes). The second failed (UAV 7 waiting at tick 68 for 43, which had left the place
+    it started from; in a real run, 159 for 79 from tick 62) while a UAV never heard was
+    waited for by its start position."""
+    from ground_station.simulate import simulate
+
+    m = load_mission(REPO / "config/examples/uavs_256.toml", ["run.duration_s=8"])
+    P = np.array([r.pos for r in simulate(m).ticks])  # (ticks, n, 2)
+    ids = [v.id for v in m.vehicles]
+    start = {v: P[0, j] for j, v in enumerate(ids)}
+    probe = NeighbourLinks(m, ids[0], scope=_Subscriptions(), on_state=None, on_cell=None, lockstep=True)
+    zone = [[probe.grid.chunk(p) for p in row] for row in P]  # where each UAV publishes at each tick
+    states = [[_state(v, k, *P[k, j]) for j, v in enumerate(ids)] for k in range(len(P))]
+    for li, me in enumerate(ids):
+        links = NeighbourLinks(m, me, scope=_Subscriptions(), on_state=None, on_cell=None, lockstep=True)
+        links.update(P[0, li], -2)  # subscribed before the first tick
+        heard: dict[int, wire.UavState] = {}
+        for k in range(len(P)):
+            want = links.candidates(P[k - 1, li] if k else P[0, li], heard, k, start)
+            near = np.flatnonzero(np.hypot(*(P[k] - P[k, li]).T) <= links.range_m)
+            assert {ids[j] for j in near} - {me} <= want, (me, k)
+            subs, declared = links.zones(), links.declared_tick
+            for j, v in enumerate(ids):
+                if v == me:
+                    continue
+                if zone[k][j] in subs and declared[zone[k][j]] <= k - 2:
+                    heard[v] = states[k][j]
+                elif v in want:
+                    raise AssertionError(f"UAV {me} waits at tick {k} for {v}, which publishes where it does not listen")
+            links.update(P[k, li], k)
