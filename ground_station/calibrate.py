@@ -415,9 +415,10 @@ def cmd_calibrate(a) -> int:
     _write_csv(resid, out / "residuals.csv")
     _write_csv(sens, out / "sensitivity.csv")
     _write_csv(res["history"], out / "history.csv")
+    numerics = numeric_platform()
     md = report_markdown(prob, res, resid, sens, claim_rows, timings,
                          constraints=pt.constraints_markdown() if a.target == "paper" else None,
-                         numerics=numeric_platform())
+                         numerics=numerics)
     (out / "calibration.md").write_text(md)
     cmdline = _command_line(a)
     meta = {"command": cmdline, "fit": [c.config for c in prob.fit_cases],
@@ -426,7 +427,7 @@ def cmd_calibrate(a) -> int:
             "params": [{"name": s.name, "lo": s.lo, "hi": s.hi, "log": s.log} for s in prob.specs],
             **{k: v for k, v in res.items() if k != "history"}, "timings": timings,
             "rms_fit": _rms(resid, "fit"), "rms_held_out": _rms(resid, "held-out"), "claims": claim_rows,
-            "summaries": {c.row.name: r for c, r in zip(prob.cases, final)}, "numerics": numeric_platform()}
+            "summaries": {c.row.name: r for c, r in zip(prob.cases, final)}, "numerics": numerics}
     (out / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
     header = calibrated_header(cmdline, prob, res)
     configs = write_configs(prob, res["point"], Path(a.configs_out) if a.configs_out else out / "configs", header)

@@ -73,7 +73,6 @@ def write_fidelity(out: Path, scales_dir: Path, calibrated_dir: Path) -> Path:
     return p
 
 
-
 def _numerics_note(record: dict) -> str:
     """Whether these runs took the calibration's numpy and BLAS code paths, and if not, how to."""
     here = numeric_platform()
@@ -82,6 +81,6 @@ def _numerics_note(record: dict) -> str:
         return f"These runs took the calibration's numerics, so they repeat its report bit for bit. {numerics_line(here)}"
     how = (f"A process started with {' '.join(f'{k}={v!r}' for k, v in env.items())} takes its code paths "
            "and repeats its numbers bit for bit." if not why else f"This machine cannot take its code paths: {why}.")
-    return (f"These runs did not take the calibration's numerics: the plain-CVT rows amplify last-bit differences "
-            f"(README 'Paper fidelity', *Numerics*), so their numbers may differ from calibration.md by a few per cent. "
+    return (f"These runs did not take the calibration's numerics, so their numbers may differ from calibration.md "
+            f"in the last digits (README 'Paper fidelity', *Results*). "
             f"Here: {numerics_line(here)} The calibration: {numerics_line(record)} {how}")

@@ -101,9 +101,7 @@ class Knowledge:
         if w is not None and bool(np.all(self.reading_tick[w[0]] >= w[1])):
             self._want_readings = None
             self._cond.notify_all()
-            fn = self._wake_fn.pop("readings", None)
-            if fn is not None:
-                fn()
+            self._fire("readings")
 
     def watch_readings(self, ids: np.ndarray, tick: int, wake: Callable[[], None] | None) -> np.ndarray:
         """The sensors of ``ids`` without their reading of ``tick`` yet; when there are some
@@ -136,6 +134,12 @@ class Knowledge:
         """Undo :meth:`watch_for` / :meth:`watch_readings` (``kind`` "readings")."""
         with self._cond:
             self._unwatch(kind)
+
+    def _fire(self, kind: str) -> None:
+        """Call (once) the wake-up of the watcher of ``kind``, if there is one."""
+        fn = self._wake_fn.pop(kind, None)
+        if fn is not None:
+            fn()
 
     def _unwatch(self, kind: str) -> None:
         if self._wake_fn.pop(kind, None) is not None:
@@ -190,9 +194,7 @@ class Knowledge:
         if not w[0]:
             del self._want[kind]
             self._cond.notify_all()
-            fn = self._wake_fn.pop(kind, None)
-            if fn is not None:
-                fn()
+            self._fire(kind)
 
     def forget(self, vid: int) -> None:
         """Vehicle ``vid``'s agent is gone: drop what it sent, and stop waiting for it."""
@@ -204,9 +206,7 @@ class Knowledge:
                 missing.discard(vid)
                 if not missing:
                     del self._want[kind]
-                    fn = self._wake_fn.pop(kind, None)
-                    if fn is not None:
-                        fn()
+                    self._fire(kind)
             self._cond.notify_all()
 
     def unforget(self, vid: int) -> None:
@@ -261,7 +261,8 @@ class NeighbourWait:
     def attempt(self, wake):
         late = time.monotonic() >= self.deadline
         missing = self.know.watch_for(self.kind, self.ids, self.tick, None if late else wake)
-        return (not missing or late), (missing if (not missing or late) else None)
+        done = not missing or late
+        return done, (missing if done else None)
 
     def cancel(self) -> None:
         self.know.unwatch(self.kind)
@@ -283,7 +284,8 @@ class ReadingsWait:
     def attempt(self, wake):
         late = time.monotonic() >= self.deadline
         missing = self.know.watch_readings(self.ids, self.tick, None if late else wake)
-        return (not missing.size or late), (missing if (not missing.size or late) else None)
+        done = not missing.size or late
+        return done, (missing if done else None)
 
     def cancel(self) -> None:
         self.know.unwatch("readings")

@@ -4,8 +4,9 @@ A lockstep run is repeatable bit for bit on one machine. Across machines it is r
 where numpy and BLAS take the same code paths: numpy picks its SIMD kernels at import time by
 what the CPU offers (on x86-64: ``X86_V3`` = AVX2, ``X86_V4`` = AVX-512, ...), and its AVX-512
 ``exp`` differs from the AVX2 one in the last bit for about 5 % of arguments; OpenBLAS picks
-its kernels by CPU too. The plain-CVT missions amplify such differences (README, *Paper
-fidelity*), so a record of results keeps :func:`numeric_platform` beside them, and
+its kernels by CPU too. (Before the sensors' roundoff floor, plain-CVT missions amplified such
+differences to a few per cent: README, *Paper fidelity*.) A record of results keeps
+:func:`numeric_platform` beside them, and
 :func:`reproduce_env` gives the environment that makes a more capable machine take the
 recorded paths (``NPY_DISABLE_CPU_FEATURES``, ``OPENBLAS_CORETYPE``, both read when the
 libraries load, so they apply to a new process only).
@@ -41,10 +42,10 @@ def _blas() -> dict:
     home = os.path.dirname(os.path.dirname(np.__file__))
     ours = [lib for lib in libs if os.path.basename(os.path.dirname(lib.get("filepath", ""))) == "numpy.libs"
             or lib.get("filepath", "").startswith(os.path.join(home, "numpy"))]
-    for lib in ours or libs[:1]:
-        return {"blas": lib.get("internal_api"), "blas_version": lib.get("version"),
-                "blas_core": lib.get("architecture")}
-    return {}
+    lib = (ours or libs or [None])[0]
+    if lib is None:
+        return {}
+    return {"blas": lib.get("internal_api"), "blas_version": lib.get("version"), "blas_core": lib.get("architecture")}
 
 
 def numeric_platform() -> dict:

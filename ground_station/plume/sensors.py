@@ -66,9 +66,7 @@ class SensorMesh:
         pos = np.asarray(positions, dtype=float)
         if pos.ndim != 2 or pos.shape[1] != 2 or not np.all(np.isfinite(pos)):
             raise PlumeInputError(f"sensor positions: expected finite array of shape (S, 2), got shape {pos.shape}")
-        if isinstance(noise_std, bool) or not isinstance(noise_std, (int, float, np.integer, np.floating)) or not math.isfinite(noise_std) or noise_std < 0:
-            raise PlumeInputError(f"sensor noise_std: expected a finite number >= 0, got {noise_std!r}")
-        for name, v in (("detection_limit", detection_limit), ("roundoff_floor", roundoff_floor)):
+        for name, v in (("noise_std", noise_std), ("detection_limit", detection_limit), ("roundoff_floor", roundoff_floor)):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) or v < 0:
                 raise PlumeInputError(f"sensor {name}: expected a finite number >= 0, got {v!r}")
         S = pos.shape[0]
