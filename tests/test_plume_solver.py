@@ -19,7 +19,10 @@ from ground_station.plume import (
     make_solver,
 )
 from ground_station.plume.grid import PlumeInputError
-from ground_station.plume.solver import MATRIX_MAX_SIDE
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ground_station.plume.solver import MATRIX_MAX_SIDE, _AxisDct, dct_matrix
 
 
 @pytest.fixture(autouse=True)
@@ -262,7 +265,7 @@ def test_scipy_fft_is_imported_only_by_a_dct_solver_on_a_large_grid(tmp_path):
                                      f"{big} fft True {float(big * big)}", f"{big} fft True {float(big * big)}"], r.stdout
 
 
-@pytest.mark.parametrize("shape", [(100, 100), (23, 37), (8, 8), (64, 128)])
+@pytest.mark.parametrize("shape", [(100, 100), (23, 37), (8, 8), (64, 128), (24, 37), (37, 24), (2, 3)])
 @pytest.mark.parametrize("exact", [False, True])
 def test_matrix_and_fft_transforms_agree_to_roundoff(shape, exact):
     """The dense DCT matrices and scipy.fft make the same step: 200 steps of a rough field on
@@ -315,3 +318,38 @@ def test_without_threadpoolctl_the_plume_steps_on_blas_default_threads(tmp_path)
     r = _fresh_python(code, tmp_path)
     assert r.stdout.split() == ["matrix", "256.0"], r.stdout
     assert r.stderr.count("threadpoolctl is not installed") == 1, r.stderr
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 40), m=st.integers(1, 7), seed=st.integers(0, 2**32 - 1))
+def test_the_split_axis_transform_is_the_dct_along_either_axis(n, m, seed):
+    """The even/odd split of an axis of even length (and the plain matrix of an odd one) is
+    ``C @ x`` with the modes in its :attr:`order`, along axis 0 and along axis 1, and its
+    inverse gives the field back, to roundoff, for any field."""
+    x = np.random.default_rng(seed).normal(size=(n, m))
+    ax = _AxisDct(n)
+    assert ax.split == (n % 2 == 0)
+    assert sorted(ax.order.tolist()) == list(range(n))
+    want = (dct_matrix(n) @ x)[ax.order]
+    tol = 1e-13 * max(1.0, float(np.abs(x).max())) * n
+    got0 = ax.forward0(x, out=np.empty((n, m)))
+    got1 = ax.forward1(np.ascontiguousarray(x.T), out=np.empty((m, n)))
+    assert np.max(np.abs(got0 - want)) <= tol
+    assert np.max(np.abs(got1 - want.T)) <= tol
+    assert np.max(np.abs(ax.inverse0(got0, out=np.empty((n, m))) - x)) <= tol
+    assert np.max(np.abs(ax.inverse1(got1, out=np.empty((m, n))) - x.T)) <= tol
+
+
+def test_a_step_leaves_its_input_alone_and_returns_a_fresh_field():
+    """The split transform works in scratch arrays the solver keeps: a step must neither
+    change the field it is given nor hand back one that the next step overwrites."""
+    g = Grid(1.0, 1.0, 20, 20)
+    s = DctSolver(g, 0.02, 0.05, transform="matrix")
+    rho0 = np.random.default_rng(3).random(g.shape)
+    keep = rho0.copy()
+    r1 = s.step(rho0)
+    r1_copy = r1.copy()
+    r2 = s.step(r1)
+    assert np.array_equal(rho0, keep)
+    assert np.array_equal(r1, r1_copy)
+    assert r2 is not r1 and r1.flags.c_contiguous and r1.flags.writeable

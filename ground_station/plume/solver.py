@@ -17,7 +17,8 @@ Two solvers share the ``.step(rho) -> rho`` interface:
   ``λ_pq = −(4/dx²) sin²(πp/(2nx)) − (4/dy²) sin²(πq/(2ny))``; a step is a forward DCT, a
   division by ``1 − dt·k·λ_pq`` and an inverse DCT. O(N log N) with ``scipy.fft``; on grids of
   up to :data:`MATRIX_MAX_SIDE` cells a side the transforms are products with the dense DCT
-  matrices instead (BLAS), as fast there and without ``scipy.fft``'s import.
+  matrices instead (BLAS), faster there and without ``scipy.fft``'s import. Along a side of even
+  length they use the DCT's symmetry (:class:`_AxisDct`): half the multiplications.
 * :class:`SparseSolver` (``method="sparse"``, any wind): ``I − dt·A`` is factorised once with
   SuperLU (:func:`scipy.sparse.linalg.splu`); a step is one triangular solve pair.
 
@@ -66,10 +67,11 @@ MATRIX_MAX_SIDE = 128
 Measured on the 2-core machine of the README (*The plume solver*), the forward and
 inverse transform with a division between cost, against ``scipy.fft.dctn``/``idctn``: 39 against
 59 µs at 50², 170 against 149 µs at 100², 254 against 232 µs at 128², and 1,250 against 500 µs
-at 200² (the matrix products grow as n³). Up to 128² the two are within 15 %, and the matrices
-spare ``scipy.fft``'s import (a quarter of a second: it pulls in scipy.special), which is a
-sixth of a paper case's ``sim`` end to end. The exact propagator is separable, so there it is
-two products in all (``M_y ρ M_xᵀ``)."""
+at 200² (the matrix products grow as n³), with the full matrices; the even/odd split
+(:class:`_AxisDct`) made the matrices the faster of the two up to 128² (README *Benchmarks*).
+The matrices also spare ``scipy.fft``'s import (a quarter of a second: it pulls in
+scipy.special), which is a sixth of a paper case's ``sim`` end to end. The exact propagator is
+separable, so there it is two products in all (``M_y ρ M_xᵀ``)."""
 
 
 _blas = None  # the ThreadpoolController, made on first use (it lists the loaded BLAS libraries: ~5 ms)
@@ -105,6 +107,90 @@ def dct_matrix(n: int) -> np.ndarray:
     c = np.sqrt(2.0 / n) * np.cos(np.pi * p * (2 * i + 1) / (2 * n))
     c[0] /= math.sqrt(2.0)
     return c
+
+
+class _AxisDct:
+    """The orthonormal DCT-II along one axis of a field, as products with dense matrices.
+
+    On an axis of even length ``n = 2h`` it uses the DCT's symmetry,
+    ``C[p, n−1−i] = (−1)^p C[p, i]``: the even modes are the ``h × h`` block ``E = C[0::2, :h]``
+    applied to ``x[:h] + x[n−1:h−1:−1]``, the odd ones ``O = C[1::2, :h]`` applied to
+    ``x[:h] − x[n−1:h−1:−1]``, and the inverse puts the halves back the same way. That is half
+    the multiplications of ``C @ x``, and the same transform to roundoff. The spectrum comes
+    in the order :attr:`order` (even modes first, then odd ones); :class:`DctSolver` orders its
+    divisors so. An axis of odd length uses ``C`` itself (:attr:`order` is then ``0..n−1``).
+
+    The halves go through scratch arrays this object keeps (a fresh temporary for each cost
+    a fifth of the step), so one instance transforms one field at a time: a solver belongs to
+    one :class:`~.model.Plume`, which steps on one thread."""
+
+    def __init__(self, n: int) -> None:
+        c = dct_matrix(n)
+        self.n = n
+        self.split = n % 2 == 0
+        self._scratch: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        if self.split:
+            h = self.h = n // 2
+            self.order = np.r_[0:n:2, 1:n:2]
+            self.e, self.o = np.ascontiguousarray(c[0::2, :h]), np.ascontiguousarray(c[1::2, :h])
+            self.et, self.ot = np.ascontiguousarray(self.e.T), np.ascontiguousarray(self.o.T)
+        else:
+            self.order = np.arange(n)
+            self.c, self.ct = c, np.ascontiguousarray(c.T)
+
+    def _pair(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        pair = self._scratch.get(shape)
+        if pair is None:
+            pair = self._scratch[shape] = (np.empty(shape), np.empty(shape))
+        return pair
+
+    # along axis 0 (the rows of an (n, m) field)
+    def forward0(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if not self.split:
+            return np.matmul(self.c, x, out=out)
+        h, n = self.h, self.n
+        top, bottom = x[:h], x[n - 1:h - 1:-1]
+        plus, minus = self._pair((h, x.shape[1]))
+        np.add(top, bottom, out=plus)
+        np.subtract(top, bottom, out=minus)
+        np.matmul(self.e, plus, out=out[:h])
+        np.matmul(self.o, minus, out=out[h:])
+        return out
+
+    def inverse0(self, c: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if not self.split:
+            return np.matmul(self.ct, c, out=out)
+        h, n = self.h, self.n
+        even, odd = self._pair((h, c.shape[1]))
+        np.matmul(self.et, c[:h], out=even)
+        np.matmul(self.ot, c[h:], out=odd)
+        np.add(even, odd, out=out[:h])
+        np.subtract(even, odd, out=out[n - 1:h - 1:-1])
+        return out
+
+    # along axis 1 (the columns of an (m, n) field)
+    def forward1(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if not self.split:
+            return np.matmul(x, self.ct, out=out)
+        h, n = self.h, self.n
+        left, right = x[:, :h], x[:, n - 1:h - 1:-1]
+        plus, minus = self._pair((x.shape[0], h))
+        np.add(left, right, out=plus)
+        np.subtract(left, right, out=minus)
+        np.matmul(plus, self.et, out=out[:, :h])
+        np.matmul(minus, self.ot, out=out[:, h:])
+        return out
+
+    def inverse1(self, c: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if not self.split:
+            return np.matmul(c, self.c, out=out)
+        h, n = self.h, self.n
+        even, odd = self._pair((c.shape[0], h))
+        np.matmul(c[:, :h], self.e, out=even)
+        np.matmul(c[:, h:], self.o, out=odd)
+        np.add(even, odd, out=out[:, :h])
+        np.subtract(even, odd, out=out[:, n - 1:h - 1:-1])
+        return out
 
 
 def _finite_number(name: str, value: object) -> float:
@@ -222,16 +308,17 @@ class DctSolver:
             workers = min(2, os.cpu_count() or 1) if grid.nx * grid.ny >= _PARALLEL_MIN_CELLS else 1
         self.workers = int(workers)
         if transform == "matrix":
-            cy, cx = dct_matrix(grid.ny), dct_matrix(grid.nx)
             if self.exact:  # exp(dt k (λ_y + λ_x)) = exp(dt k λ_y) exp(dt k λ_x): one matrix a side
+                cy, cx = dct_matrix(grid.ny), dct_matrix(grid.nx)
                 with np.errstate(over="ignore"):
                     ey = 1.0 / np.exp(-dt * k * laplacian_eigenvalues(grid.ny, grid.dy))
                     ex = 1.0 / np.exp(-dt * k * laplacian_eigenvalues(grid.nx, grid.dx))
                 self._my = np.ascontiguousarray(cy.T @ (ey[:, None] * cy))
                 self._mxt = np.ascontiguousarray((cx.T @ (ex[:, None] * cx)).T)
-            else:
-                self._cy, self._cyt = cy, np.ascontiguousarray(cy.T)
-                self._cx, self._cxt = cx, np.ascontiguousarray(cx.T)
+            else:  # backward Euler: the divisors in the split transforms' mode order
+                self._ay, self._ax = _AxisDct(grid.ny), _AxisDct(grid.nx)
+                self._denom_split = np.ascontiguousarray(self._denom[self._ay.order][:, self._ax.order])
+                self._work_a, self._work_b = np.empty(grid.shape), np.empty(grid.shape)  # (see _AxisDct)
         else:
             import scipy.fft  # (see the imports at the top)
 
@@ -247,9 +334,10 @@ class DctSolver:
         if self.transform == "matrix":
             if self.exact:
                 return self._my @ rho @ self._mxt
-            c = self._cy @ rho @ self._cxt
-            c /= self._denom
-            return self._cyt @ c @ self._cx
+            ay, ax, a, b = self._ay, self._ax, self._work_a, self._work_b
+            ax.forward1(ay.forward0(rho, out=a), out=b)
+            b /= self._denom_split
+            return ax.inverse1(ay.inverse0(b, out=a), out=np.empty(self.grid.shape))
         c = self._dctn(rho, type=2, norm="ortho", workers=self.workers)
         c /= self._denom
         return self._idctn(c, type=2, norm="ortho", workers=self.workers, overwrite_x=True)
