@@ -318,6 +318,13 @@ class Brain:
         self.order = list(mission.vehicle_ids)
         self.index = {v: i for i, v in enumerate(self.order)}
         self.sensor_xy = np.asarray(sensor_xy, float)
+        # the sensors by east coordinate, so near_sensors tests only the strip within r_s of the
+        # UAV instead of the whole mesh (4,096 sensors in the 256-UAV example: 98 µs a tick)
+        self._by_east = np.argsort(self.sensor_xy[:, 0], kind="stable")
+        self._east_sorted = np.ascontiguousarray(self.sensor_xy[self._by_east, 0])
+        self._north_by_east = np.ascontiguousarray(self.sensor_xy[self._by_east, 1])
+        span = float(self._east_sorted[-1] - self._east_sorted[0]) if self._east_sorted.size else 0.0
+        self._strip = 4 * params.r_s < span  # a strip 2 r_s wide holds less than half the mesh
         self.area = sensor_area_m2
         self.params = params
         self.plan_fn = CONTROLLERS[mission.control.algorithm]
@@ -337,8 +344,19 @@ class Brain:
     def near_sensors(self, own_xy) -> np.ndarray:
         """The indices, ascending, of the sensors within r_s of ``own_xy`` (with a hair of
         slack against round-off): the only ones that can count toward this UAV's cell."""
-        return np.flatnonzero(np.hypot(*(self.sensor_xy - np.asarray(own_xy)).T)
-                              <= self.params.r_s * (1 + 1e-9) + 1e-12)
+        own = np.asarray(own_xy, float)
+        reach = self.params.r_s * (1 + 1e-9) + 1e-12
+        if not self._strip:  # the paper's r_s: the strip would be most of the mesh
+            return np.flatnonzero(np.hypot(*(self.sensor_xy - own).T) <= reach)
+        # a sensor outside the strip |east − own east| <= reach (plus a margin far above the
+        # roundoff of the bounds) fails the test below anyway, since hypot(dx, dy) >= |dx|: the
+        # same indices as testing every sensor
+        margin = 1e-9 * (1.0 + abs(float(own[0])) + reach)
+        east = self._east_sorted
+        lo = int(np.searchsorted(east, own[0] - reach - margin, side="left"))
+        hi = int(np.searchsorted(east, own[0] + reach + margin, side="right"))
+        ok = np.hypot(east[lo:hi] - own[0], self._north_by_east[lo:hi] - own[1]) <= reach
+        return np.sort(self._by_east[lo:hi][ok])
 
     def cell(self, own_xy, others: dict[int, np.ndarray], values: np.ndarray,
              near: np.ndarray | None = None) -> CellResult:

@@ -121,3 +121,33 @@ def test_brain_cell_on_its_own_sensors_equals_the_whole_grid_bit_for_bit(seed, n
         me = kept.index(ids[i])
         for f in ("mass", "p_total", "mean_rho", "count", "centroid"):
             assert np.array_equal(getattr(got, f)[0], getattr(full, f)[me]), f
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_sensors=st.integers(1, 300), mesh=st.booleans(),
+       where=st.sampled_from(["uniform", "on_sensor", "strip_edge"]), scale=st.sampled_from([1.0, 3.0]))
+def test_near_sensors_tests_only_a_strip_and_finds_exactly_those_within_r_s(seed, n_sensors, mesh, where, scale):
+    """near_sensors searches the strip of sensors within r_s east or west of the UAV; it must
+    return exactly the indices, ascending, that testing every sensor gives, on a mesh (many
+    equal east coordinates) or scattered, with the UAV anywhere, on a sensor, or r_s east of one;
+    on a domain 1 m wide (the paper's: every sensor is tested) and 3 m wide (the strip)."""
+    rng = np.random.default_rng(seed)
+    m = load_mission(REPO / "config/paper/consensus.toml")
+    params = ControlParams.from_mission(m)
+    if mesh:
+        k = max(1, int(np.sqrt(n_sensors)))
+        g = (np.arange(k) + 0.5) / k * scale
+        sensors = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    else:
+        sensors = rng.uniform(0.0, scale, (n_sensors, 2))
+    brain = Brain(m, 1, sensors, 1.0, params)
+    for _ in range(5):
+        if where == "uniform":
+            own = rng.uniform(-0.1, scale + 0.1, 2)
+        else:
+            own = sensors[rng.integers(len(sensors))].copy()
+            if where == "strip_edge":
+                own[0] += params.r_s * rng.choice([-1.0, 1.0])
+        want = np.flatnonzero(np.hypot(*(sensors - own).T) <= params.r_s * (1 + 1e-9) + 1e-12)
+        got = brain.near_sensors(own)
+        assert got.tolist() == want.tolist()
