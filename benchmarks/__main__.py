@@ -18,7 +18,7 @@ import sys
 import time
 from typing import Callable
 
-from .common import failed_row, format_header, format_table, load_avg, machine_info, split_tables
+from .common import failed_row, format_header, format_table, load_avg, machine_info, speed_probe, split_tables
 
 log = logging.getLogger("benchmarks")
 
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     print(format_header(machine_info(), a.markdown), flush=True)
     for part in parts:
-        load0 = load_avg()
+        load0, probe0 = load_avg(), speed_probe()
         t0 = time.monotonic()
         try:
             rows = RUNNERS[part](a.quick)
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
             rows = [failed_row(part, e)]
         took = time.monotonic() - t0
         title = (f"{TITLES[part]}{' [quick]' if a.quick else ''} — took {took:.0f} s; "
-                 f"load avg {load0} -> {load_avg()}")
+                 f"load avg {load0} -> {load_avg()}; speed probe {probe0:.2f} -> {speed_probe():.2f} ms")
         for sub, group in split_tables(rows):
             print(format_table(title if sub is None else f"{title}\n{sub}", group, a.markdown), flush=True)
     return 0

@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import platform
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,6 +23,7 @@ __all__ = [
     "REPO",
     "machine_info",
     "load_avg",
+    "speed_probe",
     "median",
     "percentile",
     "met_text",
@@ -63,6 +65,33 @@ def load_avg() -> str:
         return "n/a"
 
 
+PROBE_PERIODS = 15
+"""Plume periods the speed probe times (after two to warm up)."""
+
+
+def speed_probe(periods: int = PROBE_PERIODS) -> float:
+    """The machine's speed now: ms of thread CPU per period of a fixed plume problem (a paper
+    case's grid, 100², ten sub-steps, four sprayers and a source; one BLAS thread), the median
+    of ``periods``. The same code gives the same number on a steady machine; this one's moved by
+    up to 1.8× within minutes with nothing else running and its load average near zero (README
+    *Benchmarks*, 2026-12-24 late night), so each part's title gives the probe before and after
+    it, and rows from parts whose probes differ compare only as ratios."""
+    from ground_station.plume import ExpSource, Grid
+    from ground_station.plume.model import Plume
+
+    plume = Plume(Grid(1.0, 1.0, 100, 100), 0.01, 0.01, sources=[ExpSource(xy=(0.8, 0.2), amplitude=20.0, decay_per_s=1.0)],
+                  footprint_radius_m=0.05)
+    xy = np.array([[0.3, 0.3], [0.7, 0.3], [0.75, 0.25], [0.5, 0.6]])
+    rate = np.array([1.0, 2.0, 3.0, 0.5])
+    times = []
+    for k in range(int(periods) + 2):
+        t0 = time.thread_time()
+        plume.advance(0.1, xy, rate, 10)
+        if k >= 2:
+            times.append(time.thread_time() - t0)
+    return median(times) * 1e3
+
+
 def machine_info() -> dict:
     """Date (UTC), CPU model, usable cores, Python and numpy versions, load average."""
     return {
@@ -72,6 +101,7 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "numpy": np.__version__,
         "load_avg_1_5_15": load_avg(),
+        "speed_probe_ms": speed_probe(),
     }
 
 
@@ -162,7 +192,10 @@ def format_header(info: dict, markdown: bool = False) -> str:
     text = (f"sprayswarm benchmarks — {info['date']}\n"
             f"machine: {info['cpu']}; nproc = {info['nproc']}; Python {info['python']}; numpy {info['numpy']}\n"
             f"load average (1/5/15 min) at start: {info['load_avg_1_5_15']} "
-            f"(the machine may be shared: judge the numbers against it)")
+            f"(the machine may be shared: judge the numbers against it)\n"
+            f"speed probe at start: {info['speed_probe_ms']:.2f} ms a plume period "
+            f"(benchmarks.common.speed_probe: the same work each time; a part whose probe moved "
+            f"ran on a machine whose speed moved)")
     if markdown:
         return "\n".join(f"{ln}  " for ln in text.splitlines()) + "\n"
     return text + "\n"

@@ -43,8 +43,12 @@ def test_quick_run_prints_every_part():
     out = r.stdout
     assert re.search(r"nproc = \d+; Python 3\.\d+\.\d+; numpy \d", out), out[:500]
     assert re.search(r"load average \(1/5/15 min\) at start: \d", out)
+    assert re.search(r"speed probe at start: \d+\.\d\d ms a plume period", out), out[:800]
     for title in ("1. plume", "2. controller", "3. one whole paper case"):
         assert title in out, f"missing part {title!r}:\n{out}"
+        line = next(ln for ln in out.splitlines() if ln.startswith(title))
+        probe = re.search(r"speed probe (\d+\.\d\d) -> (\d+\.\d\d) ms", line)
+        assert probe and all(float(x) > 0 for x in probe.groups()), line
     # the paper case row: a positive, finite wall time and a met flag
     (paper,) = _table_rows(out, "3. one whole paper case")
     assert paper[0:3] == ["paper", "case", "consensus"], paper
