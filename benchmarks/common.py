@@ -75,7 +75,9 @@ def speed_probe(periods: int = PROBE_PERIODS) -> float:
     of ``periods``. The same code gives the same number on a steady machine; this one's moved by
     up to 1.8× within minutes with nothing else running and its load average near zero (README
     *Benchmarks*, 2026-12-24 late night), so each part's title gives the probe before and after
-    it, and rows from parts whose probes differ compare only as ratios."""
+    it, and rows from parts whose probes differ compare only as ratios. It times this
+    repository's own plume code, so it also moves when that code does: compare probes of one
+    commit."""
     from ground_station.plume import ExpSource, Grid
     from ground_station.plume.model import Plume
 

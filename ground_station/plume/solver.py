@@ -17,8 +17,8 @@ Two solvers share the ``.step(rho) -> rho`` interface:
   ``λ_pq = −(4/dx²) sin²(πp/(2nx)) − (4/dy²) sin²(πq/(2ny))``; a step is a forward DCT, a
   division by ``1 − dt·k·λ_pq`` and an inverse DCT. O(N log N) with ``scipy.fft``; on grids of
   up to :data:`MATRIX_MAX_SIDE` cells a side the transforms are products with the dense DCT
-  matrices instead (BLAS), faster there and without ``scipy.fft``'s import. Along a side of even
-  length they use the DCT's symmetry (:class:`_AxisDct`): half the multiplications.
+  matrices instead (BLAS), about as fast there and without ``scipy.fft``'s import. Along a side of
+  even length they use the DCT's symmetry (:class:`_AxisDct`): half the multiplications.
 * :class:`SparseSolver` (``method="sparse"``, any wind): ``I − dt·A`` is factorised once with
   SuperLU (:func:`scipy.sparse.linalg.splu`); a step is one triangular solve pair.
 
@@ -68,10 +68,12 @@ Measured on the 2-core machine of the README (*The plume solver*), the forward a
 inverse transform with a division between cost, against ``scipy.fft.dctn``/``idctn``: 39 against
 59 µs at 50², 170 against 149 µs at 100², 254 against 232 µs at 128², and 1,250 against 500 µs
 at 200² (the matrix products grow as n³), with the full matrices; the even/odd split
-(:class:`_AxisDct`) made the matrices the faster of the two up to 128² (README *Benchmarks*).
-The matrices also spare ``scipy.fft``'s import (a quarter of a second: it pulls in
-scipy.special), which is a sixth of a paper case's ``sim`` end to end. The exact propagator is
-separable, so there it is two products in all (``M_y ρ M_xᵀ``)."""
+(:class:`_AxisDct`) cut the matrices' step by about a quarter (on the AVX-512 machine that
+followed, 150–222 against 197–269 µs at 100², where its ``scipy.fft`` takes 108–197 µs: README
+*The plume solver*). The matrices spare ``scipy.fft``'s import (a quarter of a second: it pulls
+in scipy.special), which is a sixth of a paper case's ``sim`` end to end, more than the steps
+could save. The exact propagator is separable, so there it is two products in all
+(``M_y ρ M_xᵀ``)."""
 
 
 _blas = None  # the ThreadpoolController, made on first use (it lists the loaded BLAS libraries: ~5 ms)
