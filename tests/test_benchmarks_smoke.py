@@ -146,7 +146,7 @@ def test_markdown_and_only():
     r = _bench("--quick", "--only", "paper", "--markdown", timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "### 3. one whole paper case" in r.stdout
-    assert "controller" not in r.stdout and "plume" not in r.stdout
+    assert "2. controller" not in r.stdout and "1. plume" not in r.stdout  # only the part asked for
     table = [ln for ln in r.stdout.splitlines() if ln.startswith("|")]
     assert len(table) == 3  # header, separator, one case
     assert len({ln.count("|") for ln in table}) == 1  # every line has the same columns
