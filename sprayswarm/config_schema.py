@@ -41,6 +41,14 @@ vehicles (README *Benchmarks*: the paper case's take-off 3.4 s → 0.7 s). A lar
 is bound by the CPU, not the clock, and the mocks' streams, 5 times as many a wall second, would
 slow it (256 UAVs at 5×: a mode command went unanswered)."""
 
+AUTO_LOCKSTEP_SPEEDUP_MAX_PROCESSES = 16
+"""…and for up to this many agent processes (``run.agent_hosts``: one a vehicle with
+``"per_vehicle"``, N with an integer). At 5× PX4's offboard-loss timeout (``COM_OF_LOSS_T``,
+1 s of the stack's clock) is 0.2 s of the wall clock, and 64 agent processes on 2 cores starved
+one take-off's setpoint stream that long: its mock PX4 left OFFBOARD for LAND and the run
+stopped (README *Benchmarks*, 2026-12-24 late night). Agent hosts ("auto") step their agents
+on one loop thread and stream setpoints from one timer thread, and keep 5×."""
+
 MAX_VEHICLE_ID = 50000
 """Vehicle ids are 1..50000 (the wire allows 1..65535); a mock's default UDP port is 14540 + id."""
 
@@ -278,8 +286,11 @@ class Run(_Model):
                     "autopilots only): the mission's ticks follow the ground station's clock whatever N is; N "
                     "speeds up what runs on the real-time clock around them (the mocks' own seconds, the take-off "
                     "and the landing). \"auto\": 1 in real time; in lockstep "
-                    f"{AUTO_LOCKSTEP_SPEEDUP:g} for up to {AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES} vehicles, 1 above (a "
-                    "larger swarm's start-up is bound by the CPU, and N times the mocks' traffic would slow it).")
+                    f"{AUTO_LOCKSTEP_SPEEDUP:g} for up to {AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES} vehicles in up to "
+                    f"{AUTO_LOCKSTEP_SPEEDUP_MAX_PROCESSES} agent processes, 1 otherwise (a larger swarm's start-up is "
+                    "bound by the CPU, and N times the mocks' traffic would slow it; many agent processes on few "
+                    "cores can starve a take-off's setpoint stream past PX4's offboard-loss timeout, N times shorter "
+                    "in wall time).")
     agent_hosts: Literal["auto", "per_vehicle"] | Annotated[int, Field(ge=1)] = Field(
         "auto", description="How `run` lays out the agents of mock vehicles: \"per_vehicle\" (one process each, "
         "as on companion computers), N (that many agent hosts, each several agents in one process) or \"auto\" "
@@ -410,7 +421,10 @@ class Mission(_Model):
         """``run.speedup`` resolved: how many of the stack's real-time seconds pass in one wall second."""
         if self.run.speedup != "auto":
             return float(self.run.speedup)
-        if self.run.clock == "lockstep" and len(self.vehicles) <= AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES:
+        hosts = self.run.agent_hosts
+        processes = len(self.vehicles) if hosts == "per_vehicle" else (hosts if isinstance(hosts, int) else 1)
+        if (self.run.clock == "lockstep" and len(self.vehicles) <= AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES
+                and processes <= AUTO_LOCKSTEP_SPEEDUP_MAX_PROCESSES):
             return AUTO_LOCKSTEP_SPEEDUP
         return 1.0
 

@@ -128,3 +128,23 @@ def test_a_swarm_beyond_250_vehicles_takes_repeated_system_ids_only_for_mocks():
 
     with pytest.raises(ValidationError, match="system ids of real vehicles must be unique"):
         type(m).model_validate({**m.model_dump(), "vehicles": [v.model_dump() for v in vehicles]})
+
+
+@pytest.mark.parametrize("n, hosts, clock, want", [
+    (4, "auto", "lockstep", 5.0),
+    (64, "auto", "lockstep", 5.0),         # hosts: one loop thread each, 5x keeps the take-off quick
+    (65, "auto", "lockstep", 1.0),         # a larger swarm's start-up is bound by the CPU
+    (16, "per_vehicle", "lockstep", 5.0),
+    (17, "per_vehicle", "lockstep", 1.0),  # 17 agent processes: PX4's offboard-loss 1 s would be 0.2 s of wall
+    (64, "per_vehicle", "lockstep", 1.0),
+    (64, 16, "lockstep", 5.0),
+    (64, 17, "lockstep", 1.0),
+    (4, "auto", "realtime", 1.0),
+])
+def test_auto_speedup_depends_on_the_swarm_and_its_agent_processes(n, hosts, clock, want):
+    vehicles = "".join(f"[[vehicles]]\nid = {i}\nstart_east_m = 0.5\nstart_north_m = 0.5\n" for i in range(1, n + 1))
+    hosts_toml = f'"{hosts}"' if isinstance(hosts, str) else str(hosts)
+    m = load_mission_text(f'[run]\nclock = "{clock}"\nagent_hosts = {hosts_toml}\n' + vehicles)
+    assert m.run.speedup == "auto" and m.speedup == want
+    fixed = load_mission_text(f'[run]\nclock = "{clock}"\nagent_hosts = {hosts_toml}\nspeedup = 3\n' + vehicles)
+    assert fixed.speedup == 3.0  # a number is taken as it is
