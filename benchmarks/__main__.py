@@ -141,9 +141,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    print(format_header(machine_info(), a.markdown), flush=True)
+    info = machine_info()
+    print(format_header(info, a.markdown), flush=True)
+    probe = info["speed_probe_ms"]  # each part's probe before it: the one just taken (nothing runs between)
     for part in parts:
-        load0, probe0 = load_avg(), speed_probe()
+        load0, probe0 = load_avg(), probe
         t0 = time.monotonic()
         try:
             rows = RUNNERS[part](a.quick)
@@ -151,8 +153,9 @@ def main(argv: list[str] | None = None) -> int:
             log.exception("benchmark part %s failed", part)
             rows = [failed_row(part, e)]
         took = time.monotonic() - t0
+        probe = speed_probe()
         title = (f"{TITLES[part]}{' [quick]' if a.quick else ''} — took {took:.0f} s; "
-                 f"load avg {load0} -> {load_avg()}; speed probe {probe0:.2f} -> {speed_probe():.2f} ms")
+                 f"load avg {load0} -> {load_avg()}; speed probe {probe0:.2f} -> {probe:.2f} ms")
         for sub, group in split_tables(rows):
             print(format_table(title if sub is None else f"{title}\n{sub}", group, a.markdown), flush=True)
     return 0
