@@ -390,17 +390,19 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         max_age = self.m.sensors.max_age_s
         latest, rx_s = self.know.neighbour_snapshot("state")
         states = {v: s for v, s in latest.items() if (s.tick == k if self.lockstep else now - rx_s[v] <= max_age)}
-        other_xy = {v: np.array([s.east_m, s.north_m]) for v, s in states.items()}
+        other_xy = {v: (s.east_m, s.north_m) for v, s in states.items()}
         near = None
         if self.lockstep:
             near = self.brain.near_sensors(xy)  # (and the cell's, below)
+            ready = np.zeros(self._n_channels, bool)
             with self._sub_lock:
-                ready = {ch for ch, tk in self._declared_tick.items() if tk <= k - 2}
-            established = {int(i) for i in near if int(self.channel_of[i]) in ready}
-            late = [int(i) for i in near if i not in established]
-            if late:
-                log.warning("tick %d: sensors %s in range were not subscribed in time", k, late)
-            expect = np.array([i for i in near if i not in self._silent and i in established], dtype=np.int64)
+                ready[[ch for ch, tk in self._declared_tick.items() if tk <= k - 2]] = True
+            established = ready[self.channel_of[near]]
+            if not established.all():
+                log.warning("tick %d: sensors %s in range were not subscribed in time", k, near[~established].tolist())
+            if self._silent:
+                established &= ~np.isin(near, list(self._silent))
+            expect = near[established].astype(np.int64, copy=False)
             missing = yield ReadingsWait(self.know, expect, k, self.opts.wait_timeout_s)
             if missing.size:
                 log.warning("tick %d: no reading from sensors %s; continuing without them", k, missing.tolist())

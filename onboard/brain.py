@@ -335,11 +335,22 @@ class Brain:
         return ids, pos
 
     def neighbours(self, own_xy, others: dict[int, np.ndarray]) -> tuple[int, ...]:
+        return self._neighbour_rows(own_xy, others)[0]
+
+    def _neighbour_rows(self, own_xy, others) -> tuple[tuple[int, ...], list[int], np.ndarray]:
+        """(the neighbours' ids, then the ids and positions of this UAV and its neighbours in
+        swarm order): :meth:`neighbours` and, without building the rows twice, :meth:`_local_rows`
+        of those neighbours."""
         ids, pos = self._local_rows(own_xy, others)
         if len(ids) == 1:
-            return ()
-        row = in_range_of(pos, ids.index(self.vid), self.params.comm_range_m)  # its row of the adjacency
-        return tuple(ids[j] for j in np.flatnonzero(row).tolist())
+            return (), ids, pos
+        me = ids.index(self.vid)
+        row = in_range_of(pos, me, self.params.comm_range_m)  # its row of the adjacency
+        nbrs = tuple(ids[j] for j in np.flatnonzero(row).tolist())
+        if len(nbrs) == len(ids) - 1:  # everyone in range: the rows already are these
+            return nbrs, ids, pos
+        row[me] = True
+        return nbrs, [v for v, keep in zip(ids, row.tolist()) if keep], pos[row]
 
     def near_sensors(self, own_xy) -> np.ndarray:
         """The indices, ascending, of the sensors within r_s of ``own_xy`` (with a hair of
@@ -363,8 +374,7 @@ class Brain:
         """Phase A: this UAV's cell statistics over V_i ∩ C_i from its sensors and the
         positions of itself and its neighbours. ``near``: :meth:`near_sensors` of ``own_xy``
         when the caller has it already."""
-        nbrs = self.neighbours(own_xy, others)
-        ids, pos = self._local_rows(own_xy, {v: others[v] for v in nbrs})
+        nbrs, ids, pos = self._neighbour_rows(own_xy, others)
         # only the sensors within r_s of this UAV can count toward its own row, so the cell
         # statistics run on those alone: the row is the same, bit for bit (each sensor's nearest
         # agent and the sums over this UAV's sensors, in sensor order, do not change)
@@ -405,16 +415,16 @@ class Brain:
         count = np.ones(n)
         mass[me], count[me] = s.mass[0], s.count[0]
         stats = CellStats(mass=mass, p_total=p_total, mean_rho=mean, count=count, centroid=centroid)
-        adj = np.zeros((n, n), bool)
-        adj[me, :] = True
-        adj[me, me] = False
+        adj = np.ones((1, n), bool)  # its own row of the adjacency: it holds every neighbour's data
+        adj[0, me] = False
         bound = None if swarm_sprayed is None else np.full(n, float(swarm_sprayed))  # only row `me` is used
-        plan: Plan = self.plan_fn(self.params, np.array(ids), pos, vel, stats, adj, sprayed, swarm_sprayed=bound)
+        plan: Plan = self.plan_fn(self.params, np.array(ids), pos, vel, stats, adj, sprayed, swarm_sprayed=bound,
+                                  rows=np.array([me], np.intp))  # its own row alone
         return PlanResult(
-            setpoint=np.asarray(plan.setpoint[me], float),
-            spray_rate=float(plan.spray_rate[me]),
-            in_area=bool(plan.in_area[me]),
-            mode=int(plan.mode[me]),
+            setpoint=np.asarray(plan.setpoint[0], float),
+            spray_rate=float(plan.spray_rate[0]),
+            in_area=bool(plan.in_area[0]),
+            mode=int(plan.mode[0]),
             p_total=float(p_total[me]),
         )
 

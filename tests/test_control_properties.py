@@ -111,13 +111,56 @@ def test_row_depends_only_on_own_and_neighbour_rows(seed, n, algorithm, dynamics
     for i in range(n):
         nb = np.nonzero(adj[i])[0]
         # neighbours in the order the full problem has them: bit-identical
-        got = plan(prm, *sub_problem(rng, i, nb, ids, pos, vel, cs, sprayed))
+        sub = sub_problem(rng, i, nb, ids, pos, vel, cs, sprayed)
+        got = plan(prm, *sub)
         for a, b in zip(row(got, 0), row(full, i)):
             assert np.array_equal(a, b), (i, a, b)
+        # its own row alone (`rows`, with its adjacency row only), as the agent plans: the same bits
+        s_ids, s_pos, s_vel, s_stats, s_adj, s_sprayed = sub
+        alone = plan(prm, s_ids, s_pos, s_vel, s_stats, s_adj[:1], s_sprayed, rows=np.array([0]))
+        assert alone.setpoint.shape == (1, 2)
+        for a, b in zip(row(alone, 0), row(full, i)):
+            assert np.array_equal(a, b), (i, "rows", a, b)
         # neighbours in any order: equal to rounding
         got = plan(prm, *sub_problem(rng, i, rng.permutation(nb), ids, pos, vel, cs, sprayed))
         for a, b in zip(row(got, 0), row(full, i)):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 40), algorithm=st.sampled_from(["cvt", "consensus"]),
+       budget_mode=st.sampled_from(["none", "per_uav", "swarm"]), ledger=st.booleans())
+def test_any_rows_of_a_plan_are_those_rows_of_the_whole_plan(seed, n, algorithm, budget_mode, ledger):
+    """``rows`` plans a subset in any order: each row bit for bit the whole plan's (up to 40
+    UAVs, past the eight where numpy's pairwise sums would change the order of a one-row sum)."""
+    rng = np.random.default_rng(seed)
+    ids = rng.permutation(90)[:n] + 1
+    pos = rng.random((n, 2))
+    vel = rng.normal(scale=0.2, size=(n, 2))
+    cs = cell_stats(SENSORS, plume(rng), pos, 0.2, 1.0 / len(SENSORS), ids=ids)
+    k_a = float(np.quantile(cs.p_total, rng.random()))
+    prm = ControlParams(algorithm=algorithm, dt_s=0.1, k_p=1.5, k_c=0.7, k_a=k_a, r_s=0.2, comm_range_m=0.5,
+                        max_speed_mps=0.8, max_accel_mps2=4.0, domain=(1.0, 1.0), geofence_margin_m=0.02,
+                        k_pr=2.0, max_spray_rate=0.5, budget_mode=budget_mode, k_s=3.0, n_swarm=n)
+    sprayed = rng.random(n) * 3.0 / n
+    bound = rng.random(n) * 3.0 if ledger else None
+    adj = rng.random((n, n)) < rng.random()
+    full = CONTROLLERS[algorithm](prm, ids, pos, vel, cs, adj, sprayed, swarm_sprayed=bound)
+    rows = rng.permutation(n)[: rng.integers(1, n + 1)]
+    part = CONTROLLERS[algorithm](prm, ids, pos, vel, cs, adj[rows], sprayed, swarm_sprayed=bound, rows=rows)
+    for k, i in enumerate(rows):
+        for a, b in zip(row(part, k), row(full, i)):
+            assert np.array_equal(a, b), (i, a, b)
+
+
+def test_neighbour_sum_of_some_rows_is_sequential_too():
+    rng = np.random.default_rng(1)
+    for n in (3, 20, 150):
+        mask = rng.random((n, n)) < 0.5
+        v = rng.normal(size=n) * 10.0 ** rng.integers(-3, 3, size=n)
+        full = neighbour_sum(mask, v)
+        for i in range(n):
+            assert neighbour_sum(mask[i:i + 1], v, rows=[i])[0] == full[i]
 
 
 def test_neighbour_sum_is_sequential_in_row_order():
@@ -313,6 +356,10 @@ def test_plan_rejects_bad_inputs():
     with pytest.raises(ControlInputError, match="n_swarm"):
         plan(ControlParams(budget_mode="swarm", n_swarm=1), np.array([1, 2]), pos, np.zeros((2, 2)), cs, adj,
              np.zeros(2))
+    with pytest.raises(ControlInputError, match=r"rows: expected distinct row indices in \[0, 2\)"):
+        plan(prm, np.array([1, 2]), pos, np.zeros((2, 2)), cs, adj[:1], np.zeros(2), rows=[2])
+    with pytest.raises(ControlInputError, match=r"adjacency: expected \(1, 2\) bool"):
+        plan(prm, np.array([1, 2]), pos, np.zeros((2, 2)), cs, adj, np.zeros(2), rows=[0])
 
 
 @settings(max_examples=100, deadline=None)

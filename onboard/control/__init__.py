@@ -1,7 +1,8 @@
 """Onboard controllers: Voronoi cells, CVT motion, spraying, consensus-CVT (pure functions).
 
-``CONTROLLERS[name](params, ids, pos, vel, stats, adjacency, sprayed) -> Plan`` with
-``name`` = ``ControlParams.algorithm``. See ``docs/architecture.md`` for the contract and
+``CONTROLLERS[name](params, ids, pos, vel, stats, adjacency, sprayed, *, swarm_sprayed=None,
+rows=None) -> Plan`` with ``name`` = ``ControlParams.algorithm`` (``rows``: plan only those rows,
+as an agent plans its own). See ``docs/architecture.md`` for the contract and
 :mod:`onboard.control.plan` for the locality guarantee the distributed agent relies on.
 """
 

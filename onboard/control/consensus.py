@@ -5,6 +5,12 @@ diagonal is ignored. ``K_i = {i} ∪ N(i)``. Every function here computes row ``
 ``i`` of the adjacency and the rows it selects only (the locality contract of
 ``onboard.control``). Sums over neighbours are accumulated sequentially in row order, so a
 sub-problem that keeps the neighbours in the same relative order gives bit-identical rows.
+
+The functions that read the adjacency also take ``rows``: the row indices (of the ``n`` UAVs)
+wanted, with ``adjacency`` then ``(len(rows), n)``, its row ``k`` that of UAV ``rows[k]``. An
+agent asks for its own row only, and its plan costs what one row costs, not ``n`` of them: the
+same arithmetic on fewer rows, so the same bits. ``rows=None`` is every row, ``adjacency``
+``(n, n)``.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import numpy as np
 from .params import ControlParams
 
 __all__ = [
+    "row_indices",
     "adjacency_from_range",
     "in_range_of",
     "neighbour_sum",
@@ -64,39 +71,75 @@ def in_range_of(pos: np.ndarray, i: int, comm_range_m: float) -> np.ndarray:
     return row
 
 
-def _off_diagonal(mask: np.ndarray) -> np.ndarray:
+def row_indices(rows, n: int) -> np.ndarray | None:
+    """``rows`` (see the module docstring) checked: ``None`` for every row, else distinct
+    indices in ``[0, n)`` as an ``intp`` array."""
+    if rows is None:
+        return None
+    if type(rows) is np.ndarray and rows.dtype == np.intp and rows.shape == (1,):  # an agent's own row
+        if not 0 <= rows[0] < n:
+            raise ValueError(f"rows: expected distinct row indices in [0, {n}), got {rows.tolist()}")
+        return rows
+    r = np.asarray(rows)
+    if r.ndim != 1 or not np.issubdtype(r.dtype, np.integer) or (r.size and (r.min() < 0 or r.max() >= n)) \
+            or len(set(r.tolist())) != r.size:
+        raise ValueError(f"rows: expected distinct row indices in [0, {n}), got {np.asarray(rows).tolist()}")
+    return r.astype(np.intp, copy=False)
+
+
+def _self_cells(m: np.ndarray, rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The cells of ``m`` (``(r, n)``) where a row meets its own UAV: the diagonal of a square
+    ``m`` when ``rows`` is None."""
+    if rows is None:
+        return None
+    return np.arange(rows.size), rows
+
+
+def _off_diagonal(mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
     m = np.array(mask, dtype=bool)
-    np.fill_diagonal(m, False)
+    if rows is None:
+        np.fill_diagonal(m, False)
+    else:
+        m[_self_cells(m, rows)] = False
     return m
 
 
-def neighbour_sum(mask: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """``Σ_{j: mask[i, j]} values[j]`` per row ``i`` (diagonal ignored), summed in row order.
+def neighbour_sum(mask: np.ndarray, values: np.ndarray, rows=None) -> np.ndarray:
+    """``Σ_{j: mask[i, j]} values[j]`` per row ``i`` (its own UAV ignored), summed in row order.
 
-    ``values`` is ``(n,)`` or ``(n, k)``. The sum runs sequentially over ``j`` (an axis-0
-    reduction), so exact zeros for the rows a sub-problem leaves out do not change it.
+    ``values`` is ``(n,)`` or ``(n, k)``; ``mask`` ``(n, n)``, or ``(len(rows), n)`` for the
+    ``rows`` asked for. The sum runs sequentially over ``j`` (an accumulation along axis 0: a
+    plain axis-0 sum of one column would be summed pairwise, in another order), so exact zeros
+    for the rows a sub-problem leaves out do not change it.
     """
-    m = _off_diagonal(mask)
+    m = _off_diagonal(mask, row_indices(rows, np.shape(mask)[1]))
     v = np.asarray(values, dtype=float)
     mt = np.ascontiguousarray(m.T)  # (j, i)
     if v.ndim == 1:
-        return np.where(mt, v[:, None], 0.0).sum(axis=0)
-    return np.where(mt[:, :, None], v[:, None, :], 0.0).sum(axis=0)
+        terms = np.where(mt, v[:, None], 0.0)
+    else:
+        terms = np.where(mt[:, :, None], v[:, None, :], 0.0)
+    return np.add.accumulate(terms, axis=0)[-1]
 
 
-def consensus_command(pos: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Law (4.2)/(4.4): ``u_i = -Σ_j w_ij (p_i - p_j)`` for a weight matrix ``w = g_ij k_ij`` ``(n, n)``.
+def consensus_command(pos: np.ndarray, weights: np.ndarray, rows=None) -> np.ndarray:
+    """Law (4.2)/(4.4): ``u_i = -Σ_j w_ij (p_i - p_j)`` for a weight matrix ``w = g_ij k_ij``
+    ``(n, n)``, or ``(len(rows), n)`` for the ``rows`` asked for (then ``(len(rows), 2)``).
 
-    The diagonal is ignored. Rows use differences ``p_j - p_i`` accumulated in row order.
+    A row's own UAV is ignored. Rows use differences ``p_j - p_i`` accumulated in row order.
     """
     p = np.asarray(pos, dtype=float)
     w = np.array(weights, dtype=float)
-    np.fill_diagonal(w, 0.0)
-    rows, cols = np.nonzero(w)  # row-major: for each i, j increasing
-    n = p.shape[0]
-    ww = w[rows, cols]
-    ux = np.bincount(rows, weights=ww * (p[cols, 0] - p[rows, 0]), minlength=n)
-    uy = np.bincount(rows, weights=ww * (p[cols, 1] - p[rows, 1]), minlength=n)
+    rows = row_indices(rows, p.shape[0])
+    if rows is None:
+        np.fill_diagonal(w, 0.0)
+    else:
+        w[_self_cells(w, rows)] = 0.0
+    r, cols = np.nonzero(w)  # row-major: for each row, j increasing
+    own = r if rows is None else rows[r]
+    ww = w[r, cols]
+    ux = np.bincount(r, weights=ww * (p[cols, 0] - p[own, 0]), minlength=w.shape[0])
+    uy = np.bincount(r, weights=ww * (p[cols, 1] - p[own, 1]), minlength=w.shape[0])
     return np.column_stack([ux, uy])
 
 
@@ -106,21 +149,28 @@ def in_area(p_total: np.ndarray, k_a: float) -> np.ndarray:
 
 
 def rendezvous_command(
-    pos: np.ndarray, adjacency: np.ndarray, inside: np.ndarray, k_c: float
+    pos: np.ndarray, adjacency: np.ndarray, inside: np.ndarray, k_c: float, rows=None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Multi-leader rendezvous (4.4): ``u_i = -Σ_{j ∈ N(i), inside_j} k_c (p_i - p_j)``.
 
-    Returns ``(u (n, 2), has_leader (n,))``; ``has_leader[i]`` says some neighbour is inside.
+    Returns ``(u (n, 2), has_leader (n,))``; ``has_leader[i]`` says some neighbour is inside
+    (``len(rows)`` rows for the ``rows`` asked for; ``inside`` is always ``(n,)``).
     """
-    lead = _off_diagonal(adjacency) & np.asarray(inside, dtype=bool)[None, :]
-    return consensus_command(pos, lead * float(k_c)), lead.any(axis=1)
+    rows = row_indices(rows, np.shape(pos)[0])
+    lead = _off_diagonal(adjacency, rows) & np.asarray(inside, dtype=bool)[None, :]
+    return consensus_command(pos, lead * float(k_c), rows), lead.any(axis=1)
 
 
-def strongest_in_reach(ids: np.ndarray, p_total: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
-    """Row of the UAV with the highest ``P_total`` in ``K_i = {i} ∪ N(i)``, ties to the lowest id, ``(n,)``."""
+def strongest_in_reach(ids: np.ndarray, p_total: np.ndarray, adjacency: np.ndarray, rows=None) -> np.ndarray:
+    """Row of the UAV with the highest ``P_total`` in ``K_i = {i} ∪ N(i)``, ties to the lowest id, ``(n,)``
+    (``(len(rows),)`` for the ``rows`` asked for, each an index into the ``n`` UAVs)."""
     n = p_total.shape[0]
+    rows = row_indices(rows, n)
     reach = np.array(adjacency, dtype=bool)
-    np.fill_diagonal(reach, True)
+    if rows is None:
+        np.fill_diagonal(reach, True)
+    else:
+        reach[_self_cells(reach, rows)] = True
     q = np.where(reach, np.asarray(p_total, dtype=float)[None, :], -np.inf)
     best = q.max(axis=1)
     rank = np.empty(n, dtype=np.intp)
@@ -130,15 +180,20 @@ def strongest_in_reach(ids: np.ndarray, p_total: np.ndarray, adjacency: np.ndarr
 
 
 def leader_command(
-    pos: np.ndarray, centroid: np.ndarray, best: np.ndarray, k_p: float, k_c: float
+    pos: np.ndarray, centroid: np.ndarray, best: np.ndarray, k_p: float, k_c: float, rows=None
 ) -> np.ndarray:
     """Law (4.6) with ``g_ij = 1`` only for ``j = best[i]``: ``u_i = -k_p (p_i - p̄_i) - k_c (p_i - p_best)``.
 
-    When ``best[i] == i`` the pull is zero and this is plain CVT (3.2).
+    When ``best[i] == i`` the pull is zero and this is plain CVT (3.2). ``pos`` and
+    ``centroid`` are ``(n, 2)``; for the ``rows`` asked for, ``best`` and the result have
+    ``len(rows)`` rows.
     """
-    p = np.asarray(pos, dtype=float)
-    u = -k_p * (p - np.asarray(centroid, dtype=float))
-    pull = k_c * (p[best] - p)  # exactly zero where best[i] == i
+    p_all = np.asarray(pos, dtype=float)
+    rows = row_indices(rows, p_all.shape[0])
+    p = p_all if rows is None else p_all[rows]
+    c = np.asarray(centroid, dtype=float)
+    u = -k_p * (p - (c if rows is None else c[rows]))
+    pull = k_c * (p_all[best] - p)  # exactly zero where best[i] == i
     return u + pull
 
 
@@ -149,17 +204,21 @@ def explicit_command(
     centroid: np.ndarray,
     adjacency: np.ndarray,
     inside: np.ndarray,
+    rows=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The paper's explicit switching topologies (5.1): ``U = k_p (L1 P - L2 P̄)``, run as printed.
 
     A row uses an entry of ``params.explicit_topology`` when ``K_i`` holds every vehicle of
     ``params.vehicle_order`` and the set of in-area vehicles in ``K_i`` equals the entry's
     ``inside``; other rows get ``use = False`` (the caller falls back to the derived graph).
-    Returns ``(u (n, 2), use (n,))``; rows of ``u`` with ``use = False`` are zero.
+    Returns ``(u (n, 2), use (n,))`` (``len(rows)`` rows for the ``rows`` asked for); rows of
+    ``u`` with ``use = False`` are zero.
     """
     n = pos.shape[0]
-    u = np.zeros((n, 2))
-    use = np.zeros(n, dtype=bool)
+    rows = row_indices(rows, n)
+    own = np.arange(n) if rows is None else rows
+    u = np.zeros((own.size, 2))
+    use = np.zeros(own.size, dtype=bool)
     order = params.vehicle_order
     if not params.explicit_topology or not order:
         return u, use
@@ -172,9 +231,12 @@ def explicit_command(
     col_of_row[rows_ord] = np.arange(len(order))
 
     reach = np.array(adjacency, dtype=bool)
-    np.fill_diagonal(reach, True)
+    if rows is None:
+        np.fill_diagonal(reach, True)
+    else:
+        reach[_self_cells(reach, rows)] = True
     inside = np.asarray(inside, dtype=bool)
-    covered = reach[:, rows_ord].all(axis=1) & (col_of_row >= 0)
+    covered = reach[:, rows_ord].all(axis=1) & (col_of_row[own] >= 0)
     extra_inside = inside & (col_of_row < 0)
     covered &= ~(reach & extra_inside[None, :]).any(axis=1)
     if not covered.any():
@@ -189,14 +251,15 @@ def explicit_command(
         return u, use
 
     r = np.nonzero(covered)[0]
-    a = col_of_row[r]
+    a = col_of_row[own[r]]
     p_ord = np.asarray(pos, dtype=float)[rows_ord]  # (N, 2)
     c_ord = np.asarray(centroid, dtype=float)[rows_ord]
-    # Σ_b L[a, b] x_b, accumulated sequentially over b (axis-0 reduction of (N, r, 2)).
+    # Σ_b L[a, b] x_b, accumulated sequentially over b (an accumulation along axis 0 of
+    # (N, r, 2): the same order for one row as for many)
     l1 = np.ascontiguousarray(entry.L1[a].T)[:, :, None]
     l2 = np.ascontiguousarray(entry.L2[a].T)[:, :, None]
-    term1 = (l1 * p_ord[:, None, :]).sum(axis=0)
-    term2 = (l2 * c_ord[:, None, :]).sum(axis=0)
+    term1 = np.add.accumulate(l1 * p_ord[:, None, :], axis=0)[-1]
+    term2 = np.add.accumulate(l2 * c_ord[:, None, :], axis=0)[-1]
     u[r] = params.k_p * (term1 - term2)
     use[r] = True
     return u, use

@@ -7,7 +7,12 @@ Both have the signature ``plan(params, ids, pos, vel, stats, adjacency, sprayed)
 - ``adjacency (n, n)`` bool, ``adjacency[i, j]``: ``i`` holds ``j``'s data (diagonal ignored);
 - ``sprayed (n,)`` cumulative neutralizer released (units);
 - ``swarm_sprayed (n,)``, keyword, optional: each row's upper bound on the swarm's total so
-  far, from its spray ledger (:mod:`onboard.control.ledger`), for the swarm budget.
+  far, from its spray ledger (:mod:`onboard.control.ledger`), for the swarm budget;
+- ``rows``, keyword, optional: the row indices to plan (``None``: all). ``adjacency`` is then
+  ``(len(rows), n)``, its row ``k`` that of UAV ``rows[k]``, and the :class:`Plan` has those
+  rows only, in that order, bit for bit the rows of the whole plan. An agent plans its own row
+  alone: the other rows of its sub-problem it would throw away (at 64 neighbours they were
+  most of its plan's cost).
 
 Locality contract: row ``i`` of every output depends only on row ``i``'s data and the rows
 ``j`` with ``adjacency[i, j]``. Row ``i`` reads of its neighbours only ``ids``, ``pos``,
@@ -27,6 +32,7 @@ import numpy as np
 
 from .cells import CellStats
 from .consensus import (
+    row_indices,
     explicit_command,
     in_area,
     leader_command,
@@ -81,7 +87,8 @@ def _inputs(
     stats: CellStats,
     adjacency: np.ndarray,
     sprayed: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    rows=None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     if not isinstance(params, ControlParams):
         raise ControlInputError(f"params: expected ControlParams, got {type(params).__name__}")
     pos = np.asarray(pos, dtype=float)
@@ -96,9 +103,14 @@ def _inputs(
     vel = np.asarray(vel, dtype=float)
     if vel.shape != (n, 2):
         raise ControlInputError(f"vel: expected shape ({n}, 2), got {vel.shape}")
+    try:
+        rows = row_indices(rows, n)
+    except ValueError as e:
+        raise ControlInputError(str(e)) from None
     adjacency = np.asarray(adjacency)
-    if adjacency.shape != (n, n) or adjacency.dtype != bool:
-        raise ControlInputError(f"adjacency: expected ({n}, {n}) bool, got shape {adjacency.shape} dtype {adjacency.dtype}")
+    r = n if rows is None else rows.size
+    if adjacency.shape != (r, n) or adjacency.dtype != bool:
+        raise ControlInputError(f"adjacency: expected ({r}, {n}) bool, got shape {adjacency.shape} dtype {adjacency.dtype}")
     sprayed = np.asarray(sprayed, dtype=float)
     if sprayed.shape != (n,):
         raise ControlInputError(f"sprayed: expected shape ({n},), got {sprayed.shape}")
@@ -110,7 +122,16 @@ def _inputs(
         raise ControlInputError(f"stats: expected CellStats with {n} rows, got centroid shape {stats.centroid.shape}")
     if params.budget_mode == "swarm" and n > params.n_swarm:
         raise ControlInputError(f"pos: {n} UAVs but ControlParams.n_swarm is {params.n_swarm} (swarm budget share)")
-    return ids, pos, vel, adjacency, sprayed
+    return ids, pos, vel, adjacency, sprayed, rows
+
+
+def _take(stats: CellStats, rows: np.ndarray | None) -> CellStats:
+    """The statistics of ``rows`` (all of them when None)."""
+    if rows is None:
+        return stats
+    return CellStats(mass=np.asarray(stats.mass)[rows], p_total=np.asarray(stats.p_total)[rows],
+                     mean_rho=np.asarray(stats.mean_rho)[rows], count=np.asarray(stats.count)[rows],
+                     centroid=np.asarray(stats.centroid)[rows])
 
 
 def _finish(
@@ -124,7 +145,12 @@ def _finish(
     inside: np.ndarray,
     mode: np.ndarray,
     swarm_sprayed: np.ndarray | None = None,
+    rows: np.ndarray | None = None,
 ) -> Plan:
+    """The rest of a plan, row by row: ``u``, ``stats``, ``inside`` and ``mode`` are of the
+    rows planned; ``pos``, ``vel``, ``sprayed`` and ``swarm_sprayed`` of all ``n``."""
+    if rows is not None:
+        pos, vel = pos[rows], vel[rows]
     v_des = DYNAMICS[params.dynamics](u, vel, params.k_d, params.dt_s)
     setpoint, velocity = limit_and_fence(
         v_des, pos, vel, params.dt_s, params.max_speed_mps, params.max_accel_mps2,
@@ -134,7 +160,7 @@ def _finish(
         swarm_sprayed = np.asarray(swarm_sprayed, dtype=float)
         if swarm_sprayed.shape != np.shape(sprayed):
             raise ControlInputError(f"swarm_sprayed: expected shape {np.shape(sprayed)}, got {swarm_sprayed.shape}")
-    rate = spray_rates(params, stats, sprayed, adjacency, swarm_sprayed)
+    rate = spray_rates(params, stats, sprayed, adjacency, swarm_sprayed, rows)
     return Plan(setpoint=setpoint, velocity=velocity, spray_rate=rate, in_area=inside, mode=mode)
 
 
@@ -152,12 +178,14 @@ def plan_cvt(
     sprayed: np.ndarray,
     *,
     swarm_sprayed: np.ndarray | None = None,
+    rows=None,
 ) -> Plan:
     """Plain CVT: ``u_i = -k_p (p_i - p̄_i)`` (3.2) or as an acceleration with ``-k_d v`` (3.4); spray (3.5)."""
-    ids, pos, vel, adjacency, sprayed = _inputs(params, ids, pos, vel, stats, adjacency, sprayed)
-    u = cvt_command(pos, stats.centroid, params.k_p)
-    inside = in_area(stats.p_total, params.k_a)
-    return _finish(params, u, pos, vel, stats, adjacency, sprayed, inside, _cvt_modes(stats), swarm_sprayed)
+    ids, pos, vel, adjacency, sprayed, rows = _inputs(params, ids, pos, vel, stats, adjacency, sprayed, rows)
+    mine = _take(stats, rows)
+    u = cvt_command(pos if rows is None else pos[rows], mine.centroid, params.k_p)
+    inside = in_area(mine.p_total, params.k_a)
+    return _finish(params, u, pos, vel, mine, adjacency, sprayed, inside, _cvt_modes(mine), swarm_sprayed, rows)
 
 
 def plan_consensus(
@@ -170,6 +198,7 @@ def plan_consensus(
     sprayed: np.ndarray,
     *,
     swarm_sprayed: np.ndarray | None = None,
+    rows=None,
 ) -> Plan:
     """Consensus-based CVT (Section 4.3).
 
@@ -185,19 +214,21 @@ def plan_consensus(
     with exactly that entry's in-area set. Second order: ``u`` is the acceleration, with
     ``-k_d v``. Spraying as in :func:`plan_cvt`.
     """
-    ids, pos, vel, adjacency, sprayed = _inputs(params, ids, pos, vel, stats, adjacency, sprayed)
-    inside = in_area(stats.p_total, params.k_a)
-    u_cvt = cvt_command(pos, stats.centroid, params.k_p)
-    u_follow, has_leader = rendezvous_command(pos, adjacency, inside, params.k_c)
-    best = strongest_in_reach(ids, stats.p_total, adjacency)
-    u_lead = leader_command(pos, stats.centroid, best, params.k_p, params.k_c)
+    ids, pos, vel, adjacency, sprayed, rows = _inputs(params, ids, pos, vel, stats, adjacency, sprayed, rows)
+    every_inside = in_area(stats.p_total, params.k_a)  # (n,): whom a row may follow
+    mine = _take(stats, rows)
+    inside = every_inside if rows is None else every_inside[rows]
+    u_cvt = cvt_command(pos if rows is None else pos[rows], mine.centroid, params.k_p)
+    u_follow, has_leader = rendezvous_command(pos, adjacency, every_inside, params.k_c, rows)
+    best = strongest_in_reach(ids, stats.p_total, adjacency, rows)
+    u_lead = leader_command(pos, stats.centroid, best, params.k_p, params.k_c, rows)
 
     follow = ~inside & has_leader
     u = np.where(inside[:, None], u_lead, np.where(follow[:, None], u_follow, u_cvt))
-    mode = np.where(inside, int(Mode.LEADER), np.where(follow, int(Mode.FOLLOW), _cvt_modes(stats))).astype(np.int8)
+    mode = np.where(inside, int(Mode.LEADER), np.where(follow, int(Mode.FOLLOW), _cvt_modes(mine))).astype(np.int8)
 
     if params.explicit_topology:
-        u_exp, use = explicit_command(params, ids, pos, stats.centroid, adjacency, inside)
+        u_exp, use = explicit_command(params, ids, pos, stats.centroid, adjacency, every_inside, rows)
         u = np.where(use[:, None], u_exp, u)
         mode = np.where(use, int(Mode.EXPLICIT), mode).astype(np.int8)
-    return _finish(params, u, pos, vel, stats, adjacency, sprayed, inside, mode, swarm_sprayed)
+    return _finish(params, u, pos, vel, mine, adjacency, sprayed, inside, mode, swarm_sprayed, rows)

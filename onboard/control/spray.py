@@ -25,7 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .cells import CellStats
-from .consensus import neighbour_sum
+from .consensus import neighbour_sum, row_indices
 from .params import ControlParams
 
 __all__ = ["proportional_rate", "no_budget", "per_uav_budget", "swarm_budget", "BUDGETS", "spray_rates"]
@@ -38,17 +38,23 @@ def proportional_rate(mean_rho: np.ndarray, k_pr: float, max_spray_rate: float) 
     return np.clip(k_pr * np.asarray(mean_rho, dtype=float), 0.0, max_spray_rate)
 
 
+def _mine(values, rows) -> np.ndarray:
+    """``values (n,)`` of the rows asked for (all of them when ``rows`` is None)."""
+    v = np.asarray(values, dtype=float)
+    return v if rows is None else v[row_indices(rows, v.shape[0])]
+
+
 def no_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
-              swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
+              swarm_sprayed: np.ndarray | None = None, rows=None) -> np.ndarray:
     """No spray budget: an infinite cap (units/s)."""
-    return np.full(np.shape(sprayed), np.inf)
+    return np.full(np.shape(sprayed) if rows is None else (len(rows),), np.inf)
 
 
 def per_uav_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
-                   swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
+                   swarm_sprayed: np.ndarray | None = None, rows=None) -> np.ndarray:
     """Per-UAV budget cap ``max(k_s - sprayed_i, 0) / hold`` (units/s); ``hold`` is how long a
     command may last (``spray_hold_s``, by default ``dt``)."""
-    return np.maximum(params.k_s - np.asarray(sprayed, dtype=float), 0.0) / _hold_s(params)
+    return np.maximum(params.k_s - _mine(sprayed, rows), 0.0) / _hold_s(params)
 
 
 def _hold_s(params: ControlParams) -> float:
@@ -56,34 +62,38 @@ def _hold_s(params: ControlParams) -> float:
 
 
 def swarm_budget(params: ControlParams, sprayed: np.ndarray, adjacency: np.ndarray,
-                 swarm_sprayed: np.ndarray | None = None) -> np.ndarray:
+                 swarm_sprayed: np.ndarray | None = None, rows=None) -> np.ndarray:
     """Swarm budget cap ``max(k_s - E_i, 0) / (n_swarm hold)`` (units/s; ``hold`` as in
     :func:`per_uav_budget`). ``E_i`` is row ``i``'s
     upper bound on the swarm's total (``swarm_sprayed``, from :mod:`onboard.control.ledger`),
     or when not given what it sees, ``Σ_{K_i} sprayed_j``: exact only if it sees everyone."""
     if swarm_sprayed is not None:
-        seen = np.asarray(swarm_sprayed, dtype=float)
+        seen = _mine(swarm_sprayed, rows)
     else:
         s = np.asarray(sprayed, dtype=float)
-        seen = s + neighbour_sum(adjacency, s)
+        seen = _mine(s, rows) + neighbour_sum(adjacency, s, rows)
     return np.maximum(params.k_s - seen, 0.0) / (params.n_swarm * _hold_s(params))
 
 
-BUDGETS: dict[str, Callable[[ControlParams, np.ndarray, np.ndarray], np.ndarray]] = {
+BUDGETS: dict[str, Callable[..., np.ndarray]] = {
     "none": no_budget,
     "per_uav": per_uav_budget,
     "swarm": swarm_budget,
 }
 """Budget cap by ``ControlParams.budget_mode``:
-``f(params, sprayed (n,), adjacency (n,n), swarm_sprayed (n,) | None) -> cap (n,)``."""
+``f(params, sprayed (n,), adjacency (n,n), swarm_sprayed (n,) | None, rows=None) -> cap (n,)``
+(for the ``rows`` asked for, ``adjacency`` is ``(len(rows), n)`` and the cap ``(len(rows),)``:
+:mod:`onboard.control.consensus`)."""
 
 
 def spray_rates(
     params: ControlParams, stats: CellStats, sprayed: np.ndarray, adjacency: np.ndarray,
-    swarm_sprayed: np.ndarray | None = None,
+    swarm_sprayed: np.ndarray | None = None, rows=None,
 ) -> np.ndarray:
     """Spray command of each UAV (units/s): (3.5) on what it senses over V̄_i (``stats``: the mean
-    ρ, or ``P_total_i`` with ``params.spray_law = "mass"``), saturated, then within the budget."""
+    ρ, or ``P_total_i`` with ``params.spray_law = "mass"``), saturated, then within the budget.
+    For the ``rows`` asked for, ``stats`` holds those rows only (``sprayed`` and
+    ``swarm_sprayed`` stay ``(n,)``, ``adjacency`` is ``(len(rows), n)``)."""
     sensed = stats.p_total if params.spray_law == "mass" else stats.mean_rho
     rate = proportional_rate(sensed, params.k_pr, params.max_spray_rate)
-    return np.minimum(rate, BUDGETS[params.budget_mode](params, sprayed, adjacency, swarm_sprayed))
+    return np.minimum(rate, BUDGETS[params.budget_mode](params, sprayed, adjacency, swarm_sprayed, rows))
