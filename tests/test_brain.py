@@ -1,6 +1,8 @@
 """The agent's brain: it runs the controller on only what one UAV received, and degrades
 gracefully when a neighbour or a sensor is missing."""
 
+import dataclasses
+import math
 import threading
 import time
 from pathlib import Path
@@ -96,15 +98,16 @@ def test_one_tile_handed_to_knowledges_of_different_sizes():
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 9), on_grid=st.booleans(), holes=st.floats(0.0, 0.9))
-def test_brain_cell_on_its_own_sensors_equals_the_whole_grid_bit_for_bit(seed, n, on_grid, holes):
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 9), on_grid=st.booleans(), holes=st.floats(0.0, 0.9),
+       comm_range_m=st.sampled_from([math.inf, 0.4]))
+def test_brain_cell_on_its_own_sensors_equals_the_whole_grid_bit_for_bit(seed, n, on_grid, holes, comm_range_m):
     """The brain computes its cell on the sensors within r_s of itself only; its row must be
     the one the whole grid gives (readings outside r_s masked), to the last bit, ties included
-    (UAVs on sensor points and on each other's bisectors)."""
+    (UAVs on sensor points and on each other's bisectors), over the UAVs in communication range."""
     rng = np.random.default_rng(seed)
     m = load_mission(REPO / "config/paper/consensus.toml")
     sensors = layout.sensor_positions(m)
-    params = ControlParams.from_mission(m)
+    params = dataclasses.replace(ControlParams.from_mission(m), comm_range_m=comm_range_m)
     area = layout.sensor_area_m2(m)
     pos = sensors[rng.choice(len(sensors), n)] if on_grid else rng.uniform(0, 1, (n, 2))
     values = rng.exponential(1.0, len(sensors))
@@ -115,7 +118,9 @@ def test_brain_cell_on_its_own_sensors_equals_the_whole_grid_bit_for_bit(seed, n
                       ids[i], sensors, area, params)
         others = {ids[j]: pos[j] for j in range(n) if j != i}
         got = brain.cell(pos[i], others, values).stats_row
-        kept, kpos = brain._local_rows(pos[i], {v: others[v] for v in brain.neighbours(pos[i], others)})
+        in_range = [ids[j] for j in range(n) if j != i and np.hypot(*(pos[j] - pos[i])) <= comm_range_m]
+        assert sorted(brain.neighbours(pos[i], others)) == sorted(in_range)
+        kept, kpos = brain._local_rows(pos[i], {v: others[v] for v in in_range})
         near = np.hypot(*(sensors - pos[i]).T) <= params.r_s * (1 + 1e-9) + 1e-12
         full = cell_stats(sensors, np.where(near, values, np.nan), kpos, params.r_s, area)
         me = kept.index(ids[i])
