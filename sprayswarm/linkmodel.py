@@ -19,6 +19,7 @@ Spray: ArduPilot drives a plain servo output with DO_SET_SERVO (PWM µs), PX4 a
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import numpy as np
@@ -171,6 +172,18 @@ def _check_pwm(pwm_min: int, pwm_max: int) -> None:
 def spray_to_pwm(rate, pump_max_rate: float, pwm_min: int, pwm_max: int):
     """Spray rate (units/s, clipped to ``[0, pump_max_rate]``) -> PWM µs int in ``[pwm_min, pwm_max]``,
     rounded down so that ``pwm_to_spray(spray_to_pwm(r)) <= r``."""
+    if np.ndim(rate) == 0 and isinstance(rate, (float, int)) and isinstance(pump_max_rate, (float, int)) \
+            and isinstance(pwm_min, int) and isinstance(pwm_max, int):  # one rate: kept, as spray_to_actuator's
+        return _scalar_to_pwm(float(rate), float(pump_max_rate), pwm_min, pwm_max)
+    return _to_pwm(rate, pump_max_rate, pwm_min, pwm_max)
+
+
+@functools.lru_cache(maxsize=256)
+def _scalar_to_pwm(rate: float, pump_max_rate: float, pwm_min: int, pwm_max: int) -> int:
+    return _to_pwm(rate, pump_max_rate, pwm_min, pwm_max)
+
+
+def _to_pwm(rate, pump_max_rate: float, pwm_min: int, pwm_max: int):
     _check_pump(pump_max_rate)
     _check_pwm(pwm_min, pwm_max)
     r = np.clip(np.asarray(rate, dtype=float), 0.0, pump_max_rate)
@@ -191,6 +204,19 @@ def pwm_to_spray(pwm, pump_max_rate: float, pwm_min: int, pwm_max: int):
 
 def spray_to_actuator(rate, pump_max_rate: float):
     """Spray rate -> DO_SET_ACTUATOR value, float32 in ``[-1, 1]`` (−1 off, +1 max)."""
+    if np.ndim(rate) == 0 and isinstance(rate, (float, int)) and isinstance(pump_max_rate, (float, int)):
+        # one rate: an agent converts the same one three times a tick (its command, the pump
+        # check, the rate the vehicle applies), and the mock once more; the same bits, kept
+        return _scalar_to_actuator(float(rate), float(pump_max_rate))
+    return _to_actuator(rate, pump_max_rate)
+
+
+@functools.lru_cache(maxsize=256)
+def _scalar_to_actuator(rate: float, pump_max_rate: float) -> np.float32:
+    return _to_actuator(rate, pump_max_rate)
+
+
+def _to_actuator(rate, pump_max_rate: float):
     _check_pump(pump_max_rate)
     r = np.clip(np.asarray(rate, dtype=float), 0.0, pump_max_rate)
     a = np.clip(2.0 * r / pump_max_rate - 1.0, -1.0, 1.0).astype(np.float32)

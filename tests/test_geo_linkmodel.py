@@ -159,6 +159,21 @@ def test_actuator_range_bound_idempotent(r, pump):
     assert abs(lm.roundtrip_spray(rt, "px4", Spray, pump) - rt) <= pump * 1e-7
 
 
+@settings(max_examples=100, deadline=None)
+@given(rates=st.lists(st.floats(min_value=-5, max_value=20, allow_nan=False), min_size=1, max_size=20),
+       pump=st.floats(min_value=0.1, max_value=100))
+def test_one_rate_is_converted_as_in_an_array(rates, pump):
+    """A single rate takes a kept (cached) path; it must give the bits the array path gives,
+    each time it is asked (the cache answers the second)."""
+    act = lm.spray_to_actuator(np.array(rates), pump)
+    pwm = lm.spray_to_pwm(np.array(rates), pump, 1000, 2000)
+    for _ in range(2):
+        for k, r in enumerate(rates):
+            one = lm.spray_to_actuator(r, pump)
+            assert isinstance(one, np.float32) and one.tobytes() == act[k].tobytes()
+            assert lm.spray_to_pwm(r, pump, 1000, 2000) == int(pwm[k])
+
+
 def test_spray_endpoints_and_monotone():
     rates = np.linspace(0, 10, 1001)
     pwm = lm.spray_to_pwm(rates, 10.0, 1100, 1900)
