@@ -380,9 +380,19 @@ class Brain:
         # agent and the sums over this UAV's sensors, in sensor order, do not change)
         if near is None:
             near = self.near_sensors(own_xy)
+        me = ids.index(self.vid)
+        if len(ids) > 1:
+            # and only the UAVs within 2 r_s can be nearer to one of those sensors than this one
+            # (or tie with it): the others are left out, which changes no sensor's nearest
+            # agent among the rest nor the order of the rows kept (ties still go to the lower)
+            reach = self.params.r_s * (1 + 1e-9) + 1e-12  # near_sensors' radius
+            d = np.hypot(pos[:, 0] - pos[me, 0], pos[:, 1] - pos[me, 1])
+            close = d <= 2 * reach * (1 + 1e-9) + 1e-12
+            if not close.all():
+                me = int(np.count_nonzero(close[:me]))
+                pos = pos[close]
         area = self.area if np.ndim(self.area) == 0 else np.asarray(self.area)[near]
         stats = cell_stats(self.sensor_xy[near], np.asarray(values, float)[near], pos, self.params.r_s, area)
-        me = ids.index(self.vid)
         return CellResult(stats_row=_row(stats, me), neighbours=nbrs)
 
     def plan(

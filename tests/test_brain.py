@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -156,3 +157,22 @@ def test_near_sensors_tests_only_a_strip_and_finds_exactly_those_within_r_s(seed
         want = np.flatnonzero(np.hypot(*(sensors - own).T) <= params.r_s * (1 + 1e-9) + 1e-12)
         got = brain.near_sensors(own)
         assert got.tolist() == want.tolist()
+
+
+@pytest.mark.parametrize("gap", [2.0, 2.0 * (1 - 1e-6), 1.99])
+def test_a_uav_2_r_s_away_still_takes_the_sensor_it_is_nearer_to_or_ties(gap):
+    """The cell leaves out the UAVs farther than 2 r_s: one just inside that distance (or at it,
+    tying for the sensor half-way, which goes to the lower id) must still take the sensor from
+    this UAV's cell, as in the whole grid."""
+    m = load_mission(REPO / "config/paper/consensus.toml")
+    params = dataclasses.replace(ControlParams.from_mission(m), r_s=0.125)
+    own, other = np.array([0.25, 0.5]), np.array([0.25 + gap * 0.125, 0.5])
+    sensors = np.array([[0.375, 0.5], [0.25, 0.5], [0.3, 0.55]])  # the half-way sensor, two of its own
+    values = np.array([4.0, 1.0, 2.0])
+    ids = [m.vehicle_ids[0], m.vehicle_ids[1]]  # the other UAV has the lower id: a tie goes to it
+    brain = Brain(m, ids[1], sensors, 0.01, params)
+    got = brain.cell(own, {ids[0]: other}, values).stats_row
+    full = cell_stats(sensors, values, np.array([other, own]), params.r_s, 0.01)
+    for f in ("mass", "p_total", "mean_rho", "count", "centroid"):
+        assert np.array_equal(getattr(got, f)[0], getattr(full, f)[1]), f
+    assert got.count[0] == 2  # the half-way sensor is the other UAV's
