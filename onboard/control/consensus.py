@@ -108,9 +108,9 @@ def neighbour_sum(mask: np.ndarray, values: np.ndarray, rows=None) -> np.ndarray
     """``Σ_{j: mask[i, j]} values[j]`` per row ``i`` (its own UAV ignored), summed in row order.
 
     ``values`` is ``(n,)`` or ``(n, k)``; ``mask`` ``(n, n)``, or ``(len(rows), n)`` for the
-    ``rows`` asked for. The sum runs sequentially over ``j`` (an accumulation along axis 0: a
-    plain axis-0 sum of one column would be summed pairwise, in another order), so exact zeros
-    for the rows a sub-problem leaves out do not change it.
+    ``rows`` asked for. The sum runs sequentially over ``j`` (an axis-0 reduction over several
+    columns; for one column an accumulation, since numpy sums a lone column pairwise, in
+    another order), so exact zeros for the rows a sub-problem leaves out do not change it.
     """
     m = _off_diagonal(mask, row_indices(rows, np.shape(mask)[1]))
     v = np.asarray(values, dtype=float)
@@ -119,7 +119,9 @@ def neighbour_sum(mask: np.ndarray, values: np.ndarray, rows=None) -> np.ndarray
         terms = np.where(mt, v[:, None], 0.0)
     else:
         terms = np.where(mt[:, :, None], v[:, None, :], 0.0)
-    return np.add.accumulate(terms, axis=0)[-1]
+    if terms.shape[1] == 1:
+        return np.add.accumulate(terms, axis=0)[-1]
+    return terms.sum(axis=0)  # (the whole (n, n) accumulation would cost n times the memory)
 
 
 def consensus_command(pos: np.ndarray, weights: np.ndarray, rows=None) -> np.ndarray:
