@@ -122,7 +122,9 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self._rt_rate = 0.0  # real time: the spray rate in force, since _rt_since (accrued) ...
         self._rt_since: float | None = None
         self._rt_cmd_at = 0.0  # ... and when it was commanded
-        self.lease_stops = 0
+        self.lease_stops = 0  # real time: spray stops of the lease acknowledged ...
+        self.lease_stops_sent = 0  # ... and sent
+        self._lease_stop_sent = False  # real time: a lease's spray stop awaits its ACK
         self.brain = Brain(mission, vehicle_id, self.sensor_xy, layout.sensor_area_m2(mission), self.params)
         self.know = Knowledge(len(self.sensor_xy))
         self.geo = layout.geo_frame(mission)

@@ -93,6 +93,7 @@ class AgentSafety:
         self._accrue()
         self._rt_rate = float(spray)
         self._rt_cmd_at = self._now()
+        self._lease_stop_sent = False  # a tick's command supersedes a spray stop still in flight
 
     def _lease_over(self) -> bool:
         """Real time: the pump runs on a command older than the spray lease."""
@@ -100,18 +101,41 @@ class AgentSafety:
 
     def _check_lease(self, ap) -> None:
         """Real time: stop the pump when its command is older than the spray lease (the next
-        tick is late: a loaded ground station or a link that is about to fail)."""
+        tick is late: a loaded ground station or a link that is about to fail).
+
+        The stop goes without waiting for its ACK (``ap.stop_spray_nowait``), and each pass of
+        the mission loop asks what came of it: a lossy link must not hold the loop for a
+        command's retries (at 40 % loss a stop waited for as four attempts of 1 s stalled an
+        agent for 4.2 s, ticks it then skipped). Until the ACK comes the pump counts as running
+        at its last rate (the budget is never undercounted); no ACK within the timeout sends the
+        stop again; the next tick's own command supersedes it."""
         if not self._lease_over():
             return
         age_s = self._now() - self._rt_cmd_at
         try:
-            self._pump_off(ap)
+            if not self._lease_stop_sent:
+                ap.spray_ack_state()  # the last tick's verdict first: a refusal is the failsafe's
+                ap.stop_spray_nowait()
+                self._lease_stop_sent = True
+                self.lease_stops_sent += 1
+            state = ap.spray_ack_state()
         except CommandFailed as e:
+            self._lease_stop_sent = False
             self._on_spray_refused(e)
             return
-        except CommandTimeout as e:  # the pump may still run: the next check tries again
+        except CommandTimeout as e:  # (a backend that waits) the pump may still run: the next check tries again
+            self._lease_stop_sent = False
             log.warning("no tick for %.2f s: the spray stop went unanswered (%s); trying again", age_s, e)
             return
+        if state == "pending":
+            return
+        self._lease_stop_sent = False
+        if state == "lost":  # the pump may still run: the next pass sends it again
+            log.warning("no tick for %.2f s: the spray stop went unanswered within %.1f s; sending it again",
+                        age_s, getattr(ap, "command_timeout_s", float("nan")))
+            return
+        self.pump.command(ap.flavour.pump_expected_us(0.0, self.m.spray, self.pump_max), self._now())
+        self._set_rt_rate(0.0)
         self.lease_stops += 1
         log.log(logging.WARNING if self.lease_stops == 1 else logging.DEBUG,
                 "no tick for %.2f s: spray stopped until the next one (lease %.2f s; %d so far)",

@@ -175,6 +175,9 @@ class AgentStartup:
             if self.faults is not None:
                 self.faults.stop()
                 log.info("link faults: %s", dict(self.faults.counts))
+            if self.lease_stops_sent:
+                log.info("spray lease: %d stops sent, %d acknowledged (the others superseded by the next tick's "
+                         "command, or unanswered)", self.lease_stops_sent, self.lease_stops)
             zenoh, bus, link = self.drops.as_dict(), scope.drops.as_dict(), ap.counters.snapshot()
             # what went wrong is a warning; the rest is the link's summary
             lost = bool(zenoh or bus or any(link[k] for k in ("bad_frames", "bad_signature", "handler_errors")))

@@ -319,6 +319,54 @@ def test_send_tick_is_one_datagram_and_a_refusal_surfaces_on_the_next_tick():
         peer.close()
 
 
+def test_a_spray_stop_sent_without_waiting_reports_pending_lost_acked_or_refused():
+    """stop_spray_nowait sends the spray-off COMMAND_LONG and returns at once (the agent's lease
+    uses it); spray_ack_state then says pending, lost (no ACK within the timeout: a retry
+    counted), acked, or raises for a refusal, and is none once told."""
+    port = free_udp_port()
+    m = mission_for(port, "px4", "local_ned")
+    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.3)
+    stop = threading.Event()
+
+    def heartbeats():
+        while not stop.is_set():
+            peer.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 4)
+            stop.wait(0.1)
+
+    hb = threading.Thread(target=heartbeats, daemon=True)
+    hb.start()
+    try:
+        link.connect(5)
+        assert link.spray_ack_state() == "none"
+        t0 = time.monotonic()
+        link.stop_spray_nowait()
+        assert time.monotonic() - t0 < 0.1  # not the command's timeout, let alone its retries
+        msg = peer.recv_match(type="COMMAND_LONG", blocking=True, timeout=2)
+        assert msg.command == mavutil.mavlink.MAV_CMD_DO_SET_ACTUATOR and msg.param1 == -1.0  # off
+        assert link.spray_ack_state() == "pending"
+        retries = link.counters.command_retries
+        time.sleep(0.45)
+        assert link.spray_ack_state() == "lost" and link.counters.command_retries == retries + 1
+        assert link.spray_ack_state() == "none"
+        link.stop_spray_nowait()
+        peer.mav.command_ack_send(mavutil.mavlink.MAV_CMD_DO_SET_ACTUATOR, mavutil.mavlink.MAV_RESULT_ACCEPTED)
+        assert wait_until(lambda: link.spray_ack_state() == "acked", 2.0)
+        assert link.spray_ack_state() == "none"
+        link.stop_spray_nowait()
+        peer.mav.command_ack_send(mavutil.mavlink.MAV_CMD_DO_SET_ACTUATOR, mavutil.mavlink.MAV_RESULT_DENIED)
+        time.sleep(0.2)
+        with pytest.raises(CommandFailed) as ei:
+            link.spray_ack_state()
+        assert ei.value.command == "DO_SET_ACTUATOR" and ei.value.result == "DENIED"
+        assert link.spray_ack_state() == "none"
+    finally:
+        stop.set()
+        hb.join()
+        link.close()
+        peer.close()
+
+
 def test_lockstep_telemetry_matches_linkmodel_observation(rig):
     truths = []
     m, mock, link = rig("px4", clock="lockstep", truth_callback=truths.append)  # pre-flight setpoints are NO_TICK_MS

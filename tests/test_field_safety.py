@@ -3,6 +3,7 @@ explicit arming for real autopilots, real vehicles flown from telemetry, and a r
 the full security bundle (mTLS + ACL + signed MAVLink)."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -185,14 +186,16 @@ def _wait_flying(out: Path, p: subprocess.Popen, timeout_s: float = 120) -> None
     raise AssertionError("mission never started")
 
 
-def _vehicle_2_external(tmp_path: Path, duration_s: float) -> tuple[Path, int]:
+def _vehicle_2_external(tmp_path: Path, duration_s: float, starts=None) -> tuple[Path, int]:
     """A real-time paper mission whose vehicle 2 is an autopilot `run` does not start (the test
-    starts it, on the returned port): the config file and the port."""
+    starts it, on the returned port): the config file and the port. ``starts``: start positions
+    ``{id: (east_m, north_m)}`` that replace the paper's."""
     port = with_free_ports(load_mission(CONFIG)).vehicles[1].port
     cfg = tmp_path / "field.toml"
+    at = {v.id: (v.start_east_m, v.start_north_m) for v in load_mission(CONFIG).vehicles} | dict(starts or {})
     cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = {duration_s}\n'
-                   + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {v.start_east_m}\n"
-                             f"start_north_m = {v.start_north_m}\n"
+                   + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {at[v.id][0]}\n"
+                             f"start_north_m = {at[v.id][1]}\n"
                              + (f'connection = "udpin:127.0.0.1:{port}"\n' if v.id == 2 else "")
                              for v in load_mission(CONFIG).vehicles))
     return cfg, port
@@ -329,6 +332,31 @@ def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
     assert ends and "spray stop UNANSWERED" in ends[0]["text"] and ends[0]["severity"] == "warning", ends
     log2 = (tmp_path / "run" / "logs" / "agent2.log").read_text()
     assert "the spray stop went unanswered" in log2 and "Traceback" not in log2
+
+
+def test_an_unanswered_lease_spray_stop_never_holds_the_mission_loop(tmp_path):
+    """Half of every agent's Zenoh samples are lost (seeded link faults), the clock ticks among
+    them, so spray leases run out; from tick 3 vehicle 2's autopilot answers no spray command.
+    The lease's stop goes without waiting for its ACK: the agent asks each pass what came of
+    it, sends it again after the command timeout (1 s), and goes on ticking meanwhile. Waited
+    for, as before, each stop held the mission loop for four attempts of 1 s."""
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=4.0)
+    cfg.write_text(cfg.read_text() + "[link_faults]\nzenoh_drop = 0.5\n")
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        def inject(rec):
+            if rec.tick == 3:
+                sitl.faults.spray_unanswered = True
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=inject))
+    assert len(res.ticks) == 40
+    log2 = (tmp_path / "run" / "logs" / "agent2.log").read_text()
+    sent = re.search(r"spray lease: (\d+) stops sent, (\d+) acknowledged", log2)
+    assert sent and int(sent.group(1)) >= 1 and int(sent.group(2)) == 0, log2  # stops went; none answered
+    assert "after 4 attempts); trying again" not in log2  # what a stop waited for used to log, 4 s on
+    gaps = [float(x) for x in re.findall(r"no tick for ([0-9.]+) s", log2)]
+    assert not gaps or max(gaps) < 2.5, gaps  # a lease (0.2 s) and a timeout (1 s), not four of them
+    assert "Traceback" not in log2
 
 
 def test_refused_land_at_the_end_returns_to_launch_instead(tmp_path):

@@ -106,6 +106,21 @@ class AutopilotLink(abc.ABC):
         """Spray rate 0."""
         self.set_spray(0.0)
 
+    def stop_spray_nowait(self) -> None:
+        """Spray rate 0, without waiting for the ACK: :meth:`spray_ack_state` tells what came of
+        it, and the next :meth:`send_tick` supersedes it. The agent's spray lease uses it, so a
+        lossy link never holds its mission loop for a command's retries. This default waits
+        (:meth:`stop_spray`); a backend that sends ticks without waiting sends this so too."""
+        self.stop_spray()
+
+    def spray_ack_state(self) -> str:
+        """What came of the last spray command sent without waiting (:meth:`send_tick`,
+        :meth:`stop_spray_nowait`): ``"none"`` (nothing awaits an ACK: none was sent that way, or
+        this backend waits for it), ``"pending"`` (within its timeout), ``"acked"`` (accepted),
+        ``"lost"`` (no ACK within the timeout; counted as a retry). A rejection raises
+        :class:`CommandFailed`. Once ``acked``, ``lost`` or raised, it is ``"none"``."""
+        return "none"
+
     def send_tick(self, rate: float, xy_mission: tuple[float, float], alt_m: float,
                   time_boot_ms: int = NO_TICK_MS) -> None:
         """One control tick's outputs: the spray command for ``rate``, then the setpoint.

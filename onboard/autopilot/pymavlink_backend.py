@@ -459,34 +459,50 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         good by this tick's command). One datagram keeps the pair atomic: the vehicle never
         flies a setpoint without the spray command that goes with it."""
         self._check_tick_ack()
+        spray, pending = self._spray_nowait(rate)
+        sp = self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms)
+        self._send(spray, sp)
+        self._tick_ack = pending
+
+    def _spray_nowait(self, rate: float):
+        """The spray COMMAND_LONG for ``rate`` and what :attr:`_tick_ack` holds once it is sent."""
         cmd, params = self._spray_command(rate)
         p = list(params) + [0.0] * (7 - len(params))
         with self._ack_cond:
             seen = max(self._acks.get(cmd, (self._ack_count, None))[0], self._ack_count)
-        spray = self._conn.mav.command_long_encode(self.sysid, self.compid, cmd, 0, *p[:7])
-        sp = self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms)
-        self._send(spray, sp)
-        self._tick_ack = (cmd, seen, self._clock())
+        return self._conn.mav.command_long_encode(self.sysid, self.compid, cmd, 0, *p[:7]), (cmd, seen, self._clock())
 
-    def _check_tick_ack(self) -> None:
-        """The verdict on the last :meth:`send_tick` spray command, without waiting for it."""
-        pending, self._tick_ack = self._tick_ack, None
+    def stop_spray_nowait(self) -> None:
+        msg, pending = self._spray_nowait(0.0)
+        self._send(msg)
+        self._tick_ack = pending
+
+    def spray_ack_state(self) -> str:
+        pending = self._tick_ack
         if pending is None:
-            return
+            return "none"
         cmd, seen, sent_at = pending
         deadline = sent_at + self.command_timeout_s
         with self._ack_cond:
             got = self._acks.get(cmd)
         if got is not None and got[0] > seen and got[1] != _ACK_IN_PROGRESS:
+            self._tick_ack = None
             if got[1] != 0:
                 raise self._rejected(self._name(cmd), got[1])
-            return
+            return "acked"
         if self._clock() < deadline or self._ack_may_be_unread(deadline):
-            self._tick_ack = pending  # not yet due, or maybe not read yet: check again next time
-            return
+            return "pending"  # not yet due, or maybe not read yet
+        self._tick_ack = None
         self._counters.command_retries += 1
-        log.warning("vehicle %s: no COMMAND_ACK for %s within %.1f s (sent again with the next tick)",
-                    self.vehicle_id, self._name(cmd), self.command_timeout_s)
+        return "lost"
+
+    def _check_tick_ack(self) -> None:
+        """The verdict on the last spray command sent without waiting (a rejection raises); one
+        still pending is superseded by the command about to go."""
+        pending = self._tick_ack
+        if self.spray_ack_state() == "lost":
+            log.warning("vehicle %s: no COMMAND_ACK for %s within %.1f s (sent again with the next tick)",
+                        self.vehicle_id, self._name(pending[0]), self.command_timeout_s)
 
     def hold(self) -> None:
         self.set_mode(self.flavour.hold_mode)
