@@ -1,5 +1,6 @@
 """pymavlink backend against the real mock autopilot (sim_bridge.MockAutopilot) over UDP."""
 
+import contextlib
 import math
 import re
 import os
@@ -282,25 +283,39 @@ def test_ardupilot_spray_on_used_output_is_refused(rig):
     assert "\n" not in str(ei.value)
 
 
-def test_send_tick_is_one_datagram_and_a_refusal_surfaces_on_the_next_tick():
-    """send_tick: the spray COMMAND_LONG and the setpoint travel in one UDP datagram (so the
-    vehicle never flies a setpoint without its spray command); the ACK is not awaited, and a
-    refused command raises on the next call."""
+@contextlib.contextmanager
+def _raw_peer(flavour: str, frame: str, command_timeout_s: float):
+    """A connected link and a raw pymavlink peer that plays the autopilot (its heartbeats, at
+    10 Hz, teach the link its flavour); the test answers, or does not, for it."""
     port = free_udp_port()
-    m = mission_for(port, "ardupilot", "global_int")
+    m = mission_for(port, flavour, frame)
     peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
-    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.5)
+    link = open_autopilot(m.vehicles[0], m, command_timeout_s=command_timeout_s)
+    kind = mavutil.mavlink.MAV_AUTOPILOT_PX4 if flavour == "px4" else mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
     stop = threading.Event()
 
-    def heartbeats():  # the peer plays an ArduCopter's autopilot: the link learns it from these
+    def heartbeats():
         while not stop.is_set():
-            peer.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 4, 4)
+            peer.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, kind, 0, 4 if flavour == "ardupilot" else 0, 4)
             stop.wait(0.1)
 
     hb = threading.Thread(target=heartbeats, daemon=True)
     hb.start()
     try:
         link.connect(5)
+        yield peer, link
+    finally:
+        stop.set()
+        hb.join()
+        link.close()
+        peer.close()
+
+
+def test_send_tick_is_one_datagram_and_a_refusal_surfaces_on_the_next_tick():
+    """send_tick: the spray COMMAND_LONG and the setpoint travel in one UDP datagram (so the
+    vehicle never flies a setpoint without its spray command); the ACK is not awaited, and a
+    refused command raises on the next call."""
+    with _raw_peer("ardupilot", "global_int", 0.5) as (peer, link):
         link.send_tick(2.5, (0.5, 0.6), ALT, time_boot_ms=300)
         data, _ = peer.port.recvfrom(4096)
         msgs = peer.mav.parse_buffer(data)
@@ -312,32 +327,13 @@ def test_send_tick_is_one_datagram_and_a_refusal_surfaces_on_the_next_tick():
         with pytest.raises(CommandFailed) as ei:
             link.send_tick(2.5, (0.5, 0.6), ALT, time_boot_ms=400)
         assert ei.value.command == "DO_SET_SERVO" and ei.value.result == "DENIED"
-    finally:
-        stop.set()
-        hb.join()
-        link.close()
-        peer.close()
 
 
 def test_a_spray_stop_sent_without_waiting_reports_pending_lost_acked_or_refused():
     """stop_spray_nowait sends the spray-off COMMAND_LONG and returns at once (the agent's lease
     uses it); spray_ack_state then says pending, lost (no ACK within the timeout: a retry
     counted), acked, or raises for a refusal, and is none once told."""
-    port = free_udp_port()
-    m = mission_for(port, "px4", "local_ned")
-    peer = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2, source_component=1)
-    link = open_autopilot(m.vehicles[0], m, command_timeout_s=0.3)
-    stop = threading.Event()
-
-    def heartbeats():
-        while not stop.is_set():
-            peer.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_QUADROTOR, mavutil.mavlink.MAV_AUTOPILOT_PX4, 0, 0, 4)
-            stop.wait(0.1)
-
-    hb = threading.Thread(target=heartbeats, daemon=True)
-    hb.start()
-    try:
-        link.connect(5)
+    with _raw_peer("px4", "local_ned", 0.3) as (peer, link):
         assert link.spray_ack_state() == "none"
         t0 = time.monotonic()
         link.stop_spray_nowait()
@@ -360,11 +356,6 @@ def test_a_spray_stop_sent_without_waiting_reports_pending_lost_acked_or_refused
             link.spray_ack_state()
         assert ei.value.command == "DO_SET_ACTUATOR" and ei.value.result == "DENIED"
         assert link.spray_ack_state() == "none"
-    finally:
-        stop.set()
-        hb.join()
-        link.close()
-        peer.close()
 
 
 def test_lockstep_telemetry_matches_linkmodel_observation(rig):

@@ -153,17 +153,8 @@ def test_any_rows_of_a_plan_are_those_rows_of_the_whole_plan(seed, n, algorithm,
             assert np.array_equal(a, b), (i, a, b)
 
 
-def test_neighbour_sum_of_some_rows_is_sequential_too():
-    rng = np.random.default_rng(1)
-    for n in (3, 20, 150):
-        mask = rng.random((n, n)) < 0.5
-        v = rng.normal(size=n) * 10.0 ** rng.integers(-3, 3, size=n)
-        full = neighbour_sum(mask, v)
-        for i in range(n):
-            assert neighbour_sum(mask[i:i + 1], v, rows=[i])[0] == full[i]
-
-
 def test_neighbour_sum_is_sequential_in_row_order():
+    """Each row's sum is the sequential one, for the whole mask and for one row asked alone."""
     rng = np.random.default_rng(0)
     for n in (3, 20, 150):
         mask = rng.random((n, n)) < 0.5
@@ -175,6 +166,7 @@ def test_neighbour_sum_is_sequential_in_row_order():
                 if mask[i, j] and j != i:
                     acc += v[j]
             assert got[i] == acc
+            assert neighbour_sum(mask[i:i + 1], v, rows=[i])[0] == acc
 
 
 # --- spraying --------------------------------------------------------------------------
