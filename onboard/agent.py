@@ -168,6 +168,9 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self._must_have: set[int] = set()
         self._ensured_at: np.ndarray | None = None  # where the must-keep set was last worked out
         self._tick_no = -10  # subscriptions made before the mission count as long established
+        self._newest_reading: tuple[int, float, float] = (-1, 0.0, 0.0)  # real time: (tick, t_s, arrival)
+        self.ticks_from_readings = 0  # real time: ticks run on their readings, their ClockTick lost
+        self.ticks_run = 0
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
         self.last_clock_rx_s = self._now()
@@ -285,6 +288,8 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             # has no lease, and a swarm whose ticks take seconds (256 UAVs) would wake every agent
             # thirty times a tick for nothing: a quarter second is soon enough for a failsafe there
             tick = yield TickWait(self.ticks, LOCKSTEP_WAKE_S if self.lockstep else min(0.1, self.spray_lease_s / 4))
+            if tick is None and not self.lockstep:
+                tick = self._tick_from_readings()  # its ClockTick lost: the readings stand in for it
             if self._lease_over():
                 yield Call(lambda: self._check_lease(ap))
             if tick is None and self.lockstep and self._last_sent is not None:
@@ -322,6 +327,8 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             elif self.failsafe_active == ("link_lost", "hold"):
                 yield Call(lambda: self._resume(ap, event))
             if tick is not None and tick.phase == "sense":
+                if not self.lockstep and tick.tick <= self._tick_no:
+                    continue  # real time: a tick run already (on its readings, its ClockTick late)
                 self._silent = set(tick.silent)
                 yield from self._tick(scope, ap, tick.tick, tick.t_s, pub_status)
         self._check_stop()
@@ -359,6 +366,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         """One mission tick, as steps (:mod:`onboard.steps`)."""
         self.mission_t = t
         self._tick_no = k
+        self.ticks_run += 1
         if self._journal_resume is not None:
             self._resume_spray_total(k, t)
             self._last_cmd = None

@@ -22,16 +22,41 @@ from sprayswarm import keys, layout, wire
 # that read an agent's log see one source
 log = logging.getLogger("onboard.agent")
 
+CLOCK_GRACE_PERIODS = 0.3
+"""Real time: how long (in control periods) after the newest tick's readings an agent waits for
+that tick's ClockTick before it runs the tick on the readings alone (a lost clock sample must
+not cost a whole tick; the ground station publishes the tick just after the readings)."""
+
 
 class AgentReceive:
     """The agent's Zenoh handlers and sensor subscriptions (mixed into :class:`onboard.agent.Agent`)."""
 
     # handlers get messages the bus decoded (once for every agent of a host that subscribes)
     def _on_sensor(self, msg: wire.SensorReading):
-        self.know.reading(msg, self._now())
+        now = self._now()
+        self.know.reading(msg, now)
+        self._note_reading(msg.tick, msg.t_s, now)
 
     def _on_batch(self, msg: wire.SensorBatch):
-        self.know.batch(msg, self._now())
+        now = self._now()
+        self.know.batch(msg, now)
+        self._note_reading(msg.tick, msg.t_s, now)
+
+    def _note_reading(self, tick: int, t_s: float, now: float) -> None:
+        """Real time: the newest tick a reading came for, and when (the stand-in for a lost
+        ClockTick, :meth:`_tick_from_readings`). One tuple, replaced whole: the loop reads it unlocked."""
+        if not self.lockstep and tick > self._newest_reading[0]:
+            self._newest_reading = (tick, t_s, now)
+
+    def _tick_from_readings(self):
+        """Real time: a ``"sense"`` ClockTick for the newest tick readings came for, when its own
+        ClockTick has not come :data:`CLOCK_GRACE_PERIODS` periods after them (lost on the way;
+        the ground station sends the tick right after the readings); None otherwise."""
+        k, t_s, at = self._newest_reading
+        if self.lockstep or k <= self._tick_no or self._now() - at < CLOCK_GRACE_PERIODS * self.period:
+            return None
+        self.ticks_from_readings += 1
+        return wire.ClockTick(tick=k, t_s=t_s, period_s=self.period, mode="realtime", phase="sense")
 
     def _neighbour_msg(self, msg):
         """A neighbour's state or cell (the bus decoded it and checked that it came on its own

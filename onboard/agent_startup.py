@@ -175,6 +175,8 @@ class AgentStartup:
             if self.faults is not None:
                 self.faults.stop()
                 log.info("link faults: %s", dict(self.faults.counts))
+            log.info("mission ticks run: %d (%d on their readings alone, their ClockTick lost)",
+                     self.ticks_run, self.ticks_from_readings)
             if self.lease_stops_sent:
                 log.info("spray lease: %d stops sent, %d acknowledged (the others superseded by the next tick's "
                          "command, or unanswered)", self.lease_stops_sent, self.lease_stops)

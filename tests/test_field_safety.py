@@ -335,13 +335,13 @@ def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
 
 
 def test_an_unanswered_lease_spray_stop_never_holds_the_mission_loop(tmp_path):
-    """Half of every agent's Zenoh samples are lost (seeded link faults), the clock ticks among
+    """Four fifths of every agent's Zenoh samples are lost (seeded link faults), the clock ticks among
     them, so spray leases run out; from tick 3 vehicle 2's autopilot answers no spray command.
     The lease's stop goes without waiting for its ACK: the agent asks each pass what came of
     it, sends it again after the command timeout (1 s), and goes on ticking meanwhile. Waited
     for, as before, each stop held the mission loop for four attempts of 1 s."""
     cfg, port = _vehicle_2_external(tmp_path, duration_s=4.0)
-    cfg.write_text(cfg.read_text() + "[link_faults]\nzenoh_drop = 0.5\n")
+    cfg.write_text(cfg.read_text() + "[link_faults]\nzenoh_drop = 0.8\n")
     m = with_free_ports(load_mission(cfg))
     as_mock = load_mission(CONFIG, ["run.clock=realtime"])
     with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:

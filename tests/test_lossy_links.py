@@ -2,6 +2,8 @@
 and of the MAVLink frames between every mock and its agent, both ways (``[link_faults]``).
 Real processes in real time. Whatever the rate, the spray budgets and the geofence hold."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -39,6 +41,24 @@ def test_budgets_and_geofence_hold_at_every_loss_rate(tmp_path, rate):
     if rate > 0:
         assert all("link faults: {" in t and "'drop'" in t for t in logs), "no agent counted its faults"
     assert not any("Traceback" in t for t in logs)
+
+
+def test_a_lost_clock_tick_is_run_on_its_readings(tmp_path):
+    """Half of every agent's Zenoh samples are lost, the ClockTicks among them: an agent that
+    has a tick's readings but not its ClockTick runs the tick on them (30 % of a period after
+    they came), so it still runs nearly every tick. Without that it ran about half of them."""
+    m = with_free_ports(load_mission(CONSENSUS, [
+        "run.agent_hosts=per_vehicle", "run.clock=realtime", "run.duration_s=3.0", "run.seed=7",
+        "sensors.transport=tiles", "link_faults.zenoh_drop=0.5"]))
+    res = run_mission(m, RunOptions(out=tmp_path))
+    assert len(res.ticks) == 30
+    for v in m.vehicle_ids:
+        log_v = (tmp_path / "logs" / f"agent{v}.log").read_text()
+        got = re.search(r"mission ticks run: (\d+) \((\d+) on their readings alone", log_v)
+        assert got, log_v
+        run, stand_in = int(got.group(1)), int(got.group(2))
+        assert stand_in >= 3 and run >= 27, (v, run, stand_in)
+        assert "Traceback" not in log_v
 
 
 def test_sample_faults_are_seeded_and_counted():
