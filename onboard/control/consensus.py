@@ -87,21 +87,18 @@ def row_indices(rows, n: int) -> np.ndarray | None:
     return r.astype(np.intp, copy=False)
 
 
-def _self_cells(m: np.ndarray, rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """The cells of ``m`` (``(r, n)``) where a row meets its own UAV: the diagonal of a square
-    ``m`` when ``rows`` is None."""
+def _set_own(m: np.ndarray, rows: np.ndarray | None, value) -> np.ndarray:
+    """Set, in place, the cells of ``m`` (``(r, n)``) where a row meets its own UAV: the
+    diagonal of a square ``m`` when ``rows`` is None. Returns ``m``."""
     if rows is None:
-        return None
-    return np.arange(rows.size), rows
+        np.fill_diagonal(m, value)
+    else:
+        m[np.arange(rows.size), rows] = value
+    return m
 
 
 def _off_diagonal(mask: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-    m = np.array(mask, dtype=bool)
-    if rows is None:
-        np.fill_diagonal(m, False)
-    else:
-        m[_self_cells(m, rows)] = False
-    return m
+    return _set_own(np.array(mask, dtype=bool), rows, False)
 
 
 def neighbour_sum(mask: np.ndarray, values: np.ndarray, rows=None) -> np.ndarray:
@@ -133,10 +130,7 @@ def consensus_command(pos: np.ndarray, weights: np.ndarray, rows=None) -> np.nda
     p = np.asarray(pos, dtype=float)
     w = np.array(weights, dtype=float)
     rows = row_indices(rows, p.shape[0])
-    if rows is None:
-        np.fill_diagonal(w, 0.0)
-    else:
-        w[_self_cells(w, rows)] = 0.0
+    _set_own(w, rows, 0.0)
     r, cols = np.nonzero(w)  # row-major: for each row, j increasing
     own = r if rows is None else rows[r]
     ww = w[r, cols]
@@ -169,10 +163,7 @@ def strongest_in_reach(ids: np.ndarray, p_total: np.ndarray, adjacency: np.ndarr
     n = p_total.shape[0]
     rows = row_indices(rows, n)
     reach = np.array(adjacency, dtype=bool)
-    if rows is None:
-        np.fill_diagonal(reach, True)
-    else:
-        reach[_self_cells(reach, rows)] = True
+    _set_own(reach, rows, True)
     q = np.where(reach, np.asarray(p_total, dtype=float)[None, :], -np.inf)
     best = q.max(axis=1)
     rank = np.empty(n, dtype=np.intp)
@@ -233,10 +224,7 @@ def explicit_command(
     col_of_row[rows_ord] = np.arange(len(order))
 
     reach = np.array(adjacency, dtype=bool)
-    if rows is None:
-        np.fill_diagonal(reach, True)
-    else:
-        reach[_self_cells(reach, rows)] = True
+    _set_own(reach, rows, True)
     inside = np.asarray(inside, dtype=bool)
     covered = reach[:, rows_ord].all(axis=1) & (col_of_row[own] >= 0)
     extra_inside = inside & (col_of_row < 0)

@@ -125,13 +125,11 @@ def _inputs(
     return ids, pos, vel, adjacency, sprayed, rows
 
 
-def _take(stats: CellStats, rows: np.ndarray | None) -> CellStats:
-    """The statistics of ``rows`` (all of them when None)."""
+def _rows_of(stats: CellStats, pos: np.ndarray, vel: np.ndarray, rows: np.ndarray | None):
+    """The statistics, positions and velocities of the rows planned (all when ``rows`` is None)."""
     if rows is None:
-        return stats
-    return CellStats(mass=np.asarray(stats.mass)[rows], p_total=np.asarray(stats.p_total)[rows],
-                     mean_rho=np.asarray(stats.mean_rho)[rows], count=np.asarray(stats.count)[rows],
-                     centroid=np.asarray(stats.centroid)[rows])
+        return stats, pos, vel
+    return stats.take(rows), pos[rows], vel[rows]
 
 
 def _finish(
@@ -147,10 +145,8 @@ def _finish(
     swarm_sprayed: np.ndarray | None = None,
     rows: np.ndarray | None = None,
 ) -> Plan:
-    """The rest of a plan, row by row: ``u``, ``stats``, ``inside`` and ``mode`` are of the
-    rows planned; ``pos``, ``vel``, ``sprayed`` and ``swarm_sprayed`` of all ``n``."""
-    if rows is not None:
-        pos, vel = pos[rows], vel[rows]
+    """The rest of a plan, row by row: ``u``, ``pos``, ``vel``, ``stats``, ``inside`` and
+    ``mode`` are of the rows planned; ``sprayed`` and ``swarm_sprayed`` of all ``n``."""
     v_des = DYNAMICS[params.dynamics](u, vel, params.k_d, params.dt_s)
     setpoint, velocity = limit_and_fence(
         v_des, pos, vel, params.dt_s, params.max_speed_mps, params.max_accel_mps2,
@@ -182,10 +178,10 @@ def plan_cvt(
 ) -> Plan:
     """Plain CVT: ``u_i = -k_p (p_i - p̄_i)`` (3.2) or as an acceleration with ``-k_d v`` (3.4); spray (3.5)."""
     ids, pos, vel, adjacency, sprayed, rows = _inputs(params, ids, pos, vel, stats, adjacency, sprayed, rows)
-    mine = _take(stats, rows)
-    u = cvt_command(pos if rows is None else pos[rows], mine.centroid, params.k_p)
+    mine, my_pos, my_vel = _rows_of(stats, pos, vel, rows)
+    u = cvt_command(my_pos, mine.centroid, params.k_p)
     inside = in_area(mine.p_total, params.k_a)
-    return _finish(params, u, pos, vel, mine, adjacency, sprayed, inside, _cvt_modes(mine), swarm_sprayed, rows)
+    return _finish(params, u, my_pos, my_vel, mine, adjacency, sprayed, inside, _cvt_modes(mine), swarm_sprayed, rows)
 
 
 def plan_consensus(
@@ -216,9 +212,9 @@ def plan_consensus(
     """
     ids, pos, vel, adjacency, sprayed, rows = _inputs(params, ids, pos, vel, stats, adjacency, sprayed, rows)
     every_inside = in_area(stats.p_total, params.k_a)  # (n,): whom a row may follow
-    mine = _take(stats, rows)
+    mine, my_pos, my_vel = _rows_of(stats, pos, vel, rows)
     inside = every_inside if rows is None else every_inside[rows]
-    u_cvt = cvt_command(pos if rows is None else pos[rows], mine.centroid, params.k_p)
+    u_cvt = cvt_command(my_pos, mine.centroid, params.k_p)
     u_follow, has_leader = rendezvous_command(pos, adjacency, every_inside, params.k_c, rows)
     best = strongest_in_reach(ids, stats.p_total, adjacency, rows)
     u_lead = leader_command(pos, stats.centroid, best, params.k_p, params.k_c, rows)
@@ -231,4 +227,4 @@ def plan_consensus(
         u_exp, use = explicit_command(params, ids, pos, stats.centroid, adjacency, every_inside, rows)
         u = np.where(use[:, None], u_exp, u)
         mode = np.where(use, int(Mode.EXPLICIT), mode).astype(np.int8)
-    return _finish(params, u, pos, vel, mine, adjacency, sprayed, inside, mode, swarm_sprayed, rows)
+    return _finish(params, u, my_pos, my_vel, mine, adjacency, sprayed, inside, mode, swarm_sprayed, rows)
