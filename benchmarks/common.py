@@ -73,8 +73,8 @@ def speed_probe(periods: int = PROBE_PERIODS) -> float:
     """The machine's speed now: ms of thread CPU per period of a fixed plume problem (a paper
     case's grid, 100², ten sub-steps, four sprayers and a source; one BLAS thread), the median
     of ``periods``. The same code gives the same number on a steady machine; this one's moved by
-    up to 1.8× within minutes with nothing else running and its load average near zero (README
-    *Benchmarks*, 2026-12-24 late night), so each part's title gives the probe before and after
+    up to 1.8× within minutes with nothing else running and its load average near zero (docs/
+    benchmark-log.md, 2026-12-24 late night), so each part's title gives the probe before and after
     it, and rows from parts whose probes differ compare only as ratios. It times this
     repository's own plume code, so it also moves when that code does: compare probes of one
     commit."""

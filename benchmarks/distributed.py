@@ -263,7 +263,10 @@ THREADS = ("run.host_loop=threads",)
 before the host loop), for comparison."""
 """One agent process per UAV, as on companion computers (the layout before agent hosts)."""
 TILES_2X2 = ("sensors.tiles_x=2", "sensors.tiles_y=2")
-"""Four mesh gateways of ~210 readings each instead of 64 of ~13: fewer, larger messages."""
+"""Four mesh gateways of ~210 readings each instead of 64 of ~13: fewer, larger messages (the
+paper configs' own layout since 2026-12-21, given explicitly so that every row names its tiles)."""
+TILES_8X8 = ("sensors.tiles_x=8", "sensors.tiles_y=8")
+"""64 mesh gateways (the schema's default, and the 256-UAV example's 64 of 64 sensors each)."""
 ZONED = ("control.comm_range_m=0.25",)
 """A communication range of 0.25 m (>= 2 r_s, so the Voronoi cells stay exact): states and
 cells go on zone keys and each agent subscribes only to the zones near it."""
@@ -272,7 +275,7 @@ cells go on zone keys and each agent subscribes only to the zones near it."""
 def rows(quick: bool = False) -> list[dict]:
     """The transport floor (:mod:`benchmarks.floor`: the same processes and messages with no
     work) for 4/16/64 UAVs, lockstep speed for 4/16/64 UAVs (each sensor on its own key, batched per tile, in 8 × 8
-    or 2 × 2 tiles; 64 UAVs also with a limited communication range; the 256-UAV example), each
+    or 2 × 2 tiles, each row naming its layout; 64 UAVs also with a limited communication range; the 256-UAV example), each
     checked against ``sim``, then real-time latency at 16 (``quick``: 4 UAVs, 1 s)."""
     from .budget import budget_row, work_ms
     from .floor import floor_latency_row, floor_row
@@ -307,20 +310,21 @@ def rows(quick: bool = False) -> list[dict]:
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2, repeats=3)),
            lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE, repeats=3)),
            lockstep_row(LockstepCase(4, 5.0, extra=PER_VEHICLE, repeats=3)),
-           lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=PER_VEHICLE, repeats=3)),
+           lockstep_row(LockstepCase(4, 10.0, transport="tiles", extra=TILES_8X8 + PER_VEHICLE, repeats=3)),
            lockstep_row(LockstepCase(16, 5.0, transport="tiles", extra=TILES_2X2)),
            lockstep_row(LockstepCase(16, 5.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE)),
-           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles")),
-           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=ZONED)),
-           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=THREADS)),
-           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=PER_VEHICLE)),
-           namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles"]), "64 UAVs, tiles"),
-           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles")),
-           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles", extra=THREADS))]
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=TILES_2X2)),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=TILES_2X2 + ZONED)),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=TILES_2X2 + THREADS)),
+           lockstep_row(LockstepCase(64, 2.0, start_timeout_s=400.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE)),
+           namespaced_row(_mission_for(64, ["run.duration_s=2.0", "sensors.transport=tiles", *TILES_2X2]),
+                          "64 UAVs, tiles, sensors.tiles_x=2, sensors.tiles_y=2"),
+           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles", extra=TILES_8X8)),
+           lockstep_row(LockstepCase(256, 2.0, start_timeout_s=900.0, transport="tiles", extra=TILES_8X8 + THREADS))]
     out += [floor_latency_row(16, 100), floor_latency_row(16, 100, hosts=auto_host_count(16)),
             floor_latency_row(16, 100, hosts=auto_host_count(16), threads=True),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + THREADS),
             latency_row(16, 10.0, transport="tiles", extra=TILES_2X2 + PER_VEHICLE),
-            latency_row(16, 10.0, transport="tiles")]
+            latency_row(16, 10.0, transport="tiles", extra=TILES_8X8)]
     return out

@@ -61,7 +61,7 @@ def usable_cores() -> int:
 
 AUTO_MIN_AGENTS_PER_HOST = 8
 """``"auto"`` gives a host at least this many agents: a small swarm gets one host, not one per core.
-Measured (README *Benchmarks*): 4 UAVs in one host start about a second sooner than in two (two
+Measured (docs/benchmark-log.md): 4 UAVs in one host start about a second sooner than in two (two
 hosts' interpreters and imports compete with the ground station's and the bridge's on 2 cores)
 and fly as fast; 16 UAVs fly faster in two, with lower real-time latency."""
 

@@ -11,7 +11,7 @@ business, and the agent's code is the same under both drivers:
 * :class:`HostLoop`, an agent host: one thread steps every hosted agent until it waits, and
   sleeps until a message completes one of those waits or a deadline passes. A host of 32
   agents used to run 32 mission threads, each woken by its own messages, and their GIL
-  hand-offs were most of the host's cost (README, *Benchmarks*). A blocking action runs on
+  hand-offs were most of the host's cost (docs/benchmark-log.md). A blocking action runs on
   the agent's own thread, which the loop hands it to, so one agent's mode change never
   holds up the others.
 

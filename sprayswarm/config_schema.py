@@ -37,7 +37,7 @@ AUTO_LOCKSTEP_SPEEDUP = 5.0
 AUTO_LOCKSTEP_SPEEDUP_MAX_VEHICLES = 64
 """``run.speedup = "auto"`` in lockstep: the real-time clock around the mission (the mock
 autopilots' seconds, the take-off and the landing) runs 5 times faster for a swarm of up to 64
-vehicles (README *Benchmarks*: the paper case's take-off 3.4 s → 0.7 s). A larger swarm's start-up
+vehicles (docs/benchmark-log.md, 2026-12-24 night: the paper case's take-off 3.4 s → 0.7 s). A larger swarm's start-up
 is bound by the CPU, not the clock, and the mocks' streams, 5 times as many a wall second, would
 slow it (256 UAVs at 5×: a mode command went unanswered)."""
 
@@ -46,7 +46,7 @@ AUTO_LOCKSTEP_SPEEDUP_MAX_PROCESSES = 16
 ``"per_vehicle"``, N with an integer). At 5× PX4's offboard-loss timeout (``COM_OF_LOSS_T``,
 1 s of the stack's clock) is 0.2 s of the wall clock, and 64 agent processes on 2 cores starved
 one take-off's setpoint stream that long: its mock PX4 left OFFBOARD for LAND and the run
-stopped (README *Benchmarks*, 2026-12-24 late night). Agent hosts ("auto") step their agents
+stopped (docs/benchmark-log.md, 2026-12-24 late night). Agent hosts ("auto") step their agents
 on one loop thread and stream setpoints from one timer thread, and keep 5×."""
 
 MAX_VEHICLE_ID = 50000

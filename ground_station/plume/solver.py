@@ -86,7 +86,7 @@ def one_blas_thread():
     ground station beside the agents and autopilots, one sweep mission per worker), and OpenBLAS
     threads that spin while another process holds the core are slower than one thread: `sim` of a
     paper case took 1.5-2.3 s end to end with OpenBLAS's two threads against 1.0-1.7 s with one
-    (interleaved, README *Benchmarks*). Entering it costs about 40 µs, so it wraps a whole
+    (interleaved, docs/benchmark-log.md). Entering it costs about 40 µs, so it wraps a whole
     :meth:`~ground_station.plume.model.Plume.advance`, not each step."""
     global _blas
     if _blas is None:
