@@ -122,19 +122,13 @@ def _exit_code(e: BaseException) -> int:
 
 
 def _run_one(h: HostedAgent, bus, prefix: str) -> None:
-    from sprayswarm.process import PROFILE_ENV
+    from sprayswarm.process import profiled_call
 
-    prof_dir = os.environ.get(PROFILE_ENV) if threading.current_thread() is not threading.main_thread() else None
     try:
-        if prof_dir:  # a hosted agent's own thread, profiled on its own (cProfile sees one thread)
-            import cProfile
-
-            prof = cProfile.Profile()
-            try:
-                h.code = prof.runcall(h.agent.run, bus)
-            finally:
-                os.makedirs(prof_dir, exist_ok=True)
-                prof.dump_stats(os.path.join(prof_dir, f"agent{h.vid}-{os.getpid()}.prof"))
+        if threading.current_thread() is not threading.main_thread():
+            # a hosted agent's own thread, profiled on its own (cProfile sees one thread; the
+            # main thread is run_main's profile already)
+            h.code = profiled_call(h.agent.run, f"agent{h.vid}", bus)
         else:
             h.code = h.agent.run(bus)
     except BaseException as e:  # noqa: BLE001 - every ending of an agent is reported

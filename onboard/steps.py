@@ -28,7 +28,6 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
-import os
 import queue
 import threading
 import time
@@ -246,20 +245,9 @@ class HostLoop:
 
     # -- the loop's thread -----------------------------------------------------------------
     def _main(self) -> None:
-        from sprayswarm.process import PROFILE_ENV
+        from sprayswarm.process import profiled_call
 
-        prof_dir = os.environ.get(PROFILE_ENV)
-        if prof_dir:  # profiled like a hosted agent's thread (README, Benchmarks)
-            import cProfile
-
-            prof = cProfile.Profile()
-            try:
-                prof.runcall(self._loop)
-            finally:
-                os.makedirs(prof_dir, exist_ok=True)
-                prof.dump_stats(os.path.join(prof_dir, f"{self.name}-{os.getpid()}.prof"))
-        else:
-            self._loop()
+        profiled_call(self._loop, self.name)  # (like a hosted agent's thread, when profiling)
 
     def _loop(self) -> None:
         timers: list[tuple[float, int, _Task, Any]] = []  # (deadline, seq, task, its wait then)

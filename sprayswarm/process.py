@@ -122,25 +122,38 @@ def hard_exit(code: int) -> None:
 
 PROFILE_ENV = "SPRAYSWARM_PROFILE_DIR"
 """Diagnostics: when set, :func:`run_main` profiles the process with cProfile and writes
-``<dir>/<name>-<pid>.prof`` (read it with ``python -m pstats``)."""
+``<dir>/<name>-<pid>.prof`` (read it with ``python -m pstats``); so do an agent host's loop
+thread and each hosted agent's own thread (:func:`profiled_call`)."""
+PROFILE_CLOCK_ENV = "SPRAYSWARM_PROFILE_CLOCK"
+"""``wall`` (the default) or ``cpu``: what the profiles time. With ``cpu`` each profile counts
+its thread's CPU (``time.thread_time``), so a call that lets the GIL go (a Zenoh ``put``, a
+``sendto``, numpy allocating a large array) is not charged for the time another thread held
+it: in an agent host the wall clock charged a 0.3 µs ``np.zeros`` 104 µs that way."""
+
+
+def profiled_call(fn, name: str, *args):
+    """``fn(*args)``, under cProfile when ``SPRAYSWARM_PROFILE_DIR`` is set: the profile of this
+    thread goes to ``<dir>/<name>-<pid>.prof`` however ``fn`` ends."""
+    out = os.environ.get(PROFILE_ENV)
+    if not out:
+        return fn(*args)
+    import cProfile
+
+    clock = os.environ.get(PROFILE_CLOCK_ENV, "wall")
+    if clock not in ("wall", "cpu"):  # (a diagnostics typo must not stop a vehicle's agent)
+        log.warning("%s: expected 'wall' or 'cpu', got %r; profiling by the wall clock", PROFILE_CLOCK_ENV, clock)
+    prof = cProfile.Profile(time.thread_time) if clock == "cpu" else cProfile.Profile()
+    try:
+        return prof.runcall(fn, *args)
+    finally:
+        os.makedirs(out, exist_ok=True)
+        prof.dump_stats(os.path.join(out, f"{name}-{os.getpid()}.prof"))
 
 
 def run_main(main, name: str) -> None:
     """Run an entry point's ``main()`` and :func:`hard_exit` with its code (profiled when
     ``SPRAYSWARM_PROFILE_DIR`` is set)."""
-    out = os.environ.get(PROFILE_ENV)
-    if not out:
-        hard_exit(main())
-    import cProfile
-
-    prof = cProfile.Profile()
-    code = 1
-    try:
-        code = prof.runcall(main)
-    finally:
-        os.makedirs(out, exist_ok=True)
-        prof.dump_stats(os.path.join(out, f"{name}-{os.getpid()}.prof"))
-    hard_exit(code)
+    hard_exit(profiled_call(main, name))
 
 
 # --------------------------------------------------------------------------- signals
