@@ -327,6 +327,8 @@ class Brain:
         self._strip = 4 * params.r_s < span  # a strip 2 r_s wide holds less than half the mesh
         self.area = sensor_area_m2
         self.params = params
+        self._reach = params.r_s * (1 + 1e-9) + 1e-12  # r_s with a hair of slack against round-off
+        self._close = 2 * self._reach * (1 + 1e-9) + 1e-12  # beyond it no UAV can take one of those sensors
         self.plan_fn = CONTROLLERS[mission.control.algorithm]
 
     def _local_rows(self, own_xy, others: dict[int, np.ndarray]) -> tuple[list[int], np.ndarray]:
@@ -356,7 +358,7 @@ class Brain:
         """The indices, ascending, of the sensors within r_s of ``own_xy`` (with a hair of
         slack against round-off): the only ones that can count toward this UAV's cell."""
         own = np.asarray(own_xy, float)
-        reach = self.params.r_s * (1 + 1e-9) + 1e-12
+        reach = self._reach
         if not self._strip:  # the paper's r_s: the strip would be most of the mesh
             return np.flatnonzero(np.hypot(*(self.sensor_xy - own).T) <= reach)
         # a sensor outside the strip |east − own east| <= reach (plus a margin far above the
@@ -385,9 +387,8 @@ class Brain:
             # and only the UAVs within 2 r_s can be nearer to one of those sensors than this one
             # (or tie with it): the others are left out, which changes no sensor's nearest
             # agent among the rest nor the order of the rows kept (ties still go to the lower)
-            reach = self.params.r_s * (1 + 1e-9) + 1e-12  # near_sensors' radius
             d = np.hypot(pos[:, 0] - pos[me, 0], pos[:, 1] - pos[me, 1])
-            close = d <= 2 * reach * (1 + 1e-9) + 1e-12
+            close = d <= self._close  # (twice near_sensors' radius)
             if not close.all():
                 me = int(np.count_nonzero(close[:me]))
                 pos = pos[close]
