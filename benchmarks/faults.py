@@ -33,16 +33,24 @@ PER_VEHICLE = ("run.agent_hosts=per_vehicle",)
 
 
 def agent_pid(m, vid: int) -> int:
-    out = subprocess.run(["pgrep", "-f", f"onboard --mission {m.name} --router {m.run.router_listen[0]} "
-                                         f"--vehicle {vid} "], capture_output=True, text=True).stdout.split()
-    if not out:
-        raise RuntimeError(f"agent {vid} of {m.name} not found")
-    return int(out[0])
+    """The pid of the process that flies vehicle ``vid`` of the running mission ``m``: its
+    agent (``--vehicle ID``) or the agent host that holds it (``--vehicles 1-2,5``)."""
+    from sprayswarm.vehicle_ids import parse_ids
+
+    pattern = f"onboard --mission {m.name} --router {m.run.router_listen[0]} --vehicle"
+    for line in subprocess.run(["pgrep", "-af", pattern], capture_output=True, text=True).stdout.splitlines():
+        pid, cmd = line.split(" ", 1)
+        words = shlex.split(cmd)
+        for flag, parse in (("--vehicle", lambda spec: [int(spec)]), ("--vehicles", parse_ids)):
+            if flag in words[:-1] and vid in parse(words[words.index(flag) + 1]):
+                return int(pid)
+    raise RuntimeError(f"agent {vid} of {m.name} not found")
 
 
 def kill_agent(m, vid: int) -> tuple[float, list[str]]:
-    """SIGKILL agent ``vid`` of the running mission ``m``; returns the wall time and its
-    command line (to start it again, as a service manager would)."""
+    """SIGKILL the process that flies vehicle ``vid`` of the running mission ``m`` (its agent,
+    or the agent host with every agent it holds); returns the wall time and its command line
+    (to start it again, as a service manager would)."""
     pid = agent_pid(m, vid)
     argv = [a.decode() for a in Path(f"/proc/{pid}/cmdline").read_bytes().rstrip(b"\0").split(b"\0")]
     if len(argv) == 1:  # a warm child of `run` (its title, set by setproctitle, is one string)

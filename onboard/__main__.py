@@ -81,9 +81,15 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --mavlink, --tlog and --journal name one vehicle's files; with --vehicles use --tlog-dir "
               "and --journal-dir", file=sys.stderr)
         return EXIT_USAGE
-    who = f"agent{vids[0]}" if len(vids) == 1 else f"host[{format_ids(vids)}] %(threadName)s"
+    # a host's line names the agent it speaks for, whichever shared thread logged it (onboard.logtag)
+    who = f"agent{vids[0]}" if len(vids) == 1 else f"host[{format_ids(vids)}] %(speaker)s"
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
                         format=f"%(asctime)s {who} %(levelname)s %(name)s: %(message)s")
+    if len(vids) > 1:
+        from onboard.logtag import SpeakerFilter
+
+        for handler in logging.getLogger().handlers:
+            handler.addFilter(SpeakerFilter())
     # `kill -USR1 PID` writes every thread's stack to stderr (the agent's log under `run`),
     # and the agent goes on: what a start-up that hangs is waiting on, without stopping it
     if STACK_DUMP_SIGNAL is not None:

@@ -14,6 +14,8 @@ An agent declares its subscribers, publishers and liveliness token through an
   remote-only, as before (no local subscriber wants its own samples).
 * :meth:`AgentBus.close` releases everything that agent declared (its token goes, so the
   ground station and dashboards see it leave), while the session and the other agents stay.
+* Each handler runs under its agent's label (:mod:`onboard.logtag`), so what it logs on the
+  shared receive thread names the agent it speaks for.
 
 A message on a vehicle's own key (``…/uav/<id>/…``) that names another vehicle is dropped and
 counted (``IdMismatch``) once, for every agent. A handler that raises is logged and counted; it never stops the others (the dispatch loop
@@ -29,6 +31,8 @@ from typing import Any, Callable
 from sprayswarm import wire
 from sprayswarm.zenoh_conf import Owner, SessionScope
 
+from .logtag import SPEAKER, speaking_for
+
 log = logging.getLogger(__name__)
 
 __all__ = ["SharedSession", "AgentBus"]
@@ -36,11 +40,12 @@ __all__ = ["SharedSession", "AgentBus"]
 
 class _Fanout:
     """One Zenoh subscriber on ``key``: decode each sample as ``cls`` once, then call every
-    handler. The handler tuple is replaced, never mutated, so the callback reads it unlocked."""
+    handler, each under its agent's label. The tuple of ``(label, handler)`` is replaced,
+    never mutated, so the callback reads it unlocked."""
 
     def __init__(self, session: "SharedSession", key: str, cls: type):
         self.key, self.cls = key, cls
-        self.handlers: tuple[Callable[[Any], None], ...] = ()
+        self.handlers: tuple[tuple[str | None, Callable[[Any], None]], ...] = ()
         self.drops = session.drops
         self.per_uav = key.split("/")[2:3] == ["uav"]
         self.sub = session.scope.subscriber(key, self._on_sample)
@@ -58,13 +63,18 @@ class _Fanout:
                 log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped %s of vehicle %s on %s (IdMismatch #%d)",
                         type(msg).__name__, vid, sample.key_expr, n)
                 return
-        for h in self.handlers:
-            try:
-                h(msg)
-            except Exception:  # noqa: BLE001 - one agent's bug must not starve the others
-                n = self.drops.add("HandlerError")
-                log.log(logging.ERROR if n <= 3 else logging.DEBUG, "handler for %s failed", self.key,
-                        exc_info=True)
+        outer = SPEAKER.set(None)
+        try:
+            for who, h in self.handlers:
+                SPEAKER.set(who)  # (not a wrapper a handler: this runs for every agent of a host, every sample)
+                try:
+                    h(msg)
+                except Exception:  # noqa: BLE001 - one agent's bug must not starve the others
+                    n = self.drops.add("HandlerError")
+                    log.log(logging.ERROR if n <= 3 else logging.DEBUG, "handler for %s failed", self.key,
+                            exc_info=True)
+        finally:
+            SPEAKER.reset(outer)
 
 
 class SharedSession:
@@ -83,11 +93,12 @@ class SharedSession:
         self._declaring: dict[tuple[str, type], threading.Event] = {}  # set once the fanout is in _fanouts
         self._lock = threading.Lock()
 
-    def view(self) -> "AgentBus":
-        return AgentBus(self)
+    def view(self, speaker: str | None = None) -> "AgentBus":
+        """An agent's view; ``speaker`` labels what its handlers log (``agent3``)."""
+        return AgentBus(self, speaker)
 
-    def _subscribe(self, key: str, cls: type, handler) -> tuple[_Fanout, Callable]:
-        """Add ``handler`` to the fanout of ``(key, cls)``, declaring its Zenoh subscriber if
+    def _subscribe(self, key: str, cls: type, handler: tuple) -> tuple[_Fanout, tuple]:
+        """Add ``handler`` (its ``(label, function)``) to the fanout of ``(key, cls)``, declaring its Zenoh subscriber if
         it is the first. The declaration (a round trip to the router, tens of ms in a loaded
         host of 128 agents) is made outside the session's lock, so agents subscribing to other
         keys meanwhile do not queue behind it; one asking for the same key waits for it."""
@@ -138,9 +149,11 @@ class AgentBus(Owner):
     """One agent's declarations on a :class:`SharedSession` (the same calls as a
     :class:`SessionScope`, but handlers get decoded messages)."""
 
-    def __init__(self, shared: SharedSession):
+    def __init__(self, shared: SharedSession, speaker: str | None = None):
         super().__init__()
         self.shared = shared
+        self.speaker = speaker
+        """The label its handlers log under (:mod:`onboard.logtag`), or None."""
 
     @property
     def drops(self) -> wire.DropCounter:
@@ -149,7 +162,7 @@ class AgentBus(Owner):
     def subscriber(self, key: str, cls: type, handler: Callable[[Any], None]):
         """``handler(msg)`` for every ``cls`` message on ``key``; returns a handle for
         :meth:`release`."""
-        handle = self.shared._subscribe(key, cls, handler)
+        handle = self.shared._subscribe(key, cls, (self.speaker, handler))
         return self.own(handle, lambda: self.shared._unsubscribe(*handle))
 
     def publisher(self, key: str, *, lossless: bool = False):
@@ -182,6 +195,8 @@ class AgentBus(Owner):
         """``handler(sample)`` for every liveliness change (PUT: a token appeared, DELETE: it
         went) on ``key``, on the control session; each agent gets its own (they are rare)."""
         ctl = self.shared.ctl
+        if self.speaker is not None:
+            handler = speaking_for(self.speaker, handler)
         sub = ctl.liveliness_subscriber(key, handler)
         return self.own(sub, lambda: ctl.release(sub))
 

@@ -177,13 +177,13 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
                     ctl = open_scope()  # the swarm's liveliness
                     scopes.append(ctl)
                     shared = SharedSession(scope, shared=len(agents) > 1, ctl=ctl)
-                buses[h.vid] = shared.view()
+                buses[h.vid] = shared.view(f"agent{h.vid}")
             else:  # its own identity, its own sessions
                 scope = open_scope(tls)
                 scopes.append(scope)
                 ctl = open_scope(tls)
                 scopes.append(ctl)
-                buses[h.vid] = SharedSession(scope, shared=False, ctl=ctl).view()
+                buses[h.vid] = SharedSession(scope, shared=False, ctl=ctl).view(f"agent{h.vid}")
         if len(agents) == 1:  # a lone agent runs in the main thread, exactly as it always did
             h = agents[0]
             _run_one(h, buses[h.vid], prefix)

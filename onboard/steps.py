@@ -34,6 +34,8 @@ import time
 from collections.abc import Callable, Generator
 from typing import Any
 
+from .logtag import SPEAKER
+
 log = logging.getLogger(__name__)
 
 __all__ = ["Call", "Inbox", "TickWait", "Sleep", "HostLoop", "run_blocking", "Steps", "YIELD"]
@@ -259,11 +261,14 @@ class HostLoop:
             self.passes += 1
             self.steps += len(ready)
             t0 = time.thread_time()
+            outer = SPEAKER.set(None)
             for task in ready:  # in the order they were woken (a yielded one after the others)
+                SPEAKER.set(task.name)  # what its steps log names its agent (onboard.logtag)
                 try:
                     self._step(task, timers)
                 except BaseException as e:  # noqa: BLE001 - a wait that failed ends its agent, not the loop
                     self._finish(task, "raise", e)
+            SPEAKER.reset(outer)
             self.busy_s += time.thread_time() - t0
             if len(timers) > 64 + 8 * len(self._live):  # drop the timers of waits that are over
                 timers[:] = [e for e in timers if not e[2].done and e[2].wait is e[3]]

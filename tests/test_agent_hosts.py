@@ -5,8 +5,10 @@ declarations with it."""
 
 from __future__ import annotations
 
+import logging
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,6 +19,8 @@ from hypothesis import strategies as st
 from ground_station.router import Router
 from onboard.bus import SharedSession
 from onboard.host import host_groups
+from onboard.logtag import SpeakerFilter
+from onboard.steps import HostLoop, Sleep
 from sprayswarm import keys, wire
 from sprayswarm.config import load_mission
 from sprayswarm.vehicle_ids import format_ids, parse_ids
@@ -308,3 +312,67 @@ def test_shared_session_declares_outside_its_lock_and_once_per_key(router_ep, mo
         for v in views:
             v.close()
         assert shared.subscriptions() == 0
+
+
+class _Lines(logging.Handler):
+    """Every record's (speaker, message), as the host's log format shows them."""
+
+    def __init__(self):
+        super().__init__()
+        self.addFilter(SpeakerFilter())
+        self.lines: list[tuple[str, str]] = []
+
+    def emit(self, record):
+        self.lines.append((record.speaker, record.getMessage()))
+
+
+def test_a_hosts_log_lines_name_the_agent_they_speak_for_on_every_shared_thread(router_ep):
+    """In a host, a line logged by an agent's Zenoh handler (on Zenoh's receive thread), by its
+    liveliness handler, or by its steps on the host loop names that agent; a line logged for
+    no agent keeps its thread's name."""
+    lines = _Lines()
+    root = logging.getLogger()
+    root.addHandler(lines)
+    said = logging.getLogger("tests.host_log")
+    said.setLevel(logging.INFO)
+    try:
+        with open_session(client_config([router_ep])) as host, open_session(client_config([router_ep])) as gs, \
+                open_session(client_config([router_ep])) as ctl:
+            shared = SharedSession(host, shared=True, ctl=ctl)
+            views = {v: shared.view(f"agent{v}") for v in (1, 2)}
+            heard = {1: [], 2: []}
+            for v, bus in views.items():
+                def on_tick(msg, v=v):
+                    said.info("tick %d heard", msg.tick)
+                    heard[v].append(msg)
+                bus.subscriber(keys.clock("m"), wire.ClockTick, on_tick)
+                bus.liveliness_subscriber(keys.uav_all("m", "alive"), lambda s: said.info("token %s", s.key_expr))
+            pub = gs.publisher(keys.clock("m"))
+            assert wait_until(lambda: heard[1] and heard[2], every=lambda: pub.put(wire.encode(_tick(1))))
+            gs.liveliness_token(keys.uav_alive("m", 9))
+            assert wait_until(lambda: sum("token" in m for _, m in lines.lines) >= 2)
+
+            def steps(n):
+                said.info("step of %d", n)
+                yield Sleep(0.01)
+                said.info("step of %d again", n)
+                return n
+
+            loop = HostLoop("host-loop")
+            out = {}
+            threads = [threading.Thread(target=lambda n=n: out.__setitem__(n, loop.run(steps(n), f"agent{n}")))
+                       for n in (1, 2)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(5.0)
+            assert out == {1: 1, 2: 2}
+            said.info("for nobody")
+    finally:
+        root.removeHandler(lines)
+    mine = [(who, m) for who, m in lines.lines if m.startswith(("tick", "token", "step", "for nobody"))]
+    assert {("agent1", "tick 1 heard"), ("agent2", "tick 1 heard")} <= set(mine)
+    assert {who for who, m in mine if m.startswith("token")} == {"agent1", "agent2"}
+    assert {(who, m) for who, m in mine if m.startswith("step")} == {
+        ("agent1", "step of 1"), ("agent1", "step of 1 again"), ("agent2", "step of 2"), ("agent2", "step of 2 again")}
+    assert ("MainThread", "for nobody") in mine

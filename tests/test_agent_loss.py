@@ -155,15 +155,16 @@ def _until_restarted_agent_decides(state: dict, log: Path, text: str, timeout_s:
         state["decided"] = True
 
 
-def _run_restarting(m, tmp_path, progress, state) -> tuple:
-    """Run ``m``; the ``progress`` hook kills an agent and starts it again into ``state["proc"]``.
-    Returns the result, the restarted agent's exit code and its log."""
+def _run_restarting(m, tmp_path, progress, state, log_name: str = "agent2-restarted.log") -> tuple:
+    """Run ``m``; the ``progress`` hook kills an agent (or agent host) and starts it again into
+    ``state["proc"]``, logging to ``tmp_path / log_name``. Returns the result, the restarted
+    process's exit code and its log."""
     try:
         res = run_mission(m, RunOptions(out=tmp_path, progress=progress))
         rc = _stop(state.get("proc"))
     finally:
         _stop(state.get("proc"), 1.0)
-    return res, rc, (tmp_path / "agent2-restarted.log").read_text()
+    return res, rc, (tmp_path / log_name).read_text()
 
 
 def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
@@ -225,6 +226,57 @@ def test_restarted_agent_rejoins_within_the_failsafe_window(tmp_path):
     assert bad == 0 and intervals >= 2 * 7, intervals
     gap = np.diff(stamps)
     assert gap.min() >= -0.01 and stamps[0] < state["wall"] < stamps[-1]
+
+
+def test_a_restarted_agent_host_rejoins_with_every_agent_it_held(tmp_path):
+    """Software runs host several agents in one process: the host of vehicles 1 and 2 is
+    SIGKILLed at t = 1.5 s (lockstep, two hosts of two) and started again at once with its own
+    command line. Both vehicles are lost, both agents decide on their own and rejoin (ArduPilot
+    mocks whose GCS failsafe waits 60 s of wall time hold them in GUIDED), the other host's
+    agents each take both back, and the run ends with nothing lost and the budgets held. Every
+    line of the hosts' logs names the agent it speaks for, whichever shared thread logged it."""
+    m = load_mission(CONSENSUS, ["run.agent_hosts=2", "run.duration_s=15.0", "spray.budget=swarm", "spray.k_s=30.0",
+                                 "spray.swarm_count=ledger"])
+    vehicles = list(m.vehicles)
+    for i in (0, 1):
+        vehicles[i] = vehicles[i].model_copy(update={"flavour": "ardupilot", "tank_capacity": 20.0,
+                                                     "autopilot_params": {"FS_GCS_TIMEOUT": 300.0}})
+    m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
+    log_path = tmp_path / "host-restarted.log"
+    state = {}
+
+    def progress(rec):
+        if rec.tick == 15 and not state:
+            state["wall"], state["argv"] = kill_agent(m, 1)
+            state["proc"] = _restart(state["argv"], log_path)
+        elif "proc" in state:
+            wait_until(lambda: state["proc"].poll() is not None or log_path.read_text().count("rejoins the swarm") >= 2,
+                       60.0)
+
+    res, rc, out = _run_restarting(m, tmp_path, progress, state, log_path.name)
+    assert "--vehicles" in state["argv"] and state["argv"][state["argv"].index("--vehicles") + 1] == "1-2"
+    assert rc == 0 and "Traceback" not in out, out[-2000:]
+    for v in (1, 2):
+        assert re.search(rf"host\[1-2\] agent{v} WARNING onboard\.agent: vehicle {v}: restarted mid-mission; "
+                         "rejoins the swarm", out), out[-2000:]
+    assert len(res.ticks) == 150
+    kinds = [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
+    for v in (1, 2):
+        assert ("vehicle_lost", v) in kinds and ("rejoined", v) in kinds and ("vehicle_rejoined", v) in kinds
+    assert res.extra["lost_vehicles"] == []
+    # the other host's two agents each took both back, and say so under their own names
+    other = (tmp_path / "logs" / "host2.log").read_text()
+    for mine in (3, 4):
+        for back in (1, 2):
+            assert f"agent{mine} WARNING onboard.agent: vehicle {back} is back in the swarm" in other, other[-2000:]
+    # each restarted agent counted its own spray from its own journal, under its own name
+    for v in (1, 2):
+        assert re.search(rf"agent{v} WARNING onboard\.agent: restarted: ([0-9.]+) units sprayed before", out)
+    back_t = max(e["t_s"] for e in res.extra["events"] if e["kind"] == "vehicle_rejoined")
+    late = np.array([r.pos for r in res.ticks if r.t_s > back_t + 0.5])
+    assert all(np.linalg.norm(late[-1, i] - late[0, i]) > 0.01 for i in (0, 1)), "a rejoined vehicle did not move"
+    sprayed = np.asarray(res.spray_total)
+    assert (sprayed[:2] <= 20.0 + 1e-9).all() and sprayed.sum() <= 30.0 * (1 + 1e-9), sprayed
 
 
 def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):

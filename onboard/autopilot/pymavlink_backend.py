@@ -70,6 +70,7 @@ from .base import (  # noqa: E402
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour  # noqa: E402
 from .link_io import TlogWriter, widen_receive_buffer  # noqa: E402
+from ..logtag import speaking_for  # noqa: E402
 from .link_loop import TimerTask, receiver, timer  # noqa: E402
 from .tlog_tap import serial_device  # noqa: E402
 
@@ -180,7 +181,10 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
         self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack}
         self._receiver = receiver()
-        self._rx = self._receiver.register(lambda: self._conn.fd, self._on_readable)
+        # the receiver and timer threads are shared by every link of the process: what they log
+        # for this link names its agent (onboard.logtag)
+        self._speaker = f"agent{self.vehicle_id}"
+        self._rx = self._receiver.register(lambda: self._conn.fd, speaking_for(self._speaker, self._on_readable))
 
     # ------------------------------------------------------------------ receive
     def _on_readable(self, budget: int) -> float:
@@ -435,7 +439,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"start_setpoint_stream: rate_hz must be > 0, got {rate_hz!r}")
         self.stop_setpoint_stream()
-        self._stream = timer().every(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz, self._resend_setpoint)
+        self._stream = timer().every(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz,
+                                    speaking_for(self._speaker, self._resend_setpoint))
 
     def stop_setpoint_stream(self) -> None:
         s, self._stream = self._stream, None
@@ -521,7 +526,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
 
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
         if self._gcs_hb is None:
-            self._gcs_hb = timer().every(f"gcs-heartbeat-{self.vehicle_id}", 1.0 / rate_hz, self._gcs_heartbeat_once)
+            self._gcs_hb = timer().every(f"gcs-heartbeat-{self.vehicle_id}", 1.0 / rate_hz,
+                                   speaking_for(self._speaker, self._gcs_heartbeat_once))
 
     def telemetry(self) -> Telemetry:
         return self._tracker.snapshot()
