@@ -279,6 +279,51 @@ def test_a_restarted_agent_host_rejoins_with_every_agent_it_held(tmp_path):
     assert (sprayed[:2] <= 20.0 + 1e-9).all() and sprayed.sum() <= 30.0 * (1 + 1e-9), sprayed
 
 
+def test_a_restarted_hosts_agents_decide_each_for_itself(tmp_path):
+    """The host of vehicles 1 (PX4: offboard lost → Land) and 2 (ArduPilot, holding in GUIDED)
+    is SIGKILLed and started again once vehicle 1 has landed and disarmed: in the one process,
+    agent 1 says why it stays out and ends, agent 2 rejoins and flies to the end, and the host
+    exits 0. Only vehicle 1 is lost at the end (lockstep)."""
+    m = load_mission(CONSENSUS, ["run.agent_hosts=2", "run.duration_s=30.0"])
+    vehicles = list(m.vehicles)
+    vehicles[1] = vehicles[1].model_copy(update={"flavour": "ardupilot", "autopilot_params": {"FS_GCS_TIMEOUT": 300.0}})
+    m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
+    log_path = tmp_path / "host-restarted.log"
+    tlog = tmp_path / "tlogs" / "mock" / "vehicle1.tlog"
+    state = {}
+
+    def later(argv):
+        deadline = time.time() + 120
+        while time.time() < deadline:  # COM_OF_LOSS_T of mission time, then the landing from 10 m
+            if any(not armed for t, _, armed in _heartbeats(tlog, 1) if t > state["wall"]):
+                break
+            time.sleep(0.5)
+        state["proc"] = _restart(argv, log_path)
+
+    def decided() -> bool:
+        text = log_path.read_text()
+        return state["proc"].poll() is not None or ("stays out" in text and "rejoins the swarm" in text)
+
+    def progress(rec):
+        if rec.tick == 20 and not state:
+            import threading
+
+            state["wall"], argv = kill_agent(m, 1)
+            threading.Thread(target=later, args=(argv,), daemon=True).start()
+        elif "proc" in state and not state.get("decided"):
+            state["decided"] = wait_until(decided, 60.0)
+
+    res, rc, out = _run_restarting(m, tmp_path, progress, state, log_path.name)
+    assert rc == 0 and "Traceback" not in out, out[-2000:]
+    assert re.search(r"agent1 WARNING onboard\.agent: vehicle 1: restarted mid-mission; stays out of the swarm: "
+                     r"its vehicle is disarmed", out), out[-2000:]
+    assert re.search(r"agent2 WARNING onboard\.agent: vehicle 2: restarted mid-mission; rejoins the swarm", out)
+    assert len(res.ticks) == 300 and res.extra["lost_vehicles"] == [1]
+    kinds = [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
+    assert ("stays_out", 1) in kinds and ("vehicle_rejoined", 2) in kinds and ("mission_end", 2) in kinds
+    assert ("vehicle_rejoined", 1) not in kinds
+
+
 def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
     """Agent 2 (PX4, offboard lost → Land) is started again only once its vehicle has landed and
     disarmed (seen in its mock's tlog): it says in one line why it stays out, publishes that, and
