@@ -394,7 +394,7 @@ class Brain:
                 pos = pos[close]
         area = self.area if np.ndim(self.area) == 0 else np.asarray(self.area)[near]
         stats = cell_stats(self.sensor_xy[near], np.asarray(values, float)[near], pos, self.params.r_s, area)
-        return CellResult(stats_row=_row(stats, me), neighbours=nbrs)
+        return CellResult(stats_row=stats.take(slice(me, me + 1)), neighbours=nbrs)
 
     def plan(
         self,
@@ -439,12 +439,3 @@ class Brain:
             p_total=float(p_total[me]),
         )
 
-
-def _row(stats: CellStats, i: int) -> CellStats:
-    return CellStats(
-        mass=stats.mass[i : i + 1],
-        p_total=stats.p_total[i : i + 1],
-        mean_rho=stats.mean_rho[i : i + 1],
-        count=stats.count[i : i + 1],
-        centroid=stats.centroid[i : i + 1],
-    )

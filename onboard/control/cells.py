@@ -45,9 +45,10 @@ class CellStats:
     centroid: np.ndarray
     """(n, 2) mass centroid ``p̄_i = Σ q ρ_q / Σ ρ_q`` (m); ``p_i`` itself when the mass is <= 0."""
 
-    def take(self, rows: np.ndarray | list[int]) -> "CellStats":
-        """The statistics of the selected rows, in that order (e.g. to build a sub-problem)."""
-        idx = np.asarray(rows, dtype=np.intp)
+    def take(self, rows: np.ndarray | list[int] | slice) -> "CellStats":
+        """The statistics of the selected rows, in that order (e.g. to build a sub-problem); a
+        slice gives views, with no copy (one agent's own row: ``take(slice(i, i + 1))``)."""
+        idx = rows if isinstance(rows, slice) else np.asarray(rows, dtype=np.intp)
         return CellStats(
             mass=self.mass[idx],
             p_total=self.p_total[idx],
