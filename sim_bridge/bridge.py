@@ -67,6 +67,7 @@ class Bridge:
         self._ready_sub = None
         self._swarm_tick: int | None = None  # lockstep: the last tick the ground station sensed
         self._lockstep_started = threading.Event()
+        self._mission_ended = False  # the ground station's clock said "end": agents now land and leave
         self._group: MockGroup | None = None
         from sprayswarm.wire import DropCounter
 
@@ -107,6 +108,8 @@ class Bridge:
                 if m.orphaned:
                     failsafe.catch_up(m, tick.tick)
             return
+        if tick.phase == "end":
+            self._mission_ended = True
         if tick.phase in ("start", "end") and self.mission.link_faults.active:
             for m in self.mocks.values():  # the link faults run with the mission clock only
                 m.faults.link(self.mission.link_faults, on=tick.phase == "start")
@@ -137,7 +140,8 @@ class Bridge:
             return
         mock = self.mocks.get(info.id) if info.kind == "uav_alive" else None
         if mock is not None:
-            failsafe.orphan(mock, self._swarm_tick if self.clock == "lockstep" else None)
+            failsafe.orphan(mock, self._swarm_tick if self.clock == "lockstep" else None,
+                            lockstep=self.clock == "lockstep", after_end=self._mission_ended)
 
     def _on_ready(self, sample) -> None:
         from sprayswarm import wire
@@ -217,7 +221,9 @@ class Bridge:
 
     def stop(self) -> None:
         if self.mocks:
-            log.warning("bridge counters at exit: %s", self.counts())
+            counts = self.counts()
+            # (one line either way; a warning only when something was dropped, refused or repeated)
+            log.log(logging.WARNING if any(counts.values()) else logging.INFO, "bridge counters at exit: %s", counts)
         if self._group is not None:
             self._group.stop()  # stops its mocks
             self._group = None

@@ -105,6 +105,16 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
     # the other agents did not stop: they finished the mission normally
     for v in (1, 3, 4):
         assert "mission_end" in " ".join(e["kind"] for e in res.extra["events"] if e["vehicle_id"] == v)
+    _assert_bridge_warns_of_the_lost_agent_alone(tmp_path, 2, "its agent is gone; stepping on the ground-station clock")
+
+
+def _assert_bridge_warns_of_the_lost_agent_alone(run_dir: Path, lost: int, why: str) -> None:
+    """The bridge's log (at its default level, warnings) warns of the one agent lost
+    mid-mission, saying what its mock does now; the other agents leaving once the mission has
+    ended is not a warning (an informational line, shown with ``-v``)."""
+    text = (run_dir / "logs" / "sim_bridge.log").read_text()
+    assert f"WARNING sim_bridge.failsafe: mock {lost}: {why}" in text, text[-2000:]
+    assert len(re.findall(r"WARNING sim_bridge\.failsafe: mock \d+: its agent is gone", text)) == 1, text[-2000:]
 
 
 def test_agent_killed_realtime_measures_the_swarm_dropping_it(tmp_path):
@@ -125,6 +135,7 @@ def test_agent_killed_realtime_measures_the_swarm_dropping_it(tmp_path):
     res.extra["loss_latency_s"] = latency
     print(f"\nkill -> every other agent plans without vehicle 2 (real time): {latency:.3f} s (target <= 1 s)")
     assert [e["vehicle_id"] for e in res.extra["events"] if e["kind"] == "vehicle_lost"] == [2]
+    _assert_bridge_warns_of_the_lost_agent_alone(tmp_path, 2, "its agent is gone; its failsafes fly it")
 
 
 def _restart(argv: list[str], log: Path) -> subprocess.Popen:
