@@ -47,6 +47,11 @@ __all__ = ["RunOptions", "run_mission", "RunFailed", "with_free_ports"]
 
 
 MOCKS_PER_BRIDGE = 64
+CHECKLISTS_IN_FULL = 8
+"""Up to this many vehicles, ``run`` prints every vehicle's pre-flight checklist as it comes.
+In a larger swarm a mock vehicle's checklist that passes is folded into one line (a 64-UAV run
+printed 448 lines of them); a real vehicle's, and any checklist with a failed item, is printed
+in full whatever the swarm's size. Each agent's log and the run's events keep every one."""
 """Mock autopilots per ``sim_bridge`` process (up to 64 vehicles: one bridge, as before)."""
 
 
@@ -138,6 +143,18 @@ def check_external(m: Mission, external) -> None:
                         f"(its vehicles: {format_ids([v.id for v in m.vehicles])})")
 
 
+def _above_the_bar(text: str) -> None:
+    """``text`` on stderr, above the run's progress bar (which is drawn from the start, so a
+    plain write would begin on the bar's line)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # (a base install: no bar either)
+        sys.stderr.write(text + "\n")
+    else:
+        tqdm.write(text, file=sys.stderr)
+    sys.stderr.flush()
+
+
 def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     """Fly ``m`` with the distributed stack. ``result.extra["timing_s"]`` holds where the
     wall time went (:func:`timing_line` prints it as ``run`` shows a user)."""
@@ -183,13 +200,22 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 fn(msg)
         return cb
 
+    folded = set(mock_ids) if len(ids) > CHECKLISTS_IN_FULL else set()  # passing checklists: one line for all
+    checklists: dict[int, str] = {}  # vehicle -> the severity of its checklist, as they come
+
     def on_event(ev: wire.Event):
         with inbox.cond:
             inbox.events.append(ev)
         if ev.kind == "preflight" and not opts.quiet:
             with inbox.cond:  # checklists arrive on two receive threads: never interleave lines
-                sys.stderr.write(ev.text + "\n")
-                sys.stderr.flush()
+                first = ev.vehicle_id not in checklists
+                checklists[ev.vehicle_id] = ev.severity
+                if ev.severity != "info" or ev.vehicle_id not in folded:
+                    _above_the_bar(ev.text)
+                elif first and folded <= checklists.keys():
+                    passed = sorted(v for v in folded if checklists[v] == "info")
+                    _above_the_bar(f"pre-flight checklists of vehicles {format_ids(passed)}: every item passed "
+                                   "(each in its agent's log and in summary.json's events)")
         if ev.severity in ("error", "critical"):
             log.warning("event from %s: %s", ev.source, ev.text)
 

@@ -223,3 +223,20 @@ def test_verbose_run_gives_its_children_debug_logs_too(tmp_path):
     assert " INFO sim_bridge" in logs[True]["sim_bridge"]
     assert not any(" DEBUG " in text for text in logs[False].values())
     assert " INFO sim_bridge" not in logs[False]["sim_bridge"]
+
+
+@pytest.mark.parametrize("config, n", [("config/paper/consensus.toml", 4), ("config/examples/sixteen_uavs.toml", 16)])
+def test_run_prints_each_checklist_of_a_small_swarm_and_folds_a_large_ones_passing_ones(tmp_path, config, n):
+    """`run` prints every vehicle's pre-flight checklist up to 8 vehicles; above that, the
+    checklists of mock vehicles that pass are one line for all (a 64-UAV run printed 448 lines
+    of them), each still in the run's events. Every line stands above the progress bar."""
+    r = run("ground_station", "run", config, "--set", "run.duration_s=0.3", "--auto-ports", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr[-2000:]
+    full = r.stderr.count("pre-flight checklist, vehicle ")
+    folded = r.stderr.count(f"pre-flight checklists of vehicles 1-{n}: every item passed")
+    assert (full, folded) == ((4, 0) if n <= 8 else (0, 1)), r.stderr[-3000:]
+    # no line begins on the progress bar's own line
+    assert not [ln for ln in r.stderr.split("\n") if "tick/s]pre-flight" in ln], r.stderr[-2000:]
+    events = json.loads((tmp_path / "summary.json").read_text())["events"]
+    texts = [e["text"] for e in events if e["kind"] == "preflight"]
+    assert len(texts) == n and all(t.startswith("pre-flight checklist, vehicle ") and "[ ]" not in t for t in texts)
