@@ -92,11 +92,27 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
             worker.close()
 
 
+SPRAY_IN_FULL = 8
+"""Up to this many UAVs the summary line gives each one's spray total; a larger swarm's gives
+the sum and the largest (256 totals made a line of 1,700 characters). summary.json has them all."""
+
+
+def spray_text(summary: dict) -> str:
+    """The summary line's spray part: every UAV's total, or in a large swarm the sum and the
+    largest with its vehicle."""
+    totals = summary["spray_total"]
+    if len(totals) <= SPRAY_IN_FULL:
+        return "spray=" + ", ".join(f"{x:.2f}" for x in totals)
+    ids = summary.get("vehicle_ids") or list(range(1, len(totals) + 1))
+    top = max(range(len(totals)), key=lambda i: totals[i])
+    return (f"spray={sum(totals):.2f} over {len(totals)} UAVs (most: vehicle {ids[top]}, {totals[top]:.2f}; "
+            "each in summary.json)")
+
+
 def cmd_sim(a) -> int:
     s = run_sim(a.config, a.out, a.set, a.quiet)
     print(f"{s['mission']}: P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, P_final={s['P_final']:.4f}, "
-          f"spray={', '.join(f'{x:.2f}' for x in s['spray_total'])}, "
-          f"mass balance error={s['mass_balance_error']:.1e}")
+          f"{spray_text(s)}, mass balance error={s['mass_balance_error']:.1e}")
     print(f"wrote {a.out}/summary.json, timeseries.csv and figures")
     return 0
 
@@ -277,7 +293,7 @@ def cmd_run(a) -> int:
         print(f"error: run failed: {e}", file=sys.stderr)
         return 1
     print(f"{s['mission']} (distributed, {s['mode']}): P_max={s['P_max']:.4f} at t={s['t_max']:.3f}s, "
-          f"P_final={s['P_final']:.4f}, spray={', '.join(f'{x:.2f}' for x in s['spray_total'])}")
+          f"P_final={s['P_final']:.4f}, {spray_text(s)}")
     if s.get("timing_s"):
         from .mission_run import timing_line
 

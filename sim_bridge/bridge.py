@@ -221,9 +221,10 @@ class Bridge:
 
     def stop(self) -> None:
         if self.mocks:
-            counts = self.counts()
-            # (one line either way; a warning only when something was dropped, refused or repeated)
-            log.log(logging.WARNING if any(counts.values()) else logging.INFO, "bridge counters at exit: %s", counts)
+            # (one line either way, naming only what counted something; a warning only when
+            # something was dropped, refused or repeated)
+            counts = {k: v for k, v in self.counts().items() if v}
+            log.log(logging.WARNING if counts else logging.INFO, "bridge counters at exit: %s", counts or "none")
         if self._group is not None:
             self._group.stop()  # stops its mocks
             self._group = None

@@ -240,3 +240,20 @@ def test_run_prints_each_checklist_of_a_small_swarm_and_folds_a_large_ones_passi
     events = json.loads((tmp_path / "summary.json").read_text())["events"]
     texts = [e["text"] for e in events if e["kind"] == "preflight"]
     assert len(texts) == n and all(t.startswith("pre-flight checklist, vehicle ") and "[ ]" not in t for t in texts)
+
+
+@pytest.mark.parametrize("config", ["config/paper/consensus.toml", "config/examples/sixteen_uavs.toml"])
+def test_sims_summary_line_gives_each_spray_total_of_a_small_swarm_and_the_sum_of_a_large_one(tmp_path, config):
+    """Up to 8 UAVs the line gives each one's spray total; above, the sum and the largest with
+    its vehicle (256 totals made one line of 1,700 characters), as summary.json has them."""
+    r = run("ground_station", "sim", config, "--out", str(tmp_path), "--quiet", "--set", "run.duration_s=1.0")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "summary.json").read_text())
+    totals, line = s["spray_total"], r.stdout.splitlines()[0]
+    if len(totals) <= 8:
+        assert "spray=" + ", ".join(f"{x:.2f}" for x in totals) + "," in line, line
+    else:
+        top = max(range(len(totals)), key=totals.__getitem__)
+        want = (f"spray={sum(totals):.2f} over {len(totals)} UAVs (most: vehicle {s['vehicle_ids'][top]}, "
+                f"{totals[top]:.2f}; each in summary.json)")
+        assert want in line and len(line) < 200, line
