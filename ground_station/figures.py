@@ -56,6 +56,21 @@ class Frame:
                    data.concentration_map is not None)
 
 
+LEGEND_MAX_UAVS = 16
+"""Above this many UAVs the figures name no UAV: a legend of 256 entries ran off the figure
+and over its axes, and its 20 colours repeat anyway. The lines are thinner, and the title says
+how many UAVs there are (``timeseries.csv`` has each one's columns)."""
+
+
+def _uav_label(frame: Frame, vid: int) -> str | None:
+    return f"UAV {vid}" if len(frame.vehicle_ids) <= LEGEND_MAX_UAVS else None
+
+
+def _swarm_note(frame: Frame) -> str:
+    n = len(frame.vehicle_ids)
+    return "" if n <= LEGEND_MAX_UAVS else f" ({n} UAVs)"
+
+
 def _colors(n):
     from matplotlib import colormaps
 
@@ -75,8 +90,9 @@ class _Trajectories:
             self.im = ax.imshow(np.zeros((1, 1)), origin="lower", extent=(0, w, 0, h), cmap="viridis", aspect="equal")
             fig.colorbar(self.im, ax=ax, label="concentration ρ")
         self.lines = []
+        lw = 1.5 if len(frame.vehicle_ids) <= LEGEND_MAX_UAVS else 0.8
         for j, vid in enumerate(frame.vehicle_ids):
-            self.lines.append((ax.plot([], [], "-", color=cols[j], lw=1.5, label=f"UAV {vid}")[0],
+            self.lines.append((ax.plot([], [], "-", color=cols[j], lw=lw, label=_uav_label(frame, vid))[0],
                                ax.plot([], [], "o", color=cols[j], mec="k")[0],
                                ax.plot([], [], "s", color=cols[j], mec="k")[0]))
         if frame.sources_xy:
@@ -86,9 +102,10 @@ class _Trajectories:
         ax.set_ylim(0, h)
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
-        self._title = f"{frame.mission}: trajectories (o start, □ end)\n"  # and the field's label, filled
+        self._title = f"{frame.mission}: trajectories{_swarm_note(frame)} (o start, □ end)\n"  # and the field's label
         self.title = ax.set_title(self._title, fontsize=9)
-        ax.legend(fontsize=7, loc="upper left")
+        if frame.sources_xy or len(frame.vehicle_ids) <= LEGEND_MAX_UAVS:
+            ax.legend(fontsize=7, loc="upper left")
 
     def fill(self, data) -> None:
         if self.im is not None:
@@ -137,16 +154,19 @@ def _per_uav(series: str, ylabel: str, what: str, step: bool = False):
         def __init__(self, frame: Frame, fig: Figure) -> None:
             self.ax = ax = fig.add_subplot()
             cols = _colors(len(frame.vehicle_ids))
+            named = len(frame.vehicle_ids) <= LEGEND_MAX_UAVS
+            kw = {} if named else {"lw": 0.8}
             if step:
-                self.lines = [ax.step([], [], where="post", color=cols[j], label=f"UAV {vid}")[0]
+                self.lines = [ax.step([], [], where="post", color=cols[j], label=_uav_label(frame, vid), **kw)[0]
                               for j, vid in enumerate(frame.vehicle_ids)]
             else:
-                self.lines = [ax.plot([], [], color=cols[j], label=f"UAV {vid}")[0]
+                self.lines = [ax.plot([], [], color=cols[j], label=_uav_label(frame, vid), **kw)[0]
                               for j, vid in enumerate(frame.vehicle_ids)]
             ax.set_xlabel("t (s)")
             ax.set_ylabel(ylabel)
-            ax.set_title(f"{frame.mission}: {what}", fontsize=9)
-            ax.legend(fontsize=7)
+            ax.set_title(f"{frame.mission}: {what}{_swarm_note(frame)}", fontsize=9)
+            if named:
+                ax.legend(fontsize=7)
             ax.grid(alpha=0.3)
 
         def fill(self, data) -> None:

@@ -370,3 +370,25 @@ def test_a_reusable_worker_in_a_process_with_threads_draws_every_run_here(sim_di
             assert (tmp_path / str(k) / name).read_bytes() == (ref / name).read_bytes(), (k, name)
     overlay_pollutant(runs, tmp_path / "inline_overlay.png")
     assert (tmp_path / "overlay.png").read_bytes() == (tmp_path / "inline_overlay.png").read_bytes()
+
+
+@pytest.mark.parametrize("n", [4, 16, 17, 256])
+def test_figures_name_each_uav_up_to_16_and_none_in_a_larger_swarm(n):
+    """A legend of 256 UAVs ran off the figure and over its axes: above 16 the figures name no
+    UAV, the title says how many there are, and the map's legend keeps the sources."""
+    from ground_station.figures import LEGEND_MAX_UAVS, Frame, Prepared
+
+    frame = Frame("m", tuple(range(1, n + 1)), (1.0, 1.0), ((0.8, 0.2),), False)
+    prepared = Prepared(frame)
+    for name, (fig, painter) in zip(prepared.names, prepared._figs):
+        ax = fig.axes[0]
+        legend = ax.get_legend()
+        texts = [] if legend is None else [t.get_text() for t in legend.get_texts()]
+        uavs = [t for t in texts if t.startswith("UAV ")]
+        if name == "pollutant.png":
+            continue
+        assert len(uavs) == (n if n <= LEGEND_MAX_UAVS else 0), (name, texts)
+        title = ax.get_title()
+        assert (f"({n} UAVs)" in title) == (n > LEGEND_MAX_UAVS), (name, title)
+        if name == "trajectories.png":
+            assert "source (t=0)" in texts
