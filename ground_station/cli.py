@@ -39,11 +39,31 @@ class _NoBar:
     def update(self, n: int = 1) -> None:
         pass
 
+    def reset(self, total: int | None = None) -> None:
+        pass
+
     def __enter__(self) -> "_NoBar":
         return self
 
     def __exit__(self, *exc) -> None:
         pass
+
+
+def mission_progress(bar):
+    """``run``'s per-tick callback: the bar, drawn from the start (0 ticks while the vehicles
+    start up), is reset at the mission's first tick, so its rate is the mission's own, as the
+    run's last line gives it, not one that counts the start-up (it showed "4.37 s/tick" at a
+    real-time run's first tick, then crept towards 10 ticks a second)."""
+    started = False
+
+    def on_tick(rec) -> None:
+        nonlocal started
+        if not started:
+            started = True
+            bar.reset()
+        bar.update(1)
+
+    return on_tick
 
 
 def _progress(total: int, desc: str, quiet: bool):
@@ -262,7 +282,7 @@ def _run_distributed(config, out, overrides, quiet, auto_ports, figures, securit
 
     early = draw_figures if figures and worker is not None else None
     with _progress(n_ticks, f"{mission.name} ({mission.run.clock})", quiet) as bar:
-        res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=lambda rec: bar.update(1),
+        res = run_mission(mission, RunOptions(out=Path(out), quiet=quiet, progress=mission_progress(bar),
                                               security_dir=security, dashboard_port=dashboard_port, arm=arm,
                                               external=tuple(external), insecure=insecure, warm=warm,
                                               on_connected=worker.release if worker is not None else None,

@@ -257,3 +257,22 @@ def test_sims_summary_line_gives_each_spray_total_of_a_small_swarm_and_the_sum_o
         want = (f"spray={sum(totals):.2f} over {len(totals)} UAVs (most: vehicle {s['vehicle_ids'][top]}, "
                 f"{totals[top]:.2f}; each in summary.json)")
         assert want in line and len(line) < 200, line
+
+
+def test_runs_progress_bar_times_the_mission_from_its_first_tick_not_the_start_up():
+    """A real tqdm bar, drawn while the vehicles start up (here 0.3 s), then three ticks: its
+    elapsed time and rate are the mission's (tqdm had shown the start-up as the first tick)."""
+    import io
+
+    from tqdm import tqdm
+
+    from ground_station.cli import mission_progress
+
+    bar = tqdm(total=3, file=io.StringIO(), mininterval=0)
+    on_tick = mission_progress(bar)
+    time.sleep(0.3)  # the start-up
+    for _ in range(3):
+        on_tick(None)
+    d = bar.format_dict
+    assert d["n"] == 3 and d["total"] == 3 and d["elapsed"] < 0.2, d
+    bar.close()
