@@ -156,6 +156,20 @@ def _stop(p: subprocess.Popen | None, timeout_s: float = 30.0) -> int | None:
         return None
 
 
+def _restart_once_disarmed(state: dict, tlog_of, sysid: int, log: Path):
+    """``later(argv)``, for a thread: wait until vehicle ``sysid``'s mock (its tlog,
+    ``tlog_of()``) says it is disarmed after the kill at ``state["wall"]`` (COM_OF_LOSS_T of
+    mission time, then the landing from 10 m), then start the process again into ``state["proc"]``."""
+    def later(argv):
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            if any(not armed for t, _, armed in _heartbeats(tlog_of(), sysid) if t > state["wall"]):
+                break
+            time.sleep(0.5)
+        state["proc"] = _restart(argv, log)
+    return later
+
+
 def _until_restarted_agent_decides(state: dict, log: Path, text: str, timeout_s: float = 60.0) -> None:
     """Hold the lockstep run (from its progress hook) until the restarted agent in
     ``state["proc"]`` has logged ``text`` or exited, once: lockstep runs as fast as the machine
@@ -303,13 +317,7 @@ def test_a_restarted_hosts_agents_decide_each_for_itself(tmp_path):
     tlog = tmp_path / "tlogs" / "mock" / "vehicle1.tlog"
     state = {}
 
-    def later(argv):
-        deadline = time.time() + 120
-        while time.time() < deadline:  # COM_OF_LOSS_T of mission time, then the landing from 10 m
-            if any(not armed for t, _, armed in _heartbeats(tlog, 1) if t > state["wall"]):
-                break
-            time.sleep(0.5)
-        state["proc"] = _restart(argv, log_path)
+    later = _restart_once_disarmed(state, lambda: tlog, 1, log_path)
 
     def decided() -> bool:
         text = log_path.read_text()
@@ -343,13 +351,7 @@ def test_restarted_agent_after_its_failsafe_landed_stays_out(tmp_path):
     tlog = None
     state = {}
 
-    def later(argv):
-        deadline = time.time() + 120
-        while time.time() < deadline:  # COM_OF_LOSS_T of mission time, then the landing from 10 m
-            if any(not armed for t, _, armed in _heartbeats(tlog, 2) if t > state["wall"]):
-                break
-            time.sleep(0.5)
-        state["proc"] = _restart(argv, tmp_path / "agent2-restarted.log")
+    later = _restart_once_disarmed(state, lambda: tlog, 2, tmp_path / "agent2-restarted.log")
 
     def progress(rec):
         if rec.tick == 20 and not state:
