@@ -21,6 +21,15 @@ PAPER_TABLE2 = {
 }
 
 
+def _ids(s: dict) -> list[int]:
+    """A summary's vehicle ids, in its order (older summaries without them: 1, 2, …)."""
+    return [int(v) for v in s.get("vehicle_ids") or range(1, len(s["spray_total"]) + 1)]
+
+
+def _cell(x, fmt: str) -> str:
+    return "–" if x is None else format(x, fmt)
+
+
 def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> str:
     lines = ["# Comparison", ""]
     lines += ["## Table 1: total pollutant P = ∫ρ", ""]
@@ -33,31 +42,33 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
             f"| {s['mission']} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} | "
             + " | ".join(refs) + " |"
         )
-    n = max(len(s["spray_total"]) for s in summaries)
+    # the columns: every vehicle of any of the missions, by id (a mission without one shows "–")
+    vids = sorted({int(v) for s in summaries for v in _ids(s)})
+    n = len(vids)
     lines += ["", "## Table 2: total neutralizer sprayed per UAV", ""]
-    head = " | ".join(f"S{i + 1}" for i in range(n))
+    head = " | ".join(f"S{v}" for v in vids)
     lines += [f"| mission | {head} | ΣS | wasted | spray CV | paper |", "|---|" + "---|" * (n + 4)]
     for s in summaries:
-        sp = s["spray_total"] + [float("nan")] * (n - len(s["spray_total"]))
+        sp = dict(zip(_ids(s), s["spray_total"]))
         ref = PAPER_TABLE2.get(s["mission"].removesuffix("-calibrated"))
         refs = " / ".join(f"{x:.2f}" for x in ref) if ref else "–"
         lines.append(
-            f"| {s['mission']} | " + " | ".join(f"{x:.2f}" for x in sp)
+            f"| {s['mission']} | " + " | ".join(_cell(sp.get(v), ".2f") for v in vids)
             + f" | {s['spray_sum']:.2f} | {sum(s['spray_wasted']):.3f} | {s['spray_balance_cv']:.3f} | {refs} |"
         )
     lines += ["", "ΣS + P_final ≈ 20 when all the source has been released and one unit of spray",
               "neutralizes one unit of pollutant; `wasted` is spray that found no pollutant (overdose).",
-              "`spray CV` is the coefficient of variation of S_i (lower is more balanced).", ""]
-    lines += ["## Arrival in the affected area (s)", "", "| mission | " + " | ".join(f"UAV {i + 1}" for i in range(n)) + " |",
-              "|---|" + "---|" * n]
-    for s in summaries:
-        arr = list(s["arrival_time_s"].values())
-        lines.append(f"| {s['mission']} | " + " | ".join("–" if a is None else f"{a:.1f}" for a in arr) + " |")
-    lines += ["", "## Time to come near the source (s; within `source_approach_m`, paper Fig 9)", "",
-              "| mission | " + " | ".join(f"UAV {i + 1}" for i in range(n)) + " |", "|---|" + "---|" * n]
-    for s in summaries:
-        arr = list(s.get("source_approach_time_s", {}).values())
-        lines.append(f"| {s['mission']} | " + " | ".join("–" if a is None else f"{a:.1f}" for a in arr) + " |")
+              "`spray CV` is the coefficient of variation of S_i (lower is more balanced). A dash: the",
+              "mission has no such UAV, or (below) it never got there.", ""]
+    for title, key in (("Arrival in the affected area (s)", "arrival_time_s"),
+                       ("Time to come near the source (s; within `source_approach_m`, paper Fig 9)",
+                        "source_approach_time_s")):
+        lines += [f"## {title}", "", "| mission | " + " | ".join(f"UAV {v}" for v in vids) + " |", "|---|" + "---|" * n]
+        for s in summaries:
+            times = {int(v): t for v, t in s.get(key, {}).items()}
+            lines.append(f"| {s['mission']} | " + " | ".join(_cell(times.get(v), ".1f") for v in vids) + " |")
+        lines.append("")
+    lines.pop()
     lines += ["", "## Mass balance", "", "| mission | max relative ledger error |", "|---|---|"]
     for s in summaries:
         lines.append(f"| {s['mission']} | {s['mass_balance_error']:.2e} |")

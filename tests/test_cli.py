@@ -276,3 +276,35 @@ def test_runs_progress_bar_times_the_mission_from_its_first_tick_not_the_start_u
     d = bar.format_dict
     assert d["n"] == 3 and d["total"] == 3 and d["elapsed"] < 0.2, d
     bar.close()
+
+
+def test_compare_tables_line_up_missions_of_other_swarms_by_vehicle_id():
+    """Missions with other vehicles side by side: a column for every vehicle id of any of them,
+    each mission's numbers under its own vehicles' ids and a dash where it has no such UAV, and
+    every row as many cells as its header (a 4-UAV row beside a 16-UAV one had stopped short, and
+    its missing totals read "nan")."""
+    from ground_station.compare import comparison_markdown
+
+    def summary(name, ids, spray, arrival):
+        return {"mission": name, "algorithm": "consensus", "P_max": 1.0, "t_max": 0.5, "P_final": 0.1,
+                "vehicle_ids": ids, "spray_total": spray, "spray_sum": sum(spray), "spray_wasted": [0.0] * len(ids),
+                "spray_balance_cv": 0.0, "arrival_time_s": {str(v): a for v, a in zip(ids, arrival)},
+                "source_approach_time_s": {str(v): None for v in ids}, "mass_balance_error": 0.0}
+
+    text = comparison_markdown([summary("a", [1, 2], [1.25, 2.5], [0.5, None]),
+                                summary("b", [2, 5], [7.0, 3.0], [0.25, 1.5])])
+    rows = [ln for ln in text.splitlines() if ln.startswith("|")]
+    tables, cur = [], []
+    for ln in text.splitlines():
+        if ln.startswith("|"):
+            cur.append(ln)
+        elif cur:
+            tables.append(cur)
+            cur = []
+    tables.append(cur) if cur else None
+    for t in tables:
+        assert len({ln.count("|") for ln in t}) == 1, t  # every row as wide as its header
+    assert "| mission | S1 | S2 | S5 | ΣS |" in text
+    assert "| a | 1.25 | 2.50 | – | 3.75 |" in text and "| b | – | 7.00 | 3.00 | 10.00 |" in text
+    assert "| a | 0.5 | – | – |" in text and "| b | – | 0.2 | 1.5 |" in text  # arrival, by id
+    assert "nan" not in text and rows
