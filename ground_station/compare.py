@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import statistics
 from pathlib import Path
 
 __all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "comparison_markdown"]
@@ -19,6 +20,12 @@ PAPER_TABLE2 = {
     "paper-cvt-spray-limit": (3.89, 0.31, 7.01, 4.02),
     "paper-consensus-spray-limit": (4.67, 0.70, 7.00, 4.61),
 }
+
+
+PER_UAV_COLUMNS_MAX = 16
+"""Up to this many UAVs (over all the missions compared) the tables have a column per UAV;
+above, each row gives the swarm's spread (the smallest, median and largest spray, and how many
+UAVs got there when). A 256-UAV mission made tables 256 columns wide."""
 
 
 def _ids(s: dict) -> list[int]:
@@ -42,31 +49,50 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
             f"| {s['mission']} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} | "
             + " | ".join(refs) + " |"
         )
-    # the columns: every vehicle of any of the missions, by id (a mission without one shows "–")
+    # the columns: every vehicle of any of the missions, by id (a mission without one shows "–");
+    # a larger swarm gets its spread instead, a column each for so many UAVs would not be read
     vids = sorted({int(v) for s in summaries for v in _ids(s)})
+    per_uav = len(vids) <= PER_UAV_COLUMNS_MAX
     n = len(vids)
     lines += ["", "## Table 2: total neutralizer sprayed per UAV", ""]
-    head = " | ".join(f"S{v}" for v in vids)
-    lines += [f"| mission | {head} | ΣS | wasted | spray CV | paper |", "|---|" + "---|" * (n + 4)]
+    head = " | ".join(f"S{v}" for v in vids) if per_uav else "UAVs | S min | S median | S max (vehicle)"
+    width = n if per_uav else 4
+    lines += [f"| mission | {head} | ΣS | wasted | spray CV | paper |", "|---|" + "---|" * (width + 4)]
     for s in summaries:
         sp = dict(zip(_ids(s), s["spray_total"]))
         ref = PAPER_TABLE2.get(s["mission"].removesuffix("-calibrated"))
         refs = " / ".join(f"{x:.2f}" for x in ref) if ref else "–"
-        lines.append(
-            f"| {s['mission']} | " + " | ".join(_cell(sp.get(v), ".2f") for v in vids)
-            + f" | {s['spray_sum']:.2f} | {sum(s['spray_wasted']):.3f} | {s['spray_balance_cv']:.3f} | {refs} |"
-        )
+        if per_uav:
+            cells = " | ".join(_cell(sp.get(v), ".2f") for v in vids)
+        else:
+            top = max(sp, key=sp.get)
+            cells = (f"{len(sp)} | {min(sp.values()):.2f} | {statistics.median(sp.values()):.2f} | "
+                     f"{sp[top]:.2f} (#{top})")
+        lines.append(f"| {s['mission']} | {cells} | {s['spray_sum']:.2f} | {sum(s['spray_wasted']):.3f} | "
+                     f"{s['spray_balance_cv']:.3f} | {refs} |")
     lines += ["", "ΣS + P_final ≈ 20 when all the source has been released and one unit of spray",
               "neutralizes one unit of pollutant; `wasted` is spray that found no pollutant (overdose).",
               "`spray CV` is the coefficient of variation of S_i (lower is more balanced). A dash: the",
-              "mission has no such UAV, or (below) it never got there.", ""]
+              "mission has no such UAV, or (below) it never got there."
+              + ("" if per_uav else f" Above {PER_UAV_COLUMNS_MAX} UAVs the tables give the spread; "
+                 "each mission's summary.json has every UAV's number."), ""]
     for title, key in (("Arrival in the affected area (s)", "arrival_time_s"),
                        ("Time to come near the source (s; within `source_approach_m`, paper Fig 9)",
                         "source_approach_time_s")):
-        lines += [f"## {title}", "", "| mission | " + " | ".join(f"UAV {v}" for v in vids) + " |", "|---|" + "---|" * n]
+        if per_uav:
+            lines += [f"## {title}", "", "| mission | " + " | ".join(f"UAV {v}" for v in vids) + " |",
+                      "|---|" + "---|" * n]
+        else:
+            lines += [f"## {title}", "", "| mission | UAVs there | first | median | last |", "|---|---|---|---|---|"]
         for s in summaries:
             times = {int(v): t for v, t in s.get(key, {}).items()}
-            lines.append(f"| {s['mission']} | " + " | ".join(_cell(times.get(v), ".1f") for v in vids) + " |")
+            if per_uav:
+                lines.append(f"| {s['mission']} | " + " | ".join(_cell(times.get(v), ".1f") for v in vids) + " |")
+                continue
+            got = sorted(t for t in times.values() if t is not None)
+            spread = [_cell(got[0], ".1f"), _cell(statistics.median(got), ".1f"), _cell(got[-1], ".1f")] if got \
+                else ["–"] * 3
+            lines.append(f"| {s['mission']} | {len(got)} of {len(times)} | " + " | ".join(spread) + " |")
         lines.append("")
     lines.pop()
     lines += ["", "## Mass balance", "", "| mission | max relative ledger error |", "|---|---|"]

@@ -308,3 +308,22 @@ def test_compare_tables_line_up_missions_of_other_swarms_by_vehicle_id():
     assert "| a | 1.25 | 2.50 | – | 3.75 |" in text and "| b | – | 7.00 | 3.00 | 10.00 |" in text
     assert "| a | 0.5 | – | – |" in text and "| b | – | 0.2 | 1.5 |" in text  # arrival, by id
     assert "nan" not in text and rows
+
+
+def test_compare_gives_a_large_swarms_spread_not_a_column_each():
+    """Above 16 UAVs a column each would not be read (a 256-UAV mission made tables 256 wide):
+    each row gives how many UAVs, the smallest, median and largest spray (with its vehicle), and
+    how many got there, first, median and last."""
+    from ground_station.compare import comparison_markdown
+
+    ids = list(range(1, 21))
+    spray = [float(v % 5) for v in ids]  # 0..4, the largest first at vehicle 4
+    arrival = {str(v): (0.1 * v if v <= 6 else None) for v in ids}
+    s = {"mission": "big", "algorithm": "cvt", "P_max": 1.0, "t_max": 0.5, "P_final": 0.1, "vehicle_ids": ids,
+         "spray_total": spray, "spray_sum": sum(spray), "spray_wasted": [0.0] * 20, "spray_balance_cv": 0.5,
+         "arrival_time_s": arrival, "source_approach_time_s": {str(v): None for v in ids}, "mass_balance_error": 0.0}
+    text = comparison_markdown([s])
+    assert "| mission | UAVs | S min | S median | S max (vehicle) | ΣS |" in text
+    assert "| big | 20 | 0.00 | 2.00 | 4.00 (#4) | 40.00 |" in text, text
+    assert "| big | 6 of 20 | 0.1 | 0.4 | 0.6 |" in text and "| big | 0 of 20 | – | – | – |" in text, text
+    assert "S20" not in text and "UAV 20" not in text
