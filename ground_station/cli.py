@@ -123,7 +123,9 @@ def spray_text(summary: dict) -> str:
     totals = summary["spray_total"]
     if len(totals) <= SPRAY_IN_FULL:
         return "spray=" + ", ".join(f"{x:.2f}" for x in totals)
-    ids = summary.get("vehicle_ids") or list(range(1, len(totals) + 1))
+    from .compare import vehicle_ids_of
+
+    ids = vehicle_ids_of(summary)
     top = max(range(len(totals)), key=lambda i: totals[i])
     return (f"spray={sum(totals):.2f} over {len(totals)} UAVs (most: vehicle {ids[top]}, {totals[top]:.2f}; "
             "each in summary.json)")

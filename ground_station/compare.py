@@ -5,7 +5,7 @@ from __future__ import annotations
 import statistics
 from pathlib import Path
 
-__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "comparison_markdown"]
+__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "comparison_markdown", "vehicle_ids_of"]
 
 # Section 5 of the paper, keyed by the mission names of config/paper/*.toml.
 PAPER_TABLE1 = {
@@ -28,7 +28,7 @@ above, each row gives the swarm's spread (the smallest, median and largest spray
 UAVs got there when). A 256-UAV mission made tables 256 columns wide."""
 
 
-def _ids(s: dict) -> list[int]:
+def vehicle_ids_of(s: dict) -> list[int]:
     """A summary's vehicle ids, in its order (older summaries without them: 1, 2, …)."""
     return [int(v) for v in s.get("vehicle_ids") or range(1, len(s["spray_total"]) + 1)]
 
@@ -51,7 +51,7 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
         )
     # the columns: every vehicle of any of the missions, by id (a mission without one shows "–");
     # a larger swarm gets its spread instead, a column each for so many UAVs would not be read
-    vids = sorted({int(v) for s in summaries for v in _ids(s)})
+    vids = sorted({int(v) for s in summaries for v in vehicle_ids_of(s)})
     per_uav = len(vids) <= PER_UAV_COLUMNS_MAX
     n = len(vids)
     lines += ["", "## Table 2: total neutralizer sprayed per UAV", ""]
@@ -59,7 +59,7 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
     width = n if per_uav else 4
     lines += [f"| mission | {head} | ΣS | wasted | spray CV | paper |", "|---|" + "---|" * (width + 4)]
     for s in summaries:
-        sp = dict(zip(_ids(s), s["spray_total"]))
+        sp = dict(zip(vehicle_ids_of(s), s["spray_total"]))
         ref = PAPER_TABLE2.get(s["mission"].removesuffix("-calibrated"))
         refs = " / ".join(f"{x:.2f}" for x in ref) if ref else "–"
         if per_uav:

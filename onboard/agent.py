@@ -50,6 +50,7 @@ from .agent_safety import AgentSafety
 from .agent_startup import AgentStartup, fetch_mission
 from .brain import Brain, Knowledge, NeighbourWait, ReadingsWait
 from .bus import AgentBus, SharedSession
+from .logtag import agent_label
 from .control import ControlParams
 from .control.ledger import ledger_merge, ledger_publish, mission_per_tick_bound, swarm_bound
 from .neighbours import NeighbourLinks
@@ -229,7 +230,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
 
     def _drive(self, steps):
         """Run ``steps`` (:mod:`onboard.steps`) on the host's loop, or blocking on this thread."""
-        return self.host_loop.run(steps, f"agent{self.vid}") if self.host_loop is not None else run_blocking(steps)
+        return self.host_loop.run(steps, agent_label(self.vid)) if self.host_loop is not None else run_blocking(steps)
 
     def _mission_loop(self, scope, ap, pub_status, pub_ready, event, started: bool = False) -> int:
         if started:  # rejoined: the mission is running (the clock's start went by long ago)

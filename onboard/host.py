@@ -38,6 +38,8 @@ from typing import Callable
 from sprayswarm.config import ConfigError, Mission
 from sprayswarm.vehicle_ids import format_ids, parse_ids
 
+from .logtag import agent_label
+
 log = logging.getLogger(__name__)
 
 __all__ = ["parse_ids", "format_ids", "host_groups", "auto_host_count", "usable_cores", "HostedAgent", "run_host",
@@ -128,7 +130,7 @@ def _run_one(h: HostedAgent, bus, prefix: str) -> None:
         if threading.current_thread() is not threading.main_thread():
             # a hosted agent's own thread, profiled on its own (cProfile sees one thread; the
             # main thread is run_main's profile already)
-            h.code = profiled_call(h.agent.run, f"agent{h.vid}", bus)
+            h.code = profiled_call(h.agent.run, agent_label(h.vid), bus)
         else:
             h.code = h.agent.run(bus)
     except BaseException as e:  # noqa: BLE001 - every ending of an agent is reported
@@ -177,13 +179,13 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
                     ctl = open_scope()  # the swarm's liveliness
                     scopes.append(ctl)
                     shared = SharedSession(scope, shared=len(agents) > 1, ctl=ctl)
-                buses[h.vid] = shared.view(f"agent{h.vid}")
+                buses[h.vid] = shared.view(agent_label(h.vid))
             else:  # its own identity, its own sessions
                 scope = open_scope(tls)
                 scopes.append(scope)
                 ctl = open_scope(tls)
                 scopes.append(ctl)
-                buses[h.vid] = SharedSession(scope, shared=False, ctl=ctl).view(f"agent{h.vid}")
+                buses[h.vid] = SharedSession(scope, shared=False, ctl=ctl).view(agent_label(h.vid))
         if len(agents) == 1:  # a lone agent runs in the main thread, exactly as it always did
             h = agents[0]
             _run_one(h, buses[h.vid], prefix)
@@ -197,7 +199,7 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
                 h.agent.host_loop = loop
             log.info("host loop: %d agents' mission ticks on one thread", len(agents))
         threads = [threading.Thread(target=_run_one, args=(h, buses[h.vid], prefix.format(vid=h.vid)),
-                                    name=f"agent{h.vid}", daemon=True) for h in agents]
+                                    name=agent_label(h.vid), daemon=True) for h in agents]
         interrupted = False
         try:
             with deferred_interrupts():  # a signal sets STOP; every agent stops at a safe point

@@ -18,10 +18,16 @@ from collections.abc import Callable
 from contextvars import ContextVar
 from typing import Any
 
-__all__ = ["SPEAKER", "SpeakerFilter", "speaking_for"]
+__all__ = ["SPEAKER", "SpeakerFilter", "agent_label", "speaking_for"]
 
 SPEAKER: ContextVar[str | None] = ContextVar("sprayswarm_speaker", default=None)
 """The label (``agent3``) of the agent whose work the current thread runs, if any."""
+
+
+def agent_label(vid: int) -> str:
+    """The name an agent's log lines, its thread and its host-loop steps go by (``agent3``),
+    as a lone agent's own lines are prefixed."""
+    return f"agent{vid}"
 
 
 class SpeakerFilter(logging.Filter):

@@ -140,8 +140,7 @@ class Bridge:
             return
         mock = self.mocks.get(info.id) if info.kind == "uav_alive" else None
         if mock is not None:
-            failsafe.orphan(mock, self._swarm_tick if self.clock == "lockstep" else None,
-                            lockstep=self.clock == "lockstep", after_end=self._mission_ended)
+            failsafe.orphan(mock, self._swarm_tick if self.clock == "lockstep" else None, after_end=self._mission_ended)
 
     def _on_ready(self, sample) -> None:
         from sprayswarm import wire

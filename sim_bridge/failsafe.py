@@ -102,7 +102,7 @@ def on_tick(mock: "MockAutopilot") -> None:
     pump_script(mock)
 
 
-def orphan(mock: "MockAutopilot", swarm_tick: int | None, *, lockstep: bool = True, after_end: bool = False) -> None:
+def orphan(mock: "MockAutopilot", swarm_tick: int | None, *, after_end: bool = False) -> None:
     """The agent of ``mock`` is gone: in lockstep, step on the ground station's clock from now
     on, first catching up to ``swarm_tick`` (the last tick the ground station sensed). Its log
     line says what that means: a warning mid-mission (lockstep: it steps on the clock; real
@@ -114,7 +114,7 @@ def orphan(mock: "MockAutopilot", swarm_tick: int | None, *, lockstep: bool = Tr
         mock.orphaned = True
         if after_end:
             log.info("mock %d: its agent left after the mission's end", mock.vehicle_id)
-        elif lockstep:
+        elif mock.clock == "lockstep":
             log.warning("mock %d: its agent is gone; stepping on the ground-station clock", mock.vehicle_id)
         else:
             log.warning("mock %d: its agent is gone; its failsafes fly it", mock.vehicle_id)

@@ -70,7 +70,7 @@ from .base import (  # noqa: E402
 )
 from .flavours import MAV_CMD, MAV_CMD_NAMES, Flavour  # noqa: E402
 from .link_io import TlogWriter, widen_receive_buffer  # noqa: E402
-from ..logtag import speaking_for  # noqa: E402
+from ..logtag import agent_label, speaking_for  # noqa: E402
 from .link_loop import TimerTask, receiver, timer  # noqa: E402
 from .tlog_tap import serial_device  # noqa: E402
 
@@ -183,7 +183,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._receiver = receiver()
         # the receiver and timer threads are shared by every link of the process: what they log
         # for this link names its agent (onboard.logtag)
-        self._speaker = f"agent{self.vehicle_id}"
+        self._speaker = agent_label(self.vehicle_id)
         self._rx = self._receiver.register(lambda: self._conn.fd, speaking_for(self._speaker, self._on_readable))
 
     # ------------------------------------------------------------------ receive
