@@ -47,12 +47,12 @@ __all__ = ["RunOptions", "run_mission", "RunFailed", "with_free_ports"]
 
 
 MOCKS_PER_BRIDGE = 64
+"""Mock autopilots per ``sim_bridge`` process (up to 64 vehicles: one bridge, as before)."""
 CHECKLISTS_IN_FULL = 8
 """Up to this many vehicles, ``run`` prints every vehicle's pre-flight checklist as it comes.
 In a larger swarm a mock vehicle's checklist that passes is folded into one line (a 64-UAV run
 printed 448 lines of them); a real vehicle's, and any checklist with a failed item, is printed
 in full whatever the swarm's size. Each agent's log and the run's events keep every one."""
-"""Mock autopilots per ``sim_bridge`` process (up to 64 vehicles: one bridge, as before)."""
 
 
 @dataclass
@@ -206,6 +206,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     def on_event(ev: wire.Event):
         with inbox.cond:
             inbox.events.append(ev)
+            inbox.cond.notify_all()  # (a wait for an agent's last events)
         if ev.kind == "preflight" and not opts.quiet:
             with inbox.cond:  # checklists arrive on two receive threads: never interleave lines
                 first = ev.vehicle_id not in checklists
@@ -395,6 +396,11 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             still = sup.wait_exit(agents, 30.0)
             if still:
                 log.warning("agents %s did not exit after the end of the mission", [c.name for c in still])
+            # an agent's last event (its mission's end) can still be on its way through the router
+            # when its process has exited: wait for those of the agents that exited cleanly, briefly
+            # (a loaded machine once lost every mission_end of a run from its events)
+            expected = {v for c in agents if c.proc.returncode == 0 for v in c.vehicles if not lost.ever_lost([v])}
+            inbox.wait(lambda: expected <= {e.vehicle_id for e in inbox.events if e.kind == "mission_end"}, 1.0)
             for c in agents:
                 # an agent process that failed after the mission, its vehicles never lost (a
                 # host whose agent was lost during it exits with that agent's code)

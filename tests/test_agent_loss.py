@@ -339,7 +339,10 @@ def test_a_restarted_hosts_agents_decide_each_for_itself(tmp_path):
     assert re.search(r"agent2 WARNING onboard\.agent: vehicle 2: restarted mid-mission; rejoins the swarm", out)
     assert len(res.ticks) == 300 and res.extra["lost_vehicles"] == [1]
     kinds = [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
-    assert ("stays_out", 1) in kinds and ("vehicle_rejoined", 2) in kinds and ("mission_end", 2) in kinds
+    assert ("stays_out", 1) in kinds and ("vehicle_rejoined", 2) in kinds
+    # the restarted host is not one of `run`'s children, so `run` does not wait for its last event:
+    # its own log says that agent 2 flew to the mission's end
+    assert "agent2 INFO onboard.agent: event mission_end: vehicle 2: end" in out, out[-2000:]
     assert ("vehicle_rejoined", 1) not in kinds
 
 
