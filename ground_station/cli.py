@@ -114,7 +114,7 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
 
 SPRAY_IN_FULL = 8
 """Up to this many UAVs the summary line gives each one's spray total; a larger swarm's gives
-the sum and the largest (256 totals made a line of 1,700 characters). summary.json has them all."""
+the sum and the largest (256 totals made a line of 1,630 characters). summary.json has them all."""
 
 
 def spray_text(summary: dict) -> str:

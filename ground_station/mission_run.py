@@ -51,7 +51,7 @@ MOCKS_PER_BRIDGE = 64
 CHECKLISTS_IN_FULL = 8
 """Up to this many vehicles, ``run`` prints every vehicle's pre-flight checklist as it comes.
 In a larger swarm a mock vehicle's checklist that passes is folded into one line (a 64-UAV run
-printed 448 lines of them); a real vehicle's, and any checklist with a failed item, is printed
+would print 448 lines of them, seven a vehicle); a real vehicle's, and any checklist with a failed item, is printed
 in full whatever the swarm's size. Each agent's log and the run's events keep every one."""
 
 

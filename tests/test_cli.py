@@ -228,7 +228,7 @@ def test_verbose_run_gives_its_children_debug_logs_too(tmp_path):
 @pytest.mark.parametrize("config, n", [("config/paper/consensus.toml", 4), ("config/examples/sixteen_uavs.toml", 16)])
 def test_run_prints_each_checklist_of_a_small_swarm_and_folds_a_large_ones_passing_ones(tmp_path, config, n):
     """`run` prints every vehicle's pre-flight checklist up to 8 vehicles; above that, the
-    checklists of mock vehicles that pass are one line for all (a 64-UAV run printed 448 lines
+    checklists of mock vehicles that pass are one line for all (a 64-UAV run would print 448 lines
     of them), each still in the run's events. Every line stands above the progress bar."""
     r = run("ground_station", "run", config, "--set", "run.duration_s=0.3", "--auto-ports", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr[-2000:]
@@ -245,7 +245,7 @@ def test_run_prints_each_checklist_of_a_small_swarm_and_folds_a_large_ones_passi
 @pytest.mark.parametrize("config", ["config/paper/consensus.toml", "config/examples/sixteen_uavs.toml"])
 def test_sims_summary_line_gives_each_spray_total_of_a_small_swarm_and_the_sum_of_a_large_one(tmp_path, config):
     """Up to 8 UAVs the line gives each one's spray total; above, the sum and the largest with
-    its vehicle (256 totals made one line of 1,700 characters), as summary.json has them."""
+    its vehicle (256 totals made one line of 1,630 characters), as summary.json has them."""
     r = run("ground_station", "sim", config, "--out", str(tmp_path), "--quiet", "--set", "run.duration_s=1.0")
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "summary.json").read_text())
