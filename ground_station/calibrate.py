@@ -33,7 +33,8 @@ from sprayswarm.config import apply_overrides, load_mission
 from sprayswarm.numerics import numeric_platform, numerics_line
 
 from . import paper_targets as pt
-from .sweep import ParamSpec, SweepError, add_executor_args, columns, mission_tasks, parse_param, run_task
+from .sweep import (ParamSpec, SweepError, add_executor_args, check_distinct, check_workers, columns, mission_tasks,
+                    parse_param, run_task)
 
 __all__ = ["Case", "Problem", "calibrate", "DEFAULT_PARAMS", "COARSE", "CALIBRATED_DIR", "CALIBRATED_CONFIGS",
            "add_parser"]
@@ -310,20 +311,42 @@ def report_markdown(prob: Problem, result: dict, resid: list[dict], sens: list[d
     return "\n".join(L) + "\n"
 
 
+def config_targets(prob: Problem, dest: Path) -> list[Path]:
+    """Where :func:`write_configs` puts each case's calibrated config (``dest``/its file name).
+    Raises :class:`SweepError` where one would overwrite a file a case is read from (its config
+    or a file it extends: ``--configs-out`` at the configs' own folder) or two cases would
+    write the same file, so that ``calibrate`` refuses before it runs anything."""
+    from sprayswarm.config import config_files
+
+    targets = [Path(dest) / Path(c.config).name for c in prob.cases]
+    read = {f: c.config for c in prob.cases for f in config_files(c.config)}
+    seen: dict[Path, str] = {}
+    for c, t in zip(prob.cases, targets):
+        r = t.resolve()
+        if r in read:
+            raise SweepError(f"calibrated configs in {dest} (--configs-out): {t} would overwrite {read[r]}'s "
+                             f"{'own file' if Path(read[r]).resolve() == r else 'base'}; expected another folder")
+        if r in seen:
+            raise SweepError(f"calibrated configs in {dest} (--configs-out): {c.config} and {seen[r]} would both "
+                             f"be written to {t}; expected configs with different file names")
+        seen[r] = c.config
+    return targets
+
+
 def write_configs(prob: Problem, point: dict[str, float], dest: Path, header: str) -> list[Path]:
     """One TOML per case: ``extends`` its original (by a relative path) with the calibrated values."""
     import tomli_w
 
     dest = Path(dest)
+    targets = config_targets(prob, dest)
     dest.mkdir(parents=True, exist_ok=True)
     out = []
     values = apply_overrides({}, prob.fixed + [f"{k}={v!r}" for k, v in point.items()])
-    for c in prob.cases:
+    for c, p in zip(prob.cases, targets):
         m = load_mission(c.config)
         data = {"extends": os.path.relpath(Path(c.config).resolve(), dest.resolve()),
                 "name": f"{m.name}{pt.CALIBRATED_SUFFIX}",
                 "description": f"{m.description} (calibrated: README 'Paper fidelity')"[:200], **values}
-        p = dest / Path(c.config).name
         p.write_text(header + tomli_w.dumps(data))
         load_mission(p)  # it must load
         out.append(p)
@@ -360,6 +383,18 @@ def build_problem(a) -> Problem:
                 raise SweepError(f"{cfg}: mission {m.name!r} has no row in the targets ({', '.join(rows)})")
             cases.append(Case(str(cfg), rows[key], role))
     specs = [parse_param(p, need_count=False) for p in (a.param or DEFAULT_PARAMS)]
+    check_distinct(specs)
+    check_workers(a.workers)
+    for flag, v, lo in (("--popsize", a.popsize, 1), ("--maxiter", a.maxiter, 1), ("--local-maxfev", a.local_maxfev, 0)):
+        if v < lo:
+            raise SweepError(f"{flag}: expected a count >= {lo}, got {v}")
+    if not (math.isfinite(a.search_budget_s) and a.search_budget_s > 0):
+        raise SweepError(f"--search-budget-s: expected seconds > 0, got {a.search_budget_s:g}")
+    fitted = {s.name for s in specs}
+    clash = next((f for f in (a.set or []) if f.split("=", 1)[0].strip() in fitted), None)
+    if clash is not None:  # the fit sets it in every mission, so the --set would be ignored
+        raise SweepError(f"--set {clash}: {clash.split('=', 1)[0].strip()} is fitted (--param); "
+                         "expected --set of a field that is not")
     paper = a.target == "paper"
     fixed = ([f"run.duration_s={pt.implied_final_time()['T_s']!r}"] if paper else []) + list(a.set or [])
     fixed = list({f.split("=", 1)[0].strip(): f for f in fixed}.values())  # a later --set wins
@@ -388,6 +423,7 @@ def cmd_calibrate(a) -> int:
     load_start = _load_avg()
     try:
         prob = build_problem(a)
+        config_targets(prob, Path(a.configs_out) if a.configs_out else Path(a.out) / "configs")  # refused first
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
         base = load_mission(prob.fit_cases[0].config) if prob.fit_cases else None
@@ -466,6 +502,8 @@ def _get(d: dict, dotted: str) -> float:
 
 
 def add_parser(sub) -> None:
+    from .argtypes import out_path
+
     c = sub.add_parser("calibrate", help="fit open parameters to the paper's tables; predict held-out rows")
     c.add_argument("configs", nargs="+", help="the configs whose rows are fitted")
     c.add_argument("--target", default="paper", help="'paper' (Tables 1 and 2) or a JSON file {mission: {P_max, t_max, P_final, S}}")
@@ -485,8 +523,8 @@ def add_parser(sub) -> None:
     c.add_argument("--search-budget-s", type=float, default=600.0, help="stop the search after this long")
     c.add_argument("--local-maxfev", type=int, default=60, help="Nelder–Mead: full-grid evaluations at most")
     c.add_argument("--no-sensitivity", action="store_true")
-    c.add_argument("--configs-out", type=Path, help="where the calibrated configs go (default: OUT/configs)")
-    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--configs-out", type=out_path, help="where the calibrated configs go (default: OUT/configs)")
+    c.add_argument("--out", type=out_path, required=True)
     c.add_argument("--quiet", action="store_true")
     add_executor_args(c)
     c.set_defaults(func=cmd_calibrate)

@@ -13,7 +13,7 @@ import os
 import sys
 from pathlib import Path
 
-from sprayswarm.config import ConfigError, load_mission
+from sprayswarm.config import ConfigError, load_mission, mission_to_toml
 from sprayswarm.process import install_stop_handlers
 
 log = logging.getLogger("ground_station")
@@ -84,7 +84,6 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
     ``overlay`` or ``close`` waits for them)."""
     from .figure_worker import take
 
-    Path(out).mkdir(parents=True, exist_ok=True)  # before the mission: a bad --out fails first, not after it
     shared = worker is not None and figures
     if not shared:
         worker = take() if figures else None  # first, so matplotlib's import overlaps the mission
@@ -94,13 +93,17 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
         from .simulate import simulate
 
         mission = load_mission(config, overrides)
+        Path(out).mkdir(parents=True, exist_ok=True)  # before the mission (a bad --out fails before it), after
+        # the config (a bad config leaves no empty --out behind)
         if worker is not None:
             worker.prepare(figure_frame(mission))  # the renderers build the figures while it flies
         n_ticks = layout.tick_count(mission)
         with _progress(n_ticks, mission.name, quiet) as bar:
             res = simulate(mission, observers=[lambda rec: bar.update(1)])
         data = from_sim_result(res)
-        data.summary["config"] = str(config)
+        data.summary["config"] = str(Path(config).resolve())  # found again from any directory (report, replay)
+        # the mission as flown, --set overrides included, as `run` keeps it (report and replay read it first)
+        (Path(out) / "mission.toml").write_text(mission_to_toml(mission))
         if shared:  # left drawing (after the run before it: submit collects that first)
             worker.submit(data, out)
             write_run(data, out, figures=False)
@@ -143,7 +146,7 @@ def cmd_compare(a, worker=None) -> int:
     """``compare``: every mission with ``sim``, then the tables and the overlay. One reusable
     figure worker (``worker``, or this command's own) draws each mission's figures while the
     next one flies, and the overlay last."""
-    from .compare import comparison_markdown
+    from .compare import comparison_markdown, run_dirs
     from .figure_worker import take
     from .outputs import load_run
 
@@ -156,12 +159,13 @@ def cmd_compare(a, worker=None) -> int:
     if own:
         worker = take(reusable=True)
     try:
-        dirs = []
-        for cfg, name in zip(a.configs, names):
-            d = out / name if names.count(name) == 1 else out / Path(cfg).stem
+        dirs = [out / d for d in run_dirs(a.configs, names)]
+        for cfg, d in zip(a.configs, dirs):
             run_sim(cfg, d, a.set, a.quiet, worker=worker)
-            dirs.append(d)
         runs = [load_run(d) for d in dirs]
+        for r, d, name in zip(runs, dirs, names):
+            if names.count(name) > 1:  # rows told apart by their folders (summary.json keeps its name)
+                r.summary["label"] = d.name
         overlay = worker.overlay(runs, out / "pollutant_overlay.png")  # (after the last run's figures)
     finally:
         if own:
@@ -305,7 +309,7 @@ def cmd_run(a) -> int:
     from .supervisor import RunFailed
 
     try:
-        external = parse_ids(a.external) if a.external else []
+        external = parse_ids(a.external) if a.external is not None else []  # ("" is a bad list, not none)
     except ValueError as e:
         raise UsageError(f"--external: {e}") from None
     try:
@@ -349,14 +353,28 @@ def cmd_abort(a) -> int:
     msg = wire.encode(wire.Command(kind="abort", t_s=0.0, reason=a.reason))
     try:
         with open_session(client_config(router, tls=tls)) as scope:
+            # who will hear it: the agents' liveliness tokens, before it is sent (an aborting agent
+            # may leave at once). A mistyped mission name reported success while the mission flew on
+            alive = sorted({int(k.split("/")[-2]) for k in
+                            (str(r.ok.key_expr) for r in scope.session.liveliness().get(
+                                keys.uav_all(name, "alive"), timeout=2.0) if r.ok is not None)})
             pub = scope.publisher(keys.command(name), lossless=True)
             for _ in range(a.repeat):  # a few copies: a lossy field link must not swallow it
                 pub.put(msg)
                 time.sleep(0.1)
     except Exception as e:  # noqa: BLE001 - zenoh raises its own error type for an unreachable router
-        print(f"error: abort: cannot reach the mission router {router}: {e}", file=sys.stderr)
+        from sprayswarm.zenoh_conf import zerror_text
+
+        print(f"error: abort: cannot reach the mission router {router}: {zerror_text(e)}", file=sys.stderr)
         return 1
-    print(f"abort sent to mission {name!r}: every vehicle stops spraying and returns to launch")
+    if not alive:
+        print(f"error: abort: no agent of mission {name!r} is live on {', '.join(router)} (is the mission name "
+              "right?); the abort was sent, but nothing was there to hear it", file=sys.stderr)
+        return 1
+    from sprayswarm.vehicle_ids import format_ids
+
+    print(f"abort sent to mission {name!r}: every vehicle stops spraying and returns to launch "
+          f"(agents live: vehicles {format_ids(alive)})")
     return 0
 
 
@@ -375,36 +393,38 @@ def cmd_schema(a) -> int:
 
 def build_parser(core_only: bool = False) -> argparse.ArgumentParser:
     """The command line; ``core_only``: only the commands defined in this module."""
+    from .argtypes import out_path, port_number
+
     p = argparse.ArgumentParser(prog="python -m ground_station", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("sim", help="run one mission in one process")
     s.add_argument("config", type=Path)
-    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--out", type=out_path, required=True)
     s.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override a config field")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_sim)
 
     c = sub.add_parser("compare", help="run several missions and tabulate them (Tables 1 and 2)")
     c.add_argument("configs", nargs="+")
-    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--out", type=out_path, required=True)
     c.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(func=cmd_compare)
 
     d = sub.add_parser("demo", help="the four paper cases compared (what `make demo` runs)")
-    d.add_argument("--out", type=Path, default=Path("out/demo"))
+    d.add_argument("--out", type=out_path, default=Path("out/demo"))
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
     r = sub.add_parser("run", help="the distributed mission: router, plume, mock autopilots, one agent per UAV")
     r.add_argument("config", type=Path)
-    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--out", type=out_path, required=True)
     r.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE")
     r.add_argument("--auto-ports", action="store_true", help="use free loopback ports (router and mocks)")
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--security", type=Path, help="mission security bundle (keys): mTLS + ACL + MAVLink signing")
-    r.add_argument("--dashboard-port", type=int, help="serve the live dashboard on this port (0 = any)")
+    r.add_argument("--dashboard-port", type=port_number, help="serve the live dashboard on this port (0 = any)")
     r.add_argument("--arm", action="store_true", help="confirm arming; required when any vehicle is real")
     r.add_argument("--external", metavar="VEHICLES",
                    help="vehicles (e.g. 5-8) whose agents and mock autopilots run on other hosts: start nothing "

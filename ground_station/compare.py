@@ -5,7 +5,7 @@ from __future__ import annotations
 import statistics
 from pathlib import Path
 
-__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "comparison_markdown", "vehicle_ids_of"]
+__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "comparison_markdown", "label_of", "run_dirs", "vehicle_ids_of"]
 
 # Section 5 of the paper, keyed by the mission names of config/paper/*.toml.
 PAPER_TABLE1 = {
@@ -33,6 +33,25 @@ def vehicle_ids_of(s: dict) -> list[int]:
     return [int(v) for v in s.get("vehicle_ids") or range(1, len(s["spray_total"]) + 1)]
 
 
+def run_dirs(configs: list, names: list[str]) -> list[str]:
+    """A folder name for each mission ``compare`` runs, all different: its mission name where
+    that is unique, else its config's file stem, else that stem numbered in order (two
+    configs named alike, or one config given twice, overwrote one run with the other and
+    tabulated it twice)."""
+    dirs = [n if names.count(n) == 1 else Path(c).stem for c, n in zip(configs, names)]
+    if len(set(dirs)) < len(dirs):
+        dirs = [d if dirs.count(d) == 1 else f"{d}-{dirs[:i].count(d) + 1}" for i, d in enumerate(dirs)]
+    if len(set(dirs)) < len(dirs):  # a numbered one met another's name: number them all
+        dirs = [f"{i + 1:02d}-{d}" for i, d in enumerate(dirs)]
+    return dirs
+
+
+def label_of(s: dict) -> str:
+    """A summary's row label in the tables and the overlay: ``compare`` sets ``label`` (its
+    folder's name) on missions of the same name, so that their rows can be told apart."""
+    return s.get("label") or s["mission"]
+
+
 def _cell(x, fmt: str) -> str:
     return "–" if x is None else format(x, fmt)
 
@@ -46,7 +65,7 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
         ref = PAPER_TABLE1.get(s["mission"].removesuffix("-calibrated"))
         refs = [f"{x:.4f}" for x in ref] if ref else ["–"] * 3
         lines.append(
-            f"| {s['mission']} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} | "
+            f"| {label_of(s)} | {s['algorithm']} | {s['P_max']:.4f} | {s['t_max']:.4f} | {s['P_final']:.4f} | "
             + " | ".join(refs) + " |"
         )
     # the columns: every vehicle of any of the missions, by id (a mission without one shows "–");
@@ -68,7 +87,7 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
             top = max(sp, key=sp.get)
             cells = (f"{len(sp)} | {min(sp.values()):.2f} | {statistics.median(sp.values()):.2f} | "
                      f"{sp[top]:.2f} (#{top})")
-        lines.append(f"| {s['mission']} | {cells} | {s['spray_sum']:.2f} | {sum(s['spray_wasted']):.3f} | "
+        lines.append(f"| {label_of(s)} | {cells} | {s['spray_sum']:.2f} | {sum(s['spray_wasted']):.3f} | "
                      f"{s['spray_balance_cv']:.3f} | {refs} |")
     lines += ["", "ΣS + P_final ≈ 20 when all the source has been released and one unit of spray",
               "neutralizes one unit of pollutant; `wasted` is spray that found no pollutant (overdose).",
@@ -87,17 +106,17 @@ def comparison_markdown(summaries: list[dict], overlay: Path | None = None) -> s
         for s in summaries:
             times = {int(v): t for v, t in s.get(key, {}).items()}
             if per_uav:
-                lines.append(f"| {s['mission']} | " + " | ".join(_cell(times.get(v), ".1f") for v in vids) + " |")
+                lines.append(f"| {label_of(s)} | " + " | ".join(_cell(times.get(v), ".1f") for v in vids) + " |")
                 continue
             got = sorted(t for t in times.values() if t is not None)
             spread = [_cell(got[0], ".1f"), _cell(statistics.median(got), ".1f"), _cell(got[-1], ".1f")] if got \
                 else ["–"] * 3
-            lines.append(f"| {s['mission']} | {len(got)} of {len(times)} | " + " | ".join(spread) + " |")
+            lines.append(f"| {label_of(s)} | {len(got)} of {len(times)} | " + " | ".join(spread) + " |")
         lines.append("")
     lines.pop()
     lines += ["", "## Mass balance", "", "| mission | max relative ledger error |", "|---|---|"]
     for s in summaries:
-        lines.append(f"| {s['mission']} | {s['mass_balance_error']:.2e} |")
+        lines.append(f"| {label_of(s)} | {s['mass_balance_error']:.2e} |")
     if overlay is not None:
         lines += ["", f"![P(t) overlay]({overlay.name})", ""]
     return "\n".join(lines) + "\n"

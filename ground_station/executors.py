@@ -45,6 +45,26 @@ def _bar(total: int, desc: str, quiet: bool):
                 mininterval=0.2, dynamic_ncols=True)
 
 
+def _worker_init() -> None:
+    """Each pool worker: Ctrl-C is the parent's to handle (it stops the pool and keeps the rows
+    done; a worker's own KeyboardInterrupt would only fail its mission), and a worker whose
+    parent is gone (killed by a second Ctrl-C, SIGKILL) exits instead of waiting on its task
+    pipe for ever."""
+    import signal
+    import threading
+    import time
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 class LocalExecutor:
     def __init__(self, workers: int | None = None, retries: int = 2):
         self.workers = max(1, workers or usable_cores())
@@ -58,7 +78,16 @@ class LocalExecutor:
     def _new_pool(self) -> ProcessPoolExecutor:
         import multiprocessing as mp
 
-        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+        return ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+
+    def _terminate(self) -> None:
+        """Stop the pool at once (an interrupted sweep): its workers are killed, not waited for."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        for proc in list(getattr(pool, "_processes", {}).values()):  # (no public way to reach them)
+            proc.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
 
     def map(self, fn: Callable[[dict], dict], tasks: list[dict], desc: str = "", quiet: bool = True,
             on_result: Callable[[dict], None] | None = None) -> list[dict]:
@@ -87,6 +116,9 @@ class LocalExecutor:
                             bar.update(1)
                             if on_result:
                                 on_result(r)
+                except KeyboardInterrupt:
+                    self._terminate()
+                    raise
                 except BrokenProcessPool:
                     attempts += 1
                     self._pool.shutdown(wait=False, cancel_futures=True)

@@ -261,7 +261,7 @@ def overlay_pollutant(runs: list, out: Path) -> Path:
     fig = Figure(figsize=(7, 4.5))
     ax = fig.add_subplot()
     for data in runs:
-        ax.plot(data.mass_t, data.mass, label=data.summary.get("mission", "?"))
+        ax.plot(data.mass_t, data.mass, label=data.summary.get("label") or data.summary.get("mission", "?"))
     ax.set_xlabel("t (s)")
     ax.set_ylabel("total pollutant P = ∫ρ")
     ax.set_title("total pollutant against time")

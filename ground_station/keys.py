@@ -264,9 +264,13 @@ def generate_bundle(
         raise KeysError(
             f"{out}: already holds a security bundle ({existing[0]}, ...); refusing to overwrite, use --force"
         )
+    t = now()
+    last = _dt.datetime(9999, 12, 31, 23, 59, 59, tzinfo=_dt.timezone.utc)  # X.509's latest time (RFC 5280)
+    if valid_days > (last - t).days:
+        raise KeysError(f"--days: expected at most {(last - t).days} (certificates end by 9999-12-31), "
+                        f"got {valid_days}")
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
-    t = now()
     hosts = ["127.0.0.1", "localhost"] + router_hosts(mission.run.router_listen) + list(extra_hosts)
     hosts = list(dict.fromkeys(hosts))
     router_sans = _san_entries(hosts)
@@ -345,9 +349,11 @@ def cmd_keys(args) -> int:
 
 def add_parser(subparsers) -> None:
     """Register the ``keys`` sub-command on an ``argparse`` sub-parsers object."""
+    from .argtypes import out_path
+
     k = subparsers.add_parser("keys", help="generate the mission's CA, mTLS certificates, Zenoh ACL and MAVLink signing keys")
     k.add_argument("config", type=Path)
-    k.add_argument("--out", type=Path, required=True, help="bundle directory (created, mode 0700)")
+    k.add_argument("--out", type=out_path, required=True, help="bundle directory (created, mode 0700)")
     k.add_argument("--force", action="store_true", help="overwrite an existing bundle (rotates every key)")
     k.add_argument("--host", action="append", metavar="HOST",
                    help="extra IP/DNS name for the router certificate (repeatable)")

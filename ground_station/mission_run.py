@@ -313,6 +313,10 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 if opts.on_dashboard:
                     opts.on_dashboard(dash.url)
 
+            if opts.external:  # what to start elsewhere, and where it must connect (--auto-ports: a new port)
+                print(f"waiting up to {opts.start_timeout_s:g} s for the external vehicles {format_ids(opts.external)} "
+                      f"of mission {m.name!r}: their agents and mock autopilots connect to the router at "
+                      f"{', '.join(m.run.router_listen)}", file=sys.stderr, flush=True)
             # children: the mock autopilots, then the agents (alone or in hosts); `-v` (this
             # process at DEBUG) makes their logs (logs/*.log) debug logs too
             verbose = log.isEnabledFor(logging.DEBUG)

@@ -21,6 +21,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -93,6 +94,39 @@ class Router:
         self.close()
 
 
+UPSTREAM_WARN_S = 5.0
+"""A router with ``--connect`` that has reached no other router this long after it opened says so."""
+
+
+class UpstreamWatch:
+    """Says when a router with ``--connect`` reaches, or loses, the routers it links to (Zenoh keeps
+    trying an unreachable upstream in silence: a mistyped address looked like a working router)."""
+
+    def __init__(self, router: Router, upstream: Sequence[str], clock=time.monotonic, out=None):
+        self.router, self.upstream, self.clock = router, list(upstream), clock
+        self.out = out
+        self.t0 = clock()
+        self.linked: set[str] = set()
+        self.warned = False
+
+    def _say(self, text: str, stream) -> None:
+        print(text, file=self.out or stream, flush=True)
+
+    def check(self) -> None:
+        if not self.upstream:
+            return
+        now = {str(z) for z in self.router.session.info.routers_zid()}
+        for z in sorted(now - self.linked):
+            self._say(f"router: linked to router {z} (upstream: {', '.join(self.upstream)})", sys.stdout)
+        for z in sorted(self.linked - now):
+            self._say(f"router: warning: lost the link to router {z}; Zenoh keeps trying", sys.stderr)
+        self.linked = now
+        if not now and not self.warned and self.clock() - self.t0 >= UPSTREAM_WARN_S:
+            self.warned = True
+            self._say(f"router: warning: upstream {', '.join(self.upstream)} not reached after "
+                      f"{UPSTREAM_WARN_S:g} s; Zenoh keeps trying", sys.stderr)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ground_station.router", description=__doc__.splitlines()[0])
     add_arguments(p)
@@ -127,7 +161,11 @@ def serve(args: argparse.Namespace) -> int:
     acl = None
     try:
         if args.acl is not None:
-            acl = json.loads(args.acl.read_text())
+            try:
+                acl = json.loads(args.acl.read_text())
+            except (ValueError, OSError) as err:  # named: a bare "Expecting value" or "[Errno 2]" said not what
+                why = f"invalid JSON: {err}" if isinstance(err, ValueError) else err.strerror or err
+                raise ValueError(f"--acl {args.acl}: {why}") from None
         router = Router(args.listen, tls, acl, connect_endpoints=args.connect, lease_ms=args.lease_ms)
     except (ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -149,8 +187,9 @@ def serve(args: argparse.Namespace) -> int:
         try:
             for ep in router.listen_endpoints:
                 print(f"router listening on {ep}", flush=True)
+            watch = UpstreamWatch(router, args.connect)
             while not stop.wait(0.2):
-                pass
+                watch.check()
         finally:
             router.close()
     finally:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sprayswarm.config import Mission, load_mission
+from sprayswarm.config import ConfigError, Mission, load_mission
 
 __all__ = ["ParamSpec", "parse_param", "design", "mission_tasks", "run_task", "flatten_summary", "columns",
            "run_sweep", "write_table", "read_table", "add_parser", "SweepError"]
@@ -102,6 +102,21 @@ def parse_param(text: str, need_count: bool = True) -> ParamSpec:
     return ParamSpec(name, lo, hi, n, log)
 
 
+def check_distinct(specs: list[ParamSpec]) -> None:
+    """Each field once: a second ``--param`` of one field used to replace the first silently."""
+    names = [s.name for s in specs]
+    twice = next((n for n in names if names.count(n) > 1), None)
+    if twice is not None:
+        raise SweepError(f"--param {twice}: given {names.count(twice)} times; expected each field once "
+                         "(a list of values: --param FIELD=v1,v2,...)")
+
+
+def check_workers(workers: int | None) -> None:
+    """``--workers``: a pool size of at least 1 (or not given: the usable cores)."""
+    if workers is not None and workers < 1:
+        raise SweepError(f"--workers: expected a pool size >= 1, got {workers}")
+
+
 def design(specs: list[ParamSpec], method: str = "grid", n: int | None = None, seed: int = 0) -> list[dict[str, float]]:
     """The points of the sweep: the full grid (the product of every spec's values, the first
     spec slowest), or ``n`` points of a seeded uniform random or Latin-hypercube sample."""
@@ -139,7 +154,13 @@ def mission_tasks(config: str | Path, points: list[dict[str, float]], seeds: lis
     for point in points:
         for seed in seeds:  # None: the config's own seed
             ov = list(base_overrides or []) + overrides_for(point) + ([] if seed is None else [f"run.seed={int(seed)}"])
-            m = load_mission(config, ov)
+            try:
+                m = load_mission(config, ov)
+            except ConfigError as e:  # a swept field's error is named by the --param that set it
+                bad = next((o for o in overrides_for(point) if str(e).startswith(f"--set {o}:")), None)
+                if bad is None:
+                    raise
+                raise ConfigError(f"--param {str(e).removeprefix('--set ')}") from None
             tasks.append({"index": i, "seed": m.run.seed, "params": dict(point), "config": str(config),
                           "mission": m.model_dump(mode="python")})
             i += 1
@@ -319,20 +340,40 @@ def run_sweep(config: str | Path, specs: list[ParamSpec], seeds: list[int], out:
 
     points = design(specs, method, n, sample_seed)
     tasks = mission_tasks(config, points, seeds, overrides)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)  # a bad --out fails before the missions, not after them
+    done: list[dict] = []
+
+    def got(row: dict) -> None:
+        done.append(row)
+        if on_row:
+            on_row(row)
+
+    def meta(rows: list[dict], where: str, retried: int, wall: float) -> dict:
+        return {"config": str(config), "method": method, "n": len(tasks), "sample_seed": sample_seed,
+                "seeds": seeds, "overrides": overrides or [],
+                "params": [{"name": s.name, "lo": s.lo, "hi": s.hi, "n": s.n, "log": s.log} for s in specs],
+                "executor": where, "wall_s": wall, "missions_per_s": len(rows) / wall if wall else None,
+                "failed": sum(1 for r in rows if r.get("error")), "retried": retried}
+
     t0 = time.perf_counter()
     with open_executor(scheduler, workers, connect_timeout_s) as ex:
-        rows = ex.map(run_task, tasks, desc=f"sweep {Path(config).stem}", quiet=quiet, on_result=on_row)
+        try:
+            rows = ex.map(run_task, tasks, desc=f"sweep {Path(config).stem}", quiet=quiet, on_result=got)
+        except KeyboardInterrupt:  # the missions done are kept: a partial table, marked so in sweep.json
+            rows = sorted(done, key=lambda r: r["run"])
+            write_table(rows, out)
+            (out / "sweep.json").write_text(json.dumps(
+                {**meta(rows, ex.describe(), ex.retried, time.perf_counter() - t0), "interrupted": True,
+                 "completed": len(rows)}, indent=2) + "\n")
+            print(f"sweep: interrupted after {len(rows)} of {len(tasks)} missions; wrote them to "
+                  f"{out}/sweep.csv (sweep.json: \"interrupted\": true)", file=sys.stderr)
+            raise
         where, retried = ex.describe(), ex.retried
     wall = time.perf_counter() - t0
     rows = sorted(rows, key=lambda r: r["run"])
-    out = Path(out)
     write_table(rows, out)
-    meta = {"config": str(config), "method": method, "n": len(tasks), "sample_seed": sample_seed,
-            "seeds": seeds, "overrides": overrides or [],
-            "params": [{"name": s.name, "lo": s.lo, "hi": s.hi, "n": s.n, "log": s.log} for s in specs],
-            "executor": where, "wall_s": wall, "missions_per_s": len(tasks) / wall if wall else None,
-            "failed": sum(1 for r in rows if r.get("error")), "retried": retried}
-    (out / "sweep.json").write_text(json.dumps(meta, indent=2) + "\n")
+    (out / "sweep.json").write_text(json.dumps(meta(rows, where, retried, wall), indent=2) + "\n")
     if figures:
         write_plots(rows, specs, out)
     return rows
@@ -347,6 +388,8 @@ def add_executor_args(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(sub) -> None:
+    from .argtypes import out_path
+
     s = sub.add_parser("sweep", help="run a grid or sample of missions with `sim`; a table and plots")
     s.add_argument("config", type=Path)
     s.add_argument("--param", action="append", required=True, metavar="SECTION.FIELD=SPEC",
@@ -358,7 +401,7 @@ def add_parser(sub) -> None:
     s.add_argument("--sample-seed", type=int, default=0, help="seed of the random/LHS sample")
     s.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override a config field for every run")
     s.add_argument("--no-plots", action="store_true")
-    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--out", type=out_path, required=True)
     s.add_argument("--quiet", action="store_true")
     add_executor_args(s)
     s.set_defaults(func=cmd_sweep)
@@ -369,6 +412,8 @@ def cmd_sweep(a) -> int:
         specs = [parse_param(p, need_count=a.sample == "grid") for p in a.param]
         if a.seeds < 1:
             raise SweepError(f"--seeds: expected a count >= 1, got {a.seeds}")
+        check_distinct(specs)
+        check_workers(a.workers)
         rows = run_sweep(a.config, specs, list(range(a.seeds)), a.out, method=a.sample, n=a.n,
                          sample_seed=a.sample_seed, overrides=a.set, scheduler=a.scheduler, workers=a.workers,
                          quiet=a.quiet, figures=not a.no_plots, connect_timeout_s=a.connect_timeout_s)

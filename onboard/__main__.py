@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
+import math
 import signal
 import sys
 
@@ -68,6 +69,11 @@ def _preload() -> None:
     import sprayswarm.zenoh_conf  # noqa: F401
 
 
+def _positive(seconds: float) -> None:
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"expected seconds > 0, got {seconds:g}")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = warm_argv(sys.argv[1:] if argv is None else argv, _preload)
     p = _parser()
@@ -77,6 +83,17 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: --vehicles: {e}", file=sys.stderr)
         return EXIT_USAGE
+    from sprayswarm.config_schema import validate_mavlink_url
+    from sprayswarm.zenoh_conf import validate_endpoint
+
+    for flag, check in (("--mavlink", lambda: a.mavlink is None or validate_mavlink_url(a.mavlink)),
+                        ("--router", lambda: [validate_endpoint(ep) for ep in a.router or []]),
+                        ("--start-timeout", lambda: _positive(a.start_timeout))):
+        try:  # checked before anything starts (a bad --router showed only as "no heartbeat" 15 s later)
+            check()
+        except ValueError as e:
+            print(f"error: {flag}: {e}", file=sys.stderr)
+            return EXIT_USAGE
     if len(vids) > 1 and (a.mavlink or a.tlog or a.journal):
         print("error: --mavlink, --tlog and --journal name one vehicle's files; with --vehicles use --tlog-dir "
               "and --journal-dir", file=sys.stderr)
@@ -133,7 +150,12 @@ def main(argv: list[str] | None = None) -> int:
 
                 from sprayswarm.zenoh_conf import SessionScope, client_config
 
-                scope = SessionScope(zenoh.open(client_config(router)))
+                from sprayswarm.zenoh_conf import zerror_text
+
+                try:
+                    scope = SessionScope(zenoh.open(client_config(router)))
+                except zenoh.ZError as err:  # no router answers: the one line the --config path gives
+                    raise RouterUnreachable(f"zenoh router {', '.join(router)}: {zerror_text(err)}") from None
             mission = fetch_mission(router, a.mission, tls=tls_of(vids[0]), scope=scope)
         missing = [v for v in vids if v not in mission.vehicle_ids]
         if missing:

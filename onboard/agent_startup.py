@@ -34,6 +34,31 @@ from .preflight import format_checklist, preflight_checks, rejoin_decision, sett
 # that read an agent's log see one source
 log = logging.getLogger("onboard.agent")
 
+DUPLICATE_GRACE_S = 3.0
+"""How long a live token of this vehicle's agent, found at start-up, may take to go before this
+agent refuses to start: an agent killed just before its restart loses its token within
+milliseconds on a closed link (the router sees the TCP close), so one still there after this
+long belongs to an agent that is running."""
+
+
+class DuplicateAgent(ValueError):
+    """Another agent of this vehicle is live on the mission's router: this one does not start."""
+
+
+def refuse_a_second_agent(scope, key: str, vid: int, grace_s: float = DUPLICATE_GRACE_S,
+                          clock=time.monotonic, sleep=time.sleep) -> None:
+    """Raise :class:`DuplicateAgent` if an agent of vehicle ``vid`` holds its liveliness token
+    ``key`` for longer than ``grace_s``. A second agent for a flying vehicle (a host started
+    twice, a wrong ``--vehicle``) took the vehicle's link over: the first lost its telemetry and
+    died, and the lockstep mission stalled."""
+    deadline = clock() + grace_s
+    while scope.live_tokens(key):
+        if clock() >= deadline:
+            raise DuplicateAgent(f"vehicle {vid}: another agent of this vehicle is live on the mission's router "
+                                 f"(liveliness token {key}); refusing to start a second one")
+        sleep(0.2)
+
+
 PREFLIGHT_SETTLE_S = 10.0
 """How long a failed pre-flight check that can pass by waiting (a late heartbeat, a fix or a
 home report still to come) is evaluated again before the launch stops (preflight.settled_checks)."""
@@ -62,6 +87,8 @@ class AgentStartup:
     def _run(self, scope: AgentBus) -> int:
         from .autopilot import open_autopilot
 
+        # before anything of this agent is declared and before its autopilot link opens
+        refuse_a_second_agent(scope, keys.uav_alive(self.name, self.vid), self.vid)
         self.links = NeighbourLinks(self.m, self.vid, scope, self._rx_state, self._rx_cell, self.lockstep)
         pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
         pub_ready = scope.publisher(keys.ready(self.name, self.vid))

@@ -186,6 +186,12 @@ class AgentBus(Owner):
                 log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped reply on %s: %s", key, e)
         return answer
 
+    def live_tokens(self, key: str, timeout_s: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens alive on ``key`` (a key expression), as the router
+        knows them now (a liveliness query; none where the ACL forbids it)."""
+        return [str(r.ok.key_expr) for r in self.shared.ctl.session.liveliness().get(key, timeout=timeout_s)
+                if r.ok is not None]
+
     def liveliness_token(self, key: str):
         scope = self.shared.scope
         token = scope.liveliness_token(key)

@@ -55,6 +55,13 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         mission = load_mission(args.config, args.set)
+        if not args.zenoh and (args.clock or mission.run.clock) == "lockstep":
+            # a lockstep mock steps on the ground station's clock: without the router it never steps
+            # (it ran unconnected, and the mission hung at tick 0); the default is the agents'
+            args.zenoh = mission.run.router_listen[0].replace("0.0.0.0", "127.0.0.1")
+        elif not args.zenoh:
+            print("sim_bridge: note: no --router: the mocks fly on their own and publish no VehicleTruth "
+                  "(a ground station's run needs --router)", file=sys.stderr, flush=True)
         tls = None
         if args.security:
             from sprayswarm.security import load_bundle, tls_endpoints

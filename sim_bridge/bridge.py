@@ -14,6 +14,7 @@ from pathlib import Path
 from sim_bridge import failsafe
 from sim_bridge.mock import MockAutopilot, MockGroup, Truth
 from sprayswarm.clock import stack_time
+from sprayswarm.vehicle_ids import format_ids
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +52,8 @@ class Bridge:
         if vehicles is not None:
             unknown = sorted(set(vehicles) - set(ids))
             if unknown:
-                raise BridgeError(f"--vehicles: no mock vehicle with id {unknown}; mock vehicles are {ids}")
+                raise BridgeError(f"--vehicles: no mock vehicle with id {format_ids(unknown)}; mock vehicles are "
+                                  f"{format_ids(ids)}")
             ids = [i for i in ids if i in vehicles]
         if not ids:
             raise BridgeError("vehicles: no vehicle with connection = 'mock' to simulate")

@@ -42,6 +42,7 @@ __all__ = [
     "ConfigError",
     "Mission",
     "load_mission",
+    "config_files",
     "load_mission_text",
     "apply_overrides",
     "mission_to_toml",
@@ -127,7 +128,24 @@ def _read_layered(p: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
     bp = (p.parent / base).resolve()
     if bp in seen:
         raise ConfigError(f"{p}: extends: circular reference to {bp}")
+    if not bp.exists():  # named here: the missing base alone would not say which file wants it
+        raise ConfigError(f"{p}: extends: {bp}: file not found")
     return _merge(_read_layered(bp, seen + (p.resolve(),)), data)
+
+
+def config_files(path: str | Path) -> list[Path]:
+    """``path`` and every file it ``extends``, in that order, resolved: the files a mission is
+    read from, which a command that writes configs must not overwrite. Raises
+    :class:`ConfigError` as :func:`load_mission` does."""
+    out: list[Path] = []
+    p = Path(path)
+    _read_layered(p, seen=())  # the whole chain must read (one-line errors as load_mission's)
+    while True:
+        out.append(p.resolve())
+        base = tomllib.loads(p.read_text(encoding="utf-8")).get("extends") if p.suffix != ".json" else None
+        if base is None:
+            return out
+        p = (p.parent / base).resolve()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -155,6 +173,9 @@ def apply_overrides(data: dict[str, Any], overrides: list[str], source: str = "<
         parts = key.strip().split(".")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
+            if isinstance(node, list):
+                raise ConfigError(f"--set {item}: {part} is an array; expected a table (an array is set whole: "
+                                  f"{part}=[...])")
             if not isinstance(node, dict):
                 raise ConfigError(f"--set {item}: {part} is not a table")
         node[parts[-1]] = value

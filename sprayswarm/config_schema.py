@@ -14,6 +14,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .vehicle_ids import MAX_VEHICLE_ID
+
 __all__ = ["ConfigError", "Mission", "MAX_VEHICLE_ID", "Domain", "Geo", "Source", "Plume", "Sensors", "Topology",
            "Control", "Spray", "VehicleModel", "Vehicle", "Run", "LinkFaults"]
 
@@ -27,6 +29,28 @@ class _FieldError(ValueError):
         super().__init__(problem)
         self.field = field
         self.problem = problem
+
+
+NETWORK_URL_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
+"""pymavlink's network URL schemes: ``SCHEME:HOST:PORT``."""
+
+
+def validate_mavlink_url(url: str) -> str:
+    """``url`` if it is ``mock``, a network URL ``SCHEME:HOST:PORT`` (:data:`NETWORK_URL_SCHEMES`,
+    port 1..65535) or a serial device (anything else, such as ``/dev/ttyUSB0:57600``); else
+    ``ValueError``. ``udpin:127.0.0.1:99999`` failed inside pymavlink with a traceback and
+    ``udpin:127.0.0.1:x`` as a bare ``invalid literal for int()``."""
+    scheme, sep, rest = url.partition(":")
+    if url == "mock" or not sep or scheme not in NETWORK_URL_SCHEMES:
+        if not url.strip():
+            raise ValueError("expected 'mock' or a MAVLink URL such as udpin:127.0.0.1:14541, got ''")
+        return url
+    host, colon, port = rest.rpartition(":")
+    if not colon or not host:
+        raise ValueError(f"{url!r}: expected {scheme}:HOST:PORT")
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{url!r}: expected a port in 1..65535, got {port!r}")
+    return url
 
 
 class _Model(BaseModel):
@@ -49,8 +73,8 @@ one take-off's setpoint stream that long: its mock PX4 left OFFBOARD for LAND an
 stopped (docs/benchmark-log.md, 2026-12-24 late night). Agent hosts ("auto") step their agents
 on one loop thread and stream setpoints from one timer thread, and keep 5×."""
 
-MAX_VEHICLE_ID = 50000
-"""Vehicle ids are 1..50000 (the wire allows 1..65535); a mock's default UDP port is 14540 + id."""
+# MAX_VEHICLE_ID (sprayswarm.vehicle_ids, one bound for configs and command lines): vehicle ids
+# are 1..50000 (the wire allows 1..65535); a mock's default UDP port is 14540 + id.
 
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -122,7 +146,8 @@ class Sensors(_Model):
     nx: int = Field(29, ge=1, le=1000, description="Sensor mesh columns, evenly spaced in the open domain.")
     ny: int = Field(29, ge=1, le=1000, description="Sensor mesh rows.")
     positions: list[tuple[NonNegFloat, NonNegFloat]] | None = Field(
-        None, description="Explicit sensor positions [east_m, north_m]; overrides nx/ny."
+        None, min_length=1, description="Explicit sensor positions [east_m, north_m]; overrides nx/ny (leave it "
+        "out for the nx × ny mesh: an empty list is refused, not read as the mesh)."
     )
     noise_std: NonNegFloat = Field(0.0, description="Std. dev. of additive Gaussian sensor noise, concentration units.")
     detection_limit: NonNegFloat = Field(
@@ -251,6 +276,11 @@ class Vehicle(_Model):
         description="Mock: autopilot parameters set on top of the documented companion-loss set "
         "(sim_bridge/failsafe.py), e.g. {COM_OBL_RC_ACT = 5}. A real vehicle's are set on the vehicle.",
     )
+
+    @field_validator("connection")
+    @classmethod
+    def _url(cls, v: str) -> str:
+        return validate_mavlink_url(v)
 
     @property
     def sysid(self) -> int:
@@ -383,6 +413,9 @@ class Mission(_Model):
                     f"[0, {w}]×[0, {h}]",
                 )
         for i, s in enumerate(self.plume.sources):
+            times = [p[0] for p in (s.path or [])]
+            if any(b <= a for a, b in zip(times, times[1:])):
+                raise _FieldError(f"plume.sources.{i}.path", f"expected strictly increasing times t_s, got {times}")
             pts = [(s.east_m, s.north_m)] + [(p[1], p[2]) for p in (s.path or [])]
             for x, y in pts:
                 if not (0 <= x <= w and 0 <= y <= h):
@@ -406,6 +439,9 @@ class Mission(_Model):
             raise _FieldError("control.explicit", "topology = 'explicit' needs at least one [[control.explicit]] entry")
         if self.spray.budget != "none" and math.isinf(self.spray.k_s):
             raise _FieldError("spray.k_s", f"budget = '{self.spray.budget}' needs a finite k_s")
+        if self.run.duration_s / self.control.period_s + 1e-9 < 1:  # layout.tick_count's rule: no tick
+            raise _FieldError("run.duration_s", f"{self.run.duration_s} s is shorter than one control period "
+                              f"(control.period_s = {self.control.period_s} s): the mission would have no tick")
         if self.run.clock == "lockstep" and any(v.connection != "mock" for v in self.vehicles):
             real = [v.id for v in self.vehicles if v.connection != "mock"]
             raise _FieldError("run.clock", f"vehicles {real} are real autopilots: they cannot run in lockstep; "

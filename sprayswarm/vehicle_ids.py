@@ -4,19 +4,25 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["parse_ids", "format_ids"]
+__all__ = ["MAX_VEHICLE_ID", "parse_ids", "format_ids"]
+
+MAX_VEHICLE_ID = 50000
+"""The largest vehicle id a mission may have (``vehicles.id``)."""
 
 
 def parse_ids(text: str) -> list[int]:
     """``"1-4,7"`` → ``[1, 2, 3, 4, 7]`` (sorted, no repeats); ``ValueError`` naming the
-    bad part otherwise."""
+    bad part otherwise, an id above :data:`MAX_VEHICLE_ID` included (``1-99999999999`` was
+    expanded, for seconds and gigabytes, before anything checked it)."""
     out: set[int] = set()
     for part in (p.strip() for p in str(text).split(",")):
         m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
         if not m or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
             raise ValueError(f"vehicle ids: expected a list like 1-16 or 1,3,5-8, got {text!r} (bad part {part!r})")
-        lo = int(m.group(1))
-        out.update(range(lo, int(m.group(2) or lo) + 1))
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        if hi > MAX_VEHICLE_ID:
+            raise ValueError(f"vehicle ids: expected ids up to {MAX_VEHICLE_ID}, got {text!r} (bad part {part!r})")
+        out.update(range(lo, hi + 1))
     return sorted(out)
 
 

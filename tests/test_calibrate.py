@@ -9,6 +9,7 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ from sprayswarm.config import load_mission
 
 from .sweep_helpers import tiny_config
 
+REPO_CONFIG = Path(__file__).resolve().parent.parent / "config" / "paper"
 TRUE = {"control.k_p": 1.7, "spray.k_pr": 0.12}
 
 
@@ -72,6 +74,54 @@ def test_calibrate_rejects_a_config_without_a_paper_row(tmp_path, capsys):
     assert main(["calibrate", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "not-in-the-paper" in err and "no row" in err and len(err.strip().splitlines()) == 1
+
+
+QUICK = ["--target", "paper", "--fit", "P_max", "--param", "control.k_p=0.5:2", "--tie", "none", "--popsize", "1",
+         "--maxiter", "1", "--local-maxfev", "1", "--no-sensitivity", "--quiet"]
+
+
+def test_calibrate_refuses_to_write_a_calibrated_config_over_one_it_reads(tmp_path, capsys):
+    """`--configs-out` at the configs' own folder replaced cvt.toml by a file that extends
+    itself, and the original was lost; two configs of one file name from two folders wrote one
+    file. Both are refused before anything runs, and the inputs are untouched."""
+    import shutil
+
+    for d in ("a", "b"):
+        shutil.copytree(REPO_CONFIG, tmp_path / d)
+    before = (tmp_path / "a" / "cvt.toml").read_bytes()
+    assert main(["calibrate", str(tmp_path / "a" / "cvt.toml"), *QUICK, "--configs-out", str(tmp_path / "a"),
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{tmp_path / 'a' / 'cvt.toml'} would overwrite" in err[0] and "own file" in err[0]
+    assert (tmp_path / "a" / "cvt.toml").read_bytes() == before and not (tmp_path / "o").exists()
+    # nor the file a config extends (config/paper_calibrated/cvt.toml extends config/paper/cvt.toml)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "cvt.toml").write_text('extends = "../a/cvt.toml"\n[control]\nk_a = 0.02\n')
+    assert main(["calibrate", str(tmp_path / "c" / "cvt.toml"), *QUICK, "--configs-out", str(tmp_path / "a"),
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "would overwrite" in err[0] and "base" in err[0]
+    assert (tmp_path / "a" / "cvt.toml").read_bytes() == before
+    assert main(["calibrate", str(tmp_path / "a" / "cvt.toml"), str(tmp_path / "b" / "cvt.toml"), *QUICK,
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "would both be written to" in err[0] and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--popsize", "0"], "--popsize: expected a count >= 1, got 0"),
+    (["--maxiter", "0"], "--maxiter: expected a count >= 1, got 0"),
+    (["--search-budget-s", "nan"], "--search-budget-s: expected seconds > 0, got nan"),
+    (["--search-budget-s", "-1"], "--search-budget-s: expected seconds > 0, got -1"),
+    (["--workers", "0"], "--workers: expected a pool size >= 1, got 0"),
+    # the fit sets a fitted field in every mission: a --set of it was silently ignored
+    (["--set", "control.k_p=3"], "--set control.k_p=3: control.k_p is fitted (--param)"),
+])
+def test_calibrate_bad_options_are_one_line(tmp_path, capsys, args, msg):
+    assert main(["calibrate", str(tiny_config(tmp_path)), *QUICK, *args, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and msg in err[0], err
+    assert not (tmp_path / "o").exists()
 
 
 def test_calibrate_rejects_unknown_fields(tmp_path, capsys):

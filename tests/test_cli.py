@@ -141,7 +141,8 @@ def test_an_output_directory_that_cannot_be_made_is_one_line_before_any_work(tmp
     mission runs (no traceback, and a long run is not lost at its end)."""
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    extra = {"run": ["--auto-ports"], "sweep": ["--param", "control.k_p=1:2:2"]}.get(command, [])
+    # (a sweep of 2,000 missions: it used to run them all before it tried --out, past this timeout)
+    extra = {"run": ["--auto-ports"], "sweep": ["--param", "control.k_p=1:2:2000"]}.get(command, [])
     r = run("ground_station", command, str(REPO / "config/paper/consensus.toml"), *extra,
             "--out", str(blocker / "out"), "--quiet", timeout=60)
     lines = r.stderr.strip().splitlines()
@@ -327,3 +328,123 @@ def test_compare_gives_a_large_swarms_spread_not_a_column_each():
     assert "| big | 20 | 0.00 | 2.00 | 4.00 (#4) | 40.00 |" in text, text
     assert "| big | 6 of 20 | 0.1 | 0.4 | 0.6 |" in text and "| big | 0 of 20 | – | – | – |" in text, text
     assert "S20" not in text and "UAV 20" not in text
+
+
+def test_compare_keeps_missions_of_one_name_apart(tmp_path):
+    """Two configs whose missions share a name (both extend the CVT case) and one config given
+    twice: each mission gets a folder of its own and a row label of its own. They shared one
+    folder, so the second overwrote the first, which the tables then showed twice."""
+    for d, k_p in (("a", 0.3), ("b", 4.0)):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "m.toml").write_text(f'extends = "{REPO / "config/paper/cvt.toml"}"\n[control]\nk_p = {k_p}\n')
+    out = tmp_path / "out"
+    r = run("ground_station", "compare", str(tmp_path / "a" / "m.toml"), str(tmp_path / "b" / "m.toml"),
+            "config/paper/consensus.toml", "--out", str(out), "--quiet", "--set", "run.duration_s=1.0")
+    assert r.returncode == 0, r.stderr
+    a, b = (json.loads((out / d / "summary.json").read_text()) for d in ("m-1", "m-2"))
+    assert a["mission"] == b["mission"] == "paper-cvt" and a["P_max"] != b["P_max"]
+    md = (out / "comparison.md").read_text()
+    for label, s in (("m-1", a), ("m-2", b)):
+        assert f"| {label} | cvt | {s['P_max']:.4f} |" in md
+    assert "| paper-consensus | consensus |" in md and (out / "paper-consensus" / "summary.json").is_file()
+
+
+def test_run_dirs_are_distinct_whatever_the_names():
+    from ground_station.compare import run_dirs
+
+    assert run_dirs(["x/a.toml", "y/b.toml"], ["p", "q"]) == ["p", "q"]
+    assert run_dirs(["x/a.toml", "y/b.toml", "z.toml"], ["p", "p", "q"]) == ["a", "b", "q"]
+    assert run_dirs(["x/a.toml", "x/a.toml"], ["p", "p"]) == ["a-1", "a-2"]
+    # a numbered folder meeting another mission's name: all numbered
+    got = run_dirs(["x/a.toml", "x/a.toml", "a-1.toml"], ["p", "p", "a-1"])
+    assert len(set(got)) == 3
+
+
+@pytest.mark.parametrize("command", [["sim", "config/paper/cvt.toml"], ["compare", "config/paper/cvt.toml"],
+                                     ["run", "config/paper/cvt.toml"], ["keys", "config/paper/cvt.toml"],
+                                     ["sweep", "config/paper/cvt.toml", "--param", "control.k_p=1:2:2"],
+                                     ["report", "."]])
+def test_an_empty_out_is_refused_not_the_current_directory(tmp_path, command):
+    """`--out ""` (an unset shell variable) was the current directory: a run, or a key bundle
+    with its private keys, was written wherever the command started (and `keys` made it 0700)."""
+    r = subprocess.run([PY, "-m", "ground_station", *command, "--out", ""], capture_output=True, text=True,
+                       cwd=tmp_path, timeout=60, env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
+    assert r.returncode == 2 and "argument --out: expected a path, got an empty string" in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sim_keeps_the_mission_it_flew_and_where_its_config_is(tmp_path):
+    """`sim --set` flew a mission its summary's config did not describe (report and replay
+    showed vehicles that never flew), and a relative config path did not resolve from elsewhere."""
+    out = tmp_path / "out"
+    r = run("ground_station", "sim", "config/paper/cvt.toml", "--out", str(out), "--quiet", "--set",
+            "run.duration_s=1.0", "--set", "vehicles=[{id = 7, start_east_m = 0.2, start_north_m = 0.2}]")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["config"] == str(REPO / "config/paper/cvt.toml")
+    flown = load_mission(out / "mission.toml")
+    assert flown.vehicle_ids == [7] == s["vehicle_ids"] and flown.run.duration_s == 1.0
+    assert flown == load_mission(REPO / "config/paper/cvt.toml", ["run.duration_s=1.0",
+                                 "vehicles=[{id = 7, start_east_m = 0.2, start_north_m = 0.2}]"])
+
+
+def test_a_bad_config_leaves_no_output_directory(tmp_path):
+    r = run("ground_station", "sim", "config/paper/cvt.toml", "--out", str(tmp_path / "out"), "--quiet",
+            "--set", "plume.k=-1")
+    assert r.returncode == 2 and "plume.k" in r.stderr and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("after_s", [0.15, 0.3, 0.6])
+def test_ctrl_c_at_any_moment_of_a_sim_is_one_line(tmp_path, after_s):
+    """Ctrl-C in the first few tenths of a second (the imports, before main() installs its
+    handlers) printed a KeyboardInterrupt traceback."""
+    proc = subprocess.Popen([PY, "-m", "ground_station", "sim", "config/paper/cvt.toml", "--out", str(tmp_path / "o"),
+                             "--quiet"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:  # (a fast machine finished first: nothing to see)
+        return
+    assert proc.returncode == 130 and "Traceback" not in err and err.strip().splitlines()[-1] == "interrupted", err
+
+
+def test_a_router_says_when_its_upstream_is_not_reached_and_when_it_is(tmp_path):
+    """`router --connect` to an upstream that is not there ran on in silence (Zenoh keeps trying):
+    it now warns after 5 s, and says so once it links to the upstream router."""
+    import queue
+    import threading
+
+    up_port, own_port = free_tcp_port(), free_tcp_port()
+    proc = subprocess.Popen([PY, "-m", "ground_station", "router", "--listen", f"tcp/127.0.0.1:{own_port}",
+                             "--connect", f"tcp/127.0.0.1:{up_port}"], cwd=REPO, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x.rstrip()) for x in proc.stdout], daemon=True).start()
+
+    def next_matching(word: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            line = lines.get(timeout=max(0.01, deadline - time.monotonic()))
+            if word in line:
+                return line
+
+    try:
+        warn = next_matching("not reached", 30)
+        assert warn == (f"router: warning: upstream tcp/127.0.0.1:{up_port} not reached after 5 s; "
+                        "Zenoh keeps trying")
+        with Router([f"tcp/127.0.0.1:{up_port}"]) as upstream:
+            linked = next_matching("linked to router", 30)
+            assert linked == f"router: linked to router {upstream.zid} (upstream: tcp/127.0.0.1:{up_port})"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(20)
+
+
+def test_a_routers_bad_acl_file_is_named(tmp_path):
+    bad = tmp_path / "acl.json"
+    bad.write_text("not json")
+    for path, why in ((bad, "invalid JSON: Expecting value: line 1 column 1 (char 0)"),
+                      (tmp_path / "none.json", "No such file or directory")):
+        r = run("ground_station", "router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--acl", str(path),
+                timeout=60)
+        assert r.returncode == 2 and r.stderr.strip() == f"error: --acl {path}: {why}", r.stderr

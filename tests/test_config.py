@@ -37,6 +37,15 @@ def test_defaults_and_vehicle_port():
         # a union field names the field, not pydantic's union member ("run.speedup.constrained-float")
         ("[run]\nspeedup = 0\n" + MIN, "run.speedup", 'expected "auto" or a factor from 1 to 100, got 0'),
         ("[run]\nspeedup = 'fast'\n" + MIN, "run.speedup", "from 1 to 100, got 'fast'"),
+        # a moving source whose waypoints go back in time passed, then failed the plume with a traceback
+        ("[[plume.sources]]\neast_m = 0.5\nnorth_m = 0.5\npath = [[5, 0.5, 0.5], [1, 0.2, 0.2]]\n" + MIN,
+         "plume.sources.0.path", "expected strictly increasing times t_s, got [5.0, 1.0]"),
+        ("[[plume.sources]]\neast_m = 0.5\nnorth_m = 0.5\npath = [[1, 0.5, 0.5], [1, 0.2, 0.2]]\n" + MIN,
+         "plume.sources.0.path", "strictly increasing"),
+        # shorter than a period: a mission of no tick "succeeded" with an empty time series
+        ("[run]\nduration_s = 0.05\n" + MIN, "run.duration_s", "shorter than one control period"),
+        # an empty list was read as "no list": the 29 × 29 mesh
+        ("[sensors]\npositions = []\n" + MIN, "sensors.positions", "at least 1 item"),
     ],
 )
 def test_bad_fields_name_file_field_and_problem(text, field, problem):
@@ -148,3 +157,41 @@ def test_auto_speedup_depends_on_the_swarm_and_its_agent_processes(n, hosts, clo
     assert m.run.speedup == "auto" and m.speedup == want
     fixed = load_mission_text(f'[run]\nclock = "{clock}"\nagent_hosts = {hosts_toml}\nspeedup = 3\n' + vehicles)
     assert fixed.speedup == 3.0  # a number is taken as it is
+
+
+def test_a_mission_of_one_period_is_one_tick():
+    """The shortest mission accepted has one tick (`layout.tick_count`'s rule, round-off included)."""
+    from sprayswarm.layout import tick_count
+
+    for duration in (0.1, 0.3 * (1 / 3), 0.09999999999):
+        m = load_mission_text(f"[run]\nduration_s = {duration!r}\n" + MIN)
+        assert tick_count(m) == 1
+
+
+def test_a_missing_base_names_the_file_that_extends_it(tmp_path):
+    (tmp_path / "m.toml").write_text('extends = "base.toml"\n' + MIN)
+    with pytest.raises(ConfigError) as e:
+        load_mission(tmp_path / "m.toml")
+    assert str(e.value) == f"{tmp_path / 'm.toml'}: extends: {tmp_path / 'base.toml'}: file not found"
+
+
+def test_config_files_are_a_mission_and_every_file_it_extends(tmp_path):
+    from sprayswarm.config import config_files
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "base.toml").write_text(MIN)
+    (tmp_path / "a" / "mid.toml").write_text('extends = "../base.toml"\n[plume]\nk = 0.02\n')
+    (tmp_path / "top.toml").write_text('extends = "a/mid.toml"\n')
+    assert config_files(tmp_path / "top.toml") == [(tmp_path / p).resolve() for p in
+                                                   ("top.toml", "a/mid.toml", "base.toml")]
+    assert config_files(tmp_path / "base.toml") == [(tmp_path / "base.toml").resolve()]
+    (tmp_path / "loop.toml").write_text('extends = "loop.toml"\n')
+    with pytest.raises(ConfigError, match="circular"):
+        config_files(tmp_path / "loop.toml")
+
+
+def test_an_override_into_an_array_says_the_array_is_set_whole():
+    with pytest.raises(ConfigError) as e:
+        load_mission_text(MIN, overrides=["vehicles.0.start_east_m=0.5"])
+    assert str(e.value) == ("--set vehicles.0.start_east_m=0.5: vehicles is an array; expected a table "
+                            "(an array is set whole: vehicles=[...])")

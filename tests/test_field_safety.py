@@ -2,6 +2,7 @@
 explicit arming for real autopilots, real vehicles flown from telemetry, and a run with
 the full security bundle (mTLS + ACL + signed MAVLink)."""
 
+import json
 import os
 import re
 import signal
@@ -211,10 +212,15 @@ def test_abort_stops_spraying_and_returns_every_vehicle_to_launch(tmp_path):
     p = _start_run(out, "--set", "run.duration_s=600")
     try:
         _wait_flying(out, p)
+        # a mistyped mission name reached nobody: it said "abort sent" and exited 0
+        typo = subprocess.run([sys.executable, "-m", "ground_station", "abort", "--mission", "paper-consensuss",
+                               "--router", _router(out)], capture_output=True, text=True, cwd=REPO, timeout=60)
+        assert typo.returncode == 1 and "no agent of mission 'paper-consensuss' is live" in typo.stderr, typo
         a = subprocess.run([sys.executable, "-m", "ground_station", "abort", "--mission", "paper-consensus",
                             "--router", _router(out), "--reason", "test abort"],
                            capture_output=True, text=True, cwd=REPO, timeout=60)
         assert a.returncode == 0, a.stderr
+        assert "(agents live: vehicles 1-4)" in a.stdout, a.stdout
         stdout, stderr = p.communicate(timeout=90)
     finally:
         if p.poll() is None:
@@ -227,6 +233,36 @@ def test_abort_stops_spraying_and_returns_every_vehicle_to_launch(tmp_path):
         assert rtl, f"vehicle {vid} never reported AUTO.RTL"
         before = [v for t, v in sprays if t <= rtl[0]]
         assert before and before[-1] == -1.0, f"vehicle {vid}: spray not off before RTL: {before[-3:]}"
+
+
+def test_a_second_agent_for_a_flying_vehicle_is_refused(tmp_path):
+    """`python -m onboard --mission M --vehicle 1` while vehicle 1's agent flies: it used to take
+    the vehicle's link over (the first agent lost its telemetry and died, the lockstep mission
+    stalled, vehicle 1 was lost). It now finds vehicle 1's liveliness token held, says so in one
+    line and exits 2 before it opens the autopilot link; the mission flies on without a loss."""
+    out = tmp_path / "run"
+    p = _start_run(out, "--set", "run.duration_s=600")
+    try:
+        _wait_flying(out, p)
+        second = subprocess.run([sys.executable, "-m", "onboard", "--mission", "paper-consensus", "--router",
+                                 _router(out).replace("0.0.0.0", "127.0.0.1"), "--vehicle", "1"],
+                                capture_output=True, text=True, cwd=REPO, timeout=60)
+        assert second.returncode == 2, second.stderr
+        assert ("vehicle 1: another agent of this vehicle is live on the mission's router (liveliness token "
+                "sprayswarm/paper-consensus/uav/1/alive); refusing to start a second one") in second.stderr
+        ticks = (out / "zenoh_traffic.csv").read_text().count("ClockTick")
+        deadline = time.monotonic() + 60
+        while (out / "zenoh_traffic.csv").read_text().count("ClockTick") < ticks + 20:
+            assert time.monotonic() < deadline, "the mission stalled after the second agent"
+            assert p.poll() is None, p.stderr.read()
+            time.sleep(0.2)
+        p.send_signal(signal.SIGINT)
+        _, stderr = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    s = json.loads((out / "summary.json").read_text())
+    assert not s.get("lost_vehicles"), (s.get("lost_vehicles"), stderr)
 
 
 def test_link_loss_holds_then_returns_to_launch_with_spray_off(tmp_path):

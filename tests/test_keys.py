@@ -221,3 +221,12 @@ def test_cli_writes_bundle_and_prints_secrets(tmp_path):
     assert r2.returncode == 2 and r2.stderr.count("\n") == 1 and "--force" in r2.stderr
     r3 = subprocess.run(cmd + ["--force"], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r3.returncode == 0, r3.stderr
+
+
+def test_a_validity_past_the_year_9999_is_refused_before_the_bundle_exists(tmp_path):
+    """X.509 times end at 9999-12-31: `--days 99999999` was an OverflowError traceback that
+    left an empty bundle directory."""
+    m = load_mission_text("[[vehicles]]\nid = 1\nstart_east_m = 0.3\nstart_north_m = 0.3\n")
+    with pytest.raises(KeysError, match=r"--days: expected at most \d+ \(certificates end by 9999-12-31\), got 99999999"):
+        generate_bundle(m, tmp_path / "k", valid_days=99999999)
+    assert not (tmp_path / "k").exists()

@@ -379,6 +379,40 @@ def test_bad_input_exit_2_one_line(sim_dir, tmp_path):
     (d / "pollutant.png").write_bytes(b"not a png")
     _one_line_error(gs("report", d), "pollutant.png")
 
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    _one_line_error(gs("report", sim_dir, "--out", blocker / "r.html"), f"cannot write: {blocker} is not a directory")
+
+    # fields the report reads beyond the required ones: tracebacks before (TypeError, ValueError)
+    for name, field, value in (("badconfig", "config", 5), ("baddomain", "domain", "abc"),
+                               ("shortdomain", "domain", [1.0])):
+        d = copy(name)
+        s = json.loads((sim_dir / "summary.json").read_text())
+        s[field] = value
+        (d / "summary.json").write_text(json.dumps(s))
+        _one_line_error(gs("report", d), f"field '{field}'")
+
+
+def test_replay_of_a_bad_summary_names_it(sim_dir, tmp_path):
+    """`replay` read summary.json for its config path on its own: a list there was an
+    AttributeError, a truncated file "no mission.toml; pass --config". It now reads it as the
+    report does, first."""
+    from ground_station.dashboard.replay import ReplayError, ReplaySource
+
+    for name, text, want in (("list", "[]", "expected a JSON object"), ("cut", None, "invalid JSON"),
+                             ("config", None, "field 'config'")):
+        d = tmp_path / name
+        shutil.copytree(sim_dir, d)
+        (d / "mission.toml").unlink(missing_ok=True)
+        if name == "cut":
+            text = (sim_dir / "summary.json").read_text()[:100]
+        if name == "config":
+            text = json.dumps({**json.loads((sim_dir / "summary.json").read_text()), "config": 5})
+        (d / "summary.json").write_text(text)
+        with pytest.raises(ReplayError) as e:
+            ReplaySource(d)
+        assert str(e.value).startswith(f"replay {d}: {d / 'summary.json'}: ") and want in str(e.value)
+
 
 def test_text_from_the_run_directory_is_escaped(sim_dir, tmp_path):
     """A mission name with markup shows as text wherever it appears (title, summary, tables)."""

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -118,6 +119,11 @@ def test_sweep_command(tmp_path):
      "cannot connect"),
     (["--param", "control.k_p=1:2:2", "--scheduler", "tcp://127.0.0.1:9", "--connect-timeout-s", "0"],
      "--connect-timeout-s"),
+    # a second --param of one field silently replaced the first
+    (["--param", "control.k_p=1:2:2", "--param", "control.k_p=1:3:2"], "--param control.k_p: given 2 times"),
+    (["--param", "control.k_p=1:2:2", "--workers", "-1"], "--workers: expected a pool size >= 1, got -1"),
+    # a swept field's error names --param, not --set
+    (["--param", "vehicles.0.start_east_m=0.1:0.2:2"], "--param vehicles.0.start_east_m=0.1: vehicles is an array"),
 ])
 def test_sweep_bad_input_is_one_line(tmp_path, capsys, args, msg):
     cfg = tiny_config(tmp_path, duration_s=0.5)
@@ -146,3 +152,90 @@ def test_a_killed_local_worker_loses_no_row(tmp_path):
     assert killed and same_rows(pool, one)
     meta = json.loads((tmp_path / "pool" / "sweep.json").read_text())
     assert meta["retried"] >= 1 and meta["failed"] == 0
+
+
+def test_an_interrupted_sweep_keeps_the_missions_it_finished(tmp_path):
+    """Ctrl-C during a pool sweep (here raised in the main thread when the second row comes in,
+    as the signal handler would): the rows done are written, sweep.json says it was
+    interrupted, and the pool's workers are stopped, not left running."""
+    cfg = tiny_config(tmp_path, duration_s=1.0)
+    specs = [parse_param("control.k_p=0.5:4:8")]
+    seen = []
+
+    def interrupt(row):
+        seen.append(row)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(cfg, specs, [0], tmp_path / "o", workers=2, quiet=True, figures=False, on_row=interrupt)
+    rows = read_table(tmp_path / "o" / "sweep.csv")
+    assert sorted(r["run"] for r in rows) == sorted(r["run"] for r in seen)
+    meta = json.loads((tmp_path / "o" / "sweep.json").read_text())
+    assert meta["interrupted"] is True and meta["completed"] == 2 and meta["n"] == 8
+    for p in mp.active_children():
+        p.join(5)
+    assert not [p for p in mp.active_children() if p.is_alive()]
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = open(f"/proc/{d}/stat").read()
+            except OSError:
+                continue
+            if int(stat[stat.rindex(")") + 2:].split()[1]) == pid:
+                out.append(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = open(f"/proc/{pid}/stat").read()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] != "Z"
+
+
+@pytest.mark.parametrize("how", ["two Ctrl-C", "SIGKILL"])
+def test_a_sweep_killed_outright_leaves_no_pool_worker_behind(tmp_path, how):
+    """Two Ctrl-C to the sweep's process group (the terminal's; the second kills the command at
+    once), or SIGKILL of the command alone: its pool workers used to wait on their task pipe for
+    ever (orphans of init) once it was gone. They now exit when their parent is gone."""
+    cfg = tiny_config(tmp_path, duration_s=40.0)
+    proc = subprocess.Popen([sys.executable, "-m", "ground_station", "sweep", str(cfg), "--param",
+                             "control.k_p=0.5:4:8", "--workers", "2", "--quiet", "--out", str(tmp_path / "o")],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        workers: list[int] = []
+        for _ in range(300):  # the pool's processes (the resource tracker and its two workers)
+            workers = _children(proc.pid)
+            if len(workers) >= 3:
+                break
+            time.sleep(0.1)
+        assert len(workers) >= 3, "the pool never started"
+        time.sleep(1.0)
+        if how == "SIGKILL":
+            os.kill(proc.pid, signal.SIGKILL)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
+            time.sleep(0.05)
+            os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(30)
+        left = workers
+        for _ in range(100):
+            left = [w for w in workers if _alive(w)]
+            if not left:
+                break
+            time.sleep(0.1)
+        assert not left, f"pool processes {left} outlived the sweep"
+    finally:
+        for w in workers + [proc.pid]:
+            try:
+                os.kill(w, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.wait(10)
+        proc.stderr.close()

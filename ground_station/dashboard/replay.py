@@ -43,10 +43,11 @@ def find_mission(run_dir: Path, config: Path | None = None) -> Mission:
     if config is not None:
         candidates.append(Path(config))
     try:
-        recorded = json.loads((run_dir / "summary.json").read_text()).get("config")
+        summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError):
-        recorded = None
-    if recorded:
+        summary = None
+    recorded = summary.get("config") if isinstance(summary, dict) else None
+    if isinstance(recorded, str) and recorded:
         candidates.append(Path(recorded))
     for path in candidates:
         if path.is_file():
@@ -75,6 +76,12 @@ class ReplaySource:
         if not (run_dir / "timeseries.csv").is_file() or not (run_dir / "summary.json").is_file():
             raise ReplayError(f"replay {run_dir}: expected a run directory with summary.json and timeseries.csv")
         self.run_dir = run_dir
+        from ground_station.report.readers import ReportError, read_summary
+
+        try:  # checked first, so a bad one is named as such (not as a missing mission)
+            read_summary(run_dir / "summary.json")
+        except ReportError as err:
+            raise ReplayError(f"replay {run_dir}: {err}") from None
         self.mission = find_mission(run_dir, config)
         try:
             self.data = load_run(run_dir)

@@ -76,7 +76,10 @@ def build_report(run_dir: Path, out: Path | None = None) -> Path:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(page, encoding="utf-8")
     except OSError as e:
-        raise ReportError(f"{out}: cannot write: {e.strerror or e}") from None
+        # (mkdir's "File exists" for a file where a folder of the path should be)
+        blocker = next((p for p in out.parents if p.exists()), None)
+        why = f"{blocker} is not a directory" if blocker is not None and not blocker.is_dir() else e.strerror or e
+        raise ReportError(f"{out}: cannot write: {why}") from None
     return out
 
 
@@ -93,7 +96,9 @@ def cmd_report(args) -> int:
 
 def add_parser(subparsers) -> None:
     """Register the ``report`` subcommand on the CLI's subparsers."""
+    from ..argtypes import out_path
+
     p = subparsers.add_parser("report", help="one self-contained HTML page for a sim or run output directory")
     p.add_argument("dir", type=Path, metavar="DIR", help="output directory of sim or run")
-    p.add_argument("--out", type=Path, default=None, metavar="FILE", help="HTML file (default DIR/report.html)")
+    p.add_argument("--out", type=out_path, default=None, metavar="FILE", help="HTML file (default DIR/report.html)")
     p.set_defaults(func=cmd_report)

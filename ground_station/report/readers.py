@@ -78,6 +78,13 @@ def read_summary(path: Path) -> dict:
         raise ReportError(f"{path}: field 'arrival_time_s': expected an object keyed by vehicle id")
     s["arrival_time_s"] = {str(v): (None if arr.get(str(v)) is None else _num(arr[str(v)], "arrival_time_s", str(path)))
                            for v in ids}
+    if "config" in s and not isinstance(s["config"], (str, type(None))):
+        raise ReportError(f"{path}: field 'config': expected the config's path, a string, got {s['config']!r}")
+    if "domain" in s:
+        dom = s["domain"]
+        if not (isinstance(dom, list) and len(dom) == 2):
+            raise ReportError(f"{path}: field 'domain': expected [width_m, height_m], got {dom!r}")
+        s["domain"] = [_num(x, "domain", str(path)) for x in dom]
     ev = s.get("events", [])
     if not isinstance(ev, list) or not all(isinstance(e, dict) and "t_s" in e and "kind" in e for e in ev):
         raise ReportError(f"{path}: field 'events': expected a list of "
