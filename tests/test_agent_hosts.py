@@ -42,6 +42,16 @@ def test_bad_vehicle_id_lists_name_the_bad_part(bad):
         parse_ids(bad)
 
 
+def test_an_id_range_past_the_largest_vehicle_id_is_refused_at_once():
+    """`--vehicles 1-99999999999` was expanded (seconds, gigabytes) before anything checked it."""
+    from sprayswarm.vehicle_ids import MAX_VEHICLE_ID
+
+    assert parse_ids(f"1-{MAX_VEHICLE_ID}")[-1] == MAX_VEHICLE_ID
+    for bad in ("1-99999999999", f"{MAX_VEHICLE_ID + 1}", f"3,5-{MAX_VEHICLE_ID + 1}"):
+        with pytest.raises(ValueError, match=f"expected ids up to {MAX_VEHICLE_ID}"):
+            parse_ids(bad)
+
+
 def _sixteen(hosts, real=()):
     m = load_mission(REPO / "config/examples/sixteen_uavs.toml", [f"run.agent_hosts={hosts}"])
     vehicles = [v.model_copy(update={"connection": "udpin:0.0.0.0:14550"}) if v.id in real else v
@@ -207,6 +217,38 @@ def test_onboard_vehicles_flag_rejects_a_bad_list_and_a_single_vehicle_option_in
         r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(REPO / "config/paper/cvt.toml"), *args],
                            capture_output=True, text=True, cwd=REPO, timeout=60)
         assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.parametrize("args,text", [
+    (["--vehicle", "1", "--mavlink", "udpin:127.0.0.1:99999"], "--mavlink: 'udpin:127.0.0.1:99999': expected a port "
+                                                                "in 1..65535, got '99999'"),
+    (["--vehicle", "1", "--mavlink", "udpin:127.0.0.1:x"], "--mavlink: 'udpin:127.0.0.1:x': expected a port"),
+    (["--vehicle", "1", "--router", "tcp/"], "--router: endpoint 'tcp/': expected PROTO/HOST:PORT"),
+    (["--vehicle", "1", "--start-timeout", "-1"], "--start-timeout: expected seconds > 0, got -1"),
+    (["--vehicle", "1", "--start-timeout", "nan"], "--start-timeout: expected seconds > 0, got nan"),
+    (["--vehicles", "1-99999999999"], "expected ids up to 50000"),
+    (["--vehicles", "1-100"], "vehicle 5-100 is not in mission 'paper-cvt'"),
+])
+def test_onboard_checks_its_options_before_anything_starts(args, text):
+    """Each was found late (a bad --router as "no heartbeat" 15 s later), as a traceback (a port
+    past 65535, inside pymavlink) or not at all (a start timeout of -1 s)."""
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(REPO / "config/paper/cvt.toml"), *args],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and text in lines[0], r.stderr
+    assert time.monotonic() - t0 < 15  # (the heartbeat wait it used to reach is 15 s)
+
+
+def test_onboard_fetching_its_mission_from_a_router_nobody_runs_is_one_line():
+    from onboard.host import EXIT_LINK
+    from sprayswarm.zenoh_conf import free_tcp_port
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    r = subprocess.run([sys.executable, "-m", "onboard", "--mission", "m", "--router", ep, "--vehicle", "1"],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == EXIT_LINK and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines() == [f"error: zenoh router {ep}: Unable to connect to any of [Single({ep})]!"]
 
 
 def test_a_lone_agent_is_its_autopilots_gcs_before_it_joins_the_swarm(tmp_path):

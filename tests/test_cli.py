@@ -448,3 +448,35 @@ def test_a_routers_bad_acl_file_is_named(tmp_path):
         r = run("ground_station", "router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--acl", str(path),
                 timeout=60)
         assert r.returncode == 2 and r.stderr.strip() == f"error: --acl {path}: {why}", r.stderr
+
+
+@pytest.mark.parametrize("args,text", [
+    (["--dashboard-port", "70000"], "argument --dashboard-port: expected a port number 0..65535, got 70000"),
+    (["--external", ""], "--external: vehicle ids: expected a list like 1-16 or 1,3,5-8, got ''"),
+])
+def test_run_options_are_checked_before_anything_starts(tmp_path, args, text):
+    """`--dashboard-port 70000` was a traceback after the whole start-up, with a partial --out;
+    `--external ""` ran as if no vehicle were external."""
+    out = tmp_path / "out"
+    r = run("ground_station", "run", "config/paper/consensus.toml", "--auto-ports", "--quiet", *args, "--out",
+            str(out), timeout=60)
+    assert r.returncode == 2 and text in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr, r.stderr
+    assert not out.exists()
+
+
+def test_run_with_external_vehicles_says_what_it_waits_for_and_where(tmp_path):
+    """With --auto-ports the router's port is new every run and was printed nowhere: the
+    external hosts could not be pointed at it without reading mission.toml."""
+    out = tmp_path / "out"
+    p = subprocess.Popen([PY, "-m", "ground_station", "run", "config/paper/consensus.toml", "--auto-ports", "--quiet",
+                          "--external", "3-4", "--out", str(out)], cwd=REPO, text=True, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE)
+    try:
+        line = p.stderr.readline().strip()
+        router = load_mission(out / "mission.toml").run.router_listen
+        assert line == ("waiting up to 120 s for the external vehicles 3-4 of mission 'paper-consensus': their "
+                        f"agents and mock autopilots connect to the router at {', '.join(router)}")
+        assert router[0].startswith("tcp/127.0.0.1:")
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)

@@ -44,6 +44,10 @@ def test_defaults_and_vehicle_port():
          "plume.sources.0.path", "strictly increasing"),
         # shorter than a period: a mission of no tick "succeeded" with an empty time series
         ("[run]\nduration_s = 0.05\n" + MIN, "run.duration_s", "shorter than one control period"),
+        # a port past 65535 failed inside pymavlink with a traceback, when the agent opened it
+        (MIN + "connection = 'udpin:127.0.0.1:99999'\n", "vehicles.0.connection",
+         "'udpin:127.0.0.1:99999': expected a port in 1..65535, got '99999'"),
+        (MIN + "connection = 'tcp:127.0.0.1'\n", "vehicles.0.connection", "expected tcp:HOST:PORT"),
         # an empty list was read as "no list": the 29 × 29 mesh
         ("[sensors]\npositions = []\n" + MIN, "sensors.positions", "at least 1 item"),
     ],

@@ -112,6 +112,8 @@ def test_cli_runs_prints_urls_and_exits_cleanly(tmp_path):
     try:
         line = p.stdout.readline()
         assert line.strip() == f"vehicle 2 (ardupilot, sysid 2): udpin://127.0.0.1:{ports[1]}"
+        # on its own (no --router): it says that no ground station hears it
+        assert p.stderr.readline().startswith("sim_bridge: note: no --router: the mocks fly on their own")
         c = mavutil.mavlink_connection(f"udpin:127.0.0.1:{ports[1]}", source_system=255)
         try:
             hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
@@ -208,3 +210,18 @@ def test_bridge_zenoh_lockstep_start_and_truth():
         if bridge is not None:
             bridge.stop()
         router.close()
+
+
+def test_a_lockstep_bridge_without_router_joins_the_missions(tmp_path):
+    """A lockstep mock steps on the ground station's clock: without --router it ran unconnected
+    and the mission hung at tick 0. It now connects to the mission's router, as an agent does
+    (here nobody listens there, so it says so in one line)."""
+    from sprayswarm.zenoh_conf import free_tcp_port
+
+    port = free_tcp_port()
+    cfg = _mission(tmp_path, (free_udp_port(), free_udp_port()))
+    cfg.write_text(cfg.read_text() + f'[run]\nrouter_listen = ["tcp/127.0.0.1:{port}"]\n')
+    r = subprocess.run([sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--clock", "lockstep", "--vehicles", "1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and r.stderr.strip() == (f"sim_bridge: error: zenoh router tcp/127.0.0.1:{port}: Unable to "
+                                                      f"connect to any of [Single(tcp/127.0.0.1:{port})]!"), r.stderr
