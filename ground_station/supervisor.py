@@ -167,13 +167,24 @@ class Supervisor:
         return [c for c in children if c.proc.poll() is None]
 
     def close(self, grace_s: float = 5.0) -> None:
+        """Stop every child still running: SIGTERM, then SIGKILL after ``grace_s``. The children
+        that hold vehicles (agents) go first, and the others (the mock autopilots) once they are
+        gone or their time is half up: an agent's last act is its pump's stop, which waits for
+        its autopilot's acknowledgement. Stopped together, an interrupted take-off's agents
+        retried it against mocks already gone and were killed at the deadline."""
         alive = [c for c in self.children if c.proc.poll() is None]
-        for c in alive:
-            try:
-                os.killpg(c.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
         deadline = time.monotonic() + grace_s
+        first = [c for c in alive if c.vehicles]
+        for group in (first, [c for c in alive if not c.vehicles]):
+            for c in group:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+            if group is first and first:
+                half = time.monotonic() + grace_s / 2
+                while time.monotonic() < half and any(c.proc.poll() is None for c in first):
+                    time.sleep(0.02)
         for c in alive:
             try:
                 c.proc.wait(timeout=max(0.05, deadline - time.monotonic()))

@@ -363,6 +363,36 @@ def test_run_interrupted_cleans_up_every_child(tmp_path, sig):
     _no_children_left(out)
 
 
+def test_a_run_interrupted_in_its_take_off_stops_its_agents_before_their_autopilots(tmp_path):
+    """Ctrl-C while the vehicles climb (lockstep): every child used to get SIGTERM at once, so
+    the agents' last stop of the pump waited out its retries against mocks already gone, and the
+    agent host was killed at the supervisor's deadline ("did not stop on SIGTERM; killing"),
+    its logs cut short. The agents now stop first, each pump stop acknowledged."""
+    out = tmp_path / "run"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--out", str(out),
+         "--auto-ports", "--quiet", "--set", "run.duration_s=600"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+    )
+    try:
+        log = out / "logs" / "host1.log"
+        deadline = time.monotonic() + 90
+        while not (log.exists() and "Arming motors" in log.read_text()):  # in the take-off
+            assert time.monotonic() < deadline and p.poll() is None, "no take-off"
+            time.sleep(0.02)
+        p.send_signal(signal.SIGINT)
+        _, stderr = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130 and "did not stop on SIGTERM" not in stderr, stderr
+    text = log.read_text()
+    assert "host loop:" in text.splitlines()[-1], text[-2000:]  # the host's own last line: it ended itself
+    assert "CommandTimeout" not in text and "no COMMAND_ACK" not in text, text[-2000:]
+    time.sleep(0.5)
+    _no_children_left(out)
+
+
 def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
     """A rogue client floods every mission key with garbage and sends junk datagrams to every
     agent's MAVLink port during a lockstep run: nothing crashes, the drops are counted, and
