@@ -95,6 +95,9 @@ def run_sim(config: Path, out: Path, overrides: list[str] | None = None, quiet: 
         mission = load_mission(config, overrides)
         Path(out).mkdir(parents=True, exist_ok=True)  # before the mission (a bad --out fails before it), after
         # the config (a bad config leaves no empty --out behind)
+        from .outputs import REPORT_PAGE, RUN_ONLY, clear_earlier_run
+
+        clear_earlier_run(out, (*RUN_ONLY, REPORT_PAGE))
         if worker is not None:
             worker.prepare(figure_frame(mission))  # the renderers build the figures while it flies
         n_ticks = layout.tick_count(mission)

@@ -162,6 +162,9 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     check_external(m, opts.external)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
+    from .outputs import REPORT_PAGE, clear_earlier_run
+
+    clear_earlier_run(out, ("logs", "tlogs", REPORT_PAGE))  # (the rest it writes again; before any child)
     (out / "tlogs").mkdir(exist_ok=True)
     real = [v for v in m.vehicles if v.connection != "mock"]
     if real and not opts.arm:

@@ -15,8 +15,35 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RunData", "write_run", "read_timeseries", "from_sim_result", "figure_frame", "TIMESERIES", "SUMMARY", "MASS_SERIES",
+__all__ = ["RunData", "RUN_ONLY", "clear_earlier_run", "write_run", "read_timeseries", "from_sim_result", "figure_frame", "TIMESERIES", "SUMMARY", "MASS_SERIES",
            "timeseries_header", "timeseries_row", "summary_json"]
+
+RUN_ONLY = ("logs", "tlogs", "zenoh_traffic.csv", "ticks.bin")
+"""What only ``run`` writes into its output directory (``sim`` writes none of these)."""
+REPORT_PAGE = "report.html"
+
+
+def clear_earlier_run(out: Path, names) -> list[str]:
+    """Remove what an earlier run left in ``out`` among ``names`` (files or folders this
+    command would not write again), so that a run into the directory of another is not mixed
+    with it: ``logs/host2.log`` and the tlogs of vehicles the new run lacked stayed beside its
+    files, and ``report``/``replay`` read them. Returns what was removed, and says so."""
+    import shutil
+    import sys
+
+    gone = []
+    for name in names:
+        p = Path(out) / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+            gone.append(f"{name}/")
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+            gone.append(name)
+    if gone:
+        print(f"note: {out} held an earlier run's {', '.join(gone)}: removed", file=sys.stderr, flush=True)
+    return gone
+
 
 TIMESERIES = "timeseries.csv"
 SUMMARY = "summary.json"

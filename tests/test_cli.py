@@ -480,3 +480,27 @@ def test_run_with_external_vehicles_says_what_it_waits_for_and_where(tmp_path):
     finally:
         p.send_signal(signal.SIGINT)
         p.communicate(timeout=60)
+
+
+@pytest.mark.parametrize("command", ["sim", "run"])
+def test_an_earlier_runs_files_do_not_mix_with_a_new_ones(tmp_path, command):
+    """A run into the directory of an earlier, larger one kept that one's logs and tlogs beside
+    its own (`logs/host2.log`, the tlogs of vehicles it lacked), and report/replay read them; a
+    `sim` there kept the earlier `run`'s traffic log and tlogs, and a stale report.html."""
+    out = tmp_path / "out"
+    for rel in ("logs/host2.log", "tlogs/uav9.tlog", "tlogs/mock/vehicle9.tlog", "report.html", "zenoh_traffic.csv",
+                "ticks.bin"):
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        (out / rel).write_text("from an earlier run")
+    extra = ["--auto-ports"] if command == "run" else []
+    r = run("ground_station", command, "config/paper/consensus.toml", *extra, "--out", str(out), "--quiet",
+            "--set", "run.duration_s=1.0")
+    assert r.returncode == 0, r.stderr
+    assert f"note: {out} held an earlier run's logs/, tlogs/, " in r.stderr
+    for rel in ("logs/host2.log", "tlogs/uav9.tlog", "tlogs/mock/vehicle9.tlog", "report.html"):
+        assert not (out / rel).exists(), rel
+    if command == "sim":
+        assert not any((out / x).exists() for x in ("logs", "tlogs", "zenoh_traffic.csv", "ticks.bin"))
+    else:  # its own, new
+        assert (out / "tlogs" / "uav1.tlog").stat().st_size > 0
+        assert "ClockTick" in (out / "zenoh_traffic.csv").read_text()
