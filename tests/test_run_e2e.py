@@ -338,14 +338,19 @@ def test_crashed_mock_bridge_is_reported_and_the_run_ends_cleanly(tmp_path):
     _no_children_left(tmp_path)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_run_interrupted_cleans_up_every_child(tmp_path, sig):
-    out = tmp_path / "run"
-    p = subprocess.Popen(
+def _start_long_run(out: Path) -> subprocess.Popen:
+    """`run` of the consensus case for 600 s (lockstep), to be interrupted."""
+    return subprocess.Popen(
         [sys.executable, "-m", "ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--out", str(out),
          "--auto-ports", "--quiet", "--set", "run.duration_s=600"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
     )
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_run_interrupted_cleans_up_every_child(tmp_path, sig):
+    out = tmp_path / "run"
+    p = _start_long_run(out)
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:  # wait until the mission is flying
@@ -369,11 +374,7 @@ def test_a_run_interrupted_in_its_take_off_stops_its_agents_before_their_autopil
     agent host was killed at the supervisor's deadline ("did not stop on SIGTERM; killing"),
     its logs cut short. The agents now stop first, each pump stop acknowledged."""
     out = tmp_path / "run"
-    p = subprocess.Popen(
-        [sys.executable, "-m", "ground_station", "run", str(REPO / "config/paper/consensus.toml"), "--out", str(out),
-         "--auto-ports", "--quiet", "--set", "run.duration_s=600"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-    )
+    p = _start_long_run(out)
     try:
         log = out / "logs" / "host1.log"
         deadline = time.monotonic() + 90

@@ -161,10 +161,13 @@ def test_an_interrupted_sweep_keeps_the_missions_it_finished(tmp_path):
     cfg = tiny_config(tmp_path, duration_s=1.0)
     specs = [parse_param("control.k_p=0.5:4:8")]
     seen = []
+    before = {p.pid for p in mp.active_children()}  # (an xdist worker may have others of its own)
+    ours = []
 
     def interrupt(row):
         seen.append(row)
         if len(seen) == 2:
+            ours.extend(p for p in mp.active_children() if p.pid not in before)
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
@@ -173,9 +176,10 @@ def test_an_interrupted_sweep_keeps_the_missions_it_finished(tmp_path):
     assert sorted(r["run"] for r in rows) == sorted(r["run"] for r in seen)
     meta = json.loads((tmp_path / "o" / "sweep.json").read_text())
     assert meta["interrupted"] is True and meta["completed"] == 2 and meta["n"] == 8
-    for p in mp.active_children():
+    assert ours, "no pool worker seen"
+    for p in ours:
         p.join(5)
-    assert not [p for p in mp.active_children() if p.is_alive()]
+    assert not [p for p in ours if p.is_alive()]
 
 
 def _children(pid: int) -> list[int]:
