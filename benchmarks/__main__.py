@@ -117,7 +117,7 @@ RUNNERS: dict[str, Callable[[bool], list[dict]]] = {
 
 
 def _parse_only(text: str | None) -> list[str]:
-    if not text:
+    if text is None:  # ("" is an empty list, refused as "," is, not every part)
         return list(PARTS)
     parts = [p.strip() for p in text.split(",") if p.strip()]
     bad = [p for p in parts if p not in RUNNERS]
@@ -162,4 +162,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # (the tables so far are printed; a traceback of each part's stack is not news)
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)

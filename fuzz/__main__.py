@@ -190,13 +190,25 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fuzz", description="structured fuzzing of a live mission")
     p.add_argument("--inputs", type=int, default=100_000, help="inputs per process type (default 100000)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, help="keep the run directory here (default: a temporary one)")
+    from ground_station.argtypes import out_path
+
+    p.add_argument("--out", type=out_path, help="keep the run directory here (default: a temporary one)")
     a = p.parse_args(argv)
     if a.inputs < 1:
         print("error: --inputs: expected at least 1", file=sys.stderr)
         return 2
-    with tempfile.TemporaryDirectory(prefix="fuzz-") as d:
-        report = fuzz(a.inputs, a.seed, a.out or Path(d))
+    try:
+        with tempfile.TemporaryDirectory(prefix="fuzz-") as d:
+            # absolute: the run it starts works in the repository, not here
+            report = fuzz(a.inputs, a.seed, (a.out if a.out is not None else Path(d)).absolute())
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except OSError as e:
+        if e.filename is None:
+            raise
+        print(f"error: --out {a.out}: {e.filename}: {e.strerror or e}", file=sys.stderr)
+        return 2
     for k, v in report.items():
         print(f"{k}: {v}")
     if not report["ok"]:

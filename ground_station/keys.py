@@ -269,11 +269,11 @@ def generate_bundle(
     if valid_days > (last - t).days:
         raise KeysError(f"--days: expected at most {(last - t).days} (certificates end by 9999-12-31), "
                         f"got {valid_days}")
-    out.mkdir(parents=True, exist_ok=True)
-    os.chmod(out, 0o700)
     hosts = ["127.0.0.1", "localhost"] + router_hosts(mission.run.router_listen) + list(extra_hosts)
     hosts = list(dict.fromkeys(hosts))
-    router_sans = _san_entries(hosts)
+    router_sans = _san_entries(hosts)  # (a bad --host fails here, before the bundle's folder exists)
+    out.mkdir(parents=True, exist_ok=True)
+    os.chmod(out, 0o700)
 
     written: list[Path] = []
     ca_key, ca_cert = _make_ca(mission.name, t, valid_days)

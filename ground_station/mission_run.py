@@ -161,11 +161,6 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     marks = {"call": time.monotonic()}
     check_external(m, opts.external)
     out = Path(opts.out)
-    out.mkdir(parents=True, exist_ok=True)
-    from .outputs import REPORT_PAGE, clear_earlier_run
-
-    clear_earlier_run(out, ("logs", "tlogs", REPORT_PAGE))  # (the rest it writes again; before any child)
-    (out / "tlogs").mkdir(exist_ok=True)
     real = [v for v in m.vehicles if v.connection != "mock"]
     if real and not opts.arm:
         raise RunFailed(f"vehicles {[v.id for v in real]} are real autopilots "
@@ -186,6 +181,19 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         m = m.model_copy(update={"vehicles": [
             v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))}) for v in m.vehicles]})
         m = m.model_copy(update={"run": m.run.model_copy(update={"router_listen": listen})})
+        # every identity this run will use, now: a bundle of fewer vehicles failed when its agents started
+        from sprayswarm.security import MONITOR, SIM_BRIDGE
+
+        for who in ([SIM_BRIDGE] if _local_mocks(m, opts.external) else []) + (
+                [MONITOR] if opts.dashboard_port is not None else []) + [
+                v.id for v in m.vehicles if v.id not in set(opts.external)]:
+            bundle.client_tls(who)
+    # the checks above make nothing: a bad bundle leaves no --out behind
+    out.mkdir(parents=True, exist_ok=True)
+    from .outputs import REPORT_PAGE, clear_earlier_run
+
+    clear_earlier_run(out, ("logs", "tlogs", REPORT_PAGE))  # (the rest it writes again; before any child)
+    (out / "tlogs").mkdir(exist_ok=True)
     mission_toml = mission_to_toml(m)
     (out / "mission.toml").write_text(mission_toml)
     lockstep = m.run.clock == "lockstep"

@@ -66,6 +66,11 @@ def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_alt_m: float) -> Track
     if len(rep) < 10 or not sps:
         raise ValueError(f"{tlog}: expected position reports and setpoints, got {len(rep)} and {len(sps)}")
     r = np.array(rep, dtype=float)
+    back = np.flatnonzero(np.diff(r[:, 1]) < -1.0)  # (a repeated or jittered report is not a restart)
+    if back.size:  # a reboot, or a lockstep mock's clock restarted with the mission: no single time axis
+        i = back[0]
+        raise ValueError(f"{tlog}: the vehicle's time_boot_ms goes back from {r[i, 1] * 1e3:.0f} to "
+                         f"{r[i + 1, 1] * 1e3:.0f} ms; expected one flight on one clock")
     keep = np.diff(r[:, 1], prepend=-np.inf) > 0  # one report per vehicle instant
     r = r[keep]
     slope, icpt = np.polyfit(r[:, 0] - r[0, 0], r[:, 1], 1)
@@ -152,6 +157,15 @@ def trajectory_gap(run_a: Path, run_b: Path) -> dict:
 def cmd_fit_vehicle(a) -> int:
     run = Path(a.run_dir)
     m = load_mission(run / "mission.toml")  # a bad file: ConfigError, one line from the CLI
+    if not (run / "tlogs").is_dir():
+        print(f"error: {run}: no tlogs/ (a `sim` directory?); fit-vehicle reads the agents' tlogs of a `run`",
+              file=sys.stderr)
+        return 2
+    if m.run.clock == "lockstep":  # it crashed on one (a negative track length)
+        print(f"error: {run}: a lockstep run: its mocks' clocks restart with the mission and its ticks keep no "
+              "wall-clock pace, so its tracks cannot be timed; fit a real-time run (run.clock = 'realtime'), "
+              "SITL or a real flight", file=sys.stderr)
+        return 2
     geo = GeoFrame.from_mission(m.geo)
     tracks = []
     for v in m.vehicles:

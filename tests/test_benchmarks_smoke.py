@@ -196,3 +196,10 @@ def test_the_lossy_link_run_reads_its_result_while_its_directory_exists():
     r = loss_run(0.0, 0, 1.0)
     assert set(r) == {"P_final", "spray_sum", "spray"} and np.isfinite(r["P_final"]) and r["P_final"] > 0
     assert len(r["spray"]) == 4 and r["spray_sum"] == pytest.approx(sum(r["spray"]))
+
+
+def test_an_empty_only_is_an_error_not_every_part():
+    """`--only ""` ran every part (an hour here) while `--only ,` was refused."""
+    r = _bench("--only", "", timeout=30)
+    assert r.returncode == 2 and r.stderr.strip().startswith("error: --only: unknown part(s) ['']"), r.stderr
+    assert r.stdout == ""

@@ -504,3 +504,21 @@ def test_an_earlier_runs_files_do_not_mix_with_a_new_ones(tmp_path, command):
     else:  # its own, new
         assert (out / "tlogs" / "uav1.tlog").stat().st_size > 0
         assert "ClockTick" in (out / "zenoh_traffic.csv").read_text()
+
+
+def test_a_run_with_a_bundle_that_does_not_fit_its_mission_leaves_nothing(tmp_path):
+    """A bundle made for another mission, or for fewer vehicles: one line and exit 2, as before,
+    but no `--out` (it left an empty tlogs/ behind); the missing identity is found before any
+    agent starts."""
+    two = tmp_path / "two.toml"
+    two.write_text(f'extends = "{REPO / "config/paper/consensus.toml"}"\n'
+                   + "".join(f"[[vehicles]]\nid = {v}\nstart_east_m = 0.{v + 1}\nstart_north_m = 0.2\n" for v in (1, 2)))
+    for cfg, bundle, want in ((REPO / "config/paper/cvt.toml", "kc", "is for 'paper-cvt', got 'paper-consensus'"),
+                              (two, "k2", "identity 'uav-3': not in the bundle")):
+        assert run("ground_station", "keys", str(cfg), "--out", str(tmp_path / bundle), timeout=60).returncode == 0
+        out = tmp_path / f"out-{bundle}"
+        r = run("ground_station", "run", "config/paper/consensus.toml", "--auto-ports", "--quiet", "--security",
+                str(tmp_path / bundle), "--out", str(out), timeout=60)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and want in lines[0], r.stderr
+        assert not out.exists()

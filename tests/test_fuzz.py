@@ -21,3 +21,21 @@ def test_every_process_survives_structured_fuzzing_and_counts_its_drops(tmp_path
         unknown = int(re.search(r"'unknown': (\d+)", counted).group(1))
         assert zenoh > 100 and unknown > 100, counted
     assert "unknown_type" in report["sim_bridge_counted"]
+
+
+def test_a_bad_out_is_one_line_before_any_mission(tmp_path):
+    """`--out ""` flew a mission in the current directory (fuzz.toml and run/ left there);
+    `--out` at a file was a FileExistsError traceback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    for out, want in (("", "argument --out: expected a path, got an empty string"),
+                      (str(blocker), f"error: --out {blocker}: {blocker}: File exists")):
+        r = subprocess.run([sys.executable, "-m", "fuzz", "--out", out, "--inputs", "1"], capture_output=True,
+                           text=True, cwd=tmp_path, timeout=60, env={**__import__("os").environ, "PYTHONPATH": str(repo)})
+        assert r.returncode == 2 and want in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]

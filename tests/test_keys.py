@@ -230,3 +230,11 @@ def test_a_validity_past_the_year_9999_is_refused_before_the_bundle_exists(tmp_p
     with pytest.raises(KeysError, match=r"--days: expected at most \d+ \(certificates end by 9999-12-31\), got 99999999"):
         generate_bundle(m, tmp_path / "k", valid_days=99999999)
     assert not (tmp_path / "k").exists()
+
+
+def test_a_bad_host_is_refused_before_the_bundle_exists(tmp_path):
+    m = load_mission_text("[[vehicles]]\nid = 1\nstart_east_m = 0.3\nstart_north_m = 0.3\n")
+    for host in ("bad host!", ""):
+        with pytest.raises(KeysError, match="expected an IP address or DNS name"):
+            generate_bundle(m, tmp_path / "k", extra_hosts=[host])
+        assert not (tmp_path / "k").exists()

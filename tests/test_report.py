@@ -357,6 +357,14 @@ def test_bad_input_exit_2_one_line(sim_dir, tmp_path):
     _one_line_error(gs("report", d), "timeseries.csv")
     assert not (d / "report.html").exists()
 
+    d = copy("nan")  # a non-finite number: the report took it without a word
+    lines = (sim_dir / "timeseries.csv").read_text().splitlines()
+    row = lines[3].split(",")
+    row[1] = "nan"
+    lines[3] = ",".join(row)
+    (d / "timeseries.csv").write_text("\n".join(lines) + "\n")
+    _one_line_error(gs("report", d), "timeseries.csv: line 4, column P_total: expected a finite number, got 'nan'")
+
     d = copy("shortrow")
     (d / "timeseries.csv").write_text((sim_dir / "timeseries.csv").read_text() + "1.0,2.0\n")
     _one_line_error(gs("report", d), "timeseries.csv")
@@ -400,7 +408,7 @@ def test_replay_of_a_bad_summary_names_it(sim_dir, tmp_path):
     from ground_station.dashboard.replay import ReplayError, ReplaySource
 
     for name, text, want in (("list", "[]", "expected a JSON object"), ("cut", None, "invalid JSON"),
-                             ("config", None, "field 'config'")):
+                             ("config", None, "field 'config'"), ("inf", None, "expected a finite number")):
         d = tmp_path / name
         shutil.copytree(sim_dir, d)
         (d / "mission.toml").unlink(missing_ok=True)
@@ -408,10 +416,17 @@ def test_replay_of_a_bad_summary_names_it(sim_dir, tmp_path):
             text = (sim_dir / "summary.json").read_text()[:100]
         if name == "config":
             text = json.dumps({**json.loads((sim_dir / "summary.json").read_text()), "config": 5})
+        if name == "inf":  # the playback thread died on it, and the page froze at tick 0, still "healthy"
+            lines = (sim_dir / "timeseries.csv").read_text().splitlines()
+            row = lines[2].split(",")
+            row[2] = "inf"
+            (d / "timeseries.csv").write_text("\n".join(lines[:2] + [",".join(row)] + lines[3:]) + "\n")
+            text = (sim_dir / "summary.json").read_text()
         (d / "summary.json").write_text(text)
         with pytest.raises(ReplayError) as e:
             ReplaySource(d)
-        assert str(e.value).startswith(f"replay {d}: {d / 'summary.json'}: ") and want in str(e.value)
+        where = "timeseries.csv: line 3, column uav1_east_m" if name == "inf" else "summary.json"
+        assert str(e.value).startswith(f"replay {d}: {d / where}") and want in str(e.value), str(e.value)
 
 
 def test_text_from_the_run_directory_is_escaped(sim_dir, tmp_path):

@@ -65,3 +65,23 @@ def test_fit_vehicle_on_a_directory_without_a_run_is_one_line(tmp_path):
     p = subprocess.run([sys.executable, "-m", "ground_station", "fit-vehicle", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "mission.toml" in p.stderr, p.stderr
+
+
+def test_fit_vehicle_refuses_a_lockstep_run_and_a_sim_directory_in_one_line(tmp_path):
+    """A lockstep run's mocks restart their time_boot_ms with the mission: the track's times went
+    negative and fit-vehicle crashed (negative dimensions). A `sim` directory (which now has a
+    mission.toml) gave four "could not open port" lines from pymavlink."""
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml", ["run.duration_s=2.0"]))
+    run_mission(m, RunOptions(out=tmp_path / "run", quiet=True))
+    p = subprocess.run([sys.executable, "-m", "ground_station", "fit-vehicle", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "a lockstep run" in p.stderr, p.stderr
+    geo = GeoFrame.from_mission(m.geo)
+    with pytest.raises(ValueError, match=r"uav1.tlog: the vehicle's time_boot_ms goes back from \d+ to \d+ ms"):
+        read_track(tmp_path / "run" / "tlogs" / "uav1.tlog", 1, geo, 0.9 * m.geo.flight_alt_m)
+    s = subprocess.run([sys.executable, "-m", "ground_station", "sim", "config/paper/consensus.toml", "--out",
+                        str(tmp_path / "sim"), "--quiet", "--set", "run.duration_s=1.0"], cwd=REPO, timeout=120)
+    assert s.returncode == 0
+    p = subprocess.run([sys.executable, "-m", "ground_station", "fit-vehicle", str(tmp_path / "sim")],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no tlogs/ (a `sim` directory?)" in p.stderr, p.stderr

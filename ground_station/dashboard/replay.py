@@ -76,10 +76,12 @@ class ReplaySource:
         if not (run_dir / "timeseries.csv").is_file() or not (run_dir / "summary.json").is_file():
             raise ReplayError(f"replay {run_dir}: expected a run directory with summary.json and timeseries.csv")
         self.run_dir = run_dir
-        from ground_station.report.readers import ReportError, read_summary
+        from ground_station.report.readers import ReportError, read_summary, read_timeseries_checked
 
-        try:  # checked first, so a bad one is named as such (not as a missing mission)
-            read_summary(run_dir / "summary.json")
+        try:  # checked first, as the report checks them: a bad summary is named as such (not as a missing
+            # mission), and a non-finite reading as its line (it stopped the playback thread, the page frozen)
+            summary = read_summary(run_dir / "summary.json")
+            read_timeseries_checked(run_dir / "timeseries.csv", summary["vehicle_ids"])
         except ReportError as err:
             raise ReplayError(f"replay {run_dir}: {err}") from None
         self.mission = find_mission(run_dir, config)

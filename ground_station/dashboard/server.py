@@ -45,6 +45,44 @@ _STATIC = {
 }
 
 
+IDLE_TIMEOUT_S = 10.0
+"""A connection that sends no request (or reads no answer) this long is closed: without one, each
+idle client kept a thread for ever (501 idle sockets, 506 threads, none ever closed)."""
+MAX_CONNECTIONS = 64
+"""Connections served at once; one more gets 503 at once (the page polls about five times a
+second, one connection a request)."""
+
+
+class _Server(ThreadingHTTPServer):
+    """A thread a connection, at most ``max_connections`` at once."""
+
+    daemon_threads = True
+
+    def __init__(self, address, handler, max_connections: int = MAX_CONNECTIONS):
+        self._slots = threading.BoundedSemaphore(max_connections)
+        super().__init__(address, handler)
+
+    def process_request(self, request, client_address) -> None:
+        if not self._slots.acquire(blocking=False):
+            try:
+                request.sendall(b"HTTP/1.0 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+
 class _Handler(BaseHTTPRequestHandler):
     server_version = "sprayswarm-dashboard/1"
     dashboard: "DashboardServer"  # set on the per-server subclass
@@ -109,8 +147,12 @@ class DashboardServer:
         state: DashboardState | None = None,
         connect_timeout_ms: int | None = 5000,
         tls=None,
+        idle_timeout_s: float = IDLE_TIMEOUT_S,
+        max_connections: int = MAX_CONNECTIONS,
     ) -> None:
         self._tls = tls
+        self.idle_timeout_s = idle_timeout_s
+        self.max_connections = max_connections
         if isinstance(http_port, bool) or not isinstance(http_port, int) or not 0 <= http_port <= 65535:
             raise ValueError(f"http_port: expected an int in 0..65535, got {http_port!r}")
         if router_endpoints is not None and isinstance(router_endpoints, str):
@@ -135,13 +177,12 @@ class DashboardServer:
             raise RuntimeError("dashboard already started")
         if self.router_endpoints is not None:
             self._open_zenoh()
-        handler = type("DashboardHandler", (_Handler,), {"dashboard": self})
+        handler = type("DashboardHandler", (_Handler,), {"dashboard": self, "timeout": self.idle_timeout_s})
         try:
-            self._httpd = ThreadingHTTPServer((self.http_host, self.http_port), handler)
+            self._httpd = _Server((self.http_host, self.http_port), handler, self.max_connections)
         except OSError as e:  # a port in use, an address not of this host: named, in one line
             self._close_zenoh()
             raise OSError(e.errno, e.strerror, f"dashboard http://{self.http_host}:{self.http_port}") from None
-        self._httpd.daemon_threads = True
         self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.1},
                                         name="dashboard-http", daemon=True)
         self._thread.start()

@@ -121,6 +121,10 @@ def read_timeseries_checked(path: Path, vehicle_ids: list[int]) -> dict[str, np.
     if not data:
         raise ReportError(f"{path}: no data rows")
     arr = np.array(data)
+    bad = np.argwhere(~np.isfinite(arr))  # (outputs.py writes none; a replay of one froze its dashboard)
+    if bad.size:
+        i, j = bad[0]
+        raise ReportError(f"{path}: line {i + 2}, column {head[j]}: expected a finite number, got {rows[i + 1][j]!r}")
     return {h: arr[:, j] for j, h in enumerate(head)}
 
 
