@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
@@ -57,6 +58,28 @@ _WILDCARD_HOSTS = {"0.0.0.0", "::", "[::]"}
 
 class KeysError(ValueError):
     """The bundle cannot be generated (existing files, bad host, ...). One-line message."""
+
+
+def check_identity(bundle: "security.Bundle", who: str | int) -> None:
+    """Raise :class:`~sprayswarm.security.SecurityError` unless identity ``who`` of ``bundle`` has a
+    certificate signed by the bundle's CA and the private key of that certificate. A pair copied
+    from another bundle (another CA) failed only when its session was refused, as "Unable to
+    connect", naming no file."""
+    f = bundle.identity(who)
+    try:
+        ca = x509.load_pem_x509_certificate(Path(bundle.ca_cert).read_bytes())
+        cert = x509.load_pem_x509_certificate(Path(f.certificate).read_bytes())
+        key = serialization.load_pem_private_key(Path(f.private_key).read_bytes(), password=None)
+    except (OSError, ValueError, TypeError) as e:
+        raise security.SecurityError(f"identity {f.name!r}: cannot read its certificate or key: {e}") from None
+    try:
+        cert.verify_directly_issued_by(ca)
+    except (ValueError, TypeError, InvalidSignature):
+        raise security.SecurityError(f"{f.certificate}: not signed by this bundle's CA ({bundle.ca_cert}); expected "
+                                     "the certificates `keys` made with it") from None
+    if key.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo) != \
+            cert.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo):
+        raise security.SecurityError(f"{f.private_key}: not the private key of {f.certificate}")
 
 
 class GeneratedBundle:

@@ -182,12 +182,14 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))}) for v in m.vehicles]})
         m = m.model_copy(update={"run": m.run.model_copy(update={"router_listen": listen})})
         # every identity this run will use, now: a bundle of fewer vehicles failed when its agents started
-        from sprayswarm.security import MONITOR, SIM_BRIDGE
+        from sprayswarm.security import GROUND_STATION, MONITOR, SIM_BRIDGE
 
-        for who in ([SIM_BRIDGE] if _local_mocks(m, opts.external) else []) + (
+        from .keys import check_identity
+
+        for who in [GROUND_STATION] + ([SIM_BRIDGE] if _local_mocks(m, opts.external) else []) + (
                 [MONITOR] if opts.dashboard_port is not None else []) + [
                 v.id for v in m.vehicles if v.id not in set(opts.external)]:
-            bundle.client_tls(who)
+            check_identity(bundle, who)  # present, signed by the mission's CA, its key the certificate's
     # the checks above make nothing: a bad bundle leaves no --out behind
     out.mkdir(parents=True, exist_ok=True)
     from .outputs import REPORT_PAGE, clear_earlier_run

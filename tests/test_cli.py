@@ -522,3 +522,25 @@ def test_a_run_with_a_bundle_that_does_not_fit_its_mission_leaves_nothing(tmp_pa
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and want in lines[0], r.stderr
         assert not out.exists()
+
+
+def test_a_run_with_a_certificate_of_another_bundle_names_it(tmp_path):
+    """An identity's pair copied from another bundle (another CA) failed only when the agents'
+    sessions were refused ("Unable to connect"), naming no file; a key that is not the
+    certificate's, the same. Both are found, and named, before anything starts."""
+    import shutil
+
+    for b in ("a", "b", "c"):
+        assert run("ground_station", "keys", "config/paper/consensus.toml", "--out", str(tmp_path / b),
+                   timeout=60).returncode == 0
+    for name in ("uav-2.pem", "uav-2.key"):
+        shutil.copy(tmp_path / "b" / name, tmp_path / "a" / name)
+    shutil.copy(tmp_path / "b" / "uav-3.key", tmp_path / "c" / "uav-3.key")
+    for bundle, want in (("a", f"{tmp_path / 'a' / 'uav-2.pem'}: not signed by this bundle's CA"),
+                         ("c", f"{tmp_path / 'c' / 'uav-3.key'}: not the private key of")):
+        out = tmp_path / f"out-{bundle}"
+        r = run("ground_station", "run", "config/paper/consensus.toml", "--auto-ports", "--quiet", "--security",
+                str(tmp_path / bundle), "--out", str(out), timeout=60)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and want in lines[0], r.stderr
+        assert not out.exists()
