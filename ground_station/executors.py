@@ -85,8 +85,8 @@ class LocalExecutor:
         pool, self._pool = self._pool, None
         if pool is None:
             return
-        for proc in list(getattr(pool, "_processes", {}).values()):  # (no public way to reach them)
-            proc.terminate()
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):  # (no public way to reach them)
+            proc.kill()  # (SIGKILL: a mission has nothing to save, and a SIGTERM the worker's mask blocks would wait)
         pool.shutdown(wait=False, cancel_futures=True)
 
     def map(self, fn: Callable[[dict], dict], tasks: list[dict], desc: str = "", quiet: bool = True,

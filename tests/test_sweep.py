@@ -154,20 +154,24 @@ def test_a_killed_local_worker_loses_no_row(tmp_path):
     assert meta["retried"] >= 1 and meta["failed"] == 0
 
 
-def test_an_interrupted_sweep_keeps_the_missions_it_finished(tmp_path):
+def test_an_interrupted_sweep_keeps_the_missions_it_finished(tmp_path, monkeypatch):
     """Ctrl-C during a pool sweep (here raised in the main thread when the second row comes in,
     as the signal handler would): the rows done are written, sweep.json says it was
     interrupted, and the pool's workers are stopped, not left running."""
     cfg = tiny_config(tmp_path, duration_s=1.0)
     specs = [parse_param("control.k_p=0.5:4:8")]
+    from ground_station.executors import LocalExecutor
+
+    pools = []  # the sweep's own pool (an xdist worker may have other children of its own)
+    new_pool = LocalExecutor._new_pool
+    monkeypatch.setattr(LocalExecutor, "_new_pool", lambda self: pools.append(new_pool(self)) or pools[-1])
     seen = []
-    before = {p.pid for p in mp.active_children()}  # (an xdist worker may have others of its own)
     ours = []
 
     def interrupt(row):
         seen.append(row)
         if len(seen) == 2:
-            ours.extend(p for p in mp.active_children() if p.pid not in before)
+            ours.extend(pools[-1]._processes.values())
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
@@ -176,9 +180,9 @@ def test_an_interrupted_sweep_keeps_the_missions_it_finished(tmp_path):
     assert sorted(r["run"] for r in rows) == sorted(r["run"] for r in seen)
     meta = json.loads((tmp_path / "o" / "sweep.json").read_text())
     assert meta["interrupted"] is True and meta["completed"] == 2 and meta["n"] == 8
-    assert ours, "no pool worker seen"
+    assert len(ours) == 2, ours
     for p in ours:
-        p.join(5)
+        p.join(10)
     assert not [p for p in ours if p.is_alive()]
 
 
