@@ -506,6 +506,15 @@ def test_an_earlier_runs_files_do_not_mix_with_a_new_ones(tmp_path, command):
         assert "ClockTick" in (out / "zenoh_traffic.csv").read_text()
 
 
+def _refused_before_anything(bundle: Path, out: Path, want: str) -> None:
+    """`run --security bundle` of the consensus case: exit 2, one line with ``want``, no ``out``."""
+    r = run("ground_station", "run", "config/paper/consensus.toml", "--auto-ports", "--quiet", "--security",
+            str(bundle), "--out", str(out), timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and want in lines[0], r.stderr
+    assert not out.exists()
+
+
 def test_a_run_with_a_bundle_that_does_not_fit_its_mission_leaves_nothing(tmp_path):
     """A bundle made for another mission, or for fewer vehicles: one line and exit 2, as before,
     but no `--out` (it left an empty tlogs/ behind); the missing identity is found before any
@@ -516,12 +525,7 @@ def test_a_run_with_a_bundle_that_does_not_fit_its_mission_leaves_nothing(tmp_pa
     for cfg, bundle, want in ((REPO / "config/paper/cvt.toml", "kc", "is for 'paper-cvt', got 'paper-consensus'"),
                               (two, "k2", "identity 'uav-3': not in the bundle")):
         assert run("ground_station", "keys", str(cfg), "--out", str(tmp_path / bundle), timeout=60).returncode == 0
-        out = tmp_path / f"out-{bundle}"
-        r = run("ground_station", "run", "config/paper/consensus.toml", "--auto-ports", "--quiet", "--security",
-                str(tmp_path / bundle), "--out", str(out), timeout=60)
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1 and want in lines[0], r.stderr
-        assert not out.exists()
+        _refused_before_anything(tmp_path / bundle, tmp_path / f"out-{bundle}", want)
 
 
 def test_a_run_with_a_certificate_of_another_bundle_names_it(tmp_path):
@@ -538,9 +542,4 @@ def test_a_run_with_a_certificate_of_another_bundle_names_it(tmp_path):
     shutil.copy(tmp_path / "b" / "uav-3.key", tmp_path / "c" / "uav-3.key")
     for bundle, want in (("a", f"{tmp_path / 'a' / 'uav-2.pem'}: not signed by this bundle's CA"),
                          ("c", f"{tmp_path / 'c' / 'uav-3.key'}: not the private key of")):
-        out = tmp_path / f"out-{bundle}"
-        r = run("ground_station", "run", "config/paper/consensus.toml", "--auto-ports", "--quiet", "--security",
-                str(tmp_path / bundle), "--out", str(out), timeout=60)
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1 and want in lines[0], r.stderr
-        assert not out.exists()
+        _refused_before_anything(tmp_path / bundle, tmp_path / f"out-{bundle}", want)
