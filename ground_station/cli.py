@@ -358,9 +358,8 @@ def cmd_abort(a) -> int:
         with open_session(client_config(router, tls=tls)) as scope:
             # who will hear it: the agents' liveliness tokens, before it is sent (an aborting agent
             # may leave at once). A mistyped mission name reported success while the mission flew on
-            alive = sorted({int(k.split("/")[-2]) for k in
-                            (str(r.ok.key_expr) for r in scope.session.liveliness().get(
-                                keys.uav_all(name, "alive"), timeout=2.0) if r.ok is not None)})
+            alive = sorted({keys.parse(r.ok.key_expr, name).id for r in scope.session.liveliness().get(
+                keys.uav_all(name, "alive"), timeout=2.0) if r.ok is not None})
             pub = scope.publisher(keys.command(name), lossless=True)
             for _ in range(a.repeat):  # a few copies: a lossy field link must not swallow it
                 pub.put(msg)

@@ -258,10 +258,12 @@ def overlay_pollutant(runs: list, out: Path) -> Path:
     """P(t) of several runs on one axis (the compare command's overlay)."""
     from matplotlib.figure import Figure
 
+    from .compare import label_of
+
     fig = Figure(figsize=(7, 4.5))
     ax = fig.add_subplot()
     for data in runs:
-        ax.plot(data.mass_t, data.mass, label=data.summary.get("label") or data.summary.get("mission", "?"))
+        ax.plot(data.mass_t, data.mass, label=label_of(data.summary))
     ax.set_xlabel("t (s)")
     ax.set_ylabel("total pollutant P = ∫ρ")
     ax.set_title("total pollutant against time")

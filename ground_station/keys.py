@@ -77,8 +77,10 @@ def check_identity(bundle: "security.Bundle", who: str | int) -> None:
     except (ValueError, TypeError, InvalidSignature):
         raise security.SecurityError(f"{f.certificate}: not signed by this bundle's CA ({bundle.ca_cert}); expected "
                                      "the certificates `keys` made with it") from None
-    if key.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo) != \
-            cert.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo):
+    def spki(public_key) -> bytes:
+        return public_key.public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+
+    if spki(key.public_key()) != spki(cert.public_key()):
         raise security.SecurityError(f"{f.private_key}: not the private key of {f.certificate}")
 
 

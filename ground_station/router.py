@@ -102,29 +102,25 @@ class UpstreamWatch:
     """Says when a router with ``--connect`` reaches, or loses, the routers it links to (Zenoh keeps
     trying an unreachable upstream in silence: a mistyped address looked like a working router)."""
 
-    def __init__(self, router: Router, upstream: Sequence[str], clock=time.monotonic, out=None):
+    def __init__(self, router: Router, upstream: Sequence[str], clock=time.monotonic):
         self.router, self.upstream, self.clock = router, list(upstream), clock
-        self.out = out
         self.t0 = clock()
         self.linked: set[str] = set()
         self.warned = False
-
-    def _say(self, text: str, stream) -> None:
-        print(text, file=self.out or stream, flush=True)
 
     def check(self) -> None:
         if not self.upstream:
             return
         now = {str(z) for z in self.router.session.info.routers_zid()}
         for z in sorted(now - self.linked):
-            self._say(f"router: linked to router {z} (upstream: {', '.join(self.upstream)})", sys.stdout)
+            print(f"router: linked to router {z} (upstream: {', '.join(self.upstream)})", flush=True)
         for z in sorted(self.linked - now):
-            self._say(f"router: warning: lost the link to router {z}; Zenoh keeps trying", sys.stderr)
+            print(f"router: warning: lost the link to router {z}; Zenoh keeps trying", file=sys.stderr, flush=True)
         self.linked = now
         if not now and not self.warned and self.clock() - self.t0 >= UPSTREAM_WARN_S:
             self.warned = True
-            self._say(f"router: warning: upstream {', '.join(self.upstream)} not reached after "
-                      f"{UPSTREAM_WARN_S:g} s; Zenoh keeps trying", sys.stderr)
+            print(f"router: warning: upstream {', '.join(self.upstream)} not reached after {UPSTREAM_WARN_S:g} s; "
+                  "Zenoh keeps trying", file=sys.stderr, flush=True)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -74,6 +74,15 @@ class Child:
         return " | ".join(lines[-3:])
 
 
+def _terminate(children) -> None:
+    """SIGTERM to each child's process group (one that has gone already is passed over)."""
+    for c in children:
+        try:
+            os.killpg(c.proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+
 class Supervisor:
     def __init__(self, log_dir: Path, on_lost=None, warm=None):
         self.log_dir = Path(log_dir)
@@ -174,17 +183,12 @@ class Supervisor:
         retried it against mocks already gone and were killed at the deadline."""
         alive = [c for c in self.children if c.proc.poll() is None]
         deadline = time.monotonic() + grace_s
-        first = [c for c in alive if c.vehicles]
-        for group in (first, [c for c in alive if not c.vehicles]):
-            for c in group:
-                try:
-                    os.killpg(c.proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-            if group is first and first:
-                half = time.monotonic() + grace_s / 2
-                while time.monotonic() < half and any(c.proc.poll() is None for c in first):
-                    time.sleep(0.02)
+        agents = [c for c in alive if c.vehicles]
+        _terminate(agents)
+        half = time.monotonic() + grace_s / 2
+        while agents and time.monotonic() < half and any(c.proc.poll() is None for c in agents):
+            time.sleep(0.02)
+        _terminate([c for c in alive if not c.vehicles])
         for c in alive:
             try:
                 c.proc.wait(timeout=max(0.05, deadline - time.monotonic()))

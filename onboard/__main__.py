@@ -25,7 +25,8 @@ import sys
 from sprayswarm.config import ConfigError, load_mission
 from sprayswarm.process import any_flying, install_stop_handlers, warm_argv, watch_parent
 
-from .host import EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, close_links, format_ids, parse_ids, run_host
+from .host import (EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, close_links, format_ids,
+                   open_router_scope, parse_ids, run_host)
 
 __all__ = ["main", "EXIT_USAGE", "EXIT_LINK"]
 
@@ -146,16 +147,7 @@ def main(argv: list[str] | None = None) -> int:
             from onboard.agent import fetch_mission
 
             if bundle is None:  # the session the agents will share fetches the config too
-                import zenoh
-
-                from sprayswarm.zenoh_conf import SessionScope, client_config
-
-                from sprayswarm.zenoh_conf import zerror_text
-
-                try:
-                    scope = SessionScope(zenoh.open(client_config(router)))
-                except zenoh.ZError as err:  # no router answers: the one line the --config path gives
-                    raise RouterUnreachable(f"zenoh router {', '.join(router)}: {zerror_text(err)}") from None
+                scope = open_router_scope(router)
             mission = fetch_mission(router, a.mission, tls=tls_of(vids[0]), scope=scope)
         missing = [v for v in vids if v not in mission.vehicle_ids]
         if missing:

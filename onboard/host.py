@@ -43,7 +43,7 @@ from .logtag import agent_label
 log = logging.getLogger(__name__)
 
 __all__ = ["parse_ids", "format_ids", "host_groups", "auto_host_count", "usable_cores", "HostedAgent", "run_host",
-           "EXIT_USAGE", "EXIT_LINK", "RouterUnreachable", "hear_autopilot"]
+           "EXIT_USAGE", "EXIT_LINK", "RouterUnreachable", "hear_autopilot", "open_router_scope"]
 
 EXIT_USAGE = 2
 EXIT_LINK = 3
@@ -150,18 +150,12 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
     """Fly every agent of ``agents`` (already built) until each has finished; returns the
     host's exit code. ``tls_of(vid)``: the vehicle's TLS identity or None; agents without
     one share one Zenoh session (``session``: an open scope to use for them)."""
-    import zenoh
-
     from sprayswarm.process import STOP, deferred_interrupts
-    from sprayswarm.zenoh_conf import SessionScope, client_config, zerror_text
 
     from .bus import SharedSession
 
-    def open_scope(tls=None) -> SessionScope:
-        try:
-            return SessionScope(zenoh.open(client_config(router, tls=tls)))
-        except zenoh.ZError as err:  # no router answers: a one-line error, the agents' link failure
-            raise RouterUnreachable(f"zenoh router {', '.join(router)}: {zerror_text(err)}") from None
+    def open_scope(tls=None):
+        return open_router_scope(router, tls)
 
     prefix = "" if len(agents) == 1 else "vehicle {vid}: "
     scopes = []
@@ -224,6 +218,19 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
     finally:
         for scope in reversed(scopes):
             scope.close()
+
+
+def open_router_scope(router: list[str], tls=None):
+    """A client session (a :class:`~sprayswarm.zenoh_conf.SessionScope`) on ``router``; no router
+    answering is :class:`RouterUnreachable`, one line (the agents' link failure)."""
+    import zenoh
+
+    from sprayswarm.zenoh_conf import SessionScope, client_config, zerror_text
+
+    try:
+        return SessionScope(zenoh.open(client_config(router, tls=tls)))
+    except zenoh.ZError as err:
+        raise RouterUnreachable(f"zenoh router {', '.join(router)}: {zerror_text(err)}") from None
 
 
 def hear_autopilot(mission: Mission, vid: int, *, url: str | None = None, tlog_path: str | None = None):

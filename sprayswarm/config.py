@@ -97,9 +97,10 @@ def load_mission(path: str | Path, overrides: list[str] | None = None) -> Missio
         raise ConfigError(_format_validation_error(str(p), e)) from None
 
 
-def _read_layered(p: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+def _read_layered(p: Path, seen: tuple[Path, ...], files: list[Path] | None = None) -> dict[str, Any]:
     """Read ``p``; a top-level ``extends = "other.toml"`` (relative to ``p``) is loaded first
-    and ``p``'s tables are merged over it, key by key. Arrays of tables replace."""
+    and ``p``'s tables are merged over it, key by key. Arrays of tables replace. ``files``
+    collects every file read, ``p`` first, resolved."""
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -108,6 +109,8 @@ def _read_layered(p: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
         raise ConfigError(f"{p}: is a directory, expected a TOML file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: cannot read: {e}") from None
+    if files is not None:
+        files.append(p.resolve())
     if p.suffix == ".json":  # a resolved mission (written by `run` as mission.json)
         try:
             data = json.loads(text)
@@ -130,22 +133,16 @@ def _read_layered(p: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
         raise ConfigError(f"{p}: extends: circular reference to {bp}")
     if not bp.exists():  # named here: the missing base alone would not say which file wants it
         raise ConfigError(f"{p}: extends: {bp}: file not found")
-    return _merge(_read_layered(bp, seen + (p.resolve(),)), data)
+    return _merge(_read_layered(bp, seen + (p.resolve(),), files), data)
 
 
 def config_files(path: str | Path) -> list[Path]:
     """``path`` and every file it ``extends``, in that order, resolved: the files a mission is
     read from, which a command that writes configs must not overwrite. Raises
     :class:`ConfigError` as :func:`load_mission` does."""
-    out: list[Path] = []
-    p = Path(path)
-    _read_layered(p, seen=())  # the whole chain must read (one-line errors as load_mission's)
-    while True:
-        out.append(p.resolve())
-        base = tomllib.loads(p.read_text(encoding="utf-8")).get("extends") if p.suffix != ".json" else None
-        if base is None:
-            return out
-        p = (p.parent / base).resolve()
+    files: list[Path] = []
+    _read_layered(Path(path), (), files)
+    return files
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
