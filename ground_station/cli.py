@@ -510,8 +510,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {_os_error_line(e, getattr(a, 'out', None))}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
+        from sprayswarm.process import interrupted_exit_code
+
         print("interrupted", file=sys.stderr)
-        return 130
+        return interrupted_exit_code()
     except ValueError as e:  # a bad security bundle (--security): its module loads only where one is used
         from sprayswarm.security import SecurityError
 

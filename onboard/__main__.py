@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
     import time
 
-    from sprayswarm.process import startup_age_s
+    from sprayswarm.process import interrupted_exit_code, startup_age_s
 
     from onboard.autopilot.base import AutopilotError
 
@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"agent {format_ids(vids)}: interrupted, stopped", file=sys.stderr)
-        return 130
+        return interrupted_exit_code()
     finally:
         if scope is not None:
             scope.close()

@@ -47,7 +47,6 @@ __all__ = ["parse_ids", "format_ids", "host_groups", "auto_host_count", "usable_
 
 EXIT_USAGE = 2
 EXIT_LINK = 3
-EXIT_INTERRUPTED = 130
 
 
 class RouterUnreachable(ConnectionError):
@@ -113,9 +112,10 @@ class HostedAgent:
 
 def _exit_code(e: BaseException) -> int:
     from onboard.autopilot.base import AutopilotError
+    from sprayswarm.process import interrupted_exit_code
 
-    if isinstance(e, KeyboardInterrupt):
-        return EXIT_INTERRUPTED
+    if isinstance(e, KeyboardInterrupt):  # 128 + the signal: 130 for Ctrl-C, 143 for SIGTERM
+        return interrupted_exit_code()
     if isinstance(e, (ConfigError, ValueError)):  # SecurityError, bad keys and the like
         return EXIT_USAGE
     if isinstance(e, (AutopilotError, TimeoutError)):
@@ -135,7 +135,7 @@ def _run_one(h: HostedAgent, bus, prefix: str) -> None:
             h.code = h.agent.run(bus)
     except BaseException as e:  # noqa: BLE001 - every ending of an agent is reported
         h.code = _exit_code(e)
-        if h.code == EXIT_INTERRUPTED:
+        if isinstance(e, KeyboardInterrupt):
             h.error = f"agent {h.vid}: interrupted, stopped"
         else:
             text = str(e)
@@ -150,7 +150,7 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
     """Fly every agent of ``agents`` (already built) until each has finished; returns the
     host's exit code. ``tls_of(vid)``: the vehicle's TLS identity or None; agents without
     one share one Zenoh session (``session``: an open scope to use for them)."""
-    from sprayswarm.process import STOP, deferred_interrupts
+    from sprayswarm.process import STOP, deferred_interrupts, interrupted_exit_code
 
     from .bus import SharedSession
 
@@ -213,7 +213,7 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
                      loop.passes, loop.steps, loop.busy_s)
         failed = [h for h in agents if h.code not in (0, None)]
         if interrupted:
-            return EXIT_INTERRUPTED
+            return interrupted_exit_code()
         return failed[0].code if failed else 0
     finally:
         for scope in reversed(scopes):

@@ -20,8 +20,8 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-__all__ = ["hard_exit", "run_main", "install_stop_handlers", "deferred_interrupts", "check_stop", "STOP",
-           "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV", "flying", "any_flying",
+__all__ = ["hard_exit", "run_main", "install_stop_handlers", "interrupted_exit_code", "deferred_interrupts",
+           "check_stop", "STOP", "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV", "flying", "any_flying",
            "WARM_FLAG", "warm_argv", "startup_age_s"]
 
 
@@ -160,9 +160,19 @@ def run_main(main, name: str) -> None:
 STOP = threading.Event()
 """Set by the signal handler while interrupts are deferred (see :func:`deferred_interrupts`)."""
 _deferred = 0
+_stop_signal = signal.SIGINT
+
+
+def interrupted_exit_code() -> int:
+    """The exit code of a command stopped by a signal: 128 + that signal's number, as a shell
+    reports it (130 for Ctrl-C, 143 for SIGTERM, ``systemctl stop``). SIGINT when no handler
+    of :func:`install_stop_handlers` ran (Python's own raised the KeyboardInterrupt)."""
+    return 128 + int(_stop_signal)
 
 
 def _handler(signum, frame):
+    global _stop_signal
+    _stop_signal = signum
     watchdog = threading.Timer(20.0, lambda: os._exit(128 + signum))
     watchdog.daemon = True
     watchdog.start()  # a teardown stuck in a native library cannot keep the process alive

@@ -11,9 +11,10 @@ MAX_VEHICLE_ID = 50000
 
 
 def parse_ids(text: str) -> list[int]:
-    """``"1-4,7"`` → ``[1, 2, 3, 4, 7]`` (sorted, no repeats); ``ValueError`` naming the
-    bad part otherwise, an id above :data:`MAX_VEHICLE_ID` included (``1-99999999999`` was
-    expanded, for seconds and gigabytes, before anything checked it)."""
+    """``"1-4,7"`` → ``[1, 2, 3, 4, 7]`` (sorted); ``ValueError`` naming the bad part
+    otherwise, an id above :data:`MAX_VEHICLE_ID` included (``1-99999999999`` was expanded, for
+    seconds and gigabytes, before anything checked it), and an id listed twice (``1,1``,
+    ``1-4,3``: a typo for another id, more likely than a wish to name one twice)."""
     out: set[int] = set()
     for part in (p.strip() for p in str(text).split(",")):
         m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
@@ -22,6 +23,9 @@ def parse_ids(text: str) -> list[int]:
         lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
         if hi > MAX_VEHICLE_ID:
             raise ValueError(f"vehicle ids: expected ids up to {MAX_VEHICLE_ID}, got {text!r} (bad part {part!r})")
+        twice = out.intersection(range(lo, hi + 1))
+        if twice:
+            raise ValueError(f"vehicle ids: vehicle {min(twice)} is listed twice in {text!r} (part {part!r})")
         out.update(range(lo, hi + 1))
     return sorted(out)
 

@@ -6,6 +6,7 @@ declarations with it."""
 from __future__ import annotations
 
 import logging
+import signal
 import subprocess
 import sys
 import threading
@@ -50,6 +51,13 @@ def test_an_id_range_past_the_largest_vehicle_id_is_refused_at_once():
     for bad in ("1-99999999999", f"{MAX_VEHICLE_ID + 1}", f"3,5-{MAX_VEHICLE_ID + 1}"):
         with pytest.raises(ValueError, match=f"expected ids up to {MAX_VEHICLE_ID}"):
             parse_ids(bad)
+
+
+@pytest.mark.parametrize("text,twice", [("1,1", 1), ("1-4,3", 3), ("5,2-6", 5), ("1-3,7,2-3", 2)])
+def test_an_id_listed_twice_is_refused_not_read_once(text, twice):
+    """`--vehicles 1,1` was read as `1`: a typo for `1,2` flew one vehicle without a word."""
+    with pytest.raises(ValueError, match=f"vehicle {twice} is listed twice in '{text}'"):
+        parse_ids(text)
 
 
 def _sixteen(hosts, real=()):
@@ -227,6 +235,7 @@ def test_onboard_vehicles_flag_rejects_a_bad_list_and_a_single_vehicle_option_in
     (["--vehicle", "1", "--start-timeout", "-1"], "--start-timeout: expected seconds > 0, got -1"),
     (["--vehicle", "1", "--start-timeout", "nan"], "--start-timeout: expected seconds > 0, got nan"),
     (["--vehicles", "1-99999999999"], "expected ids up to 50000"),
+    (["--vehicles", "1,1"], "vehicle ids: vehicle 1 is listed twice in '1,1'"),
     (["--vehicles", "1-100"], "vehicle 5-100 is not in mission 'paper-cvt'"),
 ])
 def test_onboard_checks_its_options_before_anything_starts(args, text):
@@ -272,6 +281,36 @@ def test_a_lone_agent_is_its_autopilots_gcs_before_it_joins_the_swarm(tmp_path):
     errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
     assert r.returncode == EXIT_LINK and "Traceback" not in r.stderr, r.stderr
     assert len(errors) == 1 and m.run.router_listen[0].replace("0.0.0.0", "127.0.0.1") in errors[0], r.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_agent_exits_with_128_plus_its_signal(tmp_path, router_ep, sig):
+    """A lone agent airborne, waiting for its mission to start, stopped by Ctrl-C or by SIGTERM
+    (`systemctl stop`): it stops cleanly and says so in one line, and its exit code names the
+    signal as a shell would (130, 143; SIGTERM used to exit 130 as well)."""
+    from ground_station.mission_run import with_free_ports
+    from sim_bridge import MockAutopilot
+    from sprayswarm.config import mission_to_toml
+
+    m = with_free_ports(load_mission(REPO / "config/paper/consensus.toml"))
+    vid = m.vehicle_ids[0]
+    cfg = tmp_path / "mission.toml"
+    cfg.write_text(mission_to_toml(m))
+    stages = []
+    with open_session(client_config([router_ep])) as z, MockAutopilot.from_mission(m, vid, clock="realtime"):
+        z.subscriber(keys.ready(m.name, vid), lambda s: stages.append(wire.decode(s.payload).stage))
+        p = subprocess.Popen([sys.executable, "-m", "onboard", "--config", str(cfg), "--vehicle", str(vid),
+                              "--router", router_ep], stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+        try:
+            assert wait_until(lambda: "airborne" in stages or p.poll() is not None, timeout_s=60), stages
+            assert p.poll() is None, p.stderr.read()
+            p.send_signal(sig)
+            _, err = p.communicate(timeout=60)
+        finally:
+            if p.poll() is None:
+                p.kill()
+    assert p.returncode == 128 + sig, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == f"agent {vid}: interrupted, stopped", err
 
 
 @pytest.mark.timeout(180)

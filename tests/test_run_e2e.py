@@ -362,7 +362,7 @@ def test_run_interrupted_cleans_up_every_child(tmp_path, sig):
     finally:
         if p.poll() is None:
             p.kill()
-    assert rc != 0
+    assert rc == 128 + sig  # as a shell reports a command its signal stopped: 130, 143
     assert "Traceback" not in p.stderr.read()
     time.sleep(0.5)
     _no_children_left(out)
