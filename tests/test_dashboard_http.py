@@ -41,3 +41,32 @@ def test_idle_connections_are_closed_and_capped_and_it_serves_on():
                 s.close()
         time.sleep(0.1)
         assert _health(dash.url) == {"ok": True}
+
+
+def test_head_answers_as_get_without_a_body_and_writes_are_refused_with_405():
+    """`HEAD` (a monitor's or a reverse proxy's health check) got 501 "Unsupported method";
+    it now gets the GET's status and headers with no body. A write method is 405 with
+    `Allow: GET, HEAD`, and the connection is served on."""
+    import http.client
+
+    mission = load_mission(REPO / "config/paper/consensus.toml")
+    with DashboardServer(mission, None) as dash:
+        for path, code in (("/api/health", 200), ("/", 200), ("/api/nope", 404)):
+            conn = http.client.HTTPConnection("127.0.0.1", dash.port, timeout=5)
+            conn.request("GET", path)
+            get = conn.getresponse()
+            body = get.read()
+            conn.request("HEAD", path)
+            head = conn.getresponse()
+            assert head.status == get.status == code
+            assert head.read() == b"" and int(head.getheader("Content-Length")) == len(body) > 0
+            assert head.getheader("Content-Type") == get.getheader("Content-Type")
+            conn.close()
+        for method in ("POST", "PUT", "DELETE", "PATCH"):
+            conn = http.client.HTTPConnection("127.0.0.1", dash.port, timeout=5)
+            conn.request(method, "/api/state", body=b"{}")
+            r = conn.getresponse()
+            assert r.status == 405 and r.getheader("Allow") == "GET, HEAD", (method, r.status)
+            assert "read-only" in json.loads(r.read())["error"]
+            conn.close()
+        assert _health(dash.url) == {"ok": True}

@@ -383,6 +383,10 @@ def test_bad_input_exit_2_one_line(sim_dir, tmp_path):
     (d / "zenoh_traffic.csv").write_text("wall_s,key,bytes,kind,vehicle_id,tick\n1.0,k,zz,UavState,1,0\n")
     _one_line_error(gs("report", d), "zenoh_traffic.csv")
 
+    d = copy("negtraffic")  # a negative size went into bytes_per_s without a word
+    (d / "zenoh_traffic.csv").write_text("wall_s,key,bytes,kind,vehicle_id,tick\n1.0,k,-5,UavState,1,0\n")
+    _one_line_error(gs("report", d), "zenoh_traffic.csv: line 2: expected wall_s a float >= 0, bytes an int >= 0")
+
     d = copy("badpng")
     (d / "pollutant.png").write_bytes(b"not a png")
     _one_line_error(gs("report", d), "pollutant.png")
@@ -501,3 +505,33 @@ def test_markdown_tables_render_as_html_tables():
     assert [c.all_text() for c in tab.find_all("th")] == ["a", "b c"]
     assert [[c.all_text() for c in r.find_all("td")] for r in tab.find_all("tr")[1:]] == [["1", "<x>"], ["2", "3"]]
     assert root.find("p").find("code").all_text() == "code"
+
+
+@pytest.mark.parametrize("row", ["-1.0,k,5,UavState,1,0", "1.0,k,-5,UavState,1,0", "1.0,k,5,UavState,-3,0",
+                                 "1.0,k,5,UavState,1,-2", "inf,k,5,UavState,1,0"])
+def test_traffic_rows_that_count_nothing_are_refused_naming_the_line(tmp_path, row):
+    from ground_station.report import ReportError, read_traffic
+
+    p = tmp_path / "zenoh_traffic.csv"
+    p.write_text(f"wall_s,key,bytes,kind,vehicle_id,tick\n0.5,k,5,UavState,1,\n{row}\n")
+    with pytest.raises(ReportError, match="line 3: expected wall_s a float >= 0"):
+        read_traffic(p)
+
+
+def test_traffic_rows_out_of_time_order_give_the_same_link_quality():
+    """Rows are stamped before the log's lock: two threads' rows can swap. The analyses sort."""
+    from ground_station.report import ZenohTraffic
+    from ground_station.report.analysis import zenoh_link_quality
+
+    rng = np.random.default_rng(5)
+    n = 400
+    wall = np.sort(rng.uniform(0, 10, n))
+    tick = np.arange(n) // 4
+    vid = rng.integers(1, 4, n)
+    kind = np.array(["UavState"] * n, dtype=object)
+    kind[::4] = "ClockTick"
+    vid[::4] = -1
+    tr = ZenohTraffic(wall, kind, rng.integers(10, 90, n), vid, tick)
+    perm = rng.permutation(n)
+    shuffled = ZenohTraffic(wall[perm], kind[perm], tr.bytes[perm], vid[perm], tick[perm])
+    assert zenoh_link_quality(shuffled, [1, 2, 3], 0.1) == zenoh_link_quality(tr, [1, 2, 3], 0.1)

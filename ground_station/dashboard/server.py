@@ -86,6 +86,7 @@ class _Server(ThreadingHTTPServer):
 class _Handler(BaseHTTPRequestHandler):
     server_version = "sprayswarm-dashboard/1"
     dashboard: "DashboardServer"  # set on the per-server subclass
+    _head = False  # a HEAD request: the GET's status and headers, no body
 
     def log_message(self, fmt: str, *args: object) -> None:  # route to logging, not stderr
         log.debug("http %s: " + fmt, self.address_string(), *args)
@@ -95,11 +96,23 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
+        if code == 405:
+            self.send_header("Allow", "GET, HEAD")
         self.end_headers()
-        self.wfile.write(body)
+        if not self._head:
+            self.wfile.write(body)
 
     def _json(self, obj: object, code: int = 200) -> None:
         self._send(code, json.dumps(obj, allow_nan=False, separators=(",", ":")).encode(), "application/json")
+
+    def do_HEAD(self) -> None:  # noqa: N802 - a monitor's or a proxy's health check (it was 501)
+        self._head = True
+        self.do_GET()
+
+    def _not_allowed(self) -> None:  # (http.server's own answer to a method it lacks is 501)
+        self._json({"error": f"method {self.command} not allowed: the dashboard is read-only (GET, HEAD)"}, 405)
+
+    do_POST = do_PUT = do_DELETE = do_PATCH = _not_allowed  # noqa: N815
 
     def do_GET(self) -> None:  # noqa: N802 (http.server API)
         path = urlsplit(self.path).path

@@ -140,7 +140,9 @@ class ZenohTraffic:
 
 
 def read_traffic(path: Path) -> ZenohTraffic:
-    """Read ``zenoh_traffic.csv`` (columns wall_s,key,bytes,kind,vehicle_id,tick)."""
+    """Read ``zenoh_traffic.csv`` (columns wall_s,key,bytes,kind,vehicle_id,tick). The rows
+    may be out of time order (each is stamped before the log's lock is taken, so two threads'
+    rows can swap by microseconds): the analyses sort what they need."""
     path = Path(path)
     try:
         with path.open(newline="") as f:
@@ -157,15 +159,21 @@ def read_traffic(path: Path) -> ZenohTraffic:
                     raise ReportError(f"{path}: line {i}: expected {len(TRAFFIC_COLUMNS)} fields, got {len(row)}")
                 try:
                     w = float(row[0])
-                    if not math.isfinite(w):
+                    n = int(row[2])
+                    v = int(row[4]) if row[4] else -1
+                    k = int(row[5]) if row[5] else -1
+                    # (-1 stands for empty; a negative size, time, id or tick is no count of anything:
+                    # the report summed negative sizes into bytes_per_s without a word)
+                    if not (math.isfinite(w) and w >= 0 and n >= 0 and (v >= 0 or not row[4])
+                            and (k >= 0 or not row[5])):
                         raise ValueError
-                    wall.append(w)
-                    nbytes.append(int(row[2]))
-                    vid.append(int(row[4]) if row[4] else -1)
-                    tick.append(int(row[5]) if row[5] else -1)
                 except ValueError:
-                    raise ReportError(f"{path}: line {i}: expected wall_s float, bytes int, vehicle_id/tick int "
-                                      f"or empty, got {','.join(row)[:80]!r}") from None
+                    raise ReportError(f"{path}: line {i}: expected wall_s a float >= 0, bytes an int >= 0, "
+                                      f"vehicle_id/tick an int >= 0 or empty, got {','.join(row)[:80]!r}") from None
+                wall.append(w)
+                nbytes.append(n)
+                vid.append(v)
+                tick.append(k)
                 kind.append(row[3])
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise ReportError(f"{path}: unreadable CSV: {e}") from None
