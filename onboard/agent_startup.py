@@ -22,7 +22,7 @@ import numpy as np
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission, load_mission_text
 from sprayswarm.process import deferred_interrupts
-from sprayswarm.zenoh_conf import client_config, open_session
+from sprayswarm.zenoh_conf import TOKEN_GRACE_S, client_config, open_session, tokens_still_held
 
 from .bus import AgentBus
 from .neighbours import NeighbourLinks
@@ -34,11 +34,9 @@ from .preflight import format_checklist, preflight_checks, rejoin_decision, sett
 # that read an agent's log see one source
 log = logging.getLogger("onboard.agent")
 
-DUPLICATE_GRACE_S = 3.0
+DUPLICATE_GRACE_S = TOKEN_GRACE_S
 """How long a live token of this vehicle's agent, found at start-up, may take to go before this
-agent refuses to start: an agent killed just before its restart loses its token within
-milliseconds on a closed link (the router sees the TCP close), so one still there after this
-long belongs to an agent that is running."""
+agent refuses to start (:func:`sprayswarm.zenoh_conf.tokens_still_held`)."""
 
 
 class DuplicateAgent(ValueError):
@@ -51,12 +49,9 @@ def refuse_a_second_agent(scope, key: str, vid: int, grace_s: float = DUPLICATE_
     ``key`` for longer than ``grace_s``. A second agent for a flying vehicle (a host started
     twice, a wrong ``--vehicle``) took the vehicle's link over: the first lost its telemetry and
     died, and the lockstep mission stalled."""
-    deadline = clock() + grace_s
-    while scope.live_tokens(key):
-        if clock() >= deadline:
-            raise DuplicateAgent(f"vehicle {vid}: another agent of this vehicle is live on the mission's router "
-                                 f"(liveliness token {key}); refusing to start a second one")
-        sleep(0.2)
+    if tokens_still_held(lambda: scope.live_tokens(key), grace_s, clock, sleep):
+        raise DuplicateAgent(f"vehicle {vid}: another agent of this vehicle is live on the mission's router "
+                             f"(liveliness token {key}); refusing to start a second one")
 
 
 PREFLIGHT_SETTLE_S = 10.0

@@ -189,8 +189,9 @@ class AgentBus(Owner):
     def live_tokens(self, key: str, timeout_s: float = 1.0) -> list[str]:
         """The keys of the liveliness tokens alive on ``key`` (a key expression), as the router
         knows them now (a liveliness query; none where the ACL forbids it)."""
-        return [str(r.ok.key_expr) for r in self.shared.ctl.session.liveliness().get(key, timeout=timeout_s)
-                if r.ok is not None]
+        from sprayswarm.zenoh_conf import live_tokens
+
+        return live_tokens(self.shared.ctl.session, key, timeout_s)
 
     def liveliness_token(self, key: str):
         scope = self.shared.scope

@@ -67,6 +67,7 @@ class Bridge:
         self._sub = None
         self._alive_sub = None
         self._ready_sub = None
+        self._tokens: list = []  # liveliness, one a mock served (keys.uav_mock)
         self._swarm_tick: int | None = None  # lockstep: the last tick the ground station sensed
         self._lockstep_started = threading.Event()
         self._mission_ended = False  # the ground station's clock said "end": agents now land and leave
@@ -86,6 +87,7 @@ class Bridge:
             self._session = zenoh.open(client_config([self.zenoh_endpoint], tls=self.tls))
         except zenoh.ZError as err:  # no router answers: one line, without zenoh's Rust source location
             raise BridgeUnreachable(f"zenoh router {self.zenoh_endpoint}: {zerror_text(err)}") from None
+        self._refuse_a_second_bridge()
         kw = LOSSLESS if self.clock == "lockstep" else {}  # the ground station waits for every truth
         for vid in self.ids:
             self._pubs[vid] = self._session.declare_publisher(keys.uav_truth(self.mission.name, vid), **kw)
@@ -96,6 +98,29 @@ class Bridge:
             keys.uav_all(self.mission.name, "alive"), self._on_alive, history=True)
         # a restarted agent says it rejoins: its mock stops stepping on the clock and waits for it
         self._ready_sub = self._session.declare_subscriber(keys.uav_all(self.mission.name, "ready"), self._on_ready)
+
+    def _refuse_a_second_bridge(self) -> None:
+        """:class:`BridgeError` if another bridge serves one of these mocks on the mission's
+        router (its liveliness token held past the grace); else hold a token for each. Two
+        bridges of one mock both streamed to its agent's port (UDP: nothing refuses the second),
+        which then heard two autopilots of one system id, and the ground station two truths."""
+        from sprayswarm import keys
+        from sprayswarm.zenoh_conf import live_tokens, tokens_still_held
+
+        name = self.mission.name
+
+        def ours() -> list[str]:
+            return sorted(k for k in live_tokens(self._session, keys.uav_all(name, "mock"))
+                          if keys.parse(k, name).id in self.ids)
+
+        held = tokens_still_held(ours)
+        if held:
+            self._session.close()
+            self._session = None
+            vids = format_ids(keys.parse(k, name).id for k in held)
+            raise BridgeError(f"vehicle {vids}: another sim_bridge serves this mock on the mission's router "
+                              f"(liveliness token {held[0]}); refusing to start a second one")
+        self._tokens = [self._session.liveliness().declare_token(keys.uav_mock(name, vid)) for vid in self.ids]
 
     def _on_clock(self, sample) -> None:
         from sprayswarm import wire
@@ -236,6 +261,9 @@ class Bridge:
             if sub is not None:
                 sub.undeclare()
         self._sub = self._alive_sub = self._ready_sub = None
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens = []
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()

@@ -11,6 +11,7 @@ Every key lives under ``sprayswarm/<mission>/``::
     sprayswarm/<mission>/uav/<vehicle_id>/truth    VehicleTruth (mock autopilot)
     sprayswarm/<mission>/uav/<vehicle_id>/ready    Ready        (start-up progress)
     sprayswarm/<mission>/uav/<vehicle_id>/alive    liveliness token (no payload)
+    sprayswarm/<mission>/uav/<vehicle_id>/mock     liveliness token of the bridge serving its mock
     sprayswarm/<mission>/uav/<vehicle_id>/event    Event        (from that vehicle's agent)
     sprayswarm/<mission>/clock                     ClockTick
     sprayswarm/<mission>/config                    MissionConfig (queryable)
@@ -49,6 +50,7 @@ __all__ = [
     "uav_status",
     "uav_truth",
     "uav_alive",
+    "uav_mock",
     "uav_event",
     "ready",
     "uav_all",
@@ -73,6 +75,7 @@ UAV_KINDS: dict[str, str] = {
     "status": "uav_status",
     "truth": "uav_truth",
     "alive": "uav_alive",
+    "mock": "uav_mock",
     "event": "uav_event",
     "ready": "ready",
 }
@@ -206,6 +209,12 @@ def uav_truth(mission: str, vehicle_id: int) -> str:
 def uav_alive(mission: str, vehicle_id: int) -> str:
     """``sprayswarm/<mission>/uav/<vehicle_id>/alive``: the agent's liveliness token."""
     return _uav(mission, vehicle_id, "alive")
+
+
+def uav_mock(mission: str, vehicle_id: int) -> str:
+    """``sprayswarm/<mission>/uav/<vehicle_id>/mock``: the liveliness token of the ``sim_bridge``
+    serving this vehicle's mock autopilot (a second bridge for it refuses to start)."""
+    return _uav(mission, vehicle_id, "mock")
 
 
 def uav_event(mission: str, vehicle_id: int) -> str:

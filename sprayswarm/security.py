@@ -21,7 +21,8 @@ every link, matching subjects by the client certificate's common name):
 - ``uav-<i>`` may put/delete/declare liveliness tokens on ``.../uav/<i>/**`` and put on
   nothing else (its events go on ``.../uav/<i>/event``), and may read (subscribe, query,
   liveliness) the whole mission;
-- ``sim-bridge`` may put on ``.../uav/*/truth`` and ``.../uav/*/ready`` and read the mission;
+- ``sim-bridge`` may put on ``.../uav/*/truth`` and ``.../uav/*/ready``, declare liveliness
+  tokens on ``.../uav/*/mock`` (one a mock it serves) and read the mission;
 - ``monitor`` may only read.
 
 So nobody but the ground station can put on ``sensor/**``, ``clock``, ``command`` or
@@ -143,6 +144,8 @@ def build_acl(mission: str, vehicle_ids: Sequence[int]) -> dict[str, Any]:
          "permission": "allow", "key_exprs": everything},
         {"id": "sim-bridge-write", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
          "key_exprs": [f"{p}/uav/*/truth", f"{p}/uav/*/ready"]},
+        {"id": "sim-bridge-alive", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
+         "key_exprs": [f"{p}/uav/*/mock"]},
     ]
     subjects: list[dict[str, Any]] = [{"id": GROUND_STATION, "cert_common_names": [GROUND_STATION]}]
     policies: list[dict[str, Any]] = [
@@ -159,7 +162,8 @@ def build_acl(mission: str, vehicle_ids: Sequence[int]) -> dict[str, Any]:
     subjects += [{"id": SIM_BRIDGE, "cert_common_names": [SIM_BRIDGE]},
                  {"id": MONITOR, "cert_common_names": [MONITOR]}]
     policies += [
-        {"id": SIM_BRIDGE, "rules": ["read-ingress", "read-egress", "sim-bridge-write"], "subjects": [SIM_BRIDGE]},
+        {"id": SIM_BRIDGE, "rules": ["read-ingress", "read-egress", "sim-bridge-write", "sim-bridge-alive"],
+         "subjects": [SIM_BRIDGE]},
         {"id": MONITOR, "rules": ["read-ingress", "read-egress"], "subjects": [MONITOR]},
     ]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

@@ -20,6 +20,7 @@ import re
 import os
 import socket
 import threading
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,9 @@ __all__ = [
     "open_session",
     "free_tcp_port",
     "zerror_text",
+    "live_tokens",
+    "tokens_still_held",
+    "TOKEN_GRACE_S",
 ]
 
 log = logging.getLogger(__name__)
@@ -422,3 +426,29 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return s.getsockname()[1]
+
+
+def live_tokens(session: zenoh.Session, key: str, timeout_s: float = 1.0) -> list[str]:
+    """The keys of the liveliness tokens alive on ``key`` (a key expression), as the router
+    knows them now (a liveliness query; none where the ACL forbids it)."""
+    return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
+
+
+TOKEN_GRACE_S = 3.0
+"""How long a live token found at start-up may take to go before :func:`tokens_still_held`
+counts it as held."""
+
+
+def tokens_still_held(query: Callable[[], list[str]], grace_s: float = TOKEN_GRACE_S, clock: Callable[[], float] = time.monotonic,
+                      sleep: Callable[[float], None] = time.sleep) -> list[str]:
+    """Ask ``query()`` (the live tokens of interest) until it finds none, for ``grace_s`` at
+    most; returns those still held then (empty: none is). A process killed just before its
+    restart loses its tokens within milliseconds on a closed link (the router sees the TCP
+    close), so a token still there after a few seconds belongs to a process that is running:
+    another agent of one vehicle, another bridge serving one mock."""
+    deadline = clock() + grace_s
+    while True:
+        held = query()
+        if not held or clock() >= deadline:
+            return held
+        sleep(0.2)

@@ -225,3 +225,46 @@ def test_a_lockstep_bridge_without_router_joins_the_missions(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and r.stderr.strip() == (f"sim_bridge: error: zenoh router tcp/127.0.0.1:{port}: Unable to "
                                                       f"connect to any of [Single(tcp/127.0.0.1:{port})]!"), r.stderr
+
+
+def test_a_second_bridge_for_a_served_mock_is_refused_and_one_for_other_mocks_is_not(tmp_path):
+    """Two `sim_bridge`s of one mock vehicle both streamed to its agent's port (UDP refuses
+    nothing), so its agent heard two autopilots of one system id and the ground station two
+    truths. A bridge now holds a liveliness token for each mock it serves: a second bridge for
+    one of them says so in one line and exits 2; one for the other mocks starts; once the first
+    stops, its mocks can be served again."""
+    from sim_bridge.bridge import Bridge
+    from sprayswarm.config import load_mission
+    from sprayswarm.zenoh_conf import free_tcp_port
+    from ground_station.router import Router
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = _mission(tmp_path, (free_udp_port(), free_udp_port()))
+
+    def bridge(*args):
+        return subprocess.Popen([sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--clock", "realtime",
+                                 "--router", ep, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    with Router([ep]):
+        first = Bridge(load_mission(cfg), clock="realtime", vehicles=[1], zenoh_endpoint=ep).start()
+        try:
+            second = bridge()
+            _, err = second.communicate(timeout=30)
+            assert second.returncode == 2, err
+            assert err.strip() == ("sim_bridge: error: vehicle 1: another sim_bridge serves this mock on the "
+                                   "mission's router (liveliness token sprayswarm/tools/uav/1/mock); refusing to "
+                                   "start a second one"), err
+            other = bridge("--vehicles", "2")
+            try:
+                assert other.stdout.readline().startswith("vehicle 2 (ardupilot"), other.stderr.read()
+            finally:
+                other.terminate()
+                assert other.wait(30) == 0
+        finally:
+            first.stop()
+        again = bridge("--vehicles", "1")
+        try:
+            assert again.stdout.readline().startswith("vehicle 1 (px4"), again.stderr.read()
+        finally:
+            again.terminate()
+            assert again.wait(30) == 0

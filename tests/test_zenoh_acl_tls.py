@@ -127,6 +127,28 @@ def test_vehicle_certificate_connects_pubsub_query_and_liveliness_work(bundles):
         assert wait_until(lambda: keys.uav_alive(M, 1) in alive)
 
 
+def test_the_bridge_may_hold_its_mocks_tokens_and_no_agents(bundles):
+    """A bridge holds a liveliness token for each mock it serves (a second bridge of one mock
+    refuses to start): the ACL lets `sim-bridge` declare `uav/*/mock` and nothing else; it
+    may not speak for an agent (`alive`), nor may a monitor hold a mock's token."""
+    from sprayswarm.zenoh_conf import live_tokens
+
+    ours, _ = bundles
+    with router(ours) as (gs, ep), client(ep, ours.client_tls("sim-bridge")) as br, \
+            client(ep, ours.client_tls("monitor")) as mon, client(ep, ours.client_tls(3)) as u3:
+        seen: list[str] = []
+        gs.liveliness_subscriber(f"{keys.mission_prefix(M)}/uav/**",
+                                 lambda s: seen.append(str(s.key_expr)) if s.kind == zenoh.SampleKind.PUT else None)
+        mon.liveliness_token(keys.uav_mock(M, 2))  # not the monitor's to hold
+        br.liveliness_token(keys.uav_alive(M, 1))  # an agent's: not the bridge's
+        br.liveliness_token(keys.uav_mock(M, 1))  # its own, declared last
+        assert wait_until(lambda: keys.uav_mock(M, 1) in seen)
+        time.sleep(0.3)
+        assert seen == [keys.uav_mock(M, 1)]
+        # what a second bridge's query finds (another client: a session also answers from its own tokens)
+        assert live_tokens(u3.session, keys.uav_all(M, "mock")) == [keys.uav_mock(M, 1)]
+
+
 def test_client_without_certificate_cannot_connect(bundles):
     ours, _ = bundles
     no_cert = TlsFiles(ours.ca_cert)
