@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sprayswarm.process import proc_cpu_s
+from sprayswarm.process import proc_cpu_s, usable_cores
 
 __all__ = [
     "REPO",
@@ -48,13 +48,6 @@ def _cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
-
-
-def usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def load_avg() -> str:

@@ -25,17 +25,11 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from typing import Callable
 
+from sprayswarm.process import usable_cores
+
 log = logging.getLogger(__name__)
 
 __all__ = ["LocalExecutor", "DaskExecutor", "open_executor", "usable_cores"]
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity), at least 1."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def _bar(total: int, desc: str, quiet: bool):

@@ -28,7 +28,6 @@ number of hosts, or ``"auto"`` (one per usable core). A vehicle whose ``connecti
 from __future__ import annotations
 
 import logging
-import os
 import sys
 import threading
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from pathlib import Path
 from typing import Callable
 
 from sprayswarm.config import ConfigError, Mission
+from sprayswarm.process import usable_cores
 from sprayswarm.vehicle_ids import format_ids, parse_ids
 
 from .logtag import agent_label
@@ -51,13 +51,6 @@ EXIT_LINK = 3
 
 class RouterUnreachable(ConnectionError):
     """No Zenoh router answered the agents' session (exit code :data:`EXIT_LINK`)."""
-
-
-def usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 AUTO_MIN_AGENTS_PER_HOST = 8

@@ -21,7 +21,7 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 __all__ = ["hard_exit", "run_main", "install_stop_handlers", "interrupted_exit_code", "deferred_interrupts",
-           "check_stop", "STOP", "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV", "flying", "any_flying",
+           "check_stop", "STOP", "usable_cores", "process_age_s", "proc_cpu_s", "watch_parent", "PARENT_ENV", "flying", "any_flying",
            "WARM_FLAG", "warm_argv", "startup_age_s"]
 
 
@@ -34,6 +34,15 @@ def proc_cpu_s(pid: int) -> float | None:
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, which a container or ``taskset``
+    narrows), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def process_age_s() -> float | None:
