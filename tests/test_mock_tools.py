@@ -245,6 +245,15 @@ def test_a_second_bridge_for_a_served_mock_is_refused_and_one_for_other_mocks_is
         return subprocess.Popen([sys.executable, "-m", "sim_bridge", "--config", str(cfg), "--clock", "realtime",
                                  "--router", ep, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
+    def starts(vehicles, first_line):
+        """A bridge for ``vehicles`` starts (its first line) and stops cleanly on SIGTERM."""
+        p = bridge("--vehicles", vehicles)
+        try:
+            assert p.stdout.readline().startswith(first_line), p.stderr.read()
+        finally:
+            p.terminate()
+            assert p.wait(30) == 0
+
     with Router([ep]):
         first = Bridge(load_mission(cfg), clock="realtime", vehicles=[1], zenoh_endpoint=ep).start()
         try:
@@ -254,17 +263,7 @@ def test_a_second_bridge_for_a_served_mock_is_refused_and_one_for_other_mocks_is
             assert err.strip() == ("sim_bridge: error: vehicle 1: another sim_bridge serves this mock on the "
                                    "mission's router (liveliness token sprayswarm/tools/uav/1/mock); refusing to "
                                    "start a second one"), err
-            other = bridge("--vehicles", "2")
-            try:
-                assert other.stdout.readline().startswith("vehicle 2 (ardupilot"), other.stderr.read()
-            finally:
-                other.terminate()
-                assert other.wait(30) == 0
+            starts("2", "vehicle 2 (ardupilot")
         finally:
             first.stop()
-        again = bridge("--vehicles", "1")
-        try:
-            assert again.stdout.readline().startswith("vehicle 1 (px4"), again.stderr.read()
-        finally:
-            again.terminate()
-            assert again.wait(30) == 0
+        starts("1", "vehicle 1 (px4")

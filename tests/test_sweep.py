@@ -184,18 +184,9 @@ def test_an_interrupted_sweep_keeps_the_missions_it_finished(tmp_path, monkeypat
     # (by pid, not Process.is_alive: the pool's manager thread reaps the killed workers, and a
     # Process whose pid another thread reaped reads as alive for ever)
     deadline = time.monotonic() + 10
-    while [p for p in ours if _running(p.pid)] and time.monotonic() < deadline:
+    while [p for p in ours if _alive(p.pid)] and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not [p for p in ours if _running(p.pid)]
-
-
-def _running(pid: int) -> bool:
-    """The process exists and is not a zombie (dead, waiting to be reaped)."""
-    try:
-        stat = open(f"/proc/{pid}/stat").read()
-    except OSError:
-        return False
-    return stat[stat.rindex(")") + 2] != "Z"
+    assert not [p for p in ours if _alive(p.pid)]
 
 
 def _children(pid: int) -> list[int]:
@@ -212,6 +203,7 @@ def _children(pid: int) -> list[int]:
 
 
 def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (dead, waiting to be reaped)."""
     try:
         stat = open(f"/proc/{pid}/stat").read()
     except OSError:
