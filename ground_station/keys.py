@@ -343,7 +343,7 @@ def secrets_summary(bundle: security.Bundle) -> str:
     lines += [
         f"PUBLIC (may be shared): {bundle.ca_cert.name}, the *.pem certificates, "
         f"{security.ACL_JSON}, {security.ACL_JSON5}, {security.MANIFEST}",
-        "Give each vehicle only: ca.pem, uav-<id>.pem, uav-<id>.key, mavlink-uav<id>.key.",
+        f"Give each vehicle only: ca.pem, {security.MANIFEST}, uav-<id>.pem, uav-<id>.key, mavlink-uav<id>.key.",
     ]
     return "\n".join(lines)
 

@@ -177,8 +177,10 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         bundle = load_bundle(opts.security_dir)
         listen = tls_endpoints(listen)
         router_tls, acl = bundle.router_tls(), bundle.acl(m.name)
-        # every vehicle signs MAVLink with its own key (mocks enforce it)
+        # every vehicle signs MAVLink with its own key (mocks enforce it); an external one's key
+        # is on its own host (the ground station's copy of the bundle need not have it)
         m = m.model_copy(update={"vehicles": [
+            v if v.id in set(opts.external) else
             v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))}) for v in m.vehicles]})
         m = m.model_copy(update={"run": m.run.model_copy(update={"router_listen": listen})})
         # every identity this run will use, now: a bundle of fewer vehicles failed when its agents started

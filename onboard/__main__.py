@@ -25,7 +25,7 @@ import sys
 from sprayswarm.config import ConfigError, load_mission
 from sprayswarm.process import any_flying, install_stop_handlers, warm_argv, watch_parent
 
-from .host import (EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, close_links, format_ids,
+from .host import (EXIT_LINK, EXIT_USAGE, RouterUnreachable, build_agents, check_alone, close_links, format_ids,
                    open_router_scope, parse_ids, run_host)
 
 __all__ = ["main", "EXIT_USAGE", "EXIT_LINK"]
@@ -170,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         log.info("start-up of the process: %s %s s, mission config %.2f s",
                  "hand-over (a warm process: imported before it)" if warm else "interpreter and imports",
                  "?" if up_s is None else f"{up_s:.2f}", time.monotonic() - t0)
+        if len(vids) == 1:  # before it opens its autopilot link: is this vehicle's agent live elsewhere?
+            scope = check_alone(router, mission.name, vids[0], tls=tls_of(vids[0]), scope=scope) or scope
         agents = build_agents(mission, vids, router, mavlink=a.mavlink, tlog=a.tlog, tlog_dir=a.tlog_dir,
                               journal=a.journal, journal_dir=a.journal_dir, arm=a.arm, tls_of=tls_of,
                               start_timeout_s=a.start_timeout)

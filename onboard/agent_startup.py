@@ -22,9 +22,10 @@ import numpy as np
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission, load_mission_text
 from sprayswarm.process import deferred_interrupts
-from sprayswarm.zenoh_conf import TOKEN_GRACE_S, client_config, open_session, tokens_still_held
+from sprayswarm.zenoh_conf import client_config, open_session
 
 from .bus import AgentBus
+from .host import refuse_a_second_agent
 from .neighbours import NeighbourLinks
 from .autopilot.base import (STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry,
                              set_flying_rates, set_waiting_rates)
@@ -33,26 +34,6 @@ from .preflight import format_checklist, preflight_checks, rejoin_decision, sett
 # the agent's log: one logger name for all of the agent's parts, so log filters and the tests
 # that read an agent's log see one source
 log = logging.getLogger("onboard.agent")
-
-DUPLICATE_GRACE_S = TOKEN_GRACE_S
-"""How long a live token of this vehicle's agent, found at start-up, may take to go before this
-agent refuses to start (:func:`sprayswarm.zenoh_conf.tokens_still_held`)."""
-
-
-class DuplicateAgent(ValueError):
-    """Another agent of this vehicle is live on the mission's router: this one does not start."""
-
-
-def refuse_a_second_agent(scope, key: str, vid: int, grace_s: float = DUPLICATE_GRACE_S,
-                          clock=time.monotonic, sleep=time.sleep) -> None:
-    """Raise :class:`DuplicateAgent` if an agent of vehicle ``vid`` holds its liveliness token
-    ``key`` for longer than ``grace_s``. A second agent for a flying vehicle (a host started
-    twice, a wrong ``--vehicle``) took the vehicle's link over: the first lost its telemetry and
-    died, and the lockstep mission stalled."""
-    if tokens_still_held(lambda: scope.live_tokens(key), grace_s, clock, sleep):
-        raise DuplicateAgent(f"vehicle {vid}: another agent of this vehicle is live on the mission's router "
-                             f"(liveliness token {key}); refusing to start a second one")
-
 
 PREFLIGHT_SETTLE_S = 10.0
 """How long a failed pre-flight check that can pass by waiting (a late heartbeat, a fix or a

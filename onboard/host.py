@@ -30,12 +30,14 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from sprayswarm.config import ConfigError, Mission
 from sprayswarm.process import usable_cores
+from sprayswarm.zenoh_conf import TOKEN_GRACE_S, tokens_still_held
 from sprayswarm.vehicle_ids import format_ids, parse_ids
 
 from .logtag import agent_label
@@ -43,10 +45,61 @@ from .logtag import agent_label
 log = logging.getLogger(__name__)
 
 __all__ = ["parse_ids", "format_ids", "host_groups", "auto_host_count", "usable_cores", "HostedAgent", "run_host",
-           "EXIT_USAGE", "EXIT_LINK", "RouterUnreachable", "hear_autopilot", "open_router_scope"]
+           "EXIT_USAGE", "EXIT_LINK", "RouterUnreachable", "hear_autopilot", "open_router_scope", "DuplicateAgent",
+           "refuse_a_second_agent", "check_alone", "DUPLICATE_GRACE_S"]
 
 EXIT_USAGE = 2
 EXIT_LINK = 3
+
+
+DUPLICATE_GRACE_S = TOKEN_GRACE_S
+"""How long a live token of this vehicle's agent, found at start-up, may take to go before this
+agent refuses to start (:func:`sprayswarm.zenoh_conf.tokens_still_held`)."""
+
+
+class DuplicateAgent(ValueError):
+    """Another agent of this vehicle is live on the mission's router: this one does not start
+    (exit code :data:`EXIT_USAGE`)."""
+
+
+def refuse_a_second_agent(scope, key: str, vid: int, grace_s: float = DUPLICATE_GRACE_S,
+                          clock=time.monotonic, sleep=time.sleep) -> None:
+    """Raise :class:`DuplicateAgent` if an agent of vehicle ``vid`` holds its liveliness token
+    ``key`` on ``scope`` (an agent's bus or a session scope) for longer than ``grace_s``. A
+    second agent for a flying vehicle (a host started twice, a wrong ``--vehicle``) took the
+    vehicle's link over: the first lost its telemetry and died, and the lockstep mission
+    stalled. A lone agent asks before it opens its autopilot link (:func:`check_alone`), a
+    hosted one before it opens its own."""
+    if tokens_still_held(lambda: scope.live_tokens(key), grace_s, clock, sleep):
+        raise DuplicateAgent(f"vehicle {vid}: another agent of this vehicle is live on the mission's router "
+                             f"(liveliness token {key}); refusing to start a second one")
+
+
+def check_alone(router: list[str], mission: str, vid: int, tls=None, scope=None):
+    """A lone agent, before it opens its autopilot link (on Linux two processes may bind one
+    UDP port, and the newer one takes the datagrams): :class:`DuplicateAgent` if vehicle
+    ``vid`` has a live agent on the mission's router. Asks on ``scope`` or on a session opened
+    for it; returns the session it opened (without TLS, for the agent to go on with) or None.
+    An unreachable router is not this check's to report: the agent hears its autopilot first,
+    then fails on the router as before."""
+    from sprayswarm import keys
+
+    own = None
+    if scope is None:
+        try:
+            own = open_router_scope(router, tls)
+        except RouterUnreachable:
+            return None
+    try:
+        refuse_a_second_agent(scope or own, keys.uav_alive(mission, vid), vid)
+    except BaseException:
+        if own is not None:
+            own.close()
+        raise
+    if own is not None and tls is not None:  # (the host opens its TLS sessions itself)
+        own.close()
+        return None
+    return own
 
 
 class RouterUnreachable(ConnectionError):

@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vehicles", type=_ids, help="only these vehicle ids, e.g. 1,2")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE", help="config override")
     ap.add_argument("--log-level", default="WARNING")
-    ap.add_argument("--security", metavar="DIR", help="mission security bundle: mTLS as 'sim-bridge'")
+    ap.add_argument("--security", metavar="DIR",
+                    help="mission security bundle: mTLS as 'sim-bridge', and each mock's MAVLink signing key")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -66,9 +67,16 @@ def main(argv: list[str] | None = None) -> int:
         if args.security:
             from sprayswarm.security import load_bundle, tls_endpoints
 
-            tls = load_bundle(args.security).client_tls("sim-bridge")
+            bundle = load_bundle(args.security)
+            tls = bundle.client_tls("sim-bridge")
             if args.zenoh:
                 args.zenoh = tls_endpoints([args.zenoh])[0]
+            # each mock checks and signs MAVLink with its vehicle's key from the bundle, as its
+            # agent does (without them an agent given the bundle heard only bad signatures)
+            served = set(args.vehicles) if args.vehicles else {v.id for v in mission.vehicles if v.connection == "mock"}
+            mission = mission.model_copy(update={"vehicles": [
+                v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))}) if v.id in served else v
+                for v in mission.vehicles]})
         bridge = Bridge(mission, clock=args.clock, vehicles=args.vehicles, tlog_dir=args.tlog_dir,
                         zenoh_endpoint=args.zenoh, tls=tls)
         bridge.start()

@@ -395,6 +395,10 @@ class SessionScope(Owner):
     def liveliness_token(self, key: str) -> zenoh.LivelinessToken:
         return self.own(self.session.liveliness().declare_token(key))
 
+    def live_tokens(self, key: str, timeout_s: float = 1.0) -> list[str]:
+        """:func:`live_tokens` on this session."""
+        return live_tokens(self.session, key, timeout_s)
+
     def liveliness_subscriber(
         self, key: str, handler: Callable[[zenoh.Sample], Any], *, history: bool = True
     ) -> zenoh.Subscriber:

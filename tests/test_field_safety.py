@@ -239,7 +239,9 @@ def test_a_second_agent_for_a_flying_vehicle_is_refused(tmp_path):
     """`python -m onboard --mission M --vehicle 1` while vehicle 1's agent flies: it used to take
     the vehicle's link over (the first agent lost its telemetry and died, the lockstep mission
     stalled, vehicle 1 was lost). It now finds vehicle 1's liveliness token held, says so in one
-    line and exits 2 before it opens the autopilot link; the mission flies on without a loss."""
+    line and exits 2 before it opens the autopilot link (a lone agent opened it first, to be its
+    autopilot's GCS at once, and so took the first agent's datagrams for a few seconds); the
+    mission flies on without a loss."""
     out = tmp_path / "run"
     p = _start_run(out, "--set", "run.duration_s=600")
     try:
@@ -250,6 +252,8 @@ def test_a_second_agent_for_a_flying_vehicle_is_refused(tmp_path):
         assert second.returncode == 2, second.stderr
         assert ("vehicle 1: another agent of this vehicle is live on the mission's router (liveliness token "
                 "sprayswarm/paper-consensus/uav/1/alive); refusing to start a second one") in second.stderr
+        # before its autopilot link: two processes may bind one UDP port, and the newer takes the datagrams
+        assert "autopilot heard" not in second.stderr and "GCS heartbeat" not in second.stderr, second.stderr
         ticks = (out / "zenoh_traffic.csv").read_text().count("ClockTick")
         deadline = time.monotonic() + 60
         while (out / "zenoh_traffic.csv").read_text().count("ClockTick") < ticks + 20:
@@ -448,6 +452,61 @@ def test_run_with_security_bundle_agrees_with_sim(tmp_path):
     assert served.run.router_listen[0].startswith("tls/")
     assert all(v.signing_key_file for v in served.vehicles)
     assert res.extra["dropped_messages"] == {}
+
+
+@pytest.mark.timeout(300)
+def test_hosts_each_given_only_their_own_bundle_files_fly_a_mission_equal_to_sim(tmp_path):
+    """The deployment *Security* describes: the ground station holds its own identity, the
+    public files and those of the vehicles it flies itself; host B only those of its vehicles
+    3-4 and the bridge's. The bridge loaded no signing key (its mocks did not sign, and the
+    agents heard only bad signatures: "no heartbeat" after 15 s), and `run` wanted the keys of
+    every vehicle, external ones included."""
+    import shutil
+
+    keys = tmp_path / "keys"
+    r = subprocess.run([sys.executable, "-m", "ground_station", "keys", str(CONFIG), "--out", str(keys)],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 0, r.stderr
+
+    def share(name, whose, vehicles):
+        d = tmp_path / name
+        d.mkdir(mode=0o700)
+        files = ["ca.pem", "security.toml"] + [f"{w}.{ext}" for w in whose for ext in ("pem", "key")] + [
+            f for v in vehicles for f in (f"uav-{v}.pem", f"uav-{v}.key", f"mavlink-uav{v}.key")]
+        for f in files:
+            shutil.copy2(keys / f, d / f)  # (keeps the private keys' 0600)
+        return d
+
+    gs = share("gs", ["ground-station", "sim-bridge"], (1, 2))
+    for f in ("acl.json", "acl.json5"):
+        shutil.copy2(keys / f, gs / f)
+    host_b = share("host-b", ["sim-bridge"], (3, 4))
+    out = tmp_path / "run"
+    p = _start_run(out, "--set", "run.duration_s=2.0", "--external", "3-4", "--security", str(gs))
+    hosted = []
+    try:
+        assert wait_until(lambda: (out / "mission.toml").exists() or p.poll() is not None, timeout_s=60)
+        assert p.poll() is None, p.communicate()[1]
+        router = _router(out).replace("0.0.0.0", "127.0.0.1")
+        assert router.startswith("tls/")
+        for cmd in (["sim_bridge", "--config", str(out / "mission.toml"), "--vehicles", "3-4", "--router", router],
+                    ["onboard", "--mission", "paper-consensus", "--router", router, "--vehicles", "3-4"]):
+            hosted.append(subprocess.Popen([sys.executable, "-m", *cmd, "--security", str(host_b)], cwd=tmp_path,
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+        _, err = p.communicate(timeout=240)
+        assert p.returncode == 0, err + "".join(h.stderr.read() for h in hosted if h.poll() is not None)
+    finally:
+        for h in [p, *hosted]:
+            if h.poll() is None:
+                h.terminate()
+                try:
+                    h.wait(30)
+                except subprocess.TimeoutExpired:
+                    h.kill()
+    ref = simulate(load_mission(CONFIG, ["run.duration_s=2.0"])).summary()
+    got = json.loads((out / "summary.json").read_text())
+    assert got["P_final"] == pytest.approx(ref["P_final"], rel=1e-9) and got["spray_total"] == pytest.approx(
+        ref["spray_total"], rel=1e-9)
 
 
 @pytest.mark.parametrize("url, device, baud", [
