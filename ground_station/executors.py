@@ -81,7 +81,10 @@ class LocalExecutor:
             return
         for proc in list((getattr(pool, "_processes", None) or {}).values()):  # (no public way to reach them)
             proc.kill()  # (SIGKILL: a mission has nothing to save, and a SIGTERM the worker's mask blocks would wait)
-        pool.shutdown(wait=False, cancel_futures=True)
+        # waited for (its workers are dead, so at once): the pool's queues are then closed and their
+        # semaphores released, where the exit that follows (os._exit) left them to the resource
+        # tracker, which printed "There appear to be 5 leaked semaphore objects" after "interrupted"
+        pool.shutdown(wait=True, cancel_futures=True)
 
     def map(self, fn: Callable[[dict], dict], tasks: list[dict], desc: str = "", quiet: bool = True,
             on_result: Callable[[dict], None] | None = None) -> list[dict]:
