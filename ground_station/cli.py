@@ -338,11 +338,11 @@ def cmd_abort(a) -> int:
     import time
 
     from sprayswarm import keys, wire
-    from sprayswarm.zenoh_conf import client_config, open_session
+    from sprayswarm.zenoh_conf import client_config, dial_endpoints, open_session
 
     if a.config:
         mission = load_mission(a.config)
-        name, router = mission.name, a.router or [e.replace("0.0.0.0", "127.0.0.1") for e in mission.run.router_listen]
+        name, router = mission.name, a.router or dial_endpoints(mission.run.router_listen)
     else:
         if not (a.mission and a.router):
             raise UsageError("abort: give CONFIG, or --mission NAME and --router ENDPOINT")

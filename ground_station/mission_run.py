@@ -34,7 +34,7 @@ from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.vehicle_ids import format_ids
 from sprayswarm.process import check_stop, deferred_interrupts
-from sprayswarm.zenoh_conf import SessionScope, router_config, zerror_text
+from sprayswarm.zenoh_conf import SessionScope, dial_endpoints, router_config, zerror_text
 
 from .live import LiveOutputs
 from .lost import LostVehicles
@@ -201,18 +201,28 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     mission_toml = mission_to_toml(m)
     (out / "mission.toml").write_text(mission_toml)
     lockstep = m.run.clock == "lockstep"
-    endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
+    endpoint = dial_endpoints(listen[:1])[0]
     inbox = _Inbox()
     ids = m.vehicle_ids
     mock_ids = [v.id for v in m.vehicles if v.connection == "mock"]
     traffic = TrafficLog(out / "zenoh_traffic.csv")
 
-    def on(cls, fn):
+    def on(cls, fn, *, own_key: bool = False):
+        """A subscriber callback: decode ``cls`` (a malformed one dropped and counted) and hand it to
+        ``fn``. ``own_key``: a message under ``…/uav/<id>/…`` must be vehicle ``id``'s own: a vehicle
+        speaks only for itself (the ACL lets it write only under its own id, but its payload could
+        name another's: a forged truth moved the plume's sprayer, a forged Ready marked it airborne)."""
         def cb(sample):
             msg = wire.decode_or_count(sample.payload.to_bytes(), inbox.drops, log, expected=cls,
                                        key=sample.key_expr)
-            if msg is not None:
-                fn(msg)
+            if msg is None:
+                return
+            if own_key and str(msg.vehicle_id) != str(sample.key_expr).split("/")[3]:
+                n = inbox.drops.add("IdMismatch")
+                log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped %s on %s: vehicle_id %s",
+                        cls.__name__, sample.key_expr, msg.vehicle_id)
+                return
+            fn(msg)
         return cb
 
     folded = set(mock_ids) if len(ids) > CHECKLISTS_IN_FULL else set()  # passing checklists: one line for all
@@ -248,29 +258,23 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             # one subscriber for the whole mission: it logs every sample and hands the ones the
             # ground station uses to their handler (a sample matching two subscribers would be
             # delivered, and paid for, twice)
-            per_uav = {"truth": on(wire.VehicleTruth, inbox.put_truth), "cell": on(wire.UavCell, inbox.put_cell),
-                       "status": on(wire.UavStatus, inbox.put_status), "ready": on(wire.Ready, inbox.put_ready)}
-            if len(mock_ids) < len(ids):  # real vehicles: the plume takes their position from telemetry
-                per_uav["state"] = on(wire.UavState, inbox.put_state)
-            top = {"events": on(wire.Event, on_event), "command": on(wire.Command, inbox.put_command)}
-
-            def on_uav_event(ev: wire.Event, key_vid: str):
-                if str(ev.vehicle_id) != key_vid:  # a vehicle speaks only for itself
-                    n = inbox.drops.add("IdMismatch")
-                    log.log(logging.WARNING if n == 1 else logging.DEBUG,
-                            "dropped Event on uav/%s/event: vehicle_id %s", key_vid, ev.vehicle_id)
-                    return
+            def on_uav_event(ev: wire.Event):
                 on_event(ev)
                 if ev.kind in ("rejoined", "stays_out") and inbox.lost is not None:
                     inbox.lost.back(ev.vehicle_id, ev.kind, ev.text)
 
+            per_uav = {kind: on(cls, fn, own_key=True) for kind, cls, fn in (
+                ("truth", wire.VehicleTruth, inbox.put_truth), ("cell", wire.UavCell, inbox.put_cell),
+                ("status", wire.UavStatus, inbox.put_status), ("ready", wire.Ready, inbox.put_ready),
+                ("event", wire.Event, on_uav_event))}
+            if len(mock_ids) < len(ids):  # real vehicles: the plume takes their position from telemetry
+                per_uav["state"] = on(wire.UavState, inbox.put_state, own_key=True)
+            top = {"events": on(wire.Event, on_event), "command": on(wire.Command, inbox.put_command)}
+
             def on_sample(sample):
                 parts = traffic(sample)
                 if len(parts) >= 5 and parts[2] == "uav":  # …/uav/<id>/<kind>[/<zone>]
-                    if parts[4] == "event" and len(parts) == 5:
-                        handler = on(wire.Event, lambda ev, vid=parts[3]: on_uav_event(ev, vid))
-                    else:
-                        handler = per_uav.get(parts[4])
+                    handler = per_uav.get(parts[4]) if parts[4] != "event" or len(parts) == 5 else None
                 elif len(parts) == 3:
                     handler = top.get(parts[2])
                 else:
@@ -321,7 +325,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
             if opts.dashboard_port is not None:
                 from .dashboard.server import start_dashboard
 
-                dash = start_dashboard(m, [endpoint.replace("0.0.0.0", "127.0.0.1")], opts.dashboard_port,
+                dash = start_dashboard(m, [endpoint], opts.dashboard_port,
                                        tls=bundle.client_tls("monitor") if bundle else None)
                 scope.own(dash)  # closed with the session scope
                 print(f"dashboard: {dash.url}", file=sys.stderr, flush=True)

@@ -70,6 +70,25 @@ def _preload() -> None:
     import sprayswarm.zenoh_conf  # noqa: F401
 
 
+def _config_router(mission, vids: list[int], config: str) -> list[str] | None:
+    """The router the agents of ``vids`` dial when only ``--config`` names it: the mission's
+    ``run.router_listen``, a wildcard host read as this machine's loopback, which is right only
+    where the ground station runs on this machine too. A real vehicle's agent runs on its companion
+    computer, where loopback is not the ground station: it needs ``--router`` (it dialled its own
+    loopback, and systemd restarted it for ever). ``None`` (after the error line) if so."""
+    from sprayswarm.zenoh_conf import WILDCARD_HOSTS, dial_endpoints, endpoint_host
+
+    listen = list(mission.run.router_listen)
+    real = [v.id for v in mission.vehicles if v.id in vids and v.connection != "mock"]
+    wild = [ep for ep in listen if endpoint_host(ep) in WILDCARD_HOSTS]
+    if real and wild:
+        print(f"error: {config}: run.router_listen {wild[0]!r} is the address the ground station listens on, "
+              f"not one vehicle {real[0]}'s companion computer can dial; expected --router tcp/GROUND_STATION:PORT "
+              "(the ground station's address on the vehicles' network)", file=sys.stderr)
+        return None
+    return dial_endpoints(listen)
+
+
 def _positive(seconds: float) -> None:
     if not (math.isfinite(seconds) and seconds > 0):
         raise ValueError(f"expected seconds > 0, got {seconds:g}")
@@ -133,17 +152,20 @@ def main(argv: list[str] | None = None) -> int:
             from sprayswarm.security import load_bundle, tls_endpoints
 
             bundle = load_bundle(a.security)
-            if a.router:
-                a.router = tls_endpoints(a.router)
         tls_of = (lambda vid: bundle.client_tls(vid)) if bundle else (lambda vid: None)
         if a.config:
             mission = load_mission(a.config)
-            router = a.router or [e.replace("0.0.0.0", "127.0.0.1") for e in mission.run.router_listen]
+            router = a.router or _config_router(mission, vids, a.config)
+            if router is None:
+                return EXIT_USAGE
         else:
             if not a.router:
                 print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
                 return EXIT_USAGE
             router = a.router
+        if bundle is not None:  # a secured router listens on tls/ only, whichever way its endpoint came
+            router = tls_endpoints(router)
+        if not a.config:
             from onboard.agent import fetch_mission
 
             if bundle is None:  # the session the agents will share fetches the config too

@@ -176,6 +176,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self.mission_t = 0.0  # mission time of the last tick run
         self.last_clock_rx_s = self._now()
         self.failsafe_active: tuple[str, str] | None = None
+        self._mode_off_since: float | None = None  # since when the autopilot reports another mode than ours
         self.failsafe_kind = ""
         self._held_since: float | None = None  # when a link-loss hold began (it may resume)
         self._ticks_from_s = self._now()  # when the mission loop began listening for ticks
@@ -323,7 +324,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             if fs.kind:
                 if (fs.kind, fs.action) != self.failsafe_active:  # (a mode change: on the agent's own thread)
                     yield Call(lambda: self._enter_failsafe(ap, fs, event))
-                if fs.action == "rtl" and fs.kind in ("abort", "link_lost"):
+                if fs.kind == "override" or (fs.action == "rtl" and fs.kind in ("abort", "link_lost")):
                     return fs.kind
             elif self.failsafe_active == ("link_lost", "hold"):
                 yield Call(lambda: self._resume(ap, event))

@@ -30,8 +30,22 @@ class AgentSafety:
     """Failsafes, link-loss hold and resume, the spray lease, the pump and the mission's end
     (mixed into :class:`onboard.agent.Agent`)."""
 
+    def _expected_mode(self, ap) -> str | None:
+        """The mode the agent has put its vehicle in: the control mode, or the hold of a link-loss
+        failsafe; None once it has sent it home (a return to launch ends in the autopilot's own
+        landing and disarm, which are no one else's doing)."""
+        if self.failsafe_active is None:
+            return ap.flavour.control_mode
+        return ap.flavour.hold_mode if self.failsafe_active == ("link_lost", "hold") else None
+
     def _check_failsafe(self, ap) -> Failsafe:
         now = self._now()
+        tel = ap.telemetry()
+        expected = self._expected_mode(ap)
+        if expected is None or tel.mode == expected or tel.mode is None:
+            self._mode_off_since = None
+        elif self._mode_off_since is None:
+            self._mode_off_since = now
         states, rx_s = self.know.neighbour_snapshot("state")
         expected = self.links.expected(self._prev_xy, states) if self.links else set()
         others = [t for v, t in rx_s.items() if v in expected]
@@ -47,15 +61,20 @@ class AgentSafety:
             # silence is a lost link
             link_timeout_s=(max(self.m.run.link_timeout_s, 2 * self.opts.wait_timeout_s) if self.lockstep
                             else self.m.run.link_timeout_s),
-            battery_pct=ap.telemetry().battery_pct,
+            battery_pct=tel.battery_pct,
             battery_low_pct=self.m.run.battery_low_pct,
             tank_left=self.tank_left(),
             aborted=self.abort_reason,
             spray_refused=self.spray_refused,
+            mode=tel.mode,
+            expected_mode=expected,
+            mode_off_s=0.0 if self._mode_off_since is None else now - self._mode_off_since,
+            armed=bool(tel.armed) or expected is None,
         )
 
     def _enter_failsafe(self, ap, fs: Failsafe, event) -> None:
-        """Stop spraying (always first), then hold or return to launch; once per escalation."""
+        """Stop spraying (always first), then hold or return to launch (an ``override`` only
+        stops spraying: the vehicle is someone else's); once per escalation."""
         key = (fs.kind, fs.action)
         if key == self.failsafe_active:
             return
@@ -69,7 +88,8 @@ class AgentSafety:
         def stop_spray():
             self._pump_off(ap)
 
-        for step in (stop_spray, ap.hold if fs.action == "hold" else ap.rtl):
+        steps = {"hold": (stop_spray, ap.hold), "rtl": (stop_spray, ap.rtl)}.get(fs.action, (stop_spray,))
+        for step in steps:
             try:
                 step()
             except Exception as e:  # noqa: BLE001 - keep trying the rest of the failsafe
@@ -153,7 +173,10 @@ class AgentSafety:
         back into the control mode and fly the mission again (the next tick plans and sprays).
         Only a link-loss hold ends this way; every other failsafe is the operator's to clear."""
         held_s = self._now() - self._held_since if self._held_since is not None else float("nan")
-        xy = tuple(np.asarray(ap.telemetry().position_xy_m, float))
+        tel = ap.telemetry()
+        if tel.mode != ap.flavour.hold_mode or not tel.armed:
+            return  # someone else has the vehicle now (the override check says so): never take it back
+        xy = tuple(np.asarray(tel.position_xy_m, float))
         try:
             # PX4 takes OFFBOARD back only with setpoints arriving: the keep-alive stream runs in
             # real time; in lockstep this one (the hold position) is the newest it has seen
@@ -163,6 +186,7 @@ class AgentSafety:
             log.error("link back, but %s refused: %s; holding", ap.flavour.control_mode, e)
             return
         self.failsafe_active, self.failsafe_kind, self._held_since = None, "", None
+        self._mode_off_since = None
         text = f"vehicle {self.vid}: link back after {held_s:.1f} s in hold; resumes the mission in {ap.flavour.control_mode}"
         log.warning("%s", text)
         try:
@@ -235,15 +259,19 @@ class AgentSafety:
             log.error("vehicle %s: the spray stop went unanswered (%s); landing or returning all the same", self.vid, e)
             spray = "spray stop UNANSWERED"
         fallback = ""
-        if self.failsafe_active and self.failsafe_active[1] == "rtl":
+        if why == "override":  # the pilot's or the autopilot's own: the agent commands it no more
+            want = None
+        elif self.failsafe_active and self.failsafe_active[1] == "rtl":
             want = ap.flavour.rtl_mode  # already returning to launch
         else:
             want, fallback = self._land_or_return(ap, "rtl" if self.m.run.end_action == "rtl" or why != "end" else "land")
         deadline = self._now() + 3.0  # see the autopilot's heartbeat confirm the mode
-        while ap.telemetry().mode != want and self._now() < deadline:
+        while want is not None and ap.telemetry().mode != want and self._now() < deadline:
             time.sleep(0.05)
-        if ap.telemetry().mode != want:
+        if want is not None and ap.telemetry().mode != want:
             log.warning("autopilot still reports %s, expected %s", ap.telemetry().mode, want)
+        if want is None:
+            fallback = f"left in {ap.telemetry().mode} to whoever took it: no land or return commanded"
         self._check_pump(ap)
         p = self.pump
         pump = (f"pump output confirmed in {p.confirmed} reports, off the command in {p.mismatched}"

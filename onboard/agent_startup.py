@@ -67,8 +67,10 @@ class AgentStartup:
         refuse_a_second_agent(scope, keys.uav_alive(self.name, self.vid), self.vid)
         self.links = NeighbourLinks(self.m, self.vid, scope, self._rx_state, self._rx_cell, self.lockstep)
         pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
-        pub_ready = scope.publisher(keys.ready(self.name, self.vid))
-        pub_event = scope.publisher(keys.uav_event(self.name, self.vid))
+        # the ground station waits on each stage (connected, airborne, rejoined) and on the events
+        # (startup_failed, mission_end): never dropped on a full link
+        pub_ready = scope.publisher(keys.ready(self.name, self.vid), lossless=True)
+        pub_event = scope.publisher(keys.uav_event(self.name, self.vid), lossless=True)
         scope.subscriber(keys.clock(self.name), wire.ClockTick, self._rx_clock)
         scope.subscriber(keys.command(self.name), wire.Command, self._on_command)
         scope.liveliness_token(keys.uav_alive(self.name, self.vid))

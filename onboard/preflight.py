@@ -111,12 +111,16 @@ def format_checklist(vehicle_id: int, checks: list[Check]) -> str:
 
 @dataclass(frozen=True)
 class Failsafe:
-    kind: str  # "" = none, "link_lost", "battery_low", "tank_empty", "spray_refused", "abort"
-    action: str  # "none", "hold", "rtl"
+    kind: str  # "" = none, "override", "link_lost", "battery_low", "tank_empty", "spray_refused", "abort"
+    action: str  # "none" (stop spraying only), "hold", "rtl"
     reason: str
 
 
 NONE = Failsafe("", "none", "")
+
+MODE_GRACE_S = 2.5
+"""How long the autopilot may report another mode than the one the agent put it in before
+someone else has it: its heartbeat (1 Hz) shows a mode the agent just set up to a second late."""
 
 
 def failsafe(
@@ -130,12 +134,27 @@ def failsafe(
     tank_left: float,
     aborted: str | None,
     spray_refused: str | None = None,
+    mode: str | None = None,
+    expected_mode: str | None = None,
+    mode_off_s: float = 0.0,
+    armed: bool = True,
 ) -> Failsafe:
     """The failsafe in force now. Losing the ground station's clock or every neighbour holds
     after ``link_timeout_s`` and returns to launch after twice that. ``last_neighbour_rx_s``
     is None when the UAV has no neighbours to lose (a swarm of one). ``spray_refused`` (the
     autopilot's refusal of a spray command) returns to launch at once: the pump may be stuck
-    at its last rate, so the UAV must not stay over the area on a plan that assumes control."""
+    at its last rate, so the UAV must not stay over the area on a plan that assumes control.
+
+    ``override`` comes first: the vehicle is disarmed, or its autopilot has reported ``mode``
+    instead of ``expected_mode`` (the one the agent put it in) for ``mode_off_s`` >
+    :data:`MODE_GRACE_S`: the pilot took it, or the autopilot's own failsafe did (a battery or
+    GCS-loss RTL, PX4 leaving OFFBOARD). The agent stops spraying (an autopilot's RTL does not
+    stop a pump) and commands nothing else: the vehicle is theirs, never to be taken back."""
+    if not armed:
+        return Failsafe("override", "none", "its vehicle is disarmed")
+    if mode is not None and expected_mode is not None and mode != expected_mode and mode_off_s > MODE_GRACE_S:
+        return Failsafe("override", "none", f"its autopilot has been in {mode}, not {expected_mode}, for "
+                        f"{mode_off_s:.1f} s: the pilot or the autopilot's own failsafe has the vehicle")
     if aborted:
         return Failsafe("abort", "rtl", aborted)
     if spray_refused:

@@ -53,13 +53,14 @@ def main(argv: list[str] | None = None) -> int:
     from sim_bridge.bridge import Bridge, BridgeError, BridgeUnreachable
     from sprayswarm.config import ConfigError, load_mission
     from sprayswarm.signing import SigningKeyError
+    from sprayswarm.zenoh_conf import dial_endpoints
 
     try:
         mission = load_mission(args.config, args.set)
         if not args.zenoh and (args.clock or mission.run.clock) == "lockstep":
             # a lockstep mock steps on the ground station's clock: without the router it never steps
             # (it ran unconnected, and the mission hung at tick 0); the default is the agents'
-            args.zenoh = mission.run.router_listen[0].replace("0.0.0.0", "127.0.0.1")
+            args.zenoh = dial_endpoints(mission.run.router_listen[:1])[0]
         elif not args.zenoh:
             print("sim_bridge: note: no --router: the mocks fly on their own and publish no VehicleTruth "
                   "(a ground station's run needs --router)", file=sys.stderr, flush=True)

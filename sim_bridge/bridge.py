@@ -150,9 +150,11 @@ class Bridge:
         self.begin_lockstep(tick.period_s)
         from sprayswarm import keys
 
-        for vid in self.ids:  # tell the ground station each mock now runs on mission time
+        from sprayswarm.zenoh_conf import LOSSLESS
+
+        for vid in self.ids:  # tell the ground station each mock now runs on mission time (it waits for it)
             self._session.put(keys.ready(self.mission.name, vid),
-                              wire.encode(wire.Ready(vehicle_id=vid, t_s=0.0, stage="lockstep")))
+                              wire.encode(wire.Ready(vehicle_id=vid, t_s=0.0, stage="lockstep")), **LOSSLESS)
 
     def _on_alive(self, sample) -> None:
         import zenoh

@@ -24,7 +24,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import zenoh
 
@@ -40,6 +40,9 @@ __all__ = [
     "open_session",
     "free_tcp_port",
     "zerror_text",
+    "dial_endpoints",
+    "endpoint_host",
+    "WILDCARD_HOSTS",
     "live_tokens",
     "tokens_still_held",
     "TOKEN_GRACE_S",
@@ -134,6 +137,30 @@ def validate_endpoint(endpoint: object, *, allow_port_zero: bool = False) -> str
     return endpoint
 
 
+WILDCARD_HOSTS = ("0.0.0.0", "[::]")
+"""Listen hosts that bind every interface: an address to listen on, never one to dial."""
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The HOST of ``PROTO/HOST:PORT`` (``[v6]`` kept bracketed)."""
+    addr = re.split(r"[?#]", endpoint.partition("/")[2], maxsplit=1)[0]
+    return addr.rpartition(":")[0]
+
+
+def dial_endpoints(listen: Iterable[str]) -> list[str]:
+    """The endpoints a process on the router's own machine dials to reach a router that listens
+    on ``listen``: a wildcard host (``0.0.0.0``, ``[::]``) becomes loopback (``127.0.0.1``,
+    ``[::1]``); any other endpoint is kept as it is."""
+    out = []
+    for ep in listen:
+        host = endpoint_host(ep)
+        if host in WILDCARD_HOSTS:
+            proto, _, rest = ep.partition("/")
+            ep = f"{proto}/{'127.0.0.1' if host == '0.0.0.0' else '[::1]'}{rest[len(host):]}"
+        out.append(ep)
+    return out
+
+
 def _is_ipv4(host: str) -> bool:
     try:
         ipaddress.IPv4Address(host)
@@ -163,9 +190,9 @@ def _build(
     connect_timeout_ms: int | None,
     extra: Mapping[str, Any] | None,
 ) -> zenoh.Config:
-    uses_tls = any(e.startswith("tls/") for e in listen + connect)
-    if uses_tls and tls is None:
-        raise ValueError("tls: tls/ endpoints need tls=TlsFiles(...)")
+    uses_tls = any(e.startswith(("tls/", "quic/")) for e in listen + connect)
+    if uses_tls and tls is None:  # QUIC is TLS too: without the files Zenoh failed later, naming no option
+        raise ValueError("tls: tls/ and quic/ endpoints need tls=TlsFiles(...)")
     conf: dict[str, Any] = {
         "mode": mode,
         "scouting": {"multicast": {"enabled": bool(multicast)}},

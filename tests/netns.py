@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -82,7 +83,9 @@ class Net:
         if reason:
             raise RuntimeError(reason)
         n = next(_COUNTER)
-        self.tag = tag or f"s{os.getpid() % 100000}{n}"
+        # random, not the pid: pid % 100000 repeats across parallel workers, and device names are
+        # made in the root namespace, where a clash fails the link ("File exists")
+        self.tag = tag or f"s{secrets.token_hex(3)}{n}"
         self.hosts: dict[str, Host] = {}
         self.links: dict[str, Link] = {}
         self.procs: list[subprocess.Popen] = []

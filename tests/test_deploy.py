@@ -62,12 +62,13 @@ def test_the_unit_restarts_on_failure_logs_to_journald_and_reads_its_paths_from_
     assert unit_values("StandardOutput") == ["journal"] and unit_values("StandardError") == ["journal"]
     assert unit_values("EnvironmentFile") == ["/etc/sprayswarm/agent-%i.env"]
     env = env_file(ENV_EXAMPLE)
-    assert {"SPRAYSWARM_CONFIG", "SPRAYSWARM_SECURITY", "SPRAYSWARM_AGENT_ARGS"} <= set(env)
+    assert {"SPRAYSWARM_CONFIG", "SPRAYSWARM_ROUTER", "SPRAYSWARM_SECURITY", "SPRAYSWARM_AGENT_ARGS"} <= set(env)
     (cmd,) = unit_values("ExecStart")
     argv = expand_exec(cmd, env, "3")
     assert argv[:3] == [UNIT_PYTHON, "-m", "onboard"]
     assert argv[argv.index("--config") + 1] == env["SPRAYSWARM_CONFIG"]
     assert argv[argv.index("--security") + 1] == env["SPRAYSWARM_SECURITY"]
+    assert argv[argv.index("--router") + 1] == env["SPRAYSWARM_ROUTER"]
     assert argv[argv.index("--vehicle") + 1] == "3"
 
 
@@ -86,3 +87,16 @@ def test_the_units_command_is_an_agent_that_stops_with_code_2_on_a_bad_install(t
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert "usage:" not in r.stderr and "no-secrets-here" in lines[0], lines
+
+
+def test_an_agent_of_a_real_vehicle_given_only_the_mission_file_refuses_its_wildcard_router(tmp_path):
+    """The field mission's router_listen is tcp/0.0.0.0:7447, where the ground station listens:
+    read as loopback on a companion computer, the agent dialled itself ("router did not answer",
+    exit 3, restarted by systemd for ever). Without --router it says what it needs, exit 2,
+    before it opens anything."""
+    field = REPO / "config" / "field" / "example.toml"
+    r = subprocess.run([sys.executable, "-m", "onboard", "--config", str(field), "--vehicle", "1", "--insecure"],
+                       capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "run.router_listen" in lines[0] and "tcp/0.0.0.0:7447" in lines[0] and "--router" in lines[0], lines

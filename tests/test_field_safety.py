@@ -146,6 +146,21 @@ def test_failsafe_escalates_link_loss_and_covers_battery_tank_abort():
     assert failsafe(now_s=105.0, last_clock_rx_s=104.9, **{**kw, "last_neighbour_rx_s": None}).kind == ""
 
 
+def test_a_vehicle_someone_else_took_is_an_override_that_only_stops_the_spray():
+    from onboard.preflight import MODE_GRACE_S
+
+    kw = dict(now_s=100.5, last_clock_rx_s=100.0, last_neighbour_rx_s=100.0, link_timeout_s=1.0, battery_pct=80.0,
+              battery_low_pct=20.0, tank_left=5.0, aborted=None, expected_mode="OFFBOARD")
+    assert failsafe(**kw, mode="OFFBOARD", mode_off_s=60.0).kind == ""
+    # a heartbeat a second late after the agent's own mode change is not someone else's doing
+    assert failsafe(**kw, mode="POSCTL", mode_off_s=MODE_GRACE_S - 0.1).kind == ""
+    took = failsafe(**kw, mode="POSCTL", mode_off_s=MODE_GRACE_S + 0.1)
+    assert (took.kind, took.action) == ("override", "none") and "POSCTL" in took.reason and "OFFBOARD" in took.reason
+    # before every other failsafe: an abort or a lost link must not command a vehicle the pilot flies
+    assert failsafe(**{**kw, "aborted": "op", "now_s": 110.0}, mode="RTL", mode_off_s=9.0).kind == "override"
+    assert failsafe(**kw, mode="OFFBOARD", armed=False).kind == "override"
+
+
 def test_fence_clips_every_setpoint_into_the_domain():
     m = load_mission(CONFIG, ["control.geofence_margin_m=0.05"])
     sp, clipped = fence(np.array([1.3, -0.2]), m)
@@ -360,6 +375,39 @@ def test_refused_spray_command_mid_mission_stops_and_returns_to_launch(tmp_path)
     assert "DENIED" in log2 and "Traceback" not in log2
 
 
+def test_a_pilot_who_takes_a_vehicle_mid_mission_keeps_it_and_its_spray_stops(tmp_path):
+    """At 1 s the pilot switches vehicle 2 (a mock the test owns) to POSCTL with the RC. Its agent
+    stops the spray once the autopilot has reported the other mode for MODE_GRACE_S (an autopilot
+    in the pilot's or its own failsafe's mode still drives a pump it is told to), commands nothing
+    more (the vehicle is still in POSCTL at the end: no return to launch, no landing, no switch
+    back), and the swarm flies on to the end."""
+    from onboard.preflight import MODE_GRACE_S
+
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=8.0)
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    seen = []
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        pilot = sitl.flavour.roles["initial"]
+
+        def takeover(rec):
+            if rec.tick == 10:
+                sitl.mode = pilot  # the RC mode switch
+            seen.append((rec.tick, sitl.mode, sitl.spray_rate_actual))
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=takeover))
+        end_mode = sitl.mode
+    assert len(res.ticks) == 80
+    assert end_mode == pilot, end_mode
+    late = [(k, mode, rate) for k, mode, rate in seen if k >= 10 + 10 * (MODE_GRACE_S + 1.5)]
+    assert late and all(mode == pilot and rate == 0.0 for _, mode, rate in late), late
+    fs = [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] == 2]
+    assert fs and "override" in fs[0]["text"] and pilot in fs[0]["text"] and "spray stopped" in fs[0]["text"], fs
+    end = [e for e in res.extra["events"] if e["kind"] == "mission_end" and e["vehicle_id"] == 2]
+    assert end and "override" in end[0]["text"] and "no land or return commanded" in end[0]["text"], end
+    assert not [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] != 2]
+    assert "Traceback" not in (tmp_path / "run" / "logs" / "agent2.log").read_text()
+
+
 def test_unanswered_spray_stop_at_the_end_still_lands(tmp_path):
     """The autopilot of vehicle 2 stops answering spray commands near the end (the mock's
     ``spray_unanswered``). The per-tick commands' missing ACKs are only counted; the pump-off at
@@ -489,8 +537,13 @@ def test_hosts_each_given_only_their_own_bundle_files_fly_a_mission_equal_to_sim
         assert p.poll() is None, p.communicate()[1]
         router = _router(out).replace("0.0.0.0", "127.0.0.1")
         assert router.startswith("tls/")
-        for cmd in (["sim_bridge", "--config", str(out / "mission.toml"), "--vehicles", "3-4", "--router", router],
-                    ["onboard", "--mission", "paper-consensus", "--router", router, "--vehicles", "3-4"]):
+        # the bridge and the agents given only the mission file take its router, tcp/ made tls/ by the
+        # bundle (an agent with --config dialled tcp/ against the tls/ listener and never connected)
+        plain = load_mission(out / "mission.toml").model_dump(mode="json")
+        plain["run"]["router_listen"] = ["tcp/" + router.partition("/")[2]]
+        (tmp_path / "b.json").write_text(json.dumps(plain))
+        for cmd in (["sim_bridge", "--config", str(tmp_path / "b.json"), "--vehicles", "3-4"],
+                    ["onboard", "--config", str(tmp_path / "b.json"), "--vehicles", "3-4"]):
             hosted.append(subprocess.Popen([sys.executable, "-m", *cmd, "--security", str(host_b)], cwd=tmp_path,
                                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
         _, err = p.communicate(timeout=240)

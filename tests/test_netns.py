@@ -38,10 +38,13 @@ def test_hosts_talk_over_their_link_and_a_cut_link_carries_nothing(netns):
     server = netns.popen(gs, [sys.executable, "-c", SERVER, gs.addr(link)], stdout=subprocess.PIPE, text=True)
     assert server.stdout.readline().strip() == "listening"
     assert _ask(netns, a1, gs.addr(link)) == "PING"
-    # the address exists only inside the namespaces: the root namespace has no route to it
-    root = subprocess.run([sys.executable, "-c", CLIENT, gs.addr(link), "1"], capture_output=True, text=True,
-                          timeout=30).stdout.strip()
-    assert root.startswith("failed")
+    # the address exists only inside the namespaces: no interface of the root namespace has it, and
+    # a host that is not on the link (loopback only) cannot reach it (asked from a namespace: from
+    # the root one, a default route would send the probe out to the real network)
+    root = subprocess.run(["ip", "-o", "addr", "show"], capture_output=True, text=True, timeout=30, check=True)
+    assert f" {gs.addr(link)}/" not in root.stdout
+    outside = netns.host("out")
+    assert _ask(netns, outside, gs.addr(link), 1.0).startswith("failed")
     netns.link_down(link.name)
     assert _ask(netns, a1, gs.addr(link), 1.0).startswith("failed")
     netns.link_up(link.name)

@@ -414,6 +414,14 @@ def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
     rnd = random.Random(1)
     payloads = [b"", b"SW", b"SW\x09" + b"\x00" * 8, b"SW\x01\x93\xa3Bad", bytes(rnd.randrange(256) for _ in range(64)),
                 b"\xfd\x09\x00\x00\x00\x01\x01\x00\x00\x00" * 3]
+    # well-formed, under vehicle 1's keys, speaking for vehicle 2: a forged truth would move the
+    # plume's sprayer 2, a forged Ready mark it rejoined
+    from sprayswarm import wire
+
+    forged = [(keys.uav_truth(name, 1), wire.encode(wire.VehicleTruth(
+        vehicle_id=2, tick=t, t_s=round(0.1 * t, 9), east_m=0.05, north_m=0.95, alt_m=1.0, vel_east_mps=0.0,
+        vel_north_mps=0.0, spray_rate=5.0, tank_left=1.0, sprayed_total=0.0))) for t in range(25)]
+    forged.append((keys.ready(name, 1), wire.encode(wire.Ready(vehicle_id=2, t_s=0.0, stage="rejoined"))))
     stop = threading.Event()
     sent = {"zenoh": 0, "udp": 0}
 
@@ -426,6 +434,8 @@ def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
                     for k in junk_keys:
                         scope.session.put(k, rnd.choice(payloads))
                         sent["zenoh"] += 1
+                    for k, payload in forged:
+                        scope.session.put(k, payload)
                     for v in m.vehicles:
                         udp.sendto(rnd.choice(payloads), ("127.0.0.1", v.port))
                         sent["udp"] += 1
@@ -446,6 +456,7 @@ def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
         t.join(timeout=10)
     assert sent["zenoh"] > 100 and sent["udp"] > 20
     assert sum(res.extra["dropped_messages"].values()) > 0
+    assert res.extra["dropped_messages"].get("IdMismatch", 0) > 0, res.extra["dropped_messages"]
     _assert_agree(simulate(m), res)
     logs = " ".join(p.read_text() for p in (tmp_path / "logs").glob("*.log") if p.name != "sim_bridge.log")
     assert "dropped" in logs.lower() or "bad" in logs.lower()
