@@ -103,6 +103,58 @@ def test_connect_filters_heartbeats_by_sysid_and_component():
             mk.stop()
 
 
+@pytest.mark.parametrize("mission_flavour, real_flavour, backend", [
+    ("px4", "ardupilot", "pymavlink"), ("ardupilot", "px4", "pymavlink"), ("px4", "ardupilot", "mavsdk")])
+def test_an_autopilot_of_another_flavour_is_refused_at_connect(mission_flavour, real_flavour, backend):
+    """A mission that says px4 for an ArduCopter (or the other way round) would fly the other
+    autopilot's mode numbers: PX4's OFFBOARD request is custom mode 6, RTL on ArduCopter. The
+    heartbeat names the autopilot: the link refuses it in one line (a configuration error)."""
+    from onboard.autopilot.errors import WrongAutopilot
+
+    if backend == "mavsdk":
+        pytest.importorskip("mavsdk")
+    port = free_udp_port()
+    m = mission_for(port, mission_flavour, extra=f'backend = "{backend}"')
+    mock = MockAutopilot.from_mission(mission_for(port, real_flavour), 2, clock="realtime").start()
+    link = open_autopilot(m.vehicles[0], m)
+    try:
+        with pytest.raises(WrongAutopilot) as ei:
+            link.connect(15.0)
+        msg = str(ei.value)
+        names = {"px4": "PX4", "ardupilot": "ArduPilot"}
+        assert "\n" not in msg and isinstance(ei.value, ValueError)
+        assert f"the autopilot is {names[real_flavour]}" in msg and repr(mission_flavour) in msg, msg
+    finally:
+        link.close()
+        mock.stop()
+
+
+def test_the_flavour_refuses_a_vehicle_that_is_no_multirotor():
+    from onboard.autopilot.errors import WrongAutopilot
+
+    ardu = AUTOPILOTS["ardupilot"]
+    ardu.check_heartbeat(3, 2, "vehicle 1")  # an ArduCopter quad
+    ardu.check_heartbeat(None, None, "vehicle 1")  # not reported: not checked
+    for plane_or_rover in (1, 10, 20):  # FIXED_WING, GROUND_ROVER, VTOL_QUADROTOR: GUIDED is not 4 there
+        with pytest.raises(WrongAutopilot, match="not a multirotor"):
+            ardu.check_heartbeat(3, plane_or_rover, "vehicle 1")
+
+
+def test_an_ack_addressed_to_another_ground_station_is_not_taken_for_ours(rig):
+    """A ground station on the same autopilot link (through a MAVLink router) gets its own
+    COMMAND_ACKs; one that answers its DO_SET_MODE must not answer ours."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    _, mock, link = rig()
+    link.connect(5.0)
+    foreign = mock.tx.command_ack_encode(mav.MAV_CMD_DO_SET_MODE, 0, 0, 0, 254, 190)
+    before = link.counters.foreign
+    mock.send(foreign)
+    assert wait_until(lambda: link.counters.foreign > before, 5.0)
+    with link._ack_cond:
+        assert mav.MAV_CMD_DO_SET_MODE not in link._acks
+
+
 def test_connect_timeout_is_one_clear_line():
     port = free_udp_port()
     m = mission_for(port)

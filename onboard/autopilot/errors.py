@@ -24,6 +24,12 @@ class AutopilotTimeout(AutopilotError, TimeoutError):
     """The autopilot did not answer (no heartbeat, not ready, no telemetry) in time."""
 
 
+class WrongAutopilot(AutopilotError, ValueError):
+    """The autopilot's heartbeat names another autopilot or vehicle type than the mission's
+    flavour: its mode numbers mean other modes (PX4's OFFBOARD request is RTL on an ArduCopter,
+    ArduCopter's GUIDED is ACRO on a Plane). A configuration error: a restart cannot mend it."""
+
+
 class CommandTimeout(AutopilotError, TimeoutError):
     """A COMMAND_LONG got no COMMAND_ACK after all retries."""
 

@@ -63,6 +63,14 @@ def px4_custom_mode(main: int, sub: int = 0) -> int:
     return (main & 0xFF) << 16 | (sub & 0xFF) << 24
 
 
+MULTIROTOR_TYPES = frozenset({2, 3, 4, 13, 14, 15, 29, 35, 43})
+"""MAV_TYPE of the vehicles the agent flies: QUADROTOR, COAXIAL, HELICOPTER, HEXAROTOR, OCTOROTOR,
+TRICOPTER, DODECAROTOR, DECAROTOR, GENERIC_MULTIROTOR (a Plane, Rover or VTOL numbers its modes
+otherwise)."""
+
+AUTOPILOT_NAMES = {3: "ArduPilot", 12: "PX4", 0: "a generic autopilot", 8: "no autopilot (MAV_AUTOPILOT_INVALID)"}
+
+
 @dataclass(frozen=True)
 class Flavour:
     """One autopilot flavour. ``modes`` maps a mode name to DO_SET_MODE (param2, param3)."""
@@ -90,6 +98,22 @@ class Flavour:
         except KeyError:
             raise ValueError(f"{self.name}: unknown mode {mode!r}, expected one of {sorted(self.modes)}") from None
         return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(p2), float(p3), 0.0, 0.0, 0.0, 0.0)
+
+    def check_heartbeat(self, autopilot: int | None, vehicle_type: int | None, who: str) -> None:
+        """Raise :class:`~onboard.autopilot.errors.WrongAutopilot` unless the heartbeat's
+        ``autopilot`` is this flavour's and its ``vehicle_type`` a multirotor (``None``: not
+        reported, not checked). ``who`` names the vehicle and its link."""
+        from .errors import WrongAutopilot
+
+        if autopilot is not None and autopilot != self.mav_autopilot:
+            raise WrongAutopilot(
+                f"{who}: the autopilot is {AUTOPILOT_NAMES.get(autopilot, f'MAV_AUTOPILOT {autopilot}')}, but the "
+                f"mission's flavour is {self.name!r} ({AUTOPILOT_NAMES[self.mav_autopilot]}): expected the "
+                "vehicle's flavour to match its autopilot")
+        if vehicle_type is not None and vehicle_type not in MULTIROTOR_TYPES:
+            raise WrongAutopilot(
+                f"{who}: the vehicle is MAV_TYPE {vehicle_type}, not a multirotor: expected a copter "
+                f"(MAV_TYPE {sorted(MULTIROTOR_TYPES)}), whose modes the agent flies")
 
     # -- take-off ---------------------------------------------------------------
     def takeoff_param7(self, alt_rel_m: float, home_alt_amsl_m: float | None) -> float:

@@ -292,7 +292,9 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         if system is not None:
             self._call(self._attach_plugins(system), 10.0)
             left = max(0.5, timeout_s)
-            if self._tracker.wait_for(lambda t: math.isfinite(t.heartbeat_age_s), left) is not None:
+            t = self._tracker.wait_for(lambda t: math.isfinite(t.heartbeat_age_s), left)
+            if t is not None:
+                self.flavour.check_heartbeat(t.autopilot, t.vehicle_type, f"vehicle {self.vehicle_id} on {self.url}")
                 return
         raise AutopilotTimeout(
             f"vehicle {self.vehicle_id}: no heartbeat from sysid {self.sysid} component {self.compid} "

@@ -159,6 +159,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._latest_setpoint = LatestSetpoint(self._build_setpoint, self._tracker, setpoint_frame, self.vehicle_id)
         self._stream: TimerTask | None = None
         self._gcs_hb: TimerTask | None = None
+        self.gcs_sysid, self.gcs_compid = int(gcs_sysid), int(gcs_compid)  # what we send as; our ACKs name it
         self._closed = False
         self.preflight_log: list[str] = []
         """Pre-arm refusals and other pre-flight events, in order."""
@@ -283,6 +284,12 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         return self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7)
 
     def _on_ack(self, msg: Any) -> None:
+        # an ACK the autopilot addressed to another system or component (a ground station on the
+        # same link, through a MAVLink router) answers not ours: never take it for our command's
+        target_sys, target_comp = int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0))
+        if (target_sys, target_comp) != (0, 0) and (target_sys, target_comp) != (self.gcs_sysid, self.gcs_compid):
+            self._counters.foreign += 1
+            return
         with self._ack_cond:
             self._ack_count += 1
             self._acks[int(msg.command)] = (self._ack_count, int(msg.result))
@@ -392,6 +399,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                 f"vehicle {self.vehicle_id}: no heartbeat from sysid {self.sysid} component {self.compid} "
                 f"on {self.url} within {timeout_s:g} s"
             )
+        self.flavour.check_heartbeat(t.autopilot, t.vehicle_type, f"vehicle {self.vehicle_id} on {self.url}")
 
     def set_rates(self, rates_hz: dict[str, float]) -> None:
         for name, rate in rates_hz.items():

@@ -53,6 +53,8 @@ class Telemetry:
     mode: str = "UNKNOWN"
     custom_mode: int | None = None
     armed: bool = False
+    autopilot: int | None = None  # the heartbeat's MAV_AUTOPILOT
+    vehicle_type: int | None = None  # the heartbeat's MAV_TYPE
     landed_state: str = "undefined"
     battery_pct: float | None = None
     sys_status_seen: bool = False
@@ -252,11 +254,16 @@ class TelemetryTracker:
         self._last_hb = self._clock()
         base_mode = int(f["base_mode"])
         custom = int(f["custom_mode"])
-        return {
+        out = {
             "mode": self._decode_mode(base_mode, custom),
             "custom_mode": custom,
             "armed": bool(base_mode & 128),  # MAV_MODE_FLAG_SAFETY_ARMED
         }
+        if "autopilot" in f:
+            out["autopilot"] = int(f["autopilot"])
+        if "type" in f:
+            out["vehicle_type"] = int(f["type"])
+        return out
 
     def _global_position(self, f: dict[str, Any]) -> dict[str, Any]:
         # above the reference, from the AMSL altitude: relative_alt is above home, and PX4
