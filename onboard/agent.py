@@ -89,6 +89,11 @@ class AgentOptions:
 LOCKSTEP_WAKE_S = 0.25
 """Lockstep: the longest a mission loop waits for a tick before its watchdogs run (s)."""
 
+DEADMAN_S = 3.0
+"""Real time: the keep-alive traffic to the autopilot stops when the mission loop has not
+passed for this long (wall seconds; :meth:`~onboard.autopilot.base.AutopilotLink.alive_for`).
+A pass comes at least every 0.1 s; a failsafe's commands, the longest step, renew it first."""
+
 
 def _pct_or_nan(pct) -> float:
     """A battery percentage for the wire: NaN (unknown) unless the autopilot reported 0..100."""
@@ -286,6 +291,8 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
             self.faults.start()
         while not self.stop_evt.is_set():
             self._check_stop()  # Ctrl-C / SIGTERM, at a safe point
+            if not self.lockstep:  # a loop that hangs stops telling the autopilot it lives
+                ap.alive_for(DEADMAN_S)
             # short: the watchdogs run while starved. Real time: four checks a spray lease. Lockstep
             # has no lease, and a swarm whose ticks take seconds (256 UAVs) would wake every agent
             # thirty times a tick for nothing: a quarter second is soon enough for a failsafe there

@@ -41,8 +41,8 @@ class AgentSafety:
     def _check_failsafe(self, ap) -> Failsafe:
         now = self._now()
         tel = ap.telemetry()
-        expected = self._expected_mode(ap)
-        if expected is None or tel.mode == expected or tel.mode is None:
+        want_mode = self._expected_mode(ap)
+        if want_mode is None or (tel.mode == want_mode and tel.armed):
             self._mode_off_since = None
         elif self._mode_off_since is None:
             self._mode_off_since = now
@@ -67,9 +67,9 @@ class AgentSafety:
             aborted=self.abort_reason,
             spray_refused=self.spray_refused,
             mode=tel.mode,
-            expected_mode=expected,
+            expected_mode=want_mode,
             mode_off_s=0.0 if self._mode_off_since is None else now - self._mode_off_since,
-            armed=bool(tel.armed) or expected is None,
+            armed=bool(tel.armed),
         )
 
     def _enter_failsafe(self, ap, fs: Failsafe, event) -> None:
@@ -78,6 +78,7 @@ class AgentSafety:
         key = (fs.kind, fs.action)
         if key == self.failsafe_active:
             return
+        ap.alive_for(None)  # its commands may take seconds: the next pass of the loop arms the switch again
         self.failsafe_active = key
         self.failsafe_kind = fs.kind
         if key == ("link_lost", "hold"):
@@ -176,6 +177,7 @@ class AgentSafety:
         tel = ap.telemetry()
         if tel.mode != ap.flavour.hold_mode or not tel.armed:
             return  # someone else has the vehicle now (the override check says so): never take it back
+        ap.alive_for(None)  # (mode changes may take seconds; the next pass arms the switch again)
         xy = tuple(np.asarray(tel.position_xy_m, float))
         try:
             # PX4 takes OFFBOARD back only with setpoints arriving: the keep-alive stream runs in
@@ -250,6 +252,7 @@ class AgentSafety:
         unanswered does not keep the vehicle up: it is logged, said in ``mission_end``, and
         the vehicle still lands or returns."""
         spray = "spray stopped"
+        ap.alive_for(None)  # the landing or return goes on with its heartbeats, however long it takes
         try:
             self._pump_off(ap)
         except CommandFailed as e:  # still land or return to launch

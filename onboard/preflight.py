@@ -145,16 +145,17 @@ def failsafe(
     autopilot's refusal of a spray command) returns to launch at once: the pump may be stuck
     at its last rate, so the UAV must not stay over the area on a plan that assumes control.
 
-    ``override`` comes first: the vehicle is disarmed, or its autopilot has reported ``mode``
-    instead of ``expected_mode`` (the one the agent put it in) for ``mode_off_s`` >
-    :data:`MODE_GRACE_S`: the pilot took it, or the autopilot's own failsafe did (a battery or
+    ``override`` comes first: for ``mode_off_s`` > :data:`MODE_GRACE_S` the vehicle has been
+    disarmed, or its autopilot has reported ``mode`` instead of ``expected_mode`` (the one the
+    agent put it in; a single heartbeat, forged or late, is not enough): the pilot took it, or the autopilot's own failsafe did (a battery or
     GCS-loss RTL, PX4 leaving OFFBOARD). The agent stops spraying (an autopilot's RTL does not
     stop a pump) and commands nothing else: the vehicle is theirs, never to be taken back."""
-    if not armed:
-        return Failsafe("override", "none", "its vehicle is disarmed")
-    if mode is not None and expected_mode is not None and mode != expected_mode and mode_off_s > MODE_GRACE_S:
-        return Failsafe("override", "none", f"its autopilot has been in {mode}, not {expected_mode}, for "
-                        f"{mode_off_s:.1f} s: the pilot or the autopilot's own failsafe has the vehicle")
+    if expected_mode is not None and mode_off_s > MODE_GRACE_S:
+        if not armed:
+            return Failsafe("override", "none", f"its vehicle has been disarmed for {mode_off_s:.1f} s")
+        if mode is not None and mode != expected_mode:
+            return Failsafe("override", "none", f"its autopilot has been in {mode}, not {expected_mode}, for "
+                            f"{mode_off_s:.1f} s: the pilot or the autopilot's own failsafe has the vehicle")
     if aborted:
         return Failsafe("abort", "rtl", aborted)
     if spray_refused:

@@ -212,6 +212,37 @@ def test_px4_preflight_ends_in_offboard_at_altitude(rig):
     assert wait_until(lambda: mock.mode == "LAND", 3.0)
 
 
+def test_a_mission_loop_that_stops_renewing_the_dead_mans_switch_lets_px4_fail_safe(rig):
+    """The keep-alive stream goes on while the switch is renewed; once it is not (a mission loop
+    that hangs while its process lives), the stream stops and PX4's offboard-loss failsafe takes
+    the vehicle (COM_OBL_RC_ACT = 4: land), where before it held its last target for ever."""
+    m, mock, link = rig("px4")
+    link.connect(5)
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    for _ in range(6):  # renewed every 0.3 s for 1.8 s: proof of life goes on
+        link.alive_for(0.5)
+        time.sleep(0.3)
+    assert mock.mode == "OFFBOARD"
+    link.alive_for(0.5)  # ... and then not
+    assert wait_until(lambda: mock.mode == "LAND", 4.0), mock.mode
+    assert not link.keepalive_due()
+
+
+def test_the_gcs_heartbeat_stops_with_the_dead_mans_switch_and_comes_back_with_it(rig):
+    m, mock, link = rig("ardupilot", prearm_delay_s=0.0)
+    link.connect(5)
+    link.send_gcs_heartbeat(10.0)
+    assert wait_until(lambda: mock.last_gcs_heartbeat is not None, 3.0)
+    link.alive_for(0.2)
+    time.sleep(0.6)
+    last = mock.last_gcs_heartbeat
+    time.sleep(0.6)
+    assert mock.last_gcs_heartbeat == last  # none since the switch ran out
+    link.alive_for(5.0)
+    assert wait_until(lambda: mock.last_gcs_heartbeat != last, 3.0)
+
+
 def test_ardupilot_preflight_retries_prearm_and_takes_off_relative(rig):
     texts = []
     m, mock, link = rig(

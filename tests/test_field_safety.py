@@ -158,7 +158,10 @@ def test_a_vehicle_someone_else_took_is_an_override_that_only_stops_the_spray():
     assert (took.kind, took.action) == ("override", "none") and "POSCTL" in took.reason and "OFFBOARD" in took.reason
     # before every other failsafe: an abort or a lost link must not command a vehicle the pilot flies
     assert failsafe(**{**kw, "aborted": "op", "now_s": 110.0}, mode="RTL", mode_off_s=9.0).kind == "override"
-    assert failsafe(**kw, mode="OFFBOARD", armed=False).kind == "override"
+    assert failsafe(**kw, mode="OFFBOARD", armed=False, mode_off_s=MODE_GRACE_S - 0.1).kind == ""
+    assert "disarmed" in failsafe(**kw, mode="OFFBOARD", armed=False, mode_off_s=MODE_GRACE_S + 0.1).reason
+    # once the agent has sent its vehicle home, the autopilot's landing and disarm are no override
+    assert failsafe(**{**kw, "expected_mode": None}, mode="LAND", armed=False, mode_off_s=60.0).kind == ""
 
 
 def test_fence_clips_every_setpoint_into_the_domain():

@@ -17,6 +17,7 @@ from __future__ import annotations
 import abc
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,33 @@ class AutopilotLink(abc.ABC):
     _step_rtt_s: float = 0.0
     """Lockstep: the running mean of a step's round trip, setpoint to position
     (:func:`wait_position_resending` keeps it)."""
+
+    _alive_until: float | None = None
+    _deadman_tripped: bool = False
+
+    def alive_for(self, seconds: float | None) -> None:
+        """The dead man's switch of the traffic that tells the autopilot its companion lives: the
+        keep-alive setpoint stream (PX4's proof of life) and the GCS heartbeat (ArduPilot's
+        FS_GCS). Each goes on only while this is renewed within ``seconds`` (wall time); None:
+        always (start-up, the end). The mission loop renews it on every pass: a loop that hangs
+        while its process lives stops them, and the autopilot's own failsafe takes the vehicle
+        (PX4 leaves OFFBOARD after COM_OF_LOSS_T, ArduPilot's GCS failsafe after FS_GCS_TIMEOUT),
+        instead of holding its last target with the pump at its last rate."""
+        self._alive_until = None if seconds is None else time.monotonic() + seconds
+        if self._deadman_tripped:
+            self._deadman_tripped = False
+            log.warning("the mission loop is back: the keep-alive traffic to the autopilot goes on")
+
+    def keepalive_due(self) -> bool:
+        """Whether the keep-alive traffic may go now (see :meth:`alive_for`); a timer calls it."""
+        until = self._alive_until
+        if until is None or time.monotonic() < until:
+            return True
+        if not self._deadman_tripped:
+            self._deadman_tripped = True
+            log.error("the mission loop has not run for %.1f s: no more setpoints or heartbeats to the autopilot, "
+                      "so that its own failsafe takes the vehicle", time.monotonic() - until)
+        return False
 
     @abc.abstractmethod
     def connect(self, timeout_s: float) -> None:

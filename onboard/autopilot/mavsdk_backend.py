@@ -349,7 +349,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
     async def _stream(self, period_s: float) -> None:
         while True:
             msg = self._latest_setpoint.message()  # (built again if the EKF origin moved)
-            if msg is not None:
+            if msg is not None and self.keepalive_due():
                 try:
                     await self._direct.send_message(msg)
                     self._counters.sent += 1

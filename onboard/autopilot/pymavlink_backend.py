@@ -443,12 +443,16 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if msg is not None:
             self._send(msg)
 
+    def _keepalive_setpoint(self) -> None:
+        if self.keepalive_due():
+            self._resend_setpoint()
+
     def start_setpoint_stream(self, rate_hz: float) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"start_setpoint_stream: rate_hz must be > 0, got {rate_hz!r}")
         self.stop_setpoint_stream()
         self._stream = timer().every(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz,
-                                    speaking_for(self._speaker, self._resend_setpoint))
+                                    speaking_for(self._speaker, self._keepalive_setpoint))
 
     def stop_setpoint_stream(self) -> None:
         s, self._stream = self._stream, None
@@ -530,6 +534,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self.command_long(MAV_CMD["COMPONENT_ARM_DISARM"], (0.0,), "COMPONENT_ARM_DISARM disarm")
 
     def _gcs_heartbeat_once(self) -> None:
+        if not self.keepalive_due():
+            return
         self._send(self._conn.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
 
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
