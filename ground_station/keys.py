@@ -317,7 +317,7 @@ def generate_bundle(
             written.append(
                 _write(out / security.signing_key_name(ident.vehicle_id), (sk.hex() + "\n").encode(), SECRET_MODE)
             )
-    acl = security.build_acl(mission.name, vids)
+    acl = security.build_acl(mission.name, vids, [v.id for v in mission.vehicles if v.connection == "mock"])
     text = json.dumps(acl, indent=2) + "\n"
     written.append(_write(out / security.ACL_JSON, text.encode(), PUBLIC_MODE))
     header = f"// Zenoh access_control for mission {mission.name!r}: default deny, one subject per certificate CN.\n"

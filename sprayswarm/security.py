@@ -21,8 +21,10 @@ every link, matching subjects by the client certificate's common name):
 - ``uav-<i>`` may put/delete/declare liveliness tokens on ``.../uav/<i>/**`` and put on
   nothing else (its events go on ``.../uav/<i>/event``), and may read (subscribe, query,
   liveliness) the whole mission;
-- ``sim-bridge`` may put on ``.../uav/*/truth`` and ``.../uav/*/ready``, declare liveliness
-  tokens on ``.../uav/*/mock`` (one a mock it serves) and read the mission;
+- ``sim-bridge`` may put on ``.../uav/<m>/truth`` and ``.../uav/<m>/ready``, and declare a
+  liveliness token on ``.../uav/<m>/mock`` (one a mock it serves), for each *mock* vehicle
+  ``m`` of the mission only (so a leaked bridge key, which every host that runs mocks holds,
+  cannot speak for a real vehicle), and read the mission;
 - ``monitor`` may only read.
 
 So nobody but the ground station can put on ``sensor/**``, ``clock``, ``command`` or
@@ -131,10 +133,14 @@ def identities(vehicle_ids: Iterable[int]) -> list[Identity]:
     return out
 
 
-def build_acl(mission: str, vehicle_ids: Sequence[int]) -> dict[str, Any]:
-    """The Zenoh 1.x ``access_control`` object of the module docstring (pure; JSON-ready)."""
+def build_acl(mission: str, vehicle_ids: Sequence[int], mock_ids: Sequence[int] | None = None) -> dict[str, Any]:
+    """The Zenoh 1.x ``access_control`` object of the module docstring (pure; JSON-ready).
+    ``mock_ids``: the vehicles a ``sim_bridge`` may speak for (default: every one)."""
     p = keys.mission_prefix(mission)
     everything = [f"{p}/**"]
+    mocks = list(vehicle_ids if mock_ids is None else mock_ids)
+    if not set(mocks) <= set(vehicle_ids):
+        raise SecurityError(f"mock_ids: {sorted(set(mocks) - set(vehicle_ids))} are not vehicles of the mission")
     rules: list[dict[str, Any]] = [
         {"id": "ground-station-all", "messages": list(_ALL_MESSAGES), "flows": ["ingress", "egress"],
          "permission": "allow", "key_exprs": everything},
@@ -142,11 +148,16 @@ def build_acl(mission: str, vehicle_ids: Sequence[int]) -> dict[str, Any]:
          "permission": "allow", "key_exprs": everything},
         {"id": "read-egress", "messages": list(_READ_EGRESS), "flows": ["egress"],
          "permission": "allow", "key_exprs": everything},
-        {"id": "sim-bridge-write", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-         "key_exprs": [f"{p}/uav/*/truth", f"{p}/uav/*/ready"]},
-        {"id": "sim-bridge-alive", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
-         "key_exprs": [f"{p}/uav/*/mock"]},
     ]
+    bridge_rules = []
+    if mocks:  # (a rule needs a key expression: a mission of real vehicles gives the bridge none)
+        rules += [
+            {"id": "sim-bridge-write", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+             "key_exprs": [k for v in mocks for k in (keys.uav_truth(mission, v), keys.ready(mission, v))]},
+            {"id": "sim-bridge-alive", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
+             "key_exprs": [keys.uav_mock(mission, v) for v in mocks]},
+        ]
+        bridge_rules = ["sim-bridge-write", "sim-bridge-alive"]
     subjects: list[dict[str, Any]] = [{"id": GROUND_STATION, "cert_common_names": [GROUND_STATION]}]
     policies: list[dict[str, Any]] = [
         {"id": "ground-station", "rules": ["ground-station-all"], "subjects": [GROUND_STATION]}
@@ -162,8 +173,7 @@ def build_acl(mission: str, vehicle_ids: Sequence[int]) -> dict[str, Any]:
     subjects += [{"id": SIM_BRIDGE, "cert_common_names": [SIM_BRIDGE]},
                  {"id": MONITOR, "cert_common_names": [MONITOR]}]
     policies += [
-        {"id": SIM_BRIDGE, "rules": ["read-ingress", "read-egress", "sim-bridge-write", "sim-bridge-alive"],
-         "subjects": [SIM_BRIDGE]},
+        {"id": SIM_BRIDGE, "rules": ["read-ingress", "read-egress", *bridge_rules], "subjects": [SIM_BRIDGE]},
         {"id": MONITOR, "rules": ["read-ingress", "read-egress"], "subjects": [MONITOR]},
     ]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,

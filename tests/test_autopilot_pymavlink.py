@@ -540,9 +540,12 @@ def test_garbage_frames_are_counted_and_link_keeps_running(rig):
     assert link.telemetry().heartbeat_age_s < 1.5
 
 
-def test_gcs_heartbeat_and_tlog(rig, tmp_path):
+@pytest.mark.parametrize("flavour, mav_type", [("ardupilot", 6), ("px4", 18)])
+def test_gcs_heartbeat_and_tlog(rig, tmp_path, flavour, mav_type):
+    """The agent's heartbeat: a GCS's to ArduPilot (its FS_GCS counts it), an onboard
+    controller's to PX4 (which decides the ground station's link loss from GCS heartbeats only)."""
     tlog = tmp_path / "v2.tlog"
-    m, mock, link = rig("ardupilot", prearm_delay_s=0.0, link_kw={"tlog_path": tlog})
+    m, mock, link = rig(flavour, prearm_delay_s=0.0, link_kw={"tlog_path": tlog})
     link.connect(5)
     request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     link.send_gcs_heartbeat()
@@ -550,12 +553,15 @@ def test_gcs_heartbeat_and_tlog(rig, tmp_path):
     link.set_spray(2.0)
     link.close()
     log = mavutil.mavlink_connection(str(tlog))
-    seen = set()
+    seen, ours = set(), set()
     while (msg := log.recv_msg()) is not None:
         seen.add((msg.get_srcSystem(), msg.get_type()))
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == 255:
+            ours.add(msg.type)
     log.close()
     assert (2, "HEARTBEAT") in seen and (2, "COMMAND_ACK") in seen
     assert (255, "HEARTBEAT") in seen and (255, "COMMAND_LONG") in seen
+    assert ours == {mav_type}
 
 
 def test_flavour_registry_encodings():

@@ -123,6 +123,42 @@ def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):
     assert rc == 0
 
 
+def test_monitor_joins_a_secured_mission_with_the_bundle(tmp_path):
+    """A `run --security` router listens on tls/ only, with mutual TLS and the ACL: `monitor`
+    could not join it (no certificate, tcp/). With `--security` it dials tls/ as the bundle's
+    `monitor` identity and serves; without it, it names the router it could not reach."""
+    from sprayswarm.security import load_bundle
+
+    keys = tmp_path / "keys"
+    r = run("ground_station", "keys", "config/paper/consensus.toml", "--out", str(keys), timeout=60)
+    assert r.returncode == 0, r.stderr
+    bundle = load_bundle(keys)
+    port, http = free_tcp_port(), free_tcp_port()
+    with Router([f"tls/127.0.0.1:{port}"], tls=bundle.router_tls(), acl=bundle.acl("paper-consensus")):
+        plain = run("ground_station", "monitor", "config/paper/consensus.toml", "--router", f"tcp/127.0.0.1:{port}",
+                    "--http-port", str(http), timeout=60)
+        assert plain.returncode == 1 and "cannot reach the mission router" in plain.stderr, plain.stderr
+        p = subprocess.Popen([PY, "-m", "ground_station", "monitor", "config/paper/consensus.toml", "--router",
+                              f"tcp/127.0.0.1:{port}", "--security", str(keys), "--http-port", str(http)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    body = urllib.request.urlopen(f"http://127.0.0.1:{http}/api/mission", timeout=2).read()
+                    break
+                except OSError:
+                    if p.poll() is not None or time.monotonic() > deadline:
+                        p.kill()
+                        pytest.fail(f"monitor not serving (exit {p.wait()}): {p.communicate(timeout=10)[1][-2000:]}")
+                    time.sleep(0.3)
+            assert json.loads(body)["vehicles"]
+        finally:
+            p.send_signal(signal.SIGTERM)
+            rc = p.wait(timeout=20)
+    assert rc == 0
+
+
 def test_run_refuses_an_external_vehicle_the_mission_does_not_have(tmp_path):
     """`run --external 2,9` on a four-vehicle mission: exit 2 and one line naming the flag, the
     vehicle and the mission's vehicles, before anything starts (no output directory)."""

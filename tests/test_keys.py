@@ -168,11 +168,33 @@ def test_acl_grants_writes_only_on_own_prefix(mission):
                 if "ingress" in rules[rid]["flows"] and "put" in rules[rid]["messages"]}
 
     assert writable("uav-7") == {"sprayswarm/keystest/uav/7/**"}  # its events go on uav/7/event
-    assert writable("sim-bridge") == {"sprayswarm/keystest/uav/*/truth", "sprayswarm/keystest/uav/*/ready"}
+    assert writable("sim-bridge") == {f"sprayswarm/keystest/uav/{v}/{k}" for v in (1, 7) for k in ("truth", "ready")}
     assert writable("monitor") == set()
     assert writable("ground-station") == {"sprayswarm/keystest/**"}
     for r in acl["rules"]:
         assert r["permission"] == "allow"
+
+
+def test_the_bridge_may_speak_only_for_the_mock_vehicles():
+    """A mission with a real vehicle 7: the sim-bridge key, which every host that runs mocks
+    holds, may write no truth, Ready or mock token of vehicle 7; with no mocks, nothing at all."""
+    from sprayswarm.zenoh_conf import router_config
+
+    def bridge_keys(acl):
+        rules = {r["id"]: r for r in acl["rules"]}
+        (pol,) = [p for p in acl["policies"] if p["id"] == "sim-bridge"]
+        return {ke for rid in pol["rules"] for ke in rules[rid]["key_exprs"] if "ingress" in rules[rid]["flows"]
+                and set(rules[rid]["messages"]) & {"put", "liveliness_token"}}
+
+    acl = security.build_acl("keystest", [1, 7], mock_ids=[1])
+    assert bridge_keys(acl) == {"sprayswarm/keystest/uav/1/truth", "sprayswarm/keystest/uav/1/ready",
+                                "sprayswarm/keystest/uav/1/mock"}
+    real_only = security.build_acl("keystest", [1, 7], mock_ids=[])
+    assert bridge_keys(real_only) == set()
+    for a in (acl, real_only):  # both are configurations Zenoh takes
+        router_config(["tcp/127.0.0.1:7447"], acl=a)
+    with pytest.raises(security.SecurityError, match="mock_ids"):
+        security.build_acl("keystest", [1, 7], mock_ids=[9])
 
 
 def test_regenerating_refuses_without_force(mission, tmp_path):

@@ -28,6 +28,8 @@ name = "{M}"
 [domain]
 width_m = 2.0
 height_m = 2.0
+[run]
+clock = "realtime"
 [[vehicles]]
 id = 1
 start_east_m = 0.5
@@ -36,6 +38,7 @@ start_north_m = 0.5
 id = 2
 start_east_m = 1.5
 start_north_m = 0.5
+connection = "udpin:127.0.0.1:14599"   # a real vehicle: the bridge may not speak for it
 [[vehicles]]
 id = 3
 start_east_m = 1.0
@@ -243,7 +246,7 @@ def test_fake_sensor_reading_is_rejected_and_changes_nothing(bundles):
 
 
 def test_roles_write_only_what_the_acl_grants(bundles):
-    """sim-bridge: truth/ready only; monitor: nothing; a vehicle: its own prefix, its events
+    """sim-bridge: truth/ready of the mock vehicles only; monitor: nothing; a vehicle: its own prefix, its events
     included, but not the ground station's events; ground-station cert: anything."""
     ours, _ = bundles
     p = keys.mission_prefix(M)
@@ -251,6 +254,8 @@ def test_roles_write_only_what_the_acl_grants(bundles):
         ("sim-bridge", keys.uav_truth(M, 1), True),
         ("sim-bridge", keys.ready(M, 3), True),
         ("sim-bridge", keys.uav_state(M, 1), False),
+        ("sim-bridge", keys.uav_truth(M, 2), False),  # vehicle 2 is real: no truth, no Ready of it
+        ("sim-bridge", keys.ready(M, 2), False),
         ("sim-bridge", keys.clock(M), False),
         ("monitor", keys.events(M), False),
         ("monitor", keys.uav_status(M, 1), False),

@@ -306,12 +306,21 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     """``monitor CONFIG [--router EP]... [--http-port 8080] [--http-host H]``: live dashboard."""
     import zenoh
 
+    from sprayswarm.zenoh_conf import dial_endpoints
+
     mission = _load(args.config, getattr(args, "set", None))
-    router = list(args.router) if getattr(args, "router", None) else list(mission.run.router_listen)
+    # (a wildcard listen address is this machine's loopback: the monitor beside the ground station)
+    router = list(args.router) if getattr(args, "router", None) else dial_endpoints(mission.run.router_listen)
     try:
+        tls = None
+        if getattr(args, "security", None):  # a secured mission: mTLS as the bundle's `monitor`
+            from sprayswarm.security import load_bundle, tls_endpoints
+
+            tls = load_bundle(args.security).client_tls("monitor")
+            router = tls_endpoints(router)
         server = DashboardServer(mission, router, http_host=getattr(args, "http_host", "127.0.0.1"),
                                  http_port=int(getattr(args, "http_port", 8080)),
-                                 connect_timeout_ms=int(getattr(args, "connect_timeout_ms", 10000)))
+                                 connect_timeout_ms=int(getattr(args, "connect_timeout_ms", 10000)), tls=tls)
         server.start()
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -361,6 +370,8 @@ def add_parsers(subparsers) -> None:
     m.add_argument("--http-port", type=int, default=8080, help="HTTP port (0 = a free one; default 8080)")
     m.add_argument("--http-host", default="127.0.0.1", help="HTTP bind address (default 127.0.0.1)")
     m.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE", help="override a config field")
+    m.add_argument("--security", type=Path, metavar="DIR",
+                   help="the mission's security bundle (keys): join a secured mission as its `monitor` identity")
     m.set_defaults(func=cmd_monitor)
 
     r = subparsers.add_parser("replay", help="replay a finished run directory in the dashboard")

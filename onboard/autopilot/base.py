@@ -176,7 +176,7 @@ class AutopilotLink(abc.ABC):
 
     @abc.abstractmethod
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
-        """Start the GCS HEARTBEAT thread (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID)."""
+        """Start the companion's HEARTBEAT thread (the flavour's ``companion_mav_type``, MAV_AUTOPILOT_INVALID)."""
 
     @abc.abstractmethod
     def telemetry(self) -> Telemetry:

@@ -86,6 +86,11 @@ class Flavour:
     rtl_mode: str
     takeoff_alt_is_amsl: bool
     modes: dict[str, tuple[int, int]] = field(default_factory=dict)
+    companion_mav_type: int = 6
+    """The MAV_TYPE of the agent's own heartbeat: GCS (6) where the autopilot's GCS failsafe
+    counts it (ArduPilot's FS_GCS, from SYSID_MYGCS); ONBOARD_CONTROLLER (18) on PX4, which
+    decides data-link loss from GCS heartbeats alone (NAV_DLL_ACT): the companion's, sent as a
+    GCS's, hid the loss of the real ground station's link."""
 
     # -- modes ----------------------------------------------------------------
     def mode_name(self, base_mode: int, custom_mode: int) -> str:
@@ -199,6 +204,7 @@ PX4 = _PX4(
     land_mode="AUTO.LAND",
     rtl_mode="AUTO.RTL",
     takeoff_alt_is_amsl=True,
+    companion_mav_type=18,  # MAV_TYPE_ONBOARD_CONTROLLER
     modes={
         "MANUAL": (1, 0),
         "POSCTL": (3, 0),

@@ -81,7 +81,6 @@ __all__ = ["PymavlinkLink", "TYPE_MASK_POSITION", "FRAME_GLOBAL_INT", "FRAME_LOC
 TYPE_MASK_POSITION = 3576  # 0x0DF8: position only, z always sent
 FRAME_LOCAL_NED = 1
 FRAME_GLOBAL_INT = 5
-MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_MISSIONPLANNER = 190
@@ -536,7 +535,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
     def _gcs_heartbeat_once(self) -> None:
         if not self.keepalive_due():
             return
-        self._send(self._conn.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
+        self._send(self._conn.mav.heartbeat_encode(self.flavour.companion_mav_type, MAV_AUTOPILOT_INVALID, 0, 0,
+                                                   MAV_STATE_ACTIVE))
 
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
         if self._gcs_hb is None:

@@ -90,7 +90,9 @@ class CommandHandlers:
         pass
 
     def _on_heartbeat(self, msg) -> None:
-        if msg.get_srcSystem() == int(self.param("SYSID_MYGCS", 255)) and msg.type == mav.MAV_TYPE_GCS:
+        # ArduPilot counts any heartbeat of SYSID_MYGCS (its FS_GCS); the agent's is a GCS's to
+        # ArduPilot and an onboard controller's to PX4 (whose data-link loss counts GCS ones only)
+        if msg.get_srcSystem() == int(self.param("SYSID_MYGCS", 255)):
             self.last_gcs_heartbeat = self.uptime_s()
             if self.gcs_failsafe:
                 self.gcs_failsafe = False
