@@ -412,6 +412,31 @@ def test_send_tick_is_one_datagram_and_a_refusal_surfaces_on_the_next_tick():
         assert ei.value.command == "DO_SET_SERVO" and ei.value.result == "DENIED"
 
 
+def test_a_late_ack_of_the_last_tick_is_not_taken_for_the_spray_stops():
+    """A tick's spray command (rate 2) is answered late, after the pump-off the agent sends on a
+    failsafe; the autopilot never answers the pump-off (lost on the link). A COMMAND_ACK names
+    only the command: the late one was taken for the stop's, which counted as accepted while
+    the pump ran on at rate 2. The stop now waits for the tick's verdict, and times out."""
+    from onboard.autopilot.errors import CommandTimeout
+
+    with _raw_peer("px4", "global_int", 0.3) as (peer, link):
+        link.send_tick(2.0, (0.5, 0.6), ALT, time_boot_ms=300)
+        msg = peer.recv_match(type="COMMAND_LONG", blocking=True, timeout=2)
+        assert msg.command == mavutil.mavlink.MAV_CMD_DO_SET_ACTUATOR and msg.param1 > -1.0  # (-1: off)
+
+        def late_ack():
+            time.sleep(0.15)
+            peer.mav.command_ack_send(mavutil.mavlink.MAV_CMD_DO_SET_ACTUATOR, mavutil.mavlink.MAV_RESULT_ACCEPTED)
+
+        t = threading.Thread(target=late_ack)
+        t.start()
+        try:
+            with pytest.raises(CommandTimeout):
+                link.set_spray(0.0)
+        finally:
+            t.join()
+
+
 def test_a_spray_stop_sent_without_waiting_reports_pending_lost_acked_or_refused():
     """stop_spray_nowait sends the spray-off COMMAND_LONG and returns at once (the agent's lease
     uses it); spray_ack_state then says pending, lost (no ACK within the timeout: a retry

@@ -459,9 +459,26 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             s.stop()
 
     def set_spray(self, rate: float) -> None:
-        self._tick_ack = None  # superseded: this command's own ACK is awaited
         cmd, params = self._spray_command(rate)
+        self._settle_tick_ack()
         self.command_long(cmd, params)
+
+    def _settle_tick_ack(self) -> None:
+        """Before a spray command whose ACK is awaited: let the last one sent without waiting
+        (a tick's, same command id) be answered or run out first. A COMMAND_ACK names only the
+        command, so its late ACK, for rate X, would otherwise be taken for this one's, and a
+        pump-off lost on a lossy link would count as accepted, the pump still at X. Its verdict
+        goes to the log (a refusal of the old rate is not this command's)."""
+        pending = self._tick_ack
+        if pending is None:
+            return
+        try:
+            while self.spray_ack_state() == "pending":
+                with self._ack_cond:
+                    self._ack_cond.wait(0.02)
+        except CommandFailed as e:
+            log.warning("vehicle %s: before the spray command: the last tick's was %s", self.vehicle_id, e)
+        self._tick_ack = None  # superseded: this command's own ACK is awaited
 
     def _spray_command(self, rate: float) -> tuple[int, tuple[float, ...]]:
         if not math.isfinite(rate) or rate < 0:
