@@ -29,7 +29,8 @@ from .host import refuse_a_second_agent
 from .neighbours import NeighbourLinks
 from .autopilot.base import (STARTUP_POSITION_HZ, AutopilotTimeout, PreflightFailed, request_telemetry,
                              set_flying_rates, set_waiting_rates)
-from .preflight import format_checklist, preflight_checks, rejoin_decision, settled_checks
+from .preflight import (format_checklist, param_checks, params_enough, preflight_checks, rejoin_decision,
+                        safety_params, settled_checks)
 
 # the agent's log: one logger name for all of the agent's parts, so log filters and the tests
 # that read an agent's log see one source
@@ -38,6 +39,8 @@ log = logging.getLogger("onboard.agent")
 PREFLIGHT_SETTLE_S = 10.0
 """How long a failed pre-flight check that can pass by waiting (a late heartbeat, a fix or a
 home report still to come) is evaluated again before the launch stops (preflight.settled_checks)."""
+PARAMS_TIMEOUT_S = 3.0
+"""The longest wait for the autopilot's safety parameters (:func:`~onboard.preflight.safety_params`)."""
 
 
 def fetch_mission(router: list[str], mission_name: str, timeout_s: float = 10.0, tls=None, scope=None) -> Mission:
@@ -133,7 +136,11 @@ class AgentStartup:
                 gate.__exit__(None, None, None)
                 with deferred_interrupts():
                     return self._rejoin(scope, ap, pub_status, pub_ready, event)
-            checks = settled_checks(lambda: preflight_checks(ap.telemetry(), self.m, self.veh, start_xy),
+            flavour = ap.flavour.name
+            wanted = safety_params(flavour, self.m.spray)
+            params = ap.read_params(wanted, PARAMS_TIMEOUT_S, params_enough(flavour, self.m.spray)) if wanted else {}
+            own = param_checks(flavour, params, self.m.spray, getattr(ap, "gcs_sysid", 255))
+            checks = settled_checks(lambda: preflight_checks(ap.telemetry(), self.m, self.veh, start_xy) + own,
                                     PREFLIGHT_SETTLE_S, time.monotonic, time.sleep)
             text = format_checklist(self.vid, checks)
             print(text, flush=True)

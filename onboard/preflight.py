@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Check", "preflight_checks", "settled_checks", "format_checklist", "Failsafe", "failsafe", "fence",
+__all__ = ["Check", "preflight_checks", "param_checks", "safety_params", "params_enough", "settled_checks", "format_checklist", "Failsafe", "failsafe", "fence",
            "rejoin_decision"]
 
 
@@ -27,6 +27,55 @@ class Check:
     """Failed, it may pass by waiting a little: a heartbeat that came late (a starved link or
     companion), a GPS fix, home, a battery report or a position still to come. A battery below
     the minimum, or a fence or vehicle outside the domain, may not."""
+
+
+GCS_ID_PARAMS = ("SYSID_MYGCS", "MAV_GCS_SYSID")
+"""ArduPilot's GCS system id, whose heartbeats its GCS failsafe counts (renamed in 4.7)."""
+
+
+def safety_params(flavour: str, spray) -> tuple[str, ...]:
+    """The autopilot parameters :func:`param_checks` reads for ``flavour``."""
+    if flavour != "ardupilot":
+        return ()
+    return ("FS_GCS_ENABLE", *GCS_ID_PARAMS, f"SERVO{int(spray.servo_output)}_FUNCTION")
+
+
+def params_enough(flavour: str, spray) -> Callable[[dict], bool]:
+    """Whether the parameters read so far settle every :func:`param_checks` item (one of the
+    two names of the GCS id is enough: the other does not exist on that firmware)."""
+    want = [n for n in safety_params(flavour, spray) if n not in GCS_ID_PARAMS]
+    return lambda got: all(n in got for n in want) and any(n in got for n in GCS_ID_PARAMS)
+
+
+def param_checks(flavour: str, params: dict, spray, gcs_sysid: int) -> list[Check]:
+    """The autopilot's own safety parameters, as read from it (``params``), for ``flavour``.
+
+    ArduPilot holds its last GUIDED target for ever once the agent is gone: only its GCS
+    failsafe (``FS_GCS_ENABLE`` not 0), counting the agent's heartbeats (``SYSID_MYGCS`` /
+    ``MAV_GCS_SYSID`` = the agent's system id), brings it home; and ``DO_SET_SERVO`` on the pump
+    output is refused unless ``SERVOn_FUNCTION`` is 0, which found in the air is a failsafe at
+    the first spray instead of a clear refusal on the ground. PX4 needs none of these."""
+    if flavour != "ardupilot":
+        return []
+    out = []
+    fs = params.get("FS_GCS_ENABLE")
+    out.append(Check("GCS failsafe", fs is not None and int(fs) != 0,
+                     "FS_GCS_ENABLE not reported" if fs is None else
+                     f"FS_GCS_ENABLE {int(fs)}" + ("" if int(fs) else ": a lost agent would leave the vehicle holding its "
+                                                   "last target for ever (set 1, RTL)")))
+    gcs = next((params[n] for n in GCS_ID_PARAMS if n in params), None)
+    out.append(Check("GCS id", gcs is not None and int(gcs) == gcs_sysid,
+                     "SYSID_MYGCS / MAV_GCS_SYSID not reported" if gcs is None else
+                     f"{next(n for n in GCS_ID_PARAMS if n in params)} {int(gcs)}"
+                     + ("" if int(gcs) == gcs_sysid else f": the failsafe would count another's heartbeats, "
+                        f"not the agent's (system {gcs_sysid})")))
+    name = f"SERVO{int(spray.servo_output)}_FUNCTION"
+    fn = params.get(name)
+    out.append(Check("pump output free", fn is not None and int(fn) == 0,
+                     f"{name} not reported" if fn is None else
+                     f"{name} {int(fn)}" + ("" if int(fn) == 0 else ": DO_SET_SERVO on it would be refused "
+                                            "(set 0: a plain output)")))
+    return out
 
 
 def preflight_checks(tel, mission, vehicle, start_xy: np.ndarray) -> list[Check]:

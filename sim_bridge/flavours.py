@@ -47,6 +47,9 @@ class Flavour:
     armable_modes: frozenset[str] = frozenset()
     param_encoding: str = "c_cast"
     output_message: str = "SERVO_OUTPUT_RAW"
+    statustext_needs_gcs: bool = False
+    """PX4 sends STATUSTEXT only on a link that has heard a heartbeat of MAV_TYPE_GCS (its
+    ``is_gcs_connected``; seen on PX4 SIH: none to an onboard controller's heartbeat)."""
     prearm_delay_s: float = 0.0
     needs_offboard_stream: bool = False
     flight_sw_version: int = 0
@@ -191,6 +194,7 @@ class PX4(Flavour):
     param_encoding = "bytewise"
     output_message = "SERVO_OUTPUT_RAW"
     needs_offboard_stream = True
+    statustext_needs_gcs = True
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 official
     # PX4's onboard-mode link streams all of this unasked (measured on SIH: GPS_RAW_INT,
     # HOME_POSITION and SERVO_OUTPUT_RAW among it), but not GPS_GLOBAL_ORIGIN. The rates are

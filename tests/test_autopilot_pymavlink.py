@@ -355,6 +355,19 @@ def test_spray_commands_reach_mock(rig, flavour):
     assert mock.flavour.spray_command(mock, 0.0) == 0.0
 
 
+@pytest.mark.parametrize("flavour, name, want", [("ardupilot", "SERVO9_FUNCTION", 0.0), ("ardupilot", "SYSID_MYGCS", 255.0),
+                                                  ("px4", "COM_OBL_RC_ACT", 4.0)])
+def test_read_params_decodes_each_autopilots_encoding(rig, flavour, name, want):
+    """PARAM_REQUEST_READ → PARAM_VALUE: ArduPilot casts an integer to the float, PX4 puts its
+    bytes there (COM_OBL_RC_ACT 4 reads as 5.6e-45 cast); a name the autopilot lacks is left out."""
+    m, mock, link = rig(flavour, prearm_delay_s=0.0)
+    link.connect(5)
+    got = link.read_params([name, "NO_SUCH_PARAM"], 1.0)
+    assert got == {name: want}
+    mock.set_param(name, want + 1)
+    assert link.read_params([name], 2.0) == {name: want + 1}
+
+
 def test_ardupilot_spray_on_used_output_is_refused(rig):
     m, mock, link = rig("ardupilot", prearm_delay_s=0.0)
     link.connect(5)
@@ -565,10 +578,12 @@ def test_garbage_frames_are_counted_and_link_keeps_running(rig):
     assert link.telemetry().heartbeat_age_s < 1.5
 
 
-@pytest.mark.parametrize("flavour, mav_type", [("ardupilot", 6), ("px4", 18)])
-def test_gcs_heartbeat_and_tlog(rig, tmp_path, flavour, mav_type):
-    """The agent's heartbeat: a GCS's to ArduPilot (its FS_GCS counts it), an onboard
-    controller's to PX4 (which decides the ground station's link loss from GCS heartbeats only)."""
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_gcs_heartbeat_and_tlog(rig, tmp_path, flavour):
+    """The agent's heartbeat is a GCS's to both: ArduPilot's FS_GCS counts it, and PX4 sends
+    STATUSTEXT only to a link that has heard a GCS heartbeat (PX4 SITL: none to an onboard
+    controller's, so an arm refusal came without its reason)."""
+    mav_type = mavutil.mavlink.MAV_TYPE_GCS
     tlog = tmp_path / "v2.tlog"
     m, mock, link = rig(flavour, prearm_delay_s=0.0, link_kw={"tlog_path": tlog})
     link.connect(5)
@@ -736,6 +751,7 @@ def test_arm_refusal_names_the_check_the_autopilot_named_earlier(rig, flavour):
 
     m, mock, link = rig(flavour, prearm_delay_s=0.0)
     link.connect(5)
+    link.send_gcs_heartbeat()  # as the agent does: PX4 sends its texts only to a GCS
     request_telemetry(link, 20)
     link.wait_ready(5)
     mock.faults.health_failure = "Low battery"

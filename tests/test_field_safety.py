@@ -489,6 +489,47 @@ def test_run_refuses_a_vehicle_whose_home_is_far_from_the_origin_altitude(tmp_pa
     assert "\n" not in text
 
 
+def test_an_arducopter_without_its_gcs_failsafe_is_not_launched(tmp_path):
+    """Vehicle 2 is an ArduCopter whose FS_GCS_ENABLE is 0: were its agent to die in the air, it
+    would hold its last GUIDED target for ever, the pump at its last rate. Its agent reads the
+    parameter from the autopilot and fails the pre-flight checklist before arming."""
+    from ground_station.mission_run import RunFailed
+
+    def ardupilot_2(mission):
+        return mission.model_copy(update={"vehicles": [
+            v.model_copy(update={"flavour": "ardupilot"}) if v.id == 2 else v for v in mission.vehicles]})
+
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
+    m = ardupilot_2(with_free_ports(load_mission(cfg)))
+    as_mock = ardupilot_2(load_mission(CONFIG, ["run.clock=realtime"]))
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime", prearm_delay_s=0.0).start() as sitl:
+        sitl.set_param("FS_GCS_ENABLE", 0)
+        with pytest.raises(RunFailed) as err:
+            run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True))
+        assert not sitl.armed
+    text = str(err.value)
+    assert "vehicle 2: pre-flight check failed: GCS failsafe (FS_GCS_ENABLE 0" in text, text
+    assert "\n" not in text
+
+
+def test_the_autopilots_safety_parameters_make_checklist_items():
+    from types import SimpleNamespace
+
+    from onboard.preflight import param_checks, params_enough, safety_params
+
+    spray = SimpleNamespace(servo_output=9)
+    assert safety_params("px4", spray) == () and param_checks("px4", {}, spray, 255) == []
+    good = {"FS_GCS_ENABLE": 1.0, "MAV_GCS_SYSID": 255.0, "SERVO9_FUNCTION": 0.0}  # 4.7 names
+    assert params_enough("ardupilot", spray)(good)
+    assert all(c.ok for c in param_checks("ardupilot", good, spray, 255))
+    bad = {"FS_GCS_ENABLE": 0.0, "SYSID_MYGCS": 254.0, "SERVO9_FUNCTION": 22.0}
+    assert [c.name for c in param_checks("ardupilot", bad, spray, 255) if not c.ok] == [
+        "GCS failsafe", "GCS id", "pump output free"]
+    missing = param_checks("ardupilot", {}, spray, 255)
+    assert not any(c.ok for c in missing) and all("not reported" in c.detail for c in missing)
+    assert not params_enough("ardupilot", spray)({"FS_GCS_ENABLE": 1.0, "SERVO9_FUNCTION": 0.0})
+
+
 def test_run_with_security_bundle_agrees_with_sim(tmp_path):
     """mTLS + ACL on the router and signed MAVLink to every mock: transparent to the mission."""
     keys = tmp_path / "keys"

@@ -100,7 +100,9 @@ class Streamer:
 def rig():
     made = []
 
-    def make(flavour: str, **kw):
+    def make(flavour: str, gcs: bool = True, **kw):
+        """``gcs``: the client says it is a GCS with a heartbeat, as a ground station does (PX4
+        sends STATUSTEXT only then)."""
         port = free_udp_port()
         kw.setdefault("params", PARAMS)
         kw.setdefault("climb_rate_mps", 10.0)
@@ -109,6 +111,8 @@ def rig():
         c = Client(port, key=key)
         made.append((m, c))
         assert c.recv(["HEARTBEAT"], 3.0) is not None
+        if gcs:
+            c.heartbeat()
         return m, c
 
     yield make
@@ -296,6 +300,23 @@ def test_ardupilot_streams_nothing_until_asked(rig):
     assert c.cmd(511, mav.MAVLINK_MSG_ID_GPS_RAW_INT, -1).result == mav.MAV_RESULT_ACCEPTED  # off again
     time.sleep(0.3)
     assert c.count("GPS_RAW_INT", 0.8) == 0
+
+
+def test_px4_sends_statustext_only_to_a_link_that_has_heard_a_gcs_heartbeat(rig):
+    """Measured on PX4 SIH (and in its STATUSTEXT code, `is_gcs_connected`): an onboard
+    controller's heartbeat gets no STATUSTEXT, so an arm refused comes without its reason; a
+    GCS heartbeat on the link, and the texts come."""
+    from sim_bridge.faults import Faults
+
+    m, c = rig("px4", gcs=False, faults=Faults(arm_refusal="Arming denied: Resolve system health failures first"))
+    c.c.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    assert c.cmd(400, 1).result != mav.MAV_RESULT_ACCEPTED
+    c.count("STATUSTEXT", 0.5)
+    assert c.recv(["STATUSTEXT"], 0.5) is None and not c.texts
+    c.heartbeat()
+    assert c.cmd(400, 1).result != mav.MAV_RESULT_ACCEPTED
+    c.recv(["STATUSTEXT"], 1.0)  # (the text may come before the ack: every one read is kept)
+    assert any("Arming denied" in t for t in c.texts), c.texts
 
 
 def test_px4_never_sends_gps_global_origin(rig):

@@ -64,6 +64,12 @@ class AutopilotLink(abc.ABC):
     """Lockstep: the running mean of a step's round trip, setpoint to position
     (:func:`wait_position_resending` keeps it)."""
 
+    def read_params(self, names, timeout_s: float, done=None) -> dict[str, float]:
+        """Ask the autopilot for parameters ``names`` (PARAM_REQUEST_READ); what answered within
+        ``timeout_s``, decoded to numbers (``done(params)``: enough, stop waiting). A name the
+        autopilot does not have is missing from the result. This default reads none."""
+        return {}
+
     _alive_until: float | None = None
     _deadman_tripped: bool = False
 
@@ -176,7 +182,7 @@ class AutopilotLink(abc.ABC):
 
     @abc.abstractmethod
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
-        """Start the companion's HEARTBEAT thread (the flavour's ``companion_mav_type``, MAV_AUTOPILOT_INVALID)."""
+        """Start the GCS HEARTBEAT thread (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID)."""
 
     @abc.abstractmethod
     def telemetry(self) -> Telemetry:

@@ -15,6 +15,7 @@ through DO_SET_SERVO (183) on a plain servo output.
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 
 from sprayswarm import linkmodel
@@ -86,11 +87,6 @@ class Flavour:
     rtl_mode: str
     takeoff_alt_is_amsl: bool
     modes: dict[str, tuple[int, int]] = field(default_factory=dict)
-    companion_mav_type: int = 6
-    """The MAV_TYPE of the agent's own heartbeat: GCS (6) where the autopilot's GCS failsafe
-    counts it (ArduPilot's FS_GCS, from SYSID_MYGCS); ONBOARD_CONTROLLER (18) on PX4, which
-    decides data-link loss from GCS heartbeats alone (NAV_DLL_ACT): the companion's, sent as a
-    GCS's, hid the loss of the real ground station's link."""
 
     # -- modes ----------------------------------------------------------------
     def mode_name(self, base_mode: int, custom_mode: int) -> str:
@@ -103,6 +99,16 @@ class Flavour:
         except KeyError:
             raise ValueError(f"{self.name}: unknown mode {mode!r}, expected one of {sorted(self.modes)}") from None
         return (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(p2), float(p3), 0.0, 0.0, 0.0, 0.0)
+
+    param_bytewise: bool = False
+    """PARAM_VALUE carries an integer parameter's bytes in its float (PX4), not the integer
+    cast to a float (ArduPilot)."""
+
+    def decode_param(self, raw: float, param_type: int) -> float:
+        """The number in a PARAM_VALUE's ``param_value`` of MAV_PARAM_TYPE ``param_type``."""
+        if self.param_bytewise and param_type != 9:  # 9: MAV_PARAM_TYPE_REAL32
+            return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+        return float(raw)
 
     def check_heartbeat(self, autopilot: int | None, vehicle_type: int | None, who: str) -> None:
         """Raise :class:`~onboard.autopilot.errors.WrongAutopilot` unless the heartbeat's
@@ -204,7 +210,7 @@ PX4 = _PX4(
     land_mode="AUTO.LAND",
     rtl_mode="AUTO.RTL",
     takeoff_alt_is_amsl=True,
-    companion_mav_type=18,  # MAV_TYPE_ONBOARD_CONTROLLER
+    param_bytewise=True,
     modes={
         "MANUAL": (1, 0),
         "POSCTL": (3, 0),

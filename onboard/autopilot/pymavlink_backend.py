@@ -81,6 +81,7 @@ __all__ = ["PymavlinkLink", "TYPE_MASK_POSITION", "FRAME_GLOBAL_INT", "FRAME_LOC
 TYPE_MASK_POSITION = 3576  # 0x0DF8: position only, z always sent
 FRAME_LOCAL_NED = 1
 FRAME_GLOBAL_INT = 5
+MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_MISSIONPLANNER = 190
@@ -179,7 +180,9 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         if self._datagrams:
             widen_receive_buffer(self._conn.port, f"vehicle {self.vehicle_id}")
         self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
-        self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack}
+        self._handlers: dict[str, Callable[[Any], None]] = {"COMMAND_ACK": self._on_ack,
+                                                            "PARAM_VALUE": self._on_param_value}
+        self._param_values: dict[str, float] = {}
         self._receiver = receiver()
         # the receiver and timer threads are shared by every link of the process: what they log
         # for this link names its agent (onboard.logtag)
@@ -293,6 +296,47 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             self._ack_count += 1
             self._acks[int(msg.command)] = (self._ack_count, int(msg.result))
             self._ack_cond.notify_all()
+
+    def _on_param_value(self, msg: Any) -> None:
+        name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode("ascii", "replace")
+        value = self.flavour.decode_param(float(msg.param_value), int(msg.param_type))
+        if math.isfinite(value):
+            with self._ack_cond:
+                self._param_values[name.rstrip("\0")] = value
+                self._ack_cond.notify_all()
+
+    def read_params(self, names, timeout_s: float, done=None) -> dict[str, float]:
+        """PARAM_REQUEST_READ for each of ``names`` (at once, and the missing ones again half way);
+        the PARAM_VALUEs that came within ``timeout_s``."""
+        names = list(dict.fromkeys(names))
+        with self._ack_cond:
+            for n in names:
+                self._param_values.pop(n, None)
+
+        def ask(which):
+            self._send(*(self._conn.mav.param_request_read_encode(self.sysid, self.compid, n.encode(), -1)
+                         for n in which))
+
+        ask(names)
+        start = self._clock()
+        asked_again = False
+        with self._ack_cond:
+            while True:
+                got = {n: self._param_values[n] for n in names if n in self._param_values}
+                if len(got) == len(names) or (done is not None and done(got)):
+                    return got
+                left = start + timeout_s - self._clock()
+                if left <= 0:
+                    return got
+                if not asked_again and left < timeout_s / 2:
+                    asked_again = True
+                    missing = [n for n in names if n not in got]
+                    self._ack_cond.release()
+                    try:
+                        ask(missing)
+                    finally:
+                        self._ack_cond.acquire()
+                self._ack_cond.wait(min(left, 0.05))
 
     # ------------------------------------------------------------------ send
     def _send(self, *msgs: Any) -> None:
@@ -552,8 +596,10 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
     def _gcs_heartbeat_once(self) -> None:
         if not self.keepalive_due():
             return
-        self._send(self._conn.mav.heartbeat_encode(self.flavour.companion_mav_type, MAV_AUTOPILOT_INVALID, 0, 0,
-                                                   MAV_STATE_ACTIVE))
+        # a GCS's, to either autopilot: ArduPilot's FS_GCS counts it, and PX4 sends STATUSTEXT (an arm
+        # refusal's reason) only to a link that has heard a GCS heartbeat (an onboard controller's got
+        # none, on PX4 SITL); so PX4's own data-link-loss failsafe (NAV_DLL_ACT) takes the agent for its GCS
+        self._send(self._conn.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
 
     def send_gcs_heartbeat(self, rate_hz: float = 1.0) -> None:
         if self._gcs_hb is None:

@@ -136,6 +136,7 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         self.last_setpoint: tuple[np.ndarray, float | None] | None = None
         self.setpoints_received = 0
         self.last_gcs_heartbeat: float | None = None
+        self.gcs_heard = False  # a GCS heartbeat has come (PX4 sends STATUSTEXT only then)
         self.gcs_failsafe = False
         self.orphaned = False
         """Lockstep: its agent is gone and the bridge steps it on the ground-station clock."""

@@ -90,6 +90,8 @@ class CommandHandlers:
         pass
 
     def _on_heartbeat(self, msg) -> None:
+        if msg.type == mav.MAV_TYPE_GCS:
+            self.gcs_heard = True
         # ArduPilot counts any heartbeat of SYSID_MYGCS (its FS_GCS); the agent's is a GCS's to
         # ArduPilot and an onboard controller's to PX4 (whose data-link loss counts GCS ones only)
         if msg.get_srcSystem() == int(self.param("SYSID_MYGCS", 255)):

@@ -63,6 +63,8 @@ class MavlinkEndpoint:
     def statustext(self, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
         """One STATUSTEXT; a text longer than its 50 bytes goes in chunks, as PX4 sends them
         (MAVLink 2 ``id`` and ``chunk_seq``; a shorter chunk, empty if need be, ends it)."""
+        if self.flavour.statustext_needs_gcs and not self.gcs_heard:
+            return  # PX4: STATUSTEXT goes only to a link that has heard a GCS heartbeat
         raw = text.encode()
         if len(raw) <= 50:
             self.send(self.tx.statustext_encode(severity, raw))
