@@ -46,6 +46,7 @@ __all__ = [
     "live_tokens",
     "tokens_still_held",
     "TOKEN_GRACE_S",
+    "ZENOH_LEASE_S",
 ]
 
 log = logging.getLogger(__name__)
@@ -465,9 +466,17 @@ def live_tokens(session: zenoh.Session, key: str, timeout_s: float = 1.0) -> lis
     return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
 
 
-TOKEN_GRACE_S = 3.0
+ZENOH_LEASE_S = 10.0
+"""Zenoh's link lease (``transport/link/tx/lease``, its default, which this project keeps): a
+session whose peer vanished without closing (a cut radio link, a companion computer that lost
+power) is dropped, and its liveliness tokens with it, only this long after it last spoke."""
+
+TOKEN_GRACE_S = ZENOH_LEASE_S + 2.0
 """How long a live token found at start-up may take to go before :func:`tokens_still_held`
-counts it as held."""
+counts it as held: longer than the lease, so that the token of an agent whose link died
+silently (its restart on a rebooted companion computer, the network back) is not taken for a
+running one. It was 3 s: such a restart was refused as a second agent, with exit code 2, which
+systemd does not restart on. A killed process's token goes within milliseconds (a closed link)."""
 
 
 def tokens_still_held(query: Callable[[], list[str]], grace_s: float = TOKEN_GRACE_S, clock: Callable[[], float] = time.monotonic,

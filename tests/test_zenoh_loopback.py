@@ -396,3 +396,40 @@ def test_lossless_publisher_loses_nothing_to_a_stalled_reader():
             child.kill()
             child.wait()
     assert lossless_mode == n  # (DROP's loss depends on the socket buffers: 17306 of 20000 here)
+
+
+def test_the_token_of_an_agent_whose_link_died_silently_goes_within_the_duplicate_grace(tmp_path):
+    """An agent whose link dies without closing (here: its process stopped, SIGSTOP; in the field
+    a cut radio link or a companion computer that lost power) keeps its liveliness token on the
+    router until Zenoh's lease runs out. An agent started again meanwhile (the computer back up)
+    must not take that token for a live second agent: with a 3 s grace it was refused (exit 2,
+    which systemd does not restart on). The grace outlasts the lease: the check passes once the
+    router has dropped the dead session."""
+    from onboard.host import DUPLICATE_GRACE_S, refuse_a_second_agent
+    from sprayswarm.zenoh_conf import ZENOH_LEASE_S
+
+    assert DUPLICATE_GRACE_S > ZENOH_LEASE_S
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    key = keys.uav_alive("lease", 1)
+    holder = textwrap.dedent(f"""
+        import sys, time, zenoh
+        from sprayswarm.zenoh_conf import client_config
+        s = zenoh.open(client_config([{ep!r}]))
+        tok = s.liveliness().declare_token({key!r})
+        print("held", flush=True)
+        time.sleep(600)
+    """)
+    with Router([ep]), open_session(client_config([ep])) as scope:
+        p = subprocess.Popen([sys.executable, "-c", holder], stdout=subprocess.PIPE, text=True, cwd=REPO)
+        try:
+            assert p.stdout.readline().strip() == "held"
+            assert wait_until(lambda: scope.live_tokens(key), 5.0)
+            p.send_signal(signal.SIGSTOP)  # silent: its TCP link stays open, and says nothing more
+            t0 = time.monotonic()
+            refuse_a_second_agent(scope, key, 1)  # raised DuplicateAgent after 3 s
+            waited = time.monotonic() - t0
+            assert 0.5 * ZENOH_LEASE_S < waited < DUPLICATE_GRACE_S, waited
+        finally:
+            p.kill()
+            p.wait(10)
