@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from .autopilot.base import CommandFailed, CommandTimeout
-from .preflight import Failsafe, failsafe
+from .preflight import PUMP_FAULT_S, Failsafe, failsafe
 
 # the agent's log: one logger name for all of the agent's parts, so log filters and the tests
 # that read an agent's log see one source
@@ -66,11 +66,25 @@ class AgentSafety:
             tank_left=self.tank_left(),
             aborted=self.abort_reason,
             spray_refused=self.spray_refused,
+            pump_fault=self._pump_fault(now),
             mode=tel.mode,
             expected_mode=want_mode,
             mode_off_s=0.0 if self._mode_off_since is None else now - self._mode_off_since,
             armed=bool(tel.armed),
         )
+
+    def _pump_fault(self, now: float) -> str | None:
+        """Why the pump does not follow its commands, once it has not for PUMP_FAULT_S (a spray
+        command the autopilot accepts but no output carries, PX4's ``PWM_MAIN_FUNCn`` not set to
+        the actuator set; or a stuck output): None while it does."""
+        if self.lockstep:  # (mock vehicles, whose reports come on the mission's clock: a tick late, seconds apart)
+            return None
+        p = self.pump
+        off = p.off_for(now)
+        if off < PUMP_FAULT_S:
+            return None
+        return (f"the pump output has not followed its command for {off:.1f} s ({p.last_output_us:.0f} µs, "
+                f"commanded {p.expected_us:.0f} µs): it may be stuck on, or not spraying")
 
     def _enter_failsafe(self, ap, fs: Failsafe, event) -> None:
         """Stop spraying (always first), then hold or return to launch (an ``override`` only

@@ -160,12 +160,17 @@ def format_checklist(vehicle_id: int, checks: list[Check]) -> str:
 
 @dataclass(frozen=True)
 class Failsafe:
-    kind: str  # "" = none, "override", "link_lost", "battery_low", "tank_empty", "spray_refused", "abort"
+    kind: str  # "" = none, "override", "link_lost", "battery_low", "tank_empty", "spray_refused", "pump_fault", "abort"
     action: str  # "none" (stop spraying only), "hold", "rtl"
     reason: str
 
 
 NONE = Failsafe("", "none", "")
+
+PUMP_FAULT_S = 3.0
+"""How long every pump-output report (two at least) may disagree with the spray command before
+the pump counts as not following it (``pump_fault``): the output lags a new command by up to
+its settling time (:class:`~onboard.pump_check.PumpCheck`), never by seconds."""
 
 MODE_GRACE_S = 2.5
 """How long the autopilot may report another mode than the one the agent put it in before
@@ -187,6 +192,7 @@ def failsafe(
     expected_mode: str | None = None,
     mode_off_s: float = 0.0,
     armed: bool = True,
+    pump_fault: str | None = None,
 ) -> Failsafe:
     """The failsafe in force now. Losing the ground station's clock or every neighbour holds
     after ``link_timeout_s`` and returns to launch after twice that. ``last_neighbour_rx_s``
@@ -209,6 +215,8 @@ def failsafe(
         return Failsafe("abort", "rtl", aborted)
     if spray_refused:
         return Failsafe("spray_refused", "rtl", spray_refused)
+    if pump_fault:  # the autopilot takes the commands but the pump output does not follow them
+        return Failsafe("pump_fault", "rtl", pump_fault)
     gs = now_s - last_clock_rx_s
     nb = now_s - last_neighbour_rx_s if last_neighbour_rx_s is not None else 0.0
     silent, what = max((gs, "ground-station clock"), (nb, "neighbour"))

@@ -33,6 +33,19 @@ class PumpCheck:
     """Reports that disagreed after the settling time."""
     worst_error_us: float = 0.0
     state: str = "unknown"
+    mismatch_since_s: float | None = None
+    """When the reports began to disagree with the command, every one since (None: the last agreed
+    or is still within the settling time)."""
+    mismatch_run: int = 0
+    """Reports in that run of disagreement."""
+    last_output_us: float | None = None
+
+    def off_for(self, now_s: float, reports: int = 2) -> float:
+        """How long every report has disagreed with the command (0 unless at least ``reports``
+        of them have): a pump that does not follow, stuck on or not spraying."""
+        if self.mismatch_since_s is None or self.mismatch_run < reports:
+            return 0.0
+        return max(0.0, float(now_s) - self.mismatch_since_s)
 
     def command(self, expected_us: float | None, now_s: float) -> None:
         if expected_us is None:
@@ -45,6 +58,7 @@ class PumpCheck:
         """Fold one report; returns the new :attr:`state`."""
         if self.expected_us is None or output_us is None or not math.isfinite(output_us):
             return self.state
+        self.last_output_us = float(output_us)
         err = abs(float(output_us) - self.expected_us)
         if err <= self.tolerance_us:
             self.confirmed += 1
@@ -55,4 +69,10 @@ class PumpCheck:
             self.mismatched += 1
             self.worst_error_us = max(self.worst_error_us, err)
             self.state = "mismatch"
+        if self.state == "mismatch":
+            if self.mismatch_since_s is None:
+                self.mismatch_since_s = float(now_s)
+            self.mismatch_run += 1
+        else:
+            self.mismatch_since_s, self.mismatch_run = None, 0
         return self.state

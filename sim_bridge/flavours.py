@@ -140,6 +140,10 @@ class Flavour:
         """Whether a SET_POSITION_TARGET_* with this type_mask sets a position target."""
         return not (type_mask & 0b011)
 
+    def accepts_global_target(self, type_mask: int) -> bool:
+        """The same for SET_POSITION_TARGET_GLOBAL_INT."""
+        return self.accepts_target(type_mask)
+
     def set_servo(self, m: "MockAutopilot", servo: int, pwm: float) -> int:
         return R.MAV_RESULT_UNSUPPORTED
 
@@ -195,6 +199,11 @@ class PX4(Flavour):
     output_message = "SERVO_OUTPUT_RAW"
     needs_offboard_stream = True
     statustext_needs_gcs = True
+
+    def accepts_global_target(self, type_mask):
+        # PX4 takes a global position only with x, y and z all given (its mavlink_receiver: the
+        # whole position is dropped if any is masked; a local one goes axis by axis)
+        return not (type_mask & POS_MASK)
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 official
     # PX4's onboard-mode link streams all of this unasked (measured on SIH: GPS_RAW_INT,
     # HOME_POSITION and SERVO_OUTPUT_RAW among it), but not GPS_GLOBAL_ORIGIN. The rates are

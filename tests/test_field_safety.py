@@ -158,6 +158,7 @@ def test_a_vehicle_someone_else_took_is_an_override_that_only_stops_the_spray():
     assert (took.kind, took.action) == ("override", "none") and "POSCTL" in took.reason and "OFFBOARD" in took.reason
     # before every other failsafe: an abort or a lost link must not command a vehicle the pilot flies
     assert failsafe(**{**kw, "aborted": "op", "now_s": 110.0}, mode="RTL", mode_off_s=9.0).kind == "override"
+    assert failsafe(**kw, mode="OFFBOARD", pump_fault="stuck").kind == "pump_fault"
     assert failsafe(**kw, mode="OFFBOARD", armed=False, mode_off_s=MODE_GRACE_S - 0.1).kind == ""
     assert "disarmed" in failsafe(**kw, mode="OFFBOARD", armed=False, mode_off_s=MODE_GRACE_S + 0.1).reason
     # once the agent has sent its vehicle home, the autopilot's landing and disarm are no override
@@ -407,6 +408,27 @@ def test_a_pilot_who_takes_a_vehicle_mid_mission_keeps_it_and_its_spray_stops(tm
     assert fs and "override" in fs[0]["text"] and pilot in fs[0]["text"] and "spray stopped" in fs[0]["text"], fs
     end = [e for e in res.extra["events"] if e["kind"] == "mission_end" and e["vehicle_id"] == 2]
     assert end and "override" in end[0]["text"] and "no land or return commanded" in end[0]["text"], end
+    assert not [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] != 2]
+    assert "Traceback" not in (tmp_path / "run" / "logs" / "agent2.log").read_text()
+
+
+def test_a_pump_output_that_does_not_follow_its_commands_returns_the_vehicle_to_launch(tmp_path):
+    """Vehicle 2's PX4 mock has no output mapped to "Peripheral via Actuator Set 1" from 1 s on
+    (PWM_MAIN_FUNC5 0, as on a vehicle set up wrong): it accepts every DO_SET_ACTUATOR and its
+    SERVO_OUTPUT_RAW shows the pump output at 0 µs. An accepted command proved nothing, and the
+    spray was counted while none left the nozzle. The agent sees the output off its command for
+    PUMP_FAULT_S and returns to launch (pump_fault); the swarm flies on."""
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=8.0)
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        def unmap(rec):
+            if rec.tick == 10:
+                sitl.set_param(f"PWM_MAIN_FUNC{m.spray.px4_pump_output}", 0)
+        res = run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True, progress=unmap))
+    assert len(res.ticks) == 80
+    fs = [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] == 2]
+    assert fs and "pump_fault" in fs[0]["text"] and "rtl" in fs[0]["text"], fs
     assert not [e for e in res.extra["events"] if e["kind"] == "failsafe" and e["vehicle_id"] != 2]
     assert "Traceback" not in (tmp_path / "run" / "logs" / "agent2.log").read_text()
 

@@ -302,6 +302,23 @@ def test_ardupilot_streams_nothing_until_asked(rig):
     assert c.count("GPS_RAW_INT", 0.8) == 0
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_global_target_with_its_altitude_masked_is_ignored(rig, flavour):
+    """PX4 (mavlink_receiver: the position only if none of x, y, z is masked) and ArduCopter
+    alike drop a SET_POSITION_TARGET_GLOBAL_INT whose z is masked; with z it is taken."""
+    m, c = rig(flavour)
+    lat, lon = lm.encode_setpoint_global(GEO, np.array(START) + 1.0)
+    before = m.counters["setpoint_ignored"]
+    c.c.mav.set_position_target_global_int_send(0, 1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MASK_POS | 0b100,
+                                                lat, lon, 8.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert wait_until(lambda: m.counters["setpoint_ignored"] == before + 1, 2.0)
+    assert m.last_setpoint is None
+    c.c.mav.set_position_target_global_int_send(0, 1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MASK_POS,
+                                                lat, lon, 8.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert wait_until(lambda: m.last_setpoint is not None, 2.0)
+    assert m.counters["setpoint_ignored"] == before + 1
+
+
 def test_px4_sends_statustext_only_to_a_link_that_has_heard_a_gcs_heartbeat(rig):
     """Measured on PX4 SIH (and in its STATUSTEXT code, `is_gcs_connected`): an onboard
     controller's heartbeat gets no STATUSTEXT, so an arm refused comes without its reason; a

@@ -40,3 +40,16 @@ def test_missing_report_keeps_the_state():
     assert c.observe(1500, 0.1) == "confirmed"
     assert c.observe(None, 0.2) == "confirmed" and c.confirmed == 1
     assert c.observe(float("nan"), 0.3) == "confirmed"
+
+
+def test_off_for_counts_only_an_unbroken_run_of_disagreeing_reports():
+    p = PumpCheck(settle_s=1.0)
+    p.command(1500.0, 0.0)
+    p.observe(900.0, 0.5)  # within the settling time: pending, not off
+    assert p.off_for(0.5) == 0.0
+    p.observe(900.0, 2.0)
+    assert p.off_for(2.0) == 0.0  # one report is not a run
+    p.observe(900.0, 3.0)
+    assert p.off_for(5.0) == 3.0  # from the first disagreeing report
+    p.observe(1500.0, 5.5)  # it follows again: the run is over
+    assert p.off_for(9.0) == 0.0 and p.mismatch_run == 0

@@ -308,7 +308,7 @@ class CommandHandlers:
         if frame not in GLOBAL_FRAMES_AMSL | GLOBAL_FRAMES_REL:
             self.counters["setpoint_bad_frame"] += 1
             return
-        if not self.flavour.accepts_target(msg.type_mask):
+        if not self.flavour.accepts_global_target(msg.type_mask):
             self.counters["setpoint_ignored"] += 1
             return
         xy = linkmodel.decode_setpoint_global(self.geo, msg.lat_int, msg.lon_int)
