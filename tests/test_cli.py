@@ -97,6 +97,19 @@ def test_demo_runs_the_paper_comparison_and_a_distributed_run(tmp_path):
         assert "did not take the calibration's numerics" in fid and all(v in fid for v in env.values())
 
 
+def _monitor_mission(p: subprocess.Popen, http: int, timeout_s: float = 60.0) -> dict:
+    """The `/api/mission` of the monitor ``p`` serves on port ``http``, once it serves."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return json.loads(urllib.request.urlopen(f"http://127.0.0.1:{http}/api/mission", timeout=2).read())
+        except OSError:
+            if p.poll() is not None or time.monotonic() > deadline:
+                p.kill()  # (its stderr can be read only once it is gone)
+                pytest.fail(f"monitor not serving (exit {p.wait()}): {p.communicate(timeout=10)[1][-2000:]}")
+            time.sleep(0.3)
+
+
 def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):
     port = free_tcp_port()
     http = free_tcp_port()
@@ -105,17 +118,7 @@ def test_monitor_serves_the_dashboard_for_a_live_router(tmp_path):
                               f"tcp/127.0.0.1:{port}", "--http-port", str(http)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
         try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    body = urllib.request.urlopen(f"http://127.0.0.1:{http}/api/mission", timeout=2).read()
-                    break
-                except OSError:
-                    if p.poll() is not None or time.monotonic() > deadline:
-                        p.kill()  # (its stderr can be read only once it is gone)
-                        pytest.fail(f"monitor not serving (exit {p.wait()}): {p.communicate(timeout=10)[1][-2000:]}")
-                    time.sleep(0.3)
-            info = json.loads(body)
+            info = _monitor_mission(p, http)
             assert [v["id"] for v in info["vehicles"]] == load_mission(REPO / "config/paper/consensus.toml").vehicle_ids
         finally:
             p.send_signal(signal.SIGTERM)
@@ -142,17 +145,7 @@ def test_monitor_joins_a_secured_mission_with_the_bundle(tmp_path):
                               f"tcp/127.0.0.1:{port}", "--security", str(keys), "--http-port", str(http)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
         try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    body = urllib.request.urlopen(f"http://127.0.0.1:{http}/api/mission", timeout=2).read()
-                    break
-                except OSError:
-                    if p.poll() is not None or time.monotonic() > deadline:
-                        p.kill()
-                        pytest.fail(f"monitor not serving (exit {p.wait()}): {p.communicate(timeout=10)[1][-2000:]}")
-                    time.sleep(0.3)
-            assert json.loads(body)["vehicles"]
+            assert _monitor_mission(p, http)["vehicles"]
         finally:
             p.send_signal(signal.SIGTERM)
             rc = p.wait(timeout=20)
