@@ -35,6 +35,8 @@ GCS_ID_PARAMS = ("SYSID_MYGCS", "MAV_GCS_SYSID")
 
 def safety_params(flavour: str, spray) -> tuple[str, ...]:
     """The autopilot parameters :func:`param_checks` reads for ``flavour``."""
+    if flavour == "px4":
+        return (f"PWM_MAIN_FUNC{int(spray.px4_pump_output)}",)
     if flavour != "ardupilot":
         return ()
     return ("FS_GCS_ENABLE", *GCS_ID_PARAMS, f"SERVO{int(spray.servo_output)}_FUNCTION")
@@ -44,6 +46,8 @@ def params_enough(flavour: str, spray) -> Callable[[dict], bool]:
     """Whether the parameters read so far settle every :func:`param_checks` item (one of the
     two names of the GCS id is enough: the other does not exist on that firmware)."""
     want = [n for n in safety_params(flavour, spray) if n not in GCS_ID_PARAMS]
+    if flavour != "ardupilot":
+        return lambda got: all(n in got for n in want)
     return lambda got: all(n in got for n in want) and any(n in got for n in GCS_ID_PARAMS)
 
 
@@ -54,7 +58,20 @@ def param_checks(flavour: str, params: dict, spray, gcs_sysid: int) -> list[Chec
     failsafe (``FS_GCS_ENABLE`` not 0), counting the agent's heartbeats (``SYSID_MYGCS`` /
     ``MAV_GCS_SYSID`` = the agent's system id), brings it home; and ``DO_SET_SERVO`` on the pump
     output is refused unless ``SERVOn_FUNCTION`` is 0, which found in the air is a failsafe at
-    the first spray instead of a clear refusal on the ground. PX4 needs none of these."""
+    the first spray instead of a clear refusal on the ground.
+
+    PX4 takes ``DO_SET_ACTUATOR`` whether or not an output carries the actuator set: the pump
+    output ``spray.px4_pump_output`` must have ``PWM_MAIN_FUNCn`` = 300 + ``actuator_index``. A
+    board whose outputs are named otherwise (no ``PWM_MAIN_FUNCn`` reported) is not refused:
+    the pump readback watches it in flight (``pump_fault``)."""
+    if flavour == "px4":
+        name, want = f"PWM_MAIN_FUNC{int(spray.px4_pump_output)}", 300 + int(spray.actuator_index)
+        fn = params.get(name)
+        return [Check("pump output mapped", fn is None or int(fn) == want,
+                      f"{name} not on this board: not checked (the readback watches the pump)" if fn is None else
+                      f"{name} {int(fn)}" + ("" if int(fn) == want else
+                                             f": not Peripheral via Actuator Set {int(spray.actuator_index)} ({want}); "
+                                             "DO_SET_ACTUATOR would be accepted and move no pump"))]
     if flavour != "ardupilot":
         return []
     out = []

@@ -539,8 +539,14 @@ def test_the_autopilots_safety_parameters_make_checklist_items():
 
     from onboard.preflight import param_checks, params_enough, safety_params
 
-    spray = SimpleNamespace(servo_output=9)
-    assert safety_params("px4", spray) == () and param_checks("px4", {}, spray, 255) == []
+    spray = SimpleNamespace(servo_output=9, px4_pump_output=5, actuator_index=1)
+    assert safety_params("px4", spray) == ("PWM_MAIN_FUNC5",)
+    (mapped,) = param_checks("px4", {"PWM_MAIN_FUNC5": 301.0}, spray, 255)
+    assert mapped.ok and mapped.name == "pump output mapped"
+    (unmapped,) = param_checks("px4", {"PWM_MAIN_FUNC5": 0.0}, spray, 255)
+    assert not unmapped.ok and "301" in unmapped.detail
+    (elsewhere,) = param_checks("px4", {}, spray, 255)  # a board without PWM_MAIN_FUNCn: the readback watches it
+    assert elsewhere.ok and "not checked" in elsewhere.detail
     good = {"FS_GCS_ENABLE": 1.0, "MAV_GCS_SYSID": 255.0, "SERVO9_FUNCTION": 0.0}  # 4.7 names
     assert params_enough("ardupilot", spray)(good)
     assert all(c.ok for c in param_checks("ardupilot", good, spray, 255))
@@ -550,6 +556,24 @@ def test_the_autopilots_safety_parameters_make_checklist_items():
     missing = param_checks("ardupilot", {}, spray, 255)
     assert not any(c.ok for c in missing) and all("not reported" in c.detail for c in missing)
     assert not params_enough("ardupilot", spray)({"FS_GCS_ENABLE": 1.0, "SERVO9_FUNCTION": 0.0})
+
+
+def test_a_px4_whose_pump_output_carries_no_actuator_set_is_not_launched(tmp_path):
+    """Vehicle 2's PX4 has PWM_MAIN_FUNC5 0: it would accept every DO_SET_ACTUATOR and move no
+    pump. Its agent reads the parameter (PX4's integers come byte for byte in the float) and
+    fails the checklist before arming."""
+    from ground_station.mission_run import RunFailed
+
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
+    m = with_free_ports(load_mission(cfg))
+    as_mock = load_mission(CONFIG, ["run.clock=realtime"])
+    with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:
+        sitl.set_param(f"PWM_MAIN_FUNC{m.spray.px4_pump_output}", 0)
+        with pytest.raises(RunFailed) as err:
+            run_mission(m, RunOptions(out=tmp_path / "run", arm=True, insecure=True))
+        assert not sitl.armed
+    text = str(err.value)
+    assert "vehicle 2: pre-flight check failed: pump output mapped (PWM_MAIN_FUNC5 0" in text, text
 
 
 def test_run_with_security_bundle_agrees_with_sim(tmp_path):
