@@ -37,6 +37,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from sprayswarm import security
+from sprayswarm.zenoh_conf import WILDCARD_HOSTS, endpoint_host
 
 __all__ = [
     "KeysError",
@@ -53,7 +54,6 @@ log = logging.getLogger(__name__)
 SECRET_MODE = 0o600
 PUBLIC_MODE = 0o644
 DEFAULT_VALID_DAYS = 365
-_WILDCARD_HOSTS = {"0.0.0.0", "::", "[::]"}
 
 
 class KeysError(ValueError):
@@ -99,10 +99,8 @@ def router_hosts(endpoints: Iterable[str]) -> list[str]:
     without duplicates; wildcard binds (``0.0.0.0``, ``[::]``) cannot be a SAN and are skipped."""
     out: list[str] = []
     for ep in endpoints:
-        _, _, rest = str(ep).partition("/")
-        addr = re.split(r"[?#]", rest, maxsplit=1)[0]
-        host = addr.rpartition(":")[0]
-        if host in _WILDCARD_HOSTS or not host:
+        host = endpoint_host(str(ep))
+        if host in WILDCARD_HOSTS or not host:
             if host:
                 log.warning("router endpoint %s binds every interface; add its real address with --host", ep)
             continue

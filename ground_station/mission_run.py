@@ -212,12 +212,12 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
         ``fn``. ``own_key``: a message under ``…/uav/<id>/…`` must be vehicle ``id``'s own: a vehicle
         speaks only for itself (the ACL lets it write only under its own id, but its payload could
         name another's: a forged truth moved the plume's sprayer, a forged Ready marked it airborne)."""
-        def cb(sample):
+        def cb(sample, parts: list[str]):  # (parts: the key's chunks, split once by the traffic log)
             msg = wire.decode_or_count(sample.payload.to_bytes(), inbox.drops, log, expected=cls,
                                        key=sample.key_expr)
             if msg is None:
                 return
-            if own_key and str(msg.vehicle_id) != str(sample.key_expr).split("/")[3]:
+            if own_key and str(msg.vehicle_id) != parts[3]:
                 n = inbox.drops.add("IdMismatch")
                 log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped %s on %s: vehicle_id %s",
                         cls.__name__, sample.key_expr, msg.vehicle_id)
@@ -280,7 +280,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                 else:
                     handler = None
                 if handler is not None:
-                    handler(sample)
+                    handler(sample, parts)
 
             scope.subscriber(keys.mission_all(m.name), on_sample)
             clock_pub = traffic.publisher(scope, keys.clock(m.name), lossless=lockstep)

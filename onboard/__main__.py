@@ -153,19 +153,16 @@ def main(argv: list[str] | None = None) -> int:
 
             bundle = load_bundle(a.security)
         tls_of = (lambda vid: bundle.client_tls(vid)) if bundle else (lambda vid: None)
-        if a.config:
-            mission = load_mission(a.config)
-            router = a.router or _config_router(mission, vids, a.config)
-            if router is None:
-                return EXIT_USAGE
-        else:
-            if not a.router:
-                print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
-                return EXIT_USAGE
-            router = a.router
+        if not a.config and not a.router:
+            print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
+            return EXIT_USAGE
+        mission = load_mission(a.config) if a.config else None
+        router = a.router or _config_router(mission, vids, a.config)
+        if router is None:
+            return EXIT_USAGE
         if bundle is not None:  # a secured router listens on tls/ only, whichever way its endpoint came
             router = tls_endpoints(router)
-        if not a.config:
+        if mission is None:  # --mission: fetched from the ground station's queryable
             from onboard.agent import fetch_mission
 
             if bundle is None:  # the session the agents will share fetches the config too

@@ -277,7 +277,7 @@ class AgentSafety:
             spray = "spray stop UNANSWERED"
         fallback = ""
         if why == "override":  # the pilot's or the autopilot's own: the agent commands it no more
-            want = None
+            want, fallback = None, f"left in {ap.telemetry().mode} to whoever took it: no land or return commanded"
         elif self.failsafe_active and self.failsafe_active[1] == "rtl":
             want = ap.flavour.rtl_mode  # already returning to launch
         else:
@@ -287,8 +287,6 @@ class AgentSafety:
             time.sleep(0.05)
         if want is not None and ap.telemetry().mode != want:
             log.warning("autopilot still reports %s, expected %s", ap.telemetry().mode, want)
-        if want is None:
-            fallback = f"left in {ap.telemetry().mode} to whoever took it: no land or return commanded"
         self._check_pump(ap)
         p = self.pump
         pump = (f"pump output confirmed in {p.confirmed} reports, off the command in {p.mismatched}"

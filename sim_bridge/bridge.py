@@ -149,7 +149,6 @@ class Bridge:
             return
         self.begin_lockstep(tick.period_s)
         from sprayswarm import keys
-
         from sprayswarm.zenoh_conf import LOSSLESS
 
         for vid in self.ids:  # tell the ground station each mock now runs on mission time (it waits for it)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 from typing import TYPE_CHECKING
 
 os.environ["MAVLINK20"] = "1"
@@ -86,14 +85,10 @@ class Flavour:
 
     def encode_param(self, value: float, ptype: int) -> float:
         """The float put in PARAM_VALUE.param_value (C cast or PX4's bytewise ints)."""
-        if self.param_encoding == "bytewise" and ptype != mav.MAV_PARAM_TYPE_REAL32:
-            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-        return float(value)
+        return linkmodel.param_to_wire(value, ptype, self.param_encoding == "bytewise")
 
     def decode_param(self, raw: float, ptype: int) -> float:
-        if self.param_encoding == "bytewise" and ptype != mav.MAV_PARAM_TYPE_REAL32:
-            return float(struct.unpack("<i", struct.pack("<f", raw))[0])
-        return float(raw)
+        return linkmodel.param_from_wire(raw, ptype, self.param_encoding == "bytewise")
 
     @property
     def capabilities(self) -> int:
@@ -199,11 +194,6 @@ class PX4(Flavour):
     output_message = "SERVO_OUTPUT_RAW"
     needs_offboard_stream = True
     statustext_needs_gcs = True
-
-    def accepts_global_target(self, type_mask):
-        # PX4 takes a global position only with x, y and z all given (its mavlink_receiver: the
-        # whole position is dropped if any is masked; a local one goes axis by axis)
-        return not (type_mask & POS_MASK)
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 official
     # PX4's onboard-mode link streams all of this unasked (measured on SIH: GPS_RAW_INT,
     # HOME_POSITION and SERVO_OUTPUT_RAW among it), but not GPS_GLOBAL_ORIGIN. The rates are
@@ -220,6 +210,11 @@ class PX4(Flavour):
     # COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Manual, 3 RTL, 4 Land, 5 Hold, 6 Terminate, 7 Disarm.
     # The mock has no RC, so Position/Altitude/Manual fall back to Hold like PX4 without RC.
     OBL_ACTIONS = {0: "LOITER", 1: "LOITER", 2: "LOITER", 3: "RTL", 4: "LAND", 5: "LOITER", 6: "LAND", 7: "LAND"}
+
+    def accepts_global_target(self, type_mask):
+        # PX4 takes a global position only with x, y and z all given (its mavlink_receiver: the
+        # whole position is dropped if any is masked; a local one goes axis by axis)
+        return not (type_mask & POS_MASK)
 
     def decode_mode(self, param2: float, param3: float) -> str | None:
         main = int(param2)

@@ -20,6 +20,7 @@ Spray: ArduPilot drives a plain servo output with DO_SET_SERVO (PWM µs), PX4 a
 from __future__ import annotations
 
 import functools
+import struct
 from typing import Callable
 
 import numpy as np
@@ -259,3 +260,21 @@ def roundtrip_spray(rate, flavour: str, spray_cfg, pump_max_rate: float):
     except KeyError:
         raise LinkModelError(f"flavour: expected one of {sorted(SPRAY_CODECS)}, got {flavour!r}") from None
     return fn(rate, spray_cfg, pump_max_rate)
+
+
+MAV_PARAM_TYPE_REAL32 = 9
+
+
+def param_to_wire(value: float, param_type: int, bytewise: bool) -> float:
+    """The float PARAM_VALUE / PARAM_SET carries for ``value`` of MAV_PARAM_TYPE ``param_type``:
+    an integer's bytes in it (``bytewise``, PX4) or the integer cast to a float (ArduPilot)."""
+    if bytewise and param_type != MAV_PARAM_TYPE_REAL32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def param_from_wire(raw: float, param_type: int, bytewise: bool) -> float:
+    """The number in a PARAM_VALUE / PARAM_SET float (the inverse of :func:`param_to_wire`)."""
+    if bytewise and param_type != MAV_PARAM_TYPE_REAL32:
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+    return float(raw)

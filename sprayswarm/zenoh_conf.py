@@ -138,7 +138,7 @@ def validate_endpoint(endpoint: object, *, allow_port_zero: bool = False) -> str
     return endpoint
 
 
-WILDCARD_HOSTS = ("0.0.0.0", "[::]")
+WILDCARD_HOSTS = ("0.0.0.0", "[::]", "::")
 """Listen hosts that bind every interface: an address to listen on, never one to dial."""
 
 

@@ -15,7 +15,6 @@ through DO_SET_SERVO (183) on a plain servo output.
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass, field
 
 from sprayswarm import linkmodel
@@ -106,9 +105,7 @@ class Flavour:
 
     def decode_param(self, raw: float, param_type: int) -> float:
         """The number in a PARAM_VALUE's ``param_value`` of MAV_PARAM_TYPE ``param_type``."""
-        if self.param_bytewise and param_type != 9:  # 9: MAV_PARAM_TYPE_REAL32
-            return float(struct.unpack("<i", struct.pack("<f", raw))[0])
-        return float(raw)
+        return linkmodel.param_from_wire(raw, param_type, self.param_bytewise)
 
     def check_heartbeat(self, autopilot: int | None, vehicle_type: int | None, who: str) -> None:
         """Raise :class:`~onboard.autopilot.errors.WrongAutopilot` unless the heartbeat's

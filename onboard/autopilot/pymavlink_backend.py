@@ -318,25 +318,19 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
                          for n in which))
 
         ask(names)
-        start = self._clock()
-        asked_again = False
-        with self._ack_cond:
-            while True:
+        deadline = self._clock() + timeout_s
+        again_at = deadline - timeout_s / 2
+        while True:
+            with self._ack_cond:
                 got = {n: self._param_values[n] for n in names if n in self._param_values}
-                if len(got) == len(names) or (done is not None and done(got)):
+                left = deadline - self._clock()
+                if len(got) == len(names) or (done is not None and done(got)) or left <= 0:
                     return got
-                left = start + timeout_s - self._clock()
-                if left <= 0:
-                    return got
-                if not asked_again and left < timeout_s / 2:
-                    asked_again = True
-                    missing = [n for n in names if n not in got]
-                    self._ack_cond.release()
-                    try:
-                        ask(missing)
-                    finally:
-                        self._ack_cond.acquire()
-                self._ack_cond.wait(min(left, 0.05))
+                if again_at is None or self._clock() < again_at:
+                    self._ack_cond.wait(min(left, 0.05))
+                    continue
+            again_at = None  # the missing ones once more, half way
+            ask([n for n in names if n not in got])
 
     # ------------------------------------------------------------------ send
     def _send(self, *msgs: Any) -> None:

@@ -92,8 +92,7 @@ class CommandHandlers:
     def _on_heartbeat(self, msg) -> None:
         if msg.type == mav.MAV_TYPE_GCS:
             self.gcs_heard = True
-        # ArduPilot counts any heartbeat of SYSID_MYGCS (its FS_GCS); the agent's is a GCS's to
-        # ArduPilot and an onboard controller's to PX4 (whose data-link loss counts GCS ones only)
+        # ArduPilot's FS_GCS counts any heartbeat of SYSID_MYGCS, whatever its type
         if msg.get_srcSystem() == int(self.param("SYSID_MYGCS", 255)):
             self.last_gcs_heartbeat = self.uptime_s()
             if self.gcs_failsafe:
