@@ -866,3 +866,26 @@ def test_a_moved_ekf_origin_rebuilds_the_streamed_local_setpoint(rig):
                                                "altitude": t.origin_alt_mm + 1000, "time_usec": 0})
     # down = -(reference + ALT - origin): 1 m less deep against an origin 1 m higher
     assert wait_until(lambda: abs(mock.target_alt - (ALT - 1.0)) < 1e-3, 2.0), mock.target_alt
+
+
+def test_the_keepalive_stream_stays_quiet_while_the_mission_sends_its_own_setpoints(rig):
+    """The stream's beat is skipped when a setpoint went out within its period: a mission
+    that sends one a period (send_tick) puts one target on the wire a period, not two, and
+    once it stops the stream takes over at its own rate."""
+    m, mock, link = rig("px4")
+    link.connect(5)
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    link.start_setpoint_stream(20.0)
+    time.sleep(0.2)
+    n0, t0 = mock.setpoints_received, time.monotonic()
+    while time.monotonic() < t0 + 1.0:  # the mission's own setpoints at 40 Hz, twice the stream
+        link.send_tick(0.0, (0.3, 0.4), ALT)
+        time.sleep(0.025)
+    time.sleep(0.1)
+    ours = mock.setpoints_received - n0
+    assert 30 <= ours <= 42, ours  # the ticks' (about 40), not the ticks' and the stream's (about 60)
+    n1 = mock.setpoints_received
+    time.sleep(1.0)  # the ticks stop: the stream's 20 Hz goes on
+    assert 15 <= mock.setpoints_received - n1 <= 22, mock.setpoints_received - n1
+    assert mock.mode == "OFFBOARD"

@@ -145,6 +145,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         )
         self._latest_setpoint = LatestSetpoint(self._setpoint_message, self._tracker, setpoint_frame, self.vehicle_id)
         self._stream_task: asyncio.Task | None = None
+        self._setpoint_sent_s = -math.inf  # (time.monotonic) the mission's last own setpoint (not the stream's)
         self._tasks: list[asyncio.Task] = []
         self._system = None
         self._closed = False
@@ -345,11 +346,15 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         msg = self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms)
         self._call(self._direct.send_message(msg), 5.0)
         self._counters.sent += 1
+        self._setpoint_sent_s = time.monotonic()
 
     async def _stream(self, period_s: float) -> None:
+        """As the pymavlink backend's stream: a beat is skipped when the mission's own setpoint
+        went out within the period."""
         while True:
             msg = self._latest_setpoint.message()  # (built again if the EKF origin moved)
-            if msg is not None and self.keepalive_due():
+            if (msg is not None and self.keepalive_due()
+                    and time.monotonic() - self._setpoint_sent_s >= period_s):
                 try:
                     await self._direct.send_message(msg)
                     self._counters.sent += 1

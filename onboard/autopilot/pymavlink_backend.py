@@ -158,6 +158,8 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         self._send_lock = threading.Lock()
         self._latest_setpoint = LatestSetpoint(self._build_setpoint, self._tracker, setpoint_frame, self.vehicle_id)
         self._stream: TimerTask | None = None
+        self._stream_period_s = math.inf
+        self._setpoint_sent_s = -math.inf  # (time.monotonic) the mission's last own setpoint (not the stream's)
         self._gcs_hb: TimerTask | None = None
         self.gcs_sysid, self.gcs_compid = int(gcs_sysid), int(gcs_compid)  # what we send as; our ACKs name it
         self._closed = False
@@ -474,6 +476,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
 
     def send_setpoint(self, xy_mission, alt_m: float, time_boot_ms: int = NO_TICK_MS) -> None:
         self._send(self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms))
+        self._setpoint_sent_s = time.monotonic()
 
     def _resend_setpoint(self) -> None:
         msg = self._latest_setpoint.message()  # (built again if the EKF origin moved)
@@ -481,13 +484,19 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             self._send(msg)
 
     def _keepalive_setpoint(self) -> None:
-        if self.keepalive_due():
+        """The stream's beat: the last setpoint again, unless one went out within the stream's
+        period. The mission's own setpoints (one a tick) then stand in for it, so the autopilot
+        still hears one at least every two periods without getting each target twice: in a
+        lockstep run on the mocks' 5x clock the stream alone was 50 setpoints a second a
+        vehicle, beside the ticks' own, each parsed by the autopilot and the agent's host."""
+        if self.keepalive_due() and time.monotonic() - self._setpoint_sent_s >= self._stream_period_s:
             self._resend_setpoint()
 
     def start_setpoint_stream(self, rate_hz: float) -> None:
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"start_setpoint_stream: rate_hz must be > 0, got {rate_hz!r}")
         self.stop_setpoint_stream()
+        self._stream_period_s = 1.0 / rate_hz
         self._stream = timer().every(f"setpoint-stream-{self.vehicle_id}", 1.0 / rate_hz,
                                     speaking_for(self._speaker, self._keepalive_setpoint))
 
@@ -533,6 +542,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         spray, pending = self._spray_nowait(rate)
         sp = self._latest_setpoint.set(xy_mission, alt_m, time_boot_ms)
         self._send(spray, sp)
+        self._setpoint_sent_s = time.monotonic()
         self._tick_ack = pending
 
     def _spray_nowait(self, rate: float):
