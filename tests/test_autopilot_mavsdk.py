@@ -262,3 +262,15 @@ def test_spray_via_set_actuator(rig):
         got = linkmodel.actuator_to_spray(mock.actuator[m.spray.actuator_index - 1], pump)
         assert got == linkmodel.roundtrip_spray(rate, "px4", m.spray, pump)
     assert [a for k, a in enumerate(mock.actuator) if k != m.spray.actuator_index - 1] == [-1.0] * 5
+
+
+def test_read_params_decodes_px4s_bytewise_integers_through_mavlink_direct(rig):
+    """PARAM_REQUEST_READ → PARAM_VALUE through MavlinkDirect: PX4 puts an integer's bytes in
+    the float (COM_OBL_RC_ACT 4 is 5.6e-45 as a float, PWM_MAIN_FUNC5 301 is 4.2e-43), and
+    libmav's JSON keeps them exact; a name the autopilot lacks is left out; a changed value is
+    read afresh."""
+    m, mock, link = rig()
+    got = link.read_params(["COM_OBL_RC_ACT", "PWM_MAIN_FUNC5", "NO_SUCH_PARAM"], 1.0)
+    assert got == {"COM_OBL_RC_ACT": 4.0, "PWM_MAIN_FUNC5": 301.0}
+    mock.set_param("PWM_MAIN_FUNC5", 0)
+    assert link.read_params(["PWM_MAIN_FUNC5"], 2.0) == {"PWM_MAIN_FUNC5": 0.0}

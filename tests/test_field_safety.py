@@ -206,17 +206,17 @@ def _wait_flying(out: Path, p: subprocess.Popen, timeout_s: float = 120) -> None
     raise AssertionError("mission never started")
 
 
-def _vehicle_2_external(tmp_path: Path, duration_s: float, starts=None) -> tuple[Path, int]:
+def _vehicle_2_external(tmp_path: Path, duration_s: float, starts=None, backend: str = "pymavlink") -> tuple[Path, int]:
     """A real-time paper mission whose vehicle 2 is an autopilot `run` does not start (the test
     starts it, on the returned port): the config file and the port. ``starts``: start positions
-    ``{id: (east_m, north_m)}`` that replace the paper's."""
+    ``{id: (east_m, north_m)}`` that replace the paper's; ``backend``: vehicle 2's agent's."""
     port = with_free_ports(load_mission(CONFIG)).vehicles[1].port
     cfg = tmp_path / "field.toml"
     at = {v.id: (v.start_east_m, v.start_north_m) for v in load_mission(CONFIG).vehicles} | dict(starts or {})
     cfg.write_text(f'extends = "{CONFIG}"\n[run]\nclock = "realtime"\nduration_s = {duration_s}\n'
                    + "".join(f"[[vehicles]]\nid = {v.id}\nstart_east_m = {at[v.id][0]}\n"
                              f"start_north_m = {at[v.id][1]}\n"
-                             + (f'connection = "udpin:127.0.0.1:{port}"\n' if v.id == 2 else "")
+                             + (f'connection = "udpin:127.0.0.1:{port}"\nbackend = "{backend}"\n' if v.id == 2 else "")
                              for v in load_mission(CONFIG).vehicles))
     return cfg, port
 
@@ -558,13 +558,16 @@ def test_the_autopilots_safety_parameters_make_checklist_items():
     assert not params_enough("ardupilot", spray)({"FS_GCS_ENABLE": 1.0, "SERVO9_FUNCTION": 0.0})
 
 
-def test_a_px4_whose_pump_output_carries_no_actuator_set_is_not_launched(tmp_path):
+@pytest.mark.parametrize("backend", ["pymavlink", "mavsdk"])
+def test_a_px4_whose_pump_output_carries_no_actuator_set_is_not_launched(tmp_path, backend):
     """Vehicle 2's PX4 has PWM_MAIN_FUNC5 0: it would accept every DO_SET_ACTUATOR and move no
     pump. Its agent reads the parameter (PX4's integers come byte for byte in the float) and
-    fails the checklist before arming."""
+    fails the checklist before arming, with either backend (MAVSDK's through MavlinkDirect)."""
     from ground_station.mission_run import RunFailed
 
-    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0)
+    if backend == "mavsdk":
+        pytest.importorskip("mavsdk")
+    cfg, port = _vehicle_2_external(tmp_path, duration_s=3.0, backend=backend)
     m = with_free_ports(load_mission(cfg))
     as_mock = load_mission(CONFIG, ["run.clock=realtime"])
     with MockAutopilot.from_mission(as_mock, 2, port=port, clock="realtime").start() as sitl:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -213,6 +214,42 @@ class AutopilotLink(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def store_param(values: dict[str, float], cond: threading.Condition, flavour, param_id: str, raw: float,
+                param_type: int) -> None:
+    """A PARAM_VALUE as read: ``raw`` decoded the flavour's way (PX4 bytewise, ArduPilot cast)
+    into ``values[param_id]``, the waiters on ``cond`` woken. A non-finite one is left out."""
+    value = flavour.decode_param(float(raw), int(param_type))
+    if math.isfinite(value):
+        with cond:
+            values[param_id.rstrip("\0")] = value
+            cond.notify_all()
+
+
+def read_params_with(ask: Callable[[list[str]], None], values: dict[str, float], cond: threading.Condition,
+                     names, timeout_s: float, done=None, clock: Callable[[], float] = time.monotonic) -> dict[str, float]:
+    """:meth:`AutopilotLink.read_params` on a backend's ``ask(names)`` (PARAM_REQUEST_READ for
+    each) and the ``values`` its receiver fills (:func:`store_param`, under ``cond``): ask for
+    all at once, and for the missing ones again half way; what came within ``timeout_s``."""
+    names = list(dict.fromkeys(names))
+    with cond:
+        for n in names:
+            values.pop(n, None)
+    ask(names)
+    deadline = clock() + timeout_s
+    again_at = deadline - timeout_s / 2
+    while True:
+        with cond:
+            got = {n: values[n] for n in names if n in values}
+            left = deadline - clock()
+            if len(got) == len(names) or (done is not None and done(got)) or left <= 0:
+                return got
+            if again_at is None or clock() < again_at:
+                cond.wait(min(left, 0.05))
+                continue
+        again_at = None  # the missing ones once more, half way
+        ask([n for n in names if n not in got])
 
 
 def request_telemetry(link: "AutopilotLink", position_hz: float) -> None:

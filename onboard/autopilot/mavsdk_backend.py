@@ -37,6 +37,8 @@ from .base import (
     AutopilotLink,
     AutopilotTimeout,
     CommandFailed,
+    read_params_with,
+    store_param,
     wait_position_resending,
     CommandTimeout,
     LinkCounters,
@@ -147,6 +149,8 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         self._stream_task: asyncio.Task | None = None
         self._setpoint_sent_s = -math.inf  # (time.monotonic) the mission's last own setpoint (not the stream's)
         self._tasks: list[asyncio.Task] = []
+        self._param_values: dict[str, float] = {}
+        self._param_cond = threading.Condition()
         self._system = None
         self._closed = False
         self.preflight_log: list[str] = []
@@ -201,6 +205,10 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
                 name = m.message_name
                 if self._tracker.handles(name):
                     self._tracker.update(name, json.loads(m.fields_json))
+                elif name == "PARAM_VALUE":
+                    f = json.loads(m.fields_json)
+                    store_param(self._param_values, self._param_cond, self.flavour, str(f["param_id"]),
+                                f["param_value"], f["param_type"])
                 else:
                     self._counters.unknown += 1
             except Exception as e:
@@ -215,6 +223,21 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
                 return None
             xy = linkmodel.decode_setpoint_local(f["x"], f["y"], self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7))
         return float(xy[0]), float(xy[1])
+
+    def read_params(self, names, timeout_s: float, done=None) -> dict[str, float]:
+        """PARAM_REQUEST_READ through MavlinkDirect, as the pymavlink backend asks; the
+        PARAM_VALUEs (libmav's JSON carries the float at full precision, so PX4's bytewise
+        integers come back exact) that came within ``timeout_s``."""
+        self._require_system()
+
+        def ask(which):
+            for n in which:
+                self._call(self._direct.send_message(self._message(
+                    "PARAM_REQUEST_READ", {"target_system": self.sysid, "target_component": self.compid,
+                                           "param_id": n, "param_index": -1})), 5.0)
+                self._counters.sent += 1
+
+        return read_params_with(ask, self._param_values, self._param_cond, names, timeout_s, done, self._clock)
 
     def _require_system(self) -> None:
         if self._system is None:

@@ -61,6 +61,8 @@ from .base import (  # noqa: E402
     AutopilotTimeout,
     CommandFailed,
     position_steps,
+    read_params_with,
+    store_param,
     wait_position_resending,
     CommandTimeout,
     LinkCounters,
@@ -301,38 +303,16 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
 
     def _on_param_value(self, msg: Any) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode("ascii", "replace")
-        value = self.flavour.decode_param(float(msg.param_value), int(msg.param_type))
-        if math.isfinite(value):
-            with self._ack_cond:
-                self._param_values[name.rstrip("\0")] = value
-                self._ack_cond.notify_all()
+        store_param(self._param_values, self._ack_cond, self.flavour, name, msg.param_value, msg.param_type)
 
     def read_params(self, names, timeout_s: float, done=None) -> dict[str, float]:
         """PARAM_REQUEST_READ for each of ``names`` (at once, and the missing ones again half way);
         the PARAM_VALUEs that came within ``timeout_s``."""
-        names = list(dict.fromkeys(names))
-        with self._ack_cond:
-            for n in names:
-                self._param_values.pop(n, None)
-
         def ask(which):
             self._send(*(self._conn.mav.param_request_read_encode(self.sysid, self.compid, n.encode(), -1)
                          for n in which))
 
-        ask(names)
-        deadline = self._clock() + timeout_s
-        again_at = deadline - timeout_s / 2
-        while True:
-            with self._ack_cond:
-                got = {n: self._param_values[n] for n in names if n in self._param_values}
-                left = deadline - self._clock()
-                if len(got) == len(names) or (done is not None and done(got)) or left <= 0:
-                    return got
-                if again_at is None or self._clock() < again_at:
-                    self._ack_cond.wait(min(left, 0.05))
-                    continue
-            again_at = None  # the missing ones once more, half way
-            ask([n for n in names if n not in got])
+        return read_params_with(ask, self._param_values, self._ack_cond, names, timeout_s, done, self._clock)
 
     # ------------------------------------------------------------------ send
     def _send(self, *msgs: Any) -> None:
