@@ -50,12 +50,13 @@ PX4_OBL_LAND = 4
 ARDUPILOT_FS_GCS_RTL = 1
 
 
-def mission_params(flavour: str, spray_cfg) -> dict[str, float]:
-    """The documented companion-loss parameter set of ``flavour`` (see the module doc)."""
+def mission_params(flavour: str, spray_cfg, gcs_sysid: int = 255) -> dict[str, float]:
+    """The documented companion-loss parameter set of ``flavour`` (see the module doc);
+    ``gcs_sysid``: the agent's system id (the vehicle's ``agent_system_id``), ArduPilot's GCS."""
     if flavour == "px4":
         return {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": PX4_OBL_LAND}
     if flavour == "ardupilot":
-        return {"FS_GCS_ENABLE": ARDUPILOT_FS_GCS_RTL, "FS_GCS_TIMEOUT": 5.0, "SYSID_MYGCS": 255,
+        return {"FS_GCS_ENABLE": ARDUPILOT_FS_GCS_RTL, "FS_GCS_TIMEOUT": 5.0, "SYSID_MYGCS": int(gcs_sysid),
                 "SCR_ENABLE": 1, "SPRY_ENABLE": 1, "SPRY_OUT": float(spray_cfg.servo_output),
                 "SPRY_OFF_PWM": float(spray_cfg.pwm_min_us)}
     return {}

@@ -264,6 +264,14 @@ class Vehicle(_Model):
                                   "Unique among vehicles that are not mock: real autopilots may share a radio "
                                   "network, while each mock has a link of its own.")
     component_id: int = Field(1, ge=1, le=255, description="Autopilot MAVLink component id.")
+    agent_system_id: int = Field(
+        255, ge=1, le=255,
+        description="MAVLink system id the vehicle's agent sends as (component 190), the GCS identity the "
+                    "autopilot's failsafe counts: ArduPilot's SYSID_MYGCS (MAV_GCS_SYSID from 4.7) must equal it, "
+                    "which the pre-flight checklist checks. 255 is also QGroundControl's and Mission Planner's: "
+                    "with one of them on the same autopilot, give the agent an id of its own (and set the "
+                    "parameter to it), or that ground station's heartbeats keep ArduPilot's GCS failsafe from "
+                    "firing when the agent dies. Mock: the mock's parameter is set to it.")
     connection: str = Field(
         "mock", description="'mock' (sim_bridge) or a MAVLink URL: udpin:/udpout:/tcp:HOST:PORT, /dev/ttyUSB0:57600."
     )

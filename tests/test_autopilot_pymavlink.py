@@ -889,3 +889,39 @@ def test_the_keepalive_stream_stays_quiet_while_the_mission_sends_its_own_setpoi
     time.sleep(1.0)  # the ticks stop: the stream's 20 Hz goes on
     assert 15 <= mock.setpoints_received - n1 <= 22, mock.setpoints_received - n1
     assert mock.mode == "OFFBOARD"
+
+
+def test_an_agent_with_a_system_id_of_its_own_is_missed_by_ardupilot_beside_a_ground_station_at_255(rig):
+    """QGC and Mission Planner send as system 255, the agent's default. With the agent at 245
+    (``agent_system_id``, the mock's SYSID_MYGCS set to it by the mission) the GCS failsafe
+    counts only the agent's heartbeats: once they stop, ArduPilot returns to launch, though a
+    ground station at 255 still talks to the same autopilot."""
+    m, mock, link = rig("ardupilot", prearm_delay_s=0.0, mission_kw={"extra": "agent_system_id = 245"})
+    assert mock.param("SYSID_MYGCS") == 245
+    link.connect(5)
+    assert link.read_params(["SYSID_MYGCS"], 1.0) == {"SYSID_MYGCS": 245.0}
+    request_telemetry(link, 20)
+    link.wait_ready(5)
+    link.preflight(ALT, (0.3, 0.4))
+    link.send_gcs_heartbeat(1.0)
+    host, port = mock.local_address
+    qgc = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=255, source_component=190)
+    stop = threading.Event()
+
+    def beat():
+        while not stop.is_set():
+            qgc.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            stop.wait(0.3)
+
+    t = threading.Thread(target=beat, daemon=True)
+    t.start()
+    try:
+        assert wait_until(lambda: mock.last_gcs_heartbeat is not None, 3.0)
+        time.sleep(1.0)
+        assert mock.mode == "GUIDED"
+        link.alive_for(0.1)  # the agent's heartbeats stop; the ground station's go on
+        assert wait_until(lambda: mock.mode == "RTL", mock.param("FS_GCS_TIMEOUT") + 3.0), mock.mode
+    finally:
+        stop.set()
+        t.join(2)
+        qgc.close()

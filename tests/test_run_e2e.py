@@ -125,11 +125,19 @@ def test_mixed_flavours_and_mavsdk_backend_agree_with_sim(tmp_path):
     m = load_mission(REPO / "config/paper/consensus.toml",
                      ["run.duration_s=3.0", "run.setpoint_frame=global_int"])
     vehicles = list(m.vehicles)
-    vehicles[0] = vehicles[0].model_copy(update={"flavour": "ardupilot"})
+    # (vehicle 1's agent sends as system 245, beside a ground station at 255: its checklist
+    # reads the mock's SYSID_MYGCS, which the mission set to it)
+    vehicles[0] = vehicles[0].model_copy(update={"flavour": "ardupilot", "agent_system_id": 245})
     vehicles[2] = vehicles[2].model_copy(update={"backend": "mavsdk"})
     m = with_free_ports(m.model_copy(update={"vehicles": vehicles}))
     run_res = run_mission(m, RunOptions(out=tmp_path))
     _assert_agree(simulate(m), run_res)
+    alog = mavutil.mavlink_connection(str(tmp_path / "tlogs" / "uav1.tlog"))
+    ours = set()
+    while (msg := alog.recv_msg()) is not None:
+        if msg.get_type() in ("HEARTBEAT", "COMMAND_LONG") and msg.get_srcSystem() != vehicles[0].sysid:
+            ours.add(msg.get_srcSystem())
+    assert ours == {245}, ours
     # every UAV has its agent's tlog, the MAVSDK one written by the tap in front of MAVSDK
     mlog = mavutil.mavlink_connection(str(tmp_path / "tlogs" / "uav3.tlog"))
     types = set()

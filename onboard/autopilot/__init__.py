@@ -82,7 +82,8 @@ def open_autopilot(
     """Open the link of ``vehicle_cfg`` (a ``mission.vehicles[i]``) with its configured backend.
 
     ``url`` overrides the vehicle's connection; ``clock`` is the monotonic seconds source used
-    for every timeout; extra ``kwargs`` go to the backend (``gcs_sysid``, ``tlog_path``,
+    for every timeout; extra ``kwargs`` go to the backend (``gcs_sysid``, by default the
+    vehicle's ``agent_system_id``, ``tlog_path``,
     ``command_timeout_s``, ``command_retries``, ``on_status_text``). The signing key file, if
     set, is loaded with :func:`sprayswarm.signing.load_signing_key`.
     """
@@ -94,6 +95,7 @@ def open_autopilot(
         raise ValueError(
             f"vehicles.backend: expected one of {sorted(BACKENDS)}, got {vehicle_cfg.backend!r}"
         ) from None
+    kwargs.setdefault("gcs_sysid", vehicle_cfg.agent_system_id)  # (the GCS identity the failsafe counts)
     key = None
     if vehicle_cfg.signing_key_file:
         from sprayswarm.signing import load_signing_key

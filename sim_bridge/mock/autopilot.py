@@ -203,7 +203,7 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         )
         args.update(kw)
         mock = cls(**args)
-        failsafe.apply_params(mock, {**failsafe.mission_params(mock.flavour.name, mission.spray), **v.autopilot_params})
+        failsafe.apply_params(mock, {**failsafe.mission_params(mock.flavour.name, mission.spray, v.agent_system_id), **v.autopilot_params})
         return mock
 
     # Lifecycle -------------------------------------------------------------------
