@@ -14,7 +14,8 @@ STARTS = [(8.0, 8.0), (16.0, 6.0), (6.0, 16.0)]
 def sitl_mission(path: Path, vehicles: list[dict], *, speedup: float, duration_s: float = 40.0,
                  end_action: str = "land", extra: str = "", frame: str = "global_int") -> Path:
     """Write a real-time mission for SITL vehicles. Each entry of ``vehicles`` has ``connection``,
-    ``flavour`` and optionally ``backend``; they start at :data:`STARTS` (their SITL home)."""
+    ``flavour`` and optionally ``backend`` and ``agent_system_id``; they start at :data:`STARTS`
+    (their SITL home)."""
     vs = []
     for i, v in enumerate(vehicles):
         east, north = STARTS[i]
@@ -27,6 +28,7 @@ start_north_m = {north}
 flavour = "{v['flavour']}"
 connection = "{v['connection']}"
 backend = "{v.get('backend', 'pymavlink')}"
+agent_system_id = {v.get('agent_system_id', 255)}
 tank_capacity = 60.0
 """)
     path.write_text(f"""

@@ -99,6 +99,36 @@ def test_arducopter_gcs_failsafe_returns_with_the_pump_off(tmp_path, sitls):
         obs.close()
 
 
+def test_arducopter_misses_an_agent_with_its_own_system_id_beside_a_ground_station_at_255(tmp_path, sitls):
+    """The agent sends as 245 (``agent_system_id``, MAV_GCS_SYSID set to it) while a ground
+    station at 255, QGC's id, beats on another port of the same autopilot: once the agent is
+    killed the firmware's GCS failsafe still takes the vehicle home."""
+    mission = sitl_mission(tmp_path / "m.toml", [{"flavour": "ardupilot", "connection": "tcp:127.0.0.1:5760",
+                                                 "agent_system_id": 245}], speedup=ac.SPEEDUP)
+    sitls.append(start_arducopter(tmp_path / "copter", 0, 1, home_of(mission, 0), ac.SPEEDUP,
+                                  {**ac.PARAMS, "MAV_GCS_SYSID": 245}))
+    agent = start_link_agent(mission, 1, 0.5)
+    qgc = mavutil.mavlink_connection("tcp:127.0.0.1:5762", source_system=255, source_component=190)
+    try:
+        qgc.mav.command_long_send(1, 1, 511, 0, mavutil.mavlink.MAVLINK_MSG_ID_HEARTBEAT, 2e5, 0, 0, 0, 0, 0)
+        t, _ = watch(qgc, 1, 10.0, lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == ac.COPTER_GUIDED)
+        assert t is not None, "not in GUIDED before the kill"
+        agent.send_signal(signal.SIGKILL)
+        agent.wait(5)
+        t0, t, seen = time.monotonic(), None, []
+        while t is None and time.monotonic() - t0 < 30.0 / ac.SPEEDUP + 5:
+            qgc.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            t, more = watch(qgc, 1, 0.03, lambda m: m.get_type() == "HEARTBEAT"
+                            and m.custom_mode in (ac.COPTER_RTL, ac.COPTER_LAND))
+            seen += more
+        texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]
+        assert t is not None, f"no GCS failsafe while a ground station at 255 beat on: {texts}"
+        print(f"ArduCopter failsafe {time.monotonic() - t0:.1f} s after the kill, a GCS at 255 beating ({texts})")
+    finally:
+        agent.kill()
+        qgc.close()
+
+
 def test_prearm_refusal_is_reported_with_the_autopilots_own_text(tmp_path, sitls):
     """PX4 refuses to arm below COM_ARM_BAT_MIN: `run` fails in one line carrying PX4's words.
     Its refusal names no check ("Resolve system health failures first", chunked over two
