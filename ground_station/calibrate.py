@@ -127,21 +127,38 @@ def _de_kwargs(seed: int) -> dict:
 
 
 def calibrate(prob: Problem, ex, *, seed: int = 0, popsize: int = 8, maxiter: int = 20, local_maxfev: int = 60,
-              search_budget_s: float = 600.0, quiet: bool = False, x0: dict[str, float] | None = None) -> dict:
+              search_budget_s: float = 600.0, quiet: bool = False, x0: dict[str, float] | None = None,
+              history: list[dict] | None = None, evaluations: list[dict] | None = None,
+              on_evaluation=None) -> dict:
     """Global search on the coarse grid, then a local refinement on the full grid. Returns the
-    result as plain data: the point, the cost at each stage, the history and the timings."""
+    result as plain data: the point, the cost at each stage, the history and the timings.
+
+    ``history`` (each generation's best, each refinement evaluation) and ``evaluations`` (every
+    point evaluated, with its cost and grid) are filled as the fit goes, in the caller's lists
+    when given: what an interrupted calibration had done is still there. ``on_evaluation(row)``
+    is called with each evaluation as it is made."""
     from scipy.optimize import differential_evolution, minimize
     from tqdm import tqdm
 
     d = len(prob.specs)
     fit = prob.fit_cases
-    history: list[dict] = []
+    history = [] if history is None else history
+    evaluations = [] if evaluations is None else evaluations
     t0 = time.perf_counter()
 
+    def evaluated(stage: str, point: dict[str, float], cost: float) -> None:
+        row = {"stage": stage, "grid": "coarse" if stage == "search" else "full", "cost": cost,
+               "elapsed_s": time.perf_counter() - t0, "missions": prob.missions_run, **point}
+        evaluations.append(row)
+        if on_evaluation is not None:
+            on_evaluation(row)
+
     def batch(func, xs):  # differential_evolution's map: the whole population as one batch
-        xs = [np.asarray(x) for x in xs]
-        rows = prob.run(ex, [prob.point(x) for x in xs], fit, coarse=True)
-        return [prob.cost(r) for r in rows]
+        points = [prob.point(np.asarray(x)) for x in xs]
+        costs = [prob.cost(r) for r in prob.run(ex, points, fit, coarse=True)]
+        for pt_, c in zip(points, costs):
+            evaluated("search", pt_, c)
+        return costs
 
     bar = tqdm(total=maxiter, desc="search (coarse grid)", unit="gen", disable=quiet, file=sys.stderr, leave=False)
 
@@ -171,6 +188,7 @@ def calibrate(prob: Problem, ex, *, seed: int = 0, popsize: int = 8, maxiter: in
         key = tuple(np.round(np.clip(u, 0, 1), 12))
         if key not in full_cache:
             full_cache[key] = prob.cost(prob.run(ex, [prob.point(u)], fit, coarse=False)[0])
+            evaluated("refine", prob.point(u), full_cache[key])
             history.append({"stage": "refine", "evaluation": len(full_cache), "cost": full_cache[key],
                             "elapsed_s": time.perf_counter() - t0, **prob.point(u)})
         return full_cache[key]
@@ -249,6 +267,33 @@ def _write_csv(rows: list[dict], path: Path) -> None:
         w = csv.DictWriter(f, fieldnames=columns(rows))
         w.writeheader()
         w.writerows(rows)
+
+
+EVALUATION_COLUMNS = ["stage", "grid", "cost", "elapsed_s", "missions"]
+"""The first columns of ``evaluations.csv``; the fitted parameters follow."""
+
+
+class _CsvLog:
+    """A CSV file written a row at a time and flushed after each, so that what a long run did
+    is on disk whatever ends it (Ctrl-C, a kill, a crash)."""
+
+    def __init__(self, path: Path, columns: list[str]) -> None:
+        self.path, self.columns = path, columns
+        self._f = None
+
+    def __enter__(self) -> "_CsvLog":
+        self._f = self.path.open("w", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=self.columns, extrasaction="ignore")
+        self._w.writeheader()
+        self._f.flush()
+        return self
+
+    def write(self, row: dict) -> None:
+        self._w.writerow(row)
+        self._f.flush()
+
+    def __exit__(self, *exc) -> None:
+        self._f.close()
 
 
 def pct(v: float) -> str:
@@ -431,9 +476,17 @@ def cmd_calibrate(a) -> int:
         if base is not None:  # the scales-chosen values start the search (clipped into the bounds)
             dump = base.model_dump()
             x0 = {s.name: min(max(_get(dump, s.name), s.lo), s.hi) for s in prob.specs}
-        with open_executor(a.scheduler, a.workers, a.connect_timeout_s) as ex:
-            res = calibrate(prob, ex, seed=a.seed, popsize=a.popsize, maxiter=a.maxiter, local_maxfev=a.local_maxfev,
-                            search_budget_s=a.search_budget_s, quiet=a.quiet, x0=x0)
+        history: list[dict] = []
+        evaluations: list[dict] = []
+        with open_executor(a.scheduler, a.workers, a.connect_timeout_s) as ex, \
+                _CsvLog(out / "evaluations.csv", EVALUATION_COLUMNS + [s_.name for s_ in prob.specs]) as eval_log:
+            try:
+                res = calibrate(prob, ex, seed=a.seed, popsize=a.popsize, maxiter=a.maxiter,
+                                local_maxfev=a.local_maxfev, search_budget_s=a.search_budget_s, quiet=a.quiet,
+                                x0=x0, history=history, evaluations=evaluations, on_evaluation=eval_log.write)
+            except KeyboardInterrupt:
+                _write_interrupted(out, a, prob, history, evaluations, time.perf_counter() - t0)
+                raise
             t2 = time.perf_counter()
             final = prob.run(ex, [res["point"]], prob.cases, coarse=False, desc="report", quiet=a.quiet)[0]
             sens = [] if a.no_sensitivity else sensitivity(prob, ex, res["point"], final, quiet=a.quiet)
@@ -472,8 +525,29 @@ def cmd_calibrate(a) -> int:
         (Path(a.configs_out) / "calibration.md").write_text(md)
     print(md)
     print(f"calibrate: {timings['total_s']:.0f} s; wrote {out}/calibration.md, calibration.json, residuals.csv, "
-          f"sensitivity.csv, history.csv and {len(configs)} configs in {configs[0].parent}")
+          f"sensitivity.csv, history.csv, evaluations.csv and {len(configs)} configs in {configs[0].parent}")
     return 0
+
+
+def _write_interrupted(out: Path, a, prob: Problem, history: list[dict], evaluations: list[dict], wall_s: float) -> None:
+    """What an interrupted calibration had done: ``history.csv``, ``evaluations.csv`` and a
+    ``calibration.json`` marked ``"interrupted": true`` with the best point of the last stage
+    reached (the refinement's on the full grid, else the search's on the coarse one). No
+    calibrated configs: an unfinished fit is not a calibration."""
+    stage = "refine" if any(e["stage"] == "refine" for e in evaluations) else "search"
+    done = [e for e in evaluations if e["stage"] == stage]
+    best = min(done, key=lambda e: e["cost"]) if done else None
+    names = [s_.name for s_ in prob.specs]
+    _write_csv(history, out / "history.csv")  # (evaluations.csv: written as they came)
+    meta = {"command": _command_line(a), "interrupted": True, "stage": stage, "evaluations": len(evaluations),
+            "missions": prob.missions_run, "wall_s": wall_s, "fields": prob.fields,
+            "best_so_far": None if best is None else {"grid": best["grid"], "cost": best["cost"],
+                                                      "point": {n: best[n] for n in names}}}
+    (out / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+    where = "the refinement" if stage == "refine" else "the search"
+    print(f"calibrate: interrupted in {where} after {prob.missions_run} missions; wrote {out}/history.csv, "
+          f"evaluations.csv and calibration.json (\"interrupted\": true, its best point so far; no configs)",
+          file=sys.stderr)
 
 
 def calibrated_header(cmdline: str, prob: Problem, res: dict) -> str:

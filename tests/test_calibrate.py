@@ -66,6 +66,12 @@ def test_calibrate_recovers_known_parameters_from_sim_numbers(tmp_path, capsys):
     s = from_sim_result(simulate(load_mission(out / "configs" / cfgs[0].name))).summary
     assert s["P_final"] == pytest.approx(meta["summaries"]["paper-cvt"]["P_final"], rel=1e-12)
     assert "Residuals" in (out / "calibration.md").read_text()
+    # every point evaluated, with its stage, grid and cost: the refinement's best is the fit's
+    ev = list(csv.DictReader((out / "evaluations.csv").open()))
+    assert {r["stage"] for r in ev} == {"search", "refine"}
+    assert all(r["grid"] == ("coarse" if r["stage"] == "search" else "full") for r in ev)
+    assert min(float(r["cost"]) for r in ev if r["stage"] == "refine") == pytest.approx(meta["refine"]["cost_full"])
+    assert sum(r["stage"] == "search" for r in ev) == meta["search"]["evaluations"]
 
 
 def test_calibrate_rejects_a_config_without_a_paper_row(tmp_path, capsys):
@@ -231,3 +237,45 @@ def test_the_paper_constraints_table_has_every_row_and_the_final_time_range():
     for (name, r), line in zip(rows.items(), body):
         assert line.startswith(f"| {name} | {r.S_sum:.2f} | {r.residual:.4f} |")
     assert f"T = {ft['T_s']:.1f} s" in md and 5.2 < ft["T_s"] < 5.6
+
+
+@pytest.mark.timeout(300)
+def test_an_interrupted_calibration_keeps_what_it_evaluated_and_its_best_point(tmp_path):
+    """Ctrl-C during the search: the evaluations made so far are on disk (written one by one),
+    calibration.json says it was interrupted and holds the best point of the stage reached,
+    and no calibrated config is written (an unfinished fit is not a calibration)."""
+    import signal
+    import time
+
+    cfgs = [tiny_config(tmp_path, "cvt", duration_s=4.0), tiny_config(tmp_path, "cvt_spray_limit", duration_s=4.0)]
+    out = tmp_path / "cal"
+    proc = subprocess.Popen([sys.executable, "-m", "ground_station", "calibrate", *map(str, cfgs), "--target", "paper",
+                             "--fit", "P_final,P_max", "--param", "control.k_p=0.5:3", "--param",
+                             "spray.k_pr=log:0.03:0.5", "--popsize", "6", "--maxiter", "50", "--workers", "2",
+                             "--quiet", "--out", str(out)], cwd=Path(__file__).resolve().parent.parent,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    log = out / "evaluations.csv"
+    try:
+        deadline = time.monotonic() + 200
+        while time.monotonic() < deadline and proc.poll() is None:  # the first population is in
+            if log.exists() and len(log.read_text().splitlines()) >= 1 + 12:
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, proc.communicate()[1]
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "interrupted" and "Traceback" not in err, err
+    assert "calibrate: interrupted in the search after" in err, err
+    ev = list(csv.DictReader(log.open()))
+    assert len(ev) >= 12 and {r["stage"] for r in ev} == {"search"}
+    meta = json.loads((out / "calibration.json").read_text())
+    assert meta["interrupted"] is True and meta["stage"] == "search" and meta["evaluations"] >= len(ev)
+    best = min(ev, key=lambda r: float(r["cost"]))
+    assert meta["best_so_far"]["cost"] == pytest.approx(float(best["cost"]))
+    assert meta["best_so_far"]["point"] == {k: pytest.approx(float(best[k])) for k in ("control.k_p", "spray.k_pr")}
+    assert (out / "history.csv").exists() and not (out / "configs").exists()
