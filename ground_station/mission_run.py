@@ -265,7 +265,8 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
 
             per_uav = {kind: on(cls, fn, own_key=True) for kind, cls, fn in (
                 ("truth", wire.VehicleTruth, inbox.put_truth), ("cell", wire.UavCell, inbox.put_cell),
-                ("status", wire.UavStatus, inbox.put_status), ("ready", wire.Ready, inbox.put_ready),
+                ("status", wire.UavStatus, inbox.put_status), ("ready", wire.Ready, inbox.put_agent_ready),
+                ("mock_ready", wire.Ready, inbox.put_mock_ready),
                 ("event", wire.Event, on_uav_event))}
             if len(mock_ids) < len(ids):  # real vehicles: the plume takes their position from telemetry
                 per_uav["state"] = on(wire.UavState, inbox.put_state, own_key=True)

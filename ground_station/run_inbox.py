@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 
-from sprayswarm import wire
+from sprayswarm import keys, wire
 
 from .lost import LostVehicles
 from .records import LogHistogram
@@ -107,6 +107,26 @@ class _Inbox:
         if m.stage in ("rejoined", "stays_out") and self.lost is not None:
             self.lost.back(m.vehicle_id, m.stage)  # (its event says the same, with the reason)
 
+    def put_agent_ready(self, m: wire.Ready):
+        """A Ready on an agent's key (``…/uav/<id>/ready``): a bridge's stage there is dropped."""
+        if m.stage in keys.MOCK_STAGES:
+            self._wrong_key(m, "ready")
+        else:
+            self.put_ready(m)
+
+    def put_mock_ready(self, m: wire.Ready):
+        """A Ready on the bridge's key (``…/uav/<id>/mock_ready``): only its own stages count."""
+        if m.stage in keys.MOCK_STAGES:
+            self.put_ready(m)
+        else:
+            self._wrong_key(m, "mock_ready")
+
+    def _wrong_key(self, m: wire.Ready, key: str) -> None:
+        n = self.drops.add("ReadyWrongKey")
+        log.log(logging.WARNING if n == 1 else logging.DEBUG, "dropped Ready stage %r of vehicle %d on its %s key "
+                "(ReadyWrongKey #%d): the bridge's stages come on mock_ready, the agent's on ready", m.stage,
+                m.vehicle_id, key, n)
+
     def wait(self, pred, timeout_s: float, check=None) -> bool:
         deadline = time.monotonic() + timeout_s
         with self.cond:
@@ -152,7 +172,7 @@ class TrafficLog:
         vid = ""
         if len(parts) >= 5 and parts[2] == "uav":
             vid = parts[3]
-            kind = self.KINDS.get("ready" if parts[4] == "ready" else f"uav_{parts[4]}", parts[4])
+            kind = self.KINDS.get("ready" if parts[4] in ("ready", "mock_ready") else f"uav_{parts[4]}", parts[4])
         elif len(parts) >= 3:
             kind = self.KINDS.get(parts[2], parts[2])
         else:

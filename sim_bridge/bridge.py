@@ -152,7 +152,7 @@ class Bridge:
         from sprayswarm.zenoh_conf import LOSSLESS
 
         for vid in self.ids:  # tell the ground station each mock now runs on mission time (it waits for it)
-            self._session.put(keys.ready(self.mission.name, vid),
+            self._session.put(keys.mock_ready(self.mission.name, vid),
                               wire.encode(wire.Ready(vehicle_id=vid, t_s=0.0, stage="lockstep")), **LOSSLESS)
 
     def _on_alive(self, sample) -> None:

@@ -10,6 +10,7 @@ Every key lives under ``sprayswarm/<mission>/``::
     sprayswarm/<mission>/uav/<vehicle_id>/status   UavStatus    (monitoring)
     sprayswarm/<mission>/uav/<vehicle_id>/truth    VehicleTruth (mock autopilot)
     sprayswarm/<mission>/uav/<vehicle_id>/ready    Ready        (start-up progress)
+    sprayswarm/<mission>/uav/<vehicle_id>/mock_ready  Ready     (its mock on mission time, from the bridge)
     sprayswarm/<mission>/uav/<vehicle_id>/alive    liveliness token (no payload)
     sprayswarm/<mission>/uav/<vehicle_id>/mock     liveliness token of the bridge serving its mock
     sprayswarm/<mission>/uav/<vehicle_id>/event    Event        (from that vehicle's agent)
@@ -53,6 +54,7 @@ __all__ = [
     "uav_mock",
     "uav_event",
     "ready",
+    "mock_ready",
     "uav_all",
     "uav_zone",
     "zone",
@@ -78,6 +80,7 @@ UAV_KINDS: dict[str, str] = {
     "mock": "uav_mock",
     "event": "uav_event",
     "ready": "ready",
+    "mock_ready": "mock_ready",
 }
 """Last key chunk under ``uav/<id>/`` -> kind name returned by :func:`parse`."""
 
@@ -226,6 +229,17 @@ def uav_event(mission: str, vehicle_id: int) -> str:
 def ready(mission: str, vehicle_id: int) -> str:
     """``sprayswarm/<mission>/uav/<vehicle_id>/ready``: agent start-up progress."""
     return _uav(mission, vehicle_id, "ready")
+
+
+MOCK_STAGES = ("lockstep",)
+"""The :class:`~sprayswarm.wire.Ready` stages a ``sim_bridge`` puts (on :func:`mock_ready`)."""
+
+
+def mock_ready(mission: str, vehicle_id: int) -> str:
+    """``sprayswarm/<mission>/uav/<vehicle_id>/mock_ready``: the ``sim_bridge``'s Ready for its
+    mock of this vehicle (:data:`MOCK_STAGES`), a key of its own, so that the ACL lets the bridge
+    put that and none of the agent's start-up stages."""
+    return _uav(mission, vehicle_id, "mock_ready")
 
 
 def uav_all(mission: str, kind: str) -> str:

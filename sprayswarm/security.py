@@ -153,7 +153,7 @@ def build_acl(mission: str, vehicle_ids: Sequence[int], mock_ids: Sequence[int] 
     if mocks:  # (a rule needs a key expression: a mission of real vehicles gives the bridge none)
         rules += [
             {"id": "sim-bridge-write", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-             "key_exprs": [k for v in mocks for k in (keys.uav_truth(mission, v), keys.ready(mission, v))]},
+             "key_exprs": [k for v in mocks for k in (keys.uav_truth(mission, v), keys.mock_ready(mission, v))]},
             {"id": "sim-bridge-alive", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow",
              "key_exprs": [keys.uav_mock(mission, v) for v in mocks]},
         ]

@@ -168,7 +168,7 @@ def test_acl_grants_writes_only_on_own_prefix(mission):
                 if "ingress" in rules[rid]["flows"] and "put" in rules[rid]["messages"]}
 
     assert writable("uav-7") == {"sprayswarm/keystest/uav/7/**"}  # its events go on uav/7/event
-    assert writable("sim-bridge") == {f"sprayswarm/keystest/uav/{v}/{k}" for v in (1, 7) for k in ("truth", "ready")}
+    assert writable("sim-bridge") == {f"sprayswarm/keystest/uav/{v}/{k}" for v in (1, 7) for k in ("truth", "mock_ready")}
     assert writable("monitor") == set()
     assert writable("ground-station") == {"sprayswarm/keystest/**"}
     for r in acl["rules"]:
@@ -187,7 +187,7 @@ def test_the_bridge_may_speak_only_for_the_mock_vehicles():
                 and set(rules[rid]["messages"]) & {"put", "liveliness_token"}}
 
     acl = security.build_acl("keystest", [1, 7], mock_ids=[1])
-    assert bridge_keys(acl) == {"sprayswarm/keystest/uav/1/truth", "sprayswarm/keystest/uav/1/ready",
+    assert bridge_keys(acl) == {"sprayswarm/keystest/uav/1/truth", "sprayswarm/keystest/uav/1/mock_ready",
                                 "sprayswarm/keystest/uav/1/mock"}
     real_only = security.build_acl("keystest", [1, 7], mock_ids=[])
     assert bridge_keys(real_only) == set()

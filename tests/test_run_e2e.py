@@ -430,6 +430,9 @@ def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
         vehicle_id=2, tick=t, t_s=round(0.1 * t, 9), east_m=0.05, north_m=0.95, alt_m=1.0, vel_east_mps=0.0,
         vel_north_mps=0.0, spray_rate=5.0, tank_left=1.0, sprayed_total=0.0))) for t in range(25)]
     forged.append((keys.ready(name, 1), wire.encode(wire.Ready(vehicle_id=2, t_s=0.0, stage="rejoined"))))
+    # and stages on the wrong one of the two Ready keys: the bridge's on the agent's, an agent's on the bridge's
+    forged += [(keys.ready(name, 1), wire.encode(wire.Ready(vehicle_id=1, t_s=0.0, stage="lockstep"))),
+               (keys.mock_ready(name, 1), wire.encode(wire.Ready(vehicle_id=1, t_s=0.0, stage="rejoined")))]
     stop = threading.Event()
     sent = {"zenoh": 0, "udp": 0}
 
@@ -465,6 +468,7 @@ def test_garbage_to_every_listening_process_is_dropped_and_counted(tmp_path):
     assert sent["zenoh"] > 100 and sent["udp"] > 20
     assert sum(res.extra["dropped_messages"].values()) > 0
     assert res.extra["dropped_messages"].get("IdMismatch", 0) > 0, res.extra["dropped_messages"]
+    assert res.extra["dropped_messages"].get("ReadyWrongKey", 0) > 0, res.extra["dropped_messages"]
     _assert_agree(simulate(m), res)
     logs = " ".join(p.read_text() for p in (tmp_path / "logs").glob("*.log") if p.name != "sim_bridge.log")
     assert "dropped" in logs.lower() or "bad" in logs.lower()

@@ -246,16 +246,17 @@ def test_fake_sensor_reading_is_rejected_and_changes_nothing(bundles):
 
 
 def test_roles_write_only_what_the_acl_grants(bundles):
-    """sim-bridge: truth/ready of the mock vehicles only; monitor: nothing; a vehicle: its own prefix, its events
+    """sim-bridge: truth and mock_ready of the mock vehicles only; monitor: nothing; a vehicle: its own prefix, its events
     included, but not the ground station's events; ground-station cert: anything."""
     ours, _ = bundles
     p = keys.mission_prefix(M)
     attempts = [  # (identity, key, allowed)
         ("sim-bridge", keys.uav_truth(M, 1), True),
-        ("sim-bridge", keys.ready(M, 3), True),
+        ("sim-bridge", keys.mock_ready(M, 3), True),
+        ("sim-bridge", keys.ready(M, 3), False),  # an agent's start-up stages: not the bridge's to put
         ("sim-bridge", keys.uav_state(M, 1), False),
         ("sim-bridge", keys.uav_truth(M, 2), False),  # vehicle 2 is real: no truth, no Ready of it
-        ("sim-bridge", keys.ready(M, 2), False),
+        ("sim-bridge", keys.mock_ready(M, 2), False),
         ("sim-bridge", keys.clock(M), False),
         ("monitor", keys.events(M), False),
         ("monitor", keys.uav_status(M, 1), False),
