@@ -269,8 +269,7 @@ class PX4(Flavour):
             here = m.geo.to_latlon(*m.state.pos[0])
             far_m = math.hypot((lat - here[0]) * m.geo.m_per_deg_lat, (lon - here[1]) * m.geo.m_per_deg_lon)
             if far_m > self.TAKEOFF_FAR_M:
-                m.set_mode("TAKEOFF", announce=False)
-                m.stuck_takeoff_since = m.uptime_s()
+                m.set_mode("TAKEOFF", announce=False)  # (on_tick's preflight disarm follows)
                 return R.MAV_RESULT_ACCEPTED
         if math.isnan(param7):
             alt_rel = m.param("MIS_TAKEOFF_ALT")
@@ -309,10 +308,10 @@ class PX4(Flavour):
         return linkmodel.actuator_to_spray(m.actuator[m.spray_cfg.actuator_index - 1], m.params_vehicle.pump_max_rate)
 
     def on_tick(self, m, now_s):
-        stuck = getattr(m, "stuck_takeoff_since", None)
-        if stuck is not None and m.armed and m.on_ground() and m.uptime_s() - stuck > m.param("COM_DISARM_PRFLT"):
+        # COM_DISARM_PRFLT: armed and no take-off since, in any mode (PX4 SIH, armed in
+        # AUTO.LOITER on the ground: disarmed 10 s later with this text, 2026-12-25)
+        if _armed_on_ground_for(m) > m.param("COM_DISARM_PRFLT") > 0:
             m.armed = False
-            m.stuck_takeoff_since = None
             m.statustext("Disarmed by auto preflight disarming", mav.MAV_SEVERITY_INFO)
         if m.mode == "OFFBOARD" and not m.offboard_signal_ok():
             action = self.OBL_ACTIONS.get(int(m.param("COM_OBL_RC_ACT")), "LOITER")
@@ -472,6 +471,12 @@ class ArduPilot(Flavour):
         )
 
     def on_tick(self, m, now_s):
+        # DISARM_DELAY: armed on the ground without taking off (ArduCopter 4.7 SITL, armed in
+        # GUIDED with no NAV_TAKEOFF: "Disarming motors" 10 s later, 2026-12-25)
+        if _armed_on_ground_for(m) > m.param("DISARM_DELAY") > 0:
+            m.armed = False
+            m.statustext("Disarming motors", mav.MAV_SEVERITY_INFO)
+            return
         # GCS failsafe: heartbeats from SYSID_MYGCS seen, then silent for FS_GCS_TIMEOUT.
         if int(m.param("FS_GCS_ENABLE")) == 0 or m.last_gcs_heartbeat is None or not m.armed:
             return
@@ -489,6 +494,13 @@ class ArduPilot(Flavour):
             else:
                 pwm.append(int(m.servo_pwm[k]))
         m.send(m.tx.servo_output_raw_encode(m.time_usec() & 0xFFFFFFFF, 0, *pwm))
+
+
+def _armed_on_ground_for(m) -> float:
+    """Seconds (uptime) ``m`` has been armed on the ground without taking off; 0 if it is not."""
+    if not m.armed or not m.on_ground() or m.armed_at_s is None:
+        return 0.0
+    return m.uptime_s() - m.armed_at_s
 
 
 FLAVOURS: dict[str, Flavour] = {"px4": PX4(), "ardupilot": ArduPilot()}

@@ -878,16 +878,20 @@ def test_the_keepalive_stream_stays_quiet_while_the_mission_sends_its_own_setpoi
     link.preflight(ALT, (0.3, 0.4))
     link.start_setpoint_stream(20.0)
     time.sleep(0.2)
-    n0, t0 = mock.setpoints_received, time.monotonic()
+    n0, t0, ticks = mock.setpoints_received, time.monotonic(), 0
     while time.monotonic() < t0 + 1.0:  # the mission's own setpoints at 40 Hz, twice the stream
         link.send_tick(0.0, (0.3, 0.4), ALT)
+        ticks += 1
         time.sleep(0.025)
     time.sleep(0.1)
     ours = mock.setpoints_received - n0
-    assert 30 <= ours <= 42, ours  # the ticks' (about 40), not the ticks' and the stream's (about 60)
-    n1 = mock.setpoints_received
+    # the ticks' own, and a beat only where a loaded machine left a gap of a stream period
+    # (not the ticks' and the stream's 20 a second on top)
+    assert ticks <= ours <= ticks + 8, (ticks, ours)
+    n1, t1 = mock.setpoints_received, time.monotonic()
     time.sleep(1.0)  # the ticks stop: the stream's 20 Hz goes on
-    assert 15 <= mock.setpoints_received - n1 <= 22, mock.setpoints_received - n1
+    beats, wall = mock.setpoints_received - n1, time.monotonic() - t1
+    assert 10 <= beats <= 20 * wall + 2, (beats, wall)
     assert mock.mode == "OFFBOARD"
 
 

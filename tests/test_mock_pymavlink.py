@@ -589,3 +589,26 @@ def test_mock_group_runs_each_mock_as_alone():
         for c in clients:
             c.close()
     assert all(m._sock is None for m in mocks)
+
+
+@pytest.mark.parametrize("flavour, param, text", [("ardupilot", "DISARM_DELAY", "Disarming motors"),
+                                                  ("px4", "COM_DISARM_PRFLT", "Disarmed by auto preflight disarming")])
+def test_a_vehicle_armed_that_does_not_take_off_disarms_itself(rig, flavour, param, text):
+    """As the real firmware (ArduCopter 4.7 armed in GUIDED, PX4 SIH in AUTO.LOITER, both with
+    no take-off: disarmed 10 s of their time later, with these texts, 2026-12-25): armed on the
+    ground for the parameter's seconds, the mock disarms; one that takes off at once does not."""
+    m, c = rig(flavour, prearm_delay_s=0.0)
+    m.set_param(param, 1.0)
+    mode = (1, 4) if flavour == "ardupilot" else (1, 4, 3)  # GUIDED; PX4: AUTO.LOITER (main 4, sub 3)
+    assert c.cmd(176, *mode).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    t0 = time.monotonic()
+    assert c.recv(["STATUSTEXT"], 4.0, lambda t: text in t.text) is not None, c.texts
+    assert not m.armed and 0.9 <= time.monotonic() - t0 <= 3.0
+    # armed and taking off at once: still armed, in the air, after the delay
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+    alt7 = 5.0 if flavour == "ardupilot" else GEO.alt0_m + 5.0  # ArduPilot: relative; PX4: AMSL
+    nan = float("nan")
+    assert c.cmd(22, 0, 0, 0, nan, nan, nan, alt7).result == mav.MAV_RESULT_ACCEPTED
+    time.sleep(1.5)
+    assert m.armed and not m.on_ground(), (m.armed, m.landed_state)

@@ -145,7 +145,7 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         self._params: dict[str, list] = {k: [float(v), t] for k, (v, t) in flavour.default_params(spray_cfg, tank_capacity).items()}
         # what a new link gets unasked; SET_MESSAGE_INTERVAL with interval 0 gives DEFAULT_INTERVALS_S
         self._intervals: dict[str, float | None] = dict(flavour.unasked_intervals_s)
-        self.stuck_takeoff_since: float | None = None
+        self.armed_at_s: float | None = None  # uptime when last armed
         self._next_due: dict[str, float] = {}
         self._next_due_mission: dict[str, float] = {}  # active lockstep: the same, in mission time
 

@@ -193,6 +193,7 @@ class CommandHandlers:
                 self.statustext(reason, mav.MAV_SEVERITY_CRITICAL)
                 return mav.MAV_RESULT_FAILED
             self.armed = True
+            self.armed_at_s = self.uptime_s()  # (the auto-disarm of a vehicle that does not take off)
             self.gcs_failsafe = False
             self.statustext("Arming motors", mav.MAV_SEVERITY_INFO)
             return mav.MAV_RESULT_ACCEPTED
