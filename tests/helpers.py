@@ -1,7 +1,10 @@
 """Small helpers shared by the real-peer tests."""
 
+import contextlib
 import random
+import signal
 import socket
+import subprocess
 import time
 
 
@@ -38,6 +41,25 @@ def wait_until(pred, timeout_s: float = 5.0, every=None) -> bool:
             return True
         time.sleep(0.02)
     return pred()
+
+
+@contextlib.contextmanager
+def child(cmd, **popen_kw):
+    """``subprocess.Popen(cmd, **popen_kw)``, killed and reaped on the way out if it still runs
+    (a test that failed before it ended it)."""
+    p = subprocess.Popen(cmd, **popen_kw)
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+
+
+def interrupt(p: subprocess.Popen, timeout_s: float = 60.0) -> str:
+    """Ctrl-C (SIGINT) to ``p``, then its stderr once it has exited (``stderr=PIPE``)."""
+    p.send_signal(signal.SIGINT)
+    return p.communicate(timeout=timeout_s)[1]
 
 
 def ack_frames(frames) -> list[bytes]:

@@ -244,30 +244,25 @@ def test_an_interrupted_calibration_keeps_what_it_evaluated_and_its_best_point(t
     """Ctrl-C during the search: the evaluations made so far are on disk (written one by one),
     calibration.json says it was interrupted and holds the best point of the stage reached,
     and no calibrated config is written (an unfinished fit is not a calibration)."""
-    import signal
     import time
+
+    from .helpers import child, interrupt
 
     cfgs = [tiny_config(tmp_path, "cvt", duration_s=4.0), tiny_config(tmp_path, "cvt_spray_limit", duration_s=4.0)]
     out = tmp_path / "cal"
-    proc = subprocess.Popen([sys.executable, "-m", "ground_station", "calibrate", *map(str, cfgs), "--target", "paper",
-                             "--fit", "P_final,P_max", "--param", "control.k_p=0.5:3", "--param",
-                             "spray.k_pr=log:0.03:0.5", "--popsize", "6", "--maxiter", "50", "--workers", "2",
-                             "--quiet", "--out", str(out)], cwd=Path(__file__).resolve().parent.parent,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     log = out / "evaluations.csv"
-    try:
+    with child([sys.executable, "-m", "ground_station", "calibrate", *map(str, cfgs), "--target", "paper",
+                "--fit", "P_final,P_max", "--param", "control.k_p=0.5:3", "--param", "spray.k_pr=log:0.03:0.5",
+                "--popsize", "6", "--maxiter", "50", "--workers", "2", "--quiet", "--out", str(out)],
+               cwd=Path(__file__).resolve().parent.parent, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+               text=True) as proc:
         deadline = time.monotonic() + 200
         while time.monotonic() < deadline and proc.poll() is None:  # the first population is in
             if log.exists() and len(log.read_text().splitlines()) >= 1 + 12:
                 break
             time.sleep(0.1)
         assert proc.poll() is None, proc.communicate()[1]
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        err = interrupt(proc)
     assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1] == "interrupted" and "Traceback" not in err, err
     assert "calibrate: interrupted in the search after" in err, err

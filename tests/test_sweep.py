@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from ground_station.cli import main
 from ground_station.sweep import SweepError, design, flatten_summary, parse_param, read_table, run_sweep
 
-from .helpers import wait_until
+from .helpers import child, interrupt, wait_until
 from .sweep_helpers import REPO, same_rows, tiny_config
 
 
@@ -220,18 +220,12 @@ def test_an_interrupted_pool_run_ends_with_interrupted_and_nothing_of_its_pool(t
     cfg = tiny_config(tmp_path, duration_s=40.0)
     args = {"sweep": ["sweep", str(cfg), "--param", "control.k_p=0.5:4:8"],
             "calibrate": ["calibrate", str(REPO / "config/paper/cvt.toml"), "--target", "paper", "--fit", "P_final"]}
-    proc = subprocess.Popen([sys.executable, "-m", "ground_station", *args[command], "--workers", "2", "--quiet",
-                             "--out", str(tmp_path / "o")], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-    try:
+    with child([sys.executable, "-m", "ground_station", *args[command], "--workers", "2", "--quiet",
+                "--out", str(tmp_path / "o")], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+               text=True) as proc:
         assert wait_until(lambda: len(_children(proc.pid)) >= 3, timeout_s=60), "the pool never started"
         time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        err = interrupt(proc)
     assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1] == "interrupted" and "leaked" not in err and "Traceback" not in err, err
 
