@@ -604,7 +604,7 @@ def test_a_vehicle_armed_that_does_not_take_off_disarms_itself(rig, flavour, par
     assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
     t0 = time.monotonic()
     assert c.recv(["STATUSTEXT"], 4.0, lambda t: text in t.text) is not None, c.texts
-    assert not m.armed and 0.9 <= time.monotonic() - t0 <= 3.0
+    assert not m.armed and 0.5 <= time.monotonic() - t0 <= 3.0  # (1 s after the arm, less its ACK's way back)
     # armed and taking off at once: still armed, in the air, after the delay
     assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
     alt7 = 5.0 if flavour == "ardupilot" else GEO.alt0_m + 5.0  # ArduPilot: relative; PX4: AMSL
