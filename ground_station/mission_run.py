@@ -34,7 +34,7 @@ from sprayswarm import keys, layout, wire
 from sprayswarm.config import Mission, mission_to_toml
 from sprayswarm.vehicle_ids import format_ids
 from sprayswarm.process import check_stop, deferred_interrupts
-from sprayswarm.zenoh_conf import SessionScope, dial_endpoints, router_config, zerror_text
+from sprayswarm.zenoh_conf import ZENOH_LEASE_S, SessionScope, dial_endpoints, lease_ms, router_config, zerror_text
 
 from .live import LiveOutputs
 from .lost import LostVehicles
@@ -124,11 +124,13 @@ from .run_inbox import TrafficLog, _Inbox  # noqa: E402
 from .run_timing import _cpu_s, run_timing, timing_line  # noqa: E402,F401
 
 
-def _mission_router(listen, tls, acl):
-    """The ground station's router session (a context manager that closes it). Raises
-    :class:`RunFailed` in one line when it cannot listen, say on a port another run holds."""
+def _mission_router(listen, tls, acl, lease_s: float):
+    """The ground station's router session (a context manager that closes it), with the
+    mission's Zenoh lease. Raises :class:`RunFailed` in one line when it cannot listen, say on a
+    port another run holds."""
     try:
-        return contextlib.closing(SessionScope(zenoh.open(router_config(listen, tls=tls, acl=acl))))
+        return contextlib.closing(SessionScope(zenoh.open(router_config(listen, tls=tls, acl=acl,
+                                                                        lease_ms=lease_ms(lease_s)))))
     except zenoh.ZError as err:
         raise RunFailed(f"cannot open the mission router on {', '.join(listen)}: {zerror_text(err)} (another "
                         "run on these ports? `run --auto-ports` picks free ones)") from None
@@ -248,7 +250,7 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
     sup = Supervisor(out / "logs", warm=opts.warm)  # its on_lost hook is set with the lost vehicles' record
     lost = None
     try:
-        with deferred_interrupts(), _mission_router(listen, router_tls, acl) as scope:
+        with deferred_interrupts(), _mission_router(listen, router_tls, acl, m.run.zenoh_lease_s) as scope:
             cfg_msg = wire.encode(wire.MissionConfig.from_toml(m.name, mission_toml))
 
             def serve_config(query):
@@ -494,9 +496,11 @@ def start_agents(sup: Supervisor, m: Mission, endpoint: str, tlog_dir: Path, ext
             name, who = f"host{hosts}", ["--vehicles", format_ids(group)]
         real = any(m.vehicle(v).connection != "mock" for v in group)
         arm = (["--arm"] + (["--insecure"] if insecure else [])) if real else []
+        # (the agents' sessions open before they fetch the mission: its lease goes on the command line)
+        lease = [] if m.run.zenoh_lease_s == ZENOH_LEASE_S else ["--zenoh-lease-s", f"{m.run.zenoh_lease_s:g}"]
         children.append(sup.start(name, ["-m", "onboard", "--mission", m.name, "--router", endpoint, *who,
                                          "--tlog-dir", str(tlog_dir), "--journal-dir", str(tlog_dir), *arm,
-                                         *extra], vehicles=group))
+                                         *lease, *extra], vehicles=group))
     return children
 
 

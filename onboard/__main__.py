@@ -52,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--journal", help="spray journal file: rewritten every tick, read back after a restart "
                    "(one vehicle only)")
     p.add_argument("--journal-dir", help="keep uav<id>.journal here for every vehicle")
+    p.add_argument("--zenoh-lease-s", type=float, metavar="S",
+                   help="Zenoh link lease of this process's sessions (default: the --config mission's "
+                        "run.zenoh_lease_s; with --mission, 10 s, as the sessions open before the mission is fetched)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -94,6 +97,11 @@ def _positive(seconds: float) -> None:
         raise ValueError(f"expected seconds > 0, got {seconds:g}")
 
 
+def _lease(seconds: float) -> None:
+    if not (math.isfinite(seconds) and 1.0 <= seconds <= 600.0):
+        raise ValueError(f"expected a lease of 1 to 600 s (run.zenoh_lease_s), got {seconds:g}")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = warm_argv(sys.argv[1:] if argv is None else argv, _preload)
     p = _parser()
@@ -104,11 +112,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --vehicles: {e}", file=sys.stderr)
         return EXIT_USAGE
     from sprayswarm.config_schema import validate_mavlink_url
-    from sprayswarm.zenoh_conf import validate_endpoint
+    from sprayswarm.zenoh_conf import ZENOH_LEASE_S, lease_ms, validate_endpoint
 
     for flag, check in (("--mavlink", lambda: a.mavlink is None or validate_mavlink_url(a.mavlink)),
                         ("--router", lambda: [validate_endpoint(ep) for ep in a.router or []]),
-                        ("--start-timeout", lambda: _positive(a.start_timeout))):
+                        ("--start-timeout", lambda: _positive(a.start_timeout)),
+                        ("--zenoh-lease-s", lambda: a.zenoh_lease_s is None or _lease(a.zenoh_lease_s))):
         try:  # checked before anything starts (a bad --router showed only as "no heartbeat" 15 s later)
             check()
         except ValueError as e:
@@ -157,6 +166,10 @@ def main(argv: list[str] | None = None) -> int:
             print("error: --mission needs --router tcp/HOST:PORT", file=sys.stderr)
             return EXIT_USAGE
         mission = load_mission(a.config) if a.config else None
+        if a.zenoh_lease_s is not None:  # every session of this process, the fetching one included
+            lease_s = a.zenoh_lease_s
+        else:
+            lease_s = mission.run.zenoh_lease_s if mission is not None else ZENOH_LEASE_S
         router = a.router or _config_router(mission, vids, a.config)
         if router is None:
             return EXIT_USAGE
@@ -166,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             from onboard.agent import fetch_mission
 
             if bundle is None:  # the session the agents will share fetches the config too
-                scope = open_router_scope(router)
+                scope = open_router_scope(router, lease_ms=lease_ms(lease_s))
             mission = fetch_mission(router, a.mission, tls=tls_of(vids[0]), scope=scope)
         missing = [v for v in vids if v not in mission.vehicle_ids]
         if missing:
@@ -181,6 +194,13 @@ def main(argv: list[str] | None = None) -> int:
                   "network could read and command the mission; pass --insecure to fly without one",
                   file=sys.stderr)
             return EXIT_USAGE
+        if mission.run.zenoh_lease_s != lease_s:  # the sessions this process opens hold the lease it was given
+            if mission.run.zenoh_lease_s != ZENOH_LEASE_S and a.zenoh_lease_s is None:
+                logging.getLogger("onboard").warning(
+                    "the mission's run.zenoh_lease_s is %g s, but this process's sessions were opened before it "
+                    "was fetched and keep %g s: pass --zenoh-lease-s %g", mission.run.zenoh_lease_s, lease_s,
+                    mission.run.zenoh_lease_s)
+            mission = mission.model_copy(update={"run": mission.run.model_copy(update={"zenoh_lease_s": lease_s})})
         if bundle is not None:  # each vehicle signs MAVLink with its own key from the bundle
             vehicles = [v.model_copy(update={"signing_key_file": str(bundle.signing_key_file(v.id))})
                         if v.id in vids else v for v in mission.vehicles]
@@ -190,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                  "hand-over (a warm process: imported before it)" if warm else "interpreter and imports",
                  "?" if up_s is None else f"{up_s:.2f}", time.monotonic() - t0)
         if len(vids) == 1:  # before it opens its autopilot link: is this vehicle's agent live elsewhere?
-            scope = check_alone(router, mission.name, vids[0], tls=tls_of(vids[0]), scope=scope) or scope
+            scope = check_alone(router, mission.name, vids[0], tls=tls_of(vids[0]), scope=scope,
+                                lease_s=lease_s) or scope
         agents = build_agents(mission, vids, router, mavlink=a.mavlink, tlog=a.tlog, tlog_dir=a.tlog_dir,
                               journal=a.journal, journal_dir=a.journal_dir, arm=a.arm, tls_of=tls_of,
                               start_timeout_s=a.start_timeout)

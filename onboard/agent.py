@@ -84,6 +84,8 @@ class AgentOptions:
     agent restarts mid-mission, so a rebooted companion computer knows what its pump spent."""
     link_faults: object | None = None
     """Seeded Zenoh receive faults (:class:`onboard.linkfaults.SampleFaults`), for tests and benchmarks."""
+    lease_ms: int | None = None
+    """The Zenoh lease of the sessions the agent opens itself (``run.zenoh_lease_s``; None: Zenoh's)."""
 
 
 LOCKSTEP_WAKE_S = 0.25
@@ -214,8 +216,8 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         without one, the agent opens a session of its own."""
         if bus is None:
             # two sessions: the data one, and a small one for the swarm's liveliness
-            with open_session(client_config(self.opts.router, tls=self.opts.tls)) as scope, \
-                    open_session(client_config(self.opts.router, tls=self.opts.tls)) as ctl:
+            conf = lambda: client_config(self.opts.router, tls=self.opts.tls, lease_ms=self.opts.lease_ms)  # noqa: E731
+            with open_session(conf()) as scope, open_session(conf()) as ctl:
                 return self.run(SharedSession(scope, shared=False, ctl=ctl).view())
         try:
             return self._run(bus)

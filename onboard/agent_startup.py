@@ -22,7 +22,7 @@ import numpy as np
 from sprayswarm import keys, wire
 from sprayswarm.config import Mission, load_mission_text
 from sprayswarm.process import deferred_interrupts
-from sprayswarm.zenoh_conf import client_config, open_session
+from sprayswarm.zenoh_conf import client_config, open_session, token_grace_s
 
 from .bus import AgentBus
 from .host import refuse_a_second_agent
@@ -67,7 +67,8 @@ class AgentStartup:
         from .autopilot import open_autopilot
 
         # before anything of this agent is declared and before its autopilot link opens
-        refuse_a_second_agent(scope, keys.uav_alive(self.name, self.vid), self.vid)
+        refuse_a_second_agent(scope, keys.uav_alive(self.name, self.vid), self.vid,
+                              token_grace_s(self.m.run.zenoh_lease_s))
         self.links = NeighbourLinks(self.m, self.vid, scope, self._rx_state, self._rx_cell, self.lockstep)
         pub_status = scope.publisher(keys.uav_status(self.name, self.vid))
         # the ground station waits on each stage (connected, airborne, rejoined) and on the events

@@ -37,7 +37,7 @@ from typing import Callable
 
 from sprayswarm.config import ConfigError, Mission
 from sprayswarm.process import usable_cores
-from sprayswarm.zenoh_conf import TOKEN_GRACE_S, tokens_still_held
+from sprayswarm.zenoh_conf import TOKEN_GRACE_S, ZENOH_LEASE_S, lease_ms, token_grace_s, tokens_still_held
 from sprayswarm.vehicle_ids import format_ids, parse_ids
 
 from .logtag import agent_label
@@ -75,11 +75,12 @@ def refuse_a_second_agent(scope, key: str, vid: int, grace_s: float = DUPLICATE_
                              f"(liveliness token {key}); refusing to start a second one")
 
 
-def check_alone(router: list[str], mission: str, vid: int, tls=None, scope=None):
+def check_alone(router: list[str], mission: str, vid: int, tls=None, scope=None, lease_s: float = ZENOH_LEASE_S):
     """A lone agent, before it opens its autopilot link (on Linux two processes may bind one
     UDP port, and the newer one takes the datagrams): :class:`DuplicateAgent` if vehicle
     ``vid`` has a live agent on the mission's router. Asks on ``scope`` or on a session opened
-    for it; returns the session it opened (without TLS, for the agent to go on with) or None.
+    for it (with the mission's lease ``lease_s``, whose grace it gives a held token); returns the
+    session it opened (without TLS, for the agent to go on with) or None.
     An unreachable router is not this check's to report: the agent hears its autopilot first,
     then fails on the router as before."""
     from sprayswarm import keys
@@ -87,11 +88,11 @@ def check_alone(router: list[str], mission: str, vid: int, tls=None, scope=None)
     own = None
     if scope is None:
         try:
-            own = open_router_scope(router, tls)
+            own = open_router_scope(router, tls, lease_ms(lease_s))
         except RouterUnreachable:
             return None
     try:
-        refuse_a_second_agent(scope or own, keys.uav_alive(mission, vid), vid)
+        refuse_a_second_agent(scope or own, keys.uav_alive(mission, vid), vid, token_grace_s(lease_s))
     except BaseException:
         if own is not None:
             own.close()
@@ -201,7 +202,7 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
     from .bus import SharedSession
 
     def open_scope(tls=None):
-        return open_router_scope(router, tls)
+        return open_router_scope(router, tls, lease_ms(mission.run.zenoh_lease_s))
 
     prefix = "" if len(agents) == 1 else "vehicle {vid}: "
     scopes = []
@@ -266,15 +267,16 @@ def run_host(mission: Mission, agents: list[HostedAgent], router: list[str], tls
             scope.close()
 
 
-def open_router_scope(router: list[str], tls=None):
-    """A client session (a :class:`~sprayswarm.zenoh_conf.SessionScope`) on ``router``; no router
-    answering is :class:`RouterUnreachable`, one line (the agents' link failure)."""
+def open_router_scope(router: list[str], tls=None, lease_ms: int | None = None):
+    """A client session (a :class:`~sprayswarm.zenoh_conf.SessionScope`) on ``router`` with the
+    Zenoh lease ``lease_ms`` (None: Zenoh's); no router answering is :class:`RouterUnreachable`,
+    one line (the agents' link failure)."""
     import zenoh
 
     from sprayswarm.zenoh_conf import SessionScope, client_config, zerror_text
 
     try:
-        return SessionScope(zenoh.open(client_config(router, tls=tls)))
+        return SessionScope(zenoh.open(client_config(router, tls=tls, lease_ms=lease_ms)))
     except zenoh.ZError as err:
         raise RouterUnreachable(f"zenoh router {', '.join(router)}: {zerror_text(err)}") from None
 
@@ -340,7 +342,8 @@ def build_agents(mission: Mission, vids: list[int], router: list[str], *, mavlin
             jpath = str(Path(journal_dir) / f"uav{vid}.journal") if journal_dir is not None else journal
             opts = AgentOptions(router=router, mavlink_url=mavlink, tlog_path=tlogs[vid], arm_confirmed=arm,
                                 tls=tls_of(vid), startup_gate=gate, start_timeout_s=start_timeout_s,
-                                journal_path=jpath, link_faults=link_faults(mission, vid))
+                                journal_path=jpath, link_faults=link_faults(mission, vid),
+                                lease_ms=lease_ms(mission.run.zenoh_lease_s))
             out.append(HostedAgent(vid, Agent(mission, vid, opts, autopilot=links.get(vid))))
         return out
     except BaseException:

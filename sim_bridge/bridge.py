@@ -81,10 +81,11 @@ class Bridge:
         import zenoh
 
         from sprayswarm import keys
-        from sprayswarm.zenoh_conf import LOSSLESS, client_config, zerror_text
+        from sprayswarm.zenoh_conf import LOSSLESS, client_config, lease_ms, zerror_text
 
         try:
-            self._session = zenoh.open(client_config([self.zenoh_endpoint], tls=self.tls))
+            self._session = zenoh.open(client_config([self.zenoh_endpoint], tls=self.tls,
+                                                     lease_ms=lease_ms(self.mission.run.zenoh_lease_s)))
         except zenoh.ZError as err:  # no router answers: one line, without zenoh's Rust source location
             raise BridgeUnreachable(f"zenoh router {self.zenoh_endpoint}: {zerror_text(err)}") from None
         self._refuse_a_second_bridge()
@@ -105,7 +106,7 @@ class Bridge:
         bridges of one mock both streamed to its agent's port (UDP: nothing refuses the second),
         which then heard two autopilots of one system id, and the ground station two truths."""
         from sprayswarm import keys
-        from sprayswarm.zenoh_conf import live_tokens, tokens_still_held
+        from sprayswarm.zenoh_conf import live_tokens, token_grace_s, tokens_still_held
 
         name = self.mission.name
 
@@ -113,7 +114,7 @@ class Bridge:
             return sorted(k for k in live_tokens(self._session, keys.uav_all(name, "mock"))
                           if keys.parse(k, name).id in self.ids)
 
-        held = tokens_still_held(ours)
+        held = tokens_still_held(ours, token_grace_s(self.mission.run.zenoh_lease_s))
         if held:
             self._session.close()
             self._session = None

@@ -311,6 +311,14 @@ class Run(_Model):
     router_listen: list[str] = Field(
         default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Zenoh router listen endpoints."
     )
+    zenoh_lease_s: float = Field(
+        10.0, ge=1.0, le=600.0,
+        description="Zenoh link lease of every process of the mission (transport/link/tx/lease, Zenoh's 10 s "
+                    "by default), s: a process whose link dies without closing (a companion computer that lost "
+                    "power, a cut radio link) is dropped by the router, and its agents' liveliness tokens with "
+                    "it, this long after it last spoke. Shorter: the swarm counts a silent agent lost sooner "
+                    "(and a lockstep run waits less for it); longer: a flaky radio link's gaps are ridden out. "
+                    "A process's own lease is what the router applies to it.")
     end_action: Literal["land", "rtl"] = Field("land", description="What vehicles do at the end of the mission.")
     link_timeout_s: PosFloat = Field(3.0, description="Agent failsafe: Zenoh link silence before hold then RTL, s.")
     autopilot_timeout_s: PosFloat = Field(15.0, description="Agent exits if its autopilot never answers, s.")

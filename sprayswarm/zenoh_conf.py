@@ -46,6 +46,8 @@ __all__ = [
     "live_tokens",
     "tokens_still_held",
     "TOKEN_GRACE_S",
+    "lease_ms",
+    "token_grace_s",
     "ZENOH_LEASE_S",
 ]
 
@@ -467,11 +469,26 @@ def live_tokens(session: zenoh.Session, key: str, timeout_s: float = 1.0) -> lis
 
 
 ZENOH_LEASE_S = 10.0
-"""Zenoh's link lease (``transport/link/tx/lease``, its default, which this project keeps): a
+"""Zenoh's link lease (``transport/link/tx/lease``, its default and ``run.zenoh_lease_s``'s): a
 session whose peer vanished without closing (a cut radio link, a companion computer that lost
-power) is dropped, and its liveliness tokens with it, only this long after it last spoke."""
+power) is dropped, and its liveliness tokens with it, only this long after it last spoke. The
+router applies to a session the lease that session was opened with (measured: a client with
+a 1 s lease, SIGSTOPped, lost its token 0.76 s later whatever the router's lease; one with
+the default, 9 s later under a router with a 1 s lease)."""
 
-TOKEN_GRACE_S = ZENOH_LEASE_S + 2.0
+
+def lease_ms(lease_s: float | None) -> int | None:
+    """``run.zenoh_lease_s`` as the config's ``lease_ms`` (None: Zenoh's default)."""
+    return None if lease_s is None else int(round(float(lease_s) * 1000.0))
+
+
+def token_grace_s(lease_s: float = ZENOH_LEASE_S) -> float:
+    """How long a live token found at start-up may take to go (:data:`TOKEN_GRACE_S` for a
+    mission whose processes hold the lease ``lease_s``)."""
+    return float(lease_s) + 2.0
+
+
+TOKEN_GRACE_S = token_grace_s()
 """How long a live token found at start-up may take to go before :func:`tokens_still_held`
 counts it as held: longer than the lease, so that the token of an agent whose link died
 silently (its restart on a rebooted companion computer, the network back) is not taken for a

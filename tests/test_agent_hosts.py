@@ -234,6 +234,8 @@ def test_onboard_vehicles_flag_rejects_a_bad_list_and_a_single_vehicle_option_in
     (["--vehicle", "1", "--router", "tcp/"], "--router: endpoint 'tcp/': expected PROTO/HOST:PORT"),
     (["--vehicle", "1", "--start-timeout", "-1"], "--start-timeout: expected seconds > 0, got -1"),
     (["--vehicle", "1", "--start-timeout", "nan"], "--start-timeout: expected seconds > 0, got nan"),
+    (["--vehicle", "1", "--zenoh-lease-s", "0.1"], "--zenoh-lease-s: expected a lease of 1 to 600 s "
+                                                    "(run.zenoh_lease_s), got 0.1"),
     (["--vehicles", "1-99999999999"], "expected ids up to 50000"),
     (["--vehicles", "1,1"], "vehicle ids: vehicle 1 is listed twice in '1,1'"),
     (["--vehicles", "1-100"], "vehicle 5-100 is not in mission 'paper-cvt'"),

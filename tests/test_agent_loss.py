@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from benchmarks.faults import kill_agent, plans_without
+from benchmarks.faults import agent_pid, kill_agent, plans_without
 from onboard.agent_journal import last_record
 from ground_station.mission_run import RunOptions, run_mission, with_free_ports
 from ground_station.outputs import from_sim_result, load_run, write_run
@@ -106,6 +106,41 @@ def test_agent_killed_mid_mission_lockstep_the_swarm_flies_on(tmp_path, flavour)
     for v in (1, 3, 4):
         assert "mission_end" in " ".join(e["kind"] for e in res.extra["events"] if e["vehicle_id"] == v)
     _assert_bridge_warns_of_the_lost_agent_alone(tmp_path, 2, "its agent is gone; stepping on the ground-station clock")
+
+
+def test_an_agent_whose_link_goes_silent_is_lost_after_the_missions_lease(tmp_path):
+    """A companion computer that loses power says nothing more and closes nothing: its TCP link
+    stays open (here its agent's process is SIGSTOPped at t = 2 s), and the router drops it, its
+    liveliness token with it, only once its Zenoh lease runs out. With ``run.zenoh_lease_s = 2``
+    the lockstep run waits about 2 s for it, where Zenoh's default would hold it 10 s; then every
+    other agent drops it, the ground station records the loss, and the run flies on to its end."""
+    m = with_free_ports(load_mission(CONSENSUS, [*PER_VEHICLE, "run.duration_s=6.0", "run.zenoh_lease_s=2"]))
+    state: dict = {"gaps": []}
+
+    def progress(rec):
+        now = time.monotonic()
+        if rec.tick == 20 and "pid" not in state:
+            state["pid"] = agent_pid(m, 2)
+            os.kill(state["pid"], signal.SIGSTOP)
+        elif "pid" in state:
+            state["gaps"].append(now - state["last"])
+            if state["gaps"][-1] > 1.0 and "killed" not in state:  # (lost by then: a stopped process
+                state["killed"] = True  # would keep the end waiting, deaf to the run's SIGTERM)
+                os.kill(state["pid"], signal.SIGKILL)
+        state["last"] = now
+
+    try:
+        res = run_mission(m, RunOptions(out=tmp_path, progress=progress, tick_timeout_s=30))
+    finally:
+        if "pid" in state and "killed" not in state:
+            os.kill(state["pid"], signal.SIGKILL)
+    stall = max(state["gaps"])
+    assert 1.0 < stall < 6.0, state["gaps"]  # the 2 s lease, not Zenoh's 10 s
+    assert len(res.ticks) == 60 and res.extra["lost_vehicles"] == [2]
+    assert [e["vehicle_id"] for e in res.extra["events"] if e["kind"] == "vehicle_lost"] == [2]
+    for v in (1, 3, 4):
+        assert "mission_end" in " ".join(e["kind"] for e in res.extra["events"] if e["vehicle_id"] == v)
+    print(f"\nagent 2 stopped (SIGSTOP) at t = 2 s: the run waited {stall:.2f} s for it (lease 2 s)")
 
 
 def _assert_bridge_warns_of_the_lost_agent_alone(run_dir: Path, lost: int, why: str) -> None:

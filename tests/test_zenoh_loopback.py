@@ -433,3 +433,46 @@ def test_the_token_of_an_agent_whose_link_died_silently_goes_within_the_duplicat
         finally:
             p.kill()
             p.wait(10)
+
+
+def test_the_router_drops_a_silent_session_after_that_sessions_own_lease(tmp_path):
+    """``run.zenoh_lease_s``: a client opened with a 1 s lease and then stopped (SIGSTOP: its
+    TCP link stays open and says nothing) loses its liveliness token about a second later,
+    under a router left at Zenoh's default; one opened with the default still holds it then.
+    The lease that counts is the silent process's own, so every process of a mission takes
+    the mission's (measured: a default-lease client under a 1 s router went after 9 s)."""
+    from sprayswarm.zenoh_conf import lease_ms
+
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+
+    def holder(key: str, lease_s):
+        return textwrap.dedent(f"""
+            import sys, time, zenoh
+            from sprayswarm.zenoh_conf import client_config
+            s = zenoh.open(client_config([{ep!r}], lease_ms={lease_ms(lease_s)!r}))
+            tok = s.liveliness().declare_token({key!r})
+            print("held", flush=True)
+            time.sleep(600)
+        """)
+
+    short, default = keys.uav_alive("lease", 1), keys.uav_alive("lease", 2)
+    with Router([ep]), open_session(client_config([ep])) as scope:
+        procs = [subprocess.Popen([sys.executable, "-c", holder(k, lease)], stdout=subprocess.PIPE, text=True,
+                                  cwd=REPO) for k, lease in ((short, 1.0), (default, None))]
+        try:
+            for p in procs:
+                assert p.stdout.readline().strip() == "held"
+            assert wait_until(lambda: len(scope.live_tokens(keys.uav_all("lease", "alive"))) == 2, 5.0)
+            for p in procs:
+                p.send_signal(signal.SIGSTOP)
+            t0 = time.monotonic()
+            assert wait_until(lambda: not scope.live_tokens(short), 5.0)
+            gone_s = time.monotonic() - t0
+            assert 0.3 < gone_s < 3.0, gone_s
+            time.sleep(max(0.0, 3.0 - gone_s))
+            assert scope.live_tokens(default), "the default-lease session went within 3 s"
+        finally:
+            for p in procs:
+                p.kill()
+                p.wait(10)
