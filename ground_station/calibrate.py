@@ -128,30 +128,26 @@ def _de_kwargs(seed: int) -> dict:
 
 def calibrate(prob: Problem, ex, *, seed: int = 0, popsize: int = 8, maxiter: int = 20, local_maxfev: int = 60,
               search_budget_s: float = 600.0, quiet: bool = False, x0: dict[str, float] | None = None,
-              history: list[dict] | None = None, evaluations: list[dict] | None = None,
-              on_evaluation=None) -> dict:
+              history: list[dict] | None = None, on_evaluation=None) -> dict:
     """Global search on the coarse grid, then a local refinement on the full grid. Returns the
     result as plain data: the point, the cost at each stage, the history and the timings.
 
-    ``history`` (each generation's best, each refinement evaluation) and ``evaluations`` (every
-    point evaluated, with its cost and grid) are filled as the fit goes, in the caller's lists
-    when given: what an interrupted calibration had done is still there. ``on_evaluation(row)``
-    is called with each evaluation as it is made."""
+    ``history`` (each generation's best, each refinement evaluation) is filled as the fit goes,
+    in the caller's list when given, and ``on_evaluation(row)`` is called with every point
+    evaluated (its stage, grid and cost) as it is made: what an interrupted calibration had done
+    is still the caller's."""
     from scipy.optimize import differential_evolution, minimize
     from tqdm import tqdm
 
     d = len(prob.specs)
     fit = prob.fit_cases
     history = [] if history is None else history
-    evaluations = [] if evaluations is None else evaluations
     t0 = time.perf_counter()
 
     def evaluated(stage: str, point: dict[str, float], cost: float) -> None:
-        row = {"stage": stage, "grid": "coarse" if stage == "search" else "full", "cost": cost,
-               "elapsed_s": time.perf_counter() - t0, "missions": prob.missions_run, **point}
-        evaluations.append(row)
         if on_evaluation is not None:
-            on_evaluation(row)
+            on_evaluation({"stage": stage, "grid": "coarse" if stage == "search" else "full", "cost": cost,
+                           "elapsed_s": time.perf_counter() - t0, "missions": prob.missions_run, **point})
 
     def batch(func, xs):  # differential_evolution's map: the whole population as one batch
         points = [prob.point(np.asarray(x)) for x in xs]
@@ -480,10 +476,14 @@ def cmd_calibrate(a) -> int:
         evaluations: list[dict] = []
         with open_executor(a.scheduler, a.workers, a.connect_timeout_s) as ex, \
                 _CsvLog(out / "evaluations.csv", EVALUATION_COLUMNS + [s_.name for s_ in prob.specs]) as eval_log:
+            def evaluated(row: dict) -> None:
+                evaluations.append(row)
+                eval_log.write(row)
+
             try:
                 res = calibrate(prob, ex, seed=a.seed, popsize=a.popsize, maxiter=a.maxiter,
                                 local_maxfev=a.local_maxfev, search_budget_s=a.search_budget_s, quiet=a.quiet,
-                                x0=x0, history=history, evaluations=evaluations, on_evaluation=eval_log.write)
+                                x0=x0, history=history, on_evaluation=evaluated)
             except KeyboardInterrupt:
                 _write_interrupted(out, a, prob, history, evaluations, time.perf_counter() - t0)
                 raise

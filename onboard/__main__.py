@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return EXIT_USAGE
         if mission.run.zenoh_lease_s != lease_s:  # the sessions this process opens hold the lease it was given
-            if mission.run.zenoh_lease_s != ZENOH_LEASE_S and a.zenoh_lease_s is None:
+            if a.zenoh_lease_s is None:  # (--mission: its sessions opened with the default)
                 logging.getLogger("onboard").warning(
                     "the mission's run.zenoh_lease_s is %g s, but this process's sessions were opened before it "
                     "was fetched and keep %g s: pass --zenoh-lease-s %g", mission.run.zenoh_lease_s, lease_s,

@@ -21,7 +21,7 @@ every link, matching subjects by the client certificate's common name):
 - ``uav-<i>`` may put/delete/declare liveliness tokens on ``.../uav/<i>/**`` and put on
   nothing else (its events go on ``.../uav/<i>/event``), and may read (subscribe, query,
   liveliness) the whole mission;
-- ``sim-bridge`` may put on ``.../uav/<m>/truth`` and ``.../uav/<m>/ready``, and declare a
+- ``sim-bridge`` may put on ``.../uav/<m>/truth`` and ``.../uav/<m>/mock_ready``, and declare a
   liveliness token on ``.../uav/<m>/mock`` (one a mock it serves), for each *mock* vehicle
   ``m`` of the mission only (so a leaked bridge key, which every host that runs mocks holds,
   cannot speak for a real vehicle), and read the mission;
