@@ -23,6 +23,7 @@ import json
 import math
 import os
 import sys
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -520,9 +521,12 @@ def cmd_calibrate(a) -> int:
     (out / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
     header = calibrated_header(cmdline, prob, res)
     configs = write_configs(prob, res["point"], Path(a.configs_out) if a.configs_out else out / "configs", header)
-    if a.configs_out:
-        (Path(a.configs_out) / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
-        (Path(a.configs_out) / "calibration.md").write_text(md)
+    if a.configs_out:  # the record beside the configs, whole: the report and the tables it was made from
+        beside = Path(a.configs_out)
+        (beside / "calibration.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+        (beside / "calibration.md").write_text(md)
+        for name in ("residuals.csv", "sensitivity.csv", "history.csv"):
+            shutil.copyfile(out / name, beside / name)
     print(md)
     print(f"calibrate: {timings['total_s']:.0f} s; wrote {out}/calibration.md, calibration.json, residuals.csv, "
           f"sensitivity.csv, history.csv, evaluations.csv and {len(configs)} configs in {configs[0].parent}")

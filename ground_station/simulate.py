@@ -224,7 +224,7 @@ def simulate(
     params = ControlParams.from_mission(m)
     vparams = layout.vehicle_params(m)
     geo = layout.geo_frame(m)
-    origins = layout.vehicle_origins(m)
+    origins = layout.vehicle_origins_e7(m)
     frame = m.run.setpoint_frame
     flavours = [v.flavour for v in m.vehicles]
     ids = np.array(m.vehicle_ids)
@@ -241,7 +241,7 @@ def simulate(
     for k in range(n_ticks):
         t = k * dt
         values = tracker.read_sensors()
-        pos_seen, vel_seen = linkmodel.observe(geo, state.pos, state.vel, origins, frame)
+        pos_seen, vel_seen = linkmodel.observe(geo, state.pos, state.vel, origins, frame, flavours)
         adjacency = adjacency_from_range(pos_seen, params.comm_range_m)
         stats = cell_stats(sensor_xy, values, pos_seen, params.r_s, area)
         bound = None
@@ -249,7 +249,7 @@ def simulate(
             ledger = ledger_step(*ledger, k, agent_sprayed, adjacency)
             bound = np.array([swarm_bound(ledger[0][i], ledger[1][i], k, per_tick) for i in range(len(ids))])
         plan = plan_fn(params, ids, pos_seen, vel_seen, stats, adjacency, agent_sprayed, swarm_sprayed=bound)
-        setpoint = linkmodel.roundtrip_setpoint(geo, plan.setpoint, origins, frame)
+        setpoint = linkmodel.roundtrip_setpoint(geo, plan.setpoint, origins, frame, flavours)
         spray_cmd = np.array(
             [
                 linkmodel.roundtrip_spray(r, fl, m.spray, vparams.pump_max_rate)

@@ -23,6 +23,7 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from sprayswarm import linkmodel, localframe  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.config import load_mission  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
@@ -40,29 +41,31 @@ class Track:
     sp_xy: np.ndarray  # (k, 2) setpoints, mission frame
 
 
-def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_alt_m: float) -> Track:
+def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_alt_m: float, flavour: str) -> Track:
     """The airborne part of a flight from an agent tlog: reports above ``min_alt_m`` over the
     mission origin (AMSL less ``geo.alt0_m``; not ``relative_alt``: PX4 moves its home) and the
-    setpoints sent meanwhile (global, or local NED from the EKF origin the tlog shows). Setpoint times (the tlog's wall clock) are put on the vehicle's
+    setpoints sent meanwhile (global, or local NED from the EKF origin the tlog shows, on the map
+    of the autopilot ``flavour``: :mod:`sprayswarm.localframe`). Setpoint times (the tlog's wall clock) are put on the vehicle's
     clock by the straight line through the reports' (wall, time_boot_ms) pairs, whose slope is
     the SITL speed-up."""
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(str(tlog), robust_parsing=True)
     rep, sps = [], []
-    origin = None  # the EKF origin (mission xy), for local NED setpoints
+    origin = None  # the EKF origin (lat_e7, lon_e7), for local NED setpoints
     while (m := conn.recv_match()) is not None:
         kind, ours = m.get_type(), m.get_srcSystem() == sysid
         if kind == "GLOBAL_POSITION_INT" and ours:
             rep.append((m._timestamp, m.time_boot_ms / 1000.0, m.lat, m.lon, m.alt / 1000.0 - geo.alt0_m))
         elif kind == "GPS_GLOBAL_ORIGIN" and ours:
-            origin = geo.from_global_int(m.latitude, m.longitude)
+            origin = (m.latitude, m.longitude)
         elif kind == "HOME_POSITION" and ours and origin is None:
-            origin = geo.from_global_int(m.latitude, m.longitude) - (m.y, m.x)
+            lat0, lon0 = localframe.for_flavour(flavour).origin_of(m.latitude / 1e7, m.longitude / 1e7, m.x, m.y)
+            origin = (round(lat0 * 1e7), round(lon0 * 1e7))
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT" and not ours:
             sps.append((m._timestamp, *geo.from_global_int(m.lat_int, m.lon_int)))
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and not ours and origin is not None:
-            sps.append((m._timestamp, origin[0] + m.y, origin[1] + m.x))
+            sps.append((m._timestamp, *linkmodel.decode_setpoint_local(geo, flavour, m.x, m.y, origin)))
     if len(rep) < 10 or not sps:
         raise ValueError(f"{tlog}: expected position reports and setpoints, got {len(rep)} and {len(sps)}")
     r = np.array(rep, dtype=float)
@@ -171,7 +174,7 @@ def cmd_fit_vehicle(a) -> int:
     for v in m.vehicles:
         tlog = run / "tlogs" / f"uav{v.id}.tlog"
         try:
-            tracks.append(read_track(tlog, v.sysid, geo, 0.9 * m.geo.flight_alt_m))
+            tracks.append(read_track(tlog, v.sysid, geo, 0.9 * m.geo.flight_alt_m, v.flavour))
         except (OSError, ValueError) as e:
             print(f"skipping vehicle {v.id}: {e}", file=sys.stderr)
     if not tracks:

@@ -136,7 +136,6 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self.brain = Brain(mission, vehicle_id, self.sensor_xy, layout.sensor_area_m2(mission), self.params)
         self.know = Knowledge(len(self.sensor_xy))
         self.geo = layout.geo_frame(mission)
-        self.origin = layout.vehicle_origin(mission, vehicle_id, self.geo)
         self.frame = mission.run.setpoint_frame
         self.pump_max = mission.vehicle_model.pump_max_rate
         self.alt_m = mission.geo.flight_alt_m

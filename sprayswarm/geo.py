@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EARTH_RADIUS_M", "GeoFrame", "GeoError", "offset_global_int"]
+__all__ = ["EARTH_RADIUS_M", "GeoFrame", "GeoError"]
 
 EARTH_RADIUS_M = 6378137.0
 """Sphere radius of the tangent-plane mapping (WGS84 equatorial radius), metres."""
@@ -149,17 +149,3 @@ class GeoFrame:
         lat_e7, lon_e7, _ = self.to_global_int(a)
         out = self.from_global_int(lat_e7, lon_e7)
         return out[0] if single else out
-
-
-def offset_global_int(lat_e7: int, lon_e7: int, north_m: float, east_m: float) -> tuple[int, int]:
-    """The MAVLink ints of the point ``north_m``/``east_m`` metres from ``(lat_e7, lon_e7)``, on the
-    tangent plane of :class:`GeoFrame` at that latitude (exact enough over a mission: the
-    autopilots' own projections differ from it by millimetres over hundreds of metres).
-
-    Used to find a vehicle's EKF origin from HOME_POSITION (home's lat/lon and its local
-    x/y) when the autopilot never sends GPS_GLOBAL_ORIGIN (PX4 sends it only when it changes)."""
-    lat = lat_e7 / _E7
-    m_per_deg = math.radians(1.0) * EARTH_RADIUS_M
-    lat2 = lat + north_m / m_per_deg
-    lon2 = lon_e7 / _E7 + east_m / (m_per_deg * math.cos(math.radians(lat)))
-    return int(round(lat2 * _E7)), int(round(lon2 * _E7))

@@ -19,7 +19,7 @@ import numpy as np
 from sprayswarm import keys
 from sprayswarm.config import Mission
 from sprayswarm.geo import GeoFrame
-from sprayswarm.linkmodel import vehicle_origin_xy
+from sprayswarm.linkmodel import vehicle_origin_e7
 from sprayswarm.vehicle import VehicleParams
 
 __all__ = [
@@ -34,7 +34,7 @@ __all__ = [
     "geo_frame",
     "vehicle_params",
     "start_positions",
-    "vehicle_origins",
+    "vehicle_origins_e7",
     "tank_capacities",
     "tick_count",
 ]
@@ -153,20 +153,11 @@ def start_positions(m: Mission) -> np.ndarray:
     return np.array([[v.start_east_m, v.start_north_m] for v in m.vehicles], dtype=float)
 
 
-def _origin_of(geo: GeoFrame, v) -> np.ndarray:
-    return np.asarray(vehicle_origin_xy(geo, np.array([v.start_east_m, v.start_north_m], dtype=float)), dtype=float)
-
-
-def vehicle_origins(m: Mission) -> np.ndarray:
-    """Each vehicle's local-NED origin in the mission frame (its quantized home)."""
+def vehicle_origins_e7(m: Mission) -> np.ndarray:
+    """Each mock vehicle's EKF origin ``(lat_e7, lon_e7)``, shape (n, 2) int64: its start point's."""
     geo = geo_frame(m)
-    return np.array([_origin_of(geo, v) for v in m.vehicles], dtype=float).reshape(-1, 2)
-
-
-def vehicle_origin(m: Mission, vehicle_id: int, geo: GeoFrame | None = None) -> np.ndarray:
-    """One vehicle's row of :func:`vehicle_origins` (an agent needs only its own: all of them
-    cost a host of 128 agents 128 × 256 geodesic round trips at start-up)."""
-    return _origin_of(geo or geo_frame(m), m.vehicle(vehicle_id))
+    return np.array([vehicle_origin_e7(geo, (v.start_east_m, v.start_north_m)) for v in m.vehicles],
+                    dtype=np.int64).reshape(-1, 2)
 
 
 def tank_capacities(m: Mission) -> np.ndarray:

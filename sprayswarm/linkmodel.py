@@ -7,9 +7,10 @@ numbers. float32 fields are modelled with ``numpy.float32`` casts and the
 
 Frames:
 - ``"local_ned"``: SET_POSITION_TARGET_LOCAL_NED / LOCAL_POSITION_NED, float32
-  metres relative to the vehicle's local origin (its home). The origin is the
-  *quantized* geo point of the start position (:func:`vehicle_origin_xy`); both
-  sides derive it from the same GPS_GLOBAL_ORIGIN ints.
+  metres north/east of the vehicle's EKF origin, on the autopilot's own map
+  (:mod:`sprayswarm.localframe`: PX4's and ArduPilot's differ from the mission's). The
+  origin is the ``(lat_e7, lon_e7)`` of GPS_GLOBAL_ORIGIN; a mock's is its start position's
+  (:func:`vehicle_origin_e7`), and both sides use the same ints.
 - ``"global_int"``: SET_POSITION_TARGET_GLOBAL_INT / GLOBAL_POSITION_INT, int32 1e-7°.
 
 Spray: ArduPilot drives a plain servo output with DO_SET_SERVO (PWM µs), PX4 a
@@ -25,12 +26,14 @@ from typing import Callable
 
 import numpy as np
 
+from sprayswarm import localframe
 from sprayswarm.geo import GeoFrame
 
 __all__ = [
     "FRAMES",
     "LinkModelError",
     "vehicle_origin_xy",
+    "vehicle_origin_e7",
     "encode_setpoint_local",
     "setpoint_alt_amsl",
     "setpoint_down_m",
@@ -51,6 +54,7 @@ __all__ = [
 ]
 
 FRAMES = ("local_ned", "global_int")
+_E7 = 1e7
 
 
 class LinkModelError(ValueError):
@@ -68,25 +72,48 @@ def _check_frame(frame: str) -> None:
 
 
 def vehicle_origin_xy(geo: GeoFrame, start_xy) -> np.ndarray:
-    """Vehicle's local NED origin (home) in mission xy: its quantized start point."""
+    """Vehicle's home in mission xy: its quantized start point."""
     return geo.quantize_xy_global(start_xy)
 
 
+def vehicle_origin_e7(geo: GeoFrame, start_xy) -> tuple[int, int]:
+    """A mock vehicle's EKF origin, ``(lat_e7, lon_e7)`` as GPS_GLOBAL_ORIGIN carries it: its
+    start point's."""
+    lat, lon, _ = geo.to_global_int((float(start_xy[0]), float(start_xy[1])))
+    return int(lat), int(lon)
+
+
 # Position setpoints ----------------------------------------------------------
-def encode_setpoint_local(xy, origin_xy) -> tuple[np.ndarray, np.ndarray]:
-    """Mission xy -> ``(north_f32, east_f32)`` relative to ``origin_xy`` (float32 arrays)."""
-    xy = np.asarray(xy, dtype=float)
-    origin = np.asarray(origin_xy, dtype=float)
-    d = xy - origin
-    return d[..., 1].astype(np.float32), d[..., 0].astype(np.float32)
+def encode_setpoint_local(geo: GeoFrame, flavour: str, xy, origin_e7) -> tuple[float, float]:
+    """One mission position -> ``(north, east)`` float32 values (as Python floats) from the EKF
+    origin ``origin_e7`` = ``(lat_e7, lon_e7)``, on the map of the autopilot ``flavour``."""
+    lat, lon = geo.to_latlon(float(xy[0]), float(xy[1]))
+    north, east = localframe.for_flavour(flavour).to_ne(float(int(origin_e7[0])) / _E7, float(int(origin_e7[1])) / _E7, lat, lon)
+    return float(np.float32(north)), float(np.float32(east))
 
 
-def decode_setpoint_local(north_m, east_m, origin_xy) -> np.ndarray:
-    """float32 ``(north, east)`` relative to ``origin_xy`` -> mission xy (float64)."""
-    n = f32(north_m)
-    e = f32(east_m)
-    origin = np.asarray(origin_xy, dtype=float)
-    return np.stack([origin[..., 0] + e, origin[..., 1] + n], axis=-1)
+def decode_setpoint_local(geo: GeoFrame, flavour: str, north_m, east_m, origin_e7) -> np.ndarray:
+    """float32 ``(north, east)`` from the EKF origin ``origin_e7`` -> mission xy, shape (2,)."""
+    lat, lon = localframe.for_flavour(flavour).to_latlon(
+        float(int(origin_e7[0])) / _E7, float(int(origin_e7[1])) / _E7, float(np.float32(north_m)), float(np.float32(east_m)))
+    east, north = geo.from_latlon(lat, lon)
+    return np.array([east, north])
+
+
+def _local_rows(geo: GeoFrame, xy, origins_e7, flavours) -> np.ndarray:
+    """:func:`decode_setpoint_local` of :func:`encode_setpoint_local`, for one position (2,) or
+    each row of (n, 2), one scalar call per row (the agents' own calls, so the same bits)."""
+    a = np.asarray(xy, dtype=float)
+    if a.ndim == 1:
+        fl = flavours if isinstance(flavours, str) else flavours[0]
+        o = origins_e7 if np.ndim(origins_e7) == 1 else origins_e7[0]
+        return decode_setpoint_local(geo, fl, *encode_setpoint_local(geo, fl, a, o), o)
+    out = np.empty_like(a)
+    for i, row in enumerate(a):
+        fl = flavours if isinstance(flavours, str) else flavours[i]
+        o = origins_e7 if np.ndim(origins_e7) == 1 else origins_e7[i]
+        out[i] = decode_setpoint_local(geo, fl, *encode_setpoint_local(geo, fl, row, o), o)
+    return out
 
 
 def encode_setpoint_global(geo: GeoFrame, xy):
@@ -118,12 +145,13 @@ def decode_setpoint_global(geo: GeoFrame, lat_e7, lon_e7) -> np.ndarray:
     return geo.from_global_int(lat_e7, lon_e7)
 
 
-def roundtrip_setpoint(geo: GeoFrame, xy, origin_xy, frame: str) -> np.ndarray:
-    """The setpoint the vehicle decodes when the agent sends ``xy`` in ``frame``."""
+def roundtrip_setpoint(geo: GeoFrame, xy, origins_e7, frame: str, flavours="px4") -> np.ndarray:
+    """The setpoint the vehicle decodes when the agent sends ``xy`` in ``frame``. For
+    ``"local_ned"``: each vehicle's EKF origin ``(lat_e7, lon_e7)`` (one, or one a row) and
+    autopilot flavour (one, or one a row)."""
     _check_frame(frame)
     if frame == "local_ned":
-        n, e = encode_setpoint_local(xy, origin_xy)
-        return decode_setpoint_local(n, e, origin_xy)
+        return _local_rows(geo, xy, origins_e7, flavours)
     lat, lon = encode_setpoint_global(geo, xy)
     return decode_setpoint_global(geo, lat, lon)
 
@@ -140,17 +168,17 @@ def decode_velocity(vx_north, vy_east) -> np.ndarray:
     return np.stack([f32(vy_east), f32(vx_north)], axis=-1)
 
 
-def observe(geo: GeoFrame, pos_xy, vel_xy, origin_xy, frame: str) -> tuple[np.ndarray, np.ndarray]:
+def observe(geo: GeoFrame, pos_xy, vel_xy, origins_e7, frame: str, flavours="px4") -> tuple[np.ndarray, np.ndarray]:
     """``(pos seen, vel seen)`` by the agent from the vehicle's telemetry.
 
-    Position: GLOBAL_POSITION_INT ints for ``"global_int"``, LOCAL_POSITION_NED
-    float32 plus the origin for ``"local_ned"``. Velocity: LOCAL_POSITION_NED float32.
-    Works on (2,) or (n,2) arrays (``origin_xy`` broadcast).
+    Position: GLOBAL_POSITION_INT ints for ``"global_int"``, LOCAL_POSITION_NED float32 from
+    the EKF origin on the autopilot's map for ``"local_ned"`` (``origins_e7`` and ``flavours``
+    as :func:`roundtrip_setpoint`). Velocity: LOCAL_POSITION_NED float32. Works on (2,) or
+    (n,2) arrays.
     """
     _check_frame(frame)
     if frame == "local_ned":
-        n, e = encode_setpoint_local(pos_xy, origin_xy)
-        pos = decode_setpoint_local(n, e, origin_xy)
+        pos = _local_rows(geo, pos_xy, origins_e7, flavours)
     else:
         pos = geo.quantize_xy_global(pos_xy)
     vx, vy = encode_velocity(vel_xy)

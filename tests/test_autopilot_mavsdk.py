@@ -173,7 +173,7 @@ def test_px4_preflight_and_setpoints_both_frames(rig):
         target = (1.2, 1.0)
         link.send_setpoint(target, ALT)
         geo = GeoFrame.from_mission(m.geo)
-        want = linkmodel.roundtrip_setpoint(geo, np.array(target), mock.origin_xy, frame)
+        want = linkmodel.roundtrip_setpoint(geo, np.array(target), mock.origin_e7, frame, mock.flavour.name)
         assert wait_until(lambda: np.array_equal(mock.target_xy, want), 2.0)
         assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - target)) < 0.02, 5.0)
         time.sleep(1.3)

@@ -194,7 +194,7 @@ def test_px4_preflight_ends_in_offboard_at_altitude(rig):
     # origin comes from HOME_POSITION (home's lat/lon less its local x/y/z)
     assert t.origin_source == "HOME_POSITION"
     geo = GeoFrame.from_mission(m.geo)
-    assert (t.origin_lat_e7, t.origin_lon_e7) == geo.to_global_int(mock.origin_xy)[:2]
+    assert (t.origin_lat_e7, t.origin_lon_e7) == mock.origin_e7
     t = link.preflight(ALT, (0.3, 0.4))
     assert t.mode == "OFFBOARD" and t.armed
     assert mock.mode == "OFFBOARD" and mock.armed
@@ -323,7 +323,7 @@ def test_setpoints_fly_vehicle_to_mission_target(rig, flavour, frame):
     target = (1.1, 0.9)
     link.send_setpoint(target, ALT + 1.0, 0)
     geo = GeoFrame.from_mission(m.geo)
-    want = linkmodel.roundtrip_setpoint(geo, np.array(target), mock.origin_xy, frame)
+    want = linkmodel.roundtrip_setpoint(geo, np.array(target), mock.origin_e7, frame, mock.flavour.name)
     assert wait_until(lambda: np.array_equal(mock.target_xy, want), 2.0)
     assert mock.target_alt == pytest.approx(ALT + 1.0, abs=1e-5)
     assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - target)) < 0.02, 5.0)
@@ -495,7 +495,7 @@ def test_lockstep_telemetry_matches_linkmodel_observation(rig):
         t = link.wait_telemetry_after(100 * (k + 1), 3.0)
         tr = truths[-1]
         assert tr.tick == k + 1
-        pos, vel = linkmodel.observe(geo, np.array([tr.east_m, tr.north_m]), np.array([tr.vel_e, tr.vel_n]), mock.origin_xy, "global_int")
+        pos, vel = linkmodel.observe(geo, np.array([tr.east_m, tr.north_m]), np.array([tr.vel_e, tr.vel_n]), mock.origin_e7, "global_int")
         np.testing.assert_array_equal(t.position_xy_m, pos)
         np.testing.assert_array_equal(t.velocity_xy_mps, vel)
     with pytest.raises(AutopilotTimeout):

@@ -114,6 +114,24 @@ def test_calibrate_refuses_to_write_a_calibrated_config_over_one_it_reads(tmp_pa
     assert len(err) == 1 and "would both be written to" in err[0] and not (tmp_path / "o").exists()
 
 
+def test_configs_out_holds_the_whole_record_beside_the_configs(tmp_path):
+    """`--configs-out` wrote the configs, calibration.json and calibration.md there, but the
+    residual, sensitivity and history tables only to --out: the ones committed beside the
+    configs were left from an older fit. Now the folder holds the same record as --out."""
+    import shutil
+
+    shutil.copytree(REPO_CONFIG, tmp_path / "paper")
+    beside, out = tmp_path / "calibrated", tmp_path / "o"
+    beside.mkdir()
+    for name in ("residuals.csv", "sensitivity.csv", "history.csv"):
+        (beside / name).write_text("stale\n")
+    assert main(["calibrate", str(tmp_path / "paper" / "cvt.toml"), *QUICK, "--configs-out", str(beside),
+                 "--out", str(out)]) == 0
+    for name in ("calibration.json", "calibration.md", "residuals.csv", "sensitivity.csv", "history.csv"):
+        assert (beside / name).read_bytes() == (out / name).read_bytes(), name
+    assert "stale" not in (beside / "residuals.csv").read_text() and (beside / "cvt.toml").exists()
+
+
 @pytest.mark.parametrize("args,msg", [
     (["--popsize", "0"], "--popsize: expected a count >= 1, got 0"),
     (["--maxiter", "0"], "--maxiter: expected a count >= 1, got 0"),

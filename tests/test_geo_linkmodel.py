@@ -93,23 +93,37 @@ def test_geo_bad_shape():
 
 
 @settings(max_examples=300, deadline=None)
-@given(e=coords, n=coords, oe=coords, on=coords)
-def test_local_ned_roundtrip_float32_bound_and_idempotent(e, n, oe, on):
-    origin = lm.vehicle_origin_xy(GEO, [oe, on])
+@given(e=coords, n=coords, oe=coords, on=coords, flavour=st.sampled_from(["px4", "ardupilot"]))
+def test_local_ned_roundtrip_float32_bound_and_idempotent(e, n, oe, on, flavour):
+    """A local setpoint comes back within its float32 rounding (a metre's float32 step times
+    its distance from the EKF origin, on the autopilot's map), and a second trip moves it by
+    no more than a latitude in degrees keeps (1e-15°, about 1e-9 m)."""
+    origin = lm.vehicle_origin_e7(GEO, (oe, on))
     xy = np.array([e, n])
-    rt = lm.roundtrip_setpoint(GEO, xy, origin, "local_ned")
-    d = xy - origin
+    rt = lm.roundtrip_setpoint(GEO, xy, origin, "local_ned", flavour)
+    d = np.hypot(e - oe, n - on) + 0.02  # (the origin's own 1e-7° rounding)
     eps = float(np.finfo(np.float32).eps)
-    assert np.all(np.abs(rt - xy) <= np.abs(d) * eps + 1e-12 + 1e-12 * np.abs(xy))
-    np.testing.assert_allclose(lm.roundtrip_setpoint(GEO, rt, origin, "local_ned"), rt, rtol=0, atol=1e-9)
-    north, east = lm.encode_setpoint_local(xy, origin)
-    assert north.dtype == np.float32 and east.dtype == np.float32
+    assert np.all(np.abs(rt - xy) <= d * eps + 1e-9)
+    np.testing.assert_allclose(lm.roundtrip_setpoint(GEO, rt, origin, "local_ned", flavour), rt, rtol=0, atol=1e-8)
+    north, east = lm.encode_setpoint_local(GEO, flavour, xy, origin)
+    assert np.float32(north) == north and np.float32(east) == east
+
+
+def test_a_local_setpoint_is_made_on_the_autopilots_map_not_the_missions():
+    """100 m north of the EKF origin in the mission's frame (6 378 137 m) is 99.888 m on PX4's
+    map (6 371 000 m) and 99.9994 m on ArduPilot's (6 378 100 m): the 11 cm PX4 flew off."""
+    origin = lm.vehicle_origin_e7(GEO, (0.0, 0.0))
+    o_xy = GEO.from_global_int(*origin)
+    north = {f: lm.encode_setpoint_local(GEO, f, o_xy + (0.0, 100.0), origin)[0] for f in ("px4", "ardupilot")}
+    assert north["px4"] == pytest.approx(100.0 * 6371000.0 / 6378137.0, abs=2e-5)
+    assert north["ardupilot"] == pytest.approx(100.0 * 6378100.0 / 6378137.0, abs=2e-5)
 
 
 def test_origin_is_quantized_start():
     o = lm.vehicle_origin_xy(GEO, [12.345678, 9.87654])
     lat, lon, _ = GEO.to_global_int([12.345678, 9.87654])
     np.testing.assert_array_equal(o, GEO.from_global_int(lat, lon))
+    assert lm.vehicle_origin_e7(GEO, (12.345678, 9.87654)) == (lat, lon)
 
 
 @pytest.mark.parametrize("frame", ["local_ned", "global_int"])
@@ -117,19 +131,22 @@ def test_observe_matches_the_wire(frame):
     rng = np.random.default_rng(0)
     pos = rng.uniform(0, 100, (20, 2))
     vel = rng.normal(0, 1, (20, 2))
-    origin = lm.vehicle_origin_xy(GEO, [1.0, 2.0])
-    p, v = lm.observe(GEO, pos, vel, origin, frame)
+    origins = np.array([lm.vehicle_origin_e7(GEO, xy) for xy in rng.uniform(0, 100, (20, 2))])
+    flavours = ["px4", "ardupilot"] * 10
+    p, v = lm.observe(GEO, pos, vel, origins, frame, flavours)
     if frame == "global_int":
         np.testing.assert_array_equal(p, GEO.quantize_xy_global(pos))
-    else:
-        np.testing.assert_array_equal(p, origin + (pos - origin).astype(np.float32).astype(float))
+    else:  # each row as its own agent decodes what its own vehicle encoded
+        for i in range(20):
+            n, e = lm.encode_setpoint_local(GEO, flavours[i], pos[i], origins[i])
+            assert p[i].tobytes() == lm.decode_setpoint_local(GEO, flavours[i], n, e, origins[i]).tobytes()
     np.testing.assert_array_equal(v, vel.astype(np.float32).astype(float))
     assert np.max(np.abs(p - pos)) < 0.006
 
 
 def test_bad_frame():
     with pytest.raises(lm.LinkModelError, match="setpoint_frame"):
-        lm.roundtrip_setpoint(GEO, [0, 0], [0, 0], "body")
+        lm.roundtrip_setpoint(GEO, [0, 0], (0, 0), "body")
 
 
 @settings(max_examples=200, deadline=None)
@@ -228,12 +245,15 @@ def test_one_position_takes_the_scalar_path_with_the_array_paths_bits(lat0, lon0
     assert g.from_latlon(lat, lon) == tuple(float(v[0]) for v in g.from_latlon(np.array([lat]), np.array([lon])))
 
 
-def test_one_vehicle_origin_is_its_row_of_all():
-    """An agent computes only its own origin: the same bits as its row of the swarm's."""
+def test_a_mocks_origin_is_its_row_of_sims():
+    """A mock vehicle derives its own EKF origin from its start: the same ints as its row of
+    the swarm's origins that `sim` uses."""
     from sprayswarm import layout
     from sprayswarm.config import load_mission
 
     m = load_mission(Path(__file__).resolve().parents[1] / "config" / "examples" / "uavs_256.toml")
-    every = layout.vehicle_origins(m)
+    every = layout.vehicle_origins_e7(m)
+    geo = layout.geo_frame(m)
     for i in (0, 17, 255):
-        np.testing.assert_array_equal(layout.vehicle_origin(m, m.vehicle_ids[i]), every[i])
+        v = m.vehicles[i]
+        assert lm.vehicle_origin_e7(geo, np.array([v.start_east_m, v.start_north_m])) == tuple(every[i])

@@ -121,9 +121,10 @@ def rig():
         m.stop()
 
 
-def local_sender(xy, alt, origin, stamp=lambda: 0):
+def local_sender(xy, alt, mock, stamp=lambda: 0):
+    """Streams xy[0] as a local NED setpoint from ``mock``'s EKF origin, on its flavour's map."""
     def send(mv):
-        n, e = lm.encode_setpoint_local(np.asarray(xy[0]), origin)
+        n, e = lm.encode_setpoint_local(GEO, mock.flavour.name, np.asarray(xy[0]), mock.origin_e7)
         mv.set_position_target_local_ned_send(stamp(), 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -alt, 0, 0, 0, 0, 0, 0, 0, 0)
     return send
 
@@ -131,7 +132,7 @@ def local_sender(xy, alt, origin, stamp=lambda: 0):
 def px4_airborne(m, c, alt=5.0):
     """Stream setpoints at the start, OFFBOARD, arm, take off (AMSL), back in OFFBOARD."""
     target = [np.array(START)]
-    s = Streamer(c, local_sender(target, alt, m.origin_xy))
+    s = Streamer(c, local_sender(target, alt, m))
     time.sleep(0.3)
     assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED
     assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
@@ -219,7 +220,7 @@ def test_px4_offboard_flight_and_offboard_loss(rig):
         if x.get_type() == "GLOBAL_POSITION_INT":
             speeds.append(np.hypot(x.vx, x.vy) / 100.0)
             return False
-        p = lm.decode_setpoint_local(x.x, x.y, m.origin_xy)
+        p = lm.decode_setpoint_local(GEO, m.flavour.name, x.x, x.y, m.origin_e7)
         return np.hypot(*(p - goal)) < 0.01
 
     assert c.wait(reached, 6.0, ["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"]) is not None
@@ -237,7 +238,7 @@ def test_px4_offboard_flight_and_offboard_loss(rig):
     s = Streamer(c, send_global)
     q = GEO.quantize_xy_global(goal2)
     ok = c.wait(
-        lambda x: np.hypot(*(lm.decode_setpoint_local(x.x, x.y, m.origin_xy) - q)) < 1e-3 and abs(x.z + 8.0) < 1e-3,
+        lambda x: np.hypot(*(lm.decode_setpoint_local(GEO, m.flavour.name, x.x, x.y, m.origin_e7) - q)) < 1e-3 and abs(x.z + 8.0) < 1e-3,
         6.0, ["LOCAL_POSITION_NED"],
     )
     assert ok is not None
@@ -257,7 +258,7 @@ def test_px4_takes_off_in_offboard_on_a_setpoint_above_ardupilot_waits_for_takeo
     """Armed on the ground in OFFBOARD, a PX4 climbs to the altitude of its position setpoint
     and stays in OFFBOARD. ArduCopter armed in GUIDED does not move without NAV_TAKEOFF."""
     m, c = rig("px4")
-    s = Streamer(c, local_sender([np.array(START)], 4.0, m.origin_xy))
+    s = Streamer(c, local_sender([np.array(START)], 4.0, m))
     try:
         time.sleep(0.3)
         assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED
@@ -269,7 +270,7 @@ def test_px4_takes_off_in_offboard_on_a_setpoint_above_ardupilot_waits_for_takeo
     a, ca = rig("ardupilot", prearm_delay_s=0.0)
     assert ca.cmd(176, 1, 4).result == mav.MAV_RESULT_ACCEPTED  # GUIDED
     assert ca.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
-    s = Streamer(ca, local_sender([np.array(START)], 4.0, a.origin_xy))
+    s = Streamer(ca, local_sender([np.array(START)], 4.0, a))
     try:
         time.sleep(1.0)
         assert a.alt_m == 0.0 and a.on_ground()
@@ -403,7 +404,7 @@ def test_ardupilot_prearm_guided_takeoff_servo_sprayer(rig):
     assert m.servo_pwm[8] == 1000 and m.spray_rate_actual == 0.0  # hovering: below SPRAY_SPEED_MIN
     # fly at the 2 m/s limit: pump % = 200 cm/s × 10 % per m/s = 20 %
     goal = np.array([START[0] + 30.0, START[1]])
-    n, e = lm.encode_setpoint_local(goal, m.origin_xy)
+    n, e = lm.encode_setpoint_local(GEO, m.flavour.name, goal, m.origin_e7)
     c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -4.0, 0, 0, 0, 0, 0, 0, 0, 0)
     raw = c.recv(["SERVO_OUTPUT_RAW"], 3.0, lambda r: r.servo9_raw == 1200)
     assert raw is not None
@@ -411,12 +412,12 @@ def test_ardupilot_prearm_guided_takeoff_servo_sprayer(rig):
     # z masked: ArduCopter ignores the whole target
     c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS | 0b100, 0.0, 0.0, -4.0, 0, 0, 0, 0, 0, 0, 0, 0)
     time.sleep(0.2)
-    np.testing.assert_allclose(m.target_xy, lm.decode_setpoint_local(n, e, m.origin_xy))
+    np.testing.assert_allclose(m.target_xy, lm.decode_setpoint_local(GEO, m.flavour.name, n, e, m.origin_e7))
     # hover with SPRAY_SPEED_MIN=0 and SPRAY_PUMP_MIN=5 %: sprays 5 %
     c.set_param("SPRAY_SPEED_MIN", 0, mav.MAV_PARAM_TYPE_INT16)
     c.set_param("SPRAY_PUMP_MIN", 5, mav.MAV_PARAM_TYPE_INT8)
     here = m.state.pos[0].copy()
-    n, e = lm.encode_setpoint_local(here, m.origin_xy)
+    n, e = lm.encode_setpoint_local(GEO, m.flavour.name, here, m.origin_e7)
     c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -4.0, 0, 0, 0, 0, 0, 0, 0, 0)
     time.sleep(1.0)
     assert np.hypot(*m.state.vel[0]) < 1e-3
@@ -435,7 +436,7 @@ def test_ardupilot_gcs_failsafe_rtl_and_land(rig):
     assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
     assert c.cmd(22, 0, 0, 0, 0, 0, 0, 3.0).result == mav.MAV_RESULT_ACCEPTED
     goal = np.array([START[0] + 2.0, START[1]])
-    n, e = lm.encode_setpoint_local(goal, m.origin_xy)
+    n, e = lm.encode_setpoint_local(GEO, m.flavour.name, goal, m.origin_e7)
     end = time.monotonic() + 2.0
     while time.monotonic() < end:  # heartbeats as the GCS (sysid 255) keep it in GUIDED
         c.heartbeat()
@@ -477,19 +478,19 @@ def test_lockstep_stepping_is_exact(rig):
         rate = float(rng.uniform(0, 12))
         a = lm.spray_to_actuator(rate, PARAMS.pump_max_rate)
         c.cmd(187, float(a), float("nan"), float("nan"), float("nan"), float("nan"), float("nan"), 0)
-        n, e = lm.encode_setpoint_local(sp, m.origin_xy)
+        n, e = lm.encode_setpoint_local(GEO, m.flavour.name, sp, m.origin_e7)
         stamp = round(k * period * 1000)
         c.c.mav.set_position_target_local_ned_send(stamp, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, float(n), float(e), -5.0, 0, 0, 0, 0, 0, 0, 0, 0)
         lp = c.recv(["LOCAL_POSITION_NED"], 2.0, lambda x: x.time_boot_ms == round((k + 1) * period * 1000))
         assert lp is not None, k
         ref, actual = vmodel.step(
-            ref, lm.roundtrip_setpoint(GEO, sp, m.origin_xy, "local_ned"), np.array([lm.roundtrip_spray(rate, "px4", None, 10.0)]), period, PARAMS
+            ref, lm.roundtrip_setpoint(GEO, sp, m.origin_e7, "local_ned", m.flavour.name), np.array([lm.roundtrip_spray(rate, "px4", None, 10.0)]), period, PARAMS
         )
         tr = truths[-1]
         assert tr.tick == k + 1 and tr.t_s == pytest.approx((k + 1) * period)
         assert (tr.east_m, tr.north_m) == tuple(ref.pos[0]) and (tr.vel_e, tr.vel_n) == tuple(ref.vel[0])
         assert tr.spray_rate == actual[0] and tr.sprayed_total == ref.sprayed[0]
-        np.testing.assert_array_equal(lm.decode_setpoint_local(lp.x, lp.y, m.origin_xy), lm.observe(GEO, ref.pos[0], ref.vel[0], m.origin_xy, "local_ned")[0])
+        np.testing.assert_array_equal(lm.decode_setpoint_local(GEO, m.flavour.name, lp.x, lp.y, m.origin_e7), lm.observe(GEO, ref.pos[0], ref.vel[0], m.origin_e7, "local_ned", m.flavour.name)[0])
     assert len(truths) == 30
 
 

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from onboard.autopilot.telemetry import PositionWait, TelemetryTracker
 from onboard.brain import Knowledge, NeighbourWait, ReadingsWait
 from onboard.steps import Call, HostLoop, Inbox, Sleep, TickWait, run_blocking
+from sprayswarm import localframe
 from sprayswarm import wire
 
 
@@ -196,7 +197,8 @@ def test_knowledge_waits_end_when_the_last_neighbour_reports_or_is_forgotten(sha
 @pytest.mark.parametrize("shared", [False, True])
 def test_a_position_wait_ends_on_the_stamped_report(shared):
     loop = HostLoop("test-loop") if shared else None
-    tr = TelemetryTracker(lambda b, c: "GUIDED", lambda mtype, f, t: (f["x"], f["y"]), "LOCAL_POSITION_NED")
+    tr = TelemetryTracker(lambda b, c: "GUIDED", lambda mtype, f, t: (f["x"], f["y"]), "LOCAL_POSITION_NED",
+                          local_frame=localframe.ARDUPILOT)
     got = []
 
     def steps():

@@ -5,13 +5,15 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from onboard.autopilot.base import TelemetryTracker
+from sprayswarm import localframe
 from sprayswarm.geo import GeoFrame
 
 GEO = GeoFrame(-35.363261, 149.165230, 584.0)
 
 
-def tracker():
-    return TelemetryTracker(lambda b, c: "X", lambda *a: None, "GLOBAL_POSITION_INT", clock=lambda: 0.0)
+def tracker(local_frame=localframe.PX4):
+    return TelemetryTracker(lambda b, c: "X", lambda *a: None, "GLOBAL_POSITION_INT", clock=lambda: 0.0,
+                            local_frame=local_frame)
 
 
 def test_statustext_chunks_are_joined_and_the_event_tab_dropped():
@@ -38,20 +40,22 @@ def metres(lo, hi):  # centimetre steps: no subnormal floats (another module set
 
 
 @settings(deadline=None)  # microseconds a case; a loaded machine stalls one now and then
-@given(north=metres(-300, 300), east=metres(-300, 300), down=metres(-50, 50), ox=metres(0, 500), oy=metres(0, 500))
-def test_origin_from_home_position(north, east, down, ox, oy):
-    """PX4 never sends GPS_GLOBAL_ORIGIN to a link that connects late: the origin is home's
-    lat/lon less home's local x/y (and its altitude less z), within the 1e-7° quantization."""
-    origin_xy = np.array([ox, oy])
-    home_xy = origin_xy + (east, north)
-    lat, lon, alt = GEO.to_global_int(home_xy, -down)
-    t = tracker()
+@given(north=metres(-3000, 3000), east=metres(-3000, 3000), down=metres(-50, 50), ox=metres(0, 500),
+       oy=metres(0, 500), flavour=st.sampled_from(["px4", "ardupilot"]))
+def test_origin_from_home_position(north, east, down, ox, oy, flavour):
+    """PX4 never sends GPS_GLOBAL_ORIGIN to a link that connects late: the origin is the point
+    from which home's lat/lon is home's local x/y on the autopilot's own map (and its altitude
+    less z). Found within a unit of the 1e-7° ints home is rounded to, up to 3 km from home."""
+    lf = localframe.for_flavour(flavour)
+    o_lat, o_lon, o_alt = GEO.to_global_int(np.array([ox, oy]))
+    h_lat, h_lon = lf.to_latlon(o_lat / 1e7, o_lon / 1e7, north, east)
+    lat, lon, alt = round(h_lat * 1e7), round(h_lon * 1e7), o_alt - round(down * 1000)
+    t = tracker(lf)
     t.update("HOME_POSITION", {"latitude": lat, "longitude": lon, "altitude": alt, "x": north, "y": east, "z": down})
     s = t.snapshot()
     assert s.origin_set and s.origin_source == "HOME_POSITION"
-    got = GEO.from_global_int(s.origin_lat_e7, s.origin_lon_e7)
-    np.testing.assert_allclose(got, origin_xy, atol=0.05)
-    assert s.origin_alt_mm == pytest.approx(GEO.alt0_m * 1000, abs=2)
+    assert abs(s.origin_lat_e7 - o_lat) <= 1 and abs(s.origin_lon_e7 - o_lon) <= 1, (s, o_lat, o_lon)
+    assert s.origin_alt_mm == pytest.approx(o_alt, abs=2)
 
 
 def test_gps_global_origin_wins_over_home():
@@ -124,7 +128,8 @@ def test_a_wait_is_woken_only_by_the_message_that_completes_it():
     the waiting thread); the local position that completes the pair wakes it once."""
     import threading
 
-    t = TelemetryTracker(lambda b, c: "X", lambda *a: (0.5, 0.25), "GLOBAL_POSITION_INT")
+    t = TelemetryTracker(lambda b, c: "X", lambda *a: (0.5, 0.25), "GLOBAL_POSITION_INT",
+                         local_frame=localframe.PX4)
     wakes = []
     notify = t._cond.notify_all
     t._cond.notify_all = lambda: (wakes.append(1), notify())[1]
@@ -158,7 +163,8 @@ def test_a_slow_swarm_is_not_taken_for_a_lossy_link():
     from onboard.autopilot.base import RESEND_AFTER_S, wait_position_resending
     from onboard.autopilot.telemetry import LinkCounters
 
-    t = TelemetryTracker(lambda b, c: "X", lambda *a: (0.5, 0.25), "GLOBAL_POSITION_INT")
+    t = TelemetryTracker(lambda b, c: "X", lambda *a: (0.5, 0.25), "GLOBAL_POSITION_INT",
+                         local_frame=localframe.PX4)
     link = SimpleNamespace(_clock=_time.monotonic, _tracker=t, _counters=LinkCounters(), vehicle_id=1, _step_rtt_s=0.0)
     resends = []
 

@@ -48,7 +48,7 @@ def test_fit_vehicle_on_a_mock_flown_run(tmp_path):
         "vehicle_model.max_accel_mps2=0.4", "vehicle_model.response_time_s=0.6"]))
     run_mission(m, RunOptions(out=tmp_path))
     geo = GeoFrame.from_mission(m.geo)
-    tracks = [read_track(tmp_path / "tlogs" / f"uav{v.id}.tlog", v.sysid, geo, 0.9 * m.geo.flight_alt_m)
+    tracks = [read_track(tmp_path / "tlogs" / f"uav{v.id}.tlog", v.sysid, geo, 0.9 * m.geo.flight_alt_m, v.flavour)
               for v in m.vehicles]
     assert all(t.t_s[-1] > 5.0 and len(t.sp_t_s) > 20 for t in tracks)
     res = fit(tracks, vmodel.VehicleParams(max_speed_mps=1.0, max_accel_mps2=10.0, time_constant_s=0.1))
@@ -78,7 +78,7 @@ def test_fit_vehicle_refuses_a_lockstep_run_and_a_sim_directory_in_one_line(tmp_
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "a lockstep run" in p.stderr, p.stderr
     geo = GeoFrame.from_mission(m.geo)
     with pytest.raises(ValueError, match=r"uav1.tlog: the vehicle's time_boot_ms goes back from \d+ to \d+ ms"):
-        read_track(tmp_path / "run" / "tlogs" / "uav1.tlog", 1, geo, 0.9 * m.geo.flight_alt_m)
+        read_track(tmp_path / "run" / "tlogs" / "uav1.tlog", 1, geo, 0.9 * m.geo.flight_alt_m, m.vehicles[0].flavour)
     s = subprocess.run([sys.executable, "-m", "ground_station", "sim", "config/paper/consensus.toml", "--out",
                         str(tmp_path / "sim"), "--quiet", "--set", "run.duration_s=1.0"], cwd=REPO, timeout=120)
     assert s.returncode == 0

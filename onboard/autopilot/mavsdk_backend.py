@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from sprayswarm import linkmodel
+from sprayswarm import linkmodel, localframe
 from sprayswarm.geo import GeoFrame
 
 from .base import (
@@ -144,6 +144,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
             flavour.mode_name, self._decode_position, _POSITION_MSG[setpoint_frame], clock=clock,
             on_status_text=on_status_text,
             mission_alt0_m=geo.alt0_m,
+            local_frame=localframe.for_flavour(flavour.name),
         )
         self._latest_setpoint = LatestSetpoint(self._setpoint_message, self._tracker, setpoint_frame, self.vehicle_id)
         self._stream_task: asyncio.Task | None = None
@@ -221,7 +222,8 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         else:
             if not t.origin_set:
                 return None
-            xy = linkmodel.decode_setpoint_local(f["x"], f["y"], self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7))
+            xy = linkmodel.decode_setpoint_local(self.geo, self.flavour.name, f["x"], f["y"],
+                                                 (t.origin_lat_e7, t.origin_lon_e7))
         return float(xy[0]), float(xy[1])
 
     def read_params(self, names, timeout_s: float, done=None) -> dict[str, float]:
@@ -359,7 +361,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
         t = self._tracker.snapshot()
         if not t.origin_set:
             raise AutopilotError(f"vehicle {self.vehicle_id}: local_ned setpoint needs GPS_GLOBAL_ORIGIN, none received yet")
-        north, east = linkmodel.encode_setpoint_local(xy, self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7))
+        north, east = linkmodel.encode_setpoint_local(self.geo, self.flavour.name, xy, (t.origin_lat_e7, t.origin_lon_e7))
         down = linkmodel.setpoint_down_m(self.alt_ref_amsl_m, alt_m, t.origin_alt_mm)
         f = dict(common, coordinate_frame=FRAME_LOCAL_NED, x=float(north), y=float(east), z=float(down))
         return self._message("SET_POSITION_TARGET_LOCAL_NED", f)

@@ -49,7 +49,7 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier without M
     os.environ["MAVLINK20"] = "1"
     mavutil.set_dialect("ardupilotmega")
 
-from sprayswarm import linkmodel  # noqa: E402
+from sprayswarm import linkmodel, localframe  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
 
 from .base import (  # noqa: E402
@@ -152,6 +152,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             clock=clock,
             on_status_text=on_status_text,
             mission_alt0_m=geo.alt0_m,
+            local_frame=localframe.for_flavour(flavour.name),
         )
         self._acks: dict[int, tuple[int, int]] = {}  # command -> (count, result)
         self._ack_count = 0
@@ -282,12 +283,9 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
         else:
             if not t.origin_set:
                 return None
-            origin = self._origin_xy(t)
-            xy = linkmodel.decode_setpoint_local(f["x"], f["y"], origin)
+            xy = linkmodel.decode_setpoint_local(self.geo, self.flavour.name, f["x"], f["y"],
+                                                 (t.origin_lat_e7, t.origin_lon_e7))
         return float(xy[0]), float(xy[1])
-
-    def _origin_xy(self, t: Telemetry):
-        return self.geo.from_global_int(t.origin_lat_e7, t.origin_lon_e7)
 
     def _on_ack(self, msg: Any) -> None:
         # an ACK the autopilot addressed to another system or component (a ground station on the
@@ -447,7 +445,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             raise AutopilotError(
                 f"vehicle {self.vehicle_id}: local_ned setpoint needs GPS_GLOBAL_ORIGIN, none received yet"
             )
-        north, east = linkmodel.encode_setpoint_local(xy, self._origin_xy(t))
+        north, east = linkmodel.encode_setpoint_local(self.geo, self.flavour.name, xy, (t.origin_lat_e7, t.origin_lon_e7))
         down = linkmodel.setpoint_down_m(self.alt_ref_amsl_m, alt_m, t.origin_alt_mm)
         return mav.set_position_target_local_ned_encode(
             tb, self.sysid, self.compid, FRAME_LOCAL_NED, TYPE_MASK_POSITION,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from dataclasses import fields as dataclass_fields
 from typing import Any
 
-from sprayswarm.geo import offset_global_int
+from sprayswarm import localframe
 
 
 log = logging.getLogger(__name__)
@@ -137,7 +137,9 @@ class TelemetryTracker:
     if ``msg_type`` is the frame's position message (else ``None``). ``clock`` is a
     monotonic seconds source (injected). ``mission_alt0_m`` is the mission origin's AMSL
     altitude (``geo.origin_alt_m``), which :attr:`Telemetry.alt_m` is measured from until
-    :meth:`set_alt_reference` sets another.
+    :meth:`set_alt_reference` sets another. ``local_frame`` is the autopilot's own map
+    (:func:`sprayswarm.localframe.for_flavour`), on which an EKF origin is found from
+    HOME_POSITION when GPS_GLOBAL_ORIGIN has not come.
     """
 
     POSITION_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
@@ -152,12 +154,15 @@ class TelemetryTracker:
         max_status_texts: int = 32,
         on_status_text: Callable[[int, str], None] | None = None,
         mission_alt0_m: float | None = None,
+        *,
+        local_frame: localframe.LocalFrame,
     ):
         self._decode_mode = decode_mode
         self._alt_ref_m = None if mission_alt0_m is None else float(mission_alt0_m)
         self._decode_position = decode_position
         self.position_msg = position_msg
         self._clock = clock
+        self._local_frame = local_frame  # the autopilot's map, to find its EKF origin from HOME_POSITION
         self._t = Telemetry()
         self._last_hb: float | None = None
         self._texts: deque[str] = deque(maxlen=max_status_texts)
@@ -330,10 +335,16 @@ class TelemetryTracker:
             x, y, z = float(f["x"]), float(f["y"]), float(f["z"])
             if all(map(math.isfinite, (x, y, z))):
                 # a local x/y that puts the origin off the globe (fuzzed, or corrupt) is dropped
-                o_lat, o_lon = self._lat_lon(*offset_global_int(lat, lon, -x, -y), "HOME_POSITION's origin")
+                o_lat, o_lon = self._lat_lon(*self._origin_e7(lat, lon, x, y), "HOME_POSITION's origin")
                 out.update(origin_set=True, origin_lat_e7=o_lat, origin_lon_e7=o_lon,
                            origin_alt_mm=int(round(alt_mm + 1000.0 * z)), origin_source="HOME_POSITION")
         return out
+
+    def _origin_e7(self, lat_e7: int, lon_e7: int, north_m: float, east_m: float) -> tuple[int, int]:
+        """The EKF origin from which home (``lat_e7``/``lon_e7``) is ``north_m``/``east_m``, on
+        the autopilot's own map, rounded to the 1e-7° ints."""
+        lat, lon = self._local_frame.origin_of(lat_e7 / 1e7, lon_e7 / 1e7, north_m, east_m)
+        return int(round(lat * 1e7)), int(round(lon * 1e7))
 
     def _servo_outputs(self, f: dict[str, Any]) -> dict[str, Any]:
         if int(f.get("port", 0)) != 0:

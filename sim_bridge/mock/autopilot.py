@@ -117,6 +117,7 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         # Vehicle state
         self.start_xy = np.asarray(start_xy, dtype=float).reshape(2)
         self.origin_xy = linkmodel.vehicle_origin_xy(geo, self.start_xy)
+        self.origin_e7 = linkmodel.vehicle_origin_e7(geo, self.start_xy)  # the EKF origin (and home)
         self.state = vmodel.VehicleState.at_rest(self.start_xy.reshape(1, 2), tank_capacity)
         self.alt_m = 0.0
         self.target_xy = self.start_xy.copy()

@@ -173,9 +173,9 @@ class TelemetryStreams:
         )
 
     def _ned(self):
-        n, e = linkmodel.encode_setpoint_local(self.state.pos[0], self.origin_xy)
+        n, e = linkmodel.encode_setpoint_local(self.geo, self.flavour.name, self.state.pos[0], self.origin_e7)
         vn, ve = linkmodel.encode_velocity(self.state.vel[0])
-        return float(n), float(e), float(vn), float(ve)
+        return n, e, float(vn), float(ve)
 
     def _vz_down(self) -> float:
         if self.landed_state == LANDED_TAKEOFF:
@@ -214,7 +214,7 @@ class TelemetryStreams:
         if not self.flavour.origin_ready(self):
             return None
         off = self.faults.home_offset_m
-        lat, lon, alt = self.geo.to_global_int(self.origin_xy, off)
+        (lat, lon), alt = self.origin_e7, self.geo.to_global_int(self.origin_xy, off)[2]
         return self.tx.home_position_encode(lat, lon, alt, 0.0, 0.0, -off, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec())
 
     def _msg_origin(self):
@@ -222,7 +222,7 @@ class TelemetryStreams:
             return None
         if self.flavour.origin_on_change_only:
             return True  # PX4: sent when the origin changes, which it never does here
-        lat, lon, alt = self.geo.to_global_int(self.origin_xy, 0.0)
+        (lat, lon), alt = self.origin_e7, self.geo.to_global_int(self.origin_xy, 0.0)[2]
         return self.tx.gps_global_origin_encode(lat, lon, alt, self.time_usec())
 
     def _msg_ext_state(self):
