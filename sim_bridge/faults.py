@@ -41,6 +41,10 @@ class Faults:
     GLOBAL_POSITION_INT's ``relative_alt``) puts home this far above the mission origin, where
     the EKF origin stays, as PX4 SIH's home was seen to move in the climb; relative-altitude
     setpoints and ArduPilot's take-off are converted through it, PX4's with PX4's formula.
+    ``ekf_origin_offset_m``: the EKF origin sits this (north, east) from home, on the flavour's
+    own map (:mod:`sprayswarm.localframe`), as where the EKF took its origin at a first fix far
+    from the take-off point, or a companion moved it (PX4 takes SET_GPS_GLOBAL_ORIGIN at any
+    time); HOME_POSITION then carries home's local x/y from it.
     """
 
     drop_out: float = 0.0
@@ -61,6 +65,7 @@ class Faults:
     refused_modes: frozenset[str] = frozenset()
     ceiling_m: float = float("inf")
     home_offset_m: float = 0.0
+    ekf_origin_offset_m: tuple[float, float] = (0.0, 0.0)
     seed: int = 0
     _rng: np.random.Generator = field(init=False, repr=False)
     _lock: threading.Lock = field(init=False, repr=False, default_factory=threading.Lock)
@@ -78,6 +83,9 @@ class Faults:
             raise FaultError(f"ceiling_m: expected >= 0 m, got {self.ceiling_m!r}")
         if not math.isfinite(self.home_offset_m):
             raise FaultError(f"home_offset_m: expected a finite offset in metres, got {self.home_offset_m!r}")
+        off = self.ekf_origin_offset_m
+        if not (len(off) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in off)):
+            raise FaultError(f"ekf_origin_offset_m: expected finite (north, east) metres, got {off!r}")
         for name in ("delay_s", "delay_in_s"):
             if not getattr(self, name) >= 0.0:
                 raise FaultError(f"{name}: expected >= 0 seconds, got {getattr(self, name)!r}")

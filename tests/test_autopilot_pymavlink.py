@@ -331,6 +331,28 @@ def test_setpoints_fly_vehicle_to_mission_target(rig, flavour, frame):
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_local_setpoints_from_an_ekf_origin_far_from_home_land_where_the_mission_means(rig, flavour):
+    """The EKF origin 800 m from home (PX4's is where its first fix was, or where a companion
+    put it): PX4 sends no GPS_GLOBAL_ORIGIN, so the agent finds the origin from HOME_POSITION's
+    lat/lon and x/y on PX4's map; ArduPilot sends it. Either way the setpoint and the position
+    read back are the mission's, to float32 at 800 m; on the mission's own map they would be
+    0.9 m (PX4) or 2 cm (ArduPilot) off."""
+    m, mock, link = rig(flavour, "local_ned", prearm_delay_s=0.0, faults=Faults(ekf_origin_offset_m=(-400.0, 700.0)))
+    link.connect(5)
+    request_telemetry(link, 20)
+    t = link.wait_ready(5)
+    assert t.origin_source == ("HOME_POSITION" if flavour == "px4" else "GPS_GLOBAL_ORIGIN")
+    assert abs(t.origin_lat_e7 - mock.origin_e7[0]) <= 1 and abs(t.origin_lon_e7 - mock.origin_e7[1]) <= 1
+    assert mock.home_ne[0] == pytest.approx(400.0, abs=0.5) and mock.home_ne[1] == pytest.approx(-700.0, abs=0.5)
+    link.preflight(ALT, (0.3, 0.4))
+    target = (1.1, 0.9)
+    link.send_setpoint(target, ALT + 1.0, 0)
+    assert wait_until(lambda: np.hypot(*(mock.target_xy - target)) < 1e-4, 2.0), mock.target_xy
+    assert wait_until(lambda: np.hypot(*(mock.state.pos[0] - target)) < 0.02, 5.0)
+    assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - mock.state.pos[0])) < 1e-3, 2.0)
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 def test_spray_commands_reach_mock(rig, flavour):
     # ArduPilot: the pump guard (tested on its own) puts a disarmed vehicle's pump output at
     # its off PWM at the mock's next tick, which on a loaded machine can come between the

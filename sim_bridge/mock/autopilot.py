@@ -31,7 +31,7 @@ from sim_bridge.mock.commands import CommandHandlers  # noqa: E402
 from sim_bridge.mock.endpoint import MavlinkEndpoint  # noqa: E402
 from sim_bridge.mock.telemetry import TelemetryStreams  # noqa: E402
 from sim_bridge.mock.vehicle import LANDED_ON_GROUND, Truth, VehicleSim  # noqa: E402
-from sprayswarm import linkmodel  # noqa: E402
+from sprayswarm import linkmodel, localframe  # noqa: E402
 from sprayswarm import vehicle as vmodel  # noqa: E402
 from sprayswarm.geo import GeoFrame  # noqa: E402
 from sprayswarm.tlog import TlogWriter  # noqa: E402
@@ -116,8 +116,16 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
 
         # Vehicle state
         self.start_xy = np.asarray(start_xy, dtype=float).reshape(2)
-        self.origin_xy = linkmodel.vehicle_origin_xy(geo, self.start_xy)
-        self.origin_e7 = linkmodel.vehicle_origin_e7(geo, self.start_xy)  # the EKF origin (and home)
+        self.origin_xy = linkmodel.vehicle_origin_xy(geo, self.start_xy)  # home (RTL), mission xy
+        self.home_e7 = linkmodel.vehicle_origin_e7(geo, self.start_xy)
+        self.origin_e7, self.home_ne = self.home_e7, (0.0, 0.0)  # the EKF origin, and home's x/y from it
+        if self.faults.ekf_origin_offset_m != (0.0, 0.0):
+            lf = localframe.for_flavour(flavour.name)
+            h_lat, h_lon = self.home_e7[0] / 1e7, self.home_e7[1] / 1e7
+            lat, lon = lf.to_latlon(h_lat, h_lon, *map(float, self.faults.ekf_origin_offset_m))
+            self.origin_e7 = (round(lat * 1e7), round(lon * 1e7))
+            n, e = lf.to_ne(self.origin_e7[0] / 1e7, self.origin_e7[1] / 1e7, h_lat, h_lon)
+            self.home_ne = (float(np.float32(n)), float(np.float32(e)))
         self.state = vmodel.VehicleState.at_rest(self.start_xy.reshape(1, 2), tank_capacity)
         self.alt_m = 0.0
         self.target_xy = self.start_xy.copy()

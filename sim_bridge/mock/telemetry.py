@@ -214,8 +214,9 @@ class TelemetryStreams:
         if not self.flavour.origin_ready(self):
             return None
         off = self.faults.home_offset_m
-        (lat, lon), alt = self.origin_e7, self.geo.to_global_int(self.origin_xy, off)[2]
-        return self.tx.home_position_encode(lat, lon, alt, 0.0, 0.0, -off, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec())
+        (lat, lon), alt = self.home_e7, self.geo.to_global_int(self.origin_xy, off)[2]
+        x, y = self.home_ne
+        return self.tx.home_position_encode(lat, lon, alt, x, y, -off, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec())
 
     def _msg_origin(self):
         if not self.flavour.origin_ready(self):
