@@ -59,9 +59,13 @@ class AzimuthalEquidistant:
         return k * n * self.radius_m, k * e * self.radius_m
 
     def to_latlon(self, lat0_deg: float, lon0_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
-        """``(lat_deg, lon_deg)`` of the point ``(north_m, east_m)`` from the origin."""
+        """``(lat_deg, lon_deg)`` of the point ``(north_m, east_m)`` from the origin.
+        ``ValueError`` if it names no place: not finite, or beyond the antipode (π·R)."""
         x, y = north_m / self.radius_m, east_m / self.radius_m
         c = math.hypot(x, y)
+        if not c <= math.pi:
+            raise ValueError(f"local north/east {north_m!r}/{east_m!r} m: expected a finite offset within "
+                             f"{math.pi * self.radius_m:.0f} m of the EKF origin")
         if c == 0.0:
             return lat0_deg, lon0_deg
         p0 = math.radians(lat0_deg)
@@ -99,13 +103,21 @@ class Equirectangular:
         return (lat_deg - lat0_deg) * m, east
 
     def to_latlon(self, lat0_deg: float, lon0_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
+        """As :meth:`AzimuthalEquidistant.to_latlon`: ``ValueError`` if the point is not finite
+        or off the map (a latitude beyond ±90°)."""
         m = self._m_per_deg
         lat = lat0_deg + north_m / m
+        if not (abs(lat) < 90.0 and math.isfinite(east_m)):
+            raise ValueError(f"local north/east {north_m!r}/{east_m!r} m: expected a finite offset that stays "
+                             f"within ±90° of latitude")
         return lat, _wrap_lon(lon0_deg + east_m / (m * math.cos(math.radians((lat0_deg + lat) / 2.0))))
 
     def origin_of(self, lat_deg: float, lon_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
         m = self._m_per_deg
         lat0 = lat_deg - north_m / m
+        if not (abs(lat0) < 90.0 and math.isfinite(east_m)):
+            raise ValueError(f"local north/east {north_m!r}/{east_m!r} m: expected a finite offset that stays "
+                             f"within ±90° of latitude")
         return lat0, _wrap_lon(lon_deg - east_m / (m * math.cos(math.radians((lat0 + lat_deg) / 2.0))))
 
 

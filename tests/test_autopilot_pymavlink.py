@@ -501,6 +501,30 @@ def test_a_spray_stop_sent_without_waiting_reports_pending_lost_acked_or_refused
         assert link.spray_ack_state() == "none"
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_local_position_that_names_no_place_is_dropped_counted_and_the_last_good_one_kept(flavour):
+    """A LOCAL_POSITION_NED with a NaN, infinite or beyond-the-globe x/y from the autopilot (or
+    a corrupt link) is counted as a handler error and dropped; the link keeps its last good
+    position, and the next good report is read."""
+    with _raw_peer(flavour, "local_ned", 0.3) as (peer, link):
+        geo = link.geo
+        origin = geo.to_global_int(np.array([0.0, 0.0]))
+        peer.mav.gps_global_origin_send(*origin, 0)
+        assert wait_until(lambda: link.telemetry().origin_set, 2.0)
+        good = np.array([0.3, 0.4])
+        n, e = linkmodel.encode_setpoint_local(geo, flavour, good, origin[:2])
+        peer.mav.local_position_ned_send(100, n, e, -4.0, 0, 0, 0)
+        assert wait_until(lambda: link.telemetry().position_xy_m is not None, 2.0)
+        errors = link.counters.handler_errors
+        for x, y in ((float("nan"), 0.0), (0.0, float("-inf")), (-3e7, 1.0)):
+            peer.mav.local_position_ned_send(200, x, y, -4.0, 0, 0, 0)
+        assert wait_until(lambda: link.counters.handler_errors == errors + 3, 2.0), link.counters
+        np.testing.assert_allclose(link.telemetry().position_xy_m, good, atol=1e-6)
+        n, e = linkmodel.encode_setpoint_local(geo, flavour, good + 1.0, origin[:2])
+        peer.mav.local_position_ned_send(300, n, e, -4.0, 0, 0, 0)
+        assert wait_until(lambda: np.allclose(link.telemetry().position_xy_m, good + 1.0, atol=1e-6), 2.0)
+
+
 def test_lockstep_telemetry_matches_linkmodel_observation(rig):
     truths = []
     m, mock, link = rig("px4", clock="lockstep", truth_callback=truths.append)  # pre-flight setpoints are NO_TICK_MS

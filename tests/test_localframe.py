@@ -83,6 +83,20 @@ def test_px4_map_near_its_origin():
     assert f.to_latlon(47.0, 8.0, 0.0, 0.0) == (47.0, 8.0)
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+@pytest.mark.parametrize("north,east", [(float("nan"), 0.0), (0.0, float("inf")), (-3e7, 0.0), (3.4e38, 3.4e38)])
+def test_a_local_offset_that_names_no_place_is_refused(flavour, north, east):
+    """A fuzzed or corrupt LOCAL_POSITION_NED or HOME_POSITION x/y: not finite, beyond the far
+    side of the globe (PX4's map ends at π·R) or past a pole (ArduPilot's) is a ValueError, which
+    the link counts and drops, never a place (a NaN clamped into arcsine would be the North
+    Pole)."""
+    f = localframe.for_flavour(flavour)
+    with pytest.raises(ValueError, match=r"local north/east .* m: expected a finite offset"):
+        f.to_latlon(47.0, 8.0, north, east)
+    with pytest.raises(ValueError, match=r"local north/east .* m: expected a finite offset"):
+        f.origin_of(47.0, 8.0, north, east)
+
+
 def test_an_unknown_flavour_is_named():
     with pytest.raises(ValueError, match=r"flavour: expected one of \['ardupilot', 'px4'\], got 'inav'"):
         localframe.for_flavour("inav")

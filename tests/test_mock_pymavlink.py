@@ -320,6 +320,24 @@ def test_a_global_target_with_its_altitude_masked_is_ignored(rig, flavour):
     assert m.counters["setpoint_ignored"] == before + 1
 
 
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_a_local_target_that_names_no_place_is_dropped_and_counted(rig, flavour):
+    """NaN or infinite x/y, or a point beyond the globe's far side on the flavour's map, is
+    counted and dropped, and the mock keeps going: the next good one is taken."""
+    m, c = rig(flavour)
+    for x, y in ((float("nan"), 0.0), (0.0, float("inf")), (3e7, 0.0)):
+        c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, x, y, -4.0,
+                                                   0, 0, 0, 0, 0, 0, 0, 0)
+    assert wait_until(lambda: m.counters["setpoint_bad_value"] == 3, 2.0), m.counters
+    assert m.counters["handler_error"] == 0
+    assert m.last_setpoint is None
+    n, e = lm.encode_setpoint_local(GEO, flavour, np.array(START) + 1.0, m.origin_e7)
+    c.c.mav.set_position_target_local_ned_send(0, 1, 1, mav.MAV_FRAME_LOCAL_NED, MASK_POS, n, e, -4.0,
+                                               0, 0, 0, 0, 0, 0, 0, 0)
+    assert wait_until(lambda: m.last_setpoint is not None, 2.0)
+    np.testing.assert_allclose(m.last_setpoint[0], np.array(START) + 1.0, atol=1e-5)
+
+
 def test_px4_sends_statustext_only_to_a_link_that_has_heard_a_gcs_heartbeat(rig):
     """Measured on PX4 SIH (and in its STATUSTEXT code, `is_gcs_connected`): an onboard
     controller's heartbeat gets no STATUSTEXT, so an arm refused comes without its reason; a

@@ -296,7 +296,11 @@ class CommandHandlers:
         if not self.flavour.accepts_target(msg.type_mask):
             self.counters["setpoint_ignored"] += 1
             return
-        xy = linkmodel.decode_setpoint_local(self.geo, self.flavour.name, msg.x, msg.y, self.origin_e7)
+        try:
+            xy = linkmodel.decode_setpoint_local(self.geo, self.flavour.name, msg.x, msg.y, self.origin_e7)
+        except ValueError:  # NaN, infinite, or off the flavour's map: no place
+            self.counters["setpoint_bad_value"] += 1
+            return
         alt = None if msg.type_mask & Z_MASK else -float(np.float32(msg.z))
         self._apply_setpoint(xy, alt, msg.time_boot_ms)
 
