@@ -140,7 +140,7 @@ class AgentStartup:
             flavour = ap.flavour.name
             wanted = safety_params(flavour, self.m.spray)
             params = ap.read_params(wanted, PARAMS_TIMEOUT_S, params_enough(flavour, self.m.spray)) if wanted else {}
-            own = param_checks(flavour, params, self.m.spray, getattr(ap, "gcs_sysid", 255))
+            own = param_checks(flavour, params, self.m.spray, ap.gcs_sysid)
             checks = settled_checks(lambda: preflight_checks(ap.telemetry(), self.m, self.veh, start_xy) + own,
                                     PREFLIGHT_SETTLE_S, time.monotonic, time.sleep)
             text = format_checklist(self.vid, checks)

@@ -476,3 +476,13 @@ def test_the_router_drops_a_silent_session_after_that_sessions_own_lease(tmp_pat
             for p in procs:
                 p.kill()
                 p.wait(10)
+
+
+def test_the_lease_default_is_one_number_in_the_schema_and_the_link_code():
+    """``run.zenoh_lease_s``'s default is written in the config schema (which does not import
+    zenoh) and as ``zenoh_conf.ZENOH_LEASE_S``; `run` passes the agents ``--zenoh-lease-s`` only
+    when the mission's differs from the latter, so the two must agree."""
+    from sprayswarm.config_schema import Run
+    from sprayswarm.zenoh_conf import ZENOH_LEASE_S
+
+    assert Run.model_fields["zenoh_lease_s"].default == ZENOH_LEASE_S

@@ -61,6 +61,10 @@ class AutopilotLink(abc.ABC):
     raises :class:`CommandFailed` / :class:`CommandTimeout`.
     """
 
+    gcs_sysid: int = 255
+    """The MAVLink system id the agent sends as, its GCS identity (``vehicles.agent_system_id``);
+    each backend sets its own."""
+
     _step_rtt_s: float = 0.0
     """Lockstep: the running mean of a step's round trip, setpoint to position
     (:func:`wait_position_resending` keeps it)."""
