@@ -84,36 +84,53 @@ def vehicle_origin_e7(geo: GeoFrame, start_xy) -> tuple[int, int]:
 
 
 # Position setpoints ----------------------------------------------------------
+def _ne_from_origin(geo: GeoFrame, lf, east_m: float, north_m: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """Mission metres (Python floats) -> the unrounded north/east from the origin ``lat0/lon0``°."""
+    lat, lon = geo.to_latlon(east_m, north_m)
+    return lf.to_ne(lat0, lon0, lat, lon)
+
+
+def _xy_from_origin(geo: GeoFrame, lf, north: float, east: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """float32 north/east (Python floats) from the origin -> mission ``(east_m, north_m)``."""
+    lat, lon = lf.to_latlon(lat0, lon0, north, east)
+    return geo.from_latlon(lat, lon)
+
+
+def _origin_deg(origin_e7) -> tuple[float, float]:
+    return float(int(origin_e7[0])) / _E7, float(int(origin_e7[1])) / _E7
+
+
 def encode_setpoint_local(geo: GeoFrame, flavour: str, xy, origin_e7) -> tuple[float, float]:
     """One mission position -> ``(north, east)`` float32 values (as Python floats) from the EKF
     origin ``origin_e7`` = ``(lat_e7, lon_e7)``, on the map of the autopilot ``flavour``."""
-    lat, lon = geo.to_latlon(float(xy[0]), float(xy[1]))
-    north, east = localframe.for_flavour(flavour).to_ne(float(int(origin_e7[0])) / _E7, float(int(origin_e7[1])) / _E7, lat, lon)
+    north, east = _ne_from_origin(geo, localframe.for_flavour(flavour), float(xy[0]), float(xy[1]),
+                                  *_origin_deg(origin_e7))
     return float(np.float32(north)), float(np.float32(east))
 
 
 def decode_setpoint_local(geo: GeoFrame, flavour: str, north_m, east_m, origin_e7) -> np.ndarray:
-    """float32 ``(north, east)`` from the EKF origin ``origin_e7`` -> mission xy, shape (2,)."""
-    lat, lon = localframe.for_flavour(flavour).to_latlon(
-        float(int(origin_e7[0])) / _E7, float(int(origin_e7[1])) / _E7, float(np.float32(north_m)), float(np.float32(east_m)))
-    east, north = geo.from_latlon(lat, lon)
-    return np.array([east, north])
+    """float32 ``(north, east)`` from the EKF origin ``origin_e7`` -> mission xy, shape (2,).
+    ``ValueError`` if they name no place (:meth:`sprayswarm.localframe.AzimuthalEquidistant.to_latlon`)."""
+    return np.array(_xy_from_origin(geo, localframe.for_flavour(flavour), float(np.float32(north_m)),
+                                    float(np.float32(east_m)), *_origin_deg(origin_e7)))
 
 
 def _local_rows(geo: GeoFrame, xy, origins_e7, flavours) -> np.ndarray:
     """:func:`decode_setpoint_local` of :func:`encode_setpoint_local`, for one position (2,) or
-    each row of (n, 2), one scalar call per row (the agents' own calls, so the same bits)."""
+    each row of (n, 2): the agents' and the mocks' scalar calls, row by row, so the same bits
+    (the float32 rounding, exact in IEEE arithmetic, is done for all rows at once)."""
     a = np.asarray(xy, dtype=float)
-    if a.ndim == 1:
-        fl = flavours if isinstance(flavours, str) else flavours[0]
-        o = origins_e7 if np.ndim(origins_e7) == 1 else origins_e7[0]
-        return decode_setpoint_local(geo, fl, *encode_setpoint_local(geo, fl, a, o), o)
-    out = np.empty_like(a)
-    for i, row in enumerate(a):
-        fl = flavours if isinstance(flavours, str) else flavours[i]
-        o = origins_e7 if np.ndim(origins_e7) == 1 else origins_e7[i]
-        out[i] = decode_setpoint_local(geo, fl, *encode_setpoint_local(geo, fl, row, o), o)
-    return out
+    single = a.ndim == 1
+    rows = a.reshape(-1, 2).tolist()
+    n = len(rows)
+    fls = [flavours] * n if isinstance(flavours, str) else list(flavours)
+    origins = [origins_e7] * n if np.ndim(origins_e7) == 1 else list(origins_e7)
+    frames = [localframe.for_flavour(f) for f in fls]
+    degs = [_origin_deg(o) for o in origins]
+    ne = np.array([_ne_from_origin(geo, lf, e, nn, *d) for (e, nn), lf, d in zip(rows, frames, degs)], dtype=float)
+    ne32 = ne.reshape(-1, 2).astype(np.float32).astype(float).tolist()
+    out = np.array([_xy_from_origin(geo, lf, nn, e, *d) for (nn, e), lf, d in zip(ne32, frames, degs)], dtype=float)
+    return out[0] if single else out.reshape(-1, 2)
 
 
 def encode_setpoint_global(geo: GeoFrame, xy):
