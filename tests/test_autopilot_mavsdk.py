@@ -180,6 +180,22 @@ def test_px4_preflight_and_setpoints_both_frames(rig):
         assert mock.mode == "OFFBOARD"  # the stream keeps proof of life
 
 
+def test_px4_local_setpoints_from_an_ekf_origin_far_from_home(rig):
+    """MAVSDK's link too: the EKF origin 800 m from home, found from HOME_POSITION on PX4's map
+    (PX4 sends no GPS_GLOBAL_ORIGIN); the setpoint lands on the mission's point and the position
+    reads back as the mock's, where the mission's map would miss by 0.88 m."""
+    m, mock, link = rig("local_ned", faults=Faults(ekf_origin_offset_m=(-400.0, 700.0)))
+    t = link.wait_ready(5)
+    assert t.origin_source == "HOME_POSITION"
+    assert abs(t.origin_lat_e7 - mock.origin_e7[0]) <= 1 and abs(t.origin_lon_e7 - mock.origin_e7[1]) <= 1
+    link.preflight(ALT, (0.3, 0.4))
+    target = (1.2, 1.0)
+    link.send_setpoint(target, ALT)
+    assert wait_until(lambda: np.hypot(*(mock.target_xy - target)) < 1e-4, 2.0), mock.target_xy
+    assert wait_until(lambda: np.hypot(*(mock.state.pos[0] - target)) < 0.02, 5.0)
+    assert wait_until(lambda: np.hypot(*(np.array(link.telemetry().position_xy_m) - mock.state.pos[0])) < 1e-3, 2.0)
+
+
 def test_tlog_through_a_udp_tap_is_read_by_mavlogdump(rig, tmp_path):
     """MAVSDK writes no tlog: a tap in front of it records every frame both ways, and the
     mission still flies through it."""
