@@ -140,7 +140,9 @@ def start_px4(workdir: Path, instance: int, home: tuple[float, float, float, flo
     every = {"SIH_LOC_LAT0": lat, "SIH_LOC_LON0": lon, "SIH_LOC_H0": alt, **(params or {})}
     airframe = next((etc / "init.d-posix" / "airframes").glob(f"*_{PX4_AIRFRAME}"))
     with airframe.open("a") as f:
-        f.write("\n# sprayswarm SITL test\n" + "".join(f"param set {k} {v:.7g}\n" for k, v in every.items()))
+        # (all the digits: %.7g put SIH's longitude 1.7 m west of the vehicle's start; SIH keeps
+        # it as a float32, whose step there is 1.4 m east)
+        f.write("\n# sprayswarm SITL test\n" + "".join(f"param set {k} {v:.10g}\n" for k, v in every.items()))
     env = dict(os.environ, PX4_SIM_MODEL=PX4_AIRFRAME, PX4_SIMULATOR="sihsim",
                PX4_SIM_SPEED_FACTOR=f"{speedup:g}")
     log_path = workdir / "px4.log"
