@@ -98,8 +98,11 @@ def _positive(seconds: float) -> None:
 
 
 def _lease(seconds: float) -> None:
-    if not (math.isfinite(seconds) and 1.0 <= seconds <= 600.0):
-        raise ValueError(f"expected a lease of 1 to 600 s (run.zenoh_lease_s), got {seconds:g}")
+    from sprayswarm.config_schema import ZENOH_LEASE_RANGE_S
+
+    lo, hi = ZENOH_LEASE_RANGE_S
+    if not (math.isfinite(seconds) and lo <= seconds <= hi):
+        raise ValueError(f"expected a lease of {lo:g} to {hi:g} s (run.zenoh_lease_s), got {seconds:g}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -301,6 +301,10 @@ class Vehicle(_Model):
         return self.mavlink_port if self.mavlink_port is not None else 14540 + self.id
 
 
+ZENOH_LEASE_RANGE_S = (1.0, 600.0)
+"""``run.zenoh_lease_s``'s bounds (and ``python -m onboard --zenoh-lease-s``'s), s."""
+
+
 class Run(_Model):
     duration_s: PosFloat = Field(10.0, description="Final time of the mission, s.")
     clock: Literal["lockstep", "realtime"] = Field("lockstep", description="Distributed run clock mode.")
@@ -312,7 +316,7 @@ class Run(_Model):
         default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Zenoh router listen endpoints."
     )
     zenoh_lease_s: float = Field(
-        10.0, ge=1.0, le=600.0,
+        10.0, ge=ZENOH_LEASE_RANGE_S[0], le=ZENOH_LEASE_RANGE_S[1],
         description="Zenoh link lease of every process of the mission (transport/link/tx/lease, Zenoh's 10 s "
                     "by default), s: a process whose link dies without closing (a companion computer that lost "
                     "power, a cut radio link) is dropped by the router, and its agents' liveliness tokens with "

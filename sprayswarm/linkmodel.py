@@ -119,6 +119,8 @@ def _local_rows(geo: GeoFrame, xy, origins_e7, flavours) -> np.ndarray:
     """:func:`decode_setpoint_local` of :func:`encode_setpoint_local`, for one position (2,) or
     each row of (n, 2): the agents' and the mocks' scalar calls, row by row, so the same bits
     (the float32 rounding, exact in IEEE arithmetic, is done for all rows at once)."""
+    if flavours is None:
+        raise LinkModelError("local_ned: expected each vehicle's autopilot flavour (its map), got none")
     a = np.asarray(xy, dtype=float)
     single = a.ndim == 1
     rows = a.reshape(-1, 2).tolist()
@@ -162,7 +164,7 @@ def decode_setpoint_global(geo: GeoFrame, lat_e7, lon_e7) -> np.ndarray:
     return geo.from_global_int(lat_e7, lon_e7)
 
 
-def roundtrip_setpoint(geo: GeoFrame, xy, origins_e7, frame: str, flavours="px4") -> np.ndarray:
+def roundtrip_setpoint(geo: GeoFrame, xy, origins_e7, frame: str, flavours=None) -> np.ndarray:
     """The setpoint the vehicle decodes when the agent sends ``xy`` in ``frame``. For
     ``"local_ned"``: each vehicle's EKF origin ``(lat_e7, lon_e7)`` (one, or one a row) and
     autopilot flavour (one, or one a row)."""
@@ -185,7 +187,7 @@ def decode_velocity(vx_north, vy_east) -> np.ndarray:
     return np.stack([f32(vy_east), f32(vx_north)], axis=-1)
 
 
-def observe(geo: GeoFrame, pos_xy, vel_xy, origins_e7, frame: str, flavours="px4") -> tuple[np.ndarray, np.ndarray]:
+def observe(geo: GeoFrame, pos_xy, vel_xy, origins_e7, frame: str, flavours=None) -> tuple[np.ndarray, np.ndarray]:
     """``(pos seen, vel seen)`` by the agent from the vehicle's telemetry.
 
     Position: GLOBAL_POSITION_INT ints for ``"global_int"``, LOCAL_POSITION_NED float32 from

@@ -86,6 +86,14 @@ class AzimuthalEquidistant:
         return lat0, lon0
 
 
+def _check_on_map(lat_deg: float, north_m: float, east_m: float) -> None:
+    """The equirectangular map's bounds: ``ValueError`` unless the offset is finite and the
+    latitude it reaches is short of a pole."""
+    if not (abs(lat_deg) < 90.0 and math.isfinite(east_m)):
+        raise ValueError(f"local north/east {north_m!r}/{east_m!r} m: expected a finite offset that stays "
+                         f"within ±90° of latitude")
+
+
 @dataclass(frozen=True)
 class Equirectangular:
     """ArduPilot's map: latitude and longitude differences scaled to metres, the longitude by the
@@ -107,17 +115,13 @@ class Equirectangular:
         or off the map (a latitude beyond ±90°)."""
         m = self._m_per_deg
         lat = lat0_deg + north_m / m
-        if not (abs(lat) < 90.0 and math.isfinite(east_m)):
-            raise ValueError(f"local north/east {north_m!r}/{east_m!r} m: expected a finite offset that stays "
-                             f"within ±90° of latitude")
+        _check_on_map(lat, north_m, east_m)
         return lat, _wrap_lon(lon0_deg + east_m / (m * math.cos(math.radians((lat0_deg + lat) / 2.0))))
 
     def origin_of(self, lat_deg: float, lon_deg: float, north_m: float, east_m: float) -> tuple[float, float]:
         m = self._m_per_deg
         lat0 = lat_deg - north_m / m
-        if not (abs(lat0) < 90.0 and math.isfinite(east_m)):
-            raise ValueError(f"local north/east {north_m!r}/{east_m!r} m: expected a finite offset that stays "
-                             f"within ±90° of latitude")
+        _check_on_map(lat0, north_m, east_m)
         return lat0, _wrap_lon(lon_deg - east_m / (m * math.cos(math.radians((lat0 + lat_deg) / 2.0))))
 
 

@@ -147,6 +147,8 @@ def test_observe_matches_the_wire(frame):
 def test_bad_frame():
     with pytest.raises(lm.LinkModelError, match="setpoint_frame"):
         lm.roundtrip_setpoint(GEO, [0, 0], (0, 0), "body")
+    with pytest.raises(lm.LinkModelError, match="local_ned: expected each vehicle's autopilot flavour"):
+        lm.roundtrip_setpoint(GEO, [0, 0], (0, 0), "local_ned")
 
 
 @settings(max_examples=200, deadline=None)
