@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sprayswarm import localframe
@@ -30,13 +30,18 @@ def great_circle(lat0, lon0, lat1, lon1, r):
 
 @settings(max_examples=400, deadline=None)
 @given(lat0=lat, lon0=lon, north=offset_m, east=offset_m)
+@example(lat0=69.125, lon0=0.0, north=0.0, east=1.125)  # bearing off by 1.26e-9 rad: CI, stop 35
 def test_px4_map_keeps_distance_and_bearing_and_inverts(lat0, lon0, north, east):
     f = localframe.PX4
     la, lo = f.to_latlon(lat0, lon0, north, east)
     dist, bearing = great_circle(lat0, lon0, la, lo, f.radius_m)
     assert dist == pytest.approx(math.hypot(north, east), abs=1e-6)
     if math.hypot(north, east) > 1.0:
-        assert math.remainder(bearing - math.atan2(east, north), math.tau) == pytest.approx(0.0, abs=1e-9)
+        # A latitude or longitude in degrees keeps about 3e-9 m (its last bit at 180°), so the
+        # bearing to a point d metres away is known only to a few 3e-9/d rad; 5e5 random cases
+        # came within 7.8e-9 m, and the slack is 2e-8 m (a wrong map is off by far more).
+        slack_rad = 2e-8 / math.hypot(north, east)
+        assert math.remainder(bearing - math.atan2(east, north), math.tau) == pytest.approx(0.0, abs=slack_rad)
     n, e = f.to_ne(lat0, lon0, la, lo)
     assert (n, e) == (pytest.approx(north, abs=1e-6), pytest.approx(east, abs=1e-6))
 
