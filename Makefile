@@ -7,7 +7,7 @@ JOBS ?= auto
 SITL_JOBS ?= 1
 OUT ?= out
 
-.PHONY: demo test bench venv bytecode clean mavproxy-test sitl-test fuzz soak
+.PHONY: demo test explore bench venv bytecode clean mavproxy-test sitl-test fuzz soak
 
 venv: $(STAMP)
 
@@ -29,6 +29,11 @@ demo: bytecode
 
 test: bytecode
 	$(BIN)/python -m pytest -n $(JOBS) tests
+
+# The property tests with fresh random examples (`make test` draws the same ones every run).
+explore: bytecode
+	HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest -n $(JOBS) -p no:cacheprovider \
+		$$(grep -l '@given' tests/*.py)
 
 # MAVProxy pulls in opencv, vtk and more (hundreds of MB), so its real-peer test has its own target.
 mavproxy-test: bytecode

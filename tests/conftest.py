@@ -4,8 +4,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 os.environ.setdefault("MAVLINK20", "1")
+
+# Property tests: `make test` (and so CI) draws the same examples on every run, so a commit's
+# result does not depend on the run; `make explore` (HYPOTHESIS_PROFILE=explore) draws fresh
+# random ones on each run (1000 for a test that names no count) to look for cases the fixed draw
+# misses. A case it finds is kept with `@example` in the test.
+settings.register_profile("default", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True, max_examples=1000)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 # The SITL tests fly real autopilot binaries and must run in a loopback-only network namespace:
 # `make sitl-test` runs them, `make test` does not collect them.
