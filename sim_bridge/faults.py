@@ -35,7 +35,7 @@ class Faults:
     incoming datagrams; ``duplicate_out``/``duplicate_in``: probability of a message sent, or a
     datagram handled, twice. ``muted``: MAVLink message names this mock never sends (a stream
     that does not reach the companion, e.g. ``{"EXTENDED_SYS_STATE"}``). ``refused_modes``: flight modes (the flavour's names, e.g. ``{"LAND"}``) that a mode change to
-    is refused (DENIED, "Flight mode change failed"). ``ceiling_m``: the
+    is refused (the flavour's refusal result, "Flight mode change failed"). ``ceiling_m``: the
     vehicle climbs no higher than this, relative to home (a climb that stops short of its
     target, as PX4 SIH was seen to do). ``home_offset_m``: HOME_POSITION (and so
     GLOBAL_POSITION_INT's ``relative_alt``) puts home this far above the mission origin, where

@@ -50,6 +50,12 @@ class Flavour:
     """PX4 sends STATUSTEXT only on a link that has heard a heartbeat of MAV_TYPE_GCS (its
     ``is_gcs_connected``; seen on PX4 SIH: none to an onboard controller's heartbeat)."""
     prearm_delay_s: float = 0.0
+    """The autopilot's seconds from boot until it can arm (each flavour says what it waits for
+    meanwhile: PX4 a stable heading, ArduCopter its GPS fix, EKF origin and GPS use)."""
+    refusal_result: int = mav.MAV_RESULT_FAILED
+    """The COMMAND_ACK result of an arm or a mode change the autopilot refuses now."""
+    stage_texts: dict[str, str] = {}
+    """The STATUSTEXT said when a start-up stage is reached ("origin", "position")."""
     needs_offboard_stream: bool = False
     flight_sw_version: int = 0
     unasked_intervals_s: dict[str, float] = {"HEARTBEAT": 1.0}
@@ -106,8 +112,17 @@ class Flavour:
         return c | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 
     # Behaviour hooks ----------------------------------------------------
+    # Start-up comes in three stages, each no earlier than the one before:
+    def fix_ready(self, m: "MockAutopilot") -> bool:
+        """Whether the GPS has a 3D fix (GPS_RAW_INT, GLOBAL_POSITION_INT's place)."""
+        return True
+
     def origin_ready(self, m: "MockAutopilot") -> bool:
-        """Whether the EKF origin / GPS lock exists (GPS_GLOBAL_ORIGIN, LOCAL_POSITION_NED)."""
+        """Whether the EKF origin and home exist (GPS_GLOBAL_ORIGIN, HOME_POSITION)."""
+        return True
+
+    def position_ready(self, m: "MockAutopilot") -> bool:
+        """Whether the EKF uses GPS: LOCAL_POSITION_NED, arming and the position modes."""
         return True
 
     def mode_refusal(self, m: "MockAutopilot", mode: str) -> tuple[int, str] | None:
@@ -194,6 +209,13 @@ class PX4(Flavour):
     output_message = "SERVO_OUTPUT_RAW"
     needs_offboard_stream = True
     statustext_needs_gcs = True
+    prearm_delay_s = 2.0
+    """A fresh PX4 refuses to arm while its EKF's heading innovation check fails ("Preflight
+    Fail: heading estimate not stable", seen on SIH and accepted about 2 s later; the
+    estimator check's pre_flt_fail_innov_heading)."""
+    refusal_result = mav.MAV_RESULT_TEMPORARILY_REJECTED
+    """Commander acknowledges a denied arm or mode change with TEMPORARILY_REJECTED (its
+    COMPONENT_ARM_DISARM and DO_SET_MODE cases; seen on SIH for a health failure)."""
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0 official
     # PX4's onboard-mode link streams all of this unasked (measured on SIH: GPS_RAW_INT,
     # HOME_POSITION and SERVO_OUTPUT_RAW among it), but not GPS_GLOBAL_ORIGIN. The rates are
@@ -247,10 +269,12 @@ class PX4(Flavour):
 
     def mode_refusal(self, m, mode):
         if mode == "OFFBOARD" and not m.offboard_signal_ok():
-            return R.MAV_RESULT_DENIED, "Switching to Offboard is currently not available"
+            return self.refusal_result, "Switching to Offboard is currently not available"
         return None
 
     def arm_refusal(self, m):
+        if m.uptime_s() < m.prearm_delay_s:
+            return "Preflight Fail: heading estimate not stable"
         if m.mode not in self.armable_modes:
             return f"Arming denied: not possible in {m.mode}"
         if m.mode == "OFFBOARD" and not m.offboard_signal_ok():
@@ -379,17 +403,32 @@ class ArduPilot(Flavour):
             p[f"SERVO{k}_MAX"] = (hi, i16)
         return p
 
+    stage_texts = {"origin": "EKF3 IMU0 origin set", "position": "EKF3 IMU0 is using GPS"}
+    FIX_AT, ORIGIN_AT = 0.25, 0.5
+    """The GPS fix and the EKF origin (with home) come at these fractions of
+    :attr:`prearm_delay_s`; the EKF uses GPS, and so may arm, at its end. Measured on the
+    ArduCopter SITL (boot times): a 3D fix at 10.2 s (GLOBAL_POSITION_INT is 0/0/0 before it),
+    "EKF3 IMU0 origin set" with GPS_GLOBAL_ORIGIN and HOME_POSITION at 20.0 s, "EKF3 IMU0 is
+    using GPS" and the first LOCAL_POSITION_NED at 41.6 s. The mock keeps the proportions and
+    not the 40 s."""
+
+    def fix_ready(self, m):
+        return m.uptime_s() >= self.FIX_AT * m.prearm_delay_s
+
     def origin_ready(self, m):
+        return m.uptime_s() >= self.ORIGIN_AT * m.prearm_delay_s
+
+    def position_ready(self, m):
         return m.uptime_s() >= m.prearm_delay_s
 
     def mode_refusal(self, m, mode):
-        if mode in self.position_modes and not self.origin_ready(m):
-            return R.MAV_RESULT_FAILED, "Flight mode change failed"
+        if mode in self.position_modes and not self.position_ready(m):
+            return self.refusal_result, "Flight mode change failed"
         return None
 
     def arm_refusal(self, m):
-        if not self.origin_ready(m):
-            return "PreArm: EKF3 waiting for GPS config data" if m.uptime_s() < m.prearm_delay_s / 2 else "PreArm: Need Position Estimate"
+        if not self.position_ready(m):
+            return "PreArm: EKF3 waiting for GPS config data" if not self.origin_ready(m) else "PreArm: Need Position Estimate"
         if m.mode not in self.armable_modes:
             return "Arm: Mode not armable"
         return None

@@ -203,7 +203,11 @@ def test_px4_preflight_ends_in_offboard_at_altitude(rig):
     assert wait_until(lambda: abs(mock.alt_m - ALT) <= 0.05, 2.0), mock.alt_m
     # armed in OFFBOARD, PX4 climbs to the streamed setpoint: no NAV_TAKEOFF, whose finite
     # param5/6 PX4 would read as latitude/longitude
-    assert link.preflight_log == ["mode OFFBOARD", "armed", "airborne"]
+    log = link.preflight_log
+    assert log[0] == "mode OFFBOARD" and log[-2:] == ["armed", "airborne"], log
+    # a fresh PX4 refuses to arm until its heading estimate is stable (TEMPORARILY_REJECTED,
+    # the mock's prearm_delay_s): pre-flight tries again, and nothing else was refused
+    assert all(e == "arm refused: TEMPORARILY_REJECTED" for e in log[1:-2]), log
     # Proof of life keeps PX4 in OFFBOARD after pre-flight (COM_OF_LOSS_T = 1 s).
     time.sleep(1.5)
     assert mock.mode == "OFFBOARD"
@@ -334,14 +338,16 @@ def test_setpoints_fly_vehicle_to_mission_target(rig, flavour, frame):
 def test_local_setpoints_from_an_ekf_origin_far_from_home_land_where_the_mission_means(rig, flavour):
     """The EKF origin 800 m from home (PX4's is where its first fix was, or where a companion
     put it): PX4 sends no GPS_GLOBAL_ORIGIN, so the agent finds the origin from HOME_POSITION's
-    lat/lon and x/y on PX4's map; ArduPilot sends it. Either way the setpoint and the position
+    lat/lon and x/y on PX4's map; ArduPilot sends it as well. Either way the setpoint and the position
     read back are the mission's, to float32 at 800 m; on the mission's own map they would be
     0.9 m (PX4) or 2 cm (ArduPilot) off."""
     m, mock, link = rig(flavour, "local_ned", prearm_delay_s=0.0, faults=Faults(ekf_origin_offset_m=(-400.0, 700.0)))
     link.connect(5)
     request_telemetry(link, 20)
     t = link.wait_ready(5)
-    assert t.origin_source == ("HOME_POSITION" if flavour == "px4" else "GPS_GLOBAL_ORIGIN")
+    # (an ArduPilot's origin may come from HOME_POSITION too, when that comes first: the same
+    # origin on its map, test_the_origin_from_a_point_and_its_offset_puts_the_point_there)
+    assert t.origin_source == "HOME_POSITION" or flavour == "ardupilot"
     assert abs(t.origin_lat_e7 - mock.origin_e7[0]) <= 1 and abs(t.origin_lon_e7 - mock.origin_e7[1]) <= 1
     assert mock.home_ne[0] == pytest.approx(400.0, abs=0.5) and mock.home_ne[1] == pytest.approx(-700.0, abs=0.5)
     link.preflight(ALT, (0.3, 0.4))
@@ -427,6 +433,24 @@ def _raw_peer(flavour: str, frame: str, command_timeout_s: float):
         hb.join()
         link.close()
         peer.close()
+
+
+def test_a_global_position_of_all_zeros_is_no_position():
+    """ArduCopter streams GLOBAL_POSITION_INT with latitude, longitude and altitude 0 until its
+    first fix (seen on SITL for 10 s). The link takes none of it for a place or an altitude: its
+    position and AMSL altitude stay unknown, and each report is counted. The first real report
+    is taken at once."""
+    with _raw_peer("ardupilot", "global_int", 0.5) as (peer, link):
+        for ms in (100, 200, 300):
+            peer.mav.global_position_int_send(ms, 0, 0, 0, 0, 0, 0, 0, 0)
+        assert wait_until(lambda: link._tracker.no_position_reports == 3, 2.0)
+        t = link.telemetry()
+        assert t.position_xy_m is None and t.alt_amsl_m is None and t.position_time_boot_ms is None
+        lat, lon, alt = link.geo.to_global_int((0.5, 0.6), 2.0)
+        peer.mav.global_position_int_send(400, lat, lon, alt, 2000, 0, 0, 0, 0)
+        assert wait_until(lambda: link.telemetry().position_time_boot_ms == 400, 2.0)
+        t = link.telemetry()
+        assert np.allclose(t.position_xy_m, (0.5, 0.6), atol=0.02) and t.alt_amsl_m == pytest.approx(alt / 1000)
 
 
 def test_send_tick_is_one_datagram_and_a_refusal_surfaces_on_the_next_tick():
@@ -691,7 +715,8 @@ def test_connect_asks_a_streaming_autopilot_for_its_heartbeat(flavour):
     but heartbeats on a new link, so the link has nowhere to ask and waits for the stream."""
     port = free_udp_port()
     m = mission_for(port, flavour)
-    mock = MockAutopilot.from_mission(m, 2, clock="realtime")
+    # (the GPS fix and the EKF origin, whose STATUSTEXT would be heard, 10 s away as well)
+    mock = MockAutopilot.from_mission(m, 2, clock="realtime", prearm_delay_s=20.0)
     mock._intervals["HEARTBEAT"] = 10.0  # its first heartbeat 10 s from now, not at once
     mock._next_due["HEARTBEAT"] = mock._now() + 10.0
     mock.start()
@@ -721,7 +746,7 @@ def test_flying_rates_slow_only_the_altitude_stream_with_local_setpoints(rig, fr
     position is in it, and nothing changes."""
     from onboard.autopilot.base import FLYING_ALTITUDE_HZ, set_flying_rates
 
-    m, mock, link = rig("ardupilot", frame)
+    m, mock, link = rig("ardupilot", frame, prearm_delay_s=0.0)  # (its EKF already using GPS)
     link.connect(5)
     request_telemetry(link, 20)  # as the agent does: ArduPilot streams nothing unasked
     link.wait_ready(5)

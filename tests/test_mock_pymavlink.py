@@ -106,6 +106,9 @@ def rig():
         port = free_udp_port()
         kw.setdefault("params", PARAMS)
         kw.setdefault("climb_rate_mps", 10.0)
+        # ready to arm from boot, unless a test is about the start-up (the flavours' own delay
+        # is tested in test_*_start_up_*)
+        kw.setdefault("prearm_delay_s", 0.0)
         key = kw.pop("client_key", None)
         m = MockAutopilot(vehicle_id=1, flavour=flavour, port=port, start_xy=START, geo=GEO, **kw).start()
         c = Client(port, key=key)
@@ -206,7 +209,7 @@ def test_px4_offboard_flight_and_offboard_loss(rig):
     m, c = rig("px4")
     # no setpoint stream yet: OFFBOARD is refused like PX4
     ack = c.cmd(176, 1, 6)
-    assert ack.result == mav.MAV_RESULT_DENIED
+    assert ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED  # Commander's answer to a denied mode
     s, target = px4_airborne(m, c, alt=5.0)
     gp = c.wait(lambda x: x.get_type() == "GLOBAL_POSITION_INT", 2.0, ["GLOBAL_POSITION_INT"])
     assert abs(gp.relative_alt - 5000) <= 1 and gp.alt == 493000
@@ -379,6 +382,70 @@ def test_px4_takeoff_with_finite_lat_lon_never_leaves_the_ground(rig):
     assert not m.armed and m.alt_m == 0.0
 
 
+def _first(c, mtype, pred, timeout):
+    return c.recv([mtype], timeout, pred)
+
+
+def test_ardupilot_start_up_comes_in_stages(rig):
+    """As the ArduCopter SITL (its tlog): GLOBAL_POSITION_INT of all zeros and no fix, then a
+    3D fix (at FIX_AT of the delay), then the EKF origin with home (ORIGIN_AT), and only at the
+    end the EKF uses GPS: LOCAL_POSITION_NED, GUIDED and arming. Each bound is read from the
+    messages' own boot stamps, so a loaded machine cannot move it."""
+    from sim_bridge.flavours import ArduPilot
+
+    m, c = rig("ardupilot", prearm_delay_s=100.0)
+    # the delay, set from the mock's clock now (the first heartbeat takes up to a second): its
+    # fix at least 0.4 s ahead, whatever the start took
+    delay = m.prearm_delay_s = max(3.0, (m.uptime_s() + 0.4) / ArduPilot.FIX_AT)
+    fix_ms = 1000 * ArduPilot.FIX_AT * delay
+    ask(c, GLOBAL_POSITION_INT=0.05, GPS_RAW_INT=0.05, LOCAL_POSITION_NED=0.05, HOME_POSITION=0.1,
+        GPS_GLOBAL_ORIGIN=0.1)
+    reports = []  # every GLOBAL_POSITION_INT until the first with a place
+    placed = _first(c, "GLOBAL_POSITION_INT", lambda g: reports.append(g) or g.lat != 0, 3.0)
+    assert placed is not None and (placed.lat, placed.lon) == GEO.to_global_int(START)[:2]
+    assert placed.time_boot_ms >= fix_ms and len(reports) >= 2
+    assert all((g.lat, g.lon, g.alt, g.relative_alt) == (0, 0, 0, 0) and g.time_boot_ms < fix_ms for g in reports[:-1])
+    fix = _first(c, "GPS_RAW_INT", lambda g: g.fix_type >= 3, 3.0)
+    assert fix.time_usec >= 1e3 * fix_ms
+    home = _first(c, "HOME_POSITION", lambda h: True, 3.0)
+    assert home.time_usec >= 1e6 * ArduPilot.ORIGIN_AT * delay
+    assert any("origin set" in t for t in c.texts) or c.recv(["STATUSTEXT"], 1.0, lambda t: "origin set" in t.text)
+    # origin and home, but no position estimate yet: GUIDED and arming refused (FAILED)
+    if m.uptime_s() < delay - 0.3:
+        assert c.count("LOCAL_POSITION_NED", 0.1) == 0
+        assert c.cmd(176, 1, 4).result == mav.MAV_RESULT_FAILED
+        assert c.cmd(400, 1).result == mav.MAV_RESULT_FAILED
+        assert "PreArm: Need Position Estimate" in c.texts or c.recv(
+            ["STATUSTEXT"], 1.0, lambda t: t.text == "PreArm: Need Position Estimate") is not None
+    local = _first(c, "LOCAL_POSITION_NED", lambda x: True, delay + 1.0)
+    assert local.time_boot_ms >= 1000 * delay
+    assert any("is using GPS" in t for t in c.texts) or c.recv(["STATUSTEXT"], 1.0, lambda t: "is using GPS" in t.text)
+    assert c.cmd(176, 1, 4).result == mav.MAV_RESULT_ACCEPTED
+    assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED
+
+
+def test_px4_refuses_to_arm_until_its_heading_is_stable(rig):
+    """A fresh PX4 (SIH): "Preflight Fail: heading estimate not stable", and Commander answers a
+    denied arm, as a denied mode, with TEMPORARILY_REJECTED; the arm is accepted once the
+    estimate settles (the mock's prearm_delay_s of its own clock)."""
+    m, c = rig("px4", prearm_delay_s=1.5)
+    ask(c, LOCAL_POSITION_NED=0.05)
+    s = Streamer(c, local_sender([np.array(START)], 5.0, m))
+    try:
+        time.sleep(0.3)
+        assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED
+        refused = c.cmd(400, 1)
+        assert refused.result == mav.MAV_RESULT_TEMPORARILY_REJECTED and m.uptime_s() < 1.5
+        assert any("heading estimate not stable" in t for t in c.texts) or c.recv(
+            ["STATUSTEXT"], 1.0, lambda t: "heading estimate not stable" in t.text)
+        assert not m.armed
+        while m.uptime_s() < 1.5:
+            time.sleep(0.05)
+        assert c.cmd(400, 1).result == mav.MAV_RESULT_ACCEPTED and m.armed
+    finally:
+        s.stop()
+
+
 def test_ardupilot_prearm_guided_takeoff_servo_sprayer(rig):
     m, c = rig("ardupilot", prearm_delay_s=2.0)
     ask(c, LOCAL_POSITION_NED=0.1, GLOBAL_POSITION_INT=0.1, GPS_GLOBAL_ORIGIN=0.5, SERVO_OUTPUT_RAW=0.2)
@@ -392,6 +459,8 @@ def test_ardupilot_prearm_guided_takeoff_servo_sprayer(rig):
     origin = c.recv(["GPS_GLOBAL_ORIGIN"], 3.0)
     assert origin is not None
     assert (origin.latitude, origin.longitude) == GEO.to_global_int(START)[:2]
+    # the EKF uses GPS a while after its origin is set (test_ardupilot_start_up_comes_in_stages)
+    assert c.recv(["STATUSTEXT"], 3.0, lambda t: "is using GPS" in t.text) is not None
     assert c.count("LOCAL_POSITION_NED", 0.5) >= 3
     # RTL is not an armable mode
     assert c.cmd(176, 1, 6).result == mav.MAV_RESULT_ACCEPTED

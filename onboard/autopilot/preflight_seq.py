@@ -267,11 +267,13 @@ class PreflightSequences:
         ArduPilot ("guided"): GUIDED and arm, each retried while refused (EKF origin, pre-arm
         checks), NAV_TAKEOFF with a relative param7, then the hold setpoint.
         ``speedup``: the autopilot's seconds in a wall second (SITL's ``--speedup``, a lockstep
-        run's mocks); PX4's stream before OFFBOARD lasts :data:`PX4_OFFBOARD_STREAM_S` of them.
+        run's mocks); PX4's stream before OFFBOARD lasts :data:`PX4_OFFBOARD_STREAM_S` of them,
+        and a refused mode or arm is tried again after ``retry_s`` of them.
         """
         if not (math.isfinite(takeoff_alt_m) and takeoff_alt_m > 0):
             raise ValueError(f"preflight: takeoff_alt_m must be > 0 m, got {takeoff_alt_m!r}")
         deadline = self._clock() + timeout_s
+        retry_s = retry_s / max(1.0, speedup)
         mode = self.flavour.control_mode
         left = lambda: max(1.0, deadline - self._clock())  # noqa: E731
         if self.flavour.preflight_kind == "offboard":

@@ -174,6 +174,8 @@ class TelemetryTracker:
         self._watchers: list[tuple[Callable[[Telemetry], bool], Callable[[], None]]] = []
         """(predicate, wake) of the non-blocking waits under way (:meth:`watch`)."""
         self._on_status_text = on_status_text
+        self.no_position_reports = 0
+        """GLOBAL_POSITION_INT reports of all zeros (no fix yet) passed over."""
         self._handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
             "HEARTBEAT": self._heartbeat,
             "GLOBAL_POSITION_INT": self._global_position,
@@ -197,6 +199,13 @@ class TelemetryTracker:
         """Fold one message (from the right source) into the snapshot. May raise
         ``KeyError``/``ValueError`` for a malformed field dict (the caller counts it)."""
         handler = self._handlers[msg_type]
+        if msg_type == "GLOBAL_POSITION_INT" and fields.get("lat") == fields.get("lon") == fields.get("alt") == 0:
+            # ArduCopter's "no position yet": it streams all zeros until its first GPS fix
+            # (SITL: 10 s). Taken as a place, it is latitude 0, longitude 0, 0 m AMSL: the
+            # geofence check would see a vehicle 4000 km away, and a take-off altitude
+            # reference latched from it would be the sea
+            self.no_position_reports += 1
+            return
         with self._cond:
             changes = handler(fields)
             if changes:

@@ -149,7 +149,7 @@ class MockAutopilot(MavlinkEndpoint, CommandHandlers, VehicleSim, TelemetryStrea
         self.gcs_failsafe = False
         self.orphaned = False
         """Lockstep: its agent is gone and the bridge steps it on the ground-station clock."""
-        self._origin_announced = False
+        self._stages_announced: set[str] = set()  # start-up stages said (Flavour.stage_texts)
         self._health_announced: str | None = None  # the faults.health_failure already named
         self._params: dict[str, list] = {k: [float(v), t] for k, (v, t) in flavour.default_params(spray_cfg, tank_capacity).items()}
         # what a new link gets unasked; SET_MESSAGE_INTERVAL with interval 0 gives DEFAULT_INTERVALS_S

@@ -150,7 +150,7 @@ class CommandHandlers:
             return mav.MAV_RESULT_DENIED
         if mode in self.faults.refused_modes:
             self.statustext("Flight mode change failed", mav.MAV_SEVERITY_WARNING)
-            return mav.MAV_RESULT_DENIED
+            return self.flavour.refusal_result
         refusal = self.flavour.mode_refusal(self, mode)
         if refusal is not None:
             result, text = refusal
@@ -191,7 +191,7 @@ class CommandHandlers:
                       or self.flavour.arm_refusal(self))
             if reason is not None:
                 self.statustext(reason, mav.MAV_SEVERITY_CRITICAL)
-                return mav.MAV_RESULT_FAILED
+                return self.flavour.refusal_result
             self.armed = True
             self.armed_at_s = self.uptime_s()  # (the auto-disarm of a vehicle that does not take off)
             self.gcs_failsafe = False
@@ -243,7 +243,8 @@ class CommandHandlers:
         name = cls.msgname if cls is not None else None
         if name not in self._producers:
             return mav.MAV_RESULT_UNSUPPORTED
-        if name in ("LOCAL_POSITION_NED", "HOME_POSITION", "GPS_GLOBAL_ORIGIN") and not self.flavour.origin_ready(self):
+        ready = self.flavour.position_ready if name == "LOCAL_POSITION_NED" else self.flavour.origin_ready
+        if name in ("LOCAL_POSITION_NED", "HOME_POSITION", "GPS_GLOBAL_ORIGIN") and not ready(self):
             return mav.MAV_RESULT_FAILED
         return mav.MAV_RESULT_ACCEPTED, (lambda: self._request(name))
 

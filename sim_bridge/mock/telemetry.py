@@ -90,11 +90,19 @@ class TelemetryStreams:
             self._health_announced = health
             if health:  # named once, when it starts failing (PX4)
                 self.statustext(health, mav.MAV_SEVERITY_CRITICAL)
-        if not self._origin_announced and self.flavour.origin_ready(self):
-            self._origin_announced = True
-            self.statustext("EKF3 IMU0 origin set", mav.MAV_SEVERITY_INFO)
+        if "origin" not in self._stages_announced and self.flavour.origin_ready(self):
+            self._stages_announced.add("origin")
+            self._stage_text("origin")
             self._request("GPS_GLOBAL_ORIGIN")
             self._request("HOME_POSITION")
+        if "position" not in self._stages_announced and self.flavour.position_ready(self):
+            self._stages_announced.add("position")
+            self._stage_text("position")
+
+    def _stage_text(self, stage: str) -> None:
+        text = self.flavour.stage_texts.get(stage)
+        if text:
+            self.statustext(text, mav.MAV_SEVERITY_INFO)
 
     def _telemetry(self, now: float) -> None:
         # In active lockstep the vehicle lives on mission time, and so do its streams: a stream
@@ -148,7 +156,7 @@ class TelemetryStreams:
 
     def _msg_sys_status(self):
         health = SENSORS
-        if not self.flavour.origin_ready(self):
+        if not self.flavour.fix_ready(self):
             health &= ~mav.MAV_SYS_STATUS_SENSOR_GPS
         if self.faults.arm_refusal or self.faults.health_failure or self.flavour.arm_refusal(self) is not None and not self.armed:
             health &= ~mav.MAV_SYS_STATUS_PREARM_CHECK
@@ -185,12 +193,16 @@ class TelemetryStreams:
         return 0.0
 
     def _msg_local_position(self):
-        if not self.flavour.origin_ready(self):
-            return None  # ArduCopter: silent until the EKF origin exists
+        if not self.flavour.position_ready(self):
+            return None  # ArduCopter: silent until the EKF uses GPS (after its origin is set)
         n, e, vn, ve = self._ned()
         return self.tx.local_position_ned_encode(self.time_boot_ms(), n, e, -self.alt_m, vn, ve, self._vz_down())
 
     def _msg_global_position(self):
+        if not self.flavour.fix_ready(self):
+            # ArduCopter streams it from boot, all zeros until its first fix (SITL: lat, lon,
+            # alt and relative_alt 0 for the first 10 s); a client must not take it for a place
+            return self.tx.global_position_int_encode(self.time_boot_ms(), 0, 0, 0, 0, 0, 0, 0, 0)
         lat, lon, alt = self.geo.to_global_int(self.state.pos[0], self.alt_m)
         v = self.state.vel[0]
         hdg = int(math.degrees(math.atan2(v[0], v[1])) % 360 * 100) if v.any() else 65535
@@ -200,7 +212,7 @@ class TelemetryStreams:
         )
 
     def _msg_gps_raw(self):
-        ok = self.flavour.origin_ready(self)
+        ok = self.flavour.fix_ready(self)
         lat, lon, alt = self.geo.to_global_int(self.state.pos[0], self.alt_m)
         speed = int(round(float(np.hypot(*self.state.vel[0])) * 100))
         if not ok:
