@@ -92,6 +92,11 @@ class LostVehicles:
         if stage == "rejoined":
             self._event("warning", "vehicle_rejoined", vid, f"vehicle {vid} rejoined the swarm")
 
+    def lost_now(self) -> set[int]:
+        """The vehicles lost and not back."""
+        with self._lock:
+            return set(self.lost)
+
     def ever_lost(self, ids) -> bool:
         """Whether any of ``ids`` was lost during the mission (it may have rejoined since)."""
         with self._lock:

@@ -404,13 +404,18 @@ def run_mission(m: Mission, opts: RunOptions) -> SimResult:
                                                   period_s=m.control.period_s, mode=m.run.clock, phase="end"))
             # the end must arrive even where the real-time clock's samples may be dropped (a
             # congested or just-restored link): it goes lossless, and again until every agent
-            # run elsewhere (--external) has reported its mission's end, or 15 s have passed
+            # run elsewhere (--external, or restarted) has reported its mission's end, or 15 s
+            # have passed
             pub_end = traffic.publisher(scope, keys.clock(m.name), lossless=True)
             last_clock[0] = end_tick
             pub_end(end_tick)
             if opts.on_ticks_done is not None:
                 opts.on_ticks_done(result)
-            elsewhere = [v for v in opts.external if v in ids and not lost.ever_lost([v])]
+            # flown to the end by a process this run does not supervise: an agent run elsewhere,
+            # or one restarted after its vehicle was lost, that has rejoined (its own process
+            # knows nothing of the run's; the mocks must not stop under it while it lands)
+            gone = lost.lost_now()
+            elsewhere = [v for v in ids if v not in gone and (v in opts.external or lost.ever_lost([v]))]
 
             def ended() -> bool:
                 done = {e.vehicle_id for e in inbox.events if e.kind == "mission_end"}

@@ -178,6 +178,7 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self._newest_reading: tuple[int, float, float] = (-1, 0.0, 0.0)  # real time: (tick, t_s, arrival)
         self.ticks_from_readings = 0  # real time: ticks run on their readings, their ClockTick lost
         self.ticks_run = 0
+        self._first_tick = 0  # the first mission tick this agent ran (later than 0: it joined mid-mission)
         self._silent: set[int] = set()
         self.mission_t = 0.0  # mission time of the last tick run
         self.last_clock_rx_s = self._now()
@@ -377,6 +378,8 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         self.mission_t = t
         self._tick_no = k
         self.ticks_run += 1
+        if self.ticks_run == 1:
+            self._first_tick = k
         if self._journal_resume is not None:
             self._resume_spray_total(k, t)
             self._last_cmd = None
@@ -401,7 +404,14 @@ class Agent(AgentStartup, AgentReceive, AgentSafety, AgentJournal):
         vel = np.array(tel.velocity_xy_mps or (0.0, 0.0), float)
         perf.append(time.perf_counter())
         if self.lockstep:
-            others = self.links.candidates(self._prev_xy, self.know.neighbour_snapshot("state")[0], k, self.start_xy)
+            heard = self.know.neighbour_snapshot("state")[0]
+            others = self.links.candidates(self._prev_xy, heard, k, self.start_xy)
+            if k > 0 and k - self._first_tick < 2:
+                # joined mid-mission (a restart): its subscriptions are moments old, and a state
+                # put before the router knew of them never comes. Wait only for those heard at
+                # the tick before, as for sensors subscribed less than two ticks ago (a restarted
+                # host waited out the whole timeout, 20 s, for a neighbour's first state)
+                others = {v for v in others if v in heard and heard[v].tick == k - 1}
             missing = yield NeighbourWait(self.know, "state", others, k, self.opts.wait_timeout_s)
             if missing:
                 log.warning("tick %d: no state from %s; continuing without them", k, sorted(missing))

@@ -423,7 +423,8 @@ class ArduPilot(Flavour):
 
     def mode_refusal(self, m, mode):
         if mode in self.position_modes and not self.position_ready(m):
-            return self.refusal_result, "Flight mode change failed"
+            # Copter::mode_change_failed's words (ArduCopter/mode.cpp)
+            return self.refusal_result, f"Mode change to {mode} failed: requires position"
         return None
 
     def arm_refusal(self, m):

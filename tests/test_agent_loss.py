@@ -323,6 +323,14 @@ def test_a_restarted_agent_host_rejoins_with_every_agent_it_held(tmp_path):
     kinds = [(e["kind"], e["vehicle_id"]) for e in res.extra["events"]]
     for v in (1, 2):
         assert ("vehicle_lost", v) in kinds and ("rejoined", v) in kinds and ("vehicle_rejoined", v) in kinds
+        # the run waited for the restarted agents to land before it stopped the mocks: each
+        # saw its LAND and said its mission's end
+        assert ("mission_end", v) in kinds
+    restarted_log = log_path.read_text()
+    assert "expected LAND" not in restarted_log
+    # nor did they wait out the timeout at their first tick for a neighbour's state put before
+    # their subscription reached the router (it stalled the swarm 20 s)
+    assert "no state from" not in restarted_log, restarted_log[-2000:]
     assert res.extra["lost_vehicles"] == []
     # the other host's two agents each took both back, and say so under their own names
     other = (tmp_path / "logs" / "host2.log").read_text()

@@ -415,6 +415,7 @@ def test_ardupilot_start_up_comes_in_stages(rig):
         assert c.count("LOCAL_POSITION_NED", 0.1) == 0
         assert c.cmd(176, 1, 4).result == mav.MAV_RESULT_FAILED
         assert c.cmd(400, 1).result == mav.MAV_RESULT_FAILED
+        assert "Mode change to GUIDED failed: requires position" in c.texts
         assert "PreArm: Need Position Estimate" in c.texts or c.recv(
             ["STATUSTEXT"], 1.0, lambda t: t.text == "PreArm: Need Position Estimate") is not None
     local = _first(c, "LOCAL_POSITION_NED", lambda x: True, delay + 1.0)
