@@ -443,7 +443,7 @@ def test_a_global_position_of_all_zeros_is_no_position():
     with _raw_peer("ardupilot", "global_int", 0.5) as (peer, link):
         for ms in (100, 200, 300):
             peer.mav.global_position_int_send(ms, 0, 0, 0, 0, 0, 0, 0, 0)
-        assert wait_until(lambda: link._tracker.no_position_reports == 3, 2.0)
+        assert wait_until(lambda: link.counters.no_position == 3, 2.0)
         t = link.telemetry()
         assert t.position_xy_m is None and t.alt_amsl_m is None and t.position_time_boot_ms is None
         lat, lon, alt = link.geo.to_global_int((0.5, 0.6), 2.0)

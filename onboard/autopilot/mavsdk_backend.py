@@ -145,6 +145,7 @@ class MavsdkLink(PreflightSequences, AutopilotLink):
             on_status_text=on_status_text,
             mission_alt0_m=geo.alt0_m,
             local_frame=localframe.for_flavour(flavour.name),
+            counters=self._counters,
         )
         self._latest_setpoint = LatestSetpoint(self._setpoint_message, self._tracker, setpoint_frame, self.vehicle_id)
         self._stream_task: asyncio.Task | None = None

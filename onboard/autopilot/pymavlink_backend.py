@@ -153,6 +153,7 @@ class PymavlinkLink(PreflightSequences, AutopilotLink):
             on_status_text=on_status_text,
             mission_alt0_m=geo.alt0_m,
             local_frame=localframe.for_flavour(flavour.name),
+            counters=self._counters,
         )
         self._acks: dict[int, tuple[int, int]] = {}  # command -> (count, result)
         self._ack_count = 0

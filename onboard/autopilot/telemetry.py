@@ -120,6 +120,8 @@ class LinkCounters:
     command_retries: int = 0
     setpoint_resends: int = 0
     """Lockstep: the stamped setpoint sent again while its step's telemetry was overdue."""
+    no_position: int = 0
+    """GLOBAL_POSITION_INT reports of all zeros passed over (ArduCopter's before its first fix)."""
 
     def snapshot(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -139,7 +141,8 @@ class TelemetryTracker:
     altitude (``geo.origin_alt_m``), which :attr:`Telemetry.alt_m` is measured from until
     :meth:`set_alt_reference` sets another. ``local_frame`` is the autopilot's own map
     (:func:`sprayswarm.localframe.for_flavour`), on which an EKF origin is found from
-    HOME_POSITION when GPS_GLOBAL_ORIGIN has not come.
+    HOME_POSITION when GPS_GLOBAL_ORIGIN has not come. ``counters``: the link's, where the
+    reports passed over are counted (a tracker of its own without one).
     """
 
     POSITION_TYPES = ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")
@@ -156,6 +159,7 @@ class TelemetryTracker:
         mission_alt0_m: float | None = None,
         *,
         local_frame: localframe.LocalFrame,
+        counters: LinkCounters | None = None,
     ):
         self._decode_mode = decode_mode
         self._alt_ref_m = None if mission_alt0_m is None else float(mission_alt0_m)
@@ -174,8 +178,7 @@ class TelemetryTracker:
         self._watchers: list[tuple[Callable[[Telemetry], bool], Callable[[], None]]] = []
         """(predicate, wake) of the non-blocking waits under way (:meth:`watch`)."""
         self._on_status_text = on_status_text
-        self.no_position_reports = 0
-        """GLOBAL_POSITION_INT reports of all zeros (no fix yet) passed over."""
+        self._counters = counters if counters is not None else LinkCounters()
         self._handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
             "HEARTBEAT": self._heartbeat,
             "GLOBAL_POSITION_INT": self._global_position,
@@ -204,7 +207,7 @@ class TelemetryTracker:
             # (SITL: 10 s). Taken as a place, it is latitude 0, longitude 0, 0 m AMSL: the
             # geofence check would see a vehicle 4000 km away, and a take-off altitude
             # reference latched from it would be the sea
-            self.no_position_reports += 1
+            self._counters.no_position += 1
             return
         with self._cond:
             changes = handler(fields)
