@@ -57,7 +57,9 @@ def test_a_lost_clock_tick_is_run_on_its_readings(tmp_path):
         got = re.search(r"mission ticks run: (\d+) \((\d+) on their readings alone", log_v)
         assert got, log_v
         run, stand_in = int(got.group(1)), int(got.group(2))
-        assert stand_in >= 3 and run >= 27, (v, run, stand_in)
+        # 27-30 of 30 on an idle machine, 26 seen in a loaded `make test` (real time: a tick
+        # whose readings come late is missed too); without the stand-in about 15
+        assert stand_in >= 3 and run >= 24, (v, run, stand_in)
         assert "Traceback" not in log_v
 
 
