@@ -60,8 +60,7 @@ def read_track(tlog: Path, sysid: int, geo: GeoFrame, min_alt_m: float, flavour:
         elif kind == "GPS_GLOBAL_ORIGIN" and ours:
             origin = (m.latitude, m.longitude)
         elif kind == "HOME_POSITION" and ours and origin is None:
-            lat0, lon0 = localframe.for_flavour(flavour).origin_of(m.latitude / 1e7, m.longitude / 1e7, m.x, m.y)
-            origin = (round(lat0 * 1e7), round(lon0 * 1e7))
+            origin = localframe.origin_e7_of(localframe.for_flavour(flavour), m.latitude, m.longitude, m.x, m.y)
         elif kind == "SET_POSITION_TARGET_GLOBAL_INT" and not ours:
             sps.append((m._timestamp, *geo.from_global_int(m.lat_int, m.lon_int)))
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and not ours and origin is not None:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["AzimuthalEquidistant", "Equirectangular", "LocalFrame", "PX4", "ARDUPILOT", "for_flavour"]
+__all__ = ["AzimuthalEquidistant", "Equirectangular", "LocalFrame", "PX4", "ARDUPILOT", "for_flavour", "origin_e7_of"]
 
 
 def _wrap_rad(a: float) -> float:
@@ -141,3 +141,11 @@ def for_flavour(flavour: str) -> LocalFrame:
         return _BY_FLAVOUR[flavour]
     except KeyError:
         raise ValueError(f"flavour: expected one of {sorted(_BY_FLAVOUR)}, got {flavour!r}") from None
+
+
+def origin_e7_of(frame: LocalFrame, lat_e7: int, lon_e7: int, north_m: float, east_m: float) -> tuple[int, int]:
+    """The EKF origin, rounded to MAVLink's 1e-7° ints, from which the point ``(lat_e7,
+    lon_e7)`` lies ``north_m``/``east_m`` on ``frame``'s map: the origin from HOME_POSITION's
+    lat/lon and its local x/y."""
+    lat, lon = frame.origin_of(lat_e7 / 1e7, lon_e7 / 1e7, north_m, east_m)
+    return int(round(lat * 1e7)), int(round(lon * 1e7))

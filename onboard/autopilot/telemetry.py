@@ -347,16 +347,11 @@ class TelemetryTracker:
             x, y, z = float(f["x"]), float(f["y"]), float(f["z"])
             if all(map(math.isfinite, (x, y, z))):
                 # a local x/y that puts the origin off the globe (fuzzed, or corrupt) is dropped
-                o_lat, o_lon = self._lat_lon(*self._origin_e7(lat, lon, x, y), "HOME_POSITION's origin")
+                o_lat, o_lon = self._lat_lon(*localframe.origin_e7_of(self._local_frame, lat, lon, x, y),
+                                             "HOME_POSITION's origin")
                 out.update(origin_set=True, origin_lat_e7=o_lat, origin_lon_e7=o_lon,
                            origin_alt_mm=int(round(alt_mm + 1000.0 * z)), origin_source="HOME_POSITION")
         return out
-
-    def _origin_e7(self, lat_e7: int, lon_e7: int, north_m: float, east_m: float) -> tuple[int, int]:
-        """The EKF origin from which home (``lat_e7``/``lon_e7``) is ``north_m``/``east_m``, on
-        the autopilot's own map, rounded to the 1e-7° ints."""
-        lat, lon = self._local_frame.origin_of(lat_e7 / 1e7, lon_e7 / 1e7, north_m, east_m)
-        return int(round(lat * 1e7)), int(round(lon * 1e7))
 
     def _servo_outputs(self, f: dict[str, Any]) -> dict[str, Any]:
         if int(f.get("port", 0)) != 0:
